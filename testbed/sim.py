@@ -1,0 +1,253 @@
+"""The control loop of DESIGN.md: scenario -> world -> controller -> limits -> physics.
+
+Sample k is the state at t = k dt (k = 0..K, K = duration / dt); after sample k < K the
+control step k acts over [t_k, t_{k+1}] in ``substeps`` Pymunk steps. Every sample is
+observed by the metrics and logged by the recorder, so a recording has K + 1 frames on
+the ``step`` timeline. ``t = k * dt``, never accumulated. One ``np.random.Generator`` from
+the scenario's seed; no global state.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .limits import DynamicLimits, admissible
+from .metrics import MetricsTracker
+from .protocol import make_controller
+from .protocol.paper import TERMS
+from .state import ContactEvent, StepFrame
+from .world import World
+
+TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
+
+
+class RunInterrupted(Exception):
+    """Raised (by a signal handler) to stop a run cleanly; the run keeps what it has."""
+
+    def __init__(self, signum: int = 2):
+        super().__init__(f"interrupted by signal {signum}")
+        self.signum = signum
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A finished (or stopped) run.
+
+    summary: the summary.json dict. ledger: contact episodes in order of beginning.
+    positions, velocities: (K'+1, N, 2) samples actually reached (None when not kept).
+    series: per-sample metric arrays (see metrics.SERIES), empty when not kept.
+    """
+
+    scenario: object
+    summary: dict
+    ledger: tuple[ContactEvent, ...]
+    positions: np.ndarray | None
+    velocities: np.ndarray | None
+    series: dict[str, np.ndarray] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def completed(self) -> bool:
+        return bool(self.summary["completed"])
+
+    @property
+    def failure(self) -> str | None:
+        return self.summary.get("failure")
+
+
+def initial_positions(scenario, rng: np.random.Generator) -> np.ndarray:
+    """Initial positions with the scenario's jitter (Gaussian, std ``jitter`` m) drawn from rng."""
+    x0 = scenario.positions0
+    if scenario.jitter > 0.0:
+        x0 = x0 + rng.normal(0.0, scenario.jitter, size=x0.shape)
+    return x0
+
+
+def substep_warnings(scenario) -> list[str]:
+    """Warn when a fixed substep count lets a UAV move more than its radius per substep."""
+    if scenario.substeps == "auto":
+        return []
+    s = scenario.resolved_substeps
+    out = []
+    for i, u in enumerate(scenario.uavs):
+        move = u.max_speed * scenario.dt / s
+        if move > u.radius:
+            out.append(
+                f"substeps = {s}: UAV{i + 1} may move {move:.3g} m per substep at max_speed, "
+                f"more than its radius {u.radius:g} m; contacts rely on the swept audit "
+                f"(use substeps = \"auto\" or >= {math.ceil(u.max_speed * scenario.dt / u.radius)})"
+            )
+            break
+    return out
+
+
+def _blowup_message(k: int, t: float, out, state) -> str:
+    """Name the step, the UAV and the term that went non-finite."""
+    bad_state = ~np.isfinite(state.positions).all(axis=1) | ~np.isfinite(state.velocities).all(axis=1)
+    if bad_state.any():
+        i = int(np.argmax(bad_state))
+        return f"step {k} (t = {t:.6g} s): UAV{i + 1} state is non-finite"
+    for name in TERMS:
+        term = out.terms.get(name)
+        if term is None:
+            continue
+        bad = ~np.isfinite(term).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            return f"step {k} (t = {t:.6g} s): UAV{i + 1} term '{name}' is non-finite"
+    bad = ~np.isfinite(out.u).all(axis=1)
+    i = int(np.argmax(bad))
+    return f"step {k} (t = {t:.6g} s): UAV{i + 1} control is non-finite"
+
+
+def simulate(
+    scenario,
+    recorder=None,
+    *,
+    controller=None,
+    keep_trajectory: bool = True,
+    keep_series: bool = True,
+    respond: bool = True,
+    progress=None,
+) -> RunResult:
+    """Fly ``scenario`` to its end (or until it fails or is interrupted).
+
+    recorder: an object with begin/log_step/log_warning/close (``record.RerunRecorder``),
+    or None. controller: a callable ``(state, t) -> ControlOutput`` (default: the paper's
+    protocol). respond=False counts contacts without the engine pushing bodies apart.
+    progress: optional callable ``(k, K)`` called every few hundred steps.
+    Raises nothing for a failing run: failure and interruption are in the summary.
+    """
+    wall0 = time.perf_counter()
+    rng = np.random.default_rng(scenario.seed)
+    n, K, dt = scenario.n_uavs, scenario.n_steps, scenario.dt
+    S = scenario.resolved_substeps
+    world = World(
+        initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
+        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond,
+    )
+    ctrl = controller if controller is not None else make_controller(scenario)
+    lim = DynamicLimits.from_uavs(scenario.uavs)
+    tracker = MetricsTracker(scenario, keep_series=keep_series)
+    warnings = substep_warnings(scenario)
+    if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
+        keep_trajectory = False
+        warnings.append("trajectory not kept in memory: it would exceed 2 GiB")
+    pos = np.empty((K + 1, n, 2)) if keep_trajectory else None
+    vel = np.empty((K + 1, n, 2)) if keep_trajectory else None
+    if recorder is not None:
+        recorder.begin(scenario)
+        for w in warnings:
+            recorder.log_warning(w, 0, 0.0)
+
+    completed, failure, signum = False, None, None
+    reached = -1  # last sample index observed
+    prev_edges = None
+    began: list[ContactEvent] = []
+    try:
+        for k in range(K + 1):
+            t = k * dt
+            state = world.read()
+            out = ctrl(state, t)
+            finite = np.isfinite(out.u).all() and np.isfinite(state.positions).all() \
+                and np.isfinite(state.velocities).all()
+            if k < K and finite:
+                adm = admissible(state.velocities, out.u, dt, lim)
+                flags = {"heading_clamped": int(adm.heading_clamped.sum()),
+                         "speed_clamped": int(adm.speed_clamped.sum())}
+            else:
+                adm, flags = None, {}
+            flags["topology_switched"] = int(prev_edges is not None and out.edges is not prev_edges)
+            prev_edges = out.edges
+            scalars = tracker.observe(k, t, state, out, flags)
+            if pos is not None:
+                pos[k], vel[k] = state.positions, state.velocities
+            reached = k
+            if recorder is not None:
+                recorder.log_step(StepFrame(
+                    k=k, t=t, positions=state.positions, velocities=state.velocities, u=out.u,
+                    weight_on=out.weight_on, d0=out.d0, edges=out.edges, scalars=scalars,
+                    contacts=tuple(began),
+                ))
+            if not finite:
+                failure = "non-finite state: " + _blowup_message(k, t, out, state)
+                break
+            if k == K:
+                completed = True
+                break
+            began = world.advance(adm.accel, dt, S, k, t)
+            if progress is not None and k % 200 == 0:
+                progress(k, K)
+    except (KeyboardInterrupt, RunInterrupted) as exc:
+        signum = getattr(exc, "signum", 2)
+    finally:
+        if recorder is not None:
+            recorder.close()
+
+    wall = time.perf_counter() - wall0
+    ledger = tuple(world.ledger)
+    steps = max(reached, 0)
+    summary = {
+        "scenario": scenario.name,
+        "completed": completed,
+        "steps": steps,
+        "sim_time": steps * dt,
+        "contacts": {
+            "uav_obstacle": sum(1 for e in ledger if e.kind == "uav_obstacle"),
+            "uav_uav": sum(1 for e in ledger if e.kind == "uav_uav"),
+            "missed_by_engine": sum(1 for e in ledger if e.source == "swept"),
+        },
+        **tracker.summary(),
+        "substeps": S,
+        "seed": scenario.seed,
+        "wall_time": wall,
+        "realtime_factor": (steps * dt / wall) if wall > 0 else None,
+    }
+    if failure is not None:
+        summary["failure"] = failure
+    if signum is not None:
+        summary["failure"] = f"interrupted by signal {signum} after step {steps}"
+        summary["interrupted"] = signum
+    if warnings:
+        summary["warnings"] = list(warnings)
+    m = reached + 1
+    return RunResult(
+        scenario=scenario, summary=summary, ledger=ledger,
+        positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
+        series=tracker.series_arrays() if keep_series else {}, warnings=tuple(warnings),
+    )
+
+
+def write_outputs(result: RunResult, out_dir: str | os.PathLike) -> Path:
+    """Write summary.json, contacts.json and (when kept) series.npz into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(_jsonable(result.summary), indent=2) + "\n")
+    (out / "contacts.json").write_text(
+        json.dumps([e.to_dict() for e in result.ledger], indent=1) + "\n")
+    arrays = {f"series_{k}": v for k, v in result.series.items()}
+    if result.positions is not None:
+        arrays["positions"] = result.positions
+        arrays["velocities"] = result.velocities
+    if arrays:
+        np.savez_compressed(out / "series.npz", **arrays)
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

@@ -1,0 +1,76 @@
+"""Plain data that crosses module boundaries: frozen dataclasses of arrays.
+
+Row per agent: positions ``(N, 2)`` in m, velocities ``(N, 2)`` in m/s, accelerations
+``(N, 2)`` in m/s^2, time in s. Nothing here imports pymunk, rerun or matplotlib.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SwarmState:
+    """The swarm at one instant.
+
+    positions: (N, 2) [m]; velocities: (N, 2) [m/s].
+    """
+
+    positions: np.ndarray
+    velocities: np.ndarray
+
+
+@dataclass(frozen=True)
+class ContactEvent:
+    """One contact episode, from first touch to separation.
+
+    kind: "uav_obstacle" (a = UAV index, b = obstacle index) or "uav_uav" (a < b, UAV
+    indices). point: (x, y) [m] where it began; depth: penetration [m] at its deepest
+    seen (>= 0). source: "engine" (Pymunk reported it) or "swept" (the swept audit found a
+    touch the engine's discrete step missed). end_step: step of separation (None while
+    the contact lasts or if the run ended in contact).
+    """
+
+    step: int
+    time: float
+    kind: str
+    a: int
+    b: int
+    point: tuple[float, float]
+    depth: float
+    source: str = "engine"
+    end_step: int | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "step": self.step, "time": self.time, "kind": self.kind, "a": self.a,
+            "b": self.b, "point": list(self.point), "depth": self.depth,
+            "source": self.source, "end_step": self.end_step,
+        }
+
+
+@dataclass(frozen=True)
+class StepFrame:
+    """What the recorder receives after control step k (state at t = (k+1) dt... see sim).
+
+    k: step index; t: sim time [s] of ``positions``/``velocities``.
+    u: (N, 2) protocol acceleration [m/s^2] commanded this step (before limits).
+    weight_on: (N,) bool, obstacle weight k2_i on (Remark 2).
+    d0: (N,) influence distance [m] (eq. 7, before the clamp).
+    edges: (E, 2) int, communication links in force.
+    scalars: metric name -> value for this step (``formation_error`` [m], ...).
+    contacts: contact episodes that began during this step.
+    """
+
+    k: int
+    t: float
+    positions: np.ndarray
+    velocities: np.ndarray
+    u: np.ndarray
+    weight_on: np.ndarray
+    d0: np.ndarray
+    edges: np.ndarray
+    scalars: dict[str, float] = field(default_factory=dict)
+    contacts: tuple[ContactEvent, ...] = ()

@@ -1,0 +1,316 @@
+"""The physical world: a Pymunk space of UAV bodies and static circular obstacles.
+
+The only module that imports pymunk. Each UAV is a dynamic circle body (no spin); each
+obstacle a static circle with its own collision category. The world applies
+``mass * acceleration`` as a force before every substep (Pymunk clears forces after each
+step), so the engine integrates and its contacts stay physical.
+
+Contacts: one collision handler per specific pair of types (UAV-obstacle, UAV-UAV) keeps
+a **ledger**, one :class:`~testbed.state.ContactEvent` per episode (begin to separate).
+Callbacks only append (Pymunk swallows exceptions raised inside them). After every control
+step a **swept audit** re-checks each substep's motion exactly (segment-circle for
+obstacles, closest approach of two linearly moving points for UAV pairs): a touch the
+engine's discrete step did not report becomes a ledger entry with ``source = "swept"``.
+
+Chipmunk moves bodies with their old velocity first and then applies forces, so within a
+substep every body moves on a straight segment: the audit's linear-motion model is exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pymunk
+import pymunk.batch as pb
+
+from .protocol.neighbours import ObstacleIndex, uav_pairs
+from .state import ContactEvent, SwarmState
+
+UAV_TYPE = 1
+OBSTACLE_TYPE = 2
+UAV_CATEGORY = 0b01
+OBSTACLE_CATEGORY = 0b10
+
+
+@dataclass
+class _Open:
+    """An open contact episode (mutable while it lasts)."""
+
+    index: int  # position in the ledger
+    depth: float
+
+
+class World:
+    """Pymunk space + contact ledger + swept audit.
+
+    positions, velocities: (N, 2) initial state [m, m/s]; radii, masses: (N,);
+    obstacle_centers (M, 2), obstacle_radii (M,). ``respond=False`` counts contacts
+    without letting the engine push bodies apart (``process_collision = False``).
+    """
+
+    def __init__(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        radii: np.ndarray,
+        masses: np.ndarray,
+        obstacle_centers: np.ndarray = np.empty((0, 2)),
+        obstacle_radii: np.ndarray = np.empty(0),
+        *,
+        respond: bool = True,
+    ):
+        self.n = len(positions)
+        self.radii = np.asarray(radii, dtype=float)
+        self.masses = np.asarray(masses, dtype=float)
+        self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
+        self.respond = respond
+        self.space = pymunk.Space()  # single-threaded: bitwise deterministic
+        self.space.gravity = (0.0, 0.0)
+        self.space.damping = 1.0
+        self.bodies: list[pymunk.Body] = []
+        uav_filter = pymunk.ShapeFilter(categories=UAV_CATEGORY)
+        for i in range(self.n):
+            body = pymunk.Body(float(self.masses[i]), float("inf"))
+            body.position = (float(positions[i, 0]), float(positions[i, 1]))
+            body.velocity = (float(velocities[i, 0]), float(velocities[i, 1]))
+            shape = pymunk.Circle(body, float(self.radii[i]))
+            shape.collision_type = UAV_TYPE
+            shape.filter = uav_filter
+            shape.friction = 0.0
+            shape.elasticity = 0.0
+            shape.uav_index = i
+            self.space.add(body, shape)
+            self.bodies.append(body)
+        obstacle_filter = pymunk.ShapeFilter(categories=OBSTACLE_CATEGORY)
+        for k, (c, r) in enumerate(zip(self.obstacles.centers, self.obstacles.radii)):
+            shape = pymunk.Circle(self.space.static_body, float(r), offset=(float(c[0]), float(c[1])))
+            shape.collision_type = OBSTACLE_TYPE
+            shape.filter = obstacle_filter
+            shape.friction = 0.0
+            shape.elasticity = 0.0
+            shape.obstacle_index = k
+            self.space.add(shape)
+        self.space.on_collision(UAV_TYPE, OBSTACLE_TYPE, begin=self._begin_obs,
+                                pre_solve=self._presolve_obs, separate=self._separate_obs)
+        self.space.on_collision(UAV_TYPE, UAV_TYPE, begin=self._begin_uav,
+                                pre_solve=self._presolve_uav, separate=self._separate_uav)
+        # batch I/O buffers
+        self._read_fields = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
+        self._read_buf = pb.Buffer()
+        self._pos_fields = pb.BodyFields.POSITION
+        self._pos_buf = pb.Buffer()
+        self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
+        self._force_buf = pb.Buffer()
+        self._force_buf.set_float_buf(self._force.reshape(-1))
+        # ledger
+        self.ledger: list[ContactEvent] = []
+        self._open: dict[tuple[str, int, int], _Open] = {}
+        self._events: list[tuple] = []  # raw callback records of the current control step
+        self._last_swept: dict[tuple[str, int, int], int] = {}  # key -> global substep
+        self._substep = 0
+        self._substeps_done = 0  # substeps completed before the current control step
+        self._step = 0
+        self._time = 0.0
+        self.min_swept_clearance = np.inf  # smallest surface clearance seen by the audit [m]
+        self.min_swept_separation = np.inf  # smallest centre distance seen by the audit [m]
+
+    # ------------------------------------------------------------------ callbacks
+    # They only append raw records; the ledger is updated after the step.
+    def _begin_obs(self, arb, space, data):
+        if not self.respond:
+            arb.process_collision = False
+        a, b = arb.shapes
+        self._events.append(("begin", "uav_obstacle", a.uav_index, b.obstacle_index,
+                             self._substep, _point_depth(arb)))
+
+    def _presolve_obs(self, arb, space, data):
+        if not self.respond:
+            arb.process_collision = False
+        a, b = arb.shapes
+        self._events.append(("depth", "uav_obstacle", a.uav_index, b.obstacle_index,
+                             self._substep, _point_depth(arb)))
+
+    def _separate_obs(self, arb, space, data):
+        a, b = arb.shapes
+        self._events.append(("separate", "uav_obstacle", a.uav_index, b.obstacle_index,
+                             self._substep, None))
+
+    def _uav_pair(self, arb):
+        a, b = arb.shapes
+        i, j = a.uav_index, b.uav_index
+        return (i, j) if i < j else (j, i)
+
+    def _begin_uav(self, arb, space, data):
+        if not self.respond:
+            arb.process_collision = False
+        i, j = self._uav_pair(arb)
+        self._events.append(("begin", "uav_uav", i, j, self._substep, _point_depth(arb)))
+
+    def _presolve_uav(self, arb, space, data):
+        if not self.respond:
+            arb.process_collision = False
+        i, j = self._uav_pair(arb)
+        self._events.append(("depth", "uav_uav", i, j, self._substep, _point_depth(arb)))
+
+    def _separate_uav(self, arb, space, data):
+        i, j = self._uav_pair(arb)
+        self._events.append(("separate", "uav_uav", i, j, self._substep, None))
+
+    # ------------------------------------------------------------------ batch I/O
+    def read(self) -> SwarmState:
+        """Current positions and velocities, (N, 2) each (copies)."""
+        self._read_buf.clear()
+        pb.get_space_bodies(self.space, self._read_fields, self._read_buf)
+        arr = np.frombuffer(self._read_buf.float_buf(), dtype=np.float64).reshape(-1, 4)[: self.n]
+        return SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+
+    def _read_positions(self, out: np.ndarray) -> None:
+        self._pos_buf.clear()
+        pb.get_space_bodies(self.space, self._pos_fields, self._pos_buf)
+        out[:] = np.frombuffer(self._pos_buf.float_buf(), dtype=np.float64).reshape(-1, 2)[: self.n]
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, accel: np.ndarray, dt: float, substeps: int, step: int, time: float) -> list[ContactEvent]:
+        """Apply ``masses * accel`` over ``substeps`` Pymunk steps of dt/substeps.
+
+        accel: (N, 2) [m/s^2], held over the control step. step, time: the control step's
+        index and start time (for the ledger). Returns the contact episodes that began.
+        """
+        h = dt / substeps
+        self._step, self._time = step, time
+        self._force[: self.n] = self.masses[:, None] * accel
+        path = np.empty((substeps + 1, self.n, 2))
+        self._read_positions(path[0])
+        self._events.clear()
+        for s in range(substeps):
+            self._substep = s
+            pb.set_space_bodies(self.space, pb.BodyFields.FORCE, self._force_buf)
+            self.space.step(h)
+            self._read_positions(path[s + 1])
+        try:
+            return self._settle(path, h)
+        finally:
+            self._substeps_done += substeps
+
+    # ------------------------------------------------------------------ ledger + audit
+    def _settle(self, path: np.ndarray, h: float) -> list[ContactEvent]:
+        """Merge the engine's records and the swept audit into the ledger, substep by substep."""
+        swept = self._audit(path)
+        if not self._events and not swept:
+            return []
+        by_sub: dict[int, list] = {}
+        for ev in self._events:
+            by_sub.setdefault(ev[4], []).append(ev)
+        for ev in swept:
+            by_sub.setdefault(ev[4], []).append(ev)
+        began: list[ContactEvent] = []
+        for s in sorted(by_sub):
+            evs = by_sub[s]
+            engine_touch = {(e[1], e[2], e[3]) for e in evs if e[0] in ("begin", "depth")}
+            open_before = set(self._open)
+            for kind, key, data in ((e[0], (e[1], e[2], e[3]), e[5]) for e in evs):
+                t = self._time + (s + 1) * h
+                if kind == "begin" and key not in self._open:
+                    point, depth = data
+                    ev = ContactEvent(self._step, t, key[0], key[1], key[2], point, depth, "engine")
+                    self._open[key] = _Open(len(self.ledger), depth)
+                    self.ledger.append(ev)
+                    began.append(ev)
+                elif kind == "depth" and key in self._open:
+                    self._deepen(key, data[1])
+                elif kind == "separate" and key in self._open:
+                    self._close(key)
+                elif kind == "swept":
+                    if key in open_before or key in engine_touch:
+                        continue  # part of an episode the engine reported
+                    point, depth = data
+                    g = self._substeps_done + s
+                    if self._last_swept.get(key) == g - 1:
+                        self._last_swept[key] = g
+                        continue  # the same grazing touch, continued from the last substep
+                    ev = ContactEvent(self._step, t, key[0], key[1], key[2], point, depth,
+                                      "swept", end_step=self._step)
+                    self.ledger.append(ev)
+                    began.append(ev)
+                    self._last_swept[key] = g
+        return began
+
+    def _deepen(self, key, depth: float) -> None:
+        op = self._open[key]
+        if depth > op.depth:
+            op.depth = depth
+            old = self.ledger[op.index]
+            self.ledger[op.index] = _replace(old, depth=depth)
+
+    def _close(self, key) -> None:
+        op = self._open.pop(key)
+        old = self.ledger[op.index]
+        self.ledger[op.index] = _replace(old, end_step=self._step)
+
+    def _audit(self, path: np.ndarray) -> list[tuple]:
+        """Exact touches along each substep's straight-line motion, as raw records
+        ("swept", kind, a, b, substep, (point, depth)). Also tracks the smallest swept
+        clearance and separation among the candidates it checks."""
+        out: list[tuple] = []
+        p0 = path[0]
+        seg = np.diff(path, axis=0)  # (S, N, 2)
+        travel = np.sqrt(np.einsum("snk,snk->sn", seg, seg)).sum(axis=0)  # (N,)
+        # UAV-obstacle: segment against disc of radius R + r
+        if len(self.obstacles):
+            i, k = self.obstacles.near(p0, travel + self.radii)
+            if len(i):
+                c = self.obstacles.centers[k]
+                lim = self.obstacles.radii[k] + self.radii[i]
+                a = path[:-1, i]  # (S, P, 2)
+                d = seg[:, i]
+                dist, closest = _segment_point_distance(a, d, c[None])
+                clearance = dist - lim[None]
+                self.min_swept_clearance = min(self.min_swept_clearance, float(clearance.min()))
+                for s, p in zip(*np.nonzero(clearance < 0.0)):
+                    out.append(("swept", "uav_obstacle", int(i[p]), int(k[p]), int(s),
+                                (tuple(map(float, closest[s, p])), float(-clearance[s, p]))))
+        # UAV-UAV: closest approach of relative linear motion against r_i + r_j
+        if self.n > 1:
+            reach = 2.0 * float(self.radii.max()) + 2.0 * float(travel.max())
+            i, j = uav_pairs(p0, reach)
+            if len(i):
+                rel0 = path[:-1, i] - path[:-1, j]  # (S, P, 2)
+                drel = seg[:, i] - seg[:, j]
+                dist, _ = _segment_point_distance(rel0, drel, np.zeros((1, 1, 2)))
+                self.min_swept_separation = min(self.min_swept_separation, float(dist.min()))
+                lim = self.radii[i] + self.radii[j]
+                gap = dist - lim[None]
+                for s, p in zip(*np.nonzero(gap < 0.0)):
+                    mid = 0.5 * (path[s, i[p]] + path[s, j[p]])
+                    out.append(("swept", "uav_uav", int(i[p]), int(j[p]), int(s),
+                                (tuple(map(float, mid)), float(-gap[s, p]))))
+        return out
+
+    @property
+    def open_contacts(self) -> int:
+        return len(self._open)
+
+
+def _segment_point_distance(a: np.ndarray, d: np.ndarray, c: np.ndarray):
+    """Distance from points c to segments a + s d, s in [0, 1] (broadcast over leading axes).
+    Returns (dist, closest point on the segment)."""
+    dd = np.einsum("...k,...k->...", d, d)
+    w = c - a
+    s = np.where(dd > 0.0, np.einsum("...k,...k->...", w, d) / np.where(dd > 0.0, dd, 1.0), 0.0)
+    s = np.clip(s, 0.0, 1.0)
+    closest = a + s[..., None] * d
+    diff = c - closest
+    return np.sqrt(np.einsum("...k,...k->...", diff, diff)), closest
+
+
+def _point_depth(arb) -> tuple[tuple[float, float], float]:
+    ps = arb.contact_point_set
+    if not ps.points:
+        return (float("nan"), float("nan")), 0.0
+    cp = ps.points[0]
+    return (float(cp.point_a.x), float(cp.point_a.y)), float(max(0.0, -cp.distance))
+
+
+def _replace(ev: ContactEvent, **kw) -> ContactEvent:
+    return replace(ev, **kw)
