@@ -20,6 +20,8 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .protocol.neighbours import _triu
+
 SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",
     "min_clearance", "energy", "weight_on_count", "speed_min", "speed_max",
@@ -57,7 +59,7 @@ def min_separation(positions: np.ndarray, pair_d: np.ndarray | None = None, reac
     if pair_d is not None and len(pair_d):
         return float(pair_d.min())
     if n <= 400:
-        i, j = np.triu_indices(n, k=1)
+        i, j = _triu(n)
         rel = positions[i] - positions[j]
         return float(np.sqrt(np.einsum("ij,ij->i", rel, rel).min()))
     d, _ = cKDTree(positions).query(positions, k=2)
@@ -119,7 +121,6 @@ class MetricsTracker:
         self.min_sep = math.nan
         self.min_clear = math.nan
         self.last = {}
-        self._form_bad_until = None  # time of the first good sample after the last bad one
         self._form_ok_from: float | None = None
         self.goal_time: float | None = None
 

@@ -103,6 +103,8 @@ class World:
         self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force.reshape(-1))
+        self._write_forces = _force_writer(self.space, self._force_buf)
+        self._last: SwarmState | None = None
         # ledger
         self.ledger: list[ContactEvent] = []
         self._open: dict[tuple[str, int, int], _Open] = {}
@@ -133,8 +135,10 @@ class World:
 
     def _separate_obs(self, arb, space, data):
         a, b = arb.shapes
-        self._events.append(("separate", "uav_obstacle", a.uav_index, b.obstacle_index,
-                             self._substep, None))
+        i, k = getattr(a, "uav_index", None), getattr(b, "obstacle_index", None)
+        if i is None or k is None:
+            return  # the space is being freed: Pymunk hands over bare shapes
+        self._events.append(("separate", "uav_obstacle", i, k, self._substep, None))
 
     def _uav_pair(self, arb):
         a, b = arb.shapes
@@ -154,6 +158,9 @@ class World:
         self._events.append(("depth", "uav_uav", i, j, self._substep, _point_depth(arb)))
 
     def _separate_uav(self, arb, space, data):
+        a, b = arb.shapes
+        if getattr(a, "uav_index", None) is None or getattr(b, "uav_index", None) is None:
+            return  # the space is being freed
         i, j = self._uav_pair(arb)
         self._events.append(("separate", "uav_uav", i, j, self._substep, None))
 
@@ -163,7 +170,8 @@ class World:
         self._read_buf.clear()
         pb.get_space_bodies(self.space, self._read_fields, self._read_buf)
         arr = np.frombuffer(self._read_buf.float_buf(), dtype=np.float64).reshape(-1, 4)[: self.n]
-        return SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+        self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+        return self._last
 
     def _read_positions(self, out: np.ndarray) -> None:
         self._pos_buf.clear()
@@ -176,18 +184,37 @@ class World:
 
         accel: (N, 2) [m/s^2], held over the control step. step, time: the control step's
         index and start time (for the ledger). Returns the contact episodes that began.
+
+        The audit needs every substep's positions. While the engine reports nothing, the
+        motion is exactly Chipmunk's update x += h v, v += h a, so the path is computed in
+        closed form; from the first substep with a contact record on, positions are read
+        back from the engine after every substep.
         """
         h = dt / substeps
         self._step, self._time = step, time
         self._force[: self.n] = self.masses[:, None] * accel
+        start = self._last if self._last is not None else self.read()
         path = np.empty((substeps + 1, self.n, 2))
-        self._read_positions(path[0])
+        path[0] = start.positions
         self._events.clear()
+        first_event = substeps  # substeps before it follow the closed form
+        write = self._write_forces
+        step_space = self.space.step
         for s in range(substeps):
             self._substep = s
-            pb.set_space_bodies(self.space, pb.BodyFields.FORCE, self._force_buf)
-            self.space.step(h)
-            self._read_positions(path[s + 1])
+            write()
+            step_space(h)
+            if first_event == substeps:
+                if self._events:
+                    first_event = s
+                    self._read_positions(path[s + 1])
+            else:
+                self._read_positions(path[s + 1])
+        if first_event > 0:
+            m = np.arange(1, first_event + 1, dtype=float)[:, None, None]
+            path[1 : first_event + 1] = (start.positions + (m * h) * start.velocities
+                                         + (0.5 * h * h) * (m * (m - 1.0)) * accel)
+        self._last = None
         try:
             return self._settle(path, h)
         finally:
@@ -290,6 +317,32 @@ class World:
     @property
     def open_contacts(self) -> int:
         return len(self._open)
+
+
+def _force_writer(space: pymunk.Space, buf: pb.Buffer):
+    """A function writing ``buf`` as every body's force (pymunk.batch.set_space_bodies).
+
+    It reuses one prepared native record instead of allocating one per call: this runs
+    before every substep. Falls back to the public call if pymunk's internals differ.
+    """
+    try:
+        data = pb.ffi.new("pmBatchedData *")
+        data.fields = pb.BodyFields.FORCE.value
+        data.floatArray = buf._float_arr
+        data.intArray = buf._int_arr
+        arr = buf._float_arr
+        each, cspace = pb.lib.cpSpaceEachBody, space._space
+        func = pb.ffi.addressof(pb.lib, "pmSpaceBodySetIteratorFuncBatched")
+    except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+        return lambda: pb.set_space_bodies(space, pb.BodyFields.FORCE, buf)
+    n = arr.num
+
+    def write() -> None:
+        arr.num = 0
+        each(cspace, func, data)
+        arr.num = n
+
+    return write
 
 
 def _segment_point_distance(a: np.ndarray, d: np.ndarray, c: np.ndarray):

@@ -7,6 +7,8 @@ results never depend on which path ran.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -18,6 +20,15 @@ def _canonical(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return i[order].astype(np.intp), j[order].astype(np.intp)
 
 
+@lru_cache(maxsize=16)
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs i < j of n items (read-only, cached: a pure function of n)."""
+    i, j = np.triu_indices(n, k=1)
+    i, j = i.astype(np.intp), j.astype(np.intp)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
 def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i, j), i < j, with |xi_i - xi_j| <= reach. Two (P,) index arrays."""
     n = len(positions)
@@ -25,10 +36,10 @@ def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarr
         e = np.empty(0, dtype=np.intp)
         return e, e
     if n * (n - 1) // 2 <= BRUTE_MAX_PAIRS:
-        i, j = np.triu_indices(n, k=1)
+        i, j = _triu(n)
         rel = positions[i] - positions[j]
         keep = np.einsum("ij,ij->i", rel, rel) <= reach * reach
-        return i[keep].astype(np.intp), j[keep].astype(np.intp)
+        return i[keep], j[keep]
     pairs = cKDTree(positions).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
         e = np.empty(0, dtype=np.intp)
