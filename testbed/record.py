@@ -1,0 +1,816 @@
+"""Rerun recording of a run: entity layout, blueprint, buffered columnar logging.
+
+This is the only module of the package that imports ``rerun`` (rerun-sdk 0.41). The
+simulator hands it plain arrays (:class:`testbed.state.StepFrame`); it never sees pymunk
+or the control law.
+
+Entity schema (stable; users script against it)
+------------------------------------------------
+Timelines: ``step`` (sequence, = ``StepFrame.k``) and ``sim_time`` (duration [s], =
+``StepFrame.t``). Every temporal row carries both. Lengths in metres, world frame, y up.
+Display labels are 1-based (``UAV1`` is index 0), like the paper; indices in data are
+0-based.
+
+=====================  ==========================  =========================================
+entity                 archetype                   content
+=====================  ==========================  =========================================
+``world``              Transform3D (static)        ``scale = (1, -1, 1)``: Rerun's 2-D view
+                                                   draws y down; this flips the *view* so the
+                                                   picture is y up like the paper's figures.
+                                                   Data below ``world/`` is untouched world
+                                                   coordinates.
+``world/uavs``         Points2D                    exactly one row per step: N positions in
+                                                   UAV index order. Static: radii = body
+                                                   radius, labels ``UAV1..UAVn``, colours
+                                                   (leader orange, others blue).
+``world/velocity``     Arrows2D                    one row per step: origins = positions,
+                                                   vectors = velocity x 1 s.
+``world/links``        LineStrips2D                one row per step: one 2-point strip per
+                                                   communication link in force
+                                                   (``StepFrame.edges``); may be empty.
+``world/influence``    Ellipses2D                  one row per step: circle of radius
+                                                   ``d0_i`` around every UAV whose obstacle
+                                                   weight is on; empty rows clear old ones.
+``world/obstacles``    Points2D + Ellipses2D       static: filled disc and outline of the
+                                                   true radius, labels ``obstacle1..``.
+``world/target``       Points2D + Ellipses2D       static (only if the scenario has one):
+                                                   point labelled ``target`` and the
+                                                   tolerance circle.
+``world/contacts``     Points2D                    rows only on steps where contact
+                                                   episodes began: the contact points,
+                                                   labelled e.g. ``UAV2-obstacle1``.
+``log/contacts``       TextLog (level WARN)        one row per contact episode, e.g.
+                                                   ``step 412 t=4.12 s uav_obstacle
+                                                   UAV2-obstacle1 depth 0.013 m (engine)``.
+``log/warnings``       TextLog (level WARN)        :meth:`RerunRecorder.log_warning`.
+``metrics/<name>``     Scalars (+ static           one row per step for every key of the
+                       SeriesLines name)           first frame's ``scalars``; a key missing
+                                                   later is logged as NaN (a gap in the
+                                                   plot). Keys that first appear later are
+                                                   not recorded (one warning).
+``/__properties``      recording properties        recording name = scenario name; property
+                                                   ``scenario`` (n_uavs, dt, duration, ...).
+=====================  ==========================  =========================================
+
+The blueprint (stored in the file) is a horizontal split: a 2-D view of ``world/**``
+(trails of the last 10 s on ``world/uavs``, every contact so far on ``world/contacts``)
+and a column of time-series views of ``metrics/**`` above a text-log view of ``log/**``.
+
+Buffering: :meth:`RerunRecorder.log_step` copies the frame's arrays (float32) into one
+tuple and appends it to a list (one append, so an interrupt never leaves a step half
+buffered); every ``flush_every`` steps the buffer goes out as one ``send_columns`` call per
+entity, with per-step lengths as partitions. :meth:`RerunRecorder.close` flushes and
+disconnects, which writes the file footer; it is idempotent, and safe after a
+KeyboardInterrupt/SIGTERM anywhere in logging or flushing, or from inside a signal handler:
+the file then holds every step buffered before, each exactly once (a flush's pending sends
+are queued; each is sent and marked done with Python signal handlers held back).
+
+Read back without a viewer with :func:`read_recording` and :func:`read_positions`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+
+from .state import StepFrame
+
+__all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording"]
+
+# ----------------------------------------------------------------------------- schema
+ENTITIES = {
+    "uavs": "world/uavs",
+    "velocity": "world/velocity",
+    "links": "world/links",
+    "influence": "world/influence",
+    "obstacles": "world/obstacles",
+    "target": "world/target",
+    "contacts": "world/contacts",
+    "contact_log": "log/contacts",
+    "warnings": "log/warnings",
+    "metrics": "metrics",
+}
+TRAIL_SECONDS = 10.0
+DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+# colours (tab10), RGBA
+_BLUE = (31, 119, 180, 255)
+_ORANGE = (255, 127, 14, 255)
+_GREY = (127, 127, 127, 255)
+_DARK = (70, 70, 70, 255)
+_GREEN = (44, 160, 44, 255)
+_RED = (214, 39, 40, 255)
+_PURPLE = (148, 103, 189, 160)
+_LINK = (140, 140, 140, 200)
+_VEL = (23, 190, 207, 255)
+
+# draw order (higher on top)
+_Z_TARGET, _Z_OBST, _Z_INFL, _Z_LINKS, _Z_VEL, _Z_UAV, _Z_CONTACT = 5, 10, 15, 20, 25, 30, 40
+
+# metrics grouped into one plot each (units alike); any other name gets the "other" plot
+_METRIC_GROUPS = (
+    ("errors [m, m/s]", ("formation_error", "velocity_error")),
+    ("distances [m]", ("min_separation", "min_clearance", "goal_distance")),
+    ("energy", ("energy",)),
+)
+
+# arrow types of the components built by hand below (taken from rerun, not hard-coded)
+_VEC2_TYPE = rr.components.Position2DBatch(np.zeros((0, 2), dtype=np.float32)).as_arrow_array().type
+_LINE_STRIP_TYPE = rr.components.LineStrip2DBatch([]).as_arrow_array().type
+
+
+class _Arrow:
+    """A ready arrow array posing as a component batch for ``rr.ComponentColumn``."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _vec2(xy: np.ndarray) -> pa.Array:
+    """(M, 2) -> arrow fixed_size_list<float32, 2> (zero-copy for contiguous float32)."""
+    flat = np.ascontiguousarray(xy, dtype=np.float32).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), type=_VEC2_TYPE)
+
+
+def _grpc_url(addr: str) -> str:
+    """``host:port`` or a full ``rerun+http://host:port/proxy`` URL -> a gRPC proxy URL."""
+    if "://" in addr:
+        return addr
+    return f"rerun+http://{addr.strip('/')}/proxy"
+
+
+def _strips(segments: np.ndarray) -> pa.Array:
+    """(E, 2, 2) segment end points -> arrow LineStrip2D array of E two-point strips.
+
+    Built directly: rerun's own converter loops over strips in Python (~1 us a strip).
+    """
+    n = len(segments)
+    offsets = pa.array(np.arange(0, 2 * n + 1, 2, dtype=np.int32))
+    return pa.ListArray.from_arrays(
+        offsets, _vec2(np.reshape(segments, (-1, 2))), type=_LINE_STRIP_TYPE
+    )
+
+
+def _column(descriptor: Any, array: pa.Array, lengths: np.ndarray) -> rr.ComponentColumn:
+    """One component column: ``array`` cut into consecutive rows of ``lengths`` instances."""
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=offsets)
+
+
+def _nanos(seconds: np.ndarray) -> np.ndarray:
+    """Seconds -> timedelta64[ns], rounded.
+
+    rerun's own float conversion truncates: 2.05 s would become 2.049999999 s.
+    """
+    return np.round(seconds * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
+
+_Send = tuple[str, list, list]  # (entity path, index columns, component columns)
+
+
+class _Job:
+    """One pending ``send_columns`` call of a flush: ``build()`` returns its arguments."""
+
+    __slots__ = ("build", "done")
+
+    def __init__(self, build: Callable[[], _Send]) -> None:
+        self.build = build
+        self.done = False
+
+
+_DEFERRED_SIGNALS = frozenset(
+    getattr(signal, name)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGALRM", "SIGUSR1", "SIGUSR2")
+    if hasattr(signal, name)
+)
+
+
+class _DeferSignals:
+    """Hold back Python-level signal handlers (SIGINT's KeyboardInterrupt, a SIGTERM handler)
+    for the block; a signal that arrives meanwhile is handled right after it.
+
+    Blocking the signal with ``pthread_sigmask`` is not enough: a process-directed signal
+    is then delivered to one of rerun's threads and Python still raises in the main thread
+    at its next bytecode. So the handlers themselves are swapped for a recorder.
+    """
+
+    __slots__ = ("pending", "saved")
+
+    def __enter__(self) -> None:
+        self.saved: dict[int, Any] = {}
+        self.pending: list[int] = []
+        if threading.current_thread() is not threading.main_thread():
+            return  # handlers run in the main thread only: nothing can interrupt us here
+        for sig in _DEFERRED_SIGNALS:
+            handler = signal.getsignal(sig)
+            if callable(handler):
+                self.saved[sig] = handler
+                signal.signal(sig, self._record)
+
+    def _record(self, signum: int, frame: Any) -> None:
+        self.pending.append(signum)
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+        for sig in self.pending:
+            self.saved[sig](sig, None)  # may raise (KeyboardInterrupt), now that we are done
+
+
+def _contact_label(kind: str, a: int, b: int) -> str:
+    if kind == "uav_obstacle":
+        return f"UAV{a + 1}-obstacle{b + 1}"
+    if kind == "uav_uav":
+        return f"UAV{a + 1}-UAV{b + 1}"
+    return f"{kind} {a + 1}-{b + 1}"
+
+
+# ----------------------------------------------------------------------------- recorder
+class RerunRecorder:
+    """Writes a run to an ``.rrd`` file and/or a live viewer, in the schema above.
+
+    path: ``.rrd`` file to write (parent directories are created), or None.
+    spawn: start a local viewer (default port 9876) and stream to it.
+    connect: stream to a running viewer: ``host:port`` or ``rerun+http://host:port/proxy``.
+    ``path``, ``spawn`` and ``connect`` combine (one sink each); at least one is needed.
+    flush_every: steps buffered between ``send_columns`` flushes.
+    strict: ``rr.set_strict_mode(True)``. Rerun's strict mode is *process-global*: bad data
+    then raises instead of warning, for every recording in the process. It stays on.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike | None,
+        *,
+        spawn: bool = False,
+        connect: str | None = None,
+        flush_every: int = 500,
+        strict: bool = False,
+        application_id: str = "testbed",
+    ) -> None:
+        if flush_every < 1:
+            raise ValueError(f"flush_every must be >= 1, got {flush_every}")
+        if path is None and not spawn and not connect:
+            raise ValueError(
+                "RerunRecorder needs a path, spawn=True or connect=ADDR (or use NullRecorder)"
+            )
+        if strict:
+            rr.set_strict_mode(True)
+        self.path = None if path is None else Path(path)
+        self.flush_every = int(flush_every)
+        self._rec = rr.RecordingStream(application_id)
+        self._closed = False
+        self._disconnected = False
+
+        urls: list[str] = []
+        if spawn:
+            rr.spawn(connect=False)
+            urls.append(DEFAULT_GRPC_URL)
+        if connect:
+            url = _grpc_url(connect)
+            if url not in urls:
+                urls.append(url)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path is not None and not urls:
+            self._rec.save(self.path)
+        else:
+            sinks: list[Any] = [rr.GrpcSink(u) for u in urls]
+            if self.path is not None:
+                sinks.append(rr.FileSink(self.path))
+            self._rec.set_sinks(*sinks)
+
+        # per-run layout, fixed by begin() / the first frame
+        self._n: int | None = None
+        self._dt: float | None = None
+        self._metric_names: tuple[str, ...] | None = None
+        self._metric_set: frozenset[str] = frozenset()
+        self._ignored_metrics: set[str] = set()
+        # buffer: one tuple per step; pending send jobs of an interrupted flush
+        self._buf: list[tuple] = []
+        self._jobs: list[_Job] = []
+        self._edges_src: Any = None
+        self._edges: np.ndarray = np.zeros((0, 2), dtype=np.int64)
+        self.steps_logged = 0
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ static part
+    def begin(self, scenario: Any) -> None:
+        """Static entities, blueprint and recording properties for ``scenario``."""
+        if self._closed:
+            return
+        rec = self._rec
+        n = scenario.n_uavs
+        self._n = n
+        self._dt = float(scenario.dt)
+        leader = scenario.formation.leader
+
+        rec.send_recording_name(scenario.name)
+        props: dict[str, Any] = {
+            "name": scenario.name,
+            "n_uavs": n,
+            "n_obstacles": len(scenario.obstacles),
+            "dt": float(scenario.dt),
+            "duration": float(scenario.duration),
+            "n_steps": int(scenario.n_steps),
+            "substeps": str(scenario.substeps),
+            "seed": int(scenario.seed),
+        }
+        if leader is not None:
+            props["leader"] = int(leader)
+        if scenario.description:
+            props["description"] = scenario.description
+        if scenario.source:
+            props["source"] = str(scenario.source)
+        rec.send_property("scenario", rr.AnyValues(**props))
+
+        rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+
+        colors = np.tile(np.array(_BLUE, dtype=np.uint8), (n, 1))
+        if leader is not None and 0 <= leader < n:
+            colors[leader] = _ORANGE
+        rec.log(
+            ENTITIES["uavs"],
+            rr.Points2D.from_fields(
+                radii=scenario.radii.astype(np.float32),
+                colors=colors,
+                labels=[f"UAV{i + 1}" for i in range(n)],
+                draw_order=_Z_UAV,
+            ),
+            static=True,
+        )
+        rec.log(
+            ENTITIES["velocity"],
+            rr.Arrows2D.from_fields(
+                colors=[_VEL], radii=rr.components.Radius.ui_points(1.0), draw_order=_Z_VEL
+            ),
+            static=True,
+        )
+        rec.log(
+            ENTITIES["links"],
+            rr.LineStrips2D.from_fields(
+                colors=[_LINK], radii=rr.components.Radius.ui_points(0.75), draw_order=_Z_LINKS
+            ),
+            static=True,
+        )
+        rec.log(
+            ENTITIES["influence"],
+            rr.Ellipses2D.from_fields(
+                colors=[_PURPLE],
+                line_radii=rr.components.Radius.ui_points(0.75),
+                draw_order=_Z_INFL,
+            ),
+            static=True,
+        )
+        rec.log(
+            ENTITIES["contacts"],
+            rr.Points2D.from_fields(
+                colors=[_RED], radii=rr.components.Radius.ui_points(5.0), draw_order=_Z_CONTACT
+            ),
+            static=True,
+        )
+
+        if scenario.obstacles:
+            c = scenario.obstacle_centers.astype(np.float32)
+            r = scenario.obstacle_radii.astype(np.float32)
+            labels = [f"obstacle{j + 1}" for j in range(len(r))]
+            rec.log(
+                ENTITIES["obstacles"],
+                rr.Points2D(c, radii=r, colors=[_GREY], labels=labels, draw_order=_Z_OBST),
+                rr.Ellipses2D(
+                    centers=c,
+                    half_sizes=np.stack([r, r], axis=1),
+                    colors=[_DARK],
+                    line_radii=rr.components.Radius.ui_points(1.5),
+                    draw_order=_Z_OBST + 1,
+                ),
+                static=True,
+            )
+        if scenario.target is not None:
+            p = np.array([scenario.target.position], dtype=np.float32)
+            tol = float(scenario.target.tolerance)
+            rec.log(
+                ENTITIES["target"],
+                rr.Points2D(
+                    p,
+                    radii=rr.components.Radius.ui_points(6.0),
+                    colors=[_GREEN],
+                    labels=["target"],
+                    draw_order=_Z_TARGET + 1,
+                ),
+                rr.Ellipses2D(
+                    centers=p,
+                    half_sizes=[[tol, tol]],
+                    colors=[_GREEN],
+                    line_radii=rr.components.Radius.ui_points(1.0),
+                    draw_order=_Z_TARGET,
+                ),
+                static=True,
+            )
+
+        rec.send_blueprint(self._blueprint(scenario))
+
+    def _blueprint(self, scenario: Any) -> rrb.Blueprint:
+        dt = self._dt or 0.01
+        trail = rrb.VisibleTimeRanges(
+            [
+                rrb.VisibleTimeRange(
+                    "sim_time",
+                    start=rrb.TimeRangeBoundary.cursor_relative(seconds=-TRAIL_SECONDS),
+                    end=rrb.TimeRangeBoundary.cursor_relative(),
+                ),
+                rrb.VisibleTimeRange(
+                    "step",
+                    start=rrb.TimeRangeBoundary.cursor_relative(
+                        seq=-max(1, round(TRAIL_SECONDS / dt))
+                    ),
+                    end=rrb.TimeRangeBoundary.cursor_relative(),
+                ),
+            ]
+        )
+        so_far = rrb.VisibleTimeRanges(
+            [
+                rrb.VisibleTimeRange(
+                    tl,
+                    start=rrb.TimeRangeBoundary.infinite(),
+                    end=rrb.TimeRangeBoundary.cursor_relative(),
+                )
+                for tl in ("sim_time", "step")
+            ]
+        )
+        # 2-D bounds around everything known up front (view space is y-flipped, see `world`)
+        lo = scenario.positions0.min(axis=0) - 1.0
+        hi = scenario.positions0.max(axis=0) + 1.0
+        if scenario.obstacles:
+            c, r = scenario.obstacle_centers, scenario.obstacle_radii[:, None]
+            lo, hi = np.minimum(lo, (c - r).min(axis=0)), np.maximum(hi, (c + r).max(axis=0))
+        if scenario.target is not None:
+            t = np.asarray(scenario.target.position, dtype=float)
+            tol = scenario.target.tolerance
+            lo, hi = np.minimum(lo, t - tol), np.maximum(hi, t + tol)
+        pad = 0.05 * float(np.max(hi - lo)) + 1.0
+        lo, hi = lo - pad, hi + pad
+        world = rrb.Spatial2DView(
+            name="world",
+            origin="/",
+            contents="/world/**",
+            visual_bounds=rrb.VisualBounds2D(x_range=[lo[0], hi[0]], y_range=[-hi[1], -lo[1]]),
+            overrides={ENTITIES["uavs"]: trail, ENTITIES["contacts"]: so_far},
+        )
+        grouped: list[str] = []
+        plots = []
+        for title, names in _METRIC_GROUPS:
+            plots.append(
+                rrb.TimeSeriesView(
+                    name=title, origin="/metrics", contents=[f"/metrics/{m}" for m in names]
+                )
+            )
+            grouped += names
+        other = "+ /metrics/**\n" + "\n".join(f"- /metrics/{m}" for m in grouped)
+        plots.append(rrb.TimeSeriesView(name="other metrics", origin="/metrics", contents=other))
+        right = rrb.Vertical(
+            *plots, rrb.TextLogView(name="log", origin="/log"), row_shares=[2, 2, 1, 1, 1]
+        )
+        return rrb.Blueprint(
+            rrb.Horizontal(world, right, column_shares=[3, 2]), collapse_panels=False
+        )
+
+    # ------------------------------------------------------------------ per step
+    def log_step(self, frame: StepFrame) -> None:
+        """Buffer one step; every ``flush_every`` steps the buffer is sent."""
+        if self._closed:
+            return
+        pos = np.array(frame.positions, dtype=np.float32).reshape(-1, 2)
+        vel = np.array(frame.velocities, dtype=np.float32).reshape(-1, 2)
+        n = len(pos)
+        if self._n is None:
+            self._n = n
+        # links: the same edge array object step after step is converted once
+        e = frame.edges
+        if e is not self._edges_src:
+            self._edges_src = e
+            self._edges = (
+                np.zeros((0, 2), dtype=np.int64)
+                if e is None
+                else np.array(e, dtype=np.int64).reshape(-1, 2)
+            )
+            if len(self._edges) and (self._edges.min() < 0 or self._edges.max() >= n):
+                raise ValueError(f"step {frame.k}: edges index outside 0..{n - 1}")
+        w = (
+            np.zeros(n, dtype=bool)
+            if frame.weight_on is None
+            else np.array(frame.weight_on, dtype=bool).reshape(-1)
+        )
+        d0 = (
+            np.zeros(n, dtype=np.float32)
+            if frame.d0 is None
+            else np.broadcast_to(np.asarray(frame.d0, dtype=np.float32), (n,)).copy()
+        )
+        scal = frame.scalars or {}
+        if self._metric_names is None:
+            self._metric_names = tuple(scal)
+            self._metric_set = frozenset(scal)
+            self._log_metric_names()
+        get = scal.get
+        vals = tuple(math.nan if (v := get(m)) is None else float(v) for m in self._metric_names)
+        if not self._metric_set.issuperset(scal):
+            self._warn_new_metrics(scal, frame)
+        contacts = tuple(frame.contacts) if frame.contacts else ()
+        # one atomic append: an interrupt leaves either the whole step or none of it
+        self._buf.append(
+            (int(frame.k), float(frame.t), pos, vel, self._edges, w, d0, vals, contacts)
+        )
+        self.steps_logged += 1
+        if len(self._buf) >= self.flush_every:
+            self.flush()
+
+    def _log_metric_names(self) -> None:
+        for m in self._metric_names or ():
+            self._rec.log(f"{ENTITIES['metrics']}/{m}", rr.SeriesLines(names=m), static=True)
+
+    def _warn_new_metrics(self, scal: dict, frame: StepFrame) -> None:
+        new = [m for m in scal if m not in self._metric_names and m not in self._ignored_metrics]
+        if new:
+            self._ignored_metrics.update(new)
+            self.log_warning(
+                f"metric(s) {', '.join(new)} first appeared at step {frame.k}: not recorded "
+                "(metric names are fixed by the first frame)",
+                k=frame.k,
+                t=frame.t,
+            )
+
+    def log_warning(self, text: str, k: int | None = None, t: float | None = None) -> None:
+        """A TextLog line at ``log/warnings`` (sent at once, not buffered)."""
+        if self._closed:
+            return
+        rec = self._rec
+        rec.reset_time()
+        if k is not None:
+            rec.set_time("step", sequence=int(k))
+        if t is not None:
+            rec.set_time("sim_time", duration=_nanos(np.array([float(t)]))[0])
+        rec.log(ENTITIES["warnings"], rr.TextLog(str(text), level=rr.TextLogLevel.WARN))
+        rec.reset_time()
+
+    # ------------------------------------------------------------------ flushing
+    def flush(self) -> None:
+        """Send everything buffered now (one ``send_columns`` per entity)."""
+        if self._disconnected:
+            return
+        if self._buf:
+            jobs = [_Job(f) for f in self._build_jobs(self._buf)]  # interruptible: buffer intact
+            with _DeferSignals():
+                self._jobs, self._buf = self._jobs + jobs, []
+        # A job builds its columns (interruptible: rebuilt if interrupted), then is sent and
+        # marked done with signal handlers held back: a signal arriving during the native
+        # send_columns call would otherwise raise right after it returns, before the job is
+        # marked done, and close() would send the same rows again.
+        while self._jobs:
+            job = self._jobs[0]
+            if not job.done:
+                entity, indexes, columns = job.build()
+                with _DeferSignals():
+                    if not job.done:  # a close() from a signal handler may have sent it
+                        self._rec.send_columns(entity, indexes=indexes, columns=columns)
+                        job.done = True
+            self._jobs = self._jobs[1:]
+
+    def _build_jobs(self, buf: list[tuple]) -> list[Callable[[], _Send]]:
+        m = len(buf)
+        ks = np.fromiter((b[0] for b in buf), dtype=np.int64, count=m)
+        ts = _nanos(np.fromiter((b[1] for b in buf), dtype=np.float64, count=m))
+        n_pts = np.fromiter((len(b[2]) for b in buf), dtype=np.int64, count=m)
+        first = np.zeros(m, dtype=np.int64)
+        np.cumsum(n_pts[:-1], out=first[1:])
+        pos = np.concatenate([b[2] for b in buf])  # (sum n, 2) float32
+        pos_arrow = _vec2(pos)
+
+        def index(k: np.ndarray = ks, t: np.ndarray = ts) -> list[rr.TimeColumn]:
+            return [rr.TimeColumn("step", sequence=k), rr.TimeColumn("sim_time", duration=t)]
+
+        def uavs() -> _Send:
+            return (
+                ENTITIES["uavs"],
+                index(),
+                [_column(rr.Points2D.descriptor_positions(), pos_arrow, n_pts)],
+            )
+
+        def velocity() -> _Send:
+            vel = _vec2(np.concatenate([b[3] for b in buf]))
+            return (
+                ENTITIES["velocity"],
+                index(),
+                [
+                    _column(rr.Arrows2D.descriptor_origins(), pos_arrow, n_pts),
+                    _column(rr.Arrows2D.descriptor_vectors(), vel, n_pts),
+                ],
+            )
+
+        def links() -> _Send:
+            n_edges = np.fromiter((len(b[4]) for b in buf), dtype=np.int64, count=m)
+            # link end points, gathered step by step from that step's positions, an (x, y)
+            # pair moved as one 8-byte item: (sum E, 2) int64 -> (sum E, 2, 2) float32
+            ends = np.empty((int(n_edges.sum()), 2), dtype=np.int64)
+            xy = pos.view(np.int64).reshape(-1)
+            row = 0
+            for i, b in enumerate(buf):
+                e = b[4]
+                if len(e):
+                    start = first[i]
+                    np.take(xy[start : start + n_pts[i]], e, out=ends[row : row + len(e)])
+                    row += len(e)
+            seg = ends.view(np.float32).reshape(-1, 2, 2)
+            return (
+                ENTITIES["links"],
+                index(),
+                [_column(rr.LineStrips2D.descriptor_strips(), _strips(seg), n_edges)],
+            )
+
+        def influence() -> _Send:
+            mask = np.concatenate([b[5] for b in buf])
+            d0 = np.concatenate([b[6] for b in buf])[mask]
+            counts = np.add.reduceat(mask, first) if len(mask) else np.zeros(m, dtype=np.int64)
+            counts[n_pts == 0] = 0
+            return (
+                ENTITIES["influence"],
+                index(),
+                [
+                    _column(rr.Ellipses2D.descriptor_centers(), _vec2(pos[mask]), counts),
+                    _column(
+                        rr.Ellipses2D.descriptor_half_sizes(),
+                        _vec2(np.stack([d0, d0], axis=1)),
+                        counts,
+                    ),
+                ],
+            )
+
+        jobs: list[Callable[[], _Send]] = [uavs, velocity, links, influence]
+
+        names = self._metric_names or ()
+        if names:
+            vals = np.array([b[7] for b in buf], dtype=np.float64).reshape(m, len(names))
+            for j, name in enumerate(names):
+
+                def metric(j: int = j, name: str = name) -> _Send:
+                    return (
+                        f"{ENTITIES['metrics']}/{name}",
+                        index(),
+                        rr.Scalars.columns(scalars=vals[:, j]),
+                    )
+
+                jobs.append(metric)
+
+        with_contacts = [b for b in buf if b[8]]
+        if with_contacts:
+
+            def contacts() -> _Send:
+                ck = np.array([b[0] for b in with_contacts], dtype=np.int64)
+                ct = _nanos(np.array([b[1] for b in with_contacts], dtype=np.float64))
+                counts = np.array([len(b[8]) for b in with_contacts], dtype=np.int64)
+                evs = [c for b in with_contacts for c in b[8]]
+                pts = np.array([c.point for c in evs], dtype=np.float32).reshape(-1, 2)
+                labels = [_contact_label(c.kind, c.a, c.b) for c in evs]
+                return (
+                    ENTITIES["contacts"],
+                    index(ck, ct),
+                    rr.Points2D.columns(positions=pts, labels=labels).partition(counts),
+                )
+
+            def contact_log() -> _Send:
+                ck = np.array([b[0] for b in with_contacts for _ in b[8]], dtype=np.int64)
+                ct = _nanos(np.array([b[1] for b in with_contacts for _ in b[8]], dtype=np.float64))
+                texts = [
+                    f"step {c.step} t={c.time:.2f} s {c.kind} {_contact_label(c.kind, c.a, c.b)} "
+                    f"depth {c.depth:.3f} m ({c.source})"
+                    for b in with_contacts
+                    for c in b[8]
+                ]
+                return (
+                    ENTITIES["contact_log"],
+                    index(ck, ct),
+                    rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
+                )
+
+            jobs += [contacts, contact_log]
+        return jobs
+
+    def close(self) -> None:
+        """Flush and disconnect (writes the footer). Idempotent; after it, logging is a no-op."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.flush()
+        finally:
+            if not self._disconnected:
+                self._disconnected = True
+                self._rec.disconnect()
+
+
+class NullRecorder:
+    """Same interface as :class:`RerunRecorder`; records nothing (``--no-record``)."""
+
+    path = None
+    steps_logged = 0
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def begin(self, scenario: Any) -> None:
+        pass
+
+    def log_step(self, frame: StepFrame) -> None:
+        pass
+
+    def log_warning(self, text: str, k: int | None = None, t: float | None = None) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- reading back
+def _norm(entity: str) -> str:
+    return entity.strip("/")
+
+
+def read_recording(path: str | os.PathLike) -> dict[str, int]:
+    """Entity path (no leading '/') -> number of temporal (non-static) rows in ``path``."""
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(Path(path)).stream():
+        if chunk.is_static:
+            continue
+        e = _norm(chunk.entity_path)
+        counts[e] = counts.get(e, 0) + chunk.num_rows
+    return counts
+
+
+def read_positions(
+    path: str | os.PathLike, entity: str = "world/uavs", component: str | None = None
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Steps and per-step (n, 2) float32 points of a 2-D entity, sorted by step.
+
+    component: arrow column to read; default the first of ``*:positions``, ``*:centers``,
+    ``*:origins`` present (Points2D, Ellipses2D, Arrows2D).
+    """
+    want = _norm(entity)
+    steps: list[np.ndarray] = []
+    rows: list[np.ndarray] = []
+    for chunk in RrdReader(Path(path)).stream():
+        if chunk.is_static or _norm(chunk.entity_path) != want:
+            continue
+        rb = chunk.to_record_batch()
+        col_name = component
+        if col_name is None:
+            for suffix in (":positions", ":centers", ":origins"):
+                col_name = next((c for c in rb.schema.names if c.endswith(suffix)), None)
+                if col_name is not None:
+                    break
+        if col_name is None or col_name not in rb.schema.names:
+            continue
+        col = rb.column(col_name)  # list<fixed_size_list<float32, 2>>, one entry per row
+        k = rb.column("step").to_numpy(zero_copy_only=False).astype(np.int64)
+        off = col.offsets.to_numpy(zero_copy_only=False).astype(np.int64)
+        flat = (
+            col.flatten().flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, 2)
+        )
+        off = off - off[0]
+        rows.extend(flat[off[i] : off[i + 1]] for i in range(len(col)))
+        steps.append(k)
+    if not steps:
+        return np.zeros(0, dtype=np.int64), []
+    k_all = np.concatenate(steps)
+    order = np.argsort(k_all, kind="stable")
+    return k_all[order], [rows[i] for i in order]
