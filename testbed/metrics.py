@@ -26,7 +26,32 @@ SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",
     "min_clearance", "energy", "weight_on_count", "speed_min", "speed_max",
     "centre_x", "centre_y", "heading_clamped", "speed_clamped", "topology_switched",
+    "d0_changed", "contact",
 )
+# the per-step scalars a recording carries under metrics/<name>
+RECORDED_SCALARS = (
+    "formation_error", "velocity_error", "goal_distance", "min_separation", "min_clearance",
+    "energy", "weight_on_count", "speed_min", "speed_max",
+)
+ENERGY_RISE_TOL = 1e-12  # relative rise of V per step that counts as an increase
+# Below eps * V(0) the energy is round-off (the state's differences are then ~1e-8 of
+# their starting size and V's last digits are noise): rises there are not counted.
+ENERGY_FLOOR = float(np.finfo(float).eps)
+
+
+def predicted_orbit_radius(scenario) -> float | None:
+    """Radius of the formation centre's circle under a rotating v0 (Case 1).
+
+    The consensus and pair terms sum to zero over the swarm, so the centre c obeys
+    c'' = -k3 eps (c - xi_G) - kv (c' - v0(t)); for v0 = V0 [-sin wt, cos wt] its steady
+    state is a circle about xi_G of radius kv V0 / sqrt((k3 eps - w^2)^2 + (kv w)^2).
+    None unless v0 rotates, there is a target and every UAV is attracted.
+    """
+    p = scenario.protocol
+    if not p.v0.rotating or scenario.target is None or p.attraction == "leader":
+        return None
+    w = 2.0 * math.pi / p.v0.period
+    return p.kv * p.v0.speed / math.hypot(p.k3 * p.epsilon - w * w, p.kv * w)
 
 
 def formation_centre(positions: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -92,6 +117,14 @@ def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,
     return float((best - radii).min())
 
 
+def _nanmax(a: float, b: float) -> float:
+    if math.isnan(a):
+        return b
+    if math.isnan(b):
+        return a
+    return max(a, b)
+
+
 def _nanmin(a: float, b: float) -> float:
     if math.isnan(a):
         return b
@@ -123,6 +156,25 @@ class MetricsTracker:
         self.last = {}
         self._form_ok_from: float | None = None
         self.goal_time: float | None = None
+        mp = scenario.metrics
+        self.settle_time = mp.settle_time
+        self.orbit_after = mp.orbit_after
+        self.ef_max_after = math.nan
+        self.spread_max_after = math.nan
+        self.avoid_samples = 0
+        self.ef_max_avoid = math.nan
+        self.t_leave: float | None = None  # first sample after the last one with weight on
+        self._prev_weight = False
+        self._orbit_sum = 0.0
+        self._orbit_n = 0
+        self._orbit_min = math.inf
+        self._orbit_max = -math.inf
+        self._prev_energy = math.nan
+        self._prev_clamped = False
+        self.energy_initial = math.nan
+        self.energy_increases = 0
+        self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
+        self.energy_rises_broken = 0
 
     def observe(self, k: int, t: float, state, out, flags=None) -> dict[str, float]:
         """Record sample k (state at time t, controller output ``out``). Returns this
@@ -146,16 +198,54 @@ class MetricsTracker:
         if self.target is not None and self.goal_time is None and gd <= self.sc.target.tolerance:
             self.goal_time = t
         flags = flags or {}
+        spread = float(speeds.max() - speeds.min())
+        if self.settle_time is not None and t >= self.settle_time - 1e-9:
+            self.ef_max_after = _nanmax(self.ef_max_after, ef)
+            self.spread_max_after = _nanmax(self.spread_max_after, spread)
+        weight = out is not None and bool(out.weight_on.any())
+        if weight:
+            self.avoid_samples += 1
+            self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
+        elif self._prev_weight:
+            self.t_leave = t
+        self._prev_weight = weight
+        if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
+            about = self.target if self.target is not None else np.zeros(2)
+            rad = float(np.linalg.norm(centre - about))
+            self._orbit_sum += rad
+            self._orbit_n += 1
+            self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)
+        energy = math.nan if out is None else float(out.energy)
+        if self.samples == 0:
+            self.energy_initial = energy
+        elif math.isfinite(energy) and math.isfinite(self._prev_energy) \
+                and self._prev_energy > ENERGY_FLOOR * abs(self.energy_initial):
+            # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
+            # switch, no d0 change inside an influence region, no contact impulse
+            broken = self._prev_clamped or flags.get("topology_switched", 0) \
+                or flags.get("d0_changed", 0) or flags.get("contact", 0)
+            rise = (energy - self._prev_energy) / max(abs(self._prev_energy), 1e-300)
+            if rise > ENERGY_RISE_TOL:
+                if broken:
+                    self.energy_rises_broken += 1
+                else:
+                    self.energy_increases += 1
+            if not broken:
+                self.energy_rise_max = max(self.energy_rise_max, rise)
+        self._prev_energy = energy
+        self._prev_clamped = bool(flags.get("heading_clamped", 0) or flags.get("speed_clamped", 0))
         sample = {
             "time": t, "formation_error": ef, "velocity_error": ev, "goal_distance": gd,
             "min_separation": sep, "min_clearance": clr,
-            "energy": math.nan if out is None else out.energy,
+            "energy": energy,
             "weight_on_count": 0.0 if out is None else float(out.weight_on.sum()),
             "speed_min": float(speeds.min()), "speed_max": float(speeds.max()),
             "centre_x": float(centre[0]), "centre_y": float(centre[1]),
             "heading_clamped": float(flags.get("heading_clamped", 0)),
             "speed_clamped": float(flags.get("speed_clamped", 0)),
             "topology_switched": float(flags.get("topology_switched", 0)),
+            "d0_changed": float(flags.get("d0_changed", 0)),
+            "contact": float(flags.get("contact", 0)),
         }
         if self.keep_series:
             for key, val in sample.items():
@@ -165,13 +255,39 @@ class MetricsTracker:
         return sample
 
     def summary(self) -> dict:
-        """The contract's summary keys (see spec/scenario-format.md)."""
+        """The contract's summary keys (see spec/scenario-format.md) and the project's
+        additions (README, "Summary keys")."""
         last = self.last
         has_target = self.target is not None
 
         def num(x):
             return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
 
+        dt = self.sc.dt
+        reform = None
+        if self.t_leave is not None and self._form_ok_from is not None:
+            reform = max(self._form_ok_from, self.t_leave) - self.t_leave
+        speeds_final = (last.get("speed_max", math.nan) - last.get("speed_min", math.nan)) if last else math.nan
+        e0, e1 = self.energy_initial, last.get("energy", math.nan) if last else math.nan
+        extra = {
+            "formation_error_max_after": num(self.ef_max_after),
+            "speed_spread_final": num(speeds_final),
+            "speed_spread_max_after": num(self.spread_max_after),
+            "avoidance_time": self.avoid_samples * dt,
+            "formation_error_max_during_avoidance": num(self.ef_max_avoid),
+            "avoidance_end_time": num(self.t_leave),
+            "reform_time": num(reform),
+            "centre_orbit_radius": num(self._orbit_sum / self._orbit_n) if self._orbit_n else None,
+            "centre_orbit_radius_min": num(self._orbit_min) if self._orbit_n else None,
+            "centre_orbit_radius_max": num(self._orbit_max) if self._orbit_n else None,
+            "centre_orbit_radius_predicted": predicted_orbit_radius(self.sc),
+            "energy_initial": num(e0),
+            "energy_final": num(e1),
+            "energy_ratio_final": num(e1 / e0) if e0 and math.isfinite(e0) and e0 != 0 else None,
+            "energy_increases": self.energy_increases,
+            "energy_rise_max": self.energy_rise_max,
+            "energy_rises_with_broken_assumptions": self.energy_rises_broken,
+        }
         return {
             "min_separation": num(self.min_sep),
             "min_clearance": num(self.min_clear),
@@ -184,6 +300,7 @@ class MetricsTracker:
                 bool(last.get("goal_distance", math.inf) <= self.sc.target.tolerance)
                 if has_target and last else None
             ),
+            **extra,
         }
 
     def series_arrays(self) -> dict[str, np.ndarray]:

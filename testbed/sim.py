@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .limits import DynamicLimits, admissible
-from .metrics import MetricsTracker
+from .metrics import RECORDED_SCALARS, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
 from .state import ContactEvent, StepFrame
@@ -149,7 +149,7 @@ def simulate(
 
     completed, failure, signum = False, None, None
     reached = -1  # last sample index observed
-    prev_edges = None
+    prev_edges, prev_d0 = None, None
     began: list[ContactEvent] = []
     try:
         for k in range(K + 1):
@@ -164,8 +164,13 @@ def simulate(
                          "speed_clamped": int(adm.speed_clamped.sum())}
             else:
                 adm, flags = None, {}
+            # what broke V's assumptions over the transition (k-1 -> k): see metrics
             flags["topology_switched"] = int(prev_edges is not None and out.edges is not prev_edges)
-            prev_edges = out.edges
+            flags["d0_changed"] = (
+                int(np.count_nonzero(out.weight_on & (out.d0 != prev_d0)))
+                if prev_d0 is not None else 0)
+            flags["contact"] = int(bool(began) or world.open_contacts > 0)
+            prev_edges, prev_d0 = out.edges, out.d0
             scalars = tracker.observe(k, t, state, out, flags)
             if pos is not None:
                 pos[k], vel[k] = state.positions, state.velocities
@@ -173,7 +178,8 @@ def simulate(
             if recorder is not None:
                 recorder.log_step(StepFrame(
                     k=k, t=t, positions=state.positions, velocities=state.velocities, u=out.u,
-                    weight_on=out.weight_on, d0=out.d0, edges=out.edges, scalars=scalars,
+                    weight_on=out.weight_on, d0=out.d0, edges=out.edges,
+                    scalars={key: scalars[key] for key in RECORDED_SCALARS},
                     contacts=tuple(began),
                 ))
             if not finite:
@@ -226,10 +232,13 @@ def simulate(
 
 
 def write_outputs(result: RunResult, out_dir: str | os.PathLike) -> Path:
-    """Write summary.json, contacts.json and (when kept) series.npz into out_dir."""
+    """Write summary.json, scenario.json (the scenario as run, file format), contacts.json
+    (the ledger) and, when kept, series.npz (``positions``, ``velocities`` (K+1, N, 2) and
+    ``series_<name>`` (K+1,) per metric) into out_dir."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(_jsonable(result.summary), indent=2) + "\n")
+    (out / "scenario.json").write_text(json.dumps(result.scenario.to_dict(), indent=1) + "\n")
     (out / "contacts.json").write_text(
         json.dumps([e.to_dict() for e in result.ledger], indent=1) + "\n")
     arrays = {f"series_{k}": v for k, v in result.series.items()}

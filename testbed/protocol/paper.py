@@ -64,7 +64,9 @@ def placement_bound(centers: np.ndarray, radii: np.ndarray, target) -> float:
 
     d1: half the smallest surface gap between two obstacles; d2: the smallest surface
     distance from the target to an obstacle. inf where undefined (fewer than two
-    obstacles, or no target).
+    obstacles, or no target). Gaps <= 0 (discs that touch or overlap: one obstacle built of
+    several discs, a wall) are no passage and are left out, or the clamp would switch all
+    avoidance off.
     """
     bound = math.inf
     m = len(radii)
@@ -72,10 +74,13 @@ def placement_bound(centers: np.ndarray, radii: np.ndarray, target) -> float:
         rel = centers[:, None, :] - centers[None, :, :]
         gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[:, None] - radii[None, :]
         gap[np.diag_indices(m)] = np.inf
+        gap[gap <= 0.0] = np.inf
         bound = min(bound, 0.5 * float(gap.min()))
     if target is not None and m:
         d2 = np.sqrt(((centers - np.asarray(target)) ** 2).sum(axis=1)) - radii
-        bound = min(bound, float(d2.min()))
+        d2 = d2[d2 > 0.0]
+        if len(d2):
+            bound = min(bound, float(d2.min()))
     return bound
 
 
