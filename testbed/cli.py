@@ -263,6 +263,35 @@ def cmd_run(args) -> int:
     return status
 
 
+def cmd_repeat(args) -> int:
+    from .scenario import ScenarioError
+    from .sweep import describe, parse_seeds, repeat
+
+    try:
+        sc = _load(args, args.file)
+    except ScenarioError as err:
+        print(err, file=sys.stderr)
+        return EXIT_INVALID
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds {args.seeds}: {err} (use e.g. 0-19 or 1,4,7)")
+    t0 = time.perf_counter()
+    summaries = repeat(sc, seeds, workers=args.workers)
+    wall = time.perf_counter() - t0
+    table = describe(summaries)
+    w = max(len(k) for k in table) if table else 10
+    print(f"{sc.name}: {len(seeds)} runs (seeds {args.seeds}) in {wall:.1f} s")
+    print(f"  {'key':<{w}}  {'min':>12} {'median':>12} {'max':>12}  n")
+    for k, row in table.items():
+        print(f"  {k:<{w}}  {row['min']:>12.6g} {row['median']:>12.6g} {row['max']:>12.6g}  {row['n']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            {"scenario": sc.name, "seeds": seeds, "summaries": summaries, "table": table},
+            indent=1) + "\n")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_limits(p):
     g = p.add_argument_group("size limits (raise them deliberately)")
@@ -298,6 +327,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     _add_limits(p)
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("repeat", help="run a scenario over seeds; min / median / max of the summary")
+    p.add_argument("file")
+    p.add_argument("--seeds", default="0-9", help="e.g. 0-19 or 1,4,7 (default 0-9)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
+    _add_limits(p)
+    p.set_defaults(func=cmd_repeat)
 
     p = sub.add_parser("list", help="print the bundled scenarios")
     p.set_defaults(func=cmd_list)
