@@ -72,17 +72,11 @@ def velocity_error(velocities: np.ndarray) -> float:
     return float(np.sqrt(np.einsum("ij,ij->i", d, d)).max())
 
 
-def min_separation(positions: np.ndarray, pair_d: np.ndarray | None = None, reach: float = 0.0) -> float:
-    """Smallest centre distance between two UAVs [m]; nan for N < 2.
-
-    pair_d: distances of all pairs within ``reach`` (from the controller's neighbour
-    search): when not empty its minimum is exact and no search is repeated.
-    """
+def min_separation(positions: np.ndarray) -> float:
+    """Smallest centre distance between two UAVs [m]; nan for N < 2."""
     n = len(positions)
     if n < 2:
         return math.nan
-    if pair_d is not None and len(pair_d):
-        return float(pair_d.min())
     if n <= 400:
         i, j = _triu(n)
         rel = positions[i] - positions[j]
@@ -147,6 +141,7 @@ class MetricsTracker:
         self.centers = scenario.obstacle_centers
         self.obstacle_radii = scenario.obstacle_radii
         self._tree = cKDTree(self.centers) if len(self.obstacle_radii) > 64 else None
+        self._r_max = float(self.radii.max()) if len(self.radii) else 0.0
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self.keep_series = keep_series
         self.series: dict[str, list[float]] = {k: [] for k in SERIES} if keep_series else {}
@@ -176,6 +171,32 @@ class MetricsTracker:
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
 
+    FALLBACK_STRIDE = 10  # large swarms: exact fallback searches every this many samples
+
+    def _separation(self, k: int, x: np.ndarray, out) -> float:
+        """Exact from the controller's pair list when a pair is within d_safe; else a
+        search of its own (every sample for N <= 400, every FALLBACK_STRIDE-th above; nan
+        on the others: the value is then known to exceed d_safe)."""
+        if out is not None and len(out.pair_d):
+            return float(out.pair_d.min())
+        if len(x) > 400 and k % self.FALLBACK_STRIDE:
+            return math.nan
+        return min_separation(x)
+
+    def _clearance(self, k: int, x: np.ndarray, out) -> float:
+        """Exact from the controller's UAV-obstacle pairs when they settle it; else as
+        :meth:`_separation`."""
+        if len(self.obstacle_radii) == 0:
+            return math.nan
+        if out is not None and len(out.obstacle_surf):
+            c = out.obstacle_surf - self.radii[out.obstacle_i]
+            best = float(c.min())
+            if best <= out.obstacle_horizon - self._r_max:
+                return best
+        if len(x) > 400 and k % self.FALLBACK_STRIDE:
+            return math.nan
+        return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)
+
     def observe(self, k: int, t: float, state, out, flags=None) -> dict[str, float]:
         """Record sample k (state at time t, controller output ``out``). Returns this
         sample's scalars (for the recorder)."""
@@ -184,8 +205,7 @@ class MetricsTracker:
         ev = velocity_error(v)
         centre = formation_centre(x, self.offsets)
         gd = math.nan if self.target is None else float(np.linalg.norm(centre - self.target))
-        sep = min_separation(x, out.pair_d if out is not None else None)
-        clr = min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)
+        sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
         speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
         self.min_sep = _nanmin(self.min_sep, sep)
         self.min_clear = _nanmin(self.min_clear, clr)

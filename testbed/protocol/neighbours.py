@@ -82,3 +82,75 @@ class ObstacleIndex:
         surf = coo["v"] - self.radii[k]
         keep = surf <= reach[i]
         return _canonical(i[keep], k[keep])
+
+
+class PairList:
+    """UAV pairs within ``cutoff``, from a candidate list reused across steps (Verlet list).
+
+    Candidates are all pairs within ``cutoff + skin`` when the list was built; the list is
+    valid while no UAV has moved more than skin/2 since, so every pair now within cutoff
+    is among them. Calls return exactly the pairs a fresh search would, in the same
+    canonical order: (i, j) index arrays (i < j) and their distances d.
+    """
+
+    def __init__(self, cutoff: float, skin: float = 2.0):
+        self.cutoff = float(cutoff)
+        self.skin = float(skin)
+        self._ref: np.ndarray | None = None
+        self._ci = self._cj = np.empty(0, dtype=np.intp)
+        self.builds = 0
+
+    def _stale(self, positions: np.ndarray) -> bool:
+        if self._ref is None or self._ref.shape != positions.shape:
+            return True
+        moved = positions - self._ref
+        return bool(np.einsum("ij,ij->i", moved, moved).max() > 0.25 * self.skin * self.skin)
+
+    def __call__(self, positions: np.ndarray):
+        if self._stale(positions):
+            self._ci, self._cj = uav_pairs(positions, self.cutoff + self.skin)
+            self._ref = positions.copy()
+            self.builds += 1
+        rel = positions[self._ci] - positions[self._cj]
+        d2 = np.einsum("ij,ij->i", rel, rel)
+        keep = d2 <= self.cutoff * self.cutoff
+        return self._ci[keep], self._cj[keep], np.sqrt(d2[keep])
+
+
+class ObstaclePairList:
+    """UAV-obstacle pairs with surface distance <= reach_i, from reused candidates.
+
+    Candidates: surface distance <= reach_i + skin at the last build; valid while no UAV
+    moved more than skin/2 and no reach grew by more than skin/2 since. Returns (i, k,
+    surf) exactly as a fresh :meth:`ObstacleIndex.near` would, with surf = |xi - c| - R.
+    """
+
+    def __init__(self, index: ObstacleIndex, skin: float = 2.0):
+        self.index = index
+        self.skin = float(skin)
+        self._ref: np.ndarray | None = None
+        self._reach: np.ndarray | None = None
+        self._ci = self._ck = np.empty(0, dtype=np.intp)
+        self.builds = 0
+
+    def __call__(self, positions: np.ndarray, reach: np.ndarray):
+        n = len(positions)
+        reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
+        if len(self.index) == 0 or n == 0:
+            e = np.empty(0, dtype=np.intp)
+            return e, e, np.empty(0)
+        half = 0.5 * self.skin
+        stale = self._ref is None or self._ref.shape != positions.shape
+        if not stale:
+            moved = positions - self._ref
+            stale = bool(np.einsum("ij,ij->i", moved, moved).max() > half * half) \
+                or bool((reach - self._reach).max() > half)
+        if stale:
+            self._ci, self._ck = self.index.near(positions, reach + self.skin)
+            self._ref = positions.copy()
+            self._reach = reach.copy()
+            self.builds += 1
+        rel = positions[self._ci] - self.index.centers[self._ck]
+        surf = np.sqrt(np.einsum("ij,ij->i", rel, rel)) - self.index.radii[self._ck]
+        keep = surf <= reach[self._ci]
+        return self._ci[keep], self._ck[keep], surf[keep]

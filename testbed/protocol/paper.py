@@ -26,7 +26,7 @@ import numpy as np
 from ..state import SwarmState
 from . import potentials as pot
 from .consensus import edge_array, formation_consensus, formation_edge_energy
-from .neighbours import ObstacleIndex, uav_pairs
+from .neighbours import ObstacleIndex, ObstaclePairList, PairList
 
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 
@@ -39,7 +39,10 @@ class ControlOutput:
     sum). weight_on: (N,) bool, obstacle weight on (Remark 2). d0: (N,) influence distance
     eq. (7) before the clamp [m]. edges: (E, 2) links in force. pair_i, pair_j: UAV pairs
     within d_safe (i < j). pair_d: their distances [m]. energy: V of eq. (20), corrected.
-    escaping: (N,) bool, escape rule active.
+    escaping: (N,) bool, escape rule active. obstacle_i, obstacle_surf: UAV index and
+    surface distance |xi - c| - R [m] of every UAV-obstacle pair within the UAV's reach;
+    the list is complete below ``obstacle_horizon`` [m], as pair_d is below
+    ``pair_horizon`` (= d_safe). Metrics use them to avoid a second search.
     """
 
     u: np.ndarray
@@ -52,6 +55,10 @@ class ControlOutput:
     pair_d: np.ndarray
     energy: float
     escaping: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    obstacle_i: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    obstacle_surf: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_horizon: float = 0.0
+    pair_horizon: float = 0.0
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
@@ -114,6 +121,8 @@ class PaperProtocol:
         self.n = len(self.offsets)
         self.target = None if target is None else np.asarray(target, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
+        self._obstacle_pairs = ObstaclePairList(self.obstacles)
+        self._uav_pairs = PairList(params.d_safe)
         self.goals = slot_goals(self.target, self.offsets, params.attraction)
         self.att_mask = np.ones(self.n, dtype=bool)
         if params.attraction == "leader":
@@ -191,20 +200,17 @@ class PaperProtocol:
         # obstacles: variable weight + improved repulsion
         detect = d0_eff if p.detection_range is None else np.full(n, p.detection_range)
         reach = np.maximum(d0_eff, detect)
-        oi, ok = self.obstacles.near(x, reach)
+        oi, ok, surf = self._obstacle_pairs(x, reach)
         weight_on = np.zeros(n, dtype=bool)
         rep = np.zeros((n, 2))
         escape = np.zeros((n, 2))
         if len(oi):
             c, r = self.obstacles.centers[ok], self.obstacles.radii[ok]
-            rel = x[oi] - c
-            surf = np.sqrt(np.einsum("ij,ij->i", rel, rel)) - r
             detected = surf <= detect[oi]
             weight_on[oi[detected]] = True
             g = None if self.goals is None else self.goals[oi]
             d0_pair = d0_eff[oi]
-            f = pot.repulsion_force(x[oi], g, c, r, d0_pair, p.eta, p.n, p.gradients)
-            u_rep = pot.repulsion_potential(x[oi], g, c, r, d0_pair, p.eta, p.n)
+            f, u_rep = pot.repulsion(x[oi], g, c, r, d0_pair, p.eta, p.n, p.gradients)
             w = np.where(weight_on[oi], p.k2, 0.0)
             rep = pot.scatter_sum(oi, w[:, None] * f, n)
             energy += float((w * u_rep).sum())
@@ -216,12 +222,10 @@ class PaperProtocol:
         terms["escape"] = escape
 
         # other UAVs (sensed within d_safe, not the communication graph)
-        pi, pj = uav_pairs(x, p.d_safe)
+        pi, pj, pair_d = self._uav_pairs(x)
         coll = np.zeros((n, 2))
-        pair_d = np.empty(0)
         if len(pi):
             d, n_ij = pot.pair_geometry(x, pi, pj)
-            pair_d = d
             mag = pot.pair_force_magnitude(d, p.k_collision, p.d_safe, p.gradients)
             f_ij = mag[:, None] * n_ij
             if p.right_hand_rule:
@@ -244,7 +248,8 @@ class PaperProtocol:
         return ControlOutput(
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
-            escaping=self._escaping.copy(),
+            escaping=self._escaping.copy(), obstacle_i=oi, obstacle_surf=surf,
+            obstacle_horizon=float(reach.min()) if n else math.inf, pair_horizon=p.d_safe,
         )
 
     # ------------------------------------------------------------------ escape rule

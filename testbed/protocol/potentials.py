@@ -78,11 +78,24 @@ def repulsion_terms(
     return rho, a, inside, n_ov, d_g, n_vg
 
 
+def repulsion(positions, goals, centers, radii, d0, eta, n, gradients="exact"):
+    """(F_rep (P, 2), U_rep (P,)) together: :func:`repulsion_force` and
+    :func:`repulsion_potential` sharing one evaluation of the geometry."""
+    rho, a, inside, n_ov, d_g, n_vg = repulsion_terms(positions, goals, centers, radii, d0, eta, n)
+    if goals is None:
+        return (eta * a / rho**2)[:, None] * n_ov, np.where(inside, 0.5 * eta * a * a, 0.0)
+    dgn = d_g**n
+    f1 = eta * a * dgn / rho**2
+    a_pow = a * a if gradients == "exact" else a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dgn1 = np.where(d_g > 0.0, d_g ** (n - 1.0), 0.0 if n > 1 else (1.0 if n == 1 else 0.0))
+    f2 = 0.5 * n * eta * a_pow * dgn1
+    return f1[:, None] * n_ov + f2[:, None] * n_vg, np.where(inside, 0.5 * eta * a * a * dgn, 0.0)
+
+
 def repulsion_potential(positions, goals, centers, radii, d0, eta, n) -> np.ndarray:
     """U_rep = 0.5 eta (1/rho - 1/d0)^2 d_G^n for rho <= d0, else 0; eq. (6). (P,)."""
-    rho, a, inside, _, d_g, _ = repulsion_terms(positions, goals, centers, radii, d0, eta, n)
-    dgn = d_g**n if goals is not None else 1.0
-    return np.where(inside, 0.5 * eta * a * a * dgn, 0.0)
+    return repulsion(positions, goals, centers, radii, d0, eta, n)[1]
 
 
 def repulsion_force(positions, goals, centers, radii, d0, eta, n, gradients="exact"):
@@ -91,18 +104,9 @@ def repulsion_force(positions, goals, centers, radii, d0, eta, n, gradients="exa
     F1 = eta a d_G^n / rho^2 (eq. 9). F2 = (n/2) eta a^2 d_G^(n-1) (``exact``: the true
     -grad U_rep); the paper's eq. (10) prints ``a`` for ``a^2`` (``printed``), which is no
     gradient at all. Exactly zero at and beyond d0 (a = 0 there in both forms, since the
-    printed F2 also carries a factor a).
+    printed F2 also carries a factor a). Without a goal (goals None) d_G^n = 1.
     """
-    rho, a, inside, n_ov, d_g, n_vg = repulsion_terms(positions, goals, centers, radii, d0, eta, n)
-    if goals is None:
-        f1 = eta * a / rho**2
-        return f1[:, None] * n_ov
-    f1 = eta * a * d_g**n / rho**2
-    a_pow = a * a if gradients == "exact" else a
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dgn1 = np.where(d_g > 0.0, d_g ** (n - 1.0), 0.0 if n > 1 else (1.0 if n == 1 else 0.0))
-    f2 = 0.5 * n * eta * a_pow * dgn1
-    return f1[:, None] * n_ov + f2[:, None] * n_vg
+    return repulsion(positions, goals, centers, radii, d0, eta, n, gradients)[0]
 
 
 def repulsion_f1(positions, goals, centers, radii, d0, eta, n) -> np.ndarray:

@@ -1,0 +1,539 @@
+"""Static figures of a finished run (PNG, matplotlib Agg), like the paper's Fig. 4, 5 and 7.
+
+This is the only module of the package that imports matplotlib. It uses the object API
+(:class:`matplotlib.figure.Figure` on a :class:`FigureCanvasAgg`), never ``pyplot``, so it
+touches no global state and needs no display.
+
+Python use::
+
+    from testbed.plots import write_figures
+    paths = write_figures("runs/case2")          # -> runs/case2/figures/*.png
+
+It reads what ``testbed run --out DIR`` writes (``scenario.json``, ``series.npz`` with
+``positions``/``velocities``, ``contacts.json``; ``summary.json`` is optional) and draws:
+
+- ``trajectories.png``: every UAV's path, start (circle), leader (diamond) / followers
+  (square) at a few instants with the formation polygon along the communication edges,
+  obstacles as discs at their true radius, the target (star) with its tolerance circle;
+- ``velocities.png``: speeds |v_i|, v_x and v_y over time (Fig. 4b);
+- ``errors.png``: formation and velocity error over time, log scale (Fig. 5);
+- ``separation.png``: minimum UAV-UAV separation and UAV-obstacle clearance over time,
+  with the contact thresholds, d_safe and the contact episodes;
+- ``energy.png``: the energy V over time (log scale) with the steps where the
+  assumptions behind its decrease break (clamps, topology switch, d0 change, contact).
+
+Long series are decimated for drawing (min/max per bucket, so dips such as the closest
+approach survive), so a 30,000-step run plots in a couple of seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
+
+__all__ = ["FIGURES", "write_figures"]
+
+FIGURES = ("trajectories.png", "velocities.png", "errors.png", "separation.png", "energy.png")
+
+MAX_POINTS = 5000  # points per drawn line at most
+DPI = 100
+N_SNAPSHOTS = 5  # formation polygons drawn on the trajectory figure (start and end included)
+MAX_LABELLED_UAVS = 12  # more UAVs than this: one legend entry for all of them
+LOG_FLOOR = 1e-12  # non-positive values are clipped here on log axes
+
+# flag series -> (legend text, colour, the flag at sample k describes step k -> k+1?)
+_EVENT_FLAGS = (
+    ("heading_clamped", "heading clamped", "tab:orange", True),
+    ("speed_clamped", "speed clamped", "tab:purple", True),
+    ("topology_switched", "topology switch", "tab:green", False),
+    ("d0_changed", "d0 changed", "tab:cyan", False),
+    ("contact", "contact", "tab:red", False),
+)
+
+
+# ============================================================================ loading
+class _Run:
+    """What the figures need from a run directory."""
+
+    def __init__(self, run_dir: Path):
+        from .scenario import parse_scenario  # local: keeps `import testbed.plots` light
+
+        self.dir: Path | None = run_dir
+        if not run_dir.is_dir():
+            raise FileNotFoundError(f"run directory not found: {run_dir}")
+        npz_path = run_dir / "series.npz"
+        if not npz_path.is_file():
+            raise FileNotFoundError(
+                f"{npz_path}: series.npz not found (write the run with "
+                "testbed.write_outputs / `testbed run --out DIR`)")
+        sc_path = run_dir / "scenario.json"
+        if not sc_path.is_file():
+            raise FileNotFoundError(f"{sc_path}: scenario.json not found")
+        with np.load(npz_path) as z:
+            missing = [k for k in ("positions", "velocities") if k not in z.files]
+            if missing:
+                raise ValueError(
+                    f"{npz_path}: series.npz has no {' / '.join(missing)} array (the "
+                    "trajectory was not kept: keep_trajectory=False or a run too large); "
+                    f"it has: {', '.join(sorted(z.files)) or 'nothing'}")
+            self.positions = np.asarray(z["positions"], dtype=float)
+            self.velocities = np.asarray(z["velocities"], dtype=float)
+            self.series = {k[len("series_"):]: np.asarray(z[k], dtype=float)
+                           for k in z.files if k.startswith("series_")}
+        if self.positions.ndim != 3 or self.positions.shape[-1] != 2:
+            raise ValueError(f"{npz_path}: positions has shape {self.positions.shape}, "
+                             "expected (K+1, N, 2)")
+        self.scenario = parse_scenario(json.loads(sc_path.read_text()), source=str(sc_path))
+        contacts_path = run_dir / "contacts.json"
+        self.contacts = json.loads(contacts_path.read_text()) if contacts_path.is_file() else []
+        summary_path = run_dir / "summary.json"
+        self.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        self._finish()
+
+    @classmethod
+    def from_result(cls, result) -> "_Run":
+        """The same from an in-memory ``testbed.RunResult`` (no files read)."""
+        if result.positions is None or result.velocities is None:
+            raise ValueError("the run result has no positions/velocities (the trajectory "
+                             "was not kept: keep_trajectory=False or a run too large)")
+        run = cls.__new__(cls)
+        run.dir = None
+        run.positions = np.asarray(result.positions, dtype=float)
+        run.velocities = np.asarray(result.velocities, dtype=float)
+        run.series = {k: np.asarray(v, dtype=float) for k, v in (result.series or {}).items()}
+        run.scenario = result.scenario
+        run.contacts = [e.to_dict() if hasattr(e, "to_dict") else dict(e)
+                        for e in (result.ledger or ())]
+        run.summary = dict(result.summary or {})
+        run._finish()
+        return run
+
+    def _finish(self) -> None:
+        k1 = self.positions.shape[0]
+        t = self.series.get("time")
+        if t is None or len(t) != k1:
+            t = np.arange(k1) * self.scenario.dt
+        self.time = t
+        self.name = self.scenario.name or (self.dir.name if self.dir else "run")
+
+    def get(self, name: str) -> np.ndarray | None:
+        """Series `name` if present with one value per sample, else None."""
+        a = self.series.get(name)
+        return a if a is not None and len(a) == len(self.time) else None
+
+
+# ======================================================================== decimation
+def _stride(n: int, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Evenly spaced sample indices (first and last included), at most max_points."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
+
+
+def _minmax(y: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Indices keeping each bucket's min and max (NaN-safe), first and last: about
+    max_points indices, so extremes (closest approaches, spikes) survive decimation."""
+    n = len(y)
+    if n <= max_points:
+        return np.arange(n)
+    nb = max(1, max_points // 2)
+    b = math.ceil(n / nb)
+    pad = nb * b - n
+    finite = np.isfinite(y)
+    lo = np.concatenate([np.where(finite, y, np.inf), np.full(pad, np.inf)]).reshape(nb, b)
+    hi = np.concatenate([np.where(finite, y, -np.inf), np.full(pad, -np.inf)]).reshape(nb, b)
+    base = np.arange(nb) * b
+    idx = np.concatenate([base + lo.argmin(axis=1), base + hi.argmax(axis=1), [0, n - 1]])
+    return np.unique(np.clip(idx, 0, n - 1))
+
+
+def _plot_series(ax, t, y, **kw):
+    i = _minmax(y)
+    return ax.plot(t[i], y[i], **kw)
+
+
+def _runs(flag: np.ndarray, merge: int) -> list[tuple[int, int]]:
+    """Runs [start, stop) of nonzero samples; runs closer than `merge` samples are joined."""
+    on = np.asarray(flag) > 0
+    if not on.any():
+        return []
+    d = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    out = [(int(starts[0]), int(stops[0]))]
+    for a, b in zip(starts[1:], stops[1:]):
+        if a - out[-1][1] <= merge:
+            out[-1] = (out[-1][0], int(b))
+        else:
+            out.append((int(a), int(b)))
+    return out
+
+
+def _log_safe(y: np.ndarray) -> tuple[np.ndarray, bool]:
+    """y for a log axis: non-positive values raised to the smallest positive value (or
+    LOG_FLOOR); non-finite ones dropped (NaN). Returns (values, whether any was raised)."""
+    y = np.asarray(y, dtype=float)
+    finite = np.isfinite(y)
+    pos = finite & (y > 0)
+    floor = float(y[pos].min()) if pos.any() else LOG_FLOOR
+    low = finite & ~pos
+    return np.where(finite, np.where(low, floor, y), np.nan), bool(low.any())
+
+
+# ============================================================================ helpers
+def _new_figure(size) -> tuple[Figure, FigureCanvasAgg]:
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    return fig, FigureCanvasAgg(fig)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def _colours(n: int):
+    if n <= 10:
+        import matplotlib
+
+        cmap = matplotlib.colormaps["tab10"]
+        return [cmap(i) for i in range(n)]
+    import matplotlib
+
+    cmap = matplotlib.colormaps["turbo"]
+    return [cmap(x) for x in np.linspace(0.05, 0.95, n)]
+
+
+def _uav_label(run: _Run, i: int) -> str:
+    leader = run.scenario.formation.leader
+    return f"UAV{i + 1}" + (" (leader)" if leader == i else "")
+
+
+def _legend_uavs(n: int) -> bool:
+    return n <= MAX_LABELLED_UAVS
+
+
+def _outside_legend(ax, handles=None, **kw):
+    if handles is not None:
+        kw["handles"] = handles
+    return ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                     fontsize="small", **kw)
+
+
+# ======================================================================= trajectories
+def _snapshot_indices(pos: np.ndarray, offsets: np.ndarray, time: np.ndarray,
+                      count: int = N_SNAPSHOTS) -> np.ndarray:
+    """Sample indices of the formation snapshots: start, end and instants evenly spaced
+    along the path of the formation centre (so snapshots do not pile up where the swarm
+    hovers, e.g. at the target); evenly spaced in time when the centre barely moves or
+    the run goes round (Case 1: a closed orbit)."""
+    k1 = len(pos)
+    by_time = np.unique(np.linspace(0, k1 - 1, min(count, k1)).round().astype(int))
+    if k1 < 3 or count < 3:
+        return by_time
+    centre = (pos - offsets[None]).mean(axis=1)
+    step = np.hypot(*np.diff(centre, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    span = np.ptp(centre, axis=0).max()
+    if arc[-1] < 1e-9 or arc[-1] > 3.0 * max(span, 1e-9):  # still, or loops round
+        return by_time
+    want = np.linspace(0.0, arc[-1], count)
+    idx = np.searchsorted(arc, want[1:-1])
+    return np.unique(np.concatenate([[0], idx, [k1 - 1]]).clip(0, k1 - 1))
+
+
+def _trajectories(run: _Run, path: Path) -> Path:
+    sc = run.scenario
+    pos = run.positions
+    k1, n, _ = pos.shape
+    leader = sc.formation.leader
+    cols = _colours(n)
+    labelled = _legend_uavs(n)
+    fig, _ = _new_figure((9.5, 7.5))
+    ax = fig.add_subplot()
+
+    # obstacles (true radius) and target
+    handles: list = []
+    for j, (c, r) in enumerate(zip(sc.obstacle_centers, sc.obstacle_radii)):
+        ax.add_patch(Circle(c, r, facecolor="0.55", edgecolor="0.2", lw=1.0, alpha=0.8,
+                            zorder=1))
+        ax.annotate(f"O{j + 1}", c, ha="center", va="center", fontsize=8, color="white",
+                    zorder=2)
+    if len(sc.obstacle_radii):
+        handles.append(Patch(facecolor="0.55", edgecolor="0.2", label="obstacle (true radius)"))
+    if sc.target is not None:
+        tp, tol = np.asarray(sc.target.position, float), float(sc.target.tolerance)
+        ax.add_patch(Circle(tp, tol, fill=False, ls="--", ec="goldenrod", lw=1.2, zorder=3))
+        ax.plot(*tp, marker="*", ms=18, color="gold", mec="darkgoldenrod", ls="", zorder=10,
+                alpha=0.9)
+        handles.append(Line2D([], [], marker="*", ms=12, color="gold", mec="darkgoldenrod",
+                              ls="", label="target"))
+        handles.append(Line2D([], [], ls="--", color="goldenrod",
+                              label=f"target tolerance ({tol:g} m)"))
+
+    # paths
+    idx = _stride(k1)
+    for i in range(n):
+        lw = 2.0 if i == leader else 1.2
+        ax.plot(pos[idx, i, 0], pos[idx, i, 1], color=cols[i], lw=lw, zorder=4,
+                label=_uav_label(run, i) if labelled else None)
+    if not labelled:
+        handles.append(Line2D([], [], color="0.3", lw=1.2, label=f"UAV paths (N = {n})"))
+
+    # formation polygons at a few instants, UAV markers there
+    edges = np.asarray(sc.topology.edges, dtype=int).reshape(-1, 2)
+    snaps = _snapshot_indices(pos, sc.offsets, run.time)
+    followers = [i for i in range(n) if i != leader]
+    ms = 7 if n <= 20 else 4
+    for s in snaps:
+        p = pos[s]
+        t_s = run.time[s]
+        edges_s = np.asarray(sc.topology.edges_at(t_s), dtype=int).reshape(-1, 2)
+        if len(edges_s):
+            ax.add_collection(LineCollection(p[edges_s], colors="0.25", lw=0.8, alpha=0.7,
+                                             zorder=5))
+        if s == 0:
+            ax.scatter(p[:, 0], p[:, 1], marker="o", s=ms ** 2, facecolors="white",
+                       edgecolors=cols, lw=1.5, zorder=7)
+        else:
+            if followers:
+                ax.scatter(p[followers, 0], p[followers, 1], marker="s", s=(ms - 1) ** 2,
+                           c=[cols[i] for i in followers], edgecolors="k", lw=0.5, zorder=7)
+            if leader is not None:
+                ax.scatter(p[leader, 0], p[leader, 1], marker="D", s=(ms + 1) ** 2,
+                           c=[cols[leader]], edgecolors="k", lw=0.8, zorder=8)
+        top = p[np.argmax(p[:, 1])]
+        ax.annotate(f"t = {t_s:.0f} s" if t_s >= 10 else f"t = {t_s:.3g} s", top,
+                    xytext=(0, 6), textcoords="offset points", ha="center", fontsize=8,
+                    color="0.15", zorder=9,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
+    handles.append(Line2D([], [], marker="o", mfc="white", mec="0.2", ls="", ms=7,
+                          label="start"))
+    if leader is not None:
+        handles.append(Line2D([], [], marker="D", color="0.5", mec="k", ls="", ms=7,
+                              label="leader"))
+    if followers:
+        handles.append(Line2D([], [], marker="s", color="0.5", mec="k", ls="", ms=6,
+                              label="follower" if leader is not None else "UAV"))
+    if len(edges):
+        handles.append(Line2D([], [], color="0.25", lw=0.8,
+                              label=f"formation (comm. links) at {len(snaps)} instants"))
+
+    ax.set_aspect("equal", adjustable="box")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{run.name}: UAV trajectories over {run.time[-1]:.4g} s")
+    uav_handles, _ = ax.get_legend_handles_labels()
+    fig.legend(handles=uav_handles + handles, loc="outside right upper", fontsize="small")
+    return _save(fig, path)
+
+
+# ========================================================================= velocities
+def _velocities(run: _Run, path: Path) -> Path:
+    sc = run.scenario
+    t, v = run.time, run.velocities
+    n = v.shape[1]
+    cols = _colours(n)
+    speed = np.hypot(v[..., 0], v[..., 1])
+    fig, _ = _new_figure((9.5, 8.0))
+    axes = fig.subplots(3, 1, sharex=True)
+    data = ((speed, "speed |v| [m/s]"), (v[..., 0], "$v_x$ [m/s]"), (v[..., 1], "$v_y$ [m/s]"))
+    labelled = _legend_uavs(n)
+    for ax, (y, ylabel) in zip(axes, data):
+        for i in range(n):
+            _plot_series(ax, t, y[:, i], color=cols[i], lw=1.4 if i == sc.formation.leader else 1.0,
+                         label=_uav_label(run, i) if labelled else None)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    vmax = {u.max_speed for u in sc.uavs}
+    vmin = {u.min_speed for u in sc.uavs}
+    if len(vmax) == 1:
+        axes[0].axhline(vmax.pop(), color="k", ls="--", lw=1.0, label="max speed")
+    if len(vmin) == 1 and (m := vmin.pop()) > 0:
+        axes[0].axhline(m, color="k", ls=":", lw=1.0, label="min speed")
+    if not labelled:
+        axes[0].plot([], [], color="0.3", label=f"UAV1..UAV{n}")
+    axes[0].set_title(f"{run.name}: UAV velocities")
+    axes[-1].set_xlabel("time t [s]")
+    axes[-1].set_xlim(t[0], t[-1])
+    _outside_legend(axes[0])
+    return _save(fig, path)
+
+
+# ============================================================================= errors
+def _errors(run: _Run, path: Path) -> Path:
+    t = run.time
+    fig, _ = _new_figure((9.5, 6.5))
+    axes = fig.subplots(2, 1, sharex=True)
+    ef = run.get("formation_error")
+    ev = run.get("velocity_error")
+    if ef is None:  # recompute from the states (same definition as testbed.metrics)
+        p = run.positions - run.scenario.offsets[None]
+        d = p - p.mean(axis=1, keepdims=True)
+        ef = np.hypot(d[..., 0], d[..., 1]).max(axis=1)
+    if ev is None:
+        d = run.velocities - run.velocities.mean(axis=1, keepdims=True)
+        ev = np.hypot(d[..., 0], d[..., 1]).max(axis=1)
+    tol = run.scenario.formation.tolerance
+    ef, low_f = _log_safe(ef)
+    ev, low_v = _log_safe(ev)
+    _plot_series(axes[0], t, ef, color="tab:blue",
+                 label=r"formation error $\max_i |\xi_i - r_i - \xi_0|$")
+    axes[0].axhline(tol, color="k", ls="--", lw=1.0, label=f"formation tolerance ({tol:g} m)")
+    axes[0].set_ylabel("formation error [m]")
+    _plot_series(axes[1], t, ev, color="tab:red",
+                 label=r"velocity error $\max_i |\zeta_i - \bar\zeta|$")
+    axes[1].set_ylabel("velocity error [m/s]")
+    for ax in axes:
+        ax.set_yscale("log")
+        ax.grid(True, which="major", alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small")
+    note = "; values <= 0 drawn at the smallest positive one" if (low_f or low_v) else ""
+    axes[0].set_title(f"{run.name}: formation and velocity errors (log scale{note})")
+    axes[-1].set_xlabel("time t [s]")
+    axes[-1].set_xlim(t[0], t[-1])
+    return _save(fig, path)
+
+
+# ========================================================================= separation
+def _separation(run: _Run, path: Path) -> Path:
+    sc = run.scenario
+    t = run.time
+    fig, _ = _new_figure((9.5, 6.5))
+    axes = fig.subplots(2, 1, sharex=True)
+    sep = run.get("min_separation")
+    clr = run.get("min_clearance")
+    r_min = float(sc.radii.min()) if sc.n_uavs else 0.0
+    d_safe = sc.protocol.d_safe
+    contacts = [c for c in run.contacts if isinstance(c, dict)]
+
+    def mark_contacts(ax, kind, y, label):
+        cs = [c for c in contacts if c.get("kind") == kind]
+        if not cs:
+            return
+        tc = np.array([float(c.get("time", 0.0)) for c in cs])
+        if y is not None:
+            k = np.clip(np.searchsorted(t, tc), 0, len(t) - 1)
+            yc = y[k]
+        else:
+            yc = np.zeros_like(tc)
+        ax.plot(tc, yc, "x", color="red", ms=9, mew=2, zorder=6,
+                label=f"{label} ({len(cs)} episode{'s' if len(cs) != 1 else ''})")
+
+    ax = axes[0]
+    if sep is not None and np.isfinite(sep).any():
+        sep_log = _log_safe(sep)[0]
+        _plot_series(ax, t, sep_log, color="tab:blue", label="min separation (centres)")
+        ax.axhline(2 * r_min, color="red", ls="-", lw=1.0,
+                   label=f"contact: 2 min r_i = {2 * r_min:g} m")
+        ax.axhline(d_safe, color="k", ls="--", lw=1.0, label=f"d_safe = {d_safe:g} m")
+        mark_contacts(ax, "uav_uav", sep_log, "UAV-UAV contact")
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "fewer than two UAVs: no separation", transform=ax.transAxes,
+                ha="center", va="center")
+    ax.set_ylabel("min UAV-UAV distance [m]")
+    ax.set_title(f"{run.name}: closest approach between UAVs and to obstacles")
+
+    ax = axes[1]
+    if clr is not None and np.isfinite(clr).any():
+        _plot_series(ax, t, clr, color="tab:green", label="min clearance (surface to surface)")
+        ax.axhline(0.0, color="red", ls="-", lw=1.0, label="contact: clearance = 0 m")
+        ax.axhline(d_safe, color="k", ls="--", lw=1.0, label=f"d_safe = {d_safe:g} m")
+        mark_contacts(ax, "uav_obstacle", clr, "UAV-obstacle contact")
+        # show the zero line even when the clearance stays large
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, -0.05 * (hi - lo)), hi)
+    else:
+        ax.text(0.5, 0.5, "no obstacles in this scenario", transform=ax.transAxes,
+                ha="center", va="center", color="0.3")
+        ax.set_yticks([])
+    ax.set_ylabel("min UAV-obstacle clearance [m]")
+    ax.set_xlabel("time t [s]")
+    ax.set_xlim(t[0], t[-1])
+    for a in axes:
+        a.grid(True, alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="upper right", fontsize="small")
+    return _save(fig, path)
+
+
+# ============================================================================= energy
+def _energy(run: _Run, path: Path) -> Path:
+    t = run.time
+    dt = run.scenario.dt
+    fig, _ = _new_figure((9.5, 6.0))
+    events = [(name, label, col, forward, run.get(name)) for name, label, col, forward
+              in _EVENT_FLAGS]
+    events = [e for e in events if e[4] is not None and np.any(e[4] > 0)]
+    rows = max(1, len(events))
+    axes = fig.subplots(2, 1, sharex=True, height_ratios=[4, 0.45 * rows + 0.3])
+    ax, strip = axes
+    e = run.get("energy")
+    if e is not None and np.isfinite(e).any():
+        _plot_series(ax, t, _log_safe(e)[0], color="k", lw=1.2, label="V (eq. 20)")
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no energy series in this run", transform=ax.transAxes,
+                ha="center", va="center")
+    merge = max(1, len(t) // 1000)  # join runs closer than 0.1 % of the run
+    extra: list = []
+    for row, (name, label, col, forward, flag) in enumerate(events):
+        runs = _runs(flag, merge)
+        # sample k flags step k -> k+1 (clamps) or k-1 -> k (the others)
+        spans = [((a if forward else a - 1) * dt, (b - a) * dt) for a, b in runs]
+        spans = [(max(s, t[0]), max(w, (t[-1] - t[0]) / 1500)) for s, w in spans]
+        steps = int(np.count_nonzero(flag > 0))
+        if name in ("topology_switched", "contact") and len(runs) <= 50:
+            for a, _b in runs:  # rare point events: also a line through the V panel
+                ax.axvline(a * dt, color=col, ls=":", lw=1.0, zorder=1)
+        strip.broken_barh(spans, (rows - 1 - row + 0.1, 0.8), facecolors=col)
+        extra.append(Patch(color=col, label=f"{label} ({steps} steps, lower panel)"))
+    strip.set_ylim(0, rows)
+    strip.set_yticks([rows - 1 - r + 0.5 for r in range(len(events))],
+                     [ev[1] for ev in events], fontsize="small")
+    if not events:
+        strip.text(0.5, 0.5, "no clamp, topology switch, d0 change or contact in this run",
+                   transform=strip.transAxes, ha="center", va="center", fontsize="small",
+                   color="0.3")
+        strip.set_yticks([])
+    strip.set_xlabel("time t [s]")
+    strip.set_xlim(t[0], t[-1])
+    strip.grid(True, axis="x", alpha=0.3)
+    ax.set_ylabel("energy V [m$^2$/s$^2$]")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.set_title(f"{run.name}: energy V and the steps where its decrease is not guaranteed")
+    ax.legend(handles=ax.get_legend_handles_labels()[0] + extra, loc="upper right",
+              fontsize="small")
+    return _save(fig, path)
+
+
+# ================================================================================ API
+def write_figures(run_dir, out_dir: str | os.PathLike | None = None) -> list[Path]:
+    """Draw the run in run_dir (a directory as written by ``testbed run --out`` /
+    ``write_outputs``) into PNGs in out_dir (default ``run_dir/figures``); returns their
+    paths in :data:`FIGURES` order.
+
+    run_dir may also be an in-memory ``testbed.RunResult``; out_dir is then required.
+    Raises FileNotFoundError (naming the file) when series.npz or scenario.json is
+    missing, ValueError when the positions/velocities were not kept.
+    """
+    if hasattr(run_dir, "positions") and hasattr(run_dir, "scenario"):
+        if out_dir is None:
+            raise ValueError("write_figures(result, out_dir): out_dir is required for a RunResult")
+        run = _Run.from_result(run_dir)
+    else:
+        run = _Run(Path(run_dir))
+    out = Path(out_dir) if out_dir is not None else run.dir / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    drawers = (_trajectories, _velocities, _errors, _separation, _energy)
+    return [draw(run, out / name) for draw, name in zip(drawers, FIGURES)]
