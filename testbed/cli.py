@@ -292,6 +292,22 @@ def cmd_repeat(args) -> int:
     return EXIT_OK
 
 
+def cmd_bench(args) -> int:
+    from .bench import main_bench
+
+    return main_bench(args)
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers")
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: sizes must be >= 1")
+    return vals
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_limits(p):
     g = p.add_argument_group("size limits (raise them deliberately)")
@@ -336,6 +352,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
+
+    p = sub.add_parser("bench", help="cost per control step against the engine's floor")
+    p.add_argument("--n", type=_int_list, default=[5, 100, 1000, 10000],
+                   help="swarm sizes, comma-separated (default 5,100,1000,10000)")
+    p.add_argument("--steps", type=int, help="timed steps per run (default 300; 100 above N=1000)")
+    p.add_argument("--repeats", type=int, default=3, help="runs per measurement (median)")
+    p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("list", help="print the bundled scenarios")
     p.set_defaults(func=cmd_list)

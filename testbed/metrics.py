@@ -20,7 +20,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .protocol.neighbours import _triu
+from .spatial import _triu
 
 SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",

@@ -156,8 +156,8 @@ def _minmax(y: np.ndarray, max_points: int = MAX_POINTS) -> np.ndarray:
     return np.unique(np.clip(idx, 0, n - 1))
 
 
-def _plot_series(ax, t, y, **kw):
-    i = _minmax(y)
+def _plot_series(ax, t, y, max_points: int = MAX_POINTS, **kw):
+    i = _minmax(y, max_points)
     return ax.plot(t[i], y[i], **kw)
 
 
@@ -195,7 +195,14 @@ def _new_figure(size) -> tuple[Figure, FigureCanvasAgg]:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=DPI, format="png")
+    """Render and write an opaque RGB PNG (no alpha channel: smaller files)."""
+    from PIL import Image  # a matplotlib dependency
+
+    canvas = fig.canvas
+    canvas.draw()
+    img = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(),
+                           "raw", "RGBA", 0, 1).convert("RGB")
+    img.save(path, format="PNG", dpi=(DPI, DPI))
     return path
 
 
@@ -249,6 +256,20 @@ def _snapshot_indices(pos: np.ndarray, offsets: np.ndarray, time: np.ndarray,
     return np.unique(np.concatenate([[0], idx, [k1 - 1]]).clip(0, k1 - 1))
 
 
+def _extent(run: _Run) -> tuple[np.ndarray, np.ndarray]:
+    """(lower-left, upper-right) corner [m] of everything the trajectory figure draws."""
+    sc = run.scenario
+    p = run.positions.reshape(-1, 2)
+    lo, hi = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
+    if len(sc.obstacle_radii):
+        c, r = sc.obstacle_centers, sc.obstacle_radii[:, None]
+        lo, hi = np.minimum(lo, (c - r).min(axis=0)), np.maximum(hi, (c + r).max(axis=0))
+    if sc.target is not None:
+        tp, tol = np.asarray(sc.target.position, float), float(sc.target.tolerance)
+        lo, hi = np.minimum(lo, tp - tol), np.maximum(hi, tp + tol)
+    return lo, hi
+
+
 def _trajectories(run: _Run, path: Path) -> Path:
     sc = run.scenario
     pos = run.positions
@@ -256,7 +277,11 @@ def _trajectories(run: _Run, path: Path) -> Path:
     leader = sc.formation.leader
     cols = _colours(n)
     labelled = _legend_uavs(n)
-    fig, _ = _new_figure((9.5, 7.5))
+    # size the figure to the data's aspect (the legend takes ~3 in on the right)
+    lo, hi = _extent(run)
+    ext = hi - lo
+    aspect = ext[1] / ext[0] if ext[0] > 0 else 1.0
+    fig, _ = _new_figure((9.5, float(np.clip(6.3 * aspect + 1.0, 4.5, 9.0))))
     ax = fig.add_subplot()
 
     # obstacles (true radius) and target
@@ -292,6 +317,7 @@ def _trajectories(run: _Run, path: Path) -> Path:
     snaps = _snapshot_indices(pos, sc.offsets, run.time)
     followers = [i for i in range(n) if i != leader]
     ms = 7 if n <= 20 else 4
+    time_labels: list[tuple[np.ndarray, list[float]]] = []
     for s in snaps:
         p = pos[s]
         t_s = run.time[s]
@@ -310,9 +336,16 @@ def _trajectories(run: _Run, path: Path) -> Path:
                 ax.scatter(p[leader, 0], p[leader, 1], marker="D", s=(ms + 1) ** 2,
                            c=[cols[leader]], edgecolors="k", lw=0.8, zorder=8)
         top = p[np.argmax(p[:, 1])]
-        ax.annotate(f"t = {t_s:.0f} s" if t_s >= 10 else f"t = {t_s:.3g} s", top,
-                    xytext=(0, 6), textcoords="offset points", ha="center", fontsize=8,
-                    color="0.15", zorder=9,
+        near = [lab for lab in time_labels
+                if np.all(np.abs(lab[0] - top) < 0.06 * max(ext.max(), 1e-9))]
+        if near:  # snapshots in the same place share one label
+            near[0][1].append(t_s)
+        else:
+            time_labels.append((top, [t_s]))
+    for anchor, times in time_labels:
+        text = ", ".join(f"{x:.0f}" if x >= 10 else f"{x:.3g}" for x in times)
+        ax.annotate(f"t = {text} s", anchor, xytext=(0, 6), textcoords="offset points",
+                    ha="center", fontsize=8, color="0.15", zorder=9,
                     bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
     handles.append(Line2D([], [], marker="o", mfc="white", mec="0.2", ls="", ms=7,
                           label="start"))
@@ -348,9 +381,11 @@ def _velocities(run: _Run, path: Path) -> Path:
     axes = fig.subplots(3, 1, sharex=True)
     data = ((speed, "speed |v| [m/s]"), (v[..., 0], "$v_x$ [m/s]"), (v[..., 1], "$v_y$ [m/s]"))
     labelled = _legend_uavs(n)
+    per_line = max(500, min(MAX_POINTS, 2 * MAX_POINTS // max(n, 1)))  # bounded total
     for ax, (y, ylabel) in zip(axes, data):
         for i in range(n):
-            _plot_series(ax, t, y[:, i], color=cols[i], lw=1.4 if i == sc.formation.leader else 1.0,
+            _plot_series(ax, t, y[:, i], max_points=per_line, color=cols[i],
+                         lw=1.2 if i == sc.formation.leader else 0.8,
                          label=_uav_label(run, i) if labelled else None)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
@@ -396,7 +431,7 @@ def _errors(run: _Run, path: Path) -> Path:
     for ax in axes:
         ax.set_yscale("log")
         ax.grid(True, which="major", alpha=0.3)
-        ax.legend(loc="upper right", fontsize="small")
+        ax.legend(loc="best", fontsize="small")
     note = "; values <= 0 drawn at the smallest positive one" if (low_f or low_v) else ""
     axes[0].set_title(f"{run.name}: formation and velocity errors (log scale{note})")
     axes[-1].set_xlabel("time t [s]")
@@ -429,6 +464,11 @@ def _separation(run: _Run, path: Path) -> Path:
         ax.plot(tc, yc, "x", color="red", ms=9, mew=2, zorder=6,
                 label=f"{label} ({len(cs)} episode{'s' if len(cs) != 1 else ''})")
 
+    def mark_min(ax, y, col):
+        k = int(np.nanargmin(y))
+        ax.plot(t[k], y[k], "v", color=col, mec="k", ms=8, zorder=7, clip_on=False,
+                label=f"minimum {y[k]:.3g} m at t = {t[k]:.3g} s")
+
     ax = axes[0]
     if sep is not None and np.isfinite(sep).any():
         sep_log = _log_safe(sep)[0]
@@ -436,6 +476,7 @@ def _separation(run: _Run, path: Path) -> Path:
         ax.axhline(2 * r_min, color="red", ls="-", lw=1.0,
                    label=f"contact: 2 min r_i = {2 * r_min:g} m")
         ax.axhline(d_safe, color="k", ls="--", lw=1.0, label=f"d_safe = {d_safe:g} m")
+        mark_min(ax, sep, "tab:blue")
         mark_contacts(ax, "uav_uav", sep_log, "UAV-UAV contact")
         ax.set_yscale("log")
     else:
@@ -449,6 +490,7 @@ def _separation(run: _Run, path: Path) -> Path:
         _plot_series(ax, t, clr, color="tab:green", label="min clearance (surface to surface)")
         ax.axhline(0.0, color="red", ls="-", lw=1.0, label="contact: clearance = 0 m")
         ax.axhline(d_safe, color="k", ls="--", lw=1.0, label=f"d_safe = {d_safe:g} m")
+        mark_min(ax, clr, "tab:green")
         mark_contacts(ax, "uav_obstacle", clr, "UAV-obstacle contact")
         # show the zero line even when the clearance stays large
         lo, hi = ax.get_ylim()
@@ -463,7 +505,7 @@ def _separation(run: _Run, path: Path) -> Path:
     for a in axes:
         a.grid(True, alpha=0.3)
         if a.get_legend_handles_labels()[0]:
-            a.legend(loc="upper right", fontsize="small")
+            a.legend(loc="best", fontsize="small")
     return _save(fig, path)
 
 

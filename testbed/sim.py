@@ -116,13 +116,14 @@ def simulate(
     keep_series: bool = True,
     respond: bool = True,
     progress=None,
+    progress_every: int = 200,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
     recorder: an object with begin/log_step/log_warning/close (``record.RerunRecorder``),
     or None. controller: a callable ``(state, t) -> ControlOutput`` (default: the paper's
     protocol). respond=False counts contacts without the engine pushing bodies apart.
-    progress: optional callable ``(k, K)`` called every few hundred steps.
+    progress: optional callable ``(k, K)`` called every ``progress_every`` steps.
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -189,7 +190,7 @@ def simulate(
                 completed = True
                 break
             began = world.advance(adm.accel, dt, S, k, t)
-            if progress is not None and k % 200 == 0:
+            if progress is not None and k % progress_every == 0:
                 progress(k, K)
     except (KeyboardInterrupt, RunInterrupted) as exc:
         signum = getattr(exc, "signum", 2)

@@ -24,7 +24,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
-from .protocol.neighbours import ObstacleIndex, uav_pairs
+from .spatial import ObstacleIndex, ObstaclePairList, PairList
 from .state import ContactEvent, SwarmState
 
 UAV_TYPE = 1
@@ -65,6 +65,8 @@ class World:
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
         self.respond = respond
+        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=1.0)
+        self._audit_pairs = PairList(skin=1.0)
         self.space = pymunk.Space()  # single-threaded: bitwise deterministic
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
@@ -220,6 +222,18 @@ class World:
         finally:
             self._substeps_done += substeps
 
+    def floor_step(self, accel: np.ndarray, dt: float, substeps: int) -> SwarmState:
+        """The engine's floor for one control step, for benchmarks: batch read, then
+        ``substeps`` x (batch force write + ``space.step``); no audit, no ledger update."""
+        state = self.read()
+        self._force[: self.n] = self.masses[:, None] * accel
+        h = dt / substeps
+        for _ in range(substeps):
+            self._write_forces()
+            self.space.step(h)
+        self._events.clear()
+        return state
+
     # ------------------------------------------------------------------ ledger + audit
     def _settle(self, path: np.ndarray, h: float) -> list[ContactEvent]:
         """Merge the engine's records and the swept audit into the ledger, substep by substep."""
@@ -285,7 +299,7 @@ class World:
         travel = np.sqrt(np.einsum("snk,snk->sn", seg, seg)).sum(axis=0)  # (N,)
         # UAV-obstacle: segment against disc of radius R + r
         if len(self.obstacles):
-            i, k = self.obstacles.near(p0, travel + self.radii)
+            i, k, _ = self._audit_obstacles(p0, travel + self.radii)
             if len(i):
                 c = self.obstacles.centers[k]
                 lim = self.obstacles.radii[k] + self.radii[i]
@@ -300,7 +314,7 @@ class World:
         # UAV-UAV: closest approach of relative linear motion against r_i + r_j
         if self.n > 1:
             reach = 2.0 * float(self.radii.max()) + 2.0 * float(travel.max())
-            i, j = uav_pairs(p0, reach)
+            i, j, _ = self._audit_pairs(p0, reach)
             if len(i):
                 rel0 = path[:-1, i] - path[:-1, j]  # (S, P, 2)
                 drel = seg[:, i] - seg[:, j]

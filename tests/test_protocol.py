@@ -3,7 +3,7 @@
 Every force is minus the finite-difference gradient of its potential; the misprinted
 ("printed") forms differ exactly as protocol.md says; cutoffs are exact; pair forces are
 equal and opposite; the vectorised PaperProtocol equals the plain double-loop reference in
-``reference_protocol.py`` (including the cKDTree neighbour path); the energy V is eq. (20)
+``benchmarks/naive_protocol.py`` (including the cKDTree neighbour path); the energy V is eq. (20)
 corrected; variable weight, influence distance and its clamp have closed-form values.
 """
 
@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 
-import reference_protocol as ref
+import naive_protocol as ref  # benchmarks/naive_protocol.py (see conftest.py)
 from testbed.protocol import PaperProtocol, influence_distance, placement_bound
-from testbed.protocol import neighbours
+from testbed import spatial as neighbours
 from testbed.protocol import potentials as pot
 from testbed.scenario import V0, ProtocolParams, Topology
 from testbed.state import SwarmState
@@ -513,7 +513,8 @@ def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients):
     target = random_target(rng, centers, radii, box)
     params = ProtocolParams(gradients=gradients, detection_range=18.0,
                             v0=V0(speed=3.0, period=9.0))
-    assert N * (N - 1) // 2 > neighbours.BRUTE_MAX_PAIRS and N * n_obs > neighbours.BRUTE_MAX_PAIRS
+    assert N * (N - 1) // 2 > neighbours.BRUTE_MAX_PAIRS
+    assert N * n_obs > neighbours.BRUTE_MAX_OBSTACLE_PAIRS
 
     def run():
         ctrl = make_protocol(offsets, params, target=target, centers=centers, radii=radii,
@@ -525,6 +526,7 @@ def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients):
     tree_out = run()
     assert _CountingTree.calls >= 3  # obstacle index, its query, and the UAV pairs
     monkeypatch.setattr(neighbours, "BRUTE_MAX_PAIRS", 10**12)
+    monkeypatch.setattr(neighbours, "BRUTE_MAX_OBSTACLE_PAIRS", 10**12)
     _CountingTree.calls = 0
     brute_out = run()
     assert _CountingTree.calls == 1  # only the obstacle index built in the constructor
@@ -555,6 +557,7 @@ def test_neighbour_search_paths_agree(monkeypatch):
     assert index._tree is not None
     oi, ok = index.near(pts, reach)
     monkeypatch.setattr(neighbours, "BRUTE_MAX_PAIRS", 10**12)
+    monkeypatch.setattr(neighbours, "BRUTE_MAX_OBSTACLE_PAIRS", 10**12)
     bi, bj = neighbours.uav_pairs(pts, 9.0)
     boi, bok = index.near(pts, reach)
     np.testing.assert_array_equal(ti, bi)

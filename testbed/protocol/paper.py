@@ -26,7 +26,7 @@ import numpy as np
 from ..state import SwarmState
 from . import potentials as pot
 from .consensus import edge_array, formation_consensus, formation_edge_energy
-from .neighbours import ObstacleIndex, ObstaclePairList, PairList
+from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 

@@ -1,5 +1,9 @@
 """A plain double-loop reference of the combined protocol, written from shared/spec/protocol.md.
 
+Two uses: the tests' reference (tests/test_protocol.py checks the vectorised law against
+it) and the benchmark's ``naive`` baseline (``testbed bench``: :class:`NaiveProtocol`
+plugged into the same loop as the package's controller). Kept out of the package.
+
 Deliberately naive: Python loops over UAVs i, j and obstacles k, scalar ``math`` only, no
 numpy in the law itself and nothing imported from ``testbed.protocol``. The vectorised
 :class:`testbed.protocol.PaperProtocol` must agree with it.
@@ -41,11 +45,13 @@ def placement_bound_ref(centers, radii, target):
         for l in range(k + 1, m):
             gap = _norm(centers[k][0] - centers[l][0], centers[k][1] - centers[l][1])
             gap -= radii[k] + radii[l]
-            bound = min(bound, 0.5 * gap)
+            if gap > 0.0:  # touching or overlapping discs are no passage
+                bound = min(bound, 0.5 * gap)
     if target is not None:
         for k in range(m):
             surface = _norm(target[0] - centers[k][0], target[1] - centers[k][1]) - radii[k]
-            bound = min(bound, surface)
+            if surface > 0.0:
+                bound = min(bound, surface)
     return bound
 
 
@@ -180,3 +186,41 @@ def reference_control(positions, velocities, offsets, params, *, target=None, ce
             u[i][1] += terms[name][i][1]
     return {"u": u, "terms": terms, "weight_on": weight_on, "d0": d0, "d0_eff": d0_eff,
             "pairs": pairs, "energy": energy}
+
+
+class NaiveProtocol:
+    """:func:`reference_control` as a controller for ``testbed.simulate``: the same protocol,
+    one Python loop per UAV, pair and obstacle. Output converted to the package's
+    ControlOutput at the boundary."""
+
+    def __init__(self, scenario):
+        self.sc = scenario
+        self.offsets = [tuple(r) for r in scenario.formation.offsets]
+        self.target = None if scenario.target is None else scenario.target.position
+        self.centers = [tuple(o.center) for o in scenario.obstacles]
+        self.radii = [o.radius for o in scenario.obstacles]
+
+    @classmethod
+    def from_scenario(cls, scenario):
+        return cls(scenario)
+
+    def __call__(self, state, t):
+        import numpy as np
+
+        from testbed.protocol import ControlOutput
+
+        edges = self.sc.topology.edges_at(t)
+        out = reference_control(
+            state.positions.tolist(), state.velocities.tolist(), self.offsets, self.sc.protocol,
+            target=self.target, centers=self.centers, radii=self.radii, edges=edges,
+            leader=self.sc.formation.leader, t=t)
+        pairs = out["pairs"]
+        pos = state.positions
+        pi = np.array([p[0] for p in pairs], dtype=np.intp)
+        pj = np.array([p[1] for p in pairs], dtype=np.intp)
+        return ControlOutput(
+            u=np.array(out["u"]), terms={k: np.array(v) for k, v in out["terms"].items()},
+            weight_on=np.array(out["weight_on"]), d0=np.array(out["d0"]),
+            edges=np.array(edges, dtype=np.intp).reshape(-1, 2), pair_i=pi, pair_j=pj,
+            pair_d=np.linalg.norm(pos[pi] - pos[pj], axis=1) if len(pairs) else np.empty(0),
+            energy=out["energy"])

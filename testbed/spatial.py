@@ -1,5 +1,7 @@
 """Neighbour search: which UAV pairs and UAV-obstacle pairs are within a reach.
 
+Pure numpy/scipy, shared by the protocol, the world's audit and the metrics.
+
 Brute force for small problems (vectorised numpy), scipy's cKDTree above a size where
 it wins. Both return the same pairs in the same canonical order (sorted by i, then j), so
 results never depend on which path ran.
@@ -12,7 +14,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 or N*M below this: brute force
+BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 below this: brute force
+BRUTE_MAX_OBSTACLE_PAIRS = 4_000  # N*M below this (or under 8 obstacles): brute force
 
 
 def _canonical(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +61,7 @@ class ObstacleIndex:
         self.centers = np.asarray(centers, dtype=float).reshape(-1, 2)
         self.radii = np.asarray(radii, dtype=float)
         self.r_max = float(self.radii.max()) if len(self.radii) else 0.0
-        self._tree = cKDTree(self.centers) if len(self.radii) > 64 else None
+        self._tree = cKDTree(self.centers) if len(self.radii) >= 8 else None
 
     def __len__(self) -> int:
         return len(self.radii)
@@ -69,7 +72,7 @@ class ObstacleIndex:
         if m == 0 or n == 0:
             e = np.empty(0, dtype=np.intp)
             return e, e
-        if self._tree is None or n * m <= BRUTE_MAX_PAIRS:
+        if self._tree is None or n * m <= BRUTE_MAX_OBSTACLE_PAIRS:
             rel = positions[:, None, :] - self.centers[None, :, :]
             surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - self.radii[None, :]
             i, k = np.nonzero(surf <= reach[:, None])
@@ -85,70 +88,73 @@ class ObstacleIndex:
 
 
 class PairList:
-    """UAV pairs within ``cutoff``, from a candidate list reused across steps (Verlet list).
+    """UAV pairs within a cutoff, from a candidate list reused across calls (Verlet list).
 
-    Candidates are all pairs within ``cutoff + skin`` when the list was built; the list is
-    valid while no UAV has moved more than skin/2 since, so every pair now within cutoff
-    is among them. Calls return exactly the pairs a fresh search would, in the same
-    canonical order: (i, j) index arrays (i < j) and their distances d.
+    Candidates are the pairs within ``cutoff + skin`` at the last build. A pair now within
+    ``cutoff`` was within ``cutoff + 2 D`` then (D: the largest displacement since), so
+    the list is reused while ``cutoff + 2 D <= built radius``. Calls return exactly what
+    a fresh search would, in the same canonical order: (i, j) with i < j, and distances.
+    The cutoff may change from call to call.
     """
 
-    def __init__(self, cutoff: float, skin: float = 2.0):
-        self.cutoff = float(cutoff)
+    def __init__(self, cutoff: float | None = None, skin: float = 2.0):
+        self.cutoff = cutoff
         self.skin = float(skin)
         self._ref: np.ndarray | None = None
+        self._radius = -1.0
         self._ci = self._cj = np.empty(0, dtype=np.intp)
         self.builds = 0
 
-    def _stale(self, positions: np.ndarray) -> bool:
-        if self._ref is None or self._ref.shape != positions.shape:
-            return True
-        moved = positions - self._ref
-        return bool(np.einsum("ij,ij->i", moved, moved).max() > 0.25 * self.skin * self.skin)
-
-    def __call__(self, positions: np.ndarray):
-        if self._stale(positions):
-            self._ci, self._cj = uav_pairs(positions, self.cutoff + self.skin)
+    def __call__(self, positions: np.ndarray, cutoff: float | None = None):
+        cutoff = float(self.cutoff if cutoff is None else cutoff)
+        stale = self._ref is None or self._ref.shape != positions.shape
+        if not stale:
+            moved = positions - self._ref
+            d_max = float(np.sqrt(np.einsum("ij,ij->i", moved, moved).max())) if len(moved) else 0.0
+            stale = cutoff + 2.0 * d_max > self._radius
+        if stale:
+            self._radius = cutoff + self.skin
+            self._ci, self._cj = uav_pairs(positions, self._radius)
             self._ref = positions.copy()
             self.builds += 1
         rel = positions[self._ci] - positions[self._cj]
         d2 = np.einsum("ij,ij->i", rel, rel)
-        keep = d2 <= self.cutoff * self.cutoff
+        keep = d2 <= cutoff * cutoff
         return self._ci[keep], self._cj[keep], np.sqrt(d2[keep])
 
 
 class ObstaclePairList:
     """UAV-obstacle pairs with surface distance <= reach_i, from reused candidates.
 
-    Candidates: surface distance <= reach_i + skin at the last build; valid while no UAV
-    moved more than skin/2 and no reach grew by more than skin/2 since. Returns (i, k,
-    surf) exactly as a fresh :meth:`ObstacleIndex.near` would, with surf = |xi - c| - R.
+    Candidates: surface distance <= reach_i + skin at the last build (per UAV). A pair now
+    within reach_i was within reach_i + D_i then (D_i: UAV i's displacement since), so the
+    list is reused while reach_i + D_i <= built reach for every UAV. Returns (i, k, surf)
+    exactly as a fresh :meth:`ObstacleIndex.near` would, with surf = |xi - c| - R.
     """
 
     def __init__(self, index: ObstacleIndex, skin: float = 2.0):
         self.index = index
         self.skin = float(skin)
         self._ref: np.ndarray | None = None
-        self._reach: np.ndarray | None = None
+        self._built: np.ndarray | None = None
         self._ci = self._ck = np.empty(0, dtype=np.intp)
         self.builds = 0
 
-    def __call__(self, positions: np.ndarray, reach: np.ndarray):
+    def __call__(self, positions: np.ndarray, reach):
         n = len(positions)
         reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
         if len(self.index) == 0 or n == 0:
             e = np.empty(0, dtype=np.intp)
             return e, e, np.empty(0)
-        half = 0.5 * self.skin
         stale = self._ref is None or self._ref.shape != positions.shape
         if not stale:
             moved = positions - self._ref
-            stale = bool(np.einsum("ij,ij->i", moved, moved).max() > half * half) \
-                or bool((reach - self._reach).max() > half)
+            disp = np.sqrt(np.einsum("ij,ij->i", moved, moved))
+            stale = bool(np.any(reach + disp > self._built))
         if stale:
-            self._ci, self._ck = self.index.near(positions, reach + self.skin)
+            self._built = reach + self.skin
+            self._ci, self._ck = self.index.near(positions, self._built)
             self._ref = positions.copy()
-            self._reach = reach.copy()
             self.builds += 1
         rel = positions[self._ci] - self.index.centers[self._ck]
         surf = np.sqrt(np.einsum("ij,ij->i", rel, rel)) - self.index.radii[self._ck]

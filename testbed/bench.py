@@ -1,0 +1,201 @@
+"""``testbed bench``: cost per control step against the physics engine's own floor.
+
+For each swarm size N a generated scenario (UAVs on a jittered grid spaced above d_safe,
+a formation of the same shape, the grid's 4-neighbour topology, ~N/20 obstacles (at least
+3) in grid cells between UAVs so the repulsion acts, a target far ahead) is timed in one
+process, per control step, as the median over repeats after a warm-up:
+
+- ``floor``: the bare engine on the same bodies: batch read, then substeps x (batch force
+  write + ``space.step``); no control law (``World.floor_step``);
+- ``full``: the complete step (protocol, limits, world, contact ledger and audit,
+  metrics) with recording to a file;
+- ``norecord``: the same without recording;
+- ``naive``: the same loop with the plain per-UAV Python-loop protocol of
+  ``benchmarks/naive_protocol.py`` as the controller (N <= 1000; the tests check it gives
+  the package's forces).
+Ratios measured in one run are the result; absolute times depend on the machine's load.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import parse_scenario
+
+NAIVE_PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "naive_protocol.py"
+SPACING = 14.0  # [m] grid spacing, above d_safe = 10 m
+
+
+def bench_scenario_dict(n: int, steps: int, seed: int = 0, dt: float = 0.01) -> dict:
+    """The benchmark scenario for N UAVs, in file format (plain data)."""
+    rng = np.random.default_rng(seed)
+    side = max(2, math.ceil(math.sqrt(n)))
+    cells = np.array([(c % side, c // side) for c in range(n)], dtype=float)
+    grid = cells * SPACING
+    pos = grid + rng.uniform(-1.0, 1.0, size=grid.shape)
+    offsets = grid - grid.mean(axis=0)
+    index = {(int(a), int(b)): i for i, (a, b) in enumerate(cells)}
+    edges = []
+    for (a, b), i in index.items():
+        for nb in ((a + 1, b), (a, b + 1)):
+            if nb in index:
+                edges.append([i, index[nb]])
+    # obstacles in cell centres (between four UAVs): ~9.9 m from each, so inside d0
+    m = max(3, n // 20)
+    free = [(a, b) for a in range(side - 1) for b in range(side - 1)
+            if (a + 1, b + 1) in index]
+    pick = rng.choice(len(free), size=min(m, len(free)), replace=False)
+    obstacles = [{"center": [(free[p][0] + 0.5) * SPACING, (free[p][1] + 0.5) * SPACING],
+                  "radius": 2.0} for p in sorted(pick)]
+    span = grid.max(axis=0)
+    return {
+        "name": f"bench{n}", "duration": steps * dt, "dt": dt, "substeps": "auto", "seed": seed,
+        "uav": {"radius": 0.5, "max_speed": 15.0, "max_turn_rate": 28.64788975654116},
+        "uavs": [{"position": [float(x), float(y)], "velocity": [5.0, 0.0]} for x, y in pos],
+        "formation": {"offsets": offsets.tolist()},
+        "topology": {"edges": edges},
+        "target": {"position": [float(span[0] + 500.0), float(span[1] / 2)]},
+        "obstacles": obstacles,
+        "protocol": {"k1": 7.6, "k2": 18.0, "k3": 2.0, "k4": 1.0},
+    }
+
+
+def load_naive():
+    """The NaiveProtocol class from benchmarks/naive_protocol.py (None if not there)."""
+    if not NAIVE_PATH.exists():
+        return None
+    spec = importlib.util.spec_from_file_location("testbed_naive_protocol", NAIVE_PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.NaiveProtocol
+
+
+def _time_loop(scenario, warmup: int, **kw) -> float:
+    """Seconds per control step of simulate() after ``warmup`` steps (progress stamps)."""
+    from .sim import simulate
+
+    stamps: list[tuple[int, float]] = []
+
+    def stamp(k, total):
+        stamps.append((k, time.perf_counter()))
+
+    simulate(scenario, keep_trajectory=False, keep_series=False, progress=stamp,
+             progress_every=1, **kw)
+    (k0, t0), (k1, t1) = stamps[min(warmup, len(stamps) - 2)], stamps[-1]
+    return (t1 - t0) / max(k1 - k0, 1)
+
+
+def _time_floor(scenario, steps: int, warmup: int) -> float:
+    from .world import World
+
+    w = World(scenario.positions0, scenario.velocities0, scenario.radii, scenario.masses,
+              scenario.obstacle_centers, scenario.obstacle_radii)
+    accel = np.zeros((scenario.n_uavs, 2))
+    s = scenario.resolved_substeps
+    for _ in range(warmup):
+        w.floor_step(accel, scenario.dt, s)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        w.floor_step(accel, scenario.dt, s)
+    return (time.perf_counter() - t0) / steps
+
+
+def machine() -> str:
+    import pymunk
+    import rerun
+
+    return (f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
+            f"{platform.python_version()}, pymunk {pymunk.version}, rerun-sdk {rerun.__version__}, "
+            f"numpy {np.__version__}")
+
+
+def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=print) -> dict:
+    """Time every size; returns the JSON document (see module docstring)."""
+    from .record import RerunRecorder
+
+    naive_cls = load_naive()
+    results = []
+    prev = None
+    tmp = tempfile.mkdtemp(prefix="testbed-bench-")
+    for n in sizes:
+        k = steps or (300 if n <= 1000 else 100)
+        sc = parse_scenario(bench_scenario_dict(n, k + warmup), source=f"<bench {n}>",
+                            limits=_big_limits())
+        floor = statistics.median(_time_floor(sc, k, warmup) for _ in range(repeats))
+
+        def full_once():
+            rec = RerunRecorder(Path(tmp) / f"bench{n}.rrd")
+            return _time_loop(sc, warmup, recorder=rec)
+
+        full = statistics.median(full_once() for _ in range(repeats))
+        norec = statistics.median(_time_loop(sc, warmup) for _ in range(repeats))
+        naive = None
+        if naive_cls is not None and n <= naive_max:
+            kn = max(3, min(k, int(2000 / n)))
+            scn = parse_scenario(bench_scenario_dict(n, kn + 2), source=f"<bench {n}>",
+                                 limits=_big_limits())
+            naive = _time_loop(scn, 1, controller=naive_cls(scn))
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        row = {
+            "n": n, "substeps": sc.resolved_substeps, "obstacles": len(sc.obstacles),
+            "floor_us": floor * 1e6, "full_us": full * 1e6, "norecord_us": norec * 1e6,
+            "naive_us": None if naive is None else naive * 1e6,
+            "full_over_floor": full / floor,
+            "naive_over_full": None if naive is None else naive / full,
+            "agent_steps_per_s": n / full,
+            "peak_rss_mb": rss,
+            "scaling_exponent": (math.log(full / prev[1]) / math.log(n / prev[0])) if prev else None,
+        }
+        prev = (n, full)
+        results.append(row)
+        out(_row_text(row))
+    for f in Path(tmp).glob("*.rrd"):
+        f.unlink()
+    os.rmdir(tmp)
+    return {"machine": machine(), "results": results}
+
+
+def _big_limits():
+    from .scenario import Limits
+
+    return Limits(max_uavs=1_000_000)
+
+
+HEADER = (f"{'N':>6} {'S':>2} {'floor us':>9} {'full us':>9} {'norec us':>9} {'naive us':>10} "
+          f"{'full/floor':>10} {'naive/full':>10} {'agent-steps/s':>13} {'exp':>5} {'rss MB':>7}")
+
+
+def _row_text(r: dict) -> str:
+    def f(v, spec):
+        return format(v, spec) if v is not None else format("-", spec.split(".")[0].rstrip("f"))
+
+    return (f"{r['n']:>6} {r['substeps']:>2} {r['floor_us']:>9.1f} {r['full_us']:>9.1f} "
+            f"{r['norecord_us']:>9.1f} {f(r['naive_us'], '>10.0f')} {r['full_over_floor']:>10.2f} "
+            f"{f(r['naive_over_full'], '>10.1f')} {r['agent_steps_per_s']:>13.0f} "
+            f"{f(r['scaling_exponent'], '>5.2f')} {r['peak_rss_mb']:>7.0f}")
+
+
+def main_bench(args) -> int:
+    if args.quick:
+        sizes, steps, repeats, warmup = [5, 100], 40, 1, 5
+    else:
+        sizes, steps, repeats, warmup = args.n, args.steps, args.repeats, 20
+    print(HEADER)
+    doc = run_bench(sizes, steps=steps, repeats=repeats, warmup=warmup)
+    print(f"machine: {doc['machine']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,97 @@
+"""Figures of a finished run: every PNG is written, readable as PNG, and not empty;
+missing inputs give errors that name the file."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from testbed import parse_scenario, simulate, write_outputs
+from testbed.plots import FIGURES, _minmax, write_figures
+from testbed.state import ContactEvent
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+SMALL = {
+    "name": "plots-small", "duration": 2.0, "dt": 0.01, "substeps": 4,
+    "uav": {"radius": 0.5, "max_speed": 15.0},
+    "uavs": [
+        {"position": [0.0, 0.0], "velocity": [5.0, 0.0]},
+        {"position": [-5.0, 5.0], "velocity": [4.0, 1.0]},
+        {"position": [-5.0, -5.0], "velocity": [4.0, -1.0]},
+    ],
+    "formation": {"offsets": [[0.0, 0.0], [-6.0, 6.0], [-6.0, -6.0]], "leader": 0},
+    "topology": {"edges": [[0, 1], [0, 2], [1, 2]]},
+    "target": {"position": [30.0, 0.0], "tolerance": 2.0},
+    "obstacles": [{"center": [14.0, 1.0], "radius": 2.0}],
+}
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    result = simulate(parse_scenario(SMALL))
+    run_dir = tmp_path_factory.mktemp("run")
+    write_outputs(result, run_dir)
+    return result, run_dir
+
+
+def _assert_pngs(paths, out_dir):
+    assert [p.name for p in paths] == list(FIGURES)
+    for name in FIGURES:
+        p = out_dir / name
+        assert p.is_file(), name
+        assert p.stat().st_size > 10_000, (name, p.stat().st_size)
+        assert p.read_bytes()[:8] == PNG_MAGIC, name
+
+
+def test_write_figures_writes_every_png(small_run):
+    _, run_dir = small_run
+    paths = write_figures(run_dir)
+    _assert_pngs(paths, run_dir / "figures")
+
+
+def test_write_figures_accepts_a_run_result_with_contacts(small_run, tmp_path):
+    """An in-memory RunResult (what `testbed run --plots` passes) into another
+    directory; contact episodes of both kinds are drawn without breaking the figures."""
+    result, _ = small_run
+    ledger = (
+        ContactEvent(step=50, time=0.5, kind="uav_uav", a=0, b=1, point=(1.0, 1.0),
+                     depth=0.01, end_step=52),
+        ContactEvent(step=80, time=0.8, kind="uav_obstacle", a=2, b=0, point=(12.0, 0.0),
+                     depth=0.02, source="swept"),
+    )
+    out = tmp_path / "figs"
+    _assert_pngs(write_figures(dataclasses.replace(result, ledger=ledger), out), out)
+    with pytest.raises(ValueError, match="out_dir"):
+        write_figures(result)
+
+
+def test_missing_series_is_a_clear_error(small_run, tmp_path):
+    _, run_dir = small_run
+    for name in ("summary.json", "scenario.json", "contacts.json"):
+        (tmp_path / name).write_bytes((run_dir / name).read_bytes())
+    with pytest.raises(FileNotFoundError, match="series.npz"):
+        write_figures(tmp_path)
+    with pytest.raises(FileNotFoundError, match="run directory"):
+        write_figures(tmp_path / "nowhere")
+
+
+def test_series_without_positions_is_a_clear_error(small_run, tmp_path):
+    _, run_dir = small_run
+    (tmp_path / "scenario.json").write_bytes((run_dir / "scenario.json").read_bytes())
+    with np.load(run_dir / "series.npz") as z:
+        np.savez(tmp_path / "series.npz",
+                 **{k: z[k] for k in z.files if k not in ("positions", "velocities")})
+    with pytest.raises(ValueError, match="positions"):
+        write_figures(tmp_path)
+
+
+def test_decimation_keeps_the_extremes():
+    y = np.sin(np.linspace(0.0, 60.0, 100_001))
+    y[12_345] = -5.0
+    y[77_777] = 9.0
+    y[500] = np.nan
+    i = _minmax(y, 1000)
+    assert len(i) <= 1002
+    assert 12_345 in i and 77_777 in i and 0 in i and 100_000 in i
+    assert np.array_equal(_minmax(y[:10], 1000), np.arange(10))
