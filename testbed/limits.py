@@ -57,21 +57,35 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits) -> Admissible:
-    """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step."""
+    """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
+
+    The heading change is measured as atan2(e x zc, e . zc) from the current heading e
+    (wrap-free); a clamped turn rotates e by +-theta. A UAV at rest that may not hover
+    keeps heading +x (atan2(0, 0) = 0).
+    """
     zc = velocities + u * dt
     speed = np.sqrt(np.einsum("ij,ij->i", velocities, velocities))
-    psi = np.arctan2(velocities[:, 1], velocities[:, 0])
-    psi_c = np.arctan2(zc[:, 1], zc[:, 0])
+    moving = speed > 0.0
+    safe = np.where(moving, speed, 1.0)
+    ex = np.where(moving, velocities[:, 0] / safe, 1.0)
+    ey = np.where(moving, velocities[:, 1] / safe, 0.0)
+    dpsi = np.arctan2(ex * zc[:, 1] - ey * zc[:, 0], ex * zc[:, 0] + ey * zc[:, 1])
     theta = lim.max_turn_rate * dt
-    dpsi = wrap_angle(psi_c - psi)
-    free = speed < lim.hover_speed
-    dpsi_clamped = np.clip(dpsi, -theta, theta)
-    heading_clamped = ~free & (dpsi_clamped != dpsi)
-    psi_new = np.where(free, psi_c, psi + dpsi_clamped)
-    c, s = np.cos(psi_new), np.sin(psi_new)
-    proj = zc[:, 0] * c + zc[:, 1] * s
+    heading_clamped = (speed >= lim.hover_speed) & (np.abs(dpsi) > theta)
+    zn = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+    zsafe = np.where(zn > 0.0, zn, 1.0)
+    hx = np.where(zn > 0.0, zc[:, 0] / zsafe, ex)
+    hy = np.where(zn > 0.0, zc[:, 1] / zsafe, ey)
+    if heading_clamped.any():
+        idx = np.nonzero(heading_clamped)[0]
+        th = np.copysign(theta[idx], dpsi[idx])
+        c, s = np.cos(th), np.sin(th)
+        hx[idx] = c * ex[idx] - s * ey[idx]
+        hy[idx] = s * ex[idx] + c * ey[idx]
+    proj = zc[:, 0] * hx + zc[:, 1] * hy
     s_new = np.clip(proj, lim.min_speed, lim.max_speed)
-    s_new = np.clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
+    if np.isfinite(lim.max_accel).any():
+        s_new = np.clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
     speed_clamped = s_new != proj
-    vel = np.stack([s_new * c, s_new * s], axis=1)
+    vel = np.stack([s_new * hx, s_new * hy], axis=1)
     return Admissible(vel, (vel - velocities) / dt, heading_clamped, speed_clamped)

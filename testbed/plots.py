@@ -33,6 +33,7 @@ import math
 import os
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
@@ -207,13 +208,10 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _colours(n: int):
+    """One colour per UAV: tab10 up to 10 UAVs, a continuous map beyond."""
     if n <= 10:
-        import matplotlib
-
         cmap = matplotlib.colormaps["tab10"]
         return [cmap(i) for i in range(n)]
-    import matplotlib
-
     cmap = matplotlib.colormaps["turbo"]
     return [cmap(x) for x in np.linspace(0.05, 0.95, n)]
 
@@ -344,8 +342,11 @@ def _trajectories(run: _Run, path: Path) -> Path:
             time_labels.append((top, [t_s]))
     for anchor, times in time_labels:
         text = ", ".join(f"{x:.0f}" if x >= 10 else f"{x:.3g}" for x in times)
+        rel = (anchor[0] - lo[0]) / max(ext[0], 1e-12)  # keep long labels inside the axes
+        ha = "left" if rel < 0.25 and len(times) > 1 else "right" if rel > 0.75 and \
+            len(times) > 1 else "center"
         ax.annotate(f"t = {text} s", anchor, xytext=(0, 6), textcoords="offset points",
-                    ha="center", fontsize=8, color="0.15", zorder=9,
+                    ha=ha, fontsize=8, color="0.15", zorder=9,
                     bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
     handles.append(Line2D([], [], marker="o", mfc="white", mec="0.2", ls="", ms=7,
                           label="start"))
@@ -360,6 +361,7 @@ def _trajectories(run: _Run, path: Path) -> Path:
                               label=f"formation (comm. links) at {len(snaps)} instants"))
 
     ax.set_aspect("equal", adjustable="box")
+    ax.margins(0.04)
     ax.autoscale_view()
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")

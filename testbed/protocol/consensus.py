@@ -7,8 +7,11 @@ optional (a_ij, default 1). Everything is O(E) with no Python loop.
 from __future__ import annotations
 
 import numpy as np
+from scipy import sparse
 
 from .potentials import scatter_sum
+
+DENSE_MAX = 256  # up to this many UAVs the Laplacian is a dense matrix, above it CSR
 
 
 def edge_array(edges) -> np.ndarray:
@@ -62,3 +65,22 @@ def second_order_consensus(
         + c_v * laplacian_action(velocities, edges)
         - c_d * (velocities - np.asarray(zeta_star, dtype=float))
     )
+
+
+class LaplacianOperator:
+    """L = D - A of one edge set as a matrix (dense for small N, CSR above), so the
+    consensus term is one product: sum_j a_ij (v_j - v_i) = -(L v)_i."""
+
+    def __init__(self, n: int, edges: np.ndarray):
+        edges = edge_array(edges)
+        i, j = edges[:, 0], edges[:, 1]
+        ones = np.ones(len(edges))
+        a = sparse.coo_matrix((np.r_[ones, ones], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+        a.sum_duplicates()
+        a.data[:] = 1.0  # an edge listed twice is still one link (0/1 adjacency)
+        lap = sparse.diags(np.asarray(a.sum(axis=1)).ravel()) - a
+        self.matrix = lap.toarray() if n <= DENSE_MAX else lap.tocsr()
+
+    def action(self, values: np.ndarray) -> np.ndarray:
+        """-(L values): (N, 2) -> (N, 2)."""
+        return -(self.matrix @ values)

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..state import SwarmState
 from . import potentials as pot
-from .consensus import edge_array, formation_consensus, formation_edge_energy
+from .consensus import LaplacianOperator, edge_array
 from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
@@ -142,6 +142,7 @@ class PaperProtocol:
             self.schedule = [(-math.inf, edge_array(topology.edges))] + [
                 (sw.at, edge_array(sw.edges)) for sw in topology.switches
             ]
+        self._laplacians: dict[int, LaplacianOperator] = {}  # id(edges) of the schedule -> L
         # escape rule state (per UAV)
         self._slow_since = np.full(self.n, math.inf)
         self._clear_since = np.full(self.n, math.inf)
@@ -183,9 +184,13 @@ class PaperProtocol:
         terms: dict[str, np.ndarray] = {}
         energy = 0.0
 
-        # consensus
-        terms["consensus"] = formation_consensus(x, self.offsets, edges, p.k1)
-        energy += formation_edge_energy(x, self.offsets, edges, p.k1)
+        # consensus, and its energy (k1/2) p^T L p = -1/2 p . term (each edge once)
+        lap = self._laplacians.get(id(edges))
+        if lap is None:
+            lap = self._laplacians[id(edges)] = LaplacianOperator(n, edges)
+        pos_rel = x - self.offsets
+        terms["consensus"] = p.k1 * lap.action(pos_rel)
+        energy += -0.5 * float(np.einsum("ij,ij->", pos_rel, terms["consensus"]))
 
         # attraction
         if self.goals is not None:
