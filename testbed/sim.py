@@ -79,10 +79,12 @@ def substep_warnings(scenario) -> list[str]:
     for i, u in enumerate(scenario.uavs):
         move = u.max_speed * scenario.dt / s
         if move > u.radius:
+            need = u.max_speed * scenario.dt / u.radius
+            fix = f'substeps = "auto" or >= {math.ceil(need)}' if need < 1e6 else "a smaller dt"
             out.append(
                 f"substeps = {s}: UAV{i + 1} may move {move:.3g} m per substep at max_speed, "
                 f"more than its radius {u.radius:g} m; contacts rely on the swept audit "
-                f"(use substeps = \"auto\" or >= {math.ceil(u.max_speed * scenario.dt / u.radius)})"
+                f"(use {fix})"
             )
             break
     return out
@@ -152,6 +154,9 @@ def simulate(
     reached = -1  # last sample index observed
     prev_edges, prev_d0 = None, None
     began: list[ContactEvent] = []
+    # overflow is reported by the run itself (the first non-finite step), not as warnings
+    errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
+    errstate.__enter__()
     try:
         for k in range(K + 1):
             t = k * dt
@@ -195,6 +200,7 @@ def simulate(
     except (KeyboardInterrupt, RunInterrupted) as exc:
         signum = getattr(exc, "signum", 2)
     finally:
+        errstate.__exit__(None, None, None)
         if recorder is not None:
             recorder.close()
 

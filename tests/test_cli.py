@@ -180,7 +180,8 @@ def test_blow_up_exits_1_and_keeps_outputs(tmp_path, capsys):
     p = write(tmp_path, BASE)
     out = tmp_path / "o"
     code, _, err = run_cli(capsys, "run", p, "--out", out, "--quiet", "--set", "duration=5",
-                           "--set", "protocol.k1=1e308", "--set", "uav.max_speed=1e308")
+                           "--set", "protocol.k1=1e308", "--set", "uav.max_speed=1e308",
+                           "--set", "formation.offsets=[[0.0, 0.0], [21.0, 0.0], [0.0, 20.0]]")
     assert code == 1, err
     s = json.loads((out / "summary.json").read_text())
     assert s["completed"] is False and "non-finite" in s["failure"] and "UAV" in s["failure"]

@@ -1,0 +1,388 @@
+"""Robustness of a run: signals, bitwise repeatability, blow-ups, long runs.
+
+Acceptance (issue):
+- Ctrl-C or SIGTERM during a run: the recording up to the last finished step is flushed
+  and readable, the summary says "completed": false with the step reached; exit 130 / 143.
+  A test sends the signal to a real subprocess and reads the files back.
+- Same scenario and seed: identical trajectory arrays, ledger and summary in one process
+  and across two processes (a test compares hashes).
+- A run whose state becomes non-finite stops at the first bad step with exit 1, a message
+  naming the step, the UAV and the term that blew up, and run.rrd and summary.json written
+  up to that step.
+- Long runs stay flat (benchmarks/longrun.py; the slow test runs a shorter version).
+
+The invariant, from sim.py: sample k is observed, then logged, then control step k
+advances the world. ``summary["steps"]`` is the last sample reached, so a run stopped
+after sample ``steps`` has samples 0..steps: ``steps + 1`` rows on every per-step entity
+of run.rrd and ``steps + 1`` rows in every array of series.npz. (Tests marked xfail below
+pin down interrupt positions where the package breaks this invariant: see their reasons.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from testbed.cli import main
+from testbed.protocol.paper import TERMS
+from testbed.record import RerunRecorder, read_positions, read_recording
+from testbed.scenario import load_scenario
+from testbed.sim import RunInterrupted, simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+CASE2 = ROOT / "scenarios" / "case2.toml"
+LONGRUN = ROOT / "benchmarks" / "longrun.py"
+CASE2_STEPS = 30000
+DT = 0.01
+PER_STEP = ("world/uavs", "world/velocity", "world/links", "world/influence")
+METRICS = ("formation_error", "velocity_error", "goal_distance", "min_separation",
+           "min_clearance", "energy", "weight_on_count", "speed_min", "speed_max")
+FAILURE_RE = re.compile(
+    r"non-finite state: step (\d+) \(t = ([0-9.e+-]+) s\): UAV(\d+) term '(\w+)' is non-finite")
+
+
+# ----------------------------------------------------------------------------- helpers
+def _default_signals() -> None:  # pragma: no cover - runs in the child before exec
+    # A child inherits ignored signals: make sure SIGINT/SIGTERM reach Python's handlers.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _popen(args, cwd) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "testbed", *map(str, args)], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
+
+
+def _wait_until_running(proc: subprocess.Popen, rrd: Path, min_s: float = 3.0,
+                        timeout: float = 90.0) -> None:
+    """Until the child has run ``min_s`` and its recording has grown at least once after
+    first appearing (the step loop is flushing)."""
+    t0 = time.monotonic()
+    first = None
+    while True:
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the run ended before the signal (exit {proc.returncode}):\n{err}")
+        size = rrd.stat().st_size if rrd.exists() else 0
+        if size > 0 and first is None:
+            first = size
+        elapsed = time.monotonic() - t0
+        if elapsed >= min_s and first is not None and size > first:
+            return
+        if elapsed > timeout:
+            proc.kill()
+            proc.communicate()
+            pytest.fail(f"no growing recording after {timeout} s")
+        time.sleep(0.05)
+
+
+def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True) -> dict:
+    """Every output holds samples 0..steps, consistently. Returns the npz arrays."""
+    if record:
+        rrd = out / "run.rrd"
+        counts = read_recording(rrd)
+        for e in PER_STEP:
+            assert counts.get(e) == steps + 1, (e, counts.get(e), steps)
+        for m in METRICS:
+            assert counts.get(f"metrics/{m}") == steps + 1, (m, counts.get(f"metrics/{m}"), steps)
+        ks, pos = read_positions(rrd)
+        np.testing.assert_array_equal(ks, np.arange(steps + 1))
+    with np.load(out / "series.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    assert arrays["positions"].shape == (steps + 1, n, 2)
+    assert arrays["velocities"].shape == (steps + 1, n, 2)
+    for k, v in arrays.items():
+        assert len(v) == steps + 1, (k, len(v), steps)
+    if record:
+        # the recording's last frame is the state of the last sample reached (float32)
+        np.testing.assert_allclose(pos[-1], arrays["positions"][-1], rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(pos[0], arrays["positions"][0], rtol=1e-6, atol=1e-4)
+    json.loads((out / "contacts.json").read_text())  # readable
+    return arrays
+
+
+def _hash_arrays(npz: Path) -> str:
+    h = hashlib.sha256()
+    with np.load(npz) as z:
+        for name in sorted(z.files):
+            a = np.ascontiguousarray(z[name])
+            h.update(name.encode())
+            h.update(str(a.dtype).encode())
+            h.update(repr(a.shape).encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _run_hashes(out: Path) -> dict[str, str]:
+    summary = json.loads((out / "summary.json").read_text())
+    for volatile in ("wall_time", "realtime_factor"):
+        summary.pop(volatile, None)
+    return {
+        "arrays": _hash_arrays(out / "series.npz"),
+        "contacts": hashlib.sha256((out / "contacts.json").read_bytes()).hexdigest(),
+        "summary": hashlib.sha256(json.dumps(summary, sort_keys=True).encode()).hexdigest(),
+    }
+
+
+# ----------------------------------------------------------------------------- signals
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)],
+                         ids=["SIGTERM", "SIGINT"])
+def test_signal_to_a_real_run_flushes_outputs_up_to_the_step_reached(tmp_path, sig, code):
+    out = tmp_path / "out"
+    proc = _popen(["run", CASE2, "--out", out, "--quiet"], cwd=tmp_path)
+    try:
+        _wait_until_running(proc, out / "run.rrd")
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr
+    s = json.loads((out / "summary.json").read_text())
+    steps = s["steps"]
+    assert s["completed"] is False
+    assert s["interrupted"] == int(sig)
+    assert 0 < steps < CASE2_STEPS
+    assert s["failure"] == f"interrupted by signal {int(sig)} after step {steps}"
+    assert s["sim_time"] == pytest.approx(steps * DT)
+    assert f"interrupted by signal {int(sig)} after step {steps}" in stderr
+    _check_outputs_up_to(out, steps, n=5)
+    # the stopped run still refuses to be overwritten silently
+    again = subprocess.run([sys.executable, "-m", "testbed", "run", str(CASE2), "--out",
+                            str(out), "--quiet", "--no-record", "--set", "duration=0.05"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "--force" in again.stderr
+
+
+def _short_case2(duration: float = 3.0):
+    return load_scenario(CASE2, overrides=[f"duration={duration}"])
+
+
+class _Stop(Exception):
+    pass
+
+
+def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
+    """Run case2 in process with RunInterrupted raised at sample/step ``k`` at ``where``:
+    the positions a signal handler's exception can take in the loop of sim.simulate."""
+    import testbed.sim as sim_mod
+
+    path = tmp_path / "run.rrd"
+
+    class Recorder(RerunRecorder):
+        def log_step(self, frame):
+            if where == "log_step" and frame.k == k:
+                raise RunInterrupted(signal.SIGTERM)  # lands on log_step's first bytecode
+            super().log_step(frame)
+
+    class World(sim_mod.World):
+        def advance(self, accel, dt, substeps, step, time):
+            if where == "advance" and step == k:
+                raise RunInterrupted(signal.SIGTERM)
+            return super().advance(accel, dt, substeps, step, time)
+
+    class Tracker(sim_mod.MetricsTracker):
+        def observe(self, kk, *args, **kw):
+            if where == "observe_start" and kk == k:
+                raise RunInterrupted(signal.SIGTERM)
+            out = super().observe(kk, *args, **kw)
+            if where == "observe_end" and kk == k:
+                raise RunInterrupted(signal.SIGTERM)  # after the sample is stored
+            return out
+
+    monkeypatch.setattr(sim_mod, "World", World)
+    monkeypatch.setattr(sim_mod, "MetricsTracker", Tracker)
+
+    def progress(kk, total):
+        if where == "progress" and kk == k:
+            raise RunInterrupted(signal.SIGTERM)
+
+    result = simulate(_short_case2(), Recorder(path), progress=progress)
+    return result, read_recording(path)
+
+
+@pytest.mark.parametrize("where", ["observe_start", "advance", "progress"])
+def test_interrupt_between_samples_keeps_every_output_consistent(tmp_path, monkeypatch, where):
+    k = 200
+    result, counts = _interrupted_run(tmp_path, monkeypatch, where, k)
+    s = result.summary
+    assert s["completed"] is False and s["interrupted"] == signal.SIGTERM
+    assert s["steps"] == (k - 1 if where == "observe_start" else k)
+    steps = s["steps"]
+    assert counts["world/uavs"] == steps + 1
+    assert len(result.positions) == steps + 1
+    assert {len(v) for v in result.series.values()} == {steps + 1}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG sim.py simulate(): `reached = k` is set before recorder.log_step(frame k); an "
+    "interrupt landing in between (StepFrame construction, log_step's conversions: ~5 % "
+    "of random SIGTERMs on case2) gives summary steps = k but only samples 0..k-1 in "
+    "run.rrd (rows == steps, not steps + 1)"))
+def test_interrupt_before_the_sample_is_logged_keeps_recording_and_steps_consistent(
+        tmp_path, monkeypatch):
+    k = 200
+    result, counts = _interrupted_run(tmp_path, monkeypatch, "log_step", k)
+    assert counts["world/uavs"] == result.summary["steps"] + 1
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG sim.py simulate(): tracker.observe(k) stores sample k in the series before "
+    "`reached = k`; an interrupt in between leaves series (and summary metrics) with "
+    "sample k while positions and steps stop at k - 1 (series.npz arrays of unequal "
+    "length; a mid-loop interrupt in observe's append loop even leaves them ragged)"))
+def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path, monkeypatch):
+    k = 200
+    result, counts = _interrupted_run(tmp_path, monkeypatch, "observe_end", k)
+    steps = result.summary["steps"]
+    assert {len(v) for v in result.series.values()} == {len(result.positions)} == {steps + 1}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: a signal whose handler runs while Pymunk executes a Python collision callback "
+    "(World._begin_obs/_presolve_*/..., or an ffi.gc finalizer) raises inside a cffi "
+    "callback, where the exception is swallowed ('Exception ignored from cffi callback'): "
+    "the SIGTERM/Ctrl-C is lost and the run goes on to the end, exit 0"))
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)],
+                         ids=["SIGTERM", "SIGINT"])
+def test_signal_during_a_collision_callback_still_stops_the_run(tmp_path, monkeypatch, capsys,
+                                                                sig, code):
+    import testbed.world as world_mod
+
+    original = world_mod.World._begin_obs
+    sent = []
+
+    def begin(self, arb, space, data):
+        if not sent:  # the signal arrives while the engine runs our callback
+            sent.append(sig)
+            os.kill(os.getpid(), sig)
+        return original(self, arb, space, data)
+
+    monkeypatch.setattr(world_mod.World, "_begin_obs", begin)
+    # avoidance off: UAVs hit the first obstacle (engine-reported contacts)
+    code_got = main(["run", str(CASE2), "--out", str(tmp_path / "o"), "--quiet", "--no-record",
+                     "--set", "protocol.k2=0", "--set", "protocol.k4=0", "--set", "duration=40"])
+    _, err = capsys.readouterr()
+    assert sent, "no engine contact: the scenario no longer exercises a callback"
+    assert code_got == code, err
+
+
+# ----------------------------------------------------------------------------- repeatable
+REPEAT_CASES = {
+    "plain": ["--set", "duration=20", "--set", "jitter=0.001", "--set", "seed=5"],
+    # avoidance off: a non-empty ledger (engine contacts) is compared too
+    "contacts": ["--set", "duration=40", "--set", "jitter=0.001", "--set", "seed=5",
+                 "--set", "protocol.k2=0", "--set", "protocol.k4=0"],
+}
+
+
+@pytest.mark.parametrize("case", sorted(REPEAT_CASES))
+def test_same_seed_is_bitwise_repeatable_in_and_across_processes(tmp_path, capsys, case):
+    sets = REPEAT_CASES[case]
+    outs = [tmp_path / f"d{i}" for i in range(4)]
+    procs = [_popen(["run", CASE2, "--no-record", "--quiet", "--out", o, *sets], cwd=tmp_path)
+             for o in outs[:2]]
+    for o in outs[2:]:  # twice in this process
+        assert main(["run", str(CASE2), "--no-record", "--quiet", "--out", str(o), *sets]) == 0
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    capsys.readouterr()
+    hashes = [_run_hashes(o) for o in outs]
+    assert all(h == hashes[0] for h in hashes), hashes
+    # the hash compares something real
+    with np.load(outs[0] / "series.npz") as z:
+        assert z["positions"].shape[0] == int(float(sets[1].split("=")[1]) / DT) + 1
+    ledger = json.loads((outs[0] / "contacts.json").read_text())
+    s = json.loads((outs[0] / "summary.json").read_text())
+    assert s["seed"] == 5 and s["completed"] is True
+    if case == "contacts":
+        assert len(ledger) >= 1 and s["contacts"]["uav_obstacle"] >= 1
+
+
+def test_seed_changes_the_hash(tmp_path, capsys):
+    # control for the test above: a different seed (with jitter) gives other arrays
+    base = ["run", str(CASE2), "--no-record", "--quiet", "--set", "duration=2",
+            "--set", "jitter=0.001"]
+    assert main(base + ["--out", str(tmp_path / "a"), "--set", "seed=5"]) == 0
+    assert main(base + ["--out", str(tmp_path / "b"), "--set", "seed=6"]) == 0
+    capsys.readouterr()
+    assert _run_hashes(tmp_path / "a")["arrays"] != _run_hashes(tmp_path / "b")["arrays"]
+
+
+# ----------------------------------------------------------------------------- blow-ups
+def test_blow_up_names_step_uav_and_term_with_outputs_up_to_that_step(tmp_path, capsys):
+    # eta = 1e308: the obstacle repulsion overflows when the swarm nears the first obstacle
+    out = tmp_path / "o"
+    code = main(["run", str(CASE2), "--out", str(out), "--quiet", "--set", "duration=30",
+                 "--set", "protocol.eta=1e308"])
+    _, err = capsys.readouterr()
+    assert code == 1, err
+    assert "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["completed"] is False
+    m = FAILURE_RE.fullmatch(s["failure"])
+    assert m, s["failure"]
+    step, t, uav, term = int(m[1]), float(m[2]), int(m[3]), m[4]
+    assert step == s["steps"] and 0 < step < 3000  # stopped mid-run, at the first bad step
+    assert t == pytest.approx(step * DT)
+    assert 1 <= uav <= 5 and term in TERMS
+    assert f"run failed: {s['failure']}" in err
+    arrays = _check_outputs_up_to(out, step, n=5)
+    # every sample up to the bad one is finite (the state blew up nowhere earlier)
+    assert np.isfinite(arrays["positions"]).all() and np.isfinite(arrays["velocities"]).all()
+
+
+def test_state_blow_up_stops_at_the_first_non_finite_sample(tmp_path, capsys):
+    # speed limit lifted, collision gain huge: the state itself overflows mid-run
+    out = tmp_path / "o"
+    code = main(["run", str(CASE2), "--out", str(out), "--quiet", "--set", "duration=5",
+                 "--set", "protocol.k_collision=1e308", "--set", "uav.max_speed=1e308"])
+    _, err = capsys.readouterr()
+    assert code == 1, err
+    assert "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    steps = s["steps"]
+    assert s["completed"] is False and 0 < steps < 500
+    assert re.match(rf"non-finite state: step {steps} \(t = [0-9.e+-]+ s\): UAV\d+ ", s["failure"])
+    arrays = _check_outputs_up_to(out, steps, n=5)
+    pos, vel = arrays["positions"], arrays["velocities"]
+    assert np.isfinite(pos[:-1]).all() and np.isfinite(vel[:-1]).all()
+    assert not (np.isfinite(pos[-1]).all() and np.isfinite(vel[-1]).all())
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "GAP sim.py _blowup_message(): when the state itself is non-finite the message is "
+    "'UAVi state is non-finite' and names no term; the issue asks for the term that blew "
+    "up (the last control's largest term for that UAV is known at the step before)"))
+def test_state_blow_up_names_the_term(tmp_path, capsys):
+    out = tmp_path / "o"
+    main(["run", str(CASE2), "--out", str(out), "--quiet", "--no-record", "--set", "duration=5",
+          "--set", "protocol.k_collision=1e308", "--set", "uav.max_speed=1e308"])
+    capsys.readouterr()
+    failure = json.loads((out / "summary.json").read_text())["failure"]
+    assert any(f"'{t}'" in failure for t in TERMS), failure
+
+
+# ----------------------------------------------------------------------------- long runs
+@pytest.mark.slow
+def test_longrun_memory_stays_flat(tmp_path):
+    proc = subprocess.run([sys.executable, str(LONGRUN), "--steps", "200000"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=3600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["steps"] == 200000 and report["completed"] is True
+    assert report["ratio"] <= 1.10
