@@ -292,6 +292,18 @@ def cmd_repeat(args) -> int:
     return EXIT_OK
 
 
+def cmd_plot(args) -> int:
+    from .plots import write_figures
+
+    try:
+        paths = write_figures(Path(args.dir), Path(args.out) if args.out else None)
+    except (FileNotFoundError, ValueError) as err:
+        raise UsageError(str(err))
+    for p in paths:
+        print(p)
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from .bench import main_bench
 
@@ -352,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
+
+    p = sub.add_parser("plot", help="figures (PNG) of an existing run directory")
+    p.add_argument("dir", help="a run's --out directory (summary.json, series.npz, scenario.json)")
+    p.add_argument("--out", metavar="DIR", help="where the PNGs go (default DIR/figures)")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="cost per control step against the engine's floor")
     p.add_argument("--n", type=_int_list, default=[5, 100, 1000, 10000],

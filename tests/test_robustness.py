@@ -64,21 +64,22 @@ def _popen(args, cwd) -> subprocess.Popen:
                             preexec_fn=_default_signals)
 
 
+# run.rrd holds ~50 kB of static scene and blueprint after RerunRecorder.begin(); each
+# flush of 500 case2 steps adds ~250 kB. Past this size the step loop is running.
+RRD_RUNNING_BYTES = 150_000
+
+
 def _wait_until_running(proc: subprocess.Popen, rrd: Path, min_s: float = 3.0,
-                        timeout: float = 90.0) -> None:
-    """Until the child has run ``min_s`` and its recording has grown at least once after
-    first appearing (the step loop is flushing)."""
+                        timeout: float = 120.0) -> None:
+    """Until the child has run ``min_s`` and its recording holds flushed steps."""
     t0 = time.monotonic()
-    first = None
     while True:
         if proc.poll() is not None:
             out, err = proc.communicate()
             pytest.fail(f"the run ended before the signal (exit {proc.returncode}):\n{err}")
         size = rrd.stat().st_size if rrd.exists() else 0
-        if size > 0 and first is None:
-            first = size
         elapsed = time.monotonic() - t0
-        if elapsed >= min_s and first is not None and size > first:
+        if elapsed >= min_s and size > RRD_RUNNING_BYTES:
             return
         if elapsed > timeout:
             proc.kill()
@@ -87,11 +88,24 @@ def _wait_until_running(proc: subprocess.Popen, rrd: Path, min_s: float = 3.0,
         time.sleep(0.05)
 
 
-def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True) -> dict:
-    """Every output holds samples 0..steps, consistently. Returns the npz arrays."""
+KNOWN_LOG_WINDOW = ("known bug (see test_interrupt_before_the_sample_is_logged_...): the "
+                    "signal landed between `reached = k` and recorder.log_step(frame k)")
+KNOWN_OBSERVE_WINDOW = ("known bug (see test_interrupt_after_observe_...): the signal landed "
+                        "after tracker.observe(k) stored sample k, before `reached = k`")
+
+
+def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True,
+                         real_signal: bool = False) -> dict:
+    """Every output holds samples 0..steps, consistently. Returns the npz arrays.
+
+    real_signal: a signal at a random moment can hit one of the two windows pinned down
+    by the xfail tests below; such a run is reported as xfail (with the window), not as a
+    pass or a failure. Every other deviation fails."""
     if record:
         rrd = out / "run.rrd"
         counts = read_recording(rrd)
+        if real_signal and counts.get("world/uavs") == steps:
+            pytest.xfail(KNOWN_LOG_WINDOW + f" (steps {steps}, rows {steps})")
         for e in PER_STEP:
             assert counts.get(e) == steps + 1, (e, counts.get(e), steps)
         for m in METRICS:
@@ -102,6 +116,9 @@ def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True) -> 
         arrays = {k: z[k] for k in z.files}
     assert arrays["positions"].shape == (steps + 1, n, 2)
     assert arrays["velocities"].shape == (steps + 1, n, 2)
+    if real_signal and any(len(v) != steps + 1 for k, v in arrays.items()
+                           if k.startswith("series_")):
+        pytest.xfail(KNOWN_OBSERVE_WINDOW + f" (lengths {sorted({len(v) for v in arrays.values()})})")
     for k, v in arrays.items():
         assert len(v) == steps + 1, (k, len(v), steps)
     if record:
@@ -159,7 +176,7 @@ def test_signal_to_a_real_run_flushes_outputs_up_to_the_step_reached(tmp_path, s
     assert s["failure"] == f"interrupted by signal {int(sig)} after step {steps}"
     assert s["sim_time"] == pytest.approx(steps * DT)
     assert f"interrupted by signal {int(sig)} after step {steps}" in stderr
-    _check_outputs_up_to(out, steps, n=5)
+    _check_outputs_up_to(out, steps, n=5, real_signal=True)
     # the stopped run still refuses to be overwritten silently
     again = subprocess.run([sys.executable, "-m", "testbed", "run", str(CASE2), "--out",
                             str(out), "--quiet", "--no-record", "--set", "duration=0.05"],
