@@ -25,7 +25,7 @@ import numpy as np
 
 from ..state import SwarmState
 from . import potentials as pot
-from .consensus import LaplacianOperator, edge_array
+from .consensus import LaplacianOperator, edge_array, formation_edge_energy
 from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
@@ -184,13 +184,13 @@ class PaperProtocol:
         terms: dict[str, np.ndarray] = {}
         energy = 0.0
 
-        # consensus, and its energy (k1/2) p^T L p = -1/2 p . term (each edge once)
+        # consensus, and its energy (k1/2) sum_edges |p_i - p_j|^2 (each edge once; from the
+        # differences, not as p^T L p, which cancels catastrophically near the formation)
         lap = self._laplacians.get(id(edges))
         if lap is None:
             lap = self._laplacians[id(edges)] = LaplacianOperator(n, edges)
-        pos_rel = x - self.offsets
-        terms["consensus"] = p.k1 * lap.action(pos_rel)
-        energy += -0.5 * float(np.einsum("ij,ij->", pos_rel, terms["consensus"]))
+        terms["consensus"] = p.k1 * lap.action(x - self.offsets)
+        energy += formation_edge_energy(x, self.offsets, edges, p.k1)
 
         # attraction
         if self.goals is not None:
