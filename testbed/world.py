@@ -111,9 +111,8 @@ class World:
         self.ledger: list[ContactEvent] = []
         self._open: dict[tuple[str, int, int], _Open] = {}
         self._events: list[tuple] = []  # raw callback records of the current control step
-        self._last_swept: dict[tuple[str, int, int], int] = {}  # key -> global substep
+        self._ended: dict[tuple[str, int, int], int] = {}  # pair -> its last closed episode
         self._substep = 0
-        self._substeps_done = 0  # substeps completed before the current control step
         self._step = 0
         self._time = 0.0
         self.min_swept_clearance = np.inf  # smallest surface clearance seen by the audit [m]
@@ -217,10 +216,7 @@ class World:
             path[1 : first_event + 1] = (start.positions + (m * h) * start.velocities
                                          + (0.5 * h * h) * (m * (m - 1.0)) * accel)
         self._last = None
-        try:
-            return self._settle(path, h)
-        finally:
-            self._substeps_done += substeps
+        return self._settle(path, h)
 
     def floor_step(self, accel: np.ndarray, dt: float, substeps: int) -> SwarmState:
         """The engine's floor for one control step, for benchmarks: batch read, then
@@ -236,7 +232,13 @@ class World:
 
     # ------------------------------------------------------------------ ledger + audit
     def _settle(self, path: np.ndarray, h: float) -> list[ContactEvent]:
-        """Merge the engine's records and the swept audit into the ledger, substep by substep."""
+        """Merge the engine's records and the swept audit into the ledger, substep by substep.
+
+        One episode per touch-to-separation, where a separation shorter than one control
+        step does not count: a body sliding along an obstacle flickers in and out of
+        contact under the engine's position correction, and that is one contact. Returns
+        the episodes that began in this control step.
+        """
         swept = self._audit(path)
         if not self._events and not swept:
             return []
@@ -251,9 +253,15 @@ class World:
             engine_touch = {(e[1], e[2], e[3]) for e in evs if e[0] in ("begin", "depth")}
             open_before = set(self._open)
             for kind, key, data in ((e[0], (e[1], e[2], e[3]), e[5]) for e in evs):
-                t = self._time + (s + 1) * h
                 if kind == "begin" and key not in self._open:
                     point, depth = data
+                    recent = self._recent(key)
+                    if recent is not None:  # re-touch right after a separation: same episode
+                        self._open[key] = _Open(recent, self.ledger[recent].depth)
+                        self.ledger[recent] = _replace(self.ledger[recent], end_step=None)
+                        self._deepen(key, depth)
+                        continue
+                    t = self._time + (s + 1) * h
                     ev = ContactEvent(self._step, t, key[0], key[1], key[2], point, depth, "engine")
                     self._open[key] = _Open(len(self.ledger), depth)
                     self.ledger.append(ev)
@@ -266,16 +274,28 @@ class World:
                     if key in open_before or key in engine_touch:
                         continue  # part of an episode the engine reported
                     point, depth = data
-                    g = self._substeps_done + s
-                    if self._last_swept.get(key) == g - 1:
-                        self._last_swept[key] = g
-                        continue  # the same grazing touch, continued from the last substep
+                    recent = self._recent(key)
+                    if recent is not None:  # the same touch, continued
+                        old = self.ledger[recent]
+                        self.ledger[recent] = _replace(old, end_step=self._step,
+                                                       depth=max(old.depth, depth))
+                        continue
+                    t = self._time + (s + 1) * h
                     ev = ContactEvent(self._step, t, key[0], key[1], key[2], point, depth,
                                       "swept", end_step=self._step)
+                    self._ended[key] = len(self.ledger)
                     self.ledger.append(ev)
                     began.append(ev)
-                    self._last_swept[key] = g
         return began
+
+    def _recent(self, key) -> int | None:
+        """Ledger index of the pair's last episode if it ended in this or the previous
+        control step (so a new touch continues it), else None."""
+        idx = self._ended.get(key)
+        if idx is None:
+            return None
+        end = self.ledger[idx].end_step
+        return idx if end is not None and end >= self._step - 1 else None
 
     def _deepen(self, key, depth: float) -> None:
         op = self._open[key]
@@ -288,6 +308,7 @@ class World:
         op = self._open.pop(key)
         old = self.ledger[op.index]
         self.ledger[op.index] = _replace(old, end_step=self._step)
+        self._ended[key] = op.index
 
     def _audit(self, path: np.ndarray) -> list[tuple]:
         """Exact touches along each substep's straight-line motion, as raw records

@@ -273,6 +273,7 @@ def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path,
     "(World._begin_obs/_presolve_*/..., or an ffi.gc finalizer) raises inside a cffi "
     "callback, where the exception is swallowed ('Exception ignored from cffi callback'): "
     "the SIGTERM/Ctrl-C is lost and the run goes on to the end, exit 0"))
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)],
                          ids=["SIGTERM", "SIGINT"])
 def test_signal_during_a_collision_callback_still_stops_the_run(tmp_path, monkeypatch, capsys,
@@ -363,35 +364,46 @@ def test_blow_up_names_step_uav_and_term_with_outputs_up_to_that_step(tmp_path, 
     assert np.isfinite(arrays["positions"]).all() and np.isfinite(arrays["velocities"]).all()
 
 
+# mass 1.5e305 kg: the world applies force = mass * accel, which overflows once a UAV's
+# admissible acceleration exceeds 1.8e308 / 1.5e305 ~ 1200 m/s^2. case2 starts at ~1090
+# and first exceeds that at control step 406 (~1360 m/s^2): the state is non-finite at
+# sample 407 while every control term stayed finite.
+STATE_BLOW_UP = ["--set", "uav.mass=1.5e305", "--set", "duration=10"]
+
+
 def test_state_blow_up_stops_at_the_first_non_finite_sample(tmp_path, capsys):
-    # speed limit lifted, collision gain huge: the state itself overflows mid-run
     out = tmp_path / "o"
-    code = main(["run", str(CASE2), "--out", str(out), "--quiet", "--set", "duration=5",
-                 "--set", "protocol.k_collision=1e308", "--set", "uav.max_speed=1e308"])
+    code = main(["run", str(CASE2), "--out", str(out), "--quiet", *STATE_BLOW_UP])
     _, err = capsys.readouterr()
     assert code == 1, err
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     steps = s["steps"]
-    assert s["completed"] is False and 0 < steps < 500
-    assert re.match(rf"non-finite state: step {steps} \(t = [0-9.e+-]+ s\): UAV\d+ ", s["failure"])
+    assert s["completed"] is False and 0 < steps < 1000
+    m = re.fullmatch(r"non-finite state: step (\d+) \(t = ([0-9.e+-]+) s\): UAV(\d+) .*",
+                     s["failure"])
+    assert m and int(m[1]) == steps, s["failure"]
+    assert float(m[2]) == pytest.approx(steps * DT)
+    assert f"run failed: {s['failure']}" in err
     arrays = _check_outputs_up_to(out, steps, n=5)
     pos, vel = arrays["positions"], arrays["velocities"]
-    assert np.isfinite(pos[:-1]).all() and np.isfinite(vel[:-1]).all()
-    assert not (np.isfinite(pos[-1]).all() and np.isfinite(vel[-1]).all())
+    assert np.isfinite(pos[:-1]).all() and np.isfinite(vel[:-1]).all()  # the first bad one
+    bad = ~(np.isfinite(pos[-1]).all(axis=1) & np.isfinite(vel[-1]).all(axis=1))
+    assert bad[int(m[3]) - 1], "the UAV named is not one that went non-finite"
 
 
 @pytest.mark.xfail(strict=True, reason=(
     "GAP sim.py _blowup_message(): when the state itself is non-finite the message is "
-    "'UAVi state is non-finite' and names no term; the issue asks for the term that blew "
-    "up (the last control's largest term for that UAV is known at the step before)"))
-def test_state_blow_up_names_the_term(tmp_path, capsys):
+    "'UAVi state is non-finite': it names neither a control term nor the physics input "
+    "(here World.advance's force = mass * accel overflowed with every term finite); the "
+    "issue asks for the term that blew up"))
+def test_state_blow_up_names_what_blew_up(tmp_path, capsys):
     out = tmp_path / "o"
-    main(["run", str(CASE2), "--out", str(out), "--quiet", "--no-record", "--set", "duration=5",
-          "--set", "protocol.k_collision=1e308", "--set", "uav.max_speed=1e308"])
+    main(["run", str(CASE2), "--out", str(out), "--quiet", "--no-record", *STATE_BLOW_UP])
     capsys.readouterr()
     failure = json.loads((out / "summary.json").read_text())["failure"]
-    assert any(f"'{t}'" in failure for t in TERMS), failure
+    assert any(f"'{t}'" in failure for t in TERMS) or "force" in failure \
+        or "accel" in failure, failure
 
 
 # ----------------------------------------------------------------------------- long runs

@@ -80,3 +80,25 @@ def test_swept_audit_catches_what_the_engine_steps_over():
     assert len(w.ledger) == 1
     assert w.ledger[0].source == "swept"
     assert w.ledger[0].depth > 0.0
+
+
+def test_a_contact_flickering_as_it_ends_is_one_episode():
+    """A UAV leaving an obstacle at a grazing angle flickers in and out of contact under
+    the engine's position correction (seen in ring20 without avoidance: 458 episodes of
+    one pair, each a step long). A separation shorter than a control step is no
+    separation: consecutive episodes of a pair are more than one step apart."""
+    from pathlib import Path
+
+    from testbed import load_scenario, simulate
+
+    path = Path(__file__).resolve().parent.parent / "scenarios" / "ring20.toml"
+    sc = load_scenario(path, overrides=["protocol.k2=0", "protocol.k4=0", "duration=30"])
+    ledger = simulate(sc, keep_series=False).ledger
+    assert ledger, "the negative control must touch"
+    by_pair = {}
+    for e in ledger:
+        by_pair.setdefault((e.kind, e.a, e.b), []).append(e)
+    for pair, eps in by_pair.items():
+        for prev, nxt in zip(eps, eps[1:]):
+            assert prev.end_step is not None and nxt.step > prev.end_step + 1, (pair, prev, nxt)
+    assert max(len(v) for v in by_pair.values()) <= 5
