@@ -3,3 +3,20 @@ from pathlib import Path
 
 # the plain-loop reference protocol lives with the benchmarks (it is also their baseline)
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def case2_cli_run(tmp_path_factory):
+    """The README's main command, once per session: `testbed run scenarios/case2.toml`
+    (with --plots), into a temporary --out. Returns the output directory."""
+    from testbed.cli import main
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path_factory.mktemp("case2") / "run"
+    code = main(["run", str(root / "scenarios" / "case2.toml"), "--out", str(out), "--plots",
+                 "--quiet"])
+    assert code == 0
+    return out

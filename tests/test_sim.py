@@ -2,6 +2,7 @@
 determinism, and the run result."""
 
 import dataclasses
+import json
 import pickle
 from pathlib import Path
 
@@ -15,20 +16,37 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 SCENARIOS = sorted(SCENARIO_DIR.glob("*.toml"))
 
 
-@pytest.fixture(scope="module")
-def case2_run():
-    return simulate(load_scenario(SCENARIO_DIR / "case2.toml"))
-
-
-def test_case2_flies_without_contacts_and_reaches_the_goal(case2_run):
-    s = case2_run.summary
+def test_case2_flies_without_contacts_and_reaches_the_goal(case2_cli_run):
+    """The README's main command: Case 2 from its file, recorded, with figures."""
+    s = json.loads((case2_cli_run / "summary.json").read_text())
     assert s["completed"] is True
     assert s["steps"] == 30000 and s["sim_time"] == pytest.approx(300.0)
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
     assert s["goal_reached"] is True
     assert s["min_clearance"] > 0.0 and s["min_separation"] > 1.0
     # the avoidance was exercised: some UAV had the obstacle weight on
-    assert case2_run.series["weight_on_count"].max() >= 1
+    series = np.load(case2_cli_run / "series.npz")
+    assert series["series_weight_on_count"].max() >= 1
+
+
+def test_case2_recording_has_one_uav_row_per_step(case2_cli_run):
+    from testbed.record import read_positions, read_recording
+
+    rows = read_recording(case2_cli_run / "run.rrd")
+    assert rows["world/uavs"] == 30001  # samples k = 0..30000
+    steps, pos = read_positions(case2_cli_run / "run.rrd")
+    assert list(steps[:3]) == [0, 1, 2] and steps[-1] == 30000
+    series = np.load(case2_cli_run / "series.npz")
+    np.testing.assert_allclose(pos[-1], series["positions"][-1], atol=1e-3)
+
+
+def test_case2_figures_are_written(case2_cli_run):
+    figs = sorted((case2_cli_run / "figures").glob("*.png"))
+    names = {f.name for f in figs}
+    assert {"trajectories.png", "velocities.png", "errors.png", "separation.png",
+            "energy.png"} <= names
+    for f in figs:
+        assert f.stat().st_size > 20_000 and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_case2_negative_control_without_avoidance_collides():
