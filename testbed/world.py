@@ -65,8 +65,10 @@ class World:
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
         self.respond = respond
-        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=1.0)
-        self._audit_pairs = PairList(skin=1.0)
+        # broad phase of the audit, reused across steps (a few metres of skin: rebuilt
+        # about every second at cruise speed)
+        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=4.0)
+        self._audit_pairs = PairList(skin=4.0)
         self.space = pymunk.Space()  # single-threaded: bitwise deterministic
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0

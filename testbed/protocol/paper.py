@@ -121,8 +121,9 @@ class PaperProtocol:
         self.n = len(self.offsets)
         self.target = None if target is None else np.asarray(target, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
-        self._obstacle_pairs = ObstaclePairList(self.obstacles)
-        self._uav_pairs = PairList(params.d_safe)
+        skin = max(2.0, 0.4 * params.d_safe)  # Verlet skin of the neighbour lists [m]
+        self._obstacle_pairs = ObstaclePairList(self.obstacles, skin=skin)
+        self._uav_pairs = PairList(params.d_safe, skin=skin)
         self.goals = slot_goals(self.target, self.offsets, params.attraction)
         self.att_mask = np.ones(self.n, dtype=bool)
         if params.attraction == "leader":
