@@ -60,6 +60,10 @@ def bench_scenario_dict(n: int, steps: int, seed: int = 0, dt: float = 0.01) -> 
     obstacles = [{"center": [(free[p][0] + 0.5) * SPACING, (free[p][1] + 0.5) * SPACING],
                   "radius": 2.0} for p in sorted(pick)]
     span = grid.max(axis=0)
+    for j in range(m - len(obstacles)):  # small swarms: the rest ahead, on the way
+        obstacles.append({"center": [float(span[0] + 30.0 + 20.0 * j),
+                                     float(span[1] / 2 + (8.0 if j % 2 else -8.0))],
+                          "radius": 2.0})
     return {
         "name": f"bench{n}", "duration": steps * dt, "dt": dt, "substeps": "auto", "seed": seed,
         "uav": {"radius": 0.5, "max_speed": 15.0, "max_turn_rate": 28.64788975654116},

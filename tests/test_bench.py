@@ -1,0 +1,45 @@
+"""`testbed bench --quick` runs and writes every field; the naive baseline flies the same."""
+
+import json
+
+import numpy as np
+
+from testbed.bench import bench_scenario_dict, load_naive
+from testbed.cli import main
+from testbed.scenario import parse_scenario
+from testbed.sim import simulate
+
+FIELDS = {"n", "floor_us", "full_us", "norecord_us", "naive_us", "full_over_floor",
+          "naive_over_full", "agent_steps_per_s", "peak_rss_mb", "scaling_exponent"}
+
+
+def test_bench_quick_writes_every_field(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert isinstance(doc["machine"], str) and doc["machine"]
+    assert [r["n"] for r in doc["results"]] == [5, 100]
+    for r in doc["results"]:
+        assert FIELDS <= set(r), FIELDS - set(r)
+        for key in ("floor_us", "full_us", "norecord_us", "naive_us", "agent_steps_per_s"):
+            assert r[key] > 0, key
+        assert abs(r["full_over_floor"] - r["full_us"] / r["floor_us"]) < 1e-9 * r["full_over_floor"]
+    assert doc["results"][0]["scaling_exponent"] is None
+    assert doc["results"][1]["scaling_exponent"] is not None
+    assert "full/floor" in capsys.readouterr().out
+
+
+def test_bench_scenario_is_valid_and_exercises_obstacles():
+    for n in (5, 100, 1000):
+        sc = parse_scenario(bench_scenario_dict(n, 10))
+        assert sc.n_uavs == n and len(sc.obstacles) >= max(3, n // 20)
+    r = simulate(parse_scenario(bench_scenario_dict(100, 50)))
+    assert r.series["weight_on_count"].max() > 0  # the repulsion acts
+    assert r.summary["contacts"]["uav_obstacle"] == 0
+
+
+def test_naive_baseline_flies_the_same_trajectory():
+    sc = parse_scenario(bench_scenario_dict(9, 60))
+    fast = simulate(sc)
+    naive = simulate(sc, controller=load_naive()(sc))
+    np.testing.assert_allclose(naive.positions, fast.positions, rtol=0, atol=1e-9)
