@@ -15,9 +15,16 @@ Pure numpy; per-UAV bounds are arrays so mixed fleets work.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from .spatial import div_rows, mul_rows, row_norms2
+
+try:  # the ufunc np.clip calls, without its Python wrapper
+    from numpy._core.umath import clip as _clip
+except ImportError:  # pragma: no cover - other numpy versions
+    _clip = np.clip
 
 
 @dataclass(frozen=True)
@@ -30,6 +37,7 @@ class DynamicLimits:
     max_turn_rate: np.ndarray
     hover_speed: np.ndarray
     max_accel: np.ndarray
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_uavs(cls, uavs) -> "DynamicLimits":
@@ -56,36 +64,76 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits) -> Admissible:
+def _step_constants(lim: DynamicLimits, dt: float):
+    """(theta = max_turn_rate dt, turns never clamped, hover irrelevant, accel limited) of
+    one (limits, dt), computed once."""
+    c = lim._cache.get(dt)
+    if c is None:
+        theta = lim.max_turn_rate * dt
+        c = lim._cache[dt] = (
+            theta,
+            bool(np.all(theta == np.inf)),  # |dpsi| > inf never holds
+            bool(np.all(lim.hover_speed <= 0.0)),  # speed >= hover_speed unless speed is nan
+            bool(np.isfinite(lim.max_accel).any()),
+        )
+    return c
+
+
+def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
+               speed: np.ndarray | None = None) -> Admissible:
     """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
 
     The heading change is measured as atan2(e x zc, e . zc) from the current heading e
     (wrap-free); a clamped turn rotates e by +-theta. A UAV at rest that may not hover
-    keeps heading +x (atan2(0, 0) = 0).
+    keeps heading +x (atan2(0, 0) = 0). ``speed``: |velocities| per row when the caller
+    has it (the same values this function would compute).
+
+    The operations are those of the component-wise form (ex = vx / s, ...), on (N, 2)
+    arrays where each element is the same product or quotient; the ``where`` guards are
+    skipped when no row needs them (their result is then the unguarded value).
     """
+    theta, turn_free, hover_free, accel_limited = _step_constants(lim, dt)
     zc = velocities + u * dt
-    speed = np.sqrt(np.einsum("ij,ij->i", velocities, velocities))
+    if speed is None:
+        speed = np.sqrt(row_norms2(velocities))
+    n = len(speed)
     moving = speed > 0.0
-    safe = np.where(moving, speed, 1.0)
-    ex = np.where(moving, velocities[:, 0] / safe, 1.0)
-    ey = np.where(moving, velocities[:, 1] / safe, 0.0)
-    dpsi = np.arctan2(ex * zc[:, 1] - ey * zc[:, 0], ex * zc[:, 0] + ey * zc[:, 1])
-    theta = lim.max_turn_rate * dt
-    heading_clamped = (speed >= lim.hover_speed) & (np.abs(dpsi) > theta)
-    zn = np.sqrt(np.einsum("ij,ij->i", zc, zc))
-    zsafe = np.where(zn > 0.0, zn, 1.0)
-    hx = np.where(zn > 0.0, zc[:, 0] / zsafe, ex)
-    hy = np.where(zn > 0.0, zc[:, 1] / zsafe, ey)
-    if heading_clamped.any():
+    if np.count_nonzero(moving) == n:
+        e = div_rows(velocities, speed)
+    else:
+        safe = np.where(moving, speed, 1.0)
+        e = np.empty((n, 2))
+        e[:, 0] = np.where(moving, velocities[:, 0] / safe, 1.0)
+        e[:, 1] = np.where(moving, velocities[:, 1] / safe, 0.0)
+    ex, ey = e[:, 0], e[:, 1]
+    if turn_free:
+        heading_clamped = np.zeros(n, dtype=bool)
+    else:
+        straight = e * zc  # ex zc_x, ey zc_y
+        dpsi = np.arctan2(ex * zc[:, 1] - ey * zc[:, 0], straight[:, 0] + straight[:, 1])
+        heading_clamped = np.abs(dpsi) > theta
+        if not hover_free:
+            heading_clamped &= speed >= lim.hover_speed
+    zn = np.sqrt(row_norms2(zc))
+    zpos = zn > 0.0
+    if np.count_nonzero(zpos) == n:
+        h = div_rows(zc, zn)
+    else:
+        zsafe = np.where(zpos, zn, 1.0)
+        h = np.empty((n, 2))
+        h[:, 0] = np.where(zpos, zc[:, 0] / zsafe, ex)
+        h[:, 1] = np.where(zpos, zc[:, 1] / zsafe, ey)
+    if np.count_nonzero(heading_clamped):
         idx = np.nonzero(heading_clamped)[0]
         th = np.copysign(theta[idx], dpsi[idx])
         c, s = np.cos(th), np.sin(th)
-        hx[idx] = c * ex[idx] - s * ey[idx]
-        hy[idx] = s * ex[idx] + c * ey[idx]
-    proj = zc[:, 0] * hx + zc[:, 1] * hy
-    s_new = np.clip(proj, lim.min_speed, lim.max_speed)
-    if np.isfinite(lim.max_accel).any():
-        s_new = np.clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
+        h[idx, 0] = c * ex[idx] - s * ey[idx]
+        h[idx, 1] = s * ex[idx] + c * ey[idx]
+    q = zc * h
+    proj = q[:, 0] + q[:, 1]
+    s_new = _clip(proj, lim.min_speed, lim.max_speed)
+    if accel_limited:
+        s_new = _clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
     speed_clamped = s_new != proj
-    vel = np.stack([s_new * hx, s_new * hy], axis=1)
+    vel = mul_rows(h, s_new)
     return Admissible(vel, (vel - velocities) / dt, heading_clamped, speed_clamped)

@@ -20,7 +20,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .spatial import _triu
+from .spatial import ObstacleIndex, _triu, amax, amin, row_norms2, rows, sub_row, uav_pairs
 
 SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",
@@ -54,6 +54,26 @@ def predicted_orbit_radius(scenario) -> float | None:
     return p.kv * p.v0.speed / math.hypot(p.k3 * p.epsilon - w * w, p.kv * w)
 
 
+def _mean0(a: np.ndarray) -> np.ndarray:
+    """a.mean(axis=0) of an (N, 2) float array, bit for bit: the sum divided by N.
+
+    numpy sums the rows of a C-ordered (N, 2) array one after the other (its inner loop
+    runs over the 2 columns, so no pairwise summation), slowly for large N. A running sum
+    of the rows viewed as complex numbers is the same additions in the same order (a
+    complex sum adds real and imaginary parts separately), in one fast inner loop."""
+    n = len(a)
+    if n >= 64 and a.dtype == np.float64 and a.flags.c_contiguous and a.shape[1:] == (2,):
+        last = np.add.accumulate(a.view(np.complex128)[:, 0])[-1]
+        return np.array([last.real, last.imag]) / n
+    return np.add.reduce(a, axis=0) / n
+
+
+def _max_row_norm(a: np.ndarray) -> float:
+    """max_i |a_i| of an (N, 2) array: sqrt(max |a_i|^2), the same number as the max of the
+    square roots (sqrt is correctly rounded, so monotone)."""
+    return math.sqrt(float(amax(row_norms2(a))))
+
+
 def formation_centre(positions: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """xi_0 = mean_i (xi_i - r_i). (2,) [m]."""
     return (positions - offsets).mean(axis=0)
@@ -83,6 +103,97 @@ def min_separation(positions: np.ndarray) -> float:
         return float(np.sqrt(np.einsum("ij,ij->i", rel, rel).min()))
     d, _ = cKDTree(positions).query(positions, k=2)
     return float(d[:, 1].min())
+
+
+class _SeparationList:
+    """The smallest centre distance, exactly as :func:`min_separation` gives it, from a
+    candidate list reused across calls.
+
+    At a build (a call of :func:`min_separation`) the candidates are the pairs within
+    m + skin (m: the smallest distance then). A pair outside the list was farther than
+    m + skin then, so it is farther than m + skin - 2 D now (D bounds how far two points
+    moved apart: the largest displacement since, or the largest displacement relative to
+    point 0's). While the candidates' smallest distance is within that bound it is the
+    smallest of all pairs; it is sqrt(dx dx + dy dy) of the same coordinates, the number
+    the brute force and cKDTree's query compute for that pair.
+    """
+
+    MARGIN = 1e-9
+
+    def __init__(self, skin: float = 2.0):
+        self.skin = float(skin)
+        self._ref = None
+        self._i = self._j = None
+        self._radius = -math.inf
+        self.builds = 0
+
+    def __call__(self, positions: np.ndarray) -> float:
+        if self._ref is not None and self._ref.shape == positions.shape:
+            rel = rows(positions, self._i) - rows(positions, self._j)
+            best = math.sqrt(float(amin(row_norms2(rel))))
+            moved = positions - self._ref
+            d = math.sqrt(float(amax(row_norms2(moved))))
+            if best + 2.0 * d + self.MARGIN <= self._radius:
+                return best
+            d = math.sqrt(float(amax(row_norms2(sub_row(moved, moved[0])))))
+            if best + 2.0 * d + self.MARGIN <= self._radius:
+                return best
+        best = min_separation(positions)
+        if not math.isfinite(best):
+            self._ref = None
+            return best
+        self._radius = best + self.skin
+        self._i, self._j = uav_pairs(positions, self._radius + self.MARGIN)
+        self._ref = None if not len(self._i) else positions.copy()
+        self.builds += 1
+        return best
+
+
+class _ClearanceList:
+    """The smallest UAV-obstacle clearance, exactly as :func:`min_clearance` gives it, from
+    a candidate list reused across calls.
+
+    At a build (a call of :func:`min_clearance`, value m) the candidates are the pairs
+    with clearance |xi_i - c_k| - R_k - r_i <= T = m + skin. Any other pair's clearance
+    was above T then, so it is above T - D now (D: the largest displacement since); while
+    the candidates' smallest clearance is within that it is the smallest of all, computed
+    as (|xi - c| - R) - r from the same coordinates as the brute force (and cKDTree).
+    """
+
+    MARGIN = 1e-9
+
+    def __init__(self, index: ObstacleIndex, radii: np.ndarray, tree, skin: float = 2.0):
+        self.index = index
+        self.radii = radii
+        self.tree = tree
+        self.skin = float(skin)
+        self._ref = None
+        self._limit = -math.inf
+        self.builds = 0
+
+    def __call__(self, positions: np.ndarray) -> float:
+        if self._ref is not None and self._ref.shape == positions.shape:
+            rel = rows(positions, self._ci) - self._cc
+            best = float(amin((np.sqrt(row_norms2(rel)) - self._cr) - self._ri))
+            moved = positions - self._ref
+            d = math.sqrt(float(amax(row_norms2(moved))))
+            if best + d + self.MARGIN <= self._limit:
+                return best
+        ix = self.index
+        best = min_clearance(positions, self.radii, ix.centers, ix.radii, self.tree)
+        if not math.isfinite(best):
+            self._ref = None
+            return best
+        self._limit = best + self.skin
+        self._ci, ck = ix.near(positions, self._limit + self.MARGIN + self.radii)
+        if not len(self._ci):
+            self._ref = None
+            return best
+        self._cc, self._cr = rows(ix.centers, ck), ix.radii[ck]
+        self._ri = self.radii[self._ci]
+        self._ref = positions.copy()
+        self.builds += 1
+        return best
 
 
 def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,
@@ -170,43 +281,84 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
+        self._sep_list = _SeparationList()
+        self._clear_list = _ClearanceList(
+            ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree)
 
     FALLBACK_STRIDE = 10  # large swarms: exact fallback searches every this many samples
+    SEPARATION_LIST_MIN = 32  # from this N on the exact search keeps a candidate list
+    CLEARANCE_LIST_MIN = 512  # from this N * M on the exact clearance keeps one
 
     def _separation(self, k: int, x: np.ndarray, out) -> float:
         """Exact from the controller's pair list when a pair is within d_safe; else a
         search of its own (every sample for N <= 400, every FALLBACK_STRIDE-th above; nan
-        on the others: the value is then known to exceed d_safe)."""
+        on the others: the value is then known to exceed d_safe). The search keeps a
+        candidate list from SEPARATION_LIST_MIN UAVs on (the same values)."""
         if out is not None and len(out.pair_d):
-            return float(out.pair_d.min())
-        if len(x) > 400 and k % self.FALLBACK_STRIDE:
+            return float(amin(out.pair_d))
+        n = len(x)
+        if n > 400 and k % self.FALLBACK_STRIDE:
             return math.nan
+        known = None if out is None else getattr(out, "min_pair_distance", None)
+        if known is not None and n <= 400:
+            return known  # all pairs evaluated: min_separation's brute force, the same bits
+        if n >= self.SEPARATION_LIST_MIN:
+            return self._sep_list(x)
         return min_separation(x)
 
     def _clearance(self, k: int, x: np.ndarray, out) -> float:
         """Exact from the controller's UAV-obstacle pairs when they settle it; else as
-        :meth:`_separation`."""
+        :meth:`_separation` (a candidate list from CLEARANCE_LIST_MIN UAV-obstacle pairs
+        on)."""
         if len(self.obstacle_radii) == 0:
             return math.nan
         if out is not None and len(out.obstacle_surf):
             c = out.obstacle_surf - self.radii[out.obstacle_i]
-            best = float(c.min())
+            best = float(amin(c))
             if best <= out.obstacle_horizon - self._r_max:
                 return best
         if len(x) > 400 and k % self.FALLBACK_STRIDE:
             return math.nan
+        all_surf = None if out is None else getattr(out, "all_obstacle_surf", None)
+        if all_surf is not None and len(x) * len(self.obstacle_radii) <= 40_000:
+            # every pair evaluated: min_clearance's brute force, the same bits
+            return float(amin(all_surf - self.radii[out.all_obstacle_i]))
+        if len(x) * len(self.obstacle_radii) >= self.CLEARANCE_LIST_MIN:
+            return self._clear_list(x)
         return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)
 
     def observe(self, k: int, t: float, state, out, flags=None) -> dict[str, float]:
         """Record sample k (state at time t, controller output ``out``). Returns this
         sample's scalars (for the recorder)."""
         x, v = state.positions, state.velocities
-        ef = formation_error(x, self.offsets)
-        ev = velocity_error(v)
-        centre = formation_centre(x, self.offsets)
-        gd = math.nan if self.target is None else float(np.linalg.norm(centre - self.target))
+        # formation_error, velocity_error, formation_centre and the speeds, sharing p = xi - r
+        # and its mean (the same operations as those functions)
+        pf = x - self.offsets
+        if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
+            a = np.concatenate((pf, v), axis=1)
+            mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
+            sq = a - mean
+            sq *= sq
+            centre = mean[:2]
+            ef = math.sqrt(float(amax(sq[:, 0] + sq[:, 1])))
+            ev = math.sqrt(float(amax(sq[:, 2] + sq[:, 3])))
+        else:
+            centre = _mean0(pf)
+            ef = _max_row_norm(sub_row(pf, centre))
+            ev = _max_row_norm(sub_row(v, _mean0(v)))
+        if self.target is None:
+            gd = math.nan
+        else:
+            dc = centre - self.target  # np.linalg.norm of a vector: sqrt(x . x)
+            gd = math.sqrt(float(dc.dot(dc)))
         sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
-        speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
+        s_min = None if out is None else getattr(out, "speed_min", None)
+        s_max = None if out is None else getattr(out, "speed_max", None)
+        if s_min is None or s_max is None:
+            speeds = None if out is None else getattr(out, "speeds", None)
+            if speeds is None:
+                speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
+            s_min, s_max = float(amin(speeds)), float(amax(speeds))
         self.min_sep = _nanmin(self.min_sep, sep)
         self.min_clear = _nanmin(self.min_clear, clr)
         tol = self.sc.formation.tolerance
@@ -218,11 +370,17 @@ class MetricsTracker:
         if self.target is not None and self.goal_time is None and gd <= self.sc.target.tolerance:
             self.goal_time = t
         flags = flags or {}
-        spread = float(speeds.max() - speeds.min())
+        spread = s_max - s_min
         if self.settle_time is not None and t >= self.settle_time - 1e-9:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
             self.spread_max_after = _nanmax(self.spread_max_after, spread)
-        weight = out is not None and bool(out.weight_on.any())
+        if out is None:
+            weight_count = 0
+        else:
+            weight_count = getattr(out, "weight_count", None)
+            if weight_count is None:
+                weight_count = int(np.count_nonzero(out.weight_on))
+        weight = weight_count > 0
         if weight:
             self.avoid_samples += 1
             self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
@@ -231,7 +389,8 @@ class MetricsTracker:
         self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
             about = self.target if self.target is not None else np.zeros(2)
-            rad = float(np.linalg.norm(centre - about))
+            dc = centre - about
+            rad = math.sqrt(float(dc.dot(dc)))
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)
@@ -258,8 +417,8 @@ class MetricsTracker:
             "time": t, "formation_error": ef, "velocity_error": ev, "goal_distance": gd,
             "min_separation": sep, "min_clearance": clr,
             "energy": energy,
-            "weight_on_count": 0.0 if out is None else float(out.weight_on.sum()),
-            "speed_min": float(speeds.min()), "speed_max": float(speeds.max()),
+            "weight_on_count": float(weight_count),
+            "speed_min": s_min, "speed_max": s_max,
             "centre_x": float(centre[0]), "centre_y": float(centre[1]),
             "heading_clamped": float(flags.get("heading_clamped", 0)),
             "speed_clamped": float(flags.get("speed_clamped", 0)),

@@ -23,7 +23,7 @@ from .metrics import RECORDED_SCALARS, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
 from .state import ContactEvent, StepFrame
-from .world import World
+from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 
@@ -162,19 +162,18 @@ def simulate(
             t = k * dt
             state = world.read()
             out = ctrl(state, t)
-            finite = np.isfinite(out.u).all() and np.isfinite(state.positions).all() \
-                and np.isfinite(state.velocities).all()
+            finite = all_finite(out.u) and world.state_finite()
             if k < K and finite:
-                adm = admissible(state.velocities, out.u, dt, lim)
-                flags = {"heading_clamped": int(adm.heading_clamped.sum()),
-                         "speed_clamped": int(adm.speed_clamped.sum())}
+                adm = admissible(state.velocities, out.u, dt, lim, getattr(out, "speeds", None))
+                flags = {"heading_clamped": int(np.count_nonzero(adm.heading_clamped)),
+                         "speed_clamped": int(np.count_nonzero(adm.speed_clamped))}
             else:
                 adm, flags = None, {}
             # what broke V's assumptions over the transition (k-1 -> k): see metrics
             flags["topology_switched"] = int(prev_edges is not None and out.edges is not prev_edges)
             flags["d0_changed"] = (
                 int(np.count_nonzero(out.weight_on & (out.d0 != prev_d0)))
-                if prev_d0 is not None else 0)
+                if prev_d0 is not None and getattr(out, "weight_count", None) != 0 else 0)
             flags["contact"] = int(bool(began) or world.open_contacts > 0)
             prev_edges, prev_d0 = out.edges, out.d0
             scalars = tracker.observe(k, t, state, out, flags)

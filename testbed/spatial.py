@@ -9,6 +9,7 @@ results never depend on which path ran.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -19,8 +20,82 @@ BRUTE_MAX_OBSTACLE_PAIRS = 4_000  # N*M below this (or under 8 obstacles): brute
 
 
 def _canonical(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    order = np.lexsort((j, i))
-    return i[order].astype(np.intp), j[order].astype(np.intp)
+    """Pairs sorted by i, then j. The pairs are distinct, so sorting the single key
+    i (max j + 1) + j gives the order of lexsort((j, i))."""
+    i, j = i.astype(np.intp), j.astype(np.intp)
+    if not len(i):
+        return i, j
+    order = np.argsort(i * (int(j.max()) + 1) + j)
+    return i[order], j[order]
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    """A k-d tree for one search (the found pairs do not depend on the tree's shape; an
+    unbalanced tree is faster to build)."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """a[index] for an (N, k) array and integer index: ``take`` is the same rows, much
+    faster than fancy indexing for many rows."""
+    return a.take(index, axis=0)
+
+
+# the reductions a.max(), a.min(), a.sum() of a 1-D array are these ufunc reductions;
+# called directly they skip the Python wrappers of the methods
+amax, amin, asum = np.maximum.reduce, np.minimum.reduce, np.add.reduce
+
+
+_EMPTY_I = np.empty(0, dtype=np.intp)
+_EMPTY_I.flags.writeable = False
+_EMPTY_F = np.empty(0)
+_EMPTY_F.flags.writeable = False
+_EMPTY_2 = np.empty((0, 2))
+_EMPTY_2.flags.writeable = False
+
+
+def row_norms2(a: np.ndarray) -> np.ndarray:
+    """|a_i|^2 of the rows of an (P, 2) array: ``a0 a0 + a1 a1``, bit for bit what
+    ``np.einsum("ij,ij->i", a, a)`` gives, in fewer and faster numpy calls."""
+    s = a * a
+    return s[:, 0] + s[:, 1]
+
+
+# (N, 2) arrays op a per-row (N,) or per-column (2,) operand: numpy broadcasts them with
+# an inner loop of length 2, several times slower than the same elementwise operation in
+# long loops; above this many rows the helpers below do it column by column (or on the
+# rows viewed as complex numbers, whose sum and difference are those of the components).
+COLUMNWISE_MIN = 128
+
+
+def mul_rows(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """a * c[:, None] for (N, 2) a and (N,) c, the same products."""
+    n = len(a)
+    if n < COLUMNWISE_MIN:
+        return a * c[:, None]
+    out = np.empty((n, 2))
+    np.multiply(a[:, 0], c, out=out[:, 0])
+    np.multiply(a[:, 1], c, out=out[:, 1])
+    return out
+
+
+def div_rows(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """a / c[:, None] for (N, 2) a and (N,) c, the same quotients."""
+    n = len(a)
+    if n < COLUMNWISE_MIN:
+        return a / c[:, None]
+    out = np.empty((n, 2))
+    np.divide(a[:, 0], c, out=out[:, 0])
+    np.divide(a[:, 1], c, out=out[:, 1])
+    return out
+
+
+def sub_row(a: np.ndarray, b) -> np.ndarray:
+    """a - b for (N, 2) float a and one (2,) row b, the same differences."""
+    if len(a) < COLUMNWISE_MIN or a.dtype != np.float64 or not a.flags.c_contiguous:
+        return a - b
+    b = np.asarray(b, dtype=float)
+    return (a.view(np.complex128) - complex(b[0], b[1])).view(np.float64)
 
 
 @lru_cache(maxsize=16)
@@ -40,10 +115,10 @@ def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarr
         return e, e
     if n * (n - 1) // 2 <= BRUTE_MAX_PAIRS:
         i, j = _triu(n)
-        rel = positions[i] - positions[j]
-        keep = np.einsum("ij,ij->i", rel, rel) <= reach * reach
+        rel = rows(positions, i) - rows(positions, j)
+        keep = row_norms2(rel) <= reach * reach
         return i[keep], j[keep]
-    pairs = cKDTree(positions).query_pairs(reach, output_type="ndarray")
+    pairs = _tree(positions).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
         e = np.empty(0, dtype=np.intp)
         return e, e
@@ -78,7 +153,7 @@ class ObstacleIndex:
             i, k = np.nonzero(surf <= reach[:, None])
             return i.astype(np.intp), k.astype(np.intp)
         r = float(reach.max()) + self.r_max
-        coo = cKDTree(positions).sparse_distance_matrix(self._tree, r, output_type="ndarray")
+        coo = _tree(positions).sparse_distance_matrix(self._tree, r, output_type="ndarray")
         i, k = coo["i"].astype(np.intp), coo["j"].astype(np.intp)
         # sparse_distance_matrix omits exact zero distances; a UAV centred on an obstacle
         # centre is deep inside it anyway and the physics engine reports that contact.
@@ -91,36 +166,104 @@ class PairList:
     """UAV pairs within a cutoff, from a candidate list reused across calls (Verlet list).
 
     Candidates are the pairs within ``cutoff + skin`` at the last build. A pair now within
-    ``cutoff`` was within ``cutoff + 2 D`` then (D: the largest displacement since), so
-    the list is reused while ``cutoff + 2 D <= built radius``. Calls return exactly what
-    a fresh search would, in the same canonical order: (i, j) with i < j, and distances.
-    The cutoff may change from call to call.
+    ``cutoff`` was within ``cutoff + 2 D`` then, where D bounds how far the pair's two
+    points moved apart: the largest displacement since the build, or the largest
+    displacement relative to one reference point's (a swarm flying together keeps its list
+    however far it flies). The list is reused while ``cutoff + 2 D <= built radius``.
+    Calls return exactly what a fresh search would, in the same canonical order: (i, j)
+    with i < j, and distances. The cutoff may change from call to call.
+
+    ``motion``, when the caller knows it, is an upper bound on how far any point moved
+    since the previous call [m]; the list then skips the displacement check while the
+    accumulated bound shows the list is still valid (the check would pass).
+    ``geometry=True`` also returns the pairs' differences x_i - x_j (P, 2).
+
+    With at most ``complete_max`` pairs in all, every pair is a candidate (no check, no
+    rebuild) and each call also sets ``min_d2``, the smallest squared distance of all
+    pairs (as the brute force computes it); ``min_d2`` is None otherwise.
     """
 
-    def __init__(self, cutoff: float | None = None, skin: float = 2.0):
+    MARGIN = 1e-9  # [m] safety margin of the non-original (relative, bound) criteria
+
+    def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0):
         self.cutoff = cutoff
         self.skin = float(skin)
+        self.complete_max = int(complete_max)
+        self.complete = False
+        self.min_d2: float | None = None
         self._ref: np.ndarray | None = None
         self._radius = -1.0
-        self._ci = self._cj = np.empty(0, dtype=np.intp)
+        self._ci = self._cj = _EMPTY_I
+        # upper bounds of D (absolute; relative to point 0), accumulated from ``motion``
+        self._bound_abs = self._bound_rel = math.inf
         self.builds = 0
+        self.checks = 0  # explicit displacement checks
 
-    def __call__(self, positions: np.ndarray, cutoff: float | None = None):
+    def _valid(self, positions: np.ndarray, cutoff: float, motion) -> bool:
+        if self._ref is None or self._ref.shape != positions.shape:
+            return False
+        if self.complete:
+            return True
+        slack = self._radius - cutoff
+        if motion is None:
+            self._bound_abs = self._bound_rel = math.inf  # re-based by the check below
+        else:
+            # D (absolute) grows by at most motion per call, D relative to point 0 by 2 motion
+            self._bound_abs += motion + self.MARGIN
+            self._bound_rel += 2.0 * motion + self.MARGIN
+            if 2.0 * min(self._bound_abs, self._bound_rel) + self.MARGIN <= slack:
+                return True
+        self.checks += 1
+        moved = positions - self._ref
+        if not len(moved):
+            self._bound_abs = self._bound_rel = 0.0
+            return cutoff <= self._radius
+        d_max = math.sqrt(float(amax(row_norms2(moved))))
+        self._bound_abs = d_max
+        self._bound_rel = min(self._bound_rel, 2.0 * d_max)
+        if not cutoff + 2.0 * d_max > self._radius:
+            return True
+        # relative to point 0's displacement: |(x_i - x_j) - (ref_i - ref_j)| <= 2 D_rel
+        rel = sub_row(moved, moved[0])
+        d_rel = math.sqrt(float(amax(row_norms2(rel))))
+        self._bound_rel = d_rel
+        return 2.0 * d_rel + self.MARGIN <= slack
+
+    def __call__(self, positions: np.ndarray, cutoff: float | None = None, *,
+                 motion: float | None = None, geometry: bool = False):
         cutoff = float(self.cutoff if cutoff is None else cutoff)
-        stale = self._ref is None or self._ref.shape != positions.shape
-        if not stale:
-            moved = positions - self._ref
-            d_max = float(np.sqrt(np.einsum("ij,ij->i", moved, moved).max())) if len(moved) else 0.0
-            stale = cutoff + 2.0 * d_max > self._radius
-        if stale:
-            self._radius = cutoff + self.skin
-            self._ci, self._cj = uav_pairs(positions, self._radius)
+        if not self._valid(positions, cutoff, motion):
+            n = len(positions)
+            self.complete = n * (n - 1) // 2 <= self.complete_max
+            if self.complete:
+                self._radius = math.inf
+                self._ci, self._cj = _triu(n)
+            else:
+                self._radius = cutoff + self.skin
+                self._ci, self._cj = uav_pairs(positions, self._radius)
+                self._ci.flags.writeable = self._cj.flags.writeable = False
             self._ref = positions.copy()
+            self._bound_abs = self._bound_rel = 0.0
             self.builds += 1
-        rel = positions[self._ci] - positions[self._cj]
-        d2 = np.einsum("ij,ij->i", rel, rel)
-        keep = d2 <= cutoff * cutoff
-        return self._ci[keep], self._cj[keep], np.sqrt(d2[keep])
+        self.min_d2 = None
+        if len(self._ci):
+            rel = rows(positions, self._ci) - rows(positions, self._cj)
+            d2 = row_norms2(rel)
+            if self.complete:
+                self.min_d2 = float(amin(d2))
+                if self.min_d2 > cutoff * cutoff:  # no pair within the cutoff
+                    return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry \
+                        else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+            keep = d2 <= cutoff * cutoff
+            kept = np.count_nonzero(keep)
+            if kept == len(keep):
+                d = np.sqrt(d2)
+                return (self._ci, self._cj, d, rel) if geometry else (self._ci, self._cj, d)
+            if kept:
+                idx = np.flatnonzero(keep)
+                i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
+                return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
 class ObstaclePairList:
@@ -130,33 +273,91 @@ class ObstaclePairList:
     within reach_i was within reach_i + D_i then (D_i: UAV i's displacement since), so the
     list is reused while reach_i + D_i <= built reach for every UAV. Returns (i, k, surf)
     exactly as a fresh :meth:`ObstacleIndex.near` would, with surf = |xi - c| - R.
+
+    ``motion`` (optional) bounds how far any UAV moved since the previous call and
+    ``reach_max`` bounds max_i reach_i; with both the displacement check is skipped while
+    ``reach_max + accumulated motion <= min_i (built_i - D_i)`` at the last check.
+    ``geometry=True`` also returns the pairs' xi - c (P, 2) and |xi - c| (P,).
+
+    With at most ``complete_max`` UAV-obstacle pairs in all, every pair is a candidate (no
+    check, no rebuild) and each call also sets ``all_i``, ``all_surf``: every pair's UAV
+    and surface distance (as the brute force computes them); None otherwise.
     """
 
-    def __init__(self, index: ObstacleIndex, skin: float = 2.0):
+    MARGIN = 1e-9
+
+    def __init__(self, index: ObstacleIndex, skin: float = 2.0, complete_max: int = 0):
         self.index = index
         self.skin = float(skin)
+        self.complete_max = int(complete_max)
+        self.complete = False
+        self.all_i: np.ndarray | None = None
+        self.all_surf: np.ndarray | None = None
         self._ref: np.ndarray | None = None
         self._built: np.ndarray | None = None
-        self._ci = self._ck = np.empty(0, dtype=np.intp)
+        self._ci = self._ck = _EMPTY_I
+        self._room = -math.inf  # min_i (built_i - D_i) at the last check, minus motion since
         self.builds = 0
+        self.checks = 0
 
-    def __call__(self, positions: np.ndarray, reach):
+    def _valid(self, positions, reach, motion, reach_max) -> bool:
+        if self._ref is None or self._ref.shape != positions.shape:
+            return False
+        if self.complete:
+            return True
+        if motion is not None:
+            self._room -= motion + self.MARGIN
+            if reach_max is not None and reach_max + self.MARGIN <= self._room:
+                return True
+        self.checks += 1
+        moved = positions - self._ref
+        disp = np.sqrt(row_norms2(moved))
+        if np.logical_or.reduce(reach + disp > self._built):
+            return False
+        self._room = float(amin(self._built - disp)) if motion is not None else -math.inf
+        return True
+
+    def __call__(self, positions: np.ndarray, reach, *, motion: float | None = None,
+                 reach_max: float | None = None, geometry: bool = False):
         n = len(positions)
-        reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
+        if not (type(reach) is np.ndarray and reach.shape == (n,) and reach.dtype == np.float64):
+            reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
         if len(self.index) == 0 or n == 0:
-            e = np.empty(0, dtype=np.intp)
-            return e, e, np.empty(0)
-        stale = self._ref is None or self._ref.shape != positions.shape
-        if not stale:
-            moved = positions - self._ref
-            disp = np.sqrt(np.einsum("ij,ij->i", moved, moved))
-            stale = bool(np.any(reach + disp > self._built))
-        if stale:
-            self._built = reach + self.skin
-            self._ci, self._ck = self.index.near(positions, self._built)
+            return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
+                else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        if not self._valid(positions, reach, motion, reach_max):
+            m = len(self.index)
+            self.complete = n * m <= self.complete_max
+            if self.complete:  # all pairs in the order of near's brute force: by i, then k
+                self._built = np.full(n, math.inf)
+                self._ci = np.repeat(np.arange(n, dtype=np.intp), m)
+                self._ck = np.tile(np.arange(m, dtype=np.intp), n)
+            else:
+                self._built = reach + self.skin
+                self._ci, self._ck = self.index.near(positions, self._built)
+            self._ci.flags.writeable = self._ck.flags.writeable = False
+            self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
+            self._cr = self.index.radii[self._ck]
             self._ref = positions.copy()
+            self._room = float(self._built.min()) if motion is not None else -math.inf
             self.builds += 1
-        rel = positions[self._ci] - self.index.centers[self._ck]
-        surf = np.sqrt(np.einsum("ij,ij->i", rel, rel)) - self.index.radii[self._ck]
-        keep = surf <= reach[self._ci]
-        return self._ci[keep], self._ck[keep], surf[keep]
+        self.all_i = self.all_surf = None
+        if len(self._ci):
+            rel = rows(positions, self._ci) - self._cc
+            dist = np.sqrt(row_norms2(rel))
+            surf = dist - self._cr
+            if self.complete:
+                self.all_i, self.all_surf = self._ci, surf
+            if reach_max is None or not float(amin(surf)) > reach_max:
+                keep = surf <= reach[self._ci]
+            else:  # every candidate beyond every reach
+                keep = None
+            kept = 0 if keep is None else np.count_nonzero(keep)
+            if kept == len(surf):
+                return (self._ci, self._ck, surf, rel, dist) if geometry else (self._ci, self._ck, surf)
+            if kept:
+                idx = np.flatnonzero(keep)
+                i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
+                return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
+            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)

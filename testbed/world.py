@@ -18,13 +18,14 @@ substep every body moves on a straight segment: the audit's linear-motion model 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 import pymunk
 import pymunk.batch as pb
 
-from .spatial import ObstacleIndex, ObstaclePairList, PairList
+from .spatial import ObstacleIndex, ObstaclePairList, PairList, row_norms2
 from .state import ContactEvent, SwarmState
 
 UAV_TYPE = 1
@@ -65,10 +66,10 @@ class World:
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
         self.respond = respond
-        # broad phase of the audit, reused across steps (a few metres of skin: rebuilt
-        # about every second at cruise speed)
-        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=4.0)
-        self._audit_pairs = PairList(skin=4.0)
+        # broad phase of the audit, reused across steps (several metres of skin: its reach
+        # is a UAV's size plus one step's travel, so the candidates stay few)
+        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0)
+        self._audit_pairs = PairList(skin=8.0)
         self.space = pymunk.Space()  # single-threaded: bitwise deterministic
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
@@ -102,13 +103,25 @@ class World:
         # batch I/O buffers
         self._read_fields = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
         self._read_buf = pb.Buffer()
+        self._read_state = _state_reader(self.space, self._read_fields, self._read_buf, self.n,
+                                         self._read_state_public)
         self._pos_fields = pb.BodyFields.POSITION
         self._pos_buf = pb.Buffer()
         self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force.reshape(-1))
         self._write_forces = _force_writer(self.space, self._force_buf)
+        self._step_space = _space_stepper(self.space)
+        self._substep_fn = _substepper(self._write_forces, self._step_space)
+        self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
+        self._r_max = float(self.radii.max()) if self.n else 0.0
+        self._closed_form: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+        # motion bound for the audit's neighbour lists: how far any UAV moved between the
+        # starts of consecutive control steps (None: unknown, the lists check explicitly)
+        self._motion: float | None = None
+        self._scale = float(np.abs(np.asarray(positions, dtype=float)).max()) if self.n else 0.0
         self._last: SwarmState | None = None
+        self._last_raw = np.empty((0, 4))
         # ledger
         self.ledger: list[ContactEvent] = []
         self._open: dict[tuple[str, int, int], _Open] = {}
@@ -170,11 +183,20 @@ class World:
     # ------------------------------------------------------------------ batch I/O
     def read(self) -> SwarmState:
         """Current positions and velocities, (N, 2) each (copies)."""
+        arr = self._read_state()
+        self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+        self._last_raw = arr
+        return self._last
+
+    def _read_state_public(self) -> np.ndarray:
         self._read_buf.clear()
         pb.get_space_bodies(self.space, self._read_fields, self._read_buf)
-        arr = np.frombuffer(self._read_buf.float_buf(), dtype=np.float64).reshape(-1, 4)[: self.n]
-        self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
-        return self._last
+        return np.frombuffer(self._read_buf.float_buf(), dtype=np.float64).reshape(-1, 4)[: self.n]
+
+    def state_finite(self) -> bool:
+        """Whether the last :meth:`read` state is finite (positions and velocities): one
+        check of the (N, 4) buffer it was copied from."""
+        return all_finite(self._last_raw)
 
     def _read_positions(self, out: np.ndarray) -> None:
         self._pos_buf.clear()
@@ -195,41 +217,51 @@ class World:
         """
         h = dt / substeps
         self._step, self._time = step, time
-        self._force[: self.n] = self.masses[:, None] * accel
+        np.multiply(self._mass2, accel, out=self._force[: self.n])
         start = self._last if self._last is not None else self.read()
         path = np.empty((substeps + 1, self.n, 2))
         path[0] = start.positions
-        self._events.clear()
+        events = self._events
+        events.clear()
         first_event = substeps  # substeps before it follow the closed form
-        write = self._write_forces
-        step_space = self.space.step
+        substep = self._substep_fn
         for s in range(substeps):
             self._substep = s
-            write()
-            step_space(h)
-            if first_event == substeps:
-                if self._events:
+            substep(h)
+            if events:  # from the first record on (the list only grows in a step)
+                if first_event == substeps:
                     first_event = s
-                    self._read_positions(path[s + 1])
-            else:
                 self._read_positions(path[s + 1])
         if first_event > 0:
-            m = np.arange(1, first_event + 1, dtype=float)[:, None, None]
-            path[1 : first_event + 1] = (start.positions + (m * h) * start.velocities
-                                         + (0.5 * h * h) * (m * (m - 1.0)) * accel)
+            # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
+            mh, c2 = self._closed_form_coefficients(first_event, h)
+            out = path[1 : first_event + 1]
+            np.multiply(mh, start.velocities, out=out)
+            np.add(start.positions, out, out=out)
+            out += c2 * accel
         self._last = None
         return self._settle(path, h)
+
+    def _closed_form_coefficients(self, m_max: int, h: float):
+        """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays (cached)."""
+        key = (m_max, h)
+        c = self._closed_form.get(key)
+        if c is None:
+            m = np.arange(1, m_max + 1, dtype=float)[:, None, None]
+            c = self._closed_form[key] = (m * h, (0.5 * h * h) * (m * (m - 1.0)))
+        return c
 
     def floor_step(self, accel: np.ndarray, dt: float, substeps: int) -> SwarmState:
         """The engine's floor for one control step, for benchmarks: batch read, then
         ``substeps`` x (batch force write + ``space.step``); no audit, no ledger update."""
         state = self.read()
-        self._force[: self.n] = self.masses[:, None] * accel
+        np.multiply(self._mass2, accel, out=self._force[: self.n])
         h = dt / substeps
+        substep = self._substep_fn
         for _ in range(substeps):
-            self._write_forces()
-            self.space.step(h)
+            substep(h)
         self._events.clear()
+        self._motion = None  # not audited: the audit's lists check explicitly next time
         return state
 
     # ------------------------------------------------------------------ ledger + audit
@@ -318,11 +350,19 @@ class World:
         clearance and separation among the candidates it checks."""
         out: list[tuple] = []
         p0 = path[0]
-        seg = np.diff(path, axis=0)  # (S, N, 2)
-        travel = np.sqrt(np.einsum("snk,snk->sn", seg, seg)).sum(axis=0)  # (N,)
+        seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
+        S = len(seg)
+        travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)  # (N,)
+        travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
+        motion = self._motion  # bound on the motion since the previous audit
+        # next audit: this step's path plus the round-off between the closed form and the
+        # engine's own integration (ulps of the coordinates per substep)
+        self._scale += travel_max
+        self._motion = travel_max + 1e-6 + 1e-12 * S * self._scale
         # UAV-obstacle: segment against disc of radius R + r
         if len(self.obstacles):
-            i, k, _ = self._audit_obstacles(p0, travel + self.radii)
+            i, k, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
+                                            reach_max=travel_max + self._r_max)
             if len(i):
                 c = self.obstacles.centers[k]
                 lim = self.obstacles.radii[k] + self.radii[i]
@@ -336,8 +376,8 @@ class World:
                                 (tuple(map(float, closest[s, p])), float(-clearance[s, p]))))
         # UAV-UAV: closest approach of relative linear motion against r_i + r_j
         if self.n > 1:
-            reach = 2.0 * float(self.radii.max()) + 2.0 * float(travel.max())
-            i, j, _ = self._audit_pairs(p0, reach)
+            reach = 2.0 * self._r_max + 2.0 * travel_max
+            i, j, _ = self._audit_pairs(p0, reach, motion=motion)
             if len(i):
                 rel0 = path[:-1, i] - path[:-1, j]  # (S, P, 2)
                 drel = seg[:, i] - seg[:, j]
@@ -379,7 +419,129 @@ def _force_writer(space: pymunk.Space, buf: pb.Buffer):
         each(cspace, func, data)
         arr.num = n
 
+    write._native = (arr, n, each, cspace, func, data)
     return write
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """np.isfinite(a).all(): a finite sum has only finite terms (an inf or nan term makes
+    the sum inf or nan), so the elementwise check runs only when the sum is not finite."""
+    if math.isfinite(np.add.reduce(a, axis=None)):
+        return True
+    return bool(np.isfinite(a).all())
+
+
+def _state_reader(space: pymunk.Space, fields, buf: pb.Buffer, n: int, public):
+    """A function reading every body's position and velocity into ``buf`` (as
+    pymunk.batch.get_space_bodies does, with one prepared native record) and returning the
+    first n rows (N, 4) of the buffer as a numpy view, made again only when the buffer
+    moved. Falls back to ``public`` if pymunk's internals differ."""
+    try:
+        data = pb.ffi.new("pmBatchedData *")
+        data.fields = fields.value
+        data.floatArray = buf._float_arr
+        data.intArray = buf._int_arr
+        farr, iarr = buf._float_arr, buf._int_arr
+        each, cspace = pb.lib.cpSpaceEachBody, space._space
+        func = pb.ffi.addressof(pb.lib, "pmSpaceBodyGetIteratorFuncBatched")
+        ffi = pb.ffi
+    except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+        return public
+    view = [None, None, -1]  # numpy view, the buffer pointer and float count it shows
+
+    def read() -> np.ndarray:
+        farr.num = 0
+        iarr.num = 0
+        each(cspace, func, data)
+        num, ptr = farr.num, farr.arr
+        if num != view[2] or ptr != view[1]:
+            view[0] = np.frombuffer(ffi.buffer(ptr, ffi.sizeof("cpFloat") * num),
+                                    dtype=np.float64).reshape(-1, 4)[:n]
+            view[1], view[2] = ptr, num
+        return view[0]
+
+    return read
+
+
+def _substepper(write, step):
+    """One substep: the batch force write, then the space step, as one call (the native
+    writer and stepper inlined when both are the prepared ones)."""
+    fw, fs = getattr(write, "_native", None), getattr(step, "_native", None)
+    if fw is None or fs is None:  # pragma: no cover - other pymunk builds
+        def substep(h: float) -> None:
+            write()
+            step(h)
+        return substep
+    arr, n, each, cspace, func, data = fw
+    space, cstep, checks, add_later, remove_later, post_step, removed = fs
+
+    def substep(h: float) -> None:
+        arr.num = 0
+        each(cspace, func, data)
+        arr.num = n
+        if checks:
+            space.step(h)
+            return
+        space._locked = True
+        try:
+            cstep(cspace, h)
+            if removed:
+                removed.clear()
+        finally:
+            space._locked = False
+        if add_later or remove_later or post_step:
+            _after_step(space)
+
+    return substep
+
+
+def _space_stepper(space: pymunk.Space):
+    """A function doing ``space.step(h)``: the same native ``cpSpaceStep`` with the Python
+    wrapper's bookkeeping done only when there is some (bodies to check, objects added or
+    removed during the step, post-step callbacks): this runs every substep. Falls back to
+    ``space.step`` if pymunk's internals differ."""
+    try:
+        cstep, cspace = pb.lib.cpSpaceStep, space._space
+        pending = (space._bodies_to_check, space._add_later, space._remove_later,
+                   space._post_step_callbacks)
+        removed = space._removed_shapes
+        if space.threaded:
+            raise TypeError("threaded space")
+    except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+        return space.step
+    checks, add_later, remove_later, post_step = pending
+
+    def step(h: float) -> None:
+        if checks:
+            space.step(h)
+            return
+        space._locked = True
+        try:
+            cstep(cspace, h)
+            if removed:
+                removed.clear()
+        finally:
+            space._locked = False
+        if add_later or remove_later or post_step:
+            _after_step(space)
+
+    step._native = (space, cstep, checks, add_later, remove_later, post_step, removed)
+    return step
+
+
+def _after_step(space: pymunk.Space) -> None:  # pragma: no cover - the world adds nothing
+    """The rest of ``pymunk.Space.step`` after the native step."""
+    space.add(*space._add_later)
+    space._add_later.clear()
+    removed = set()
+    while space._remove_later:
+        to_remove, _ = space._remove_later.popitem()
+        if to_remove not in removed:
+            removed.add(to_remove)
+            space._remove(to_remove)
+    for key in space._post_step_callbacks:
+        space._post_step_callbacks[key](space)
+    space._post_step_callbacks.clear()
 
 
 def _segment_point_distance(a: np.ndarray, d: np.ndarray, c: np.ndarray):

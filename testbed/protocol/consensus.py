@@ -11,6 +11,11 @@ from scipy import sparse
 
 from .potentials import scatter_sum
 
+try:
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover - other scipy versions
+    _csr_matvecs = None
+
 DENSE_MAX = 256  # up to this many UAVs the Laplacian is a dense matrix, above it CSR
 
 
@@ -84,3 +89,18 @@ class LaplacianOperator:
     def action(self, values: np.ndarray) -> np.ndarray:
         """-(L values): (N, 2) -> (N, 2)."""
         return -(self.matrix @ values)
+
+    def product(self, values: np.ndarray) -> np.ndarray:
+        """L values: (N, 2) -> (N, 2) (so c (-(L v)) = (L v) (-c), bit for bit).
+
+        CSR: the routine ``matrix @ values`` ends in (scipy's csr_matvecs into zeros),
+        called directly, without scipy's dispatch layers."""
+        m = self.matrix
+        if isinstance(m, np.ndarray) or _csr_matvecs is None or values.ndim != 2 \
+                or values.dtype != np.float64 or m.dtype != np.float64:
+            return m @ values
+        n, k = values.shape
+        out = np.zeros((m.shape[0], k))
+        _csr_matvecs(m.shape[0], m.shape[1], k, m.indptr, m.indices, m.data, values.ravel(),
+                     out.ravel())
+        return out

@@ -26,8 +26,10 @@ import numpy as np
 from ..state import SwarmState
 from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array, formation_edge_energy
-from ..spatial import ObstacleIndex, ObstaclePairList, PairList
+from ..spatial import (ObstacleIndex, ObstaclePairList, PairList, amax, amin, asum, mul_rows,
+                       row_norms2, rows, sub_row)
 
+COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 
 
@@ -42,7 +44,12 @@ class ControlOutput:
     escaping: (N,) bool, escape rule active. obstacle_i, obstacle_surf: UAV index and
     surface distance |xi - c| - R [m] of every UAV-obstacle pair within the UAV's reach;
     the list is complete below ``obstacle_horizon`` [m], as pair_d is below
-    ``pair_horizon`` (= d_safe). Metrics use them to avoid a second search.
+    ``pair_horizon`` (= d_safe). Metrics use them to avoid a second search. speeds: the
+    state's |zeta_i| (with its extremes speed_min, speed_max) and weight_count:
+    weight_on.sum(), when the controller has them (limits and metrics reuse them; None:
+    they compute their own). min_pair_distance, all_obstacle_i, all_obstacle_surf: the
+    smallest distance of all UAV pairs and every UAV-obstacle pair, when the controller
+    evaluated them all (small swarms), computed as the metrics' brute force does.
     """
 
     u: np.ndarray
@@ -59,6 +66,13 @@ class ControlOutput:
     obstacle_surf: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obstacle_horizon: float = 0.0
     pair_horizon: float = 0.0
+    speeds: np.ndarray | None = None  # (N,) |zeta_i| of the state [m/s], when computed
+    weight_count: int | None = None  # weight_on.sum(), when computed
+    speed_min: float | None = None  # speeds.min(), speeds.max(), when computed
+    speed_max: float | None = None
+    min_pair_distance: float | None = None  # smallest distance of all UAV pairs, when known
+    all_obstacle_i: np.ndarray | None = None  # every UAV-obstacle pair's UAV and surface
+    all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
@@ -122,8 +136,12 @@ class PaperProtocol:
         self.target = None if target is None else np.asarray(target, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
         skin = max(2.0, 0.4 * params.d_safe)  # Verlet skin of the neighbour lists [m]
-        self._obstacle_pairs = ObstaclePairList(self.obstacles, skin=skin)
-        self._uav_pairs = PairList(params.d_safe, skin=skin)
+        # small problems: every pair is a candidate (no displacement checks), and the
+        # metrics get the exact minima from them
+        self._obstacle_pairs = ObstaclePairList(self.obstacles, skin=skin,
+                                                complete_max=COMPLETE_MAX_PAIRS)
+        self._uav_pairs = PairList(params.d_safe, skin=skin, complete_max=COMPLETE_MAX_PAIRS)
+        self._x_prev: np.ndarray | None = None  # positions of the previous call
         self.goals = slot_goals(self.target, self.offsets, params.attraction)
         self.att_mask = np.ones(self.n, dtype=bool)
         if params.attraction == "leader":
@@ -149,6 +167,16 @@ class PaperProtocol:
         self._clear_since = np.full(self.n, math.inf)
         self._escaping = np.zeros(self.n, dtype=bool)
         self._sigma = np.zeros(self.n)
+        self._not_escaping = np.zeros(self.n, dtype=bool)  # escaping without the rule
+        self._not_escaping.flags.writeable = False
+        # constants of the law, computed once
+        self._d0_uncapped = self.d0_cap == math.inf  # min(d0, inf) is d0
+        self._att_all = bool(self.att_mask.all())
+        self._v0 = None if params.v0.rotating else params.v0.at(0.0)
+        if self._v0 is not None:
+            self._v0.flags.writeable = False
+        self._detect = (None if params.detection_range is None
+                        else np.full(self.n, float(params.detection_range)))
 
     @classmethod
     def from_scenario(cls, scenario) -> "PaperProtocol":
@@ -173,89 +201,168 @@ class PaperProtocol:
         return current
 
     # ------------------------------------------------------------------ the law
+    def _edge_data(self, edges: np.ndarray):
+        """(Laplacian, first and second endpoints) of one edge array of the schedule."""
+        data = self._laplacians.get(id(edges))
+        if data is None:
+            e = edge_array(edges)
+            data = self._laplacians[id(edges)] = (
+                LaplacianOperator(self.n, edges), np.ascontiguousarray(e[:, 0]),
+                np.ascontiguousarray(e[:, 1]))
+        return data
+
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
+        # Every quantity below is computed by the same floating-point operations, in the
+        # same order, as the term-by-term form of eq. (15)-(17) (kept in the functions of
+        # potentials and consensus); shared intermediate values are computed once, and
+        # terms that are exactly zero are not added (u never holds -0.0: it starts as
+        # 0.0 + consensus, as a sum from zeros would).
         p = self.p
         x, v = state.positions, state.velocities
         n = self.n
-        speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
+        speeds = np.sqrt(row_norms2(v))
         d0 = influence_distance(speeds, p.d0_min, p.k0)
-        d0_eff = np.minimum(d0, self.d0_cap)
+        d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self.d0_cap)
         edges = self.edges_at(t)
-        v0 = p.v0.at(t)
+        v0 = self._v0 if self._v0 is not None else p.v0.at(t)
         terms: dict[str, np.ndarray] = {}
         energy = 0.0
 
-        # consensus, and its energy (k1/2) sum_edges |p_i - p_j|^2 (each edge once; from the
-        # differences, not as p^T L p, which cancels catastrophically near the formation)
-        lap = self._laplacians.get(id(edges))
-        if lap is None:
-            lap = self._laplacians[id(edges)] = LaplacianOperator(n, edges)
-        terms["consensus"] = p.k1 * lap.action(x - self.offsets)
-        energy += formation_edge_energy(x, self.offsets, edges, p.k1)
+        # consensus k1 sum_j a_ij (p_j - p_i) = k1 (-(L p)) = (L p) (-k1) bit for bit, and its
+        # energy (k1/2) sum_edges |p_i - p_j|^2 (each edge once; from the differences, not
+        # as p^T L p, which cancels catastrophically near the formation)
+        lap, e0, e1 = self._edge_data(edges)
+        pf = x - self.offsets
+        cons = lap.product(pf) * (-p.k1)
+        terms["consensus"] = cons
+        if len(e0):
+            diff = rows(pf, e0) - rows(pf, e1)
+            energy += 0.5 * p.k1 * float(asum(row_norms2(diff)))
+        else:
+            energy += 0.0
 
         # attraction
+        dg = sqg = None
         if self.goals is not None:
-            f_att = pot.attraction_force(x, self.goals, p.epsilon)
-            f_att[~self.att_mask] = 0.0
-            terms["attraction"] = p.k3 * f_att
-            u_att = pot.attraction_potential(x, self.goals, p.epsilon)
-            energy += p.k3 * float(u_att[self.att_mask].sum())
+            dg = x - self.goals
+            f_att = -p.epsilon * dg
+            if not self._att_all:
+                f_att[~self.att_mask] = 0.0
+            att = p.k3 * f_att
+            terms["attraction"] = att
+            sqg = row_norms2(dg)
+            u_att = 0.5 * p.epsilon * sqg
+            energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
         else:
+            att = None
             terms["attraction"] = np.zeros((n, 2))
 
         # obstacles: variable weight + improved repulsion
-        detect = d0_eff if p.detection_range is None else np.full(n, p.detection_range)
-        reach = np.maximum(d0_eff, detect)
-        oi, ok, surf = self._obstacle_pairs(x, reach)
+        if p.detection_range is None:
+            detect = reach = d0_eff
+        else:
+            detect = self._detect
+            reach = np.maximum(d0_eff, detect)
+        # how far any UAV moved since the previous call: lets the neighbour lists skip their
+        # displacement checks while the accumulated motion shows they hold
+        motion = None
+        if not (self._obstacle_pairs.complete and self._uav_pairs.complete):
+            xp = self._x_prev
+            if xp is not None and xp.shape == x.shape and n:
+                motion = math.sqrt(float(amax(row_norms2(x - xp))))
+        self._x_prev = x
+        s_min = float(amin(speeds)) if n else math.nan
+        s_max = float(amax(speeds)) if n else math.nan
+        if p.detection_range is None and p.k0 >= 0.0:
+            # reach = min(d0_min + k0 s, cap) is monotone in s: its extremes are those of
+            # the slowest and fastest UAV, by the same operations
+            r_lo, r_hi = p.d0_min + p.k0 * s_min, p.d0_min + p.k0 * s_max
+            if not self._d0_uncapped:
+                r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
+                r_hi = self.d0_cap if self.d0_cap < r_hi else r_hi
+        else:
+            r_lo, r_hi = (float(reach.min()), float(reach.max())) if n else (math.inf, math.inf)
+        oi, ok, surf, orel, odist = self._obstacle_pairs(x, reach, geometry=True, motion=motion,
+                                                         reach_max=r_hi)
         weight_on = np.zeros(n, dtype=bool)
-        rep = np.zeros((n, 2))
-        escape = np.zeros((n, 2))
+        rep = esc = None
         if len(oi):
-            c, r = self.obstacles.centers[ok], self.obstacles.radii[ok]
-            detected = surf <= detect[oi]
-            weight_on[oi[detected]] = True
-            g = None if self.goals is None else self.goals[oi]
+            if p.detection_range is None:
+                weight_on[oi] = True  # every pair within reach = detect is detected
+                weight_count = int(np.count_nonzero(weight_on))
+            else:
+                detected = surf <= detect[oi]
+                weight_on[oi[detected]] = True
+                weight_count = int(np.count_nonzero(weight_on))
             d0_pair = d0_eff[oi]
-            f, u_rep = pot.repulsion(x[oi], g, c, r, d0_pair, p.eta, p.n, p.gradients)
-            w = np.where(weight_on[oi], p.k2, 0.0)
-            rep = pot.scatter_sum(oi, w[:, None] * f, n)
-            energy += float((w * u_rep).sum())
+            if dg is None:
+                to_goal = d_goal = None
+            else:
+                to_goal = -rows(dg, oi)  # g - xi: -(xi - g), the same magnitude and direction
+                d_goal = np.sqrt(sqg[oi])
+            f, u_rep = pot.repulsion_from_geometry(orel, odist, surf, to_goal, d_goal, d0_pair,
+                                                   p.eta, p.n, p.gradients)
+            if p.detection_range is None and not p.escape:
+                # w = k2 on every pair: w f = k2 f, w u = k2 u elementwise
+                rep = pot.scatter_sum(oi, p.k2 * f, n)
+                energy += float(asum(p.k2 * u_rep))
+            else:
+                w = np.where(weight_on[oi], p.k2, 0.0)
+                rep = pot.scatter_sum(oi, w[:, None] * f, n)
+                energy += float(asum(w * u_rep))
+                if p.escape:
+                    c, r = self.obstacles.centers[ok], self.obstacles.radii[ok]
+                    g = None if self.goals is None else self.goals[oi]
+                    esc = self._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
+        else:
+            weight_count = 0
             if p.escape:
-                escape = self._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
-        elif p.escape:
-            self._escape_none(t)
-        terms["repulsion"] = rep
-        terms["escape"] = escape
+                self._escape_none(t)
+        terms["repulsion"] = rep if rep is not None else np.zeros((n, 2))
+        terms["escape"] = esc if esc is not None else np.zeros((n, 2))
 
         # other UAVs (sensed within d_safe, not the communication graph)
-        pi, pj, pair_d = self._uav_pairs(x)
-        coll = np.zeros((n, 2))
+        pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
+        coll = None
         if len(pi):
-            d, n_ij = pot.pair_geometry(x, pi, pj)
-            mag = pot.pair_force_magnitude(d, p.k_collision, p.d_safe, p.gradients)
-            f_ij = mag[:, None] * n_ij
+            d, n_ij = pot.pair_geometry_from(prel, pair_d, pi, pj)
+            mag, u_pair = pot.pair_terms(d, p.k_collision, p.d_safe, p.gradients)
+            f_ij = mul_rows(n_ij, mag)
             if p.right_hand_rule:
-                closing = np.einsum("ij,ij->i", v[pi] - v[pj], x[pi] - x[pj]) < 0.0
+                closing = np.einsum("ij,ij->i", v[pi] - v[pj], prel) < 0.0
                 right = np.stack([n_ij[:, 1], -n_ij[:, 0]], axis=1)
                 f_ij = f_ij + np.where(closing, p.kappa * mag, 0.0)[:, None] * right
                 # for j, n_ji = -n_ij and perp_right(n_ji) = -right: both turn right
-            coll = p.k4 * (pot.scatter_sum(pi, f_ij, n) - pot.scatter_sum(pj, f_ij, n))
-            energy += p.k4 * float(pot.pair_potential(d, p.k_collision, p.d_safe).sum())
-        terms["collision"] = coll
+            coll = p.k4 * pot.scatter_difference(pi, pj, f_ij, n)
+            energy += p.k4 * float(asum(u_pair))
+        terms["collision"] = coll if coll is not None else np.zeros((n, 2))
 
         # damping toward v0
-        dv = v - v0
-        terms["damping"] = -p.kv * dv
+        dv = sub_row(v, v0)
+        damp = -p.kv * dv
+        terms["damping"] = damp
         energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
 
-        u = np.zeros((n, 2))
-        for name in TERMS:
-            u += terms[name]
+        # u = the terms summed in TERMS order from zeros
+        u = cons + rep if rep is not None else cons + 0.0  # rep (a bincount) is never -0.0
+        if att is not None:
+            u += att
+        if coll is not None:
+            u += coll
+        u += damp
+        if esc is not None:
+            u += esc
         return ControlOutput(
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
-            escaping=self._escaping.copy(), obstacle_i=oi, obstacle_surf=surf,
-            obstacle_horizon=float(reach.min()) if n else math.inf, pair_horizon=p.d_safe,
+            escaping=self._escaping.copy() if p.escape else self._not_escaping,
+            obstacle_i=oi, obstacle_surf=surf,
+            obstacle_horizon=r_lo if n else math.inf, pair_horizon=p.d_safe,
+            speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
+            min_pair_distance=(None if self._uav_pairs.min_d2 is None
+                               else math.sqrt(self._uav_pairs.min_d2)),
+            all_obstacle_i=self._obstacle_pairs.all_i,
+            all_obstacle_surf=self._obstacle_pairs.all_surf,
         )
 
     # ------------------------------------------------------------------ escape rule

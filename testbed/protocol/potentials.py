@@ -14,22 +14,42 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..spatial import div_rows, mul_rows
+
 RHO_MIN = 1e-3  # [m] floor on surface clearance and pair distance inside formulas
 COINCIDENT = 1e-6  # [m] below this two UAVs are coincident: fixed direction +-x
 
 
+_XY = np.array([0, 1], dtype=np.intp)
+
+
 def scatter_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of ``values`` (P, 2) into an (n, 2) array by ``index`` (P,)."""
-    out = np.empty((n, 2))
-    out[:, 0] = np.bincount(index, weights=values[:, 0], minlength=n)
-    out[:, 1] = np.bincount(index, weights=values[:, 1], minlength=n)
-    return out
+    """Sum rows of ``values`` (P, 2) into an (n, 2) array by ``index`` (P,).
+
+    One ``bincount`` over the flattened (row, component) bins; each bin accumulates its
+    values in order of the rows, from 0, exactly as one ``bincount`` per component does.
+    """
+    flat = (2 * np.asarray(index, dtype=np.intp))[:, None] + _XY
+    return np.bincount(flat.ravel(), weights=np.ascontiguousarray(values, dtype=float).ravel(),
+                       minlength=2 * n).reshape(n, 2)
+
+
+def scatter_difference(i: np.ndarray, j: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``scatter_sum(i, values, n) - scatter_sum(j, values, n)`` in one ``bincount``: the
+    i sums fill bins [0, 2n), the j sums [2n, 4n), each accumulated in order of the rows."""
+    flat = np.concatenate((2 * i, 2 * j + 2 * n))[:, None] + _XY
+    vals = np.ascontiguousarray(values, dtype=float).ravel()
+    both = np.bincount(flat.ravel(), weights=np.concatenate((vals, vals)), minlength=4 * n)
+    return (both[: 2 * n] - both[2 * n:]).reshape(n, 2)
 
 
 def _unit(v: np.ndarray, norm: np.ndarray) -> np.ndarray:
     """Rows of v divided by norm, zero where norm == 0."""
-    safe = np.where(norm > 0.0, norm, 1.0)
-    return np.where((norm > 0.0)[:, None], v / safe[:, None], 0.0)
+    pos = norm > 0.0
+    if np.count_nonzero(pos) == len(pos):  # the usual case: same values, fewer calls
+        return div_rows(v, norm)
+    safe = np.where(pos, norm, 1.0)
+    return np.where(pos[:, None], v / safe[:, None], 0.0)
 
 
 # --------------------------------------------------------------------- attraction
@@ -81,16 +101,34 @@ def repulsion_terms(
 def repulsion(positions, goals, centers, radii, d0, eta, n, gradients="exact"):
     """(F_rep (P, 2), U_rep (P,)) together: :func:`repulsion_force` and
     :func:`repulsion_potential` sharing one evaluation of the geometry."""
-    rho, a, inside, n_ov, d_g, n_vg = repulsion_terms(positions, goals, centers, radii, d0, eta, n)
+    rel = positions - centers
+    dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     if goals is None:
-        return (eta * a / rho**2)[:, None] * n_ov, np.where(inside, 0.5 * eta * a * a, 0.0)
+        to_goal = d_g = None
+    else:
+        to_goal = goals - positions
+        d_g = np.sqrt(np.einsum("ij,ij->i", to_goal, to_goal))
+    return repulsion_from_geometry(rel, dist, dist - radii, to_goal, d_g, d0, eta, n, gradients)
+
+
+def repulsion_from_geometry(rel, dist, surf, to_goal, d_g, d0, eta, n, gradients="exact"):
+    """:func:`repulsion` from the pairs' geometry when the caller already has it: rel = xi - c
+    (P, 2), dist = |rel|, surf = dist - R, to_goal = g - xi (P, 2) and d_g = |to_goal|
+    (both None without a goal). The same operations on the same values, so the same bits."""
+    n_ov = _unit(rel, dist)
+    rho = np.maximum(surf, RHO_MIN)
+    inside = rho < d0
+    a = np.where(inside, 1.0 / rho - 1.0 / d0, 0.0)
+    if to_goal is None:
+        return mul_rows(n_ov, eta * a / rho**2), np.where(inside, 0.5 * eta * a * a, 0.0)
+    n_vg = _unit(to_goal, d_g)
     dgn = d_g**n
     f1 = eta * a * dgn / rho**2
     a_pow = a * a if gradients == "exact" else a
     with np.errstate(divide="ignore", invalid="ignore"):
         dgn1 = np.where(d_g > 0.0, d_g ** (n - 1.0), 0.0 if n > 1 else (1.0 if n == 1 else 0.0))
     f2 = 0.5 * n * eta * a_pow * dgn1
-    return f1[:, None] * n_ov + f2[:, None] * n_vg, np.where(inside, 0.5 * eta * a * a * dgn, 0.0)
+    return mul_rows(n_ov, f1) + mul_rows(n_vg, f2), np.where(inside, 0.5 * eta * a * a * dgn, 0.0)
 
 
 def repulsion_potential(positions, goals, centers, radii, d0, eta, n) -> np.ndarray:
@@ -124,13 +162,23 @@ def pair_geometry(positions: np.ndarray, i: np.ndarray, j: np.ndarray):
     pair list has i < j, so the force on j is the opposite).
     """
     rel = positions[i] - positions[j]
-    d = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    return pair_geometry_from(rel, np.sqrt(np.einsum("ij,ij->i", rel, rel)), i, j)
+
+
+def pair_geometry_from(rel: np.ndarray, d: np.ndarray, i: np.ndarray, j: np.ndarray):
+    """:func:`pair_geometry` from rel = x_i - x_j (P, 2) and d = |rel| (P,) the caller has."""
     coincident = d < COINCIDENT
     n_ij = _unit(rel, d)
-    if np.any(coincident):
+    if np.count_nonzero(coincident):
         sign = np.where(i < j, 1.0, -1.0)
         n_ij[coincident] = np.stack([sign[coincident], np.zeros(coincident.sum())], axis=1)
     return np.maximum(d, RHO_MIN), n_ij
+
+
+def pair_terms(d: np.ndarray, k: float, d_safe: float, gradients="exact"):
+    """(:func:`pair_force_magnitude`, :func:`pair_potential`) sharing b = 1/d - 1/d_safe."""
+    b = np.where(d < d_safe, 1.0 / d - 1.0 / d_safe, 0.0)
+    return k * (b if gradients == "exact" else b * b) / (d * d), 0.5 * k * b * b
 
 
 def pair_potential(d: np.ndarray, k: float, d_safe: float) -> np.ndarray:

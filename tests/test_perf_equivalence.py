@@ -1,0 +1,523 @@
+"""The per-step fast paths compute the same bits as the plain forms they replace.
+
+The control law, the dynamic limits, the metrics and the neighbour lists were rewritten
+for fewer numpy calls (shared intermediate values, skipped zero terms, column-wise
+broadcasts, reused candidate lists). This file keeps the plain, term-by-term forms they
+replaced (as they stood before) and checks, on random inputs, that the fast paths give
+exactly the same numbers: ``assert_array_equal`` and ``==``, not approximate equality.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from testbed import spatial
+from testbed.limits import DynamicLimits, admissible
+from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
+                             formation_error, min_clearance, min_separation, velocity_error)
+from testbed.protocol import PaperProtocol, influence_distance
+from testbed.protocol import potentials as pot
+from testbed.protocol.consensus import LaplacianOperator
+from testbed.protocol.paper import TERMS
+from testbed.scenario import V0, ProtocolParams, Topology
+from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList
+from testbed.state import SwarmState
+from testbed.world import all_finite
+
+
+# ============================================================================ plain forms
+def ref_scatter_sum(index, values, n):
+    out = np.empty((n, 2))
+    out[:, 0] = np.bincount(index, weights=values[:, 0], minlength=n)
+    out[:, 1] = np.bincount(index, weights=values[:, 1], minlength=n)
+    return out
+
+
+def ref_unit(v, norm):
+    safe = np.where(norm > 0.0, norm, 1.0)
+    return np.where((norm > 0.0)[:, None], v / safe[:, None], 0.0)
+
+
+def ref_repulsion(positions, goals, centers, radii, d0, eta, n, gradients):
+    rel = positions - centers
+    dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    n_ov = ref_unit(rel, dist)
+    rho = np.maximum(dist - radii, pot.RHO_MIN)
+    inside = rho < d0
+    a = np.where(inside, 1.0 / rho - 1.0 / d0, 0.0)
+    if goals is None:
+        return (eta * a / rho**2)[:, None] * n_ov, np.where(inside, 0.5 * eta * a * a, 0.0)
+    to_goal = goals - positions
+    d_g = np.sqrt(np.einsum("ij,ij->i", to_goal, to_goal))
+    n_vg = ref_unit(to_goal, d_g)
+    dgn = d_g**n
+    f1 = eta * a * dgn / rho**2
+    a_pow = a * a if gradients == "exact" else a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dgn1 = np.where(d_g > 0.0, d_g ** (n - 1.0), 0.0 if n > 1 else (1.0 if n == 1 else 0.0))
+    f2 = 0.5 * n * eta * a_pow * dgn1
+    return f1[:, None] * n_ov + f2[:, None] * n_vg, np.where(inside, 0.5 * eta * a * a * dgn, 0.0)
+
+
+def ref_pair_geometry(positions, i, j):
+    rel = positions[i] - positions[j]
+    d = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    coincident = d < pot.COINCIDENT
+    n_ij = ref_unit(rel, d)
+    if np.any(coincident):
+        sign = np.where(i < j, 1.0, -1.0)
+        n_ij[coincident] = np.stack([sign[coincident], np.zeros(coincident.sum())], axis=1)
+    return np.maximum(d, pot.RHO_MIN), n_ij
+
+
+def ref_uav_pairs(x, reach):
+    n = len(x)
+    i, j = np.triu_indices(n, k=1)
+    rel = x[i] - x[j]
+    keep = np.einsum("ij,ij->i", rel, rel) <= reach * reach
+    return i[keep].astype(np.intp), j[keep].astype(np.intp)
+
+
+def ref_near(x, centers, radii, reach):
+    reach = np.broadcast_to(np.asarray(reach, dtype=float), (len(x),))
+    rel = x[:, None, :] - centers[None, :, :]
+    surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[None, :]
+    i, k = np.nonzero(surf <= reach[:, None])
+    return i.astype(np.intp), k.astype(np.intp)
+
+
+def ref_control(ctrl: PaperProtocol, state: SwarmState, t: float) -> dict:
+    """PaperProtocol.__call__ as it was: every term on its own, fresh neighbour searches
+    (brute force), u summed from zeros. Uses ``ctrl`` only for its constants and its
+    escape rule state."""
+    p = ctrl.p
+    x, v = state.positions, state.velocities
+    n = ctrl.n
+    speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
+    d0 = influence_distance(speeds, p.d0_min, p.k0)
+    d0_eff = np.minimum(d0, ctrl.d0_cap)
+    edges = ctrl.edges_at(t)
+    v0 = p.v0.at(t)
+    terms, energy = {}, 0.0
+    lap = LaplacianOperator(n, edges)
+    terms["consensus"] = p.k1 * (-(lap.matrix @ (x - ctrl.offsets)))
+    if len(edges):
+        pe = x - ctrl.offsets
+        diff = pe[edges[:, 0]] - pe[edges[:, 1]]
+        energy += 0.5 * p.k1 * float(np.einsum("ij,ij->i", diff, diff).sum())
+    else:
+        energy += 0.0
+    if ctrl.goals is not None:
+        f_att = -p.epsilon * (x - ctrl.goals)
+        f_att[~ctrl.att_mask] = 0.0
+        terms["attraction"] = p.k3 * f_att
+        dd = x - ctrl.goals
+        u_att = 0.5 * p.epsilon * np.einsum("ij,ij->i", dd, dd)
+        energy += p.k3 * float(u_att[ctrl.att_mask].sum())
+    else:
+        terms["attraction"] = np.zeros((n, 2))
+    detect = d0_eff if p.detection_range is None else np.full(n, p.detection_range)
+    reach = np.maximum(d0_eff, detect)
+    cen, rad = ctrl.obstacles.centers, ctrl.obstacles.radii
+    oi, ok = ref_near(x, cen, rad, reach) if len(rad) else (np.empty(0, np.intp),) * 2
+    rel = x[oi] - cen[ok]
+    surf = np.sqrt(np.einsum("ij,ij->i", rel, rel)) - rad[ok]
+    weight_on = np.zeros(n, dtype=bool)
+    rep, escape = np.zeros((n, 2)), np.zeros((n, 2))
+    if len(oi):
+        c, r = cen[ok], rad[ok]
+        detected = surf <= detect[oi]
+        weight_on[oi[detected]] = True
+        g = None if ctrl.goals is None else ctrl.goals[oi]
+        d0_pair = d0_eff[oi]
+        f, u_rep = ref_repulsion(x[oi], g, c, r, d0_pair, p.eta, p.n, p.gradients)
+        w = np.where(weight_on[oi], p.k2, 0.0)
+        rep = ref_scatter_sum(oi, w[:, None] * f, n)
+        energy += float((w * u_rep).sum())
+        if p.escape:
+            escape = ctrl._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
+    elif p.escape:
+        ctrl._escape_none(t)
+    terms["repulsion"], terms["escape"] = rep, escape
+    pi, pj = ref_uav_pairs(x, p.d_safe)
+    rel = x[pi] - x[pj]
+    pair_d = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    coll = np.zeros((n, 2))
+    if len(pi):
+        d, n_ij = ref_pair_geometry(x, pi, pj)
+        b = np.where(d < p.d_safe, 1.0 / d - 1.0 / p.d_safe, 0.0)
+        mag = p.k_collision * (b if p.gradients == "exact" else b * b) / (d * d)
+        f_ij = mag[:, None] * n_ij
+        if p.right_hand_rule:
+            closing = np.einsum("ij,ij->i", v[pi] - v[pj], x[pi] - x[pj]) < 0.0
+            right = np.stack([n_ij[:, 1], -n_ij[:, 0]], axis=1)
+            f_ij = f_ij + np.where(closing, p.kappa * mag, 0.0)[:, None] * right
+        coll = p.k4 * (ref_scatter_sum(pi, f_ij, n) - ref_scatter_sum(pj, f_ij, n))
+        energy += p.k4 * float((0.5 * p.k_collision * b * b).sum())
+    terms["collision"] = coll
+    dv = v - v0
+    terms["damping"] = -p.kv * dv
+    energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
+    u = np.zeros((n, 2))
+    for name in TERMS:
+        u += terms[name]
+    return dict(u=u, terms=terms, weight_on=weight_on, d0=d0, pair_i=pi, pair_j=pj,
+                pair_d=pair_d, energy=energy, escaping=ctrl._escaping.copy(), obstacle_i=oi,
+                obstacle_surf=surf, obstacle_horizon=float(reach.min()) if n else math.inf,
+                speeds=speeds)
+
+
+def ref_admissible(velocities, u, dt, lim):
+    zc = velocities + u * dt
+    speed = np.sqrt(np.einsum("ij,ij->i", velocities, velocities))
+    moving = speed > 0.0
+    safe = np.where(moving, speed, 1.0)
+    ex = np.where(moving, velocities[:, 0] / safe, 1.0)
+    ey = np.where(moving, velocities[:, 1] / safe, 0.0)
+    dpsi = np.arctan2(ex * zc[:, 1] - ey * zc[:, 0], ex * zc[:, 0] + ey * zc[:, 1])
+    theta = lim.max_turn_rate * dt
+    heading_clamped = (speed >= lim.hover_speed) & (np.abs(dpsi) > theta)
+    zn = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+    zsafe = np.where(zn > 0.0, zn, 1.0)
+    hx = np.where(zn > 0.0, zc[:, 0] / zsafe, ex)
+    hy = np.where(zn > 0.0, zc[:, 1] / zsafe, ey)
+    if heading_clamped.any():
+        idx = np.nonzero(heading_clamped)[0]
+        th = np.copysign(theta[idx], dpsi[idx])
+        c, s = np.cos(th), np.sin(th)
+        hx[idx] = c * ex[idx] - s * ey[idx]
+        hy[idx] = s * ex[idx] + c * ey[idx]
+    proj = zc[:, 0] * hx + zc[:, 1] * hy
+    s_new = np.clip(proj, lim.min_speed, lim.max_speed)
+    if np.isfinite(lim.max_accel).any():
+        s_new = np.clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
+    vel = np.stack([s_new * hx, s_new * hy], axis=1)
+    return vel, (vel - velocities) / dt, heading_clamped, s_new != proj
+
+
+# ============================================================================ helpers
+def bits_equal(a, b, what=""):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape, what
+    # same bits (so -0.0 != 0.0 and nan == nan of the same payload)
+    assert a.tobytes() == b.tobytes(), what
+
+
+def swarm(rng, n, m, box):
+    x = rng.uniform(0.0, box, (n, 2))
+    v = rng.normal(0.0, 3.0, (n, 2))
+    offsets = rng.uniform(-box / 4, box / 4, (n, 2))
+    centers = rng.uniform(0.0, box, (m, 2))
+    radii = rng.uniform(0.5, 3.0, m)
+    ring = [(i, (i + 1) % n) for i in range(n)] if n > 1 else []
+    return x, v, offsets, centers, radii, ring
+
+
+OPTIONS = [
+    dict(),
+    dict(gradients="printed", n=3.0),
+    dict(attraction="common", detection_range=14.0),
+    dict(attraction="leader", leader=None, d0_clamp=False),
+    dict(escape=True, right_hand_rule=True, kappa=0.7, v0=V0(speed=3.0, period=9.0)),
+    dict(escape=True, detection_range=20.0, n=1.0, k0=0.0),
+    dict(target=False, v0=V0(constant=(1.0, -2.0))),
+]
+
+
+@pytest.mark.parametrize("n", [1, 3, 5, 22, 24, 60, 200, 300])
+@pytest.mark.parametrize("case", range(len(OPTIONS)))
+def test_control_law_equals_the_plain_form_along_a_run(n, case):
+    opt = dict(OPTIONS[case])
+    rng = np.random.default_rng(100 * n + case)
+    m = max(1, n // 8)
+    box = 12.0 + 2.5 * math.sqrt(n) * 3.0
+    x, v, offsets, centers, radii, ring = swarm(rng, n, m, box)
+    target = None if opt.pop("target", True) is False else (box * 1.5, box * 0.5)
+    leader = opt.pop("leader", 0)
+    params = ProtocolParams(**opt)
+    topo = Topology(edges=tuple(ring), switches=())
+
+    def make():
+        return PaperProtocol(offsets=offsets, params=params, target=target,
+                             obstacle_centers=centers, obstacle_radii=radii, topology=topo,
+                             leader=leader, dt=0.05)
+
+    fast, plain = make(), make()
+    drift = rng.normal(0.0, 1.0, (n, 2))
+    seen_obstacles = seen_pairs = 0
+    for k in range(25):
+        t = 0.05 * k
+        st = SwarmState(x.copy(), v.copy())
+        out, want = fast(st, t), ref_control(plain, st, t)
+        for name in TERMS:
+            bits_equal(out.terms[name] + 0.0, want["terms"][name] + 0.0, name)
+        bits_equal(out.u, want["u"], "u")
+        for key in ("weight_on", "d0", "pair_i", "pair_j", "pair_d", "escaping", "obstacle_i",
+                    "obstacle_surf", "speeds"):
+            bits_equal(getattr(out, key), want[key], key)
+        assert out.energy == want["energy"] or (math.isnan(out.energy) and math.isnan(want["energy"]))
+        assert out.obstacle_horizon == want["obstacle_horizon"]
+        assert out.weight_count == int(want["weight_on"].sum())
+        seen_obstacles += int(len(want["obstacle_i"]) > 0)
+        seen_pairs += int(len(want["pair_i"]) > 0)
+        assert (out.speed_min, out.speed_max) == (float(want["speeds"].min()), float(want["speeds"].max()))
+        if out.min_pair_distance is not None:
+            assert out.min_pair_distance == min_separation(x)
+        if out.all_obstacle_surf is not None:
+            assert float((out.all_obstacle_surf - 0.5).min()) \
+                == min_clearance(x, np.full(n, 0.5), centers, radii)
+        # move: mostly together, some UAVs jump, sometimes far (lists rebuild)
+        step = 0.6 * drift + rng.normal(0.0, 0.3, (n, 2))
+        if k % 7 == 6:
+            step[rng.integers(n)] += 6.0
+        x = x + step + (rng.uniform(5.0, 9.0) if k % 5 == 4 else 0.0)
+        v = v + rng.normal(0.0, 0.5, (n, 2))
+    if n >= 22:  # the terms with neighbour lists were exercised
+        assert seen_obstacles >= 3 and seen_pairs >= 3
+
+
+def test_control_law_handles_signed_zeros_and_coincident_uavs():
+    # u starts as 0.0 + consensus (never -0.0), as the sum from zeros did
+    offsets = np.zeros((3, 2))
+    params = ProtocolParams(k3=0.0, d0_clamp=False)
+    topo = Topology(edges=((0, 1), (1, 2)), switches=())
+    x = np.array([[1.0, -0.0], [1.0, -0.0], [4.0, 2.0]])
+    v = np.array([[0.0, -0.0], [-0.0, 0.0], [0.0, 0.0]])
+    for target in (None, (1.0, -0.0)):
+        a = PaperProtocol(offsets=offsets, params=params, target=target, topology=topo)
+        b = PaperProtocol(offsets=offsets, params=params, target=target, topology=topo)
+        st = SwarmState(x, v)
+        out, want = a(st, 0.0), ref_control(b, st, 0.0)
+        bits_equal(out.u, want["u"], "u")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_admissible_equals_the_plain_form(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.choice([1, 4, 50, 300]))
+    v = rng.normal(0.0, 6.0, (n, 2))
+    v[rng.random(n) < 0.2] = 0.0  # at rest
+    v[rng.random(n) < 0.1, 1] = -0.0
+    u = rng.normal(0.0, 40.0, (n, 2))
+    u[rng.random(n) < 0.1] = 0.0
+    rev = rng.random(n) < 0.2  # exactly backwards: atan2(+-0, negative) = +-pi
+    u[rev] = -3.0 * v[rev] / 0.05
+    v[0], u[0] = (5.0, 0.0), (-200.0, 0.0)
+    v[-1], u[-1] = (0.0, -4.0), (-0.0, 300.0)
+    kinds = [
+        dict(max_turn_rate=np.full(n, 2.0), hover_speed=np.zeros(n), max_accel=np.full(n, np.inf)),
+        dict(max_turn_rate=rng.uniform(0.5, 4.0, n), hover_speed=rng.uniform(0, 3, n),
+             max_accel=rng.uniform(2.0, 20.0, n)),
+        dict(max_turn_rate=np.full(n, np.inf), hover_speed=np.zeros(n), max_accel=np.full(n, np.inf)),
+    ]
+    for kw in kinds:
+        lim = DynamicLimits(min_speed=rng.uniform(-1.0, 2.0, n), max_speed=rng.uniform(5.0, 12.0, n),
+                            **kw)
+        for speed in (None, np.sqrt(np.einsum("ij,ij->i", v, v))):
+            got = admissible(v, u, 0.05, lim, speed)
+            want = ref_admissible(v, u, 0.05, lim)
+            for a, b, name in zip((got.velocity, got.accel, got.heading_clamped, got.speed_clamped),
+                                  want, ("velocity", "accel", "heading", "speed")):
+                bits_equal(a, b, name)
+
+
+# ============================================================================ neighbour lists
+@pytest.mark.parametrize("n,motion", [(40, False), (40, True), (600, False), (600, True)])
+def test_pair_list_criteria_equal_fresh_search(n, motion):
+    rng = np.random.default_rng(n + motion)
+    x = rng.uniform(0, 15.0 * math.sqrt(n), (n, 2))
+    plist = PairList(skin=3.0)
+    common = np.array([4.0, -3.0])
+    prev = x.copy()
+    for step in range(80):
+        cutoff = 10.0 + 2.0 * np.sin(step / 7.0)
+        moved = math.sqrt(float(np.einsum("ij,ij->i", x - prev, x - prev).max()))
+        i, j, d, rel = plist(x, cutoff, motion=moved if motion else None, geometry=True)
+        fi, fj = ref_uav_pairs(x, cutoff)
+        bits_equal(i, fi), bits_equal(j, fj)
+        r = x[fi] - x[fj]
+        bits_equal(d, np.sqrt(np.einsum("ij,ij->i", r, r)))
+        bits_equal(rel, r)
+        prev = x
+        x = x + common + rng.normal(0.0, 0.05, (n, 2))  # a swarm flying together
+        if step % 25 == 24:
+            x = x + rng.normal(0.0, 3.0, (n, 2))  # and sometimes scattering
+    # flying together keeps the list (relative displacement), scattering rebuilds it
+    assert 2 <= plist.builds <= 12
+
+
+@pytest.mark.parametrize("motion", [False, True])
+def test_obstacle_pair_list_with_motion_bound_equals_fresh_search(motion):
+    rng = np.random.default_rng(11)
+    x = rng.uniform(0, 200, (500, 2))
+    v = rng.normal(0, 0.3, (500, 2))
+    index = ObstacleIndex(rng.uniform(0, 200, (40, 2)), rng.uniform(0.5, 5.0, 40))
+    olist = ObstaclePairList(index, skin=2.0)
+    prev = x
+    for step in range(60):
+        reach = 3.0 + 0.5 * np.sin(step / 5.0 + np.arange(500))
+        moved = math.sqrt(float(np.einsum("ij,ij->i", x - prev, x - prev).max()))
+        kw = dict(motion=moved, reach_max=float(reach.max())) if motion else {}
+        i, k, surf, rel, dist = olist(x, reach, geometry=True, **kw)
+        fi, fk = ref_near(x, index.centers, index.radii, reach)
+        bits_equal(i, fi), bits_equal(k, fk)
+        r = x[fi] - index.centers[fk]
+        bits_equal(rel, r)
+        bits_equal(dist, np.sqrt(np.einsum("ij,ij->i", r, r)))
+        bits_equal(surf, dist - index.radii[fk])
+        prev = x
+        x = x + v
+    if motion:
+        assert olist.checks < 60  # the bound spared some checks
+
+
+def test_complete_lists_equal_fresh_search_and_give_the_minima():
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0, 40, (12, 2))
+    radii_uav = np.full(12, 0.5)
+    index = ObstacleIndex(rng.uniform(0, 40, (5, 2)), rng.uniform(0.5, 3.0, 5))
+    plist = PairList(10.0, complete_max=256)
+    olist = ObstaclePairList(index, complete_max=256)
+    for _ in range(20):
+        i, j, d = plist(x)
+        fi, fj = ref_uav_pairs(x, 10.0)
+        bits_equal(i, fi), bits_equal(j, fj)
+        assert math.sqrt(plist.min_d2) == min_separation(x)
+        reach = rng.uniform(2.0, 9.0, 12)
+        oi, ok, _ = olist(x, reach)
+        fi, fk = ref_near(x, index.centers, index.radii, reach)
+        bits_equal(oi, fi), bits_equal(ok, fk)
+        assert float((olist.all_surf - radii_uav[olist.all_i]).min()) == \
+            min_clearance(x, radii_uav, index.centers, index.radii)
+        x = x + rng.normal(0.0, 2.0, x.shape)
+    assert plist.builds == 1 and olist.builds == 1
+
+
+@pytest.mark.parametrize("n,m", [(40, 3), (300, 20), (700, 70)])
+def test_metric_candidate_lists_equal_the_searches(n, m):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(n)
+    x = rng.uniform(0, 12.0 * math.sqrt(n), (n, 2))
+    centers = rng.uniform(0, 12.0 * math.sqrt(n), (m, 2))
+    oradii = rng.uniform(0.5, 4.0, m)
+    radii = rng.uniform(0.3, 0.8, n)
+    tree = cKDTree(centers) if m > 64 else None
+    sep, clr = _SeparationList(), _ClearanceList(ObstacleIndex(centers, oradii), radii, tree)
+    drift = rng.normal(0, 0.4, 2)  # a common motion plus a little each
+    for step in range(40):
+        assert sep(x) == min_separation(x)
+        assert clr(x) == min_clearance(x, radii, centers, oradii, tree)
+        x = x + drift + rng.normal(0, 0.05, (n, 2))
+        if step % 13 == 12:
+            x = x + rng.normal(0, 2.0, (n, 2))
+    assert sep.builds < 20 and clr.builds < 20
+
+
+# ============================================================================ small helpers
+@pytest.mark.parametrize("n", [0, 1, 5, 127, 128, 1000])
+def test_array_helpers_equal_numpy_forms(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(0, 1e3, (n, 2)) * rng.uniform(0, 2, (n, 1))
+    c = rng.uniform(0.1, 5.0, n)
+    b = rng.normal(0, 10.0, 2)
+    bits_equal(spatial.row_norms2(a), np.einsum("ij,ij->i", a, a))
+    bits_equal(spatial.mul_rows(a, c), a * c[:, None])
+    bits_equal(spatial.div_rows(a, c), a / c[:, None])
+    bits_equal(spatial.sub_row(a, b), a - b)
+    bits_equal(spatial.rows(a, np.arange(n)[::-1]), a[np.arange(n)[::-1]])
+    if n:
+        bits_equal(_mean0(a), a.mean(axis=0))
+        bits_equal(formation_centre(a, a * 0.5), (a - a * 0.5).mean(axis=0))
+        idx = rng.integers(0, n, 3 * n)
+        vals = rng.normal(0, 1, (3 * n, 2))
+        bits_equal(pot.scatter_sum(idx, vals, n), ref_scatter_sum(idx, vals, n))
+        jdx = rng.integers(0, n, 3 * n)
+        bits_equal(pot.scatter_difference(idx, jdx, vals, n),
+                   ref_scatter_sum(idx, vals, n) - ref_scatter_sum(jdx, vals, n))
+        norm = np.where(rng.random(n) < 0.2, 0.0, c)
+        bits_equal(pot._unit(a, norm), ref_unit(a, norm))
+        bits_equal(pot._unit(a, c), ref_unit(a, c))
+    for bad in (np.inf, -np.inf, np.nan, 1e308):
+        z = a.copy()
+        if n:
+            z[n // 2, 1] = bad
+            z[0, 0] = 1e308
+        with np.errstate(over="ignore", invalid="ignore"):
+            assert all_finite(z) == bool(np.isfinite(z).all())
+
+
+def test_metrics_sample_equals_the_plain_functions():
+    from testbed import load_scenario
+    from testbed.metrics import MetricsTracker
+    from testbed.protocol import make_controller
+
+    for n_keep in (5, 80):
+        sc = load_scenario("scenarios/case2.toml") if n_keep == 5 else None
+        if sc is None:
+            from testbed.bench import bench_scenario_dict
+            from testbed.scenario import parse_scenario
+            sc = parse_scenario(bench_scenario_dict(n_keep, 10))
+        ctrl = make_controller(sc)
+        tr = MetricsTracker(sc, keep_series=False)
+        rng = np.random.default_rng(3)
+        x, v = sc.positions0.copy(), sc.velocities0.copy()
+        for k in range(8):
+            st = SwarmState(x, v)
+            out = ctrl(st, k * sc.dt)
+            s = tr.observe(k, k * sc.dt, st, out, {})
+            assert s["formation_error"] == formation_error(x, sc.offsets)
+            assert s["velocity_error"] == velocity_error(v)
+            c = formation_centre(x, sc.offsets)
+            assert (s["centre_x"], s["centre_y"]) == (float(c[0]), float(c[1]))
+            sp = np.sqrt(np.einsum("ij,ij->i", v, v))
+            assert (s["speed_min"], s["speed_max"]) == (float(sp.min()), float(sp.max()))
+            assert s["min_separation"] == min_separation(x)
+            assert s["min_clearance"] == min_clearance(x, sc.radii, sc.obstacle_centers,
+                                                       sc.obstacle_radii)
+            assert s["goal_distance"] == float(np.linalg.norm(c - np.asarray(sc.target.position)))
+            assert s["weight_on_count"] == float(out.weight_on.sum())
+            x = x + rng.normal(0, 1.0, x.shape)
+            v = v + rng.normal(0, 0.5, v.shape)
+
+
+def test_simulation_is_deterministic_and_the_floor_matches_the_step():
+    from testbed.bench import bench_scenario_dict
+    from testbed.scenario import parse_scenario
+    from testbed.sim import simulate
+
+    sc = parse_scenario(bench_scenario_dict(150, 60))
+    a, b = simulate(sc), simulate(sc)
+    bits_equal(a.positions, b.positions), bits_equal(a.velocities, b.velocities)
+    assert {k: v for k, v in a.summary.items() if k not in ("wall_time", "realtime_factor")} \
+        == {k: v for k, v in b.summary.items() if k not in ("wall_time", "realtime_factor")}
+
+
+def test_control_law_with_the_escape_rule_active_equals_the_plain_form():
+    # two UAVs stopped in front of obstacles with their goals behind them: the escape rule
+    # starts after 2 s, and is released when the obstacle is no longer ahead
+    offsets = np.array([[0.0, 0.0], [0.0, 30.0], [0.0, 60.0]])
+    centers, radii = np.array([[40.0, 0.0], [40.0, 30.0]]), np.array([8.0, 8.0])
+    params = ProtocolParams(escape=True, right_hand_rule=True, kv=4.0)
+    topo = Topology(edges=((0, 1), (1, 2)), switches=())
+
+    def make():
+        return PaperProtocol(offsets=offsets, params=params, target=(80.0, 0.0),
+                             obstacle_centers=centers, obstacle_radii=radii, topology=topo)
+
+    fast, plain = make(), make()
+    rng = np.random.default_rng(9)
+    active = 0
+    for k in range(80):
+        t = 0.1 * k
+        x = np.array([[25.0, 0.01 * k], [25.0, 30.0], [0.0, 60.0]]) + (0.0 if k < 50 else 14.0)
+        v = rng.normal(0.0, 0.05, (3, 2))
+        out, want = fast(SwarmState(x, v), t), ref_control(plain, SwarmState(x, v), t)
+        bits_equal(out.u, want["u"], "u")
+        bits_equal(out.terms["escape"], want["terms"]["escape"], "escape")
+        bits_equal(out.escaping, want["escaping"], "escaping")
+        active += int(out.escaping.any())
+    assert 10 < active < 80
