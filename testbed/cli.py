@@ -210,7 +210,7 @@ def _prepare_out(out: Path, force: bool) -> None:
 def cmd_run(args) -> int:
     from .record import NullRecorder, RerunRecorder
     from .scenario import ScenarioError
-    from .sim import RunInterrupted, simulate, write_outputs
+    from .sim import StopRequest, simulate, write_outputs
 
     try:
         sc = _load(args, args.file)
@@ -227,15 +227,15 @@ def cmd_run(args) -> int:
         recorder = RerunRecorder(None if args.no_record else out / "run.rrd",
                                  spawn=args.spawn, connect=args.connect)
 
-    def on_term(signum, frame):
-        raise RunInterrupted(signum)
-
-    old = signal.signal(signal.SIGTERM, on_term)
+    # SIGINT / SIGTERM only record the request; the run stops at the next step boundary
+    stop = StopRequest()
+    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     progress = Progress(not args.quiet)
     try:
-        result = simulate(sc, recorder, progress=progress)
+        result = simulate(sc, recorder, progress=progress, stop=stop)
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
         progress.done()
     write_outputs(result, out)
     if args.plots and result.positions is not None:

@@ -482,5 +482,10 @@ class MetricsTracker:
             **extra,
         }
 
+    def truncate(self, m: int) -> None:
+        """Keep the first m samples of every series (a run stopped mid-sample)."""
+        for v in self.series.values():
+            del v[m:]
+
     def series_arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v, dtype=float) for k, v in self.series.items()}

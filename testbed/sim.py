@@ -36,6 +36,19 @@ class RunInterrupted(Exception):
         self.signum = signum
 
 
+class StopRequest:
+    """A stop asked for from outside (a signal handler): ``stop(signum, frame)`` only
+    records the signal; the run checks it between control steps and stops cleanly there.
+    (Raising from a signal handler instead can land inside a Pymunk callback, where the
+    exception is swallowed, or between writing a sample's outputs.)"""
+
+    def __init__(self):
+        self.signum = 0
+
+    def __call__(self, signum, frame=None) -> None:
+        self.signum = int(signum)
+
+
 @dataclass(frozen=True)
 class RunResult:
     """A finished (or stopped) run.
@@ -90,12 +103,26 @@ def substep_warnings(scenario) -> list[str]:
     return out
 
 
-def _blowup_message(k: int, t: float, out, state) -> str:
-    """Name the step, the UAV and the term that went non-finite."""
+def _blowup_message(k: int, t: float, out, state, prev=None, masses=None) -> str:
+    """Name the step, the UAV and the term that went non-finite.
+
+    prev: (ControlOutput, admissible acceleration) of the step before, to say what drove a
+    state that went non-finite inside the physics step.
+    """
     bad_state = ~np.isfinite(state.positions).all(axis=1) | ~np.isfinite(state.velocities).all(axis=1)
     if bad_state.any():
         i = int(np.argmax(bad_state))
-        return f"step {k} (t = {t:.6g} s): UAV{i + 1} state is non-finite"
+        msg = f"step {k} (t = {t:.6g} s): UAV{i + 1} state is non-finite"
+        if prev is not None:
+            p_out, p_acc = prev
+            mags = {name: float(np.abs(term[i]).max()) for name, term in p_out.terms.items()}
+            big = max(mags, key=mags.get)
+            force = masses[i] * p_acc[i] if masses is not None else p_acc[i]
+            cause = ("force = mass * acceleration overflowed" if not np.isfinite(force).all()
+                     else f"physics step from a force of {float(np.abs(force).max()):.3g} N")
+            msg += (f" after step {k - 1}: {cause}; largest control term there: '{big}' "
+                    f"({mags[big]:.3g} m/s^2)")
+        return msg
     for name in TERMS:
         term = out.terms.get(name)
         if term is None:
@@ -119,6 +146,7 @@ def simulate(
     respond: bool = True,
     progress=None,
     progress_every: int = 200,
+    stop: StopRequest | None = None,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
@@ -126,6 +154,7 @@ def simulate(
     or None. controller: a callable ``(state, t) -> ControlOutput`` (default: the paper's
     protocol). respond=False counts contacts without the engine pushing bodies apart.
     progress: optional callable ``(k, K)`` called every ``progress_every`` steps.
+    stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -154,11 +183,14 @@ def simulate(
     reached = -1  # last sample index observed
     prev_edges, prev_d0 = None, None
     began: list[ContactEvent] = []
+    prev = None  # (ControlOutput, accel) of the last control step, for blow-up messages
     # overflow is reported by the run itself (the first non-finite step), not as warnings
     errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
     errstate.__enter__()
     try:
         for k in range(K + 1):
+            if stop is not None and stop.signum:
+                raise RunInterrupted(stop.signum)
             t = k * dt
             state = world.read()
             out = ctrl(state, t)
@@ -179,7 +211,6 @@ def simulate(
             scalars = tracker.observe(k, t, state, out, flags)
             if pos is not None:
                 pos[k], vel[k] = state.positions, state.velocities
-            reached = k
             if recorder is not None:
                 recorder.log_step(StepFrame(
                     k=k, t=t, positions=state.positions, velocities=state.velocities, u=out.u,
@@ -187,17 +218,23 @@ def simulate(
                     scalars={key: scalars[key] for key in RECORDED_SCALARS},
                     contacts=tuple(began),
                 ))
+            reached = k  # sample k is in every output
             if not finite:
-                failure = "non-finite state: " + _blowup_message(k, t, out, state)
+                failure = "non-finite state: " + _blowup_message(
+                    k, t, out, state, prev, scenario.masses)
                 break
             if k == K:
                 completed = True
                 break
             began = world.advance(adm.accel, dt, S, k, t)
+            prev = (out, adm.accel)
             if progress is not None and k % progress_every == 0:
                 progress(k, K)
     except (KeyboardInterrupt, RunInterrupted) as exc:
+        # RunInterrupted comes between steps; a bare KeyboardInterrupt (library use with
+        # Python's default SIGINT handler) can land mid-sample: keep samples 0..reached
         signum = getattr(exc, "signum", 2)
+        tracker.truncate(reached + 1)
     finally:
         errstate.__exit__(None, None, None)
         if recorder is not None:

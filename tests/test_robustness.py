@@ -9,13 +9,13 @@ Acceptance (issue):
 - A run whose state becomes non-finite stops at the first bad step with exit 1, a message
   naming the step, the UAV and the term that blew up, and run.rrd and summary.json written
   up to that step.
-- Long runs stay flat (benchmarks/longrun.py; the slow test runs a shorter version).
+- Long runs stay flat (benchmarks/longrun.py, 1,000,000 steps in the slow test: ~3-4 min).
 
 The invariant, from sim.py: sample k is observed, then logged, then control step k
 advances the world. ``summary["steps"]`` is the last sample reached, so a run stopped
 after sample ``steps`` has samples 0..steps: ``steps + 1`` rows on every per-step entity
-of run.rrd and ``steps + 1`` rows in every array of series.npz. (Tests marked xfail below
-pin down interrupt positions where the package breaks this invariant: see their reasons.)
+of run.rrd and ``steps + 1`` rows in every array of series.npz, wherever the interrupt
+lands (the CLI's handlers only record the signal; the run stops between steps).
 """
 
 from __future__ import annotations
@@ -88,24 +88,17 @@ def _wait_until_running(proc: subprocess.Popen, rrd: Path, min_s: float = 3.0,
         time.sleep(0.05)
 
 
-KNOWN_LOG_WINDOW = ("known bug (see test_interrupt_before_the_sample_is_logged_...): the "
-                    "signal landed between `reached = k` and recorder.log_step(frame k)")
-KNOWN_OBSERVE_WINDOW = ("known bug (see test_interrupt_after_observe_...): the signal landed "
-                        "after tracker.observe(k) stored sample k, before `reached = k`")
 
 
 def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True,
                          real_signal: bool = False) -> dict:
     """Every output holds samples 0..steps, consistently. Returns the npz arrays.
 
-    real_signal: a signal at a random moment can hit one of the two windows pinned down
-    by the xfail tests below; such a run is reported as xfail (with the window), not as a
-    pass or a failure. Every other deviation fails."""
+    real_signal: the signal came at a random moment (the CLI's handlers only record it;
+    the run stops at the next step boundary, so no moment is special)."""
     if record:
         rrd = out / "run.rrd"
         counts = read_recording(rrd)
-        if real_signal and counts.get("world/uavs") == steps:
-            pytest.xfail(KNOWN_LOG_WINDOW + f" (steps {steps}, rows {steps})")
         for e in PER_STEP:
             assert counts.get(e) == steps + 1, (e, counts.get(e), steps)
         for m in METRICS:
@@ -116,9 +109,6 @@ def _check_outputs_up_to(out: Path, steps: int, n: int, record: bool = True,
         arrays = {k: z[k] for k in z.files}
     assert arrays["positions"].shape == (steps + 1, n, 2)
     assert arrays["velocities"].shape == (steps + 1, n, 2)
-    if real_signal and any(len(v) != steps + 1 for k, v in arrays.items()
-                           if k.startswith("series_")):
-        pytest.xfail(KNOWN_OBSERVE_WINDOW + f" (lengths {sorted({len(v) for v in arrays.values()})})")
     for k, v in arrays.items():
         assert len(v) == steps + 1, (k, len(v), steps)
     if record:
@@ -244,11 +234,6 @@ def test_interrupt_between_samples_keeps_every_output_consistent(tmp_path, monke
     assert {len(v) for v in result.series.values()} == {steps + 1}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG sim.py simulate(): `reached = k` is set before recorder.log_step(frame k); an "
-    "interrupt landing in between (StepFrame construction, log_step's conversions: ~5 % "
-    "of random SIGTERMs on case2) gives summary steps = k but only samples 0..k-1 in "
-    "run.rrd (rows == steps, not steps + 1)"))
 def test_interrupt_before_the_sample_is_logged_keeps_recording_and_steps_consistent(
         tmp_path, monkeypatch):
     k = 200
@@ -256,11 +241,6 @@ def test_interrupt_before_the_sample_is_logged_keeps_recording_and_steps_consist
     assert counts["world/uavs"] == result.summary["steps"] + 1
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG sim.py simulate(): tracker.observe(k) stores sample k in the series before "
-    "`reached = k`; an interrupt in between leaves series (and summary metrics) with "
-    "sample k while positions and steps stop at k - 1 (series.npz arrays of unequal "
-    "length; a mid-loop interrupt in observe's append loop even leaves them ragged)"))
 def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path, monkeypatch):
     k = 200
     result, counts = _interrupted_run(tmp_path, monkeypatch, "observe_end", k)
@@ -268,11 +248,6 @@ def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path,
     assert {len(v) for v in result.series.values()} == {len(result.positions)} == {steps + 1}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: a signal whose handler runs while Pymunk executes a Python collision callback "
-    "(World._begin_obs/_presolve_*/..., or an ffi.gc finalizer) raises inside a cffi "
-    "callback, where the exception is swallowed ('Exception ignored from cffi callback'): "
-    "the SIGTERM/Ctrl-C is lost and the run goes on to the end, exit 0"))
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)],
                          ids=["SIGTERM", "SIGINT"])
@@ -392,11 +367,6 @@ def test_state_blow_up_stops_at_the_first_non_finite_sample(tmp_path, capsys):
     assert bad[int(m[3]) - 1], "the UAV named is not one that went non-finite"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "GAP sim.py _blowup_message(): when the state itself is non-finite the message is "
-    "'UAVi state is non-finite': it names neither a control term nor the physics input "
-    "(here World.advance's force = mass * accel overflowed with every term finite); the "
-    "issue asks for the term that blew up"))
 def test_state_blow_up_names_what_blew_up(tmp_path, capsys):
     out = tmp_path / "o"
     main(["run", str(CASE2), "--out", str(out), "--quiet", "--no-record", *STATE_BLOW_UP])
@@ -409,9 +379,9 @@ def test_state_blow_up_names_what_blew_up(tmp_path, capsys):
 # ----------------------------------------------------------------------------- long runs
 @pytest.mark.slow
 def test_longrun_memory_stays_flat(tmp_path):
-    proc = subprocess.run([sys.executable, str(LONGRUN), "--steps", "200000"], cwd=tmp_path,
+    proc = subprocess.run([sys.executable, str(LONGRUN), "--steps", "1000000"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=3600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert report["steps"] == 200000 and report["completed"] is True
+    assert report["steps"] == 1000000 and report["completed"] is True
     assert report["ratio"] <= 1.10
