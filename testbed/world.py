@@ -111,8 +111,13 @@ class World:
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force.reshape(-1))
         self._write_forces = _force_writer(self.space, self._force_buf)
-        self._step_space = _space_stepper(self.space)
-        self._substep_fn = _substepper(self._write_forces, self._step_space)
+        write, step = self._write_forces, self.space.step
+
+        def substep(h: float) -> None:  # forces are cleared by every step: write them first
+            write()
+            step(h)
+
+        self._substep_fn = substep
         self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
         self._r_max = float(self.radii.max()) if self.n else 0.0
         self._closed_form: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
@@ -419,7 +424,6 @@ def _force_writer(space: pymunk.Space, buf: pb.Buffer):
         each(cspace, func, data)
         arr.num = n
 
-    write._native = (arr, n, each, cspace, func, data)
     return write
 
 
@@ -461,87 +465,6 @@ def _state_reader(space: pymunk.Space, fields, buf: pb.Buffer, n: int, public):
         return view[0]
 
     return read
-
-
-def _substepper(write, step):
-    """One substep: the batch force write, then the space step, as one call (the native
-    writer and stepper inlined when both are the prepared ones)."""
-    fw, fs = getattr(write, "_native", None), getattr(step, "_native", None)
-    if fw is None or fs is None:  # pragma: no cover - other pymunk builds
-        def substep(h: float) -> None:
-            write()
-            step(h)
-        return substep
-    arr, n, each, cspace, func, data = fw
-    space, cstep, checks, add_later, remove_later, post_step, removed = fs
-
-    def substep(h: float) -> None:
-        arr.num = 0
-        each(cspace, func, data)
-        arr.num = n
-        if checks:
-            space.step(h)
-            return
-        space._locked = True
-        try:
-            cstep(cspace, h)
-            if removed:
-                removed.clear()
-        finally:
-            space._locked = False
-        if add_later or remove_later or post_step:
-            _after_step(space)
-
-    return substep
-
-
-def _space_stepper(space: pymunk.Space):
-    """A function doing ``space.step(h)``: the same native ``cpSpaceStep`` with the Python
-    wrapper's bookkeeping done only when there is some (bodies to check, objects added or
-    removed during the step, post-step callbacks): this runs every substep. Falls back to
-    ``space.step`` if pymunk's internals differ."""
-    try:
-        cstep, cspace = pb.lib.cpSpaceStep, space._space
-        pending = (space._bodies_to_check, space._add_later, space._remove_later,
-                   space._post_step_callbacks)
-        removed = space._removed_shapes
-        if space.threaded:
-            raise TypeError("threaded space")
-    except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
-        return space.step
-    checks, add_later, remove_later, post_step = pending
-
-    def step(h: float) -> None:
-        if checks:
-            space.step(h)
-            return
-        space._locked = True
-        try:
-            cstep(cspace, h)
-            if removed:
-                removed.clear()
-        finally:
-            space._locked = False
-        if add_later or remove_later or post_step:
-            _after_step(space)
-
-    step._native = (space, cstep, checks, add_later, remove_later, post_step, removed)
-    return step
-
-
-def _after_step(space: pymunk.Space) -> None:  # pragma: no cover - the world adds nothing
-    """The rest of ``pymunk.Space.step`` after the native step."""
-    space.add(*space._add_later)
-    space._add_later.clear()
-    removed = set()
-    while space._remove_later:
-        to_remove, _ = space._remove_later.popitem()
-        if to_remove not in removed:
-            removed.add(to_remove)
-            space._remove(to_remove)
-    for key in space._post_step_callbacks:
-        space._post_step_callbacks[key](space)
-    space._post_step_callbacks.clear()
 
 
 def _segment_point_distance(a: np.ndarray, d: np.ndarray, c: np.ndarray):
