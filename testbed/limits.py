@@ -15,11 +15,14 @@ Pure numpy; per-UAV bounds are arrays so mixed fleets work.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .spatial import div_rows, mul_rows, row_norms2
+from .spatial import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
+
+_MINUS_PLUS = np.array([-1.0, 1.0])
 
 try:  # the ufunc np.clip calls, without its Python wrapper
     from numpy._core.umath import clip as _clip
@@ -65,42 +68,47 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 
 def _step_constants(lim: DynamicLimits, dt: float):
-    """(theta = max_turn_rate dt, turns never clamped, hover irrelevant, accel limited) of
-    one (limits, dt), computed once."""
+    """(theta = max_turn_rate dt, turns never clamped, hover irrelevant, accel limited,
+    the common theta or None) of one (limits, dt), computed once."""
     c = lim._cache.get(dt)
     if c is None:
         theta = lim.max_turn_rate * dt
+        same = len(theta) > 0 and bool(np.all(theta == theta[0]))
         c = lim._cache[dt] = (
             theta,
             bool(np.all(theta == np.inf)),  # |dpsi| > inf never holds
             bool(np.all(lim.hover_speed <= 0.0)),  # speed >= hover_speed unless speed is nan
             bool(np.isfinite(lim.max_accel).any()),
+            float(theta[0]) if same else None,  # one theta for all: theta[idx] is that value
         )
     return c
 
 
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
-               speed: np.ndarray | None = None) -> Admissible:
+               speed: np.ndarray | None = None, speed_min: float | None = None) -> Admissible:
     """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
 
     The heading change is measured as atan2(e x zc, e . zc) from the current heading e
     (wrap-free); a clamped turn rotates e by +-theta. A UAV at rest that may not hover
-    keeps heading +x (atan2(0, 0) = 0). ``speed``: |velocities| per row when the caller
-    has it (the same values this function would compute).
+    keeps heading +x (atan2(0, 0) = 0). ``speed``, ``speed_min``: |velocities| per row and
+    its minimum when the caller has them (the same values this function would compute).
 
     The operations are those of the component-wise form (ex = vx / s, ...), on (N, 2)
-    arrays where each element is the same product or quotient; the ``where`` guards are
-    skipped when no row needs them (their result is then the unguarded value).
+    arrays where each element is the same product, quotient or sum; the ``where`` guards
+    are skipped when no row needs them (their result is then the unguarded value).
     """
-    theta, turn_free, hover_free, accel_limited = _step_constants(lim, dt)
+    theta, turn_free, hover_free, accel_limited, theta0 = _step_constants(lim, dt)
     zc = velocities + u * dt
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))
+        speed_min = None
     n = len(speed)
-    moving = speed > 0.0
-    if np.count_nonzero(moving) == n:
+    if speed_min is None:
+        speed_min = float(amin(speed)) if n else math.inf
+    if speed_min > 0.0:  # every UAV moving (false for nan)
         e = div_rows(velocities, speed)
     else:
+        moving = speed > 0.0
         safe = np.where(moving, speed, 1.0)
         e = np.empty((n, 2))
         e[:, 0] = np.where(moving, velocities[:, 0] / safe, 1.0)
@@ -110,25 +118,35 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
         heading_clamped = np.zeros(n, dtype=bool)
     else:
         straight = e * zc  # ex zc_x, ey zc_y
-        dpsi = np.arctan2(ex * zc[:, 1] - ey * zc[:, 0], straight[:, 0] + straight[:, 1])
+        if n < COLUMNWISE_MIN:
+            crossed = e * zc[:, ::-1]  # ex zc_y, ey zc_x
+            cross = crossed[:, 0] - crossed[:, 1]
+        else:
+            cross = ex * zc[:, 1] - ey * zc[:, 0]
+        dpsi = np.arctan2(cross, straight[:, 0] + straight[:, 1])
         heading_clamped = np.abs(dpsi) > theta
         if not hover_free:
             heading_clamped &= speed >= lim.hover_speed
     zn = np.sqrt(row_norms2(zc))
-    zpos = zn > 0.0
-    if np.count_nonzero(zpos) == n:
+    if n and float(amin(zn)) > 0.0:
         h = div_rows(zc, zn)
     else:
+        zpos = zn > 0.0
         zsafe = np.where(zpos, zn, 1.0)
         h = np.empty((n, 2))
         h[:, 0] = np.where(zpos, zc[:, 0] / zsafe, ex)
         h[:, 1] = np.where(zpos, zc[:, 1] / zsafe, ey)
-    if np.count_nonzero(heading_clamped):
-        idx = np.nonzero(heading_clamped)[0]
-        th = np.copysign(theta[idx], dpsi[idx])
+    if not turn_free and np.count_nonzero(heading_clamped):
+        # e rotated by +-theta: [c ex - s ey, s ex + c ey], as [c ex, c ey] + [-(s ey), s ex]
+        idx = np.flatnonzero(heading_clamped)
+        th = np.copysign(theta0 if theta0 is not None else theta[idx], dpsi[idx])
         c, s = np.cos(th), np.sin(th)
-        h[idx, 0] = c * ex[idx] - s * ey[idx]
-        h[idx, 1] = s * ex[idx] + c * ey[idx]
+        ei = e.take(idx, axis=0)
+        turned = ei * c[:, None]
+        other = ei[:, ::-1] * s[:, None]
+        other *= _MINUS_PLUS
+        turned += other
+        h[idx] = turned
     q = zc * h
     proj = q[:, 0] + q[:, 1]
     s_new = _clip(proj, lim.min_speed, lim.max_speed)

@@ -282,6 +282,7 @@ class MetricsTracker:
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
         self._sep_list = _SeparationList()
+        self._all_i = self._all_r = None
         self._clear_list = _ClearanceList(
             ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree)
 
@@ -322,7 +323,10 @@ class MetricsTracker:
         all_surf = None if out is None else getattr(out, "all_obstacle_surf", None)
         if all_surf is not None and len(x) * len(self.obstacle_radii) <= 40_000:
             # every pair evaluated: min_clearance's brute force, the same bits
-            return float(amin(all_surf - self.radii[out.all_obstacle_i]))
+            ai = out.all_obstacle_i
+            if ai is not self._all_i:  # the UAV radius of every pair, once per pair list
+                self._all_i, self._all_r = ai, self.radii[ai]
+            return float(amin(all_surf - self._all_r))
         if len(x) * len(self.obstacle_radii) >= self.CLEARANCE_LIST_MIN:
             return self._clear_list(x)
         return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)

@@ -196,7 +196,8 @@ def simulate(
             out = ctrl(state, t)
             finite = all_finite(out.u) and world.state_finite()
             if k < K and finite:
-                adm = admissible(state.velocities, out.u, dt, lim, getattr(out, "speeds", None))
+                adm = admissible(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
+                                 getattr(out, "speed_min", None))
                 flags = {"heading_clamped": int(np.count_nonzero(adm.heading_clamped)),
                          "speed_clamped": int(np.count_nonzero(adm.speed_clamped))}
             else:

@@ -312,12 +312,14 @@ def test_admissible_equals_the_plain_form(seed):
         dict(max_turn_rate=rng.uniform(0.5, 4.0, n), hover_speed=rng.uniform(0, 3, n),
              max_accel=rng.uniform(2.0, 20.0, n)),
         dict(max_turn_rate=np.full(n, np.inf), hover_speed=np.zeros(n), max_accel=np.full(n, np.inf)),
+        dict(max_turn_rate=np.full(n, 0.3), hover_speed=np.full(n, 1.0), max_accel=np.full(n, 9.0)),
     ]
     for kw in kinds:
         lim = DynamicLimits(min_speed=rng.uniform(-1.0, 2.0, n), max_speed=rng.uniform(5.0, 12.0, n),
                             **kw)
-        for speed in (None, np.sqrt(np.einsum("ij,ij->i", v, v))):
-            got = admissible(v, u, 0.05, lim, speed)
+        sp = np.sqrt(np.einsum("ij,ij->i", v, v))
+        for speed, smin in ((None, None), (sp, None), (sp, float(sp.min()))):
+            got = admissible(v, u, 0.05, lim, speed, smin)
             want = ref_admissible(v, u, 0.05, lim)
             for a, b, name in zip((got.velocity, got.accel, got.heading_clamped, got.speed_clamped),
                                   want, ("velocity", "accel", "heading", "speed")):

@@ -385,3 +385,15 @@ def test_longrun_memory_stays_flat(tmp_path):
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["steps"] == 1000000 and report["completed"] is True
     assert report["ratio"] <= 1.10
+
+
+@pytest.mark.slow
+def test_longrun_memory_with_recording_stays_within_the_logging_buffer(tmp_path):
+    """Recording on: memory does not grow with the number of steps beyond the buffer
+    (the recorder flushes every 500 steps)."""
+    proc = subprocess.run([sys.executable, str(LONGRUN), "--steps", "100000", "--record"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=3600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["record"] is True and report["rrd_bytes"] > 1_000_000
+    assert report["ratio"] <= 1.10

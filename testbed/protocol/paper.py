@@ -25,7 +25,7 @@ import numpy as np
 
 from ..state import SwarmState
 from . import potentials as pot
-from .consensus import LaplacianOperator, edge_array, formation_edge_energy
+from .consensus import LaplacianOperator, edge_array
 from ..spatial import (ObstacleIndex, ObstaclePairList, PairList, amax, amin, asum, mul_rows,
                        row_norms2, rows, sub_row)
 
@@ -169,6 +169,12 @@ class PaperProtocol:
         self._sigma = np.zeros(self.n)
         self._not_escaping = np.zeros(self.n, dtype=bool)  # escaping without the rule
         self._not_escaping.flags.writeable = False
+        # the terms that are exactly zero (no target, no obstacle or UAV within reach) and
+        # weight_on without detections: shared read-only arrays
+        self._zero_term = np.zeros((self.n, 2))
+        self._zero_term.flags.writeable = False
+        self._no_weight = np.zeros(self.n, dtype=bool)
+        self._no_weight.flags.writeable = False
         # constants of the law, computed once
         self._d0_uncapped = self.d0_cap == math.inf  # min(d0, inf) is d0
         self._att_all = bool(self.att_mask.all())
@@ -238,8 +244,6 @@ class PaperProtocol:
         if len(e0):
             diff = rows(pf, e0) - rows(pf, e1)
             energy += 0.5 * p.k1 * float(asum(row_norms2(diff)))
-        else:
-            energy += 0.0
 
         # attraction
         dg = sqg = None
@@ -255,7 +259,7 @@ class PaperProtocol:
             energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
         else:
             att = None
-            terms["attraction"] = np.zeros((n, 2))
+            terms["attraction"] = self._zero_term
 
         # obstacles: variable weight + improved repulsion
         if p.detection_range is None:
@@ -284,9 +288,9 @@ class PaperProtocol:
             r_lo, r_hi = (float(reach.min()), float(reach.max())) if n else (math.inf, math.inf)
         oi, ok, surf, orel, odist = self._obstacle_pairs(x, reach, geometry=True, motion=motion,
                                                          reach_max=r_hi)
-        weight_on = np.zeros(n, dtype=bool)
         rep = esc = None
         if len(oi):
+            weight_on = np.zeros(n, dtype=bool)
             if p.detection_range is None:
                 weight_on[oi] = True  # every pair within reach = detect is detected
                 weight_count = int(np.count_nonzero(weight_on))
@@ -315,11 +319,11 @@ class PaperProtocol:
                     g = None if self.goals is None else self.goals[oi]
                     esc = self._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
         else:
-            weight_count = 0
+            weight_on, weight_count = self._no_weight, 0
             if p.escape:
                 self._escape_none(t)
-        terms["repulsion"] = rep if rep is not None else np.zeros((n, 2))
-        terms["escape"] = esc if esc is not None else np.zeros((n, 2))
+        terms["repulsion"] = rep if rep is not None else self._zero_term
+        terms["escape"] = esc if esc is not None else self._zero_term
 
         # other UAVs (sensed within d_safe, not the communication graph)
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
@@ -335,7 +339,7 @@ class PaperProtocol:
                 # for j, n_ji = -n_ij and perp_right(n_ji) = -right: both turn right
             coll = p.k4 * pot.scatter_difference(pi, pj, f_ij, n)
             energy += p.k4 * float(asum(u_pair))
-        terms["collision"] = coll if coll is not None else np.zeros((n, 2))
+        terms["collision"] = coll if coll is not None else self._zero_term
 
         # damping toward v0
         dv = sub_row(v, v0)
