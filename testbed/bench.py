@@ -117,12 +117,13 @@ def _time_floor(scenario, steps: int, warmup: int) -> float:
 
 
 def machine() -> str:
-    import pymunk
-    import rerun
+    """The machine and the stack's versions (no host name). Versions come from the
+    installed distributions, so this module imports neither pymunk nor rerun."""
+    from importlib.metadata import version
 
     return (f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
-            f"{platform.python_version()}, pymunk {pymunk.version}, rerun-sdk {rerun.__version__}, "
-            f"numpy {np.__version__}")
+            f"{platform.python_version()}, pymunk {version('pymunk')}, "
+            f"rerun-sdk {version('rerun-sdk')}, numpy {np.__version__}")
 
 
 def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=print) -> dict:

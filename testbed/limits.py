@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .spatial import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
+from .arrays import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
 
 _MINUS_PLUS = np.array([-1.0, 1.0])
 

@@ -20,7 +20,8 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .spatial import ObstacleIndex, _triu, amax, amin, row_norms2, rows, sub_row, uav_pairs
+from .arrays import amax, amin, row_norms2, rows, sub_row
+from .spatial import ObstacleIndex, _triu, uav_pairs
 
 SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",

@@ -25,7 +25,8 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
-from .spatial import ObstacleIndex, ObstaclePairList, PairList, row_norms2
+from .arrays import row_norms2
+from .spatial import ObstacleIndex, ObstaclePairList, PairList
 from .state import ContactEvent, SwarmState
 
 UAV_TYPE = 1

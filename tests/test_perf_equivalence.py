@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from testbed import spatial
+from testbed import arrays, spatial
 from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, min_clearance, min_separation, velocity_error)
@@ -426,11 +426,11 @@ def test_array_helpers_equal_numpy_forms(n):
     a = rng.normal(0, 1e3, (n, 2)) * rng.uniform(0, 2, (n, 1))
     c = rng.uniform(0.1, 5.0, n)
     b = rng.normal(0, 10.0, 2)
-    bits_equal(spatial.row_norms2(a), np.einsum("ij,ij->i", a, a))
-    bits_equal(spatial.mul_rows(a, c), a * c[:, None])
-    bits_equal(spatial.div_rows(a, c), a / c[:, None])
-    bits_equal(spatial.sub_row(a, b), a - b)
-    bits_equal(spatial.rows(a, np.arange(n)[::-1]), a[np.arange(n)[::-1]])
+    bits_equal(arrays.row_norms2(a), np.einsum("ij,ij->i", a, a))
+    bits_equal(arrays.mul_rows(a, c), a * c[:, None])
+    bits_equal(arrays.div_rows(a, c), a / c[:, None])
+    bits_equal(arrays.sub_row(a, b), a - b)
+    bits_equal(arrays.rows(a, np.arange(n)[::-1]), a[np.arange(n)[::-1]])
     if n:
         bits_equal(_mean0(a), a.mean(axis=0))
         bits_equal(formation_centre(a, a * 0.5), (a - a * 0.5).mean(axis=0))

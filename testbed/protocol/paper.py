@@ -26,8 +26,8 @@ import numpy as np
 from ..state import SwarmState
 from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array
-from ..spatial import (ObstacleIndex, ObstaclePairList, PairList, amax, amin, asum, mul_rows,
-                       row_norms2, rows, sub_row)
+from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
+from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
