@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from testbed import arrays, spatial
+from testbed import arrays
 from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, min_clearance, min_separation, velocity_error)
