@@ -223,20 +223,18 @@ def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,
     return float((best - radii).min())
 
 
-def _nanmax(a: float, b: float) -> float:
-    if math.isnan(a):
-        return b
-    if math.isnan(b):
-        return a
-    return max(a, b)
+def _nan_ignoring(pick):
+    """max / min of two floats where nan means "no value yet"."""
+    def f(a: float, b: float) -> float:
+        if math.isnan(a):
+            return b
+        if math.isnan(b):
+            return a
+        return pick(a, b)
+    return f
 
 
-def _nanmin(a: float, b: float) -> float:
-    if math.isnan(a):
-        return b
-    if math.isnan(b):
-        return a
-    return min(a, b)
+_nanmax, _nanmin = _nan_ignoring(max), _nan_ignoring(min)
 
 
 class MetricsTracker:
