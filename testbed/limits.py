@@ -80,6 +80,7 @@ def _step_constants(lim: DynamicLimits, dt: float):
             bool(np.all(lim.hover_speed <= 0.0)),  # speed >= hover_speed unless speed is nan
             bool(np.isfinite(lim.max_accel).any()),
             float(theta[0]) if same else None,  # one theta for all: theta[idx] is that value
+            np.array(float(dt)),  # dt as a 0-d array (no scalar conversion per operation)
         )
     return c
 
@@ -97,8 +98,8 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     arrays where each element is the same product, quotient or sum; the ``where`` guards
     are skipped when no row needs them (their result is then the unguarded value).
     """
-    theta, turn_free, hover_free, accel_limited, theta0 = _step_constants(lim, dt)
-    zc = velocities + u * dt
+    theta, turn_free, hover_free, accel_limited, theta0, dt0 = _step_constants(lim, dt)
+    zc = velocities + u * dt0
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))
         speed_min = None
@@ -128,17 +129,17 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
         if not hover_free:
             heading_clamped &= speed >= lim.hover_speed
     zn = np.sqrt(row_norms2(zc))
-    if n and float(amin(zn)) > 0.0:
+    zpos = zn > 0.0
+    if np.count_nonzero(zpos) == n:
         h = div_rows(zc, zn)
     else:
-        zpos = zn > 0.0
         zsafe = np.where(zpos, zn, 1.0)
         h = np.empty((n, 2))
         h[:, 0] = np.where(zpos, zc[:, 0] / zsafe, ex)
         h[:, 1] = np.where(zpos, zc[:, 1] / zsafe, ey)
     if not turn_free and np.count_nonzero(heading_clamped):
         # e rotated by +-theta: [c ex - s ey, s ex + c ey], as [c ex, c ey] + [-(s ey), s ex]
-        idx = np.flatnonzero(heading_clamped)
+        idx = heading_clamped.nonzero()[0]
         th = np.copysign(theta0 if theta0 is not None else theta[idx], dpsi[idx])
         c, s = np.cos(th), np.sin(th)
         ei = e.take(idx, axis=0)
@@ -154,4 +155,4 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
         s_new = _clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
     speed_clamped = s_new != proj
     vel = mul_rows(h, s_new)
-    return Admissible(vel, (vel - velocities) / dt, heading_clamped, speed_clamped)
+    return Admissible(vel, (vel - velocities) / dt0, heading_clamped, speed_clamped)

@@ -343,8 +343,10 @@ class MetricsTracker:
             sq = a - mean
             sq *= sq
             centre = mean[:2]
-            ef = math.sqrt(float(amax(sq[:, 0] + sq[:, 1])))
-            ev = math.sqrt(float(amax(sq[:, 2] + sq[:, 3])))
+            # |p_i - p_0|^2 and |zeta_i - zeta_mean|^2 (each the sum of its two squares, as
+            # row_norms2), then both maxima in one reduction
+            big = np.maximum.reduce(np.add.reduce(sq.reshape(-1, 2, 2), axis=2), axis=0)
+            ef, ev = math.sqrt(float(big[0])), math.sqrt(float(big[1]))
         else:
             centre = _mean0(pf)
             ef = _max_row_norm(sub_row(pf, centre))

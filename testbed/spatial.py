@@ -120,13 +120,22 @@ class PairList:
     With at most ``complete_max`` pairs in all, every pair is a candidate (no check, no
     rebuild) and each call also sets ``min_d2``, the smallest squared distance of all
     pairs (as the brute force computes it); ``min_d2`` is None otherwise.
+
+    ``gap_bound=True`` (for callers whose cutoff is mostly below every candidate's
+    distance, with ``motion``): the smallest candidate distance at the last evaluation,
+    less 2 x the motion since, bounds every candidate's distance from below; while that
+    bound exceeds the cutoff the call returns no pair without evaluating them.
     """
 
     MARGIN = 1e-9  # [m] safety margin of the non-original (relative, bound) criteria
 
-    def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0):
+    def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0,
+                 gap_bound: bool = False):
         self.cutoff = cutoff
         self.skin = float(skin)
+        self.gap_bound = gap_bound
+        self._gap = -math.inf  # lower bound of every candidate's distance now (gap_bound)
+        self.skipped = 0  # calls answered by the gap bound
         self.complete_max = int(complete_max)
         self.complete = False
         self.min_d2: float | None = None
@@ -171,6 +180,8 @@ class PairList:
     def __call__(self, positions: np.ndarray, cutoff: float | None = None, *,
                  motion: float | None = None, geometry: bool = False):
         cutoff = float(self.cutoff if cutoff is None else cutoff)
+        if self.gap_bound:
+            self._gap = -math.inf if motion is None else self._gap - 2.0 * motion - self.MARGIN
         if not self._valid(positions, cutoff, motion):
             n = len(positions)
             self.complete = n * (n - 1) // 2 <= self.complete_max
@@ -183,11 +194,16 @@ class PairList:
                 self._ci.flags.writeable = self._cj.flags.writeable = False
             self._ref = positions.copy()
             self._bound_abs = self._bound_rel = 0.0
+            self._gap = -math.inf
             self.builds += 1
         self.min_d2 = None
-        if len(self._ci):
+        if len(self._ci) and not self.complete and self._gap > cutoff + self.MARGIN:
+            self.skipped += 1  # every candidate still farther than the cutoff
+        elif len(self._ci):
             rel = rows(positions, self._ci) - rows(positions, self._cj)
             d2 = row_norms2(rel)
+            if self.gap_bound and motion is not None:
+                self._gap = math.sqrt(float(amin(d2)))
             if self.complete:
                 self.min_d2 = float(amin(d2))
                 if self.min_d2 > cutoff * cutoff:  # no pair within the cutoff
@@ -199,7 +215,7 @@ class PairList:
                 d = np.sqrt(d2)
                 return (self._ci, self._cj, d, rel) if geometry else (self._ci, self._cj, d)
             if kept:
-                idx = np.flatnonzero(keep)
+                idx = keep.nonzero()[0]
                 i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
                 return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
@@ -221,13 +237,21 @@ class ObstaclePairList:
     With at most ``complete_max`` UAV-obstacle pairs in all, every pair is a candidate (no
     check, no rebuild) and each call also sets ``all_i``, ``all_surf``: every pair's UAV
     and surface distance (as the brute force computes them); None otherwise.
+
+    ``gap_bound=True`` (with ``motion`` and ``reach_max``): the smallest candidate surface
+    distance at the last evaluation, less the motion since, bounds every candidate's from
+    below; while that bound exceeds reach_max the call returns no pair without evaluating.
     """
 
     MARGIN = 1e-9
 
-    def __init__(self, index: ObstacleIndex, skin: float = 2.0, complete_max: int = 0):
+    def __init__(self, index: ObstacleIndex, skin: float = 2.0, complete_max: int = 0,
+                 gap_bound: bool = False):
         self.index = index
         self.skin = float(skin)
+        self.gap_bound = gap_bound
+        self._gap = -math.inf
+        self.skipped = 0
         self.complete_max = int(complete_max)
         self.complete = False
         self.all_i: np.ndarray | None = None
@@ -264,6 +288,9 @@ class ObstaclePairList:
         if len(self.index) == 0 or n == 0:
             return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
                 else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        if self.gap_bound:
+            self._gap = -math.inf if motion is None or reach_max is None \
+                else self._gap - motion - self.MARGIN
         if not self._valid(positions, reach, motion, reach_max):
             m = len(self.index)
             self.complete = n * m <= self.complete_max
@@ -279,23 +306,26 @@ class ObstaclePairList:
             self._cr = self.index.radii[self._ck]
             self._ref = positions.copy()
             self._room = float(self._built.min()) if motion is not None else -math.inf
+            self._gap = -math.inf
             self.builds += 1
         self.all_i = self.all_surf = None
-        if len(self._ci):
+        if len(self._ci) and not self.complete and self._gap > -math.inf \
+                and self._gap > reach_max + self.MARGIN:
+            self.skipped += 1  # every candidate still beyond every reach
+        elif len(self._ci):
             rel = rows(positions, self._ci) - self._cc
             dist = np.sqrt(row_norms2(rel))
             surf = dist - self._cr
+            if self.gap_bound and motion is not None and reach_max is not None:
+                self._gap = float(amin(surf))
             if self.complete:
                 self.all_i, self.all_surf = self._ci, surf
-            if reach_max is None or not float(amin(surf)) > reach_max:
-                keep = surf <= reach[self._ci]
-            else:  # every candidate beyond every reach
-                keep = None
-            kept = 0 if keep is None else np.count_nonzero(keep)
+            keep = surf <= reach[self._ci]
+            kept = np.count_nonzero(keep)
             if kept == len(surf):
                 return (self._ci, self._ck, surf, rel, dist) if geometry else (self._ci, self._ck, surf)
             if kept:
-                idx = np.flatnonzero(keep)
+                idx = keep.nonzero()[0]
                 i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
                 return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \

@@ -9,6 +9,7 @@ exactly the same numbers: ``assert_array_equal`` and ``==``, not approximate equ
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -260,6 +261,7 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
             bits_equal(getattr(out, key), want[key], key)
         assert out.energy == want["energy"] or (math.isnan(out.energy) and math.isnan(want["energy"]))
         assert out.obstacle_horizon == want["obstacle_horizon"]
+        assert set(vars(out)) == {f.name for f in dataclasses.fields(out)}  # every field set
         assert out.weight_count == int(want["weight_on"].sum())
         seen_obstacles += int(len(want["obstacle_i"]) > 0)
         seen_pairs += int(len(want["pair_i"]) > 0)
@@ -523,3 +525,53 @@ def test_control_law_with_the_escape_rule_active_equals_the_plain_form():
         bits_equal(out.escaping, want["escaping"], "escaping")
         active += int(out.escaping.any())
     assert 10 < active < 80
+
+
+def test_control_law_with_arrays_reused_in_place_by_the_caller():
+    # the neighbour lists' motion bound must not be fooled by a caller moving its arrays
+    rng = np.random.default_rng(21)
+    n = 60
+    x = rng.uniform(0, 80, (n, 2))
+    v = rng.normal(0, 2, (n, 2))
+    offsets = np.zeros((n, 2))
+    centers, radii = rng.uniform(0, 80, (6, 2)), rng.uniform(1, 3, 6)
+    kw = dict(offsets=offsets, params=ProtocolParams(), target=(200.0, 40.0),
+              obstacle_centers=centers, obstacle_radii=radii)
+    fast, plain = PaperProtocol(**kw), PaperProtocol(**kw)
+    for k in range(15):
+        out = fast(SwarmState(x, v), 0.0)
+        want = ref_control(plain, SwarmState(x, v), 0.0)
+        bits_equal(out.u, want["u"], "u")
+        bits_equal(out.pair_i, want["pair_i"], "pairs")
+        bits_equal(out.obstacle_i, want["obstacle_i"], "obstacles")
+        x += rng.normal(0, 4.0, (n, 2))  # in place, far
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed):
+    # small cutoffs far below the candidates' distances: the gap bound answers most calls
+    rng = np.random.default_rng(seed)
+    n = 300  # a jittered grid, 10 m apart, obstacles between the rows
+    x = np.stack(np.meshgrid(np.arange(20.0), np.arange(15.0)), -1).reshape(-1, 2) * 10.0
+    x = x + rng.uniform(-1.0, 1.0, x.shape)
+    centers = rng.uniform(0, 190, (30, 2))
+    centers[:, 1] = np.floor(centers[:, 1] / 10.0) * 10.0 + 5.0
+    index = ObstacleIndex(centers, rng.uniform(0.5, 2.0, 30))
+    plist, olist = PairList(skin=8.0, gap_bound=True), ObstaclePairList(index, skin=8.0, gap_bound=True)
+    v = rng.normal(0, 0.05, (n, 2)) + (0.3, 0.0)
+    prev = x
+    for step in range(120):
+        moved = math.sqrt(float(np.einsum("ij,ij->i", x - prev, x - prev).max()))
+        cutoff = 1.0 + 0.5 * math.sin(step / 3.0)
+        i, j, _ = plist(x, cutoff, motion=moved)
+        fi, fj = ref_uav_pairs(x, cutoff)
+        bits_equal(i, fi), bits_equal(j, fj)
+        reach = 0.5 + rng.uniform(0.0, 0.6, n)
+        oi, ok, surf = olist(x, reach, motion=moved, reach_max=float(reach.max()))
+        fi, fk = ref_near(x, index.centers, index.radii, reach)
+        bits_equal(oi, fi), bits_equal(ok, fk)
+        prev = x
+        x = x + v
+        if step % 40 == 39:
+            v = rng.normal(0, 0.3, (n, 2))
+    assert plist.skipped > 10 and olist.skipped > 10

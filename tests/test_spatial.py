@@ -38,3 +38,45 @@ def test_obstacle_pair_list_equals_fresh_search_while_points_move():
         np.testing.assert_allclose(surf, want, rtol=0, atol=1e-12)
         x = x + 0.2 * v
     assert 1 < olist.builds < 60
+
+
+def _max_motion(a, b):
+    return float(np.sqrt(((a - b) ** 2).sum(axis=1).max()))
+
+
+def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff():
+    # two sparse grids closing on each other: far apart at first (calls answered by the bound),
+    # then pairs come within the cutoff and must all be found
+    rng = np.random.default_rng(9)
+    a = np.array([(5.0 * c, 5.0 * r) for c in range(4) for r in range(5)])  # spaced 5 m
+    x = np.concatenate((a, a + [40.0, 1.0]))
+    v = np.concatenate((np.tile([0.5, 0.0], (20, 1)), np.tile([-0.5, 0.0], (20, 1))))
+    plist = PairList(skin=30.0, gap_bound=True)
+    x_prev, found = None, 0
+    for step in range(80):
+        motion = None if x_prev is None else _max_motion(x, x_prev)
+        i, j, d = plist(x, 1.5, motion=motion)
+        fi, fj = uav_pairs(x, 1.5)
+        np.testing.assert_array_equal(i, fi)
+        np.testing.assert_array_equal(j, fj)
+        found += len(fi)
+        x_prev, x = x, x + v + rng.normal(0, 0.01, x.shape)
+    assert plist.skipped > 5 and found > 0
+
+
+def test_obstacle_pair_list_gap_bound_skips_only_while_every_obstacle_is_beyond_reach():
+    rng = np.random.default_rng(10)
+    x = rng.uniform(0, 10, (30, 2))
+    index = ObstacleIndex(np.array([[40.0, 5.0], [45.0, 2.0]]), np.array([2.0, 1.0]))
+    olist = ObstaclePairList(index, skin=40.0, gap_bound=True)
+    x_prev, found = None, 0
+    for step in range(80):
+        motion = None if x_prev is None else _max_motion(x, x_prev)
+        reach = 1.0 + 0.5 * rng.uniform(size=len(x))
+        i, k, surf = olist(x, reach, motion=motion, reach_max=1.5)
+        fi, fk = index.near(x, reach)
+        np.testing.assert_array_equal(i, fi)
+        np.testing.assert_array_equal(k, fk)
+        found += len(fi)
+        x_prev, x = x, x + [0.6, 0.0] + rng.normal(0, 0.01, x.shape)
+    assert olist.skipped > 5 and found > 0

@@ -96,8 +96,15 @@ class LaplacianOperator:
         CSR: the routine ``matrix @ values`` ends in (scipy's csr_matvecs into zeros),
         called directly, without scipy's dispatch layers."""
         m = self.matrix
-        if isinstance(m, np.ndarray) or _csr_matvecs is None or values.ndim != 2 \
-                or values.dtype != np.float64 or m.dtype != np.float64:
+        if isinstance(m, np.ndarray):
+            # np.dot and @ of two C-ordered float matrices are the same BLAS gemm call;
+            # np.dot has the shorter way there
+            if m.dtype == np.float64 and values.dtype == np.float64 and values.ndim == 2 \
+                    and m.flags.c_contiguous and values.flags.c_contiguous:
+                return np.dot(m, values)
+            return m @ values
+        if _csr_matvecs is None or values.ndim != 2 or values.dtype != np.float64 \
+                or m.dtype != np.float64:
             return m @ values
         n, k = values.shape
         out = np.zeros((m.shape[0], k))

@@ -75,6 +75,17 @@ class ControlOutput:
     all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
 
 
+_new = object.__new__
+
+
+def _control_output(**values) -> ControlOutput:
+    """ControlOutput(**values) for values of every field: the same frozen instance, built
+    without the dataclass __init__'s object.__setattr__ per field (it runs every step)."""
+    out = _new(ControlOutput)
+    out.__dict__.update(values)
+    return out
+
+
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
     """d0_i = d0_min + k0 s_i, eq. (7). (N,) [m]."""
     return d0_min + k0 * speeds
@@ -179,8 +190,21 @@ class PaperProtocol:
         self._d0_uncapped = self.d0_cap == math.inf  # min(d0, inf) is d0
         self._att_all = bool(self.att_mask.all())
         self._v0 = None if params.v0.rotating else params.v0.at(0.0)
-        if self._v0 is not None:
+        if self._v0 is not None:  # constant v0 as a full (N, 2) array: zeta - v0 row by row
+            self._v0 = np.tile(self._v0, (self.n, 1))
             self._v0.flags.writeable = False
+        # the gains as 0-d arrays: the same float64 products, without numpy's conversion of
+        # a Python float operand on every call
+        c = {name: np.array(float(getattr(params, name))) for name in
+             ("d0_min", "k0", "k3", "epsilon")}
+        self._c_d0_min, self._c_k0 = c["d0_min"], c["k0"]
+        self._c_k3 = c["k3"]
+        self._c_neg_k1 = np.array(-float(params.k1))
+        self._c_neg_eps = np.array(-float(params.epsilon))
+        self._c_half_eps = np.array(0.5 * params.epsilon)
+        self._c_neg_kv = np.array(-float(params.kv))
+        self._c_cap = np.array(float(self.d0_cap))
+        self._c_zero = np.array(0.0)
         self._detect = (None if params.detection_range is None
                         else np.full(self.n, float(params.detection_range)))
 
@@ -227,8 +251,8 @@ class PaperProtocol:
         x, v = state.positions, state.velocities
         n = self.n
         speeds = np.sqrt(row_norms2(v))
-        d0 = influence_distance(speeds, p.d0_min, p.k0)
-        d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self.d0_cap)
+        d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
+        d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
         edges = self.edges_at(t)
         v0 = self._v0 if self._v0 is not None else p.v0.at(t)
         terms: dict[str, np.ndarray] = {}
@@ -239,7 +263,7 @@ class PaperProtocol:
         # as p^T L p, which cancels catastrophically near the formation)
         lap, e0, e1 = self._edge_data(edges)
         pf = x - self.offsets
-        cons = lap.product(pf) * (-p.k1)
+        cons = lap.product(pf) * self._c_neg_k1
         terms["consensus"] = cons
         if len(e0):
             diff = rows(pf, e0) - rows(pf, e1)
@@ -249,13 +273,13 @@ class PaperProtocol:
         dg = sqg = None
         if self.goals is not None:
             dg = x - self.goals
-            f_att = -p.epsilon * dg
+            f_att = self._c_neg_eps * dg  # -epsilon (xi - g)
             if not self._att_all:
                 f_att[~self.att_mask] = 0.0
-            att = p.k3 * f_att
+            att = self._c_k3 * f_att
             terms["attraction"] = att
             sqg = row_norms2(dg)
-            u_att = 0.5 * p.epsilon * sqg
+            u_att = self._c_half_eps * sqg
             energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
         else:
             att = None
@@ -274,7 +298,7 @@ class PaperProtocol:
             xp = self._x_prev
             if xp is not None and xp.shape == x.shape and n:
                 motion = math.sqrt(float(amax(row_norms2(x - xp))))
-        self._x_prev = x
+        self._x_prev = x.copy()  # (a copy: the caller may reuse its arrays)
         s_min = float(amin(speeds)) if n else math.nan
         s_max = float(amax(speeds)) if n else math.nan
         if p.detection_range is None and p.k0 >= 0.0:
@@ -293,11 +317,9 @@ class PaperProtocol:
             weight_on = np.zeros(n, dtype=bool)
             if p.detection_range is None:
                 weight_on[oi] = True  # every pair within reach = detect is detected
-                weight_count = int(np.count_nonzero(weight_on))
             else:
-                detected = surf <= detect[oi]
-                weight_on[oi[detected]] = True
-                weight_count = int(np.count_nonzero(weight_on))
+                weight_on[oi[surf <= detect[oi]]] = True
+            weight_count = int(np.count_nonzero(weight_on))
             d0_pair = d0_eff[oi]
             if dg is None:
                 to_goal = d_goal = None
@@ -342,13 +364,13 @@ class PaperProtocol:
         terms["collision"] = coll if coll is not None else self._zero_term
 
         # damping toward v0
-        dv = sub_row(v, v0)
-        damp = -p.kv * dv
+        dv = v - v0 if self._v0 is not None else sub_row(v, v0)
+        damp = self._c_neg_kv * dv
         terms["damping"] = damp
         energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
 
         # u = the terms summed in TERMS order from zeros
-        u = cons + rep if rep is not None else cons + 0.0  # rep (a bincount) is never -0.0
+        u = cons + rep if rep is not None else cons + self._c_zero  # rep (a bincount) is never -0.0
         if att is not None:
             u += att
         if coll is not None:
@@ -356,7 +378,7 @@ class PaperProtocol:
         u += damp
         if esc is not None:
             u += esc
-        return ControlOutput(
+        return _control_output(
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
             escaping=self._escaping.copy() if p.escape else self._not_escaping,
