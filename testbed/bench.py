@@ -151,7 +151,8 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
             kn = max(3, min(k, int(2000 / n)))
             scn = parse_scenario(bench_scenario_dict(n, kn + 2), source=f"<bench {n}>",
                                  limits=_big_limits())
-            naive = _time_loop(scn, 1, controller=naive_cls(scn))
+            naive = statistics.median(_time_loop(scn, 1, controller=naive_cls(scn))
+                                      for _ in range(repeats))
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         row = {
             "n": n, "substeps": sc.resolved_substeps, "obstacles": len(sc.obstacles),
@@ -170,6 +171,88 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
         f.unlink()
     os.rmdir(tmp)
     return {"machine": machine(), "results": results}
+
+
+# where the time goes: cProfile's own time grouped by the part of the step it belongs to
+# (matched on the function's file, first match wins)
+PROFILE_GROUPS = (
+    ("protocol", ("testbed/protocol/",)),
+    ("neighbour lists", ("testbed/spatial.py",)),
+    ("limits", ("testbed/limits.py",)),
+    ("world + audit", ("testbed/world.py",)),
+    ("engine (pymunk)", ("pymunk",)),
+    ("metrics", ("testbed/metrics.py",)),
+    ("recording", ("testbed/record.py", "rerun")),
+    ("loop (sim)", ("testbed/sim.py",)),
+    ("array helpers", ("testbed/arrays.py",)),
+)
+
+
+def _group_of(filename: str, name: str) -> str:
+    path = filename.replace(os.sep, "/")
+    for group, keys in PROFILE_GROUPS:
+        if any(k in path or k in name for k in keys):
+            return group
+    if "scipy" in path or "scipy" in name:
+        return "scipy"
+    if "numpy" in path or "numpy" in name or "ufunc" in name or "ndarray" in name:
+        return "numpy (called directly)"
+    return "other"
+
+
+def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> dict:
+    """cProfile of the full step (recording on) for the bench scenario of size n: the
+    ``steps`` control steps after ``warmup``, and the recording's close (set-up is left
+    out). Own time per part of the step, and the ``top`` functions by own time. The
+    profiler's overhead inflates small calls, so the shares are indicative; the table's
+    times are not profiled."""
+    import cProfile
+    import pstats
+
+    from .record import RerunRecorder
+    from .sim import simulate
+
+    sc = parse_scenario(bench_scenario_dict(n, steps + warmup), source=f"<bench {n}>",
+                        limits=_big_limits())
+    tmp = tempfile.mkdtemp(prefix="testbed-profile-")
+    rrd = Path(tmp) / "profile.rrd"
+    prof = cProfile.Profile()
+
+    def start(k, total):  # from the end of step `warmup` on, to the recording's close
+        if k == warmup:
+            prof.enable()
+
+    simulate(sc, keep_trajectory=False, keep_series=False, recorder=RerunRecorder(rrd),
+             progress=start, progress_every=1)
+    prof.disable()
+    rrd.unlink(missing_ok=True)
+    os.rmdir(tmp)
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tottime, cumtime, callers)
+    total = sum(v[2] for v in stats.values()) or 1.0
+    groups: dict[str, float] = {}
+    rows_ = []
+    for (filename, line, name), (_, ncalls, tottime, _, _) in stats.items():
+        g = _group_of(filename, name)
+        groups[g] = groups.get(g, 0.0) + tottime
+        where = f"{Path(filename).name}:{line}" if line else "~"
+        rows_.append((tottime, ncalls, f"{where}({name})"))
+    rows_.sort(reverse=True)
+    return {
+        "n": n, "steps": steps, "profiled_us_per_step": total / steps * 1e6,
+        "groups": {g: t / total for g, t in sorted(groups.items(), key=lambda kv: -kv[1])},
+        "top": [{"function": f, "calls_per_step": c / steps, "share": t / total}
+                for t, c, f in rows_[:top]],
+    }
+
+
+def _profile_text(p: dict) -> str:
+    lines = [f"profile N={p['n']} ({p['steps']} steps, {p['profiled_us_per_step']:.0f} us per "
+             f"step under cProfile), own time by part of the step:"]
+    lines += [f"  {g:<26} {share:6.1%}" for g, share in p["groups"].items()]
+    lines.append("  top functions by own time:")
+    lines += [f"  {t['share']:6.1%} {t['calls_per_step']:7.1f}/step  {t['function']}"
+              for t in p["top"]]
+    return "\n".join(lines)
 
 
 def _big_limits():
@@ -200,6 +283,12 @@ def main_bench(args) -> int:
     print(HEADER)
     doc = run_bench(sizes, steps=steps, repeats=repeats, warmup=warmup)
     print(f"machine: {doc['machine']}")
+    if getattr(args, "profile", None):
+        doc["profiles"] = []
+        for n in args.profile:
+            prof = profile_size(n, steps=40 if args.quick else 300)
+            doc["profiles"].append(prof)
+            print(_profile_text(prof))
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
     sys.stdout.flush()

@@ -377,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="runs per measurement (median)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    p.add_argument("--profile", type=_int_list, metavar="N[,N...]",
+                   help="also profile the full step at these sizes (cProfile: own time by "
+                        "part of the step, top functions)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("list", help="print the bundled scenarios")

@@ -43,3 +43,17 @@ def test_naive_baseline_flies_the_same_trajectory():
     fast = simulate(sc)
     naive = simulate(sc, controller=load_naive()(sc))
     np.testing.assert_allclose(naive.positions, fast.positions, rtol=0, atol=1e-9)
+
+
+def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--profile", "5", "--json", str(out)]) == 0
+    (prof,) = json.loads(out.read_text())["profiles"]
+    assert prof["n"] == 5 and prof["steps"] == 40 and prof["profiled_us_per_step"] > 0
+    groups = prof["groups"]
+    assert abs(sum(groups.values()) - 1.0) < 1e-9
+    for part in ("protocol", "limits", "world + audit", "engine (pymunk)", "metrics",
+                 "recording"):
+        assert groups.get(part, 0.0) > 0.0, part  # every part of the step is seen
+    assert 0 < len(prof["top"]) <= 12
+    assert "own time by part of the step" in capsys.readouterr().out
