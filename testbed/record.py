@@ -70,7 +70,6 @@ Read back without a viewer with :func:`read_recording` and :func:`read_positions
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import threading
@@ -524,18 +523,20 @@ class RerunRecorder:
             if frame.weight_on is None
             else np.array(frame.weight_on, dtype=bool).reshape(-1)
         )
-        d0 = (
-            np.zeros(n, dtype=np.float32)
-            if frame.d0 is None
-            else np.broadcast_to(np.asarray(frame.d0, dtype=np.float32), (n,)).copy()
-        )
+        if frame.d0 is None:
+            d0 = np.zeros(n, dtype=np.float32)
+        else:  # a fresh float32 (N,) array; a scalar d0 holds for every UAV
+            d0 = np.array(frame.d0, dtype=np.float32)
+            if d0.shape != (n,):
+                d0 = np.full(n, d0, dtype=np.float32) if d0.size == 1 else d0.reshape(n)
         scal = frame.scalars or {}
         if self._metric_names is None:
             self._metric_names = tuple(scal)
             self._metric_set = frozenset(scal)
             self._log_metric_names()
-        get = scal.get
-        vals = tuple(math.nan if (v := get(m)) is None else float(v) for m in self._metric_names)
+        # the values as given (None: not defined at this step); made floats, None -> nan,
+        # for the whole buffer at once when it is sent
+        vals = tuple(map(scal.get, self._metric_names))
         if not self._metric_set.issuperset(scal):
             self._warn_new_metrics(scal, frame)
         contacts = tuple(frame.contacts) if frame.contacts else ()
@@ -631,17 +632,22 @@ class RerunRecorder:
 
         def links() -> _Send:
             n_edges = np.fromiter((len(b[4]) for b in buf), dtype=np.int64, count=m)
-            # link end points, gathered step by step from that step's positions, an (x, y)
-            # pair moved as one 8-byte item: (sum E, 2) int64 -> (sum E, 2, 2) float32
-            ends = np.empty((int(n_edges.sum()), 2), dtype=np.int64)
+            # link end points gathered from each step's positions, an (x, y) pair moved as
+            # one 8-byte item: (sum E, 2) int64 -> (sum E, 2, 2) float32
             xy = pos.view(np.int64).reshape(-1)
-            row = 0
-            for i, b in enumerate(buf):
-                e = b[4]
-                if len(e):
-                    start = first[i]
-                    np.take(xy[start : start + n_pts[i]], e, out=ends[row : row + len(e)])
-                    row += len(e)
+            e0 = buf[0][4]
+            if all(b[4] is e0 for b in buf) and bool(np.all(n_pts == n_pts[0])):
+                # one topology and swarm size throughout: one gather for all the steps
+                ends = np.take(xy.reshape(m, int(n_pts[0])), e0, axis=1).reshape(-1, 2)
+            else:
+                ends = np.empty((int(n_edges.sum()), 2), dtype=np.int64)
+                row = 0
+                for i, b in enumerate(buf):
+                    e = b[4]
+                    if len(e):
+                        start = first[i]
+                        np.take(xy[start : start + n_pts[i]], e, out=ends[row : row + len(e)])
+                        row += len(e)
             seg = ends.view(np.float32).reshape(-1, 2, 2)
             return (
                 ENTITIES["links"],

@@ -173,6 +173,11 @@ def test_variable_length_rows(recording):
     np.testing.assert_allclose(np.array(strips[SWITCH][0]), p[[0, 2]], rtol=1e-6)
     p = positions(3)
     np.testing.assert_allclose(np.array(strips[3]), p[EDGES_A], rtol=1e-6)
+    # every step's links, in flushes with one topology throughout and with a switch
+    assert sorted(strips) == list(range(K))
+    for k, got in strips.items():
+        want = positions(k)[EDGES_A if k < SWITCH else EDGES_B].astype(np.float32)
+        np.testing.assert_array_equal(np.array(got, dtype=np.float32), want, err_msg=str(k))
 
 
 def test_velocity_arrows(recording):
