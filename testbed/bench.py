@@ -8,7 +8,7 @@ process, per control step, as the median over repeats after a warm-up:
 - ``floor``: the bare engine on the same bodies: batch read, then substeps x (batch force
   write + ``space.step``); no control law (``World.floor_step``);
 - ``full``: the complete step (protocol, limits, world, contact ledger and audit,
-  metrics) with recording to a file;
+  metrics) with recording to a file, timed to the recording's close (its last flush);
 - ``norecord``: the same without recording;
 - ``naive``: the same loop with the plain per-UAV Python-loop protocol of
   ``benchmarks/naive_protocol.py`` as the controller (N <= 1000; the tests check it gives
@@ -86,19 +86,25 @@ def load_naive():
     return mod.NaiveProtocol
 
 
-def _time_loop(scenario, warmup: int, **kw) -> float:
-    """Seconds per control step of simulate() after ``warmup`` steps (progress stamps)."""
+def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
+    """Seconds per control step of simulate() after ``warmup`` steps, to its return: the
+    recorder's closing flush (it holds the last steps' columns and waits for Rerun's
+    writer) is part of the cost. The warm-up's samples are flushed before the clock
+    starts."""
     from .sim import simulate
 
     stamps: list[tuple[int, float]] = []
 
     def stamp(k, total):
+        if k == warmup and recorder is not None:
+            recorder.flush()
         stamps.append((k, time.perf_counter()))
 
-    simulate(scenario, keep_trajectory=False, keep_series=False, progress=stamp,
-             progress_every=1, **kw)
-    (k0, t0), (k1, t1) = stamps[min(warmup, len(stamps) - 2)], stamps[-1]
-    return (t1 - t0) / max(k1 - k0, 1)
+    simulate(scenario, recorder=recorder, keep_trajectory=False, keep_series=False,
+             progress=stamp, progress_every=1, **kw)
+    t_end = time.perf_counter()
+    k0, t0 = stamps[min(warmup, len(stamps) - 1)]
+    return (t_end - t0) / max(scenario.n_steps - k0, 1)
 
 
 def _time_floor(scenario, steps: int, warmup: int) -> float:
@@ -210,12 +216,20 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     import pstats
 
     from .record import RerunRecorder
-    from .sim import simulate
+    from .sim import STAGES, simulate
 
     sc = parse_scenario(bench_scenario_dict(n, steps + warmup), source=f"<bench {n}>",
                         limits=_big_limits())
     tmp = tempfile.mkdtemp(prefix="testbed-profile-")
     rrd = Path(tmp) / "profile.rrd"
+    # unprofiled: wall time per part of the step, over the whole run (set-up excluded)
+    times: dict[str, float] = {}
+    res = simulate(sc, keep_trajectory=False, keep_series=False, recorder=RerunRecorder(rrd),
+                   stage_times=times)
+    k = res.summary["steps"] + 1  # samples observed
+    stages = {stage: times.get(stage, 0.0) / k * 1e6 for stage in STAGES}
+    floor = _time_floor(sc, min(steps, 200), warmup) * 1e6
+    rrd.unlink(missing_ok=True)
     prof = cProfile.Profile()
 
     def start(k, total):  # from the end of step `warmup` on, to the recording's close
@@ -238,7 +252,8 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
         rows_.append((tottime, ncalls, f"{where}({name})"))
     rows_.sort(reverse=True)
     return {
-        "n": n, "steps": steps, "profiled_us_per_step": total / steps * 1e6,
+        "n": n, "steps": steps, "stages_us": stages, "floor_us": floor,
+        "profiled_us_per_step": total / steps * 1e6,
         "groups": {g: t / total for g, t in sorted(groups.items(), key=lambda kv: -kv[1])},
         "top": [{"function": f, "calls_per_step": c / steps, "share": t / total}
                 for t, c, f in rows_[:top]],
@@ -246,8 +261,11 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
 
 
 def _profile_text(p: dict) -> str:
-    lines = [f"profile N={p['n']} ({p['steps']} steps, {p['profiled_us_per_step']:.0f} us per "
-             f"step under cProfile), own time by part of the step:"]
+    lines = [f"stages N={p['n']} (wall time per control step, not profiled; the engine's "
+             f"floor is {p['floor_us']:.1f} us of 'world'):"]
+    lines += [f"  {stage:<26} {us:9.1f} us" for stage, us in p["stages_us"].items()]
+    lines.append(f"profile N={p['n']} ({p['steps']} steps, {p['profiled_us_per_step']:.0f} us "
+                 f"per step under cProfile), own time by part of the step:")
     lines += [f"  {g:<26} {share:6.1%}" for g, share in p["groups"].items()]
     lines.append("  top functions by own time:")
     lines += [f"  {t['share']:6.1%} {t['calls_per_step']:7.1f}/step  {t['function']}"

@@ -636,8 +636,10 @@ class RerunRecorder:
             # one 8-byte item: (sum E, 2) int64 -> (sum E, 2, 2) float32
             xy = pos.view(np.int64).reshape(-1)
             e0 = buf[0][4]
-            if all(b[4] is e0 for b in buf) and bool(np.all(n_pts == n_pts[0])):
-                # one topology and swarm size throughout: one gather for all the steps
+            if len(e0) <= 256 and all(b[4] is e0 for b in buf) \
+                    and bool(np.all(n_pts == n_pts[0])):
+                # one small topology and swarm size throughout: one gather for all the
+                # steps (for many links the step-by-step gathers below are faster)
                 ends = np.take(xy.reshape(m, int(n_pts[0])), e0, axis=1).reshape(-1, 2)
             else:
                 ends = np.empty((int(n_edges.sum()), 2), dtype=np.int64)

@@ -147,6 +147,7 @@ def simulate(
     progress=None,
     progress_every: int = 200,
     stop: StopRequest | None = None,
+    stage_times: dict[str, float] | None = None,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
@@ -155,6 +156,8 @@ def simulate(
     protocol). respond=False counts contacts without the engine pushing bodies apart.
     progress: optional callable ``(k, K)`` called every ``progress_every`` steps.
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
+    stage_times: a dict that receives the wall time [s] spent in each part of the step over
+    the run (``STAGES``; for benchmarks: each part is timed with two clock reads).
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -168,6 +171,10 @@ def simulate(
     ctrl = controller if controller is not None else make_controller(scenario)
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series)
+    limit = admissible
+    if stage_times is not None:
+        world, ctrl, tracker, recorder, limit = _timed_stages(
+            stage_times, world, ctrl, tracker, recorder, limit)
     warnings = substep_warnings(scenario)
     if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
         keep_trajectory = False
@@ -196,8 +203,8 @@ def simulate(
             out = ctrl(state, t)
             finite = all_finite(out.u) and world.state_finite()
             if k < K and finite:
-                adm = admissible(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
-                                 getattr(out, "speed_min", None))
+                adm = limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
+                            getattr(out, "speed_min", None))
                 flags = {"heading_clamped": int(np.count_nonzero(adm.heading_clamped)),
                          "speed_clamped": int(np.count_nonzero(adm.speed_clamped))}
             else:
@@ -273,6 +280,52 @@ def simulate(
         positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
         series=tracker.series_arrays() if keep_series else {}, warnings=tuple(warnings),
     )
+
+
+# the parts of a control step that ``simulate(stage_times=...)`` times, and what each is
+STAGES = {
+    "read": "World.read: batch read of the state",
+    "protocol": "the controller: ctrl(state, t)",
+    "limits": "limits.admissible: eq. (14)",
+    "metrics": "MetricsTracker.observe",
+    "recording": "recorder.log_step and close (with their flushes)",
+    "world": "World.advance: substeps (engine), contact ledger and swept audit",
+}
+
+
+class _Timed:
+    """``target`` with the named methods timed into ``times[stage]``; everything else is
+    the target's own attribute."""
+
+    def __init__(self, target, times: dict[str, float], methods: dict[str, str]):
+        self._target = target
+        for name, stage in methods.items():
+            setattr(self, name, _timed(getattr(target, name), times, stage))
+
+    def __getattr__(self, name):
+        return getattr(self._target, name)
+
+
+def _timed(fn, times: dict[str, float], stage: str):
+    clock = time.perf_counter
+    times.setdefault(stage, 0.0)
+
+    def call(*args, **kwargs):
+        t0 = clock()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            times[stage] += clock() - t0
+
+    return call
+
+
+def _timed_stages(times, world, ctrl, tracker, recorder, limit):
+    world = _Timed(world, times, {"read": "read", "advance": "world"})
+    tracker = _Timed(tracker, times, {"observe": "metrics"})
+    if recorder is not None:
+        recorder = _Timed(recorder, times, {"log_step": "recording", "close": "recording"})
+    return world, _timed(ctrl, times, "protocol"), tracker, recorder, _timed(limit, times, "limits")
 
 
 def write_outputs(result: RunResult, out_dir: str | os.PathLike) -> Path:

@@ -50,6 +50,7 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
     assert main(["bench", "--quick", "--profile", "5", "--json", str(out)]) == 0
     (prof,) = json.loads(out.read_text())["profiles"]
     assert prof["n"] == 5 and prof["steps"] == 40 and prof["profiled_us_per_step"] > 0
+    assert prof["floor_us"] > 0 and all(v > 0 for v in prof["stages_us"].values())
     groups = prof["groups"]
     assert abs(sum(groups.values()) - 1.0) < 1e-9
     for part in ("protocol", "limits", "world + audit", "engine (pymunk)", "metrics",
@@ -57,3 +58,18 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
         assert groups.get(part, 0.0) > 0.0, part  # every part of the step is seen
     assert 0 < len(prof["top"]) <= 12
     assert "own time by part of the step" in capsys.readouterr().out
+
+
+def test_stage_times_cover_every_part_and_change_nothing(tmp_path):
+    from testbed.record import RerunRecorder
+    from testbed.sim import STAGES
+
+    sc = parse_scenario(bench_scenario_dict(9, 40))
+    plain = simulate(sc, RerunRecorder(tmp_path / "a.rrd"))
+    times: dict = {}
+    timed = simulate(sc, RerunRecorder(tmp_path / "b.rrd"), stage_times=times)
+    assert set(times) == set(STAGES)
+    assert all(v > 0.0 for v in times.values()), times
+    assert sum(times.values()) <= timed.summary["wall_time"]
+    np.testing.assert_array_equal(timed.positions, plain.positions)  # the same run
+    assert timed.ledger == plain.ledger
