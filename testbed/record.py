@@ -25,9 +25,11 @@ entity                 archetype                   content
                                                    (leader orange, others blue).
 ``world/velocity``     Arrows2D                    one row per step: origins = positions,
                                                    vectors = velocity x 1 s.
-``world/links``        LineStrips2D                one row per step: one 2-point strip per
-                                                   communication link in force
-                                                   (``StepFrame.edges``); may be empty.
+``world/links``        LineStrips2D                one row per step: the communication
+                                                   links in force (``StepFrame.edges``) as
+                                                   polylines, each pair of consecutive
+                                                   points one link, every link once
+                                                   (``edge_trails``); may be empty.
 ``world/influence``    Ellipses2D                  one row per step: circle of radius
                                                    ``d0_i`` around every UAV whose obstacle
                                                    weight is on; empty rows clear old ones.
@@ -154,16 +156,65 @@ def _grpc_url(addr: str) -> str:
     return f"rerun+http://{addr.strip('/')}/proxy"
 
 
-def _strips(segments: np.ndarray) -> pa.Array:
-    """(E, 2, 2) segment end points -> arrow LineStrip2D array of E two-point strips.
+def _strips(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
+    """(P, 2) float32 points cut into strips of ``lengths`` points -> arrow LineStrip2D array.
 
     Built directly: rerun's own converter loops over strips in Python (~1 us a strip).
     """
-    n = len(segments)
-    offsets = pa.array(np.arange(0, 2 * n + 1, 2, dtype=np.int32))
-    return pa.ListArray.from_arrays(
-        offsets, _vec2(np.reshape(segments, (-1, 2))), type=_LINE_STRIP_TYPE
-    )
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    return pa.ListArray.from_arrays(pa.array(offsets), _vec2(points), type=_LINE_STRIP_TYPE)
+
+
+def edge_trails(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cover every link once with few polylines: (UAV index sequence (P,), points per strip
+    (T,)); consecutive indices within a strip are one link, and P = E + T.
+
+    A walk starts from each UAV with an odd number of links left, in index order, and takes
+    each UAV's links in edge order until it is stuck (at another odd UAV); what is left has
+    only even degrees and is walked the same way into closed strips. Every link is one
+    2-point strip's worth of data less: a 4-neighbour grid of 1,000 UAVs needs about 70
+    strips and 2,000 points instead of 1,936 strips and 3,872 points. Deterministic; runs
+    once per topology (a Python loop over links, not per step).
+    """
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if len(e) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    adj: dict[int, list[tuple[int, int]]] = {}
+    for idx, (a, b) in enumerate(e.tolist()):
+        adj.setdefault(a, []).append((b, idx))
+        adj.setdefault(b, []).append((a, idx))
+    used = [False] * len(e)
+    left = {v: len(nb) for v, nb in adj.items()}
+    nxt = dict.fromkeys(adj, 0)
+    order: list[int] = []
+    lengths: list[int] = []
+
+    def walk(v: int) -> None:
+        start = len(order)
+        order.append(v)
+        while left[v]:
+            nb = adj[v]
+            k = nxt[v]
+            while used[nb[k][1]]:
+                k += 1
+            w, idx = nb[k]
+            nxt[v] = k + 1
+            used[idx] = True
+            left[v] -= 1
+            left[w] -= 1
+            order.append(w)
+            v = w
+        lengths.append(len(order) - start)
+
+    verts = sorted(adj)
+    for v in verts:
+        if left[v] % 2:
+            walk(v)
+    for v in verts:
+        while left[v]:
+            walk(v)
+    return np.array(order, dtype=np.int64), np.array(lengths, dtype=np.int64)
 
 
 def _column(descriptor: Any, array: pa.Array, lengths: np.ndarray) -> rr.ComponentColumn:
@@ -306,7 +357,7 @@ class RerunRecorder:
         self._buf: list[tuple] = []
         self._jobs: list[_Job] = []
         self._edges_src: Any = None
-        self._edges: np.ndarray = np.zeros((0, 2), dtype=np.int64)
+        self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
 
     # ------------------------------------------------------------------ context manager
@@ -511,13 +562,14 @@ class RerunRecorder:
         e = frame.edges
         if e is not self._edges_src:
             self._edges_src = e
-            self._edges = (
+            edges = (
                 np.zeros((0, 2), dtype=np.int64)
                 if e is None
                 else np.array(e, dtype=np.int64).reshape(-1, 2)
             )
-            if len(self._edges) and (self._edges.min() < 0 or self._edges.max() >= n):
+            if len(edges) and (edges.min() < 0 or edges.max() >= n):
                 raise ValueError(f"step {frame.k}: edges index outside 0..{n - 1}")
+            self._links = edge_trails(edges)
         w = (
             np.zeros(n, dtype=bool)
             if frame.weight_on is None
@@ -542,7 +594,7 @@ class RerunRecorder:
         contacts = tuple(frame.contacts) if frame.contacts else ()
         # one atomic append: an interrupt leaves either the whole step or none of it
         self._buf.append(
-            (int(frame.k), float(frame.t), pos, vel, self._edges, w, d0, vals, contacts)
+            (int(frame.k), float(frame.t), pos, vel, self._links, w, d0, vals, contacts)
         )
         self.steps_logged += 1
         if len(self._buf) >= self.flush_every:
@@ -631,30 +683,31 @@ class RerunRecorder:
             )
 
         def links() -> _Send:
-            n_edges = np.fromiter((len(b[4]) for b in buf), dtype=np.int64, count=m)
-            # link end points gathered from each step's positions, an (x, y) pair moved as
-            # one 8-byte item: (sum E, 2) int64 -> (sum E, 2, 2) float32
+            # each step's strips: the trail's UAV positions, an (x, y) pair moved as one
+            # 8-byte item: (sum P,) int64 -> (sum P, 2) float32
             xy = pos.view(np.int64).reshape(-1)
-            e0 = buf[0][4]
-            if len(e0) <= 256 and all(b[4] is e0 for b in buf) \
-                    and bool(np.all(n_pts == n_pts[0])):
-                # one small topology and swarm size throughout: one gather for all the
-                # steps (for many links the step-by-step gathers below are faster)
-                ends = np.take(xy.reshape(m, int(n_pts[0])), e0, axis=1).reshape(-1, 2)
+            l0 = buf[0][4]
+            n_strips = np.fromiter((len(b[4][1]) for b in buf), dtype=np.int64, count=m)
+            if all(b[4] is l0 for b in buf) and bool(np.all(n_pts == n_pts[0])):
+                # one topology and swarm size throughout: one gather for all the steps
+                ends = np.take(xy.reshape(m, int(n_pts[0])), l0[0], axis=1).reshape(-1)
+                lengths = np.tile(l0[1], m)
             else:
-                ends = np.empty((int(n_edges.sum()), 2), dtype=np.int64)
+                total = sum(len(b[4][0]) for b in buf)
+                ends = np.empty(total, dtype=np.int64)
                 row = 0
                 for i, b in enumerate(buf):
-                    e = b[4]
-                    if len(e):
+                    order = b[4][0]
+                    if len(order):
                         start = first[i]
-                        np.take(xy[start : start + n_pts[i]], e, out=ends[row : row + len(e)])
-                        row += len(e)
-            seg = ends.view(np.float32).reshape(-1, 2, 2)
+                        np.take(xy[start : start + n_pts[i]], order, out=ends[row : row + len(order)])
+                        row += len(order)
+                lengths = np.concatenate([b[4][1] for b in buf])
+            points = ends.view(np.float32).reshape(-1, 2)
             return (
                 ENTITIES["links"],
                 index(),
-                [_column(rr.LineStrips2D.descriptor_strips(), _strips(seg), n_edges)],
+                [_column(rr.LineStrips2D.descriptor_strips(), _strips(points, lengths), n_strips)],
             )
 
         def influence() -> _Send:

@@ -5,15 +5,24 @@ Every recorder here runs in rerun's strict mode, so malformed data raises instea
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 
 import numpy as np
 import pyarrow as pa
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rerun.chunk import RrdReader
 
-from testbed.record import NullRecorder, RerunRecorder, read_positions, read_recording
+from testbed.record import (
+    NullRecorder,
+    RerunRecorder,
+    edge_trails,
+    read_positions,
+    read_recording,
+)
 from testbed.scenario import Formation, Obstacle, Scenario, Target, Topology, UAVSpec
 from testbed.state import ContactEvent, StepFrame
 
@@ -165,19 +174,73 @@ def test_variable_length_rows(recording):
         assert len(got[k]) == int(weight_on(k).sum()), k
         for h in got[k]:
             assert h == pytest.approx([10.0 + 0.01 * k] * 2, rel=1e-6)
-    # links follow the topology switch and the UAVs
+    # links follow the topology switch and the UAVs: every link once, as a pair of
+    # consecutive points of a strip
     steps = column(recording, "world/links", "step")
     strips = dict(zip(steps, column(recording, "world/links", "LineStrips2D:strips")))
-    assert len(strips[SWITCH - 1]) == 2 and len(strips[SWITCH]) == 1
+    assert len(link_segments(strips[SWITCH - 1])) == 2
+    assert len(link_segments(strips[SWITCH])) == 1
+    assert len(strips[3]) == 1  # the path 0-1-2 is one strip
     p = positions(SWITCH)
     np.testing.assert_allclose(np.array(strips[SWITCH][0]), p[[0, 2]], rtol=1e-6)
-    p = positions(3)
-    np.testing.assert_allclose(np.array(strips[3]), p[EDGES_A], rtol=1e-6)
     # every step's links, in flushes with one topology throughout and with a switch
     assert sorted(strips) == list(range(K))
     for k, got in strips.items():
         want = positions(k)[EDGES_A if k < SWITCH else EDGES_B].astype(np.float32)
-        np.testing.assert_array_equal(np.array(got, dtype=np.float32), want, err_msg=str(k))
+        assert link_segments(got) == segment_set(want), k
+
+
+def link_segments(strips) -> list:
+    """A step's strips -> the sorted links they draw, each as its two end points."""
+    segs = []
+    for strip in strips:
+        pts = np.array(strip, dtype=np.float32)
+        segs += [tuple(sorted((tuple(a), tuple(b)))) for a, b in itertools.pairwise(pts)]
+    return sorted(segs)
+
+
+def segment_set(ends: np.ndarray) -> list:
+    """(E, 2, 2) link end points -> the sorted links, as link_segments gives them."""
+    return sorted(tuple(sorted((tuple(a), tuple(b)))) for a, b in ends)
+
+
+def _check_trails(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    order, lengths = edge_trails(edges)
+    assert lengths.sum() == len(order) == len(edges) + len(lengths)
+    assert (lengths >= 2).all()
+    got = []
+    start = 0
+    for n in lengths:
+        strip = order[start : start + n]
+        got += [tuple(sorted(ab)) for ab in itertools.pairwise(strip.tolist())]
+        start += n
+    assert sorted(got) == sorted(tuple(sorted(e)) for e in edges.tolist())  # each link once
+    return order, lengths
+
+
+def test_edge_trails_cover_every_link_once_in_few_strips():
+    side = 32
+    idx = np.arange(side * side).reshape(side, side)
+    grid = np.concatenate([np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], axis=1),
+                           np.stack([idx[:-1].ravel(), idx[1:].ravel()], axis=1)])
+    order, lengths = _check_trails(grid)
+    odd = 4 * (side - 2)  # the border UAVs with three links
+    assert odd // 2 <= len(lengths) <= odd // 2 + 4
+    assert len(order) < 0.53 * 2 * len(grid)  # about half the points of 2-point strips
+    # a star and a ring, a single link, none; and the same edges give the same strips
+    star_ring = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 3], [3, 2], [2, 4], [4, 1]])
+    _check_trails(star_ring)
+    assert [a.tolist() for a in edge_trails(star_ring)] == \
+        [a.tolist() for a in edge_trails(star_ring.copy())]
+    assert [len(a) for a in _check_trails(np.array([[3, 7]]))] == [2, 1]
+    assert [len(a) for a in edge_trails(np.zeros((0, 2), dtype=int))] == [0, 0]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 12), st.integers(0, 12)), max_size=40))
+def test_edge_trails_on_random_graphs(pairs):
+    edges = sorted({tuple(sorted(p)) for p in pairs if p[0] != p[1]})
+    _check_trails(np.array(edges, dtype=np.int64).reshape(-1, 2))
 
 
 def test_velocity_arrows(recording):
