@@ -3,7 +3,10 @@
 For each swarm size N a generated scenario (UAVs on a jittered grid spaced above d_safe,
 a formation of the same shape, the grid's 4-neighbour topology, ~N/20 obstacles (at least
 3) in grid cells between UAVs so the repulsion acts, a target far ahead) is timed in one
-process, per control step, as the median over repeats after a warm-up:
+process, per control step, after a warm-up; each repeat is a round of the four
+measurements back to back, a time is the median over rounds and a ratio the median over
+rounds of that round's ratio (the load of a shared machine drifts between rounds, much
+less within one):
 
 - ``floor``: the bare engine on the same bodies: batch read, then substeps x (batch force
   write + ``space.step``); no control law (``World.floor_step``);
@@ -144,31 +147,39 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
         k = steps or (300 if n <= 1000 else 100)
         sc = parse_scenario(bench_scenario_dict(n, k + warmup), source=f"<bench {n}>",
                             limits=_big_limits())
-        floor = statistics.median(_time_floor(sc, k, warmup) for _ in range(repeats))
-
-        def full_once():
-            rec = RerunRecorder(Path(tmp) / f"bench{n}.rrd")
-            return _time_loop(sc, warmup, recorder=rec)
-
-        full = statistics.median(full_once() for _ in range(repeats))
-        norec = statistics.median(_time_loop(sc, warmup) for _ in range(repeats))
-        naive = None
+        naive_sc = None
         if naive_cls is not None and n <= naive_max:
             kn = max(3, min(k, int(2000 / n)))
-            scn = parse_scenario(bench_scenario_dict(n, kn + 2), source=f"<bench {n}>",
-                                 limits=_big_limits())
-            naive = statistics.median(_time_loop(scn, 1, controller=naive_cls(scn))
-                                      for _ in range(repeats))
+            naive_sc = parse_scenario(bench_scenario_dict(n, kn + 2), source=f"<bench {n}>",
+                                      limits=_big_limits())
+        # rounds of floor, full, norecord (and naive) back to back: the machine's load
+        # drifts over seconds, and each round's ratios are taken under one load
+        rounds = []
+        for _ in range(repeats):
+            rnd = {"floor_us": _time_floor(sc, k, warmup) * 1e6}
+            rec = RerunRecorder(Path(tmp) / f"bench{n}.rrd")
+            rnd["full_us"] = _time_loop(sc, warmup, recorder=rec) * 1e6
+            rnd["norecord_us"] = _time_loop(sc, warmup) * 1e6
+            if naive_sc is not None:
+                rnd["naive_us"] = _time_loop(naive_sc, 1, controller=naive_cls(naive_sc)) * 1e6
+            rounds.append(rnd)
+        floor, full, norec = (statistics.median(r[key] for r in rounds) / 1e6
+                              for key in ("floor_us", "full_us", "norecord_us"))
+        naive = (None if naive_sc is None
+                 else statistics.median(r["naive_us"] for r in rounds) / 1e6)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         row = {
             "n": n, "substeps": sc.resolved_substeps, "obstacles": len(sc.obstacles),
             "floor_us": floor * 1e6, "full_us": full * 1e6, "norecord_us": norec * 1e6,
             "naive_us": None if naive is None else naive * 1e6,
-            "full_over_floor": full / floor,
-            "naive_over_full": None if naive is None else naive / full,
+            # ratios: the median over rounds of each round's ratio
+            "full_over_floor": statistics.median(r["full_us"] / r["floor_us"] for r in rounds),
+            "naive_over_full": (None if naive is None else
+                                statistics.median(r["naive_us"] / r["full_us"] for r in rounds)),
             "agent_steps_per_s": n / full,
             "peak_rss_mb": rss,
             "scaling_exponent": (math.log(full / prev[1]) / math.log(n / prev[0])) if prev else None,
+            "rounds": rounds,
         }
         prev = (n, full)
         results.append(row)

@@ -374,7 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=_int_list, default=[5, 100, 1000, 10000],
                    help="swarm sizes, comma-separated (default 5,100,1000,10000)")
     p.add_argument("--steps", type=int, help="timed steps per run (default 300; 100 above N=1000)")
-    p.add_argument("--repeats", type=int, default=3, help="runs per measurement (median)")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="rounds per size: floor, full, norecord, naive back to back (medians)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.add_argument("--profile", type=_int_list, metavar="N[,N...]",

@@ -60,8 +60,9 @@ and a column of time-series views of ``metrics/**`` above a text-log view of ``l
 
 Buffering: :meth:`RerunRecorder.log_step` copies the frame's arrays (float32) into one
 tuple and appends it to a list (one append, so an interrupt never leaves a step half
-buffered); every ``flush_every`` steps the buffer goes out as one ``send_columns`` call per
-entity, with per-step lengths as partitions. :meth:`RerunRecorder.close` flushes and
+buffered); every ``flush_every`` steps, or sooner when the buffer holds ``flush_bytes`` of
+step data (large swarms), the buffer goes out as one ``send_columns`` call per entity, with
+per-step lengths as partitions. :meth:`RerunRecorder.close` flushes and
 disconnects, which writes the file footer; it is idempotent, and safe after a
 KeyboardInterrupt/SIGTERM anywhere in logging or flushing, or from inside a signal handler:
 the file then holds every step buffered before, each exactly once (a flush's pending sends
@@ -232,6 +233,7 @@ def _nanos(seconds: np.ndarray) -> np.ndarray:
     return np.round(seconds * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
+_UNSET = object()
 _Send = tuple[str, list, list]  # (entity path, index columns, component columns)
 
 
@@ -300,7 +302,11 @@ class RerunRecorder:
     spawn: start a local viewer (default port 9876) and stream to it.
     connect: stream to a running viewer: ``host:port`` or ``rerun+http://host:port/proxy``.
     ``path``, ``spawn`` and ``connect`` combine (one sink each); at least one is needed.
-    flush_every: steps buffered between ``send_columns`` flushes.
+    flush_every: steps buffered between ``send_columns`` flushes, at most.
+    flush_bytes: bytes of step data buffered between flushes, at most (default 16 MiB):
+    for large swarms it flushes sooner than ``flush_every`` (N = 10,000: every ~45 steps),
+    so the buffer's memory is bounded whatever N, and Rerun's writer threads encode one
+    flush while the run goes on.
     strict: ``rr.set_strict_mode(True)``. Rerun's strict mode is *process-global*: bad data
     then raises instead of warning, for every recording in the process. It stays on.
     """
@@ -312,11 +318,14 @@ class RerunRecorder:
         spawn: bool = False,
         connect: str | None = None,
         flush_every: int = 500,
+        flush_bytes: int = 16 << 20,
         strict: bool = False,
         application_id: str = "testbed",
     ) -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
+        if flush_bytes < 1:
+            raise ValueError(f"flush_bytes must be >= 1, got {flush_bytes}")
         if path is None and not spawn and not connect:
             raise ValueError(
                 "RerunRecorder needs a path, spawn=True or connect=ADDR (or use NullRecorder)"
@@ -325,6 +334,8 @@ class RerunRecorder:
             rr.set_strict_mode(True)
         self.path = None if path is None else Path(path)
         self.flush_every = int(flush_every)
+        self.flush_bytes = int(flush_bytes)
+        self._flush_at = self.flush_every  # steps per flush for this swarm and topology
         self._rec = rr.RecordingStream(application_id)
         self._closed = False
         self._disconnected = False
@@ -356,7 +367,7 @@ class RerunRecorder:
         # buffer: one tuple per step; pending send jobs of an interrupted flush
         self._buf: list[tuple] = []
         self._jobs: list[_Job] = []
-        self._edges_src: Any = None
+        self._edges_src: Any = _UNSET  # (None is a frame's 'no links')
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
 
@@ -550,7 +561,7 @@ class RerunRecorder:
 
     # ------------------------------------------------------------------ per step
     def log_step(self, frame: StepFrame) -> None:
-        """Buffer one step; every ``flush_every`` steps the buffer is sent."""
+        """Buffer one step; every ``flush_every`` steps (or ``flush_bytes``) the buffer is sent."""
         if self._closed:
             return
         pos = np.array(frame.positions, dtype=np.float32).reshape(-1, 2)
@@ -570,6 +581,7 @@ class RerunRecorder:
             if len(edges) and (edges.min() < 0 or edges.max() >= n):
                 raise ValueError(f"step {frame.k}: edges index outside 0..{n - 1}")
             self._links = edge_trails(edges)
+            self._set_flush_at(n)
         w = (
             np.zeros(n, dtype=bool)
             if frame.weight_on is None
@@ -586,6 +598,7 @@ class RerunRecorder:
             self._metric_names = tuple(scal)
             self._metric_set = frozenset(scal)
             self._log_metric_names()
+            self._set_flush_at(n)
         # the values as given (None: not defined at this step); made floats, None -> nan,
         # for the whole buffer at once when it is sent
         vals = tuple(map(scal.get, self._metric_names))
@@ -597,8 +610,16 @@ class RerunRecorder:
             (int(frame.k), float(frame.t), pos, vel, self._links, w, d0, vals, contacts)
         )
         self.steps_logged += 1
-        if len(self._buf) >= self.flush_every:
+        if len(self._buf) >= self._flush_at:
             self.flush()
+
+    def _set_flush_at(self, n: int) -> None:
+        """Steps per flush: flush_every, or fewer when that many steps of data would pass
+        flush_bytes. A step's bytes: positions and velocities (float32 pairs), d0
+        (float32), weights (bool), the links' points (8 bytes each), the metrics (float64,
+        8 bytes on 64-bit builds for each reference) and the tuple."""
+        step_bytes = 21 * n + 8 * len(self._links[0]) + 16 * len(self._metric_names or ()) + 128
+        self._flush_at = max(1, min(self.flush_every, self.flush_bytes // step_bytes))
 
     def _log_metric_names(self) -> None:
         for m in self._metric_names or ():

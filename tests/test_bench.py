@@ -23,10 +23,29 @@ def test_bench_quick_writes_every_field(tmp_path, capsys):
         assert FIELDS <= set(r), FIELDS - set(r)
         for key in ("floor_us", "full_us", "norecord_us", "naive_us", "agent_steps_per_s"):
             assert r[key] > 0, key
-        assert abs(r["full_over_floor"] - r["full_us"] / r["floor_us"]) < 1e-9 * r["full_over_floor"]
+        rounds = r["rounds"]
+        assert len(rounds) == 1  # --quick: one round; ratios are per round
+        assert abs(r["full_over_floor"] - rounds[0]["full_us"] / rounds[0]["floor_us"]) \
+            < 1e-9 * r["full_over_floor"]
+        assert abs(r["naive_over_full"] - rounds[0]["naive_us"] / rounds[0]["full_us"]) \
+            < 1e-9 * r["naive_over_full"]
+        assert r["full_us"] == rounds[0]["full_us"]
     assert doc["results"][0]["scaling_exponent"] is None
     assert doc["results"][1]["scaling_exponent"] is not None
     assert "full/floor" in capsys.readouterr().out
+
+
+def test_bench_ratios_are_medians_of_rounds():
+    from statistics import median
+
+    from testbed.bench import run_bench
+
+    (r,) = run_bench([5], steps=10, repeats=3, warmup=2, out=lambda *a: None)["results"]
+    rounds = r["rounds"]
+    assert len(rounds) == 3
+    assert r["floor_us"] == median(x["floor_us"] for x in rounds)
+    assert r["full_over_floor"] == median(x["full_us"] / x["floor_us"] for x in rounds)
+    assert r["naive_over_full"] == median(x["naive_us"] / x["full_us"] for x in rounds)
 
 
 def test_bench_scenario_is_valid_and_exercises_obstacles():

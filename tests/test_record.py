@@ -334,6 +334,38 @@ def test_short_recording_is_readable(tmp_path):
     assert read_recording(path)["world/uavs"] == 7
 
 
+def test_flush_bytes_bounds_the_buffer_for_large_swarms(tmp_path):
+    """Step data past flush_bytes goes out before flush_every steps: the buffer's memory is
+    bounded whatever N; every step is still recorded once."""
+    path = tmp_path / "bytes.rrd"
+    cap = 40 * 21 * N  # 40 steps of positions, velocities, d0 and weights (21 bytes a UAV)
+
+    def flush_sizes(**kw) -> list[int]:
+        rec = RerunRecorder(path, strict=True, flush_every=500, **kw)
+        rec.begin(tiny_scenario())
+        sizes = []
+        real = rec._rec.send_columns
+
+        def counting(entity, indexes, columns):
+            if entity == "world/uavs":
+                sizes.append(len(indexes[0].as_arrow_array()))
+            return real(entity, indexes=indexes, columns=columns)
+
+        rec._rec.send_columns = counting
+        for k in range(K):
+            rec.log_step(frame(k))
+        rec.close()
+        np.testing.assert_array_equal(read_positions(path)[0], np.arange(K))  # each step once
+        return sizes
+
+    sizes = flush_sizes(flush_bytes=cap)
+    assert sum(sizes) == K
+    assert max(sizes) <= 40 and min(sizes[:-1]) >= 5, sizes  # bounded by the bytes
+    assert flush_sizes() == [500, 500, K - 1000]  # the default cap: a small swarm by steps
+    with pytest.raises(ValueError, match="flush_bytes"):
+        RerunRecorder(tmp_path / "x.rrd", flush_bytes=0)
+
+
 def test_interrupted_flush_loses_and_duplicates_nothing(tmp_path):
     """A KeyboardInterrupt inside a flush, then close(): every step exactly once."""
     path = tmp_path / "interrupted.rrd"
