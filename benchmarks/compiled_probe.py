@@ -1,60 +1,29 @@
-"""What would a compiled step buy? A measurement for the dependency decision of issue 5.
+"""What the compiled form of eq. (14) buys, per call (testbed.compiled, numba).
 
-The remaining speed goals at small N (naive/full >= 3 at N = 5, Case 2 at 100x real
-time) are bound by the number of numpy calls per step, not by arithmetic. This probe
-compiles one law, eq. (14)'s heading-rate and speed limit (``testbed.limits.admissible``),
-as a single loop with numba and measures, per call and in one process:
+It times ``testbed.limits.admissible`` in its numpy form and the compiled kernel that
+replaces it when numba is installed, per call and in one process:
 
 - the time of the numpy function and of the compiled loop, for N = 5 ... 10000;
 - whether the two agree bit for bit (velocity, acceleration and both flags) over random
   inputs that include clamped turns, clamped speeds and UAVs at rest.
 
-numba is not a dependency of the testbed: ``pip install numba`` first. Not run in CI.
+Needs the ``fast`` extra (numba). Not run in CI (tests/test_compiled.py checks the bits).
 
     python benchmarks/compiled_probe.py
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
 
+from testbed import compiled
 from testbed.limits import DynamicLimits, admissible
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - the probe's one requirement
-    sys.exit("compiled_probe.py: needs numba (pip install numba); it is not a testbed dependency")
-
-
-@numba.njit(cache=True)
-def admissible_loop(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc, sc):
-    """eq. (14) per UAV, in the order of the numpy form's operations."""
-    for i in range(v.shape[0]):
-        vx, vy = v[i, 0], v[i, 1]
-        zx, zy = vx + u[i, 0] * dt, vy + u[i, 1] * dt
-        s = math.sqrt(vx * vx + vy * vy)
-        ex, ey = (vx / s, vy / s) if s > 0.0 else (1.0, 0.0)
-        clamped, dpsi = False, 0.0
-        if theta[i] != math.inf:
-            dpsi = math.atan2(ex * zy - ey * zx, ex * zx + ey * zy)
-            clamped = abs(dpsi) > theta[i] and s >= hover[i]
-        zn = math.sqrt(zx * zx + zy * zy)
-        hx, hy = (zx / zn, zy / zn) if zn > 0.0 else (ex, ey)
-        if clamped:
-            th = math.copysign(theta[i], dpsi)
-            c, sn = math.cos(th), math.sin(th)
-            hx, hy = ex * c + -(ey * sn), ey * c + ex * sn
-        proj = zx * hx + zy * hy
-        s_new = min(max(proj, min_s[i]), max_s[i])
-        if max_acc[i] != math.inf:
-            s_new = min(max(s_new, s - max_acc[i] * dt), s + max_acc[i] * dt)
-        sc[i], hc[i] = s_new != proj, clamped
-        vel[i, 0], vel[i, 1] = hx * s_new, hy * s_new
-        acc[i, 0], acc[i, 1] = (vel[i, 0] - vx) / dt, (vel[i, 1] - vy) / dt
+if not compiled.available():  # pragma: no cover - the probe's one requirement
+    sys.exit("compiled_probe.py: needs numba (pip install -e '.[fast]')")
 
 
 def _inputs(n: int, seed: int):
@@ -69,8 +38,8 @@ def _inputs(n: int, seed: int):
 
 def _compiled(v, u, dt, lim, out):
     theta = lim.max_turn_rate * dt
-    admissible_loop(v, u, dt, lim.min_speed, lim.max_speed, theta, lim.hover_speed,
-                    lim.max_accel, *out)
+    compiled.admissible_kernel()(v, u, dt, lim.min_speed, lim.max_speed, theta,
+                                 lim.hover_speed, lim.max_accel, *out)
 
 
 def main() -> int:
@@ -87,7 +56,7 @@ def main() -> int:
         same = turns = speeds = 0
         for seed in range(20):
             v, u, lim = _inputs(n, seed)
-            ref = admissible(v, u, dt, lim)
+            ref = admissible(v, u, dt, lim, compiled=False)
             _compiled(v, u, dt, lim, out)
             same += all(np.array_equal(a, b) for a, b in zip(
                 out, (ref.velocity, ref.accel, ref.heading_clamped, ref.speed_clamped)))
@@ -95,7 +64,7 @@ def main() -> int:
             speeds += int(ref.speed_clamped.sum())
         t1 = time.perf_counter()
         for _ in range(reps):
-            admissible(v, u, dt, lim)
+            admissible(v, u, dt, lim, compiled=False)
         t2 = time.perf_counter()
         for _ in range(reps):
             _compiled(v, u, dt, lim, out)

@@ -130,9 +130,13 @@ def machine() -> str:
     installed distributions, so this module imports neither pymunk nor rerun."""
     from importlib.metadata import version
 
+    from . import compiled
+
+    kernels = (f"numba {compiled.version()} (compiled step)" if compiled.available()
+               else "no numba (numpy step)")
     return (f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
             f"{platform.python_version()}, pymunk {version('pymunk')}, "
-            f"rerun-sdk {version('rerun-sdk')}, numpy {np.__version__}")
+            f"rerun-sdk {version('rerun-sdk')}, numpy {np.__version__}, {kernels}")
 
 
 def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=print) -> dict:
@@ -187,7 +191,9 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
     for f in Path(tmp).glob("*.rrd"):
         f.unlink()
     os.rmdir(tmp)
-    return {"machine": machine(), "results": results}
+    from . import compiled
+
+    return {"machine": machine(), "compiled": compiled.available(), "results": results}
 
 
 # where the time goes: cProfile's own time grouped by the part of the step it belongs to

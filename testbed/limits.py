@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import compiled as _compiled
 from .arrays import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
 
 _MINUS_PLUS = np.array([-1.0, 1.0])
@@ -86,7 +87,8 @@ def _step_constants(lim: DynamicLimits, dt: float):
 
 
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
-               speed: np.ndarray | None = None, speed_min: float | None = None) -> Admissible:
+               speed: np.ndarray | None = None, speed_min: float | None = None,
+               compiled: bool | None = None) -> Admissible:
     """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
 
     The heading change is measured as atan2(e x zc, e . zc) from the current heading e
@@ -97,8 +99,18 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     The operations are those of the component-wise form (ex = vx / s, ...), on (N, 2)
     arrays where each element is the same product, quotient or sum; the ``where`` guards
     are skipped when no row needs them (their result is then the unguarded value).
+
+    ``compiled``: the compiled form (``testbed.compiled``, the same bits) when numba is
+    installed (None), always (True) or never (False).
     """
     theta, turn_free, hover_free, accel_limited, theta0, dt0 = _step_constants(lim, dt)
+    if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):
+        n = len(velocities)
+        vel, acc = np.empty((n, 2)), np.empty((n, 2))
+        hc, sc = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
+        _compiled.admissible_kernel()(velocities, u, float(dt), lim.min_speed, lim.max_speed,
+                                      theta, lim.hover_speed, lim.max_accel, vel, acc, hc, sc)
+        return Admissible(vel, acc, hc, sc)
     zc = velocities + u * dt0
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))

@@ -9,6 +9,7 @@ the scenario's seed; no global state.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -148,6 +149,7 @@ def simulate(
     progress_every: int = 200,
     stop: StopRequest | None = None,
     stage_times: dict[str, float] | None = None,
+    compiled: bool | None = None,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
@@ -158,6 +160,8 @@ def simulate(
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
     stage_times: a dict that receives the wall time [s] spent in each part of the step over
     the run (``STAGES``; for benchmarks: each part is timed with two clock reads).
+    compiled: the compiled forms of the protocol and the limits (``testbed.compiled``; the
+    same results bit for bit) when numba is installed (None), always (True) or never (False).
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -168,10 +172,10 @@ def simulate(
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond,
     )
-    ctrl = controller if controller is not None else make_controller(scenario)
+    ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series)
-    limit = admissible
+    limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
             stage_times, world, ctrl, tracker, recorder, limit)

@@ -10,9 +10,11 @@ from .paper import ControlOutput, PaperProtocol, influence_distance, placement_b
 CONTROLLERS = {"paper": PaperProtocol}
 
 
-def make_controller(scenario, name: str = "paper"):
-    """A fresh controller for one run of ``scenario`` (controllers may hold per-run state)."""
-    return CONTROLLERS[name].from_scenario(scenario)
+def make_controller(scenario, name: str = "paper", compiled: bool | None = None):
+    """A fresh controller for one run of ``scenario`` (controllers may hold per-run state).
+    compiled: use the compiled step where the controller has one (None: if numba is
+    installed; the results are the same bit for bit)."""
+    return CONTROLLERS[name].from_scenario(scenario, compiled=compiled)
 
 
 __all__ = [

@@ -28,7 +28,11 @@ from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array
 from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
 from ..spatial import ObstacleIndex, ObstaclePairList, PairList
+from .. import compiled as _compiled
 
+_NO_INDEX = np.zeros(1, dtype=np.int32)  # placeholders of the kernel's unused arguments
+_NO_VALUE = np.zeros(1)
+_NO_ROWS = np.zeros((1, 2))
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 
@@ -140,6 +144,7 @@ class PaperProtocol:
         topology=None,
         leader: int | None = None,
         dt: float = 0.01,
+        compiled: bool | None = None,
     ):
         self.p = params
         self.offsets = np.asarray(offsets, dtype=float)
@@ -207,9 +212,30 @@ class PaperProtocol:
         self._c_zero = np.array(0.0)
         self._detect = (None if params.detection_range is None
                         else np.full(self.n, float(params.detection_range)))
+        # the compiled step (testbed.compiled) for the options it covers; the same bits
+        self._kernel = (_compiled.paper_kernel()
+                        if _compiled.use(compiled) and self._kernel_covers() else None)
+        if self._kernel is not None:
+            self._prm = np.array([
+                params.k2, params.eta, params.n, params.k_collision, params.d_safe, params.k4,
+                -float(params.kv), -float(params.k1), -float(params.epsilon), params.k3,
+                0.5 * params.epsilon, self.d0_cap if self.d0_cap != math.inf else 0.0,
+            ], dtype=float)
+            self._flg = np.array([self.goals is not None, self._att_all, 0,
+                                  not self._d0_uncapped, params.gradients == "exact"],
+                                 dtype=np.int64)
+            self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
+
+    def _kernel_covers(self) -> bool:
+        """The options the compiled step does: every listed obstacle pair detected (no
+        detection range), no escape or right-hand rule, n of 1 or 2 (d_G^n as a product,
+        as numpy's power does for these two exponents)."""
+        p = self.p
+        return (p.detection_range is None and not p.escape and not p.right_hand_rule
+                and float(p.n) in (1.0, 2.0) and p.k0 >= 0.0)
 
     @classmethod
-    def from_scenario(cls, scenario) -> "PaperProtocol":
+    def from_scenario(cls, scenario, compiled: bool | None = None) -> "PaperProtocol":
         return cls(
             offsets=scenario.offsets,
             params=scenario.protocol,
@@ -219,6 +245,7 @@ class PaperProtocol:
             topology=scenario.topology,
             leader=scenario.formation.leader,
             dt=scenario.dt,
+            compiled=compiled,
         )
 
     def edges_at(self, t: float) -> np.ndarray:
@@ -255,6 +282,37 @@ class PaperProtocol:
         d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
         edges = self.edges_at(t)
         v0 = self._v0 if self._v0 is not None else p.v0.at(t)
+        # obstacles: variable weight + improved repulsion
+        if p.detection_range is None:
+            detect = reach = d0_eff
+        else:
+            detect = self._detect
+            reach = np.maximum(d0_eff, detect)
+        # how far any UAV moved since the previous call: lets the neighbour lists skip their
+        # displacement checks while the accumulated motion shows they hold
+        motion = None
+        if not (self._obstacle_pairs.complete and self._uav_pairs.complete):
+            xp = self._x_prev
+            if xp is not None and xp.shape == x.shape and n:
+                motion = math.sqrt(float(amax(row_norms2(x - xp))))
+        self._x_prev = x.copy()  # (a copy: the caller may reuse its arrays)
+        s_min = float(amin(speeds)) if n else math.nan
+        s_max = float(amax(speeds)) if n else math.nan
+        if p.detection_range is None and p.k0 >= 0.0:
+            # reach = min(d0_min + k0 s, cap) is monotone in s: its extremes are those of
+            # the slowest and fastest UAV, by the same operations
+            r_lo, r_hi = p.d0_min + p.k0 * s_min, p.d0_min + p.k0 * s_max
+            if not self._d0_uncapped:
+                r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
+                r_hi = self.d0_cap if self.d0_cap < r_hi else r_hi
+        else:
+            r_lo, r_hi = (float(reach.min()), float(reach.max())) if n else (math.inf, math.inf)
+        oi, ok, surf, orel, odist = self._obstacle_pairs(x, reach, geometry=True, motion=motion,
+                                                         reach_max=r_hi)
+        if self._kernel is not None:
+            return self._compiled_call(x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf,
+                                       orel, odist, motion, v0)
+
         terms: dict[str, np.ndarray] = {}
         energy = 0.0
 
@@ -285,33 +343,6 @@ class PaperProtocol:
             att = None
             terms["attraction"] = self._zero_term
 
-        # obstacles: variable weight + improved repulsion
-        if p.detection_range is None:
-            detect = reach = d0_eff
-        else:
-            detect = self._detect
-            reach = np.maximum(d0_eff, detect)
-        # how far any UAV moved since the previous call: lets the neighbour lists skip their
-        # displacement checks while the accumulated motion shows they hold
-        motion = None
-        if not (self._obstacle_pairs.complete and self._uav_pairs.complete):
-            xp = self._x_prev
-            if xp is not None and xp.shape == x.shape and n:
-                motion = math.sqrt(float(amax(row_norms2(x - xp))))
-        self._x_prev = x.copy()  # (a copy: the caller may reuse its arrays)
-        s_min = float(amin(speeds)) if n else math.nan
-        s_max = float(amax(speeds)) if n else math.nan
-        if p.detection_range is None and p.k0 >= 0.0:
-            # reach = min(d0_min + k0 s, cap) is monotone in s: its extremes are those of
-            # the slowest and fastest UAV, by the same operations
-            r_lo, r_hi = p.d0_min + p.k0 * s_min, p.d0_min + p.k0 * s_max
-            if not self._d0_uncapped:
-                r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
-                r_hi = self.d0_cap if self.d0_cap < r_hi else r_hi
-        else:
-            r_lo, r_hi = (float(reach.min()), float(reach.max())) if n else (math.inf, math.inf)
-        oi, ok, surf, orel, odist = self._obstacle_pairs(x, reach, geometry=True, motion=motion,
-                                                         reach_max=r_hi)
         rep = esc = None
         if len(oi):
             weight_on = np.zeros(n, dtype=bool)
@@ -382,6 +413,70 @@ class PaperProtocol:
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
             escaping=self._escaping.copy() if p.escape else self._not_escaping,
+            obstacle_i=oi, obstacle_surf=surf,
+            obstacle_horizon=r_lo if n else math.inf, pair_horizon=p.d_safe,
+            speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
+            min_pair_distance=(None if self._uav_pairs.min_d2 is None
+                               else math.sqrt(self._uav_pairs.min_d2)),
+            all_obstacle_i=self._obstacle_pairs.all_i,
+            all_obstacle_surf=self._obstacle_pairs.all_surf,
+        )
+
+    def _compiled_call(self, x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, orel, odist,
+                       motion, v0) -> ControlOutput:
+        """The rest of :meth:`__call__` as one compiled kernel (``testbed.compiled``), for
+        the options ``_kernel_covers``: the same values, bit for bit. The energy's sums are
+        numpy's, over the per-item terms the kernel writes."""
+        p, n = self.p, self.n
+        pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
+        lap, e0, e1 = self._edge_data(edges)
+        m = lap.matrix
+        flg = self._flg
+        if isinstance(m, np.ndarray):  # dense L (small N): its BLAS product, as numpy's
+            flg[2] = 0
+            cons_in = lap.product(x - self.offsets)
+            ptr = idx = _NO_INDEX
+            val = _NO_VALUE
+        else:
+            flg[2] = 1
+            cons_in = _NO_ROWS
+            ptr, idx, val = m.indptr, m.indices, m.data
+        cons, att, rep, coll, damp, u = (np.empty((n, 2)) for _ in range(6))
+        weight_on = np.empty(n, dtype=bool)
+        e_edges, u_att, u_rep, u_pair = (np.empty(len(e0)), np.empty(n), np.empty(len(oi)),
+                                         np.empty(len(pi)))
+        dv = np.empty((n, 2))
+        self._kernel(x, v, self.offsets, self._goals_arg, self.att_mask, ptr, idx, val, cons_in,
+                     e0, e1, d0, oi, surf, orel, odist, pi, pj, pair_d, prel,
+                     v0 if self._v0 is not None else np.asarray(v0, dtype=float).reshape(1, 2),
+                     self._prm, flg, cons, att, rep, coll, damp, u, weight_on, e_edges, u_att,
+                     u_rep, u_pair, dv)
+        energy = 0.0
+        if len(e0):
+            energy += 0.5 * p.k1 * float(asum(e_edges))
+        if self.goals is not None:
+            energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
+        if len(oi):
+            energy += float(asum(u_rep))
+            weight_count = int(np.count_nonzero(weight_on))
+        else:
+            weight_on, weight_count = self._no_weight, 0
+        if len(pi):
+            energy += p.k4 * float(asum(u_pair))
+        energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
+        zero = self._zero_term
+        terms = {
+            "consensus": cons,
+            "attraction": att if self.goals is not None else zero,
+            "repulsion": rep if len(oi) else zero,
+            "escape": zero,
+            "collision": coll if len(pi) else zero,
+            "damping": damp,
+        }
+        return _control_output(
+            u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
+            pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
+            escaping=self._not_escaping,
             obstacle_i=oi, obstacle_surf=surf,
             obstacle_horizon=r_lo if n else math.inf, pair_horizon=p.d_safe,
             speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,

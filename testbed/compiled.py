@@ -1,0 +1,259 @@
+"""Compiled forms of two per-step laws, for speed: the only numba importer.
+
+numba is optional (``pip install -e ".[fast]"``). Without it, or with ``compiled=False``
+where a law takes that argument, the numpy forms run. Each kernel here does, element by
+element and in the same order, the floating-point operations of its numpy form, so the two
+agree bit for bit (tests/test_compiled.py checks it on random inputs and on whole runs):
+
+- :func:`paper_kernel`: the paper protocol's step after its neighbour lists
+  (``PaperProtocol.__call__``: consensus through the CSR Laplacian, attraction, improved
+  repulsion with the variable weight, inter-UAV collision, damping, their sum), for the
+  options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
+  summation), from per-item terms the kernel writes;
+- :func:`admissible_kernel`: eq. (14), ``limits.admissible``.
+
+Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
++, -, *, /, sqrt, min/max, atan2, cos, sin (checked against numpy's on this machine by the
+tests), squares as products, no fused multiply-add (numba does not contract without
+fastmath), and no reduction whose order numpy chooses. The kernels compile on first use
+and are cached on disk by numba.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+RHO_MIN = 1e-3  # as protocol.potentials
+COINCIDENT = 1e-6
+
+
+@cache
+def _numba():
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba
+
+
+def available() -> bool:
+    """Whether numba is installed (the kernels can be used)."""
+    return _numba() is not None
+
+
+def version() -> str | None:
+    nb = _numba()
+    return None if nb is None else nb.__version__
+
+
+def use(compiled: bool | None) -> bool:
+    """The kernels run: ``compiled`` True (an error without numba), False (never) or None
+    (when numba is installed)."""
+    if compiled is None:
+        return available()
+    if compiled and not available():
+        raise RuntimeError("compiled=True needs numba (pip install -e '.[fast]')")
+    return bool(compiled)
+
+
+# ---------------------------------------------------------------- the paper protocol
+def _unit_py(x, y, norm):
+    """(x, y) / norm, or (0, 0) where norm is 0 (as potentials._unit)."""
+    if norm > 0.0:
+        return x / norm, y / norm
+    return 0.0, 0.0
+
+
+_unit = _unit_py  # the kernels' helper: compiled (inlined) by _compile before them
+
+
+# prm: float parameters, in this order
+P_K2, P_ETA, P_N, P_KC, P_DSAFE, P_K4, P_NEG_KV, P_NEG_K1, P_NEG_EPS, P_K3, P_HALF_EPS, \
+    P_CAP = range(12)
+# flg: int flags, in this order
+F_USE_GOAL, F_ATT_ALL, F_USE_CSR, F_CAPPED, F_EXACT = range(5)
+
+
+def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, d0,
+                oi, surf, orel, odist, pi, pj, pair_d, prel, v0, prm, flg,
+                cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair, dv):
+    n = x.shape[0]
+    use_goal, att_all, use_csr, capped, exact = flg[0], flg[1], flg[2], flg[3], flg[4]
+    k2, eta, npow, kc, dsafe, k4 = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    neg_kv, neg_k1, neg_eps, k3, half_eps, cap = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11]
+    # consensus (L (x - r)) (-k1): CSR rows accumulated from 0 in index order, as scipy's
+    # csr_matvecs; a dense L (small N) comes in as its product (BLAS), cons_in
+    if use_csr:
+        for i in range(n):
+            y0 = 0.0
+            y1 = 0.0
+            for kk in range(ptr[i], ptr[i + 1]):
+                j = idx[kk]
+                a = val[kk]
+                y0 += a * (x[j, 0] - offsets[j, 0])
+                y1 += a * (x[j, 1] - offsets[j, 1])
+            cons[i, 0] = y0 * neg_k1
+            cons[i, 1] = y1 * neg_k1
+    else:
+        for i in range(n):
+            cons[i, 0] = cons_in[i, 0] * neg_k1
+            cons[i, 1] = cons_in[i, 1] * neg_k1
+    for m in range(e0.shape[0]):
+        a_, b_ = e0[m], e1[m]
+        dx = (x[a_, 0] - offsets[a_, 0]) - (x[b_, 0] - offsets[b_, 0])
+        dy = (x[a_, 1] - offsets[a_, 1]) - (x[b_, 1] - offsets[b_, 1])
+        e_edges[m] = dx * dx + dy * dy
+    # attraction -eps (x - g), times k3
+    if use_goal:
+        for i in range(n):
+            gx = x[i, 0] - goals[i, 0]
+            gy = x[i, 1] - goals[i, 1]
+            fx = neg_eps * gx
+            fy = neg_eps * gy
+            if not att_all and not att_mask[i]:
+                fx = 0.0
+                fy = 0.0
+            att[i, 0] = k3 * fx
+            att[i, 1] = k3 * fy
+            u_att[i] = half_eps * (gx * gx + gy * gy)
+    # obstacles: every listed pair is within reach = d0 (detected), weight k2
+    for i in range(n):
+        weight_on[i] = False
+        rep[i, 0] = 0.0
+        rep[i, 1] = 0.0
+    for p in range(oi.shape[0]):
+        i = oi[p]
+        weight_on[i] = True
+        dp = d0[i]
+        if capped:
+            dp = min(dp, cap)
+        nx, ny = _unit(orel[p, 0], orel[p, 1], odist[p])
+        rho = max(surf[p], RHO_MIN)
+        inside = rho < dp
+        a = (1.0 / rho - 1.0 / dp) if inside else 0.0
+        if use_goal:
+            gx = x[i, 0] - goals[i, 0]
+            gy = x[i, 1] - goals[i, 1]
+            dg = math.sqrt(gx * gx + gy * gy)
+            gnx, gny = _unit(-gx, -gy, dg)
+            dgn = dg * dg if npow == 2.0 else dg
+            f1 = eta * a * dgn / (rho * rho)
+            apow = a * a if exact else a
+            if npow == 2.0:
+                dgn1 = dg if dg > 0.0 else 0.0
+            else:
+                dgn1 = 1.0
+            f2 = 0.5 * npow * eta * apow * dgn1
+            fx = nx * f1 + gnx * f2
+            fy = ny * f1 + gny * f2
+            ur = 0.5 * eta * a * a * dgn if inside else 0.0
+        else:
+            f1 = eta * a / (rho * rho)
+            fx = nx * f1
+            fy = ny * f1
+            ur = 0.5 * eta * a * a if inside else 0.0
+        rep[i, 0] += k2 * fx
+        rep[i, 1] += k2 * fy
+        u_rep[p] = k2 * ur
+    # UAV pairs: sums over i and over j apart (as one bincount does), then their difference
+    for i in range(n):
+        coll[i, 0] = 0.0
+        coll[i, 1] = 0.0
+        damp[i, 0] = 0.0  # here the j sums
+        damp[i, 1] = 0.0
+    for p in range(pi.shape[0]):
+        d = pair_d[p]
+        nx, ny = _unit(prel[p, 0], prel[p, 1], d)
+        if d < COINCIDENT:
+            nx = 1.0 if pi[p] < pj[p] else -1.0
+            ny = 0.0
+        d = max(d, RHO_MIN)
+        b = (1.0 / d - 1.0 / dsafe) if d < dsafe else 0.0
+        mag = kc * (b if exact else b * b) / (d * d)
+        u_pair[p] = 0.5 * kc * b * b
+        fx = nx * mag
+        fy = ny * mag
+        coll[pi[p], 0] += fx
+        coll[pi[p], 1] += fy
+        damp[pj[p], 0] += fx
+        damp[pj[p], 1] += fy
+    has_pairs = pi.shape[0] > 0
+    for i in range(n):
+        coll[i, 0] = k4 * (coll[i, 0] - damp[i, 0])
+        coll[i, 1] = k4 * (coll[i, 1] - damp[i, 1])
+        r = i if v0.shape[0] == n else 0  # one v0 row for all (a rotating v0)
+        dx = v[i, 0] - v0[r, 0]
+        dy = v[i, 1] - v0[r, 1]
+        dv[i, 0] = dx
+        dv[i, 1] = dy
+        damp[i, 0] = neg_kv * dx
+        damp[i, 1] = neg_kv * dy
+        ux = cons[i, 0] + rep[i, 0]
+        uy = cons[i, 1] + rep[i, 1]
+        if use_goal:
+            ux += att[i, 0]
+            uy += att[i, 1]
+        if has_pairs:
+            ux += coll[i, 0]
+            uy += coll[i, 1]
+        u[i, 0] = ux + damp[i, 0]
+        u[i, 1] = uy + damp[i, 1]
+
+
+# ---------------------------------------------------------------- eq. (14)
+def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc, sc):
+    for i in range(v.shape[0]):
+        vx, vy = v[i, 0], v[i, 1]
+        zx = vx + u[i, 0] * dt
+        zy = vy + u[i, 1] * dt
+        s = math.sqrt(vx * vx + vy * vy)
+        if s > 0.0:
+            ex, ey = vx / s, vy / s
+        else:
+            ex, ey = 1.0, 0.0
+        clamped = False
+        dpsi = 0.0
+        if theta[i] != math.inf:
+            dpsi = math.atan2(ex * zy - ey * zx, ex * zx + ey * zy)
+            clamped = abs(dpsi) > theta[i] and s >= hover[i]
+        zn = math.sqrt(zx * zx + zy * zy)
+        if zn > 0.0:
+            hx, hy = zx / zn, zy / zn
+        else:
+            hx, hy = ex, ey
+        if clamped:
+            th = math.copysign(theta[i], dpsi)
+            c, sn = math.cos(th), math.sin(th)
+            hx, hy = ex * c + -(ey * sn), ey * c + ex * sn
+        proj = zx * hx + zy * hy
+        s_new = min(max(proj, min_s[i]), max_s[i])
+        if max_acc[i] != math.inf:
+            s_new = min(max(s_new, s - max_acc[i] * dt), s + max_acc[i] * dt)
+        sc[i] = s_new != proj
+        hc[i] = clamped
+        vel[i, 0] = hx * s_new
+        vel[i, 1] = hy * s_new
+        acc[i, 0] = (vel[i, 0] - vx) / dt
+        acc[i, 1] = (vel[i, 1] - vy) / dt
+
+
+@cache
+def _compile(name: str):
+    nb = _numba()
+    if nb is None:
+        raise RuntimeError("numba is not installed")
+    g = globals()
+    if g["_unit"] is _unit_py:
+        g["_unit"] = nb.njit(inline="always", cache=True)(_unit_py)
+    return nb.njit(cache=True, nogil=True)(g[name])
+
+
+def paper_kernel():
+    """The compiled :func:`_paper_step` (compiled on first use)."""
+    return _compile("_paper_step")
+
+
+def admissible_kernel():
+    """The compiled :func:`_admissible_step` (compiled on first use)."""
+    return _compile("_admissible_step")

@@ -1,0 +1,153 @@
+"""The compiled step (testbed.compiled) gives the numpy forms' results bit for bit.
+
+Each law is run both ways on the same inputs, every step of whole runs, and compared with
+array_equal (not a tolerance); runs with and without the kernels must fly the same
+trajectory and ledger.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from testbed import compiled
+from testbed.bench import bench_scenario_dict
+from testbed.limits import DynamicLimits, admissible
+from testbed.protocol.paper import PaperProtocol
+from testbed.scenario import load_scenario, parse_scenario
+from testbed.sim import simulate
+
+FIELDS = ("velocity", "accel", "heading_clamped", "speed_clamped")
+
+
+def limits_inputs(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(0.0, 5.0, (n, 2))
+    rest = rng.uniform(size=n) < 0.1
+    v[rest] = 0.0  # some at rest, half of them with no command (zero candidate velocity)
+    u = rng.normal(0.0, 80.0, (n, 2))
+    u[rest & (rng.uniform(size=n) < 0.5)] = 0.0
+    lim = DynamicLimits(
+        np.where(rng.uniform(size=n) < 0.3, 2.0, 0.0),
+        np.full(n, 15.0),
+        np.where(rng.uniform(size=n) < 0.2, np.inf, rng.uniform(0.1, 1.0, n)),
+        np.where(rng.uniform(size=n) < 0.5, 0.5, 0.0),
+        np.where(rng.uniform(size=n) < 0.5, 300.0, np.inf),
+    )
+    return v, u, lim
+
+
+@pytest.mark.parametrize("n", [1, 5, 127, 128, 1000])
+def test_admissible_kernel_matches_numpy(n):
+    clamped_turns = clamped_speeds = 0
+    for seed in range(10):
+        v, u, lim = limits_inputs(n, seed)
+        ref = admissible(v, u, 0.01, lim, compiled=False)
+        got = admissible(v, u, 0.01, lim, compiled=True)
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
+        clamped_turns += int(ref.heading_clamped.sum())
+        clamped_speeds += int(ref.speed_clamped.sum())
+    assert clamped_turns and clamped_speeds  # both clamps were exercised
+
+
+def twin_run(scenario) -> dict:
+    """Fly ``scenario`` with the numpy protocol and limits, evaluating the compiled forms on
+    every step's same state; returns counts of what the steps exercised and any mismatch."""
+    ref = PaperProtocol.from_scenario(scenario, compiled=False)
+    fast = PaperProtocol.from_scenario(scenario, compiled=True)
+    assert fast._kernel is not None and ref._kernel is None
+    lim = DynamicLimits.from_uavs(scenario.uavs)
+    seen = {"steps": 0, "obstacle_pairs": 0, "uav_pairs": 0, "mismatch": []}
+
+    def ctrl(state, t):
+        a, b = ref(state, t), fast(state, t)
+        seen["steps"] += 1
+        seen["obstacle_pairs"] += len(a.obstacle_i)
+        seen["uav_pairs"] += len(a.pair_i)
+        same = (np.array_equal(a.u, b.u) and a.energy == b.energy
+                and np.array_equal(a.weight_on, b.weight_on) and a.weight_count == b.weight_count
+                and list(a.terms) == list(b.terms)
+                and all(np.array_equal(a.terms[k], b.terms[k]) for k in a.terms))
+        x = admissible(state.velocities, a.u, scenario.dt, lim, compiled=False)
+        y = admissible(state.velocities, a.u, scenario.dt, lim, compiled=True)
+        same = same and all(np.array_equal(getattr(x, f), getattr(y, f)) for f in FIELDS)
+        if not same:
+            seen["mismatch"].append(t)
+        return a
+
+    simulate(scenario, controller=ctrl, keep_trajectory=False, keep_series=False)
+    return seen
+
+
+def bench(size: int, steps: int, **protocol) -> object:
+    d = bench_scenario_dict(size, steps)
+    d["protocol"].update(protocol)
+    return parse_scenario(d)
+
+
+@pytest.mark.parametrize("scenario", [
+    pytest.param(lambda: bench(5, 120), id="bench5-dense"),
+    pytest.param(lambda: bench(300, 60), id="bench300-csr"),
+    pytest.param(lambda: bench(30, 120, gradients="printed", n=1.0, d0_clamp=False),
+                 id="printed-n1"),
+    pytest.param(lambda: bench(30, 120, attraction="leader"), id="leader"),
+    pytest.param(lambda: replace(load_scenario("scenarios/case2.toml"), duration=40.0),
+                 id="case2"),
+    pytest.param(lambda: replace(load_scenario("scenarios/case1.toml"), duration=20.0),
+                 id="case1-rotating-v0"),
+    pytest.param(lambda: load_scenario("scenarios/corridor.toml"), id="corridor"),
+])
+def test_paper_kernel_matches_numpy_every_step(scenario):
+    seen = twin_run(scenario())
+    assert seen["mismatch"] == [], seen["mismatch"][:5]
+    assert seen["steps"] > 10
+
+
+def test_twin_runs_exercise_obstacles_and_pairs():
+    seen = twin_run(replace(load_scenario("scenarios/case2.toml"), duration=40.0))
+    assert seen["obstacle_pairs"] > 0 and seen["uav_pairs"] > 0
+
+
+def test_no_target_and_a_topology_switch():
+    d = bench_scenario_dict(12, 150)
+    del d["target"]
+    d["topology"]["switch"] = [{"at": 0.6, "edges": d["topology"]["edges"][:5]}]
+    seen = twin_run(parse_scenario(d))
+    assert seen["mismatch"] == [] and seen["obstacle_pairs"] > 0
+
+
+def test_whole_runs_with_and_without_the_kernels_are_identical():
+    sc = replace(load_scenario("scenarios/case2.toml"), duration=30.0)
+    a = simulate(sc, compiled=False)
+    b = simulate(sc, compiled=True)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.velocities, b.velocities)
+    assert a.ledger == b.ledger
+    for key in ("formation_error", "energy", "min_clearance"):
+        np.testing.assert_array_equal(a.series[key], b.series[key], err_msg=key)
+
+
+def test_options_the_kernel_does_not_cover_use_numpy():
+    base = bench_scenario_dict(9, 10)
+    for extra in ({"escape": True}, {"right_hand_rule": True}, {"detection_range": 20.0},
+                  {"n": 3.0}):
+        d = {**base, "protocol": {**base["protocol"], **extra}}
+        assert PaperProtocol.from_scenario(parse_scenario(d), compiled=True)._kernel is None
+    assert PaperProtocol.from_scenario(parse_scenario(base), compiled=True)._kernel is not None
+    assert PaperProtocol.from_scenario(parse_scenario(base), compiled=False)._kernel is None
+
+
+def test_without_numba_the_numpy_forms_run(monkeypatch):
+    monkeypatch.setattr(compiled, "available", lambda: False)
+    sc = parse_scenario(bench_scenario_dict(9, 10))
+    assert PaperProtocol.from_scenario(sc)._kernel is None
+    with pytest.raises(RuntimeError, match="numba"):
+        PaperProtocol.from_scenario(sc, compiled=True)
+    v, u, lim = limits_inputs(9, 0)
+    ref = admissible(v, u, 0.01, lim, compiled=False)
+    got = admissible(v, u, 0.01, lim)  # None: numpy here
+    np.testing.assert_array_equal(got.velocity, ref.velocity)
+    assert simulate(sc).summary["steps"] == 10
