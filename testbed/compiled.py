@@ -238,6 +238,32 @@ def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc
         acc[i, 1] = (vel[i, 1] - vy) / dt
 
 
+# argument types of each kernel, in order: r (read) or w (written), then the array's
+# element type and dimensions ("f2": float64 2-D, "i1": int64 1-D, "b1": bool 1-D), or "f"
+# for a float scalar. One signature, compiled once: read arrays are typed read-only with
+# any layout, which every array converts to (no new compilation for a read-only or strided
+# argument).
+_SIGNATURES = {
+    "_paper_step": (
+        "rf2 rf2 rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf1 ri1 rf1 rf2 rf1 ri1 ri1 rf1 rf2 rf2 "
+        "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
+    "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
+}
+
+
+def _signature(nb, spec: str):
+    t = nb.types
+    elem = {"f": t.float64, "i": t.int64, "b": t.boolean}
+    args = []
+    for a in spec.split():
+        if a == "f":
+            args.append(t.float64)
+        else:
+            read = a[0] == "r"
+            args.append(t.Array(elem[a[1]], int(a[2]), "A" if read else "C", readonly=read))
+    return t.void(*args)
+
+
 @cache
 def _compile(name: str):
     nb = _numba()
@@ -246,14 +272,14 @@ def _compile(name: str):
     g = globals()
     if g["_unit"] is _unit_py:
         g["_unit"] = nb.njit(inline="always", cache=True)(_unit_py)
-    return nb.njit(cache=True, nogil=True)(g[name])
+    return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
 
 
 def paper_kernel():
-    """The compiled :func:`_paper_step` (compiled on first use)."""
+    """The compiled :func:`_paper_step` (compiled on first use, then cached on disk)."""
     return _compile("_paper_step")
 
 
 def admissible_kernel():
-    """The compiled :func:`_admissible_step` (compiled on first use)."""
+    """The compiled :func:`_admissible_step` (compiled on first use, then cached on disk)."""
     return _compile("_admissible_step")

@@ -296,12 +296,12 @@ class MetricsTracker:
         candidate list from SEPARATION_LIST_MIN UAVs on (the same values)."""
         if out is not None and len(out.pair_d):
             return float(amin(out.pair_d))
+        known = None if out is None else getattr(out, "min_pair_distance", None)
+        if known is not None:
+            return known  # the smallest of all pairs: min_separation's value, the same bits
         n = len(x)
         if n > 400 and k % self.FALLBACK_STRIDE:
             return math.nan
-        known = None if out is None else getattr(out, "min_pair_distance", None)
-        if known is not None and n <= 400:
-            return known  # all pairs evaluated: min_separation's brute force, the same bits
         if n >= self.SEPARATION_LIST_MIN:
             return self._sep_list(x)
         return min_separation(x)
@@ -317,15 +317,20 @@ class MetricsTracker:
             best = float(amin(c))
             if best <= out.obstacle_horizon - self._r_max:
                 return best
-        if len(x) > 400 and k % self.FALLBACK_STRIDE:
-            return math.nan
         all_surf = None if out is None else getattr(out, "all_obstacle_surf", None)
-        if all_surf is not None and len(x) * len(self.obstacle_radii) <= 40_000:
-            # every pair evaluated: min_clearance's brute force, the same bits
+        if all_surf is not None and len(all_surf):
+            # the pairs the controller evaluated hold every pair with surf <= room: their
+            # smallest clearance is the smallest of all if within room - r_max (min_clearance's
+            # value, the same bits)
             ai = out.all_obstacle_i
             if ai is not self._all_i:  # the UAV radius of every pair, once per pair list
                 self._all_i, self._all_r = ai, self.radii[ai]
-            return float(amin(all_surf - self._all_r))
+            best = float(amin(all_surf - self._all_r))
+            room = getattr(out, "obstacle_room", math.inf)
+            if room == math.inf or best <= room - self._r_max:
+                return best
+        if len(x) > 400 and k % self.FALLBACK_STRIDE:
+            return math.nan
         if len(x) * len(self.obstacle_radii) >= self.CLEARANCE_LIST_MIN:
             return self._clear_list(x)
         return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)

@@ -119,7 +119,10 @@ class PairList:
 
     With at most ``complete_max`` pairs in all, every pair is a candidate (no check, no
     rebuild) and each call also sets ``min_d2``, the smallest squared distance of all
-    pairs (as the brute force computes it); ``min_d2`` is None otherwise.
+    pairs (as the brute force computes it). Otherwise a call that finds no pair within the
+    cutoff sets ``min_d2`` when the candidates' smallest distance is within
+    ``built radius - 2 D`` (every pair that close is a candidate, so it is the smallest of
+    all); ``min_d2`` is None otherwise.
 
     ``gap_bound=True`` (for callers whose cutoff is mostly below every candidate's
     distance, with ``motion``): the smallest candidate distance at the last evaluation,
@@ -218,6 +221,11 @@ class PairList:
                 idx = keep.nonzero()[0]
                 i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
                 return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
+            # none within the cutoff: the smallest distance of all pairs, if the list holds it
+            best = float(amin(d2))
+            exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
+            if math.sqrt(best) <= exact:
+                self.min_d2 = best
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
@@ -235,8 +243,10 @@ class ObstaclePairList:
     ``geometry=True`` also returns the pairs' xi - c (P, 2) and |xi - c| (P,).
 
     With at most ``complete_max`` UAV-obstacle pairs in all, every pair is a candidate (no
-    check, no rebuild) and each call also sets ``all_i``, ``all_surf``: every pair's UAV
-    and surface distance (as the brute force computes them); None otherwise.
+    check, no rebuild). Each call that evaluates the candidates sets ``all_i``, ``all_surf``
+    (every candidate's UAV and surface distance, as the brute force computes them; None
+    otherwise) and ``room``: every pair with a surface distance <= room is among them (inf
+    for a complete list; from ``motion``, else -inf).
 
     ``gap_bound=True`` (with ``motion`` and ``reach_max``): the smallest candidate surface
     distance at the last evaluation, less the motion since, bounds every candidate's from
@@ -256,6 +266,7 @@ class ObstaclePairList:
         self.complete = False
         self.all_i: np.ndarray | None = None
         self.all_surf: np.ndarray | None = None
+        self.room = -math.inf
         self._ref: np.ndarray | None = None
         self._built: np.ndarray | None = None
         self._ci = self._ck = _EMPTY_I
@@ -309,6 +320,7 @@ class ObstaclePairList:
             self._gap = -math.inf
             self.builds += 1
         self.all_i = self.all_surf = None
+        self.room = -math.inf
         if len(self._ci) and not self.complete and self._gap > -math.inf \
                 and self._gap > reach_max + self.MARGIN:
             self.skipped += 1  # every candidate still beyond every reach
@@ -318,8 +330,8 @@ class ObstaclePairList:
             surf = dist - self._cr
             if self.gap_bound and motion is not None and reach_max is not None:
                 self._gap = float(amin(surf))
-            if self.complete:
-                self.all_i, self.all_surf = self._ci, surf
+            self.all_i, self.all_surf = self._ci, surf
+            self.room = math.inf if self.complete else self._room
             keep = surf <= reach[self._ci]
             kept = np.count_nonzero(keep)
             if kept == len(surf):

@@ -248,7 +248,7 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
 
     fast, plain = make(), make()
     drift = rng.normal(0.0, 1.0, (n, 2))
-    seen_obstacles = seen_pairs = 0
+    seen_obstacles = seen_pairs = seen_min_pair = seen_room = 0
     for k in range(25):
         t = 0.05 * k
         st = SwarmState(x.copy(), v.copy())
@@ -268,9 +268,19 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
         assert (out.speed_min, out.speed_max) == (float(want["speeds"].min()), float(want["speeds"].max()))
         if out.min_pair_distance is not None:
             assert out.min_pair_distance == min_separation(x)
-        if out.all_obstacle_surf is not None:
-            assert float((out.all_obstacle_surf - 0.5).min()) \
-                == min_clearance(x, np.full(n, 0.5), centers, radii)
+            seen_min_pair += 1
+        if out.all_obstacle_surf is not None and len(out.all_obstacle_surf):
+            # the evaluated pairs hold every pair with surf <= obstacle_room ...
+            rel = x[:, None, :] - centers[None, :, :]
+            surf_all = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[None, :]
+            listed = set(zip(out.all_obstacle_i.tolist(), out.all_obstacle_surf.tolist()))
+            for i, kk in zip(*np.nonzero(surf_all <= out.obstacle_room)):
+                assert (int(i), float(surf_all[i, kk])) in listed
+            # ... so their smallest clearance is the smallest of all when within that
+            best = float((out.all_obstacle_surf - 0.5).min())
+            if best <= out.obstacle_room - 0.5:
+                assert best == min_clearance(x, np.full(n, 0.5), centers, radii)
+                seen_room += 1
         # move: mostly together, some UAVs jump, sometimes far (lists rebuild)
         step = 0.6 * drift + rng.normal(0.0, 0.3, (n, 2))
         if k % 7 == 6:
@@ -279,6 +289,7 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
         v = v + rng.normal(0.0, 0.5, (n, 2))
     if n >= 22:  # the terms with neighbour lists were exercised
         assert seen_obstacles >= 3 and seen_pairs >= 3
+    assert seen_room > 0 or n == 1 or not len(centers)  # the candidates' minima were used
 
 
 def test_control_law_handles_signed_zeros_and_coincident_uavs():
@@ -575,3 +586,34 @@ def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed):
         if step % 40 == 39:
             v = rng.normal(0, 0.3, (n, 2))
     assert plist.skipped > 10 and olist.skipped > 10
+
+
+def test_large_swarm_metrics_from_the_controllers_candidates_are_exact():
+    """Above 400 UAVs the metrics search on their own only every FALLBACK_STRIDE-th sample;
+    on the others they take the smallest separation and clearance from the controller's
+    candidate lists when those prove it: every value given equals the brute force."""
+    from testbed.bench import bench_scenario_dict
+    from testbed.metrics import MetricsTracker
+    from testbed.scenario import parse_scenario
+    from testbed.sim import simulate
+
+    sc = parse_scenario(bench_scenario_dict(450, 120))
+    r = simulate(sc)
+    p = sc.protocol
+    # beyond these the values cannot come from the pairs within d_safe or within reach
+    horizon = min(p.d0_min + p.k0 * max(u.max_speed for u in sc.uavs),
+                  PaperProtocol.from_scenario(sc).d0_cap) - float(sc.radii.max())
+    beyond = {"min_separation": p.d_safe, "min_clearance": horizon}
+    stride = MetricsTracker.FALLBACK_STRIDE
+    given = {"min_separation": 0, "min_clearance": 0}
+    for k in range(len(r.positions)):
+        x = r.positions[k]
+        for key, want in (("min_separation", lambda: min_separation(x)),
+                          ("min_clearance", lambda: min_clearance(
+                              x, sc.radii, sc.obstacle_centers, sc.obstacle_radii))):
+            got = r.series[key][k]
+            if not math.isnan(got):
+                assert got == want(), (key, k)
+                given[key] += k % stride != 0 and got > beyond[key]
+    # values on samples where the metrics did not search themselves, from the candidates
+    assert given["min_separation"] > 20 and given["min_clearance"] > 20, given

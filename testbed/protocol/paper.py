@@ -30,7 +30,7 @@ from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
 from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 from .. import compiled as _compiled
 
-_NO_INDEX = np.zeros(1, dtype=np.int32)  # placeholders of the kernel's unused arguments
+_NO_INDEX = np.zeros(1, dtype=np.int64)  # placeholders of the kernel's unused arguments
 _NO_VALUE = np.zeros(1)
 _NO_ROWS = np.zeros((1, 2))
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
@@ -51,9 +51,12 @@ class ControlOutput:
     ``pair_horizon`` (= d_safe). Metrics use them to avoid a second search. speeds: the
     state's |zeta_i| (with its extremes speed_min, speed_max) and weight_count:
     weight_on.sum(), when the controller has them (limits and metrics reuse them; None:
-    they compute their own). min_pair_distance, all_obstacle_i, all_obstacle_surf: the
-    smallest distance of all UAV pairs and every UAV-obstacle pair, when the controller
-    evaluated them all (small swarms), computed as the metrics' brute force does.
+    they compute their own). min_pair_distance: the smallest distance of all UAV pairs,
+    when the controller's list shows it (all pairs evaluated, or none within d_safe and the
+    candidates' smallest within the list's proven radius); all_obstacle_i,
+    all_obstacle_surf: the UAV-obstacle pairs the controller evaluated, which hold every
+    pair with a surface distance <= obstacle_room (inf: every pair); all computed as the
+    metrics' brute force does.
     """
 
     u: np.ndarray
@@ -77,6 +80,7 @@ class ControlOutput:
     min_pair_distance: float | None = None  # smallest distance of all UAV pairs, when known
     all_obstacle_i: np.ndarray | None = None  # every UAV-obstacle pair's UAV and surface
     all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
+    obstacle_room: float = math.inf  # all_obstacle_*: every pair with surf <= this
 
 
 _new = object.__new__
@@ -225,6 +229,7 @@ class PaperProtocol:
                                   not self._d0_uncapped, params.gradients == "exact"],
                                  dtype=np.int64)
             self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
+            self._csr: dict[int, tuple | None] = {}  # id(edges) -> L's CSR arrays (or None)
 
     def _kernel_covers(self) -> bool:
         """The options the compiled step does: every listed obstacle pair detected (no
@@ -420,6 +425,7 @@ class PaperProtocol:
                                else math.sqrt(self._uav_pairs.min_d2)),
             all_obstacle_i=self._obstacle_pairs.all_i,
             all_obstacle_surf=self._obstacle_pairs.all_surf,
+            obstacle_room=self._obstacle_pairs.room,
         )
 
     def _compiled_call(self, x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, orel, odist,
@@ -430,9 +436,14 @@ class PaperProtocol:
         p, n = self.p, self.n
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
         lap, e0, e1 = self._edge_data(edges)
-        m = lap.matrix
         flg = self._flg
-        if isinstance(m, np.ndarray):  # dense L (small N): its BLAS product, as numpy's
+        csr = self._csr.get(id(edges))
+        if csr is None:  # L's CSR arrays, indices as int64 (the kernel's one signature)
+            m = lap.matrix
+            csr = self._csr[id(edges)] = (
+                None if isinstance(m, np.ndarray) else
+                (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
+        if csr is None:  # dense L (small N): its BLAS product, as numpy's
             flg[2] = 0
             cons_in = lap.product(x - self.offsets)
             ptr = idx = _NO_INDEX
@@ -440,7 +451,7 @@ class PaperProtocol:
         else:
             flg[2] = 1
             cons_in = _NO_ROWS
-            ptr, idx, val = m.indptr, m.indices, m.data
+            ptr, idx, val = csr
         cons, att, rep, coll, damp, u = (np.empty((n, 2)) for _ in range(6))
         weight_on = np.empty(n, dtype=bool)
         e_edges, u_att, u_rep, u_pair = (np.empty(len(e0)), np.empty(n), np.empty(len(oi)),
@@ -484,6 +495,7 @@ class PaperProtocol:
                                else math.sqrt(self._uav_pairs.min_d2)),
             all_obstacle_i=self._obstacle_pairs.all_i,
             all_obstacle_surf=self._obstacle_pairs.all_surf,
+            obstacle_room=self._obstacle_pairs.room,
         )
 
     # ------------------------------------------------------------------ escape rule
