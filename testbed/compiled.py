@@ -201,6 +201,42 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
         u[i, 1] = uy + damp[i, 1]
 
 
+# ---------------------------------------------------------------- metrics
+def _spread_py(a):
+    """(mean of the rows, max_i |a_i - mean|^2) of an (N, 2) array: the rows summed one
+    after the other from the first (as numpy's reduction over axis 0 of a C-ordered (N, 2)
+    array does), divided by N; the maximum propagates nan as numpy's maximum does."""
+    n = a.shape[0]
+    s0 = a[0, 0]
+    s1 = a[0, 1]
+    for i in range(1, n):
+        s0 += a[i, 0]
+        s1 += a[i, 1]
+    c0 = s0 / n
+    c1 = s1 / n
+    m = -math.inf
+    for i in range(n):
+        d0 = a[i, 0] - c0
+        d1 = a[i, 1] - c1
+        q = d0 * d0 + d1 * d1
+        if m == m and (q > m or q != q):
+            m = q
+    return c0, c1, m
+
+
+_spread = _spread_py  # compiled (inlined) by _compile before the kernels
+
+
+def _spread_step(pf, v, out):
+    """out = [centre_x, centre_y, max_i |pf_i - centre|^2, max_i |v_i - mean v|^2]: the
+    metrics' formation centre and squared formation and velocity errors (N >= 1)."""
+    c0, c1, m = _spread(pf)
+    out[0] = c0
+    out[1] = c1
+    out[2] = m
+    out[3] = _spread(v)[2]
+
+
 # ---------------------------------------------------------------- eq. (14)
 def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc, sc):
     for i in range(v.shape[0]):
@@ -248,6 +284,7 @@ _SIGNATURES = {
         "rf2 rf2 rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf1 ri1 rf1 rf2 rf1 ri1 ri1 rf1 rf2 rf2 "
         "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
     "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
+    "_spread_step": "rf2 rf2 wf1",
 }
 
 
@@ -270,14 +307,20 @@ def _compile(name: str):
     if nb is None:
         raise RuntimeError("numba is not installed")
     g = globals()
-    if g["_unit"] is _unit_py:
-        g["_unit"] = nb.njit(inline="always", cache=True)(_unit_py)
+    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py)):
+        if g[helper] is py:
+            g[helper] = nb.njit(inline="always", cache=True)(py)
     return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
 
 
 def paper_kernel():
     """The compiled :func:`_paper_step` (compiled on first use, then cached on disk)."""
     return _compile("_paper_step")
+
+
+def spread_kernel():
+    """The compiled :func:`_spread_step` (compiled on first use, then cached on disk)."""
+    return _compile("_spread_step")
 
 
 def admissible_kernel():

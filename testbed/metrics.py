@@ -20,6 +20,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import compiled as _compiled
 from .arrays import amax, amin, row_norms2, rows, sub_row
 from .spatial import ObstacleIndex, _triu, uav_pairs
 
@@ -102,6 +103,8 @@ def min_separation(positions: np.ndarray) -> float:
         i, j = _triu(n)
         rel = positions[i] - positions[j]
         return float(np.sqrt(np.einsum("ij,ij->i", rel, rel).min()))
+    if not np.isfinite(positions).all():  # a blown-up state (its last sample): nan
+        return math.nan
     d, _ = cKDTree(positions).query(positions, k=2)
     return float(d[:, 1].min())
 
@@ -211,6 +214,8 @@ def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,
         rel = positions[:, None, :] - centers[None, :, :]
         surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - obstacle_radii[None, :]
         return float((surf.min(axis=1) - radii).min())
+    if not np.isfinite(positions).all():  # a blown-up state: brute force (nan-aware)
+        return min_clearance(positions, radii, centers, obstacle_radii, None)
     k = min(m, 8)
     d, idx = tree.query(positions, k=k)
     surf = d - obstacle_radii[idx]
@@ -244,7 +249,7 @@ class MetricsTracker:
     series (lists of floats) for figures.
     """
 
-    def __init__(self, scenario, keep_series: bool = True):
+    def __init__(self, scenario, keep_series: bool = True, compiled: bool | None = None):
         self.sc = scenario
         self.offsets = scenario.offsets
         self.radii = scenario.radii
@@ -254,6 +259,9 @@ class MetricsTracker:
         self._r_max = float(self.radii.max()) if len(self.radii) else 0.0
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self.keep_series = keep_series
+        # the formation centre and errors in one compiled pass (testbed.compiled)
+        self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
+        self._spread_out = np.empty(4)
         self.series: dict[str, list[float]] = {k: [] for k in SERIES} if keep_series else {}
         self.samples = 0
         self.min_sep = math.nan
@@ -342,7 +350,12 @@ class MetricsTracker:
         # formation_error, velocity_error, formation_centre and the speeds, sharing p = xi - r
         # and its mean (the same operations as those functions)
         pf = x - self.offsets
-        if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
+        if self._spread is not None and len(x):  # compiled, the same bits as below
+            sp = self._spread_out
+            self._spread(pf, v, sp)
+            centre = sp[:2].copy()
+            ef, ev = math.sqrt(float(sp[2])), math.sqrt(float(sp[3]))
+        elif len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
             a = np.concatenate((pf, v), axis=1)
             mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
             sq = a - mean

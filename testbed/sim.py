@@ -160,8 +160,9 @@ def simulate(
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
     stage_times: a dict that receives the wall time [s] spent in each part of the step over
     the run (``STAGES``; for benchmarks: each part is timed with two clock reads).
-    compiled: the compiled forms of the protocol and the limits (``testbed.compiled``; the
-    same results bit for bit) when numba is installed (None), always (True) or never (False).
+    compiled: the compiled forms of the protocol, the limits and the metrics' spreads
+    (``testbed.compiled``; the same results bit for bit) when numba is installed (None),
+    always (True) or never (False).
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -174,7 +175,7 @@ def simulate(
     )
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
     lim = DynamicLimits.from_uavs(scenario.uavs)
-    tracker = MetricsTracker(scenario, keep_series=keep_series)
+    tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
     limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(

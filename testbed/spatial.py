@@ -57,11 +57,26 @@ def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarr
         rel = rows(positions, i) - rows(positions, j)
         keep = row_norms2(rel) <= reach * reach
         return i[keep], j[keep]
+    ok = _finite_rows(positions)
+    if ok is not None:  # a blown-up state: rows with a nan or inf coordinate have no
+        # neighbour (their distances are nan or inf, as in the brute force); cKDTree
+        # refuses them
+        idx = np.flatnonzero(ok)
+        i, j = uav_pairs(positions[idx], reach)
+        return idx[i], idx[j]
     pairs = _tree(positions).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
         e = np.empty(0, dtype=np.intp)
         return e, e
     return _canonical(pairs[:, 0], pairs[:, 1])
+
+
+def _finite_rows(positions: np.ndarray) -> np.ndarray | None:
+    """None when every coordinate is finite (the usual case: one sum), else the (N,) mask
+    of the rows whose coordinates are all finite."""
+    if math.isfinite(float(np.add.reduce(positions, axis=None))):
+        return None
+    return np.isfinite(positions).all(axis=1)
 
 
 class ObstacleIndex:
@@ -91,6 +106,17 @@ class ObstacleIndex:
             surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - self.radii[None, :]
             i, k = np.nonzero(surf <= reach[:, None])
             return i.astype(np.intp), k.astype(np.intp)
+        ok = _finite_rows(positions)
+        if ok is not None or not math.isfinite(float(np.add.reduce(reach))):
+            # a blown-up state: rows with a non-finite coordinate or reach by brute force
+            # (cKDTree refuses them), the others by the tree; in canonical order
+            ok = np.isfinite(positions).all(axis=1) & np.isfinite(reach)
+            good, bad = np.flatnonzero(ok), np.flatnonzero(~ok)
+            gi, gk = self.near(positions[good], reach[good]) if len(good) else (bad[:0], bad[:0])
+            rel = positions[bad][:, None, :] - self.centers[None, :, :]
+            surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - self.radii[None, :]
+            bi, bk = np.nonzero(surf <= reach[bad][:, None])
+            return _canonical(np.concatenate((good[gi], bad[bi])), np.concatenate((gk, bk)))
         r = float(reach.max()) + self.r_max
         coo = _tree(positions).sparse_distance_matrix(self._tree, r, output_type="ndarray")
         i, k = coo["i"].astype(np.intp), coo["j"].astype(np.intp)

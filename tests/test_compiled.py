@@ -151,3 +151,27 @@ def test_without_numba_the_numpy_forms_run(monkeypatch):
     got = admissible(v, u, 0.01, lim)  # None: numpy here
     np.testing.assert_array_equal(got.velocity, ref.velocity)
     assert simulate(sc).summary["steps"] == 10
+
+
+@pytest.mark.parametrize("n", [1, 5, 63, 64, 127, 128, 1000])
+def test_metrics_spreads_match_numpy(n):
+    from testbed.metrics import MetricsTracker
+    from testbed.state import SwarmState
+
+    sc = parse_scenario(bench_scenario_dict(n, 10))
+    rng = np.random.default_rng(n)
+    fast, ref = (MetricsTracker(sc, keep_series=False, compiled=c) for c in (True, False))
+    assert fast._spread is not None and ref._spread is None
+    for k in range(12):
+        x = sc.positions0 + rng.normal(0.0, 3.0, (n, 2)) * (k + 1)
+        v = rng.normal(0.0, 5.0, (n, 2))
+        if k == 10:
+            x[n // 2, 1] = np.nan  # a blown-up state: nan propagates as in numpy
+        if k == 11:
+            v[0, 0] = np.inf
+        st = SwarmState(x, v)
+        with np.errstate(invalid="ignore"):  # as in simulate: inf - inf in the numpy form
+            a, b = fast.observe(k, 0.01 * k, st, None), ref.observe(k, 0.01 * k, st, None)
+        for key in ("formation_error", "velocity_error", "goal_distance", "centre_x",
+                    "centre_y"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{key} at {k}")

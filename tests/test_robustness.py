@@ -397,3 +397,17 @@ def test_longrun_memory_with_recording_stays_within_the_logging_buffer(tmp_path)
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["record"] is True and report["rrd_bytes"] > 1_000_000
     assert report["ratio"] <= 1.10
+
+
+def test_large_swarm_state_blow_up_ends_the_run_cleanly():
+    # above the brute-force sizes the neighbour searches use cKDTree, which refuses nan:
+    # the run must still stop at the first bad sample with its message
+    from testbed.bench import bench_scenario_dict
+    from testbed.scenario import parse_scenario
+    from testbed.sim import simulate
+
+    d = bench_scenario_dict(450, 300)
+    d["uav"]["mass"] = 1.5e306  # force = mass * acceleration overflows
+    r = simulate(parse_scenario(d))
+    assert r.summary["completed"] is False and 0 < r.summary["steps"] < 300
+    assert r.summary["failure"].startswith(f"non-finite state: step {r.summary['steps']} ")

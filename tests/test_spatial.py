@@ -80,3 +80,30 @@ def test_obstacle_pair_list_gap_bound_skips_only_while_every_obstacle_is_beyond_
         found += len(fi)
         x_prev, x = x, x + [0.6, 0.0] + rng.normal(0, 0.01, x.shape)
     assert olist.skipped > 5 and found > 0
+
+
+def test_searches_of_a_blown_up_state_equal_the_brute_force():
+    # cKDTree refuses nan and inf: the tree paths (large N) must give the brute force's
+    # pairs, where a non-finite row has nan or inf distances (no neighbour), and a
+    # non-finite reach is compared as it is
+    rng = np.random.default_rng(7)
+    n, m = 400, 40
+    x = rng.uniform(0.0, 150.0, (n, 2))
+    x[[3, 50]] = np.nan
+    x[77, 0] = np.inf
+    centers = rng.uniform(0.0, 150.0, (m, 2))
+    index = ObstacleIndex(centers, rng.uniform(0.5, 3.0, m))
+    reach = np.full(n, 6.0)
+    reach[[5, 9]] = [np.nan, np.inf]
+    i, j = uav_pairs(x, 6.0)
+    assert len(i) and not {3, 50, 77} & (set(i.tolist()) | set(j.tolist()))
+    ii, jj = np.triu_indices(n, k=1)
+    d2 = ((x[ii] - x[jj]) ** 2).sum(axis=1)
+    keep = d2 <= 36.0
+    assert sorted(zip(i.tolist(), j.tolist())) == sorted(zip(ii[keep].tolist(), jj[keep].tolist()))
+    i, k = index.near(x, reach)
+    rel = x[:, None, :] - centers[None, :, :]
+    surf = np.sqrt((rel ** 2).sum(axis=2)) - index.radii[None, :]
+    bi, bk = np.nonzero(surf <= reach[:, None])
+    assert list(zip(i.tolist(), k.tolist())) == list(zip(bi.tolist(), bk.tolist()))
+    assert 9 in i.tolist() and (i == 9).sum() == m  # an infinite reach holds every obstacle
