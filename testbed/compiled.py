@@ -1,4 +1,4 @@
-"""Compiled forms of two per-step laws, for speed: the only numba importer.
+"""Compiled forms of the per-step laws and array passes, for speed: the only numba importer.
 
 numba is optional (``pip install -e ".[fast]"``). Without it, or with ``compiled=False``
 where a law takes that argument, the numpy forms run. Each kernel here does, element by
@@ -10,7 +10,10 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   repulsion with the variable weight, inter-UAV collision, damping, their sum), for the
   options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
   summation), from per-item terms the kernel writes;
-- :func:`admissible_kernel`: eq. (14), ``limits.admissible``.
+- :func:`admissible_kernel`: eq. (14), ``limits.admissible``;
+- :func:`spread_kernel`: the metrics' formation centre and formation / velocity errors;
+- :func:`world_kernels`: the world's closed-form substep path, the audit's travel per UAV,
+  the split of the state read.
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
 +, -, *, /, sqrt, min/max, atan2, cos, sin (checked against numpy's on this machine by the
@@ -237,6 +240,46 @@ def _spread_step(pf, v, out):
     out[3] = _spread(v)[2]
 
 
+# ---------------------------------------------------------------- world
+def _path_step(x0, v0, accel, mh, c2, path, first):
+    """The substeps' positions in closed form, path[1 .. first] (as World.advance's numpy
+    form): x0 + (m h) v0 + c2_m a, each as ((m h) v0 + x0) + c2_m a."""
+    for m in range(first):
+        for i in range(x0.shape[0]):
+            for c in range(2):
+                path[m + 1, i, c] = (mh[m] * v0[i, c] + x0[i, c]) + c2[m] * accel[i, c]
+
+
+def _travel_step(path, seg, travel, out):
+    """seg = path[1:] - path[:-1]; travel_i = sum over substeps of |seg_i| (summed in
+    substep order from the first, as numpy's reduction over axis 0); out[0] = max_i
+    travel_i (nan-propagating, -inf for no UAV)."""
+    n_sub, n = seg.shape[0], seg.shape[1]
+    m = -math.inf
+    for i in range(n):
+        acc = 0.0
+        for s in range(n_sub):
+            d0 = path[s + 1, i, 0] - path[s, i, 0]
+            d1 = path[s + 1, i, 1] - path[s, i, 1]
+            seg[s, i, 0] = d0
+            seg[s, i, 1] = d1
+            t = math.sqrt(d0 * d0 + d1 * d1)
+            acc = t if s == 0 else acc + t
+        travel[i] = acc
+        if m == m and (acc > m or acc != acc):
+            m = acc
+    out[0] = m
+
+
+def _split_step(buf, x, v):
+    """The (N, 4) [x, y, vx, vy] read buffer into positions and velocities."""
+    for i in range(x.shape[0]):
+        x[i, 0] = buf[i, 0]
+        x[i, 1] = buf[i, 1]
+        v[i, 0] = buf[i, 2]
+        v[i, 1] = buf[i, 3]
+
+
 # ---------------------------------------------------------------- eq. (14)
 def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc, sc):
     for i in range(v.shape[0]):
@@ -276,7 +319,7 @@ def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc
 
 # argument types of each kernel, in order: r (read) or w (written), then the array's
 # element type and dimensions ("f2": float64 2-D, "i1": int64 1-D, "b1": bool 1-D), or "f"
-# for a float scalar. One signature, compiled once: read arrays are typed read-only with
+# / "i" for a float / int scalar. One signature, compiled once: read arrays are typed read-only with
 # any layout, which every array converts to (no new compilation for a read-only or strided
 # argument).
 _SIGNATURES = {
@@ -285,6 +328,9 @@ _SIGNATURES = {
         "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
     "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
+    "_path_step": "rf2 rf2 rf2 rf1 rf1 wf3 i",
+    "_travel_step": "rf3 wf3 wf1 wf1",
+    "_split_step": "rf2 wf2 wf2",
 }
 
 
@@ -295,6 +341,8 @@ def _signature(nb, spec: str):
     for a in spec.split():
         if a == "f":
             args.append(t.float64)
+        elif a == "i":
+            args.append(t.int64)
         else:
             read = a[0] == "r"
             args.append(t.Array(elem[a[1]], int(a[2]), "A" if read else "C", readonly=read))
@@ -321,6 +369,11 @@ def paper_kernel():
 def spread_kernel():
     """The compiled :func:`_spread_step` (compiled on first use, then cached on disk)."""
     return _compile("_spread_step")
+
+
+def world_kernels():
+    """The compiled (:func:`_path_step`, :func:`_travel_step`, :func:`_split_step`)."""
+    return _compile("_path_step"), _compile("_travel_step"), _compile("_split_step")
 
 
 def admissible_kernel():

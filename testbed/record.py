@@ -303,8 +303,9 @@ class RerunRecorder:
     connect: stream to a running viewer: ``host:port`` or ``rerun+http://host:port/proxy``.
     ``path``, ``spawn`` and ``connect`` combine (one sink each); at least one is needed.
     flush_every: steps buffered between ``send_columns`` flushes, at most.
-    flush_bytes: bytes of step data buffered between flushes, at most (default 16 MiB):
-    for large swarms it flushes sooner than ``flush_every`` (N = 10,000: every ~45 steps),
+    flush_bytes: bytes of step data buffered between flushes, at most (default 8 MiB):
+    for large swarms it flushes sooner than ``flush_every`` (N = 1,000: every ~220 steps,
+    N = 10,000: every ~22),
     so the buffer's memory is bounded whatever N, and Rerun's writer threads encode one
     flush while the run goes on.
     strict: ``rr.set_strict_mode(True)``. Rerun's strict mode is *process-global*: bad data
@@ -318,7 +319,7 @@ class RerunRecorder:
         spawn: bool = False,
         connect: str | None = None,
         flush_every: int = 500,
-        flush_bytes: int = 16 << 20,
+        flush_bytes: int = 8 << 20,
         strict: bool = False,
         application_id: str = "testbed",
     ) -> None:

@@ -160,9 +160,9 @@ def simulate(
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
     stage_times: a dict that receives the wall time [s] spent in each part of the step over
     the run (``STAGES``; for benchmarks: each part is timed with two clock reads).
-    compiled: the compiled forms of the protocol, the limits and the metrics' spreads
-    (``testbed.compiled``; the same results bit for bit) when numba is installed (None),
-    always (True) or never (False).
+    compiled: the compiled forms of the protocol, the limits, the metrics' spreads and the
+    world's array passes (``testbed.compiled``; the same results bit for bit) when numba
+    is installed (None), always (True) or never (False).
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -171,7 +171,7 @@ def simulate(
     S = scenario.resolved_substeps
     world = World(
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
-        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond,
+        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
     )
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
     lim = DynamicLimits.from_uavs(scenario.uavs)

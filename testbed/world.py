@@ -25,6 +25,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
+from . import compiled as _compiled
 from .arrays import row_norms2
 from .spatial import ObstacleIndex, ObstaclePairList, PairList
 from .state import ContactEvent, SwarmState
@@ -61,8 +62,12 @@ class World:
         obstacle_radii: np.ndarray = np.empty(0),
         *,
         respond: bool = True,
+        compiled: bool | None = None,
     ):
         self.n = len(positions)
+        # compiled array passes (testbed.compiled; the same bits): the closed-form path,
+        # the audit's travel, the split of the read buffer
+        self._kernels = _compiled.world_kernels() if _compiled.use(compiled) else None
         self.radii = np.asarray(radii, dtype=float)
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
@@ -190,7 +195,12 @@ class World:
     def read(self) -> SwarmState:
         """Current positions and velocities, (N, 2) each (copies)."""
         arr = self._read_state()
-        self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+        if self._kernels is not None:
+            x, v = np.empty((self.n, 2)), np.empty((self.n, 2))
+            self._kernels[2](arr, x, v)
+            self._last = SwarmState(x, v)
+        else:
+            self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
         self._last_raw = arr
         return self._last
 
@@ -241,10 +251,14 @@ class World:
         if first_event > 0:
             # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
             mh, c2 = self._closed_form_coefficients(first_event, h)
-            out = path[1 : first_event + 1]
-            np.multiply(mh, start.velocities, out=out)
-            np.add(start.positions, out, out=out)
-            out += c2 * accel
+            if self._kernels is not None:
+                self._kernels[0](start.positions, start.velocities, accel, mh.reshape(-1),
+                                 c2.reshape(-1), path, first_event)
+            else:
+                out = path[1 : first_event + 1]
+                np.multiply(mh, start.velocities, out=out)
+                np.add(start.positions, out, out=out)
+                out += c2 * accel
         self._last = None
         return self._settle(path, h)
 
@@ -356,10 +370,15 @@ class World:
         clearance and separation among the candidates it checks."""
         out: list[tuple] = []
         p0 = path[0]
-        seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
-        S = len(seg)
-        travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)  # (N,)
-        travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
+        S = len(path) - 1
+        if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
+            seg, travel, tmax = np.empty((S, self.n, 2)), np.empty(self.n), np.empty(1)
+            self._kernels[1](path, seg, travel, tmax)
+            travel_max = float(tmax[0])
+        else:
+            seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
+            travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
+            travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
         motion = self._motion  # bound on the motion since the previous audit
         # next audit: this step's path plus the round-off between the closed form and the
         # engine's own integration (ulps of the coordinates per substep)

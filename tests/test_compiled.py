@@ -175,3 +175,49 @@ def test_metrics_spreads_match_numpy(n):
         for key in ("formation_error", "velocity_error", "goal_distance", "centre_x",
                     "centre_y"):
             np.testing.assert_array_equal(a[key], b[key], err_msg=f"{key} at {k}")
+
+
+@pytest.mark.parametrize("name", ["case2", "swap"])
+def test_runs_with_contacts_are_identical_with_and_without_the_kernels(name):
+    # avoidance off: engine contacts (positions read back after the first record) and the
+    # swept audit's records, through the compiled world passes and the numpy ones
+    sc = load_scenario(f"scenarios/{name}.toml", ["protocol.k2=0", "protocol.k4=0",
+                                                  "duration=40"])
+    a, b = simulate(sc, compiled=False), simulate(sc, compiled=True)
+    assert a.ledger, "the negative control must touch"
+    assert a.ledger == b.ledger
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.series["min_separation"], b.series["min_separation"])
+
+
+@pytest.mark.parametrize("n,subs", [(2, 1), (5, 20), (300, 2), (1000, 3)])
+def test_world_passes_match_numpy(n, subs):
+    rng = np.random.default_rng(n + subs)
+    x0, v0, a = (rng.normal(0.0, s, (n, 2)) for s in (100.0, 8.0, 50.0))
+    h = 0.01 / subs
+    m = np.arange(1, subs + 1, dtype=float)[:, None, None]
+    mh, c2 = m * h, (0.5 * h * h) * (m * (m - 1.0))
+    want = np.empty((subs + 1, n, 2))
+    want[0] = x0
+    out = want[1:]
+    np.multiply(mh, v0, out=out)
+    np.add(x0, out, out=out)
+    out += c2 * a
+    path_k, travel_k, split_k = compiled.world_kernels()
+    got = np.empty_like(want)
+    got[0] = x0
+    path_k(x0, v0, a, mh.reshape(-1), c2.reshape(-1), got, subs)
+    np.testing.assert_array_equal(got, want)
+    want[1:] += rng.normal(0.0, 1e-3, (subs, n, 2))  # not a straight line: as read back
+    seg = want[1:] - want[:-1]
+    travel = np.sqrt((seg * seg).sum(axis=2)).sum(axis=0)
+    g_seg, g_travel, g_max = np.empty_like(seg), np.empty(n), np.empty(1)
+    travel_k(want, g_seg, g_travel, g_max)
+    np.testing.assert_array_equal(g_seg, seg)
+    np.testing.assert_array_equal(g_travel, travel)
+    assert g_max[0] == travel.max()
+    buf = rng.normal(0.0, 1.0, (n, 4))
+    x, v = np.empty((n, 2)), np.empty((n, 2))
+    split_k(buf, x, v)
+    np.testing.assert_array_equal(x, buf[:, :2])
+    np.testing.assert_array_equal(v, buf[:, 2:])
