@@ -148,7 +148,10 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
     prev = None
     tmp = tempfile.mkdtemp(prefix="testbed-bench-")
     for n in sizes:
-        k = steps or (300 if n <= 1000 else 100)
+        # 1,000 steps: the recorder's periodic flushes (every ~220 steps at N = 1,000, by
+        # bytes) fall inside the window, as in any real run; over fewer steps the whole
+        # recording is paid at the close, after the run, with nothing to overlap
+        k = steps or (1000 if n <= 1000 else 100)
         sc = parse_scenario(bench_scenario_dict(n, k + warmup), source=f"<bench {n}>",
                             limits=_big_limits())
         naive_sc = None

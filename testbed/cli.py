@@ -373,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="cost per control step against the engine's floor")
     p.add_argument("--n", type=_int_list, default=[5, 100, 1000, 10000],
                    help="swarm sizes, comma-separated (default 5,100,1000,10000)")
-    p.add_argument("--steps", type=int, help="timed steps per run (default 300; 100 above N=1000)")
+    p.add_argument("--steps", type=int, help="timed steps per run (default 1000; 100 above N=1000)")
     p.add_argument("--repeats", type=int, default=5,
                    help="rounds per size: floor, full, norecord, naive back to back (medians)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
