@@ -202,6 +202,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
 # where the time goes: cProfile's own time grouped by the part of the step it belongs to
 # (matched on the function's file, first match wins)
 PROFILE_GROUPS = (
+    ("compiled kernels", ("testbed/compiled.py",)),
     ("protocol", ("testbed/protocol/",)),
     ("neighbour lists", ("testbed/spatial.py",)),
     ("limits", ("testbed/limits.py",)),
