@@ -414,18 +414,23 @@ class PaperProtocol:
         u += damp
         if esc is not None:
             u += esc
-        return _control_output(
+        return self._output(
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
             escaping=self._escaping.copy() if p.escape else self._not_escaping,
             obstacle_i=oi, obstacle_surf=surf,
-            obstacle_horizon=r_lo if n else math.inf, pair_horizon=p.d_safe,
+            obstacle_horizon=r_lo if n else math.inf,
             speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
-            min_pair_distance=(None if self._uav_pairs.min_d2 is None
-                               else math.sqrt(self._uav_pairs.min_d2)),
-            all_obstacle_i=self._obstacle_pairs.all_i,
-            all_obstacle_surf=self._obstacle_pairs.all_surf,
-            obstacle_room=self._obstacle_pairs.room,
+        )
+
+    def _output(self, **values) -> ControlOutput:
+        """The step's ControlOutput: ``values`` and what the neighbour lists know."""
+        d2 = self._uav_pairs.min_d2
+        obst = self._obstacle_pairs
+        return _control_output(
+            **values, pair_horizon=self.p.d_safe,
+            min_pair_distance=None if d2 is None else math.sqrt(d2),
+            all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
         )
 
     def _compiled_call(self, x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, orel, odist,
@@ -484,18 +489,11 @@ class PaperProtocol:
             "collision": coll if len(pi) else zero,
             "damping": damp,
         }
-        return _control_output(
+        return self._output(
             u=u, terms=terms, weight_on=weight_on, d0=d0, edges=edges,
-            pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy,
-            escaping=self._not_escaping,
-            obstacle_i=oi, obstacle_surf=surf,
-            obstacle_horizon=r_lo if n else math.inf, pair_horizon=p.d_safe,
+            pair_i=pi, pair_j=pj, pair_d=pair_d, energy=energy, escaping=self._not_escaping,
+            obstacle_i=oi, obstacle_surf=surf, obstacle_horizon=r_lo if n else math.inf,
             speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
-            min_pair_distance=(None if self._uav_pairs.min_d2 is None
-                               else math.sqrt(self._uav_pairs.min_d2)),
-            all_obstacle_i=self._obstacle_pairs.all_i,
-            all_obstacle_surf=self._obstacle_pairs.all_surf,
-            obstacle_room=self._obstacle_pairs.room,
         )
 
     # ------------------------------------------------------------------ escape rule
