@@ -174,7 +174,7 @@ def edge_trails(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     A walk starts from each UAV with an odd number of links left, in index order, and takes
     each UAV's links in edge order until it is stuck (at another odd UAV); what is left has
     only even degrees and is walked the same way into closed strips. Every link is one
-    2-point strip's worth of data less: a 4-neighbour grid of 1,000 UAVs needs about 70
+    2-point strip's worth of data less: a 4-neighbour grid of 1,000 UAVs needs about 62
     strips and 2,000 points instead of 1,936 strips and 3,872 points. Deterministic; runs
     once per topology (a Python loop over links, not per step).
     """

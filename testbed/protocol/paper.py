@@ -442,12 +442,12 @@ class PaperProtocol:
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
         lap, e0, e1 = self._edge_data(edges)
         flg = self._flg
-        csr = self._csr.get(id(edges))
-        if csr is None:  # L's CSR arrays, indices as int64 (the kernel's one signature)
+        key = id(edges)
+        if key not in self._csr:  # L's CSR arrays, indices as int64 (the kernel's signature)
             m = lap.matrix
-            csr = self._csr[id(edges)] = (
-                None if isinstance(m, np.ndarray) else
-                (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
+            self._csr[key] = (None if isinstance(m, np.ndarray) else
+                              (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
+        csr = self._csr[key]
         if csr is None:  # dense L (small N): its BLAS product, as numpy's
             flg[2] = 0
             cons_in = lap.product(x - self.offsets)
