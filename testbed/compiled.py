@@ -11,6 +11,8 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
   summation), from per-item terms the kernel writes;
 - :func:`admissible_kernel`: eq. (14), ``limits.admissible``;
+- :func:`pair_eval_kernel`, :func:`obstacle_eval_kernel`: the evaluation of the neighbour
+  lists' candidates (``spatial.PairList``, ``spatial.ObstaclePairList``);
 - :func:`spread_kernel`: the metrics' formation centre and formation / velocity errors;
 - :func:`world_kernels`: the world's closed-form substep path, the audit's travel per UAV,
   the split of the state read.
@@ -204,6 +206,58 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
         u[i, 1] = uy + damp[i, 1]
 
 
+# ---------------------------------------------------------------- neighbour lists
+def _pair_eval(x, ci, cj, cut2, oi, oj, od, orel, res):
+    """The candidates (ci, cj) of a PairList within the cutoff: their indices, distances
+    and x_i - x_j in candidate order, as its numpy form; res = [min d^2 of all candidates
+    (nan-propagating, as numpy's minimum), count kept]."""
+    m = math.inf
+    k = 0
+    for p in range(ci.shape[0]):
+        a, b = ci[p], cj[p]
+        rx = x[a, 0] - x[b, 0]
+        ry = x[a, 1] - x[b, 1]
+        d2 = rx * rx + ry * ry
+        if m == m and (d2 < m or d2 != d2):
+            m = d2
+        if d2 <= cut2:
+            oi[k] = a
+            oj[k] = b
+            od[k] = math.sqrt(d2)
+            orel[k, 0] = rx
+            orel[k, 1] = ry
+            k += 1
+    res[0] = m
+    res[1] = k
+
+
+def _obstacle_eval(x, ci, ck, cc, cr, reach, surf_all, oi, ok, osurf, orel, odist, res):
+    """The candidates of an ObstaclePairList: every candidate's surface distance
+    (surf_all), those within their UAV's reach with x_i - c and |x_i - c|, in candidate
+    order, as its numpy form; res = [min surf of all candidates (nan-propagating), count]."""
+    m = math.inf
+    k = 0
+    for p in range(ci.shape[0]):
+        i = ci[p]
+        rx = x[i, 0] - cc[p, 0]
+        ry = x[i, 1] - cc[p, 1]
+        dist = math.sqrt(rx * rx + ry * ry)
+        s = dist - cr[p]
+        surf_all[p] = s
+        if m == m and (s < m or s != s):
+            m = s
+        if s <= reach[i]:
+            oi[k] = i
+            ok[k] = ck[p]
+            osurf[k] = s
+            orel[k, 0] = rx
+            orel[k, 1] = ry
+            odist[k] = dist
+            k += 1
+    res[0] = m
+    res[1] = k
+
+
 # ---------------------------------------------------------------- metrics
 def _spread_py(a):
     """(mean of the rows, max_i |a_i - mean|^2) of an (N, 2) array: the rows summed one
@@ -328,6 +382,8 @@ _SIGNATURES = {
         "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
     "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
+    "_pair_eval": "rf2 ri1 ri1 f wi1 wi1 wf1 wf2 wf1",
+    "_obstacle_eval": "rf2 ri1 ri1 rf2 rf1 rf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1",
     "_path_step": "rf2 rf2 rf2 rf1 rf1 wf3 i",
     "_travel_step": "rf3 wf3 wf1 wf1",
     "_split_step": "rf2 wf2 wf2",
@@ -364,6 +420,16 @@ def _compile(name: str):
 def paper_kernel():
     """The compiled :func:`_paper_step` (compiled on first use, then cached on disk)."""
     return _compile("_paper_step")
+
+
+def pair_eval_kernel():
+    """The compiled :func:`_pair_eval` (compiled on first use, then cached on disk)."""
+    return _compile("_pair_eval")
+
+
+def obstacle_eval_kernel():
+    """The compiled :func:`_obstacle_eval` (compiled on first use, then cached on disk)."""
+    return _compile("_obstacle_eval")
 
 
 def spread_kernel():

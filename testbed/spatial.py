@@ -15,6 +15,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import compiled as _compiled
 from .arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I, amax, amin, row_norms2, rows, sub_row  # noqa: F401
 
 BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 below this: brute force
@@ -159,8 +160,10 @@ class PairList:
     MARGIN = 1e-9  # [m] safety margin of the non-original (relative, bound) criteria
 
     def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0,
-                 gap_bound: bool = False):
+                 gap_bound: bool = False, compiled: bool | None = None):
         self.cutoff = cutoff
+        # the candidates' evaluation compiled (testbed.compiled; the same values)
+        self._eval = _compiled.pair_eval_kernel() if _compiled.use(compiled) else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf  # lower bound of every candidate's distance now (gap_bound)
@@ -228,6 +231,8 @@ class PairList:
         self.min_d2 = None
         if len(self._ci) and not self.complete and self._gap > cutoff + self.MARGIN:
             self.skipped += 1  # every candidate still farther than the cutoff
+        elif len(self._ci) and self._eval is not None:
+            return self._evaluate_compiled(positions, cutoff, motion, geometry)
         elif len(self._ci):
             rel = rows(positions, self._ci) - rows(positions, self._cj)
             d2 = row_norms2(rel)
@@ -249,6 +254,28 @@ class PairList:
                 return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
             # none within the cutoff: the smallest distance of all pairs, if the list holds it
             best = float(amin(d2))
+            exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
+            if math.sqrt(best) <= exact:
+                self.min_d2 = best
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+
+
+    def _evaluate_compiled(self, positions, cutoff, motion, geometry):
+        """The evaluation branch of :meth:`__call__` with the compiled kernel."""
+        p = len(self._ci)
+        i, j, d, rel, res = (np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp),
+                             np.empty(p), np.empty((p, 2)), np.empty(2))
+        cut2 = cutoff * cutoff
+        self._eval(positions, self._ci, self._cj, cut2, i, j, d, rel, res)
+        best, kept = float(res[0]), int(res[1])
+        if self.gap_bound and motion is not None:
+            self._gap = math.sqrt(best)
+        if self.complete:
+            self.min_d2 = best
+        if kept:
+            return (i[:kept], j[:kept], d[:kept], rel[:kept]) if geometry \
+                else (i[:kept], j[:kept], d[:kept])
+        if not self.complete:  # none within the cutoff: the smallest of all, if proven
             exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
             if math.sqrt(best) <= exact:
                 self.min_d2 = best
@@ -282,8 +309,9 @@ class ObstaclePairList:
     MARGIN = 1e-9
 
     def __init__(self, index: ObstacleIndex, skin: float = 2.0, complete_max: int = 0,
-                 gap_bound: bool = False):
+                 gap_bound: bool = False, compiled: bool | None = None):
         self.index = index
+        self._eval = _compiled.obstacle_eval_kernel() if _compiled.use(compiled) else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf
@@ -350,6 +378,8 @@ class ObstaclePairList:
         if len(self._ci) and not self.complete and self._gap > -math.inf \
                 and self._gap > reach_max + self.MARGIN:
             self.skipped += 1  # every candidate still beyond every reach
+        elif len(self._ci) and self._eval is not None:
+            return self._evaluate_compiled(positions, reach, motion, reach_max, geometry)
         elif len(self._ci):
             rel = rows(positions, self._ci) - self._cc
             dist = np.sqrt(row_norms2(rel))
@@ -366,5 +396,23 @@ class ObstaclePairList:
                 idx = keep.nonzero()[0]
                 i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
                 return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
+            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+
+    def _evaluate_compiled(self, positions, reach, motion, reach_max, geometry):
+        """The evaluation branch of :meth:`__call__` with the compiled kernel."""
+        p = len(self._ci)
+        surf_all, i, k = np.empty(p), np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp)
+        surf, rel, dist, res = np.empty(p), np.empty((p, 2)), np.empty(p), np.empty(2)
+        self._eval(positions, self._ci, self._ck, self._cc, self._cr, reach, surf_all, i, k,
+                   surf, rel, dist, res)
+        kept = int(res[1])
+        if self.gap_bound and motion is not None and reach_max is not None:
+            self._gap = float(res[0])
+        self.all_i, self.all_surf = self._ci, surf_all
+        self.room = math.inf if self.complete else self._room
+        if kept:
+            return (i[:kept], k[:kept], surf[:kept], rel[:kept], dist[:kept]) if geometry \
+                else (i[:kept], k[:kept], surf[:kept])
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
             else (_EMPTY_I, _EMPTY_I, _EMPTY_F)

@@ -74,8 +74,9 @@ class World:
         self.respond = respond
         # broad phase of the audit, reused across steps (several metres of skin: its reach
         # is a UAV's size plus one step's travel, so the candidates stay few)
-        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True)
-        self._audit_pairs = PairList(skin=8.0, gap_bound=True)
+        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True,
+                                                 compiled=compiled)
+        self._audit_pairs = PairList(skin=8.0, gap_bound=True, compiled=compiled)
         self.space = pymunk.Space()  # single-threaded: bitwise deterministic
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0

@@ -67,7 +67,14 @@ def twin_run(scenario) -> dict:
         seen["steps"] += 1
         seen["obstacle_pairs"] += len(a.obstacle_i)
         seen["uav_pairs"] += len(a.pair_i)
-        same = (np.array_equal(a.u, b.u) and a.energy == b.energy
+        lists_same = all(np.array_equal(getattr(a, f), getattr(b, f)) for f in (
+            "pair_i", "pair_j", "pair_d", "obstacle_i", "obstacle_surf", "speeds", "d0"))
+        lists_same = lists_same and a.min_pair_distance == b.min_pair_distance \
+            and a.obstacle_room == b.obstacle_room \
+            and (a.all_obstacle_surf is None) == (b.all_obstacle_surf is None) \
+            and (a.all_obstacle_surf is None
+                 or np.array_equal(a.all_obstacle_surf, b.all_obstacle_surf))
+        same = (lists_same and np.array_equal(a.u, b.u) and a.energy == b.energy
                 and np.array_equal(a.weight_on, b.weight_on) and a.weight_count == b.weight_count
                 and list(a.terms) == list(b.terms)
                 and all(np.array_equal(a.terms[k], b.terms[k]) for k in a.terms))

@@ -340,11 +340,12 @@ def test_admissible_equals_the_plain_form(seed):
 
 
 # ============================================================================ neighbour lists
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("n,motion", [(40, False), (40, True), (600, False), (600, True)])
-def test_pair_list_criteria_equal_fresh_search(n, motion):
+def test_pair_list_criteria_equal_fresh_search(n, motion, compiled):
     rng = np.random.default_rng(n + motion)
     x = rng.uniform(0, 15.0 * math.sqrt(n), (n, 2))
-    plist = PairList(skin=3.0)
+    plist = PairList(skin=3.0, compiled=compiled)
     common = np.array([4.0, -3.0])
     prev = x.copy()
     for step in range(80):
@@ -364,13 +365,14 @@ def test_pair_list_criteria_equal_fresh_search(n, motion):
     assert 2 <= plist.builds <= 12
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("motion", [False, True])
-def test_obstacle_pair_list_with_motion_bound_equals_fresh_search(motion):
+def test_obstacle_pair_list_with_motion_bound_equals_fresh_search(motion, compiled):
     rng = np.random.default_rng(11)
     x = rng.uniform(0, 200, (500, 2))
     v = rng.normal(0, 0.3, (500, 2))
     index = ObstacleIndex(rng.uniform(0, 200, (40, 2)), rng.uniform(0.5, 5.0, 40))
-    olist = ObstaclePairList(index, skin=2.0)
+    olist = ObstaclePairList(index, skin=2.0, compiled=compiled)
     prev = x
     for step in range(60):
         reach = 3.0 + 0.5 * np.sin(step / 5.0 + np.arange(500))
@@ -389,13 +391,14 @@ def test_obstacle_pair_list_with_motion_bound_equals_fresh_search(motion):
         assert olist.checks < 60  # the bound spared some checks
 
 
-def test_complete_lists_equal_fresh_search_and_give_the_minima():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_complete_lists_equal_fresh_search_and_give_the_minima(compiled):
     rng = np.random.default_rng(5)
     x = rng.uniform(0, 40, (12, 2))
     radii_uav = np.full(12, 0.5)
     index = ObstacleIndex(rng.uniform(0, 40, (5, 2)), rng.uniform(0.5, 3.0, 5))
-    plist = PairList(10.0, complete_max=256)
-    olist = ObstaclePairList(index, complete_max=256)
+    plist = PairList(10.0, complete_max=256, compiled=compiled)
+    olist = ObstaclePairList(index, complete_max=256, compiled=compiled)
     for _ in range(20):
         i, j, d = plist(x)
         fi, fj = ref_uav_pairs(x, 10.0)
@@ -558,8 +561,9 @@ def test_control_law_with_arrays_reused_in_place_by_the_caller():
         x += rng.normal(0, 4.0, (n, 2))  # in place, far
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("seed", range(3))
-def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed):
+def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed, compiled):
     # small cutoffs far below the candidates' distances: the gap bound answers most calls
     rng = np.random.default_rng(seed)
     n = 300  # a jittered grid, 10 m apart, obstacles between the rows
@@ -568,7 +572,8 @@ def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed):
     centers = rng.uniform(0, 190, (30, 2))
     centers[:, 1] = np.floor(centers[:, 1] / 10.0) * 10.0 + 5.0
     index = ObstacleIndex(centers, rng.uniform(0.5, 2.0, 30))
-    plist, olist = PairList(skin=8.0, gap_bound=True), ObstaclePairList(index, skin=8.0, gap_bound=True)
+    plist = PairList(skin=8.0, gap_bound=True, compiled=compiled)
+    olist = ObstaclePairList(index, skin=8.0, gap_bound=True, compiled=compiled)
     v = rng.normal(0, 0.05, (n, 2)) + (0.3, 0.0)
     prev = x
     for step in range(120):

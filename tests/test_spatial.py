@@ -1,15 +1,17 @@
 """Reused neighbour lists (Verlet lists) give exactly what a fresh search gives."""
 
 import numpy as np
+import pytest
 
 from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList, uav_pairs
 
 
-def test_pair_list_equals_fresh_search_while_points_move():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_pair_list_equals_fresh_search_while_points_move(compiled):
     rng = np.random.default_rng(7)
     x = rng.uniform(0, 200, (600, 2))
     v = rng.normal(0, 1.0, (600, 2))
-    plist = PairList(skin=2.0)
+    plist = PairList(skin=2.0, compiled=compiled)
     for step in range(60):
         cutoff = 10.0 + 2.0 * np.sin(step / 7.0)  # the cutoff may change between calls
         i, j, d = plist(x, cutoff)
@@ -21,12 +23,13 @@ def test_pair_list_equals_fresh_search_while_points_move():
     assert 1 < plist.builds < 60  # it was reused, and rebuilt when it had to be
 
 
-def test_obstacle_pair_list_equals_fresh_search_while_points_move():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_obstacle_pair_list_equals_fresh_search_while_points_move(compiled):
     rng = np.random.default_rng(8)
     x = rng.uniform(0, 200, (500, 2))
     v = rng.normal(0, 1.0, (500, 2))
     index = ObstacleIndex(rng.uniform(0, 200, (40, 2)), rng.uniform(0.5, 5.0, 40))
-    olist = ObstaclePairList(index, skin=2.0)
+    olist = ObstaclePairList(index, skin=2.0, compiled=compiled)
     phase = rng.uniform(0, 6.3, 500)
     for step in range(60):
         reach = 8.0 + 0.5 * np.sin(step / 5.0 + phase)  # per-UAV reach, changing every call
@@ -44,14 +47,15 @@ def _max_motion(a, b):
     return float(np.sqrt(((a - b) ** 2).sum(axis=1).max()))
 
 
-def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff(compiled):
     # two sparse grids closing on each other: far apart at first (calls answered by the bound),
     # then pairs come within the cutoff and must all be found
     rng = np.random.default_rng(9)
     a = np.array([(5.0 * c, 5.0 * r) for c in range(4) for r in range(5)])  # spaced 5 m
     x = np.concatenate((a, a + [40.0, 1.0]))
     v = np.concatenate((np.tile([0.5, 0.0], (20, 1)), np.tile([-0.5, 0.0], (20, 1))))
-    plist = PairList(skin=30.0, gap_bound=True)
+    plist = PairList(skin=30.0, gap_bound=True, compiled=compiled)
     x_prev, found = None, 0
     for step in range(80):
         motion = None if x_prev is None else _max_motion(x, x_prev)
@@ -64,11 +68,12 @@ def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff()
     assert plist.skipped > 5 and found > 0
 
 
-def test_obstacle_pair_list_gap_bound_skips_only_while_every_obstacle_is_beyond_reach():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_obstacle_pair_list_gap_bound_skips_only_while_every_obstacle_is_beyond_reach(compiled):
     rng = np.random.default_rng(10)
     x = rng.uniform(0, 10, (30, 2))
     index = ObstacleIndex(np.array([[40.0, 5.0], [45.0, 2.0]]), np.array([2.0, 1.0]))
-    olist = ObstaclePairList(index, skin=40.0, gap_bound=True)
+    olist = ObstaclePairList(index, skin=40.0, gap_bound=True, compiled=compiled)
     x_prev, found = None, 0
     for step in range(80):
         motion = None if x_prev is None else _max_motion(x, x_prev)

@@ -159,8 +159,9 @@ class PaperProtocol:
         # small problems: every pair is a candidate (no displacement checks), and the
         # metrics get the exact minima from them
         self._obstacle_pairs = ObstaclePairList(self.obstacles, skin=skin,
-                                                complete_max=COMPLETE_MAX_PAIRS)
-        self._uav_pairs = PairList(params.d_safe, skin=skin, complete_max=COMPLETE_MAX_PAIRS)
+                                                complete_max=COMPLETE_MAX_PAIRS, compiled=compiled)
+        self._uav_pairs = PairList(params.d_safe, skin=skin, complete_max=COMPLETE_MAX_PAIRS,
+                                   compiled=compiled)
         self._x_prev: np.ndarray | None = None  # positions of the previous call
         self.goals = slot_goals(self.target, self.offsets, params.attraction)
         self.att_mask = np.ones(self.n, dtype=bool)
