@@ -15,7 +15,9 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   lists' candidates (``spatial.PairList``, ``spatial.ObstaclePairList``);
 - :func:`spread_kernel`: the metrics' formation centre and formation / velocity errors;
 - :func:`world_kernels`: the world's closed-form substep path, the audit's travel per UAV,
-  the split of the state read.
+  the split of the state read;
+- :func:`substeps_kernel`: the world's substep loop, Chipmunk's batch force write and
+  cpSpaceStep called by address (the same C calls in the same order; no arithmetic).
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
 +, -, *, /, sqrt, min/max, atan2, cos, sin (checked against numpy's on this machine by the
@@ -445,3 +447,64 @@ def world_kernels():
 def admissible_kernel():
     """The compiled :func:`_admissible_step` (compiled on first use, then cached on disk)."""
     return _compile("_admissible_step")
+
+
+# ---------------------------------------------------------------- the engine's substeps
+# The substep loop calls Chipmunk itself (cpSpaceEachBody with pymunk's batched force
+# setter, then cpSpaceStep), through the functions' addresses: the same C calls, in the
+# same order, as the world's Python loop, without the interpreter between them. Not nogil:
+# Chipmunk runs the world's Python collision callbacks from inside cpSpaceStep.
+# calls: int64 addresses, in this order
+C_SPACE, C_EACH, C_SETTER, C_DATA, C_STEP, C_FLOATS = range(6)
+_c_call3 = _c_step = None  # the C calls (numba intrinsics), made by substeps_kernel
+
+
+def _substeps_step(calls, num, h, first, last, flag, stop):
+    """Substeps first .. last - 1 of a control step; flag[0] gets each substep's index
+    before it runs (the callbacks tag their records with it), a callback sets flag[1].
+    With ``stop``, returns after the first substep in which flag[1] is set; returns the
+    index of the next substep to run."""
+    for s in range(first, last):
+        flag[0] = s
+        num[0] = 0  # the setter reads the buffer from its start
+        _c_call3(calls[C_EACH], calls[C_SPACE], calls[C_SETTER], calls[C_DATA])
+        num[0] = calls[C_FLOATS]
+        _c_step(calls[C_STEP], calls[C_SPACE], h)
+        if stop and flag[1] != 0:
+            return s + 1
+    return last
+
+
+@cache
+def substeps_kernel():
+    """The compiled :func:`_substeps_step` (compiled on first use, then cached on disk)."""
+    nb = _numba()
+    if nb is None:
+        raise RuntimeError("numba is not installed")
+    from llvmlite import ir
+
+    t = nb.types
+    ptr = ir.IntType(8).as_pointer()
+
+    def _call(fn_args):  # an intrinsic calling the void C function at address arg 0
+        def codegen(context, builder, signature, args):
+            fnty = ir.FunctionType(ir.VoidType(), fn_args)
+            fn = builder.inttoptr(args[0], fnty.as_pointer())
+            builder.call(fn, [builder.inttoptr(a, ptr) if ty == ptr else a
+                              for a, ty in zip(args[1:], fn_args)])
+            return context.get_dummy_value()
+        return codegen
+
+    @nb.extending.intrinsic
+    def c_call3(typingctx, fn, a, b, c):  # void f(void *, void *, void *)
+        return t.void(t.int64, t.int64, t.int64, t.int64), _call([ptr, ptr, ptr])
+
+    @nb.extending.intrinsic
+    def c_step(typingctx, fn, a, h):  # void f(void *, double)
+        return t.void(t.int64, t.int64, t.float64), _call([ptr, ir.DoubleType()])
+
+    g = globals()
+    g["_c_call3"], g["_c_step"] = c_call3, c_step
+    sig = t.int64(t.Array(t.int64, 1, "A", readonly=True), t.Array(t.int32, 1, "C"),
+                  t.float64, t.int64, t.int64, t.Array(t.int64, 1, "C"), t.boolean)
+    return nb.njit(sig, cache=True)(_substeps_step)

@@ -12,6 +12,10 @@ step a **swept audit** re-checks each substep's motion exactly (segment-circle f
 obstacles, closest approach of two linearly moving points for UAV pairs): a touch the
 engine's discrete step did not report becomes a ledger entry with ``source = "swept"``.
 
+The substeps are the same C calls (the batch force write, cpSpaceStep) from a compiled loop
+when numba is there (``testbed.compiled.substeps_kernel``), else from Python; the loop
+hands over to Python at the first substep with a callback record.
+
 Chipmunk moves bodies with their old velocity first and then applies forces, so within a
 substep every body moves on a straight segment: the audit's linear-motion model is exact.
 """
@@ -118,13 +122,22 @@ class World:
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force.reshape(-1))
         self._write_forces = _force_writer(self.space, self._force_buf)
-        write, step = self._write_forces, self.space.step
+        write, step = self._write_forces, _space_stepper(self.space)
 
         def substep(h: float) -> None:  # forces are cleared by every step: write them first
             write()
             step(h)
 
         self._substep_fn = substep
+        # [substep running, a callback ran]: written by the substep loop and the callbacks
+        self._flag = np.zeros(2, dtype=np.int64)
+        # the substep loop compiled (testbed.compiled): the same C calls without the
+        # interpreter between them (None: the Python loop)
+        self._engine = None
+        if self._kernels is not None:
+            calls = _engine_calls(self.space, self._force_buf)
+            if calls is not None:  # (the third item keeps the addressed record alive)
+                self._engine = (_compiled.substeps_kernel(),) + calls
         self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
         self._r_max = float(self.radii.max()) if self.n else 0.0
         self._closed_form: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
@@ -139,7 +152,6 @@ class World:
         self._open: dict[tuple[str, int, int], _Open] = {}
         self._events: list[tuple] = []  # raw callback records of the current control step
         self._ended: dict[tuple[str, int, int], int] = {}  # pair -> its last closed episode
-        self._substep = 0
         self._step = 0
         self._time = 0.0
         self.min_swept_clearance = np.inf  # smallest surface clearance seen by the audit [m]
@@ -151,22 +163,25 @@ class World:
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
+        self._flag[1] = 1
         self._events.append(("begin", "uav_obstacle", a.uav_index, b.obstacle_index,
-                             self._substep, _point_depth(arb)))
+                             int(self._flag[0]), _point_depth(arb)))
 
     def _presolve_obs(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
+        self._flag[1] = 1
         self._events.append(("depth", "uav_obstacle", a.uav_index, b.obstacle_index,
-                             self._substep, _point_depth(arb)))
+                             int(self._flag[0]), _point_depth(arb)))
 
     def _separate_obs(self, arb, space, data):
         a, b = arb.shapes
         i, k = getattr(a, "uav_index", None), getattr(b, "obstacle_index", None)
         if i is None or k is None:
             return  # the space is being freed: Pymunk hands over bare shapes
-        self._events.append(("separate", "uav_obstacle", i, k, self._substep, None))
+        self._flag[1] = 1
+        self._events.append(("separate", "uav_obstacle", i, k, int(self._flag[0]), None))
 
     def _uav_pair(self, arb):
         a, b = arb.shapes
@@ -177,20 +192,23 @@ class World:
         if not self.respond:
             arb.process_collision = False
         i, j = self._uav_pair(arb)
-        self._events.append(("begin", "uav_uav", i, j, self._substep, _point_depth(arb)))
+        self._flag[1] = 1
+        self._events.append(("begin", "uav_uav", i, j, int(self._flag[0]), _point_depth(arb)))
 
     def _presolve_uav(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         i, j = self._uav_pair(arb)
-        self._events.append(("depth", "uav_uav", i, j, self._substep, _point_depth(arb)))
+        self._flag[1] = 1
+        self._events.append(("depth", "uav_uav", i, j, int(self._flag[0]), _point_depth(arb)))
 
     def _separate_uav(self, arb, space, data):
         a, b = arb.shapes
         if getattr(a, "uav_index", None) is None or getattr(b, "uav_index", None) is None:
             return  # the space is being freed
         i, j = self._uav_pair(arb)
-        self._events.append(("separate", "uav_uav", i, j, self._substep, None))
+        self._flag[1] = 1
+        self._events.append(("separate", "uav_uav", i, j, int(self._flag[0]), None))
 
     # ------------------------------------------------------------------ batch I/O
     def read(self) -> SwarmState:
@@ -240,10 +258,19 @@ class World:
         path[0] = start.positions
         events = self._events
         events.clear()
+        flag = self._flag
+        flag[1] = 0
         first_event = substeps  # substeps before it follow the closed form
+        s0 = 0
+        if self._engine is not None:  # compiled: up to the first substep with a record
+            kernel, calls, num, _ = self._engine
+            s0 = kernel(calls, num, h, 0, substeps, flag, True)
+            if flag[1]:
+                first_event = s0 - 1
+                self._read_positions(path[s0])
         substep = self._substep_fn
-        for s in range(substeps):
-            self._substep = s
+        for s in range(s0, substeps):
+            flag[0] = s
             substep(h)
             if events:  # from the first record on (the list only grows in a step)
                 if first_event == substeps:
@@ -278,9 +305,13 @@ class World:
         state = self.read()
         np.multiply(self._mass2, accel, out=self._force[: self.n])
         h = dt / substeps
-        substep = self._substep_fn
-        for _ in range(substeps):
-            substep(h)
+        if self._engine is not None:
+            kernel, calls, num, _ = self._engine
+            kernel(calls, num, h, 0, substeps, self._flag, False)
+        else:
+            substep = self._substep_fn
+            for _ in range(substeps):
+                substep(h)
         self._events.clear()
         self._motion = None  # not audited: the audit's lists check explicitly next time
         return state
@@ -446,6 +477,54 @@ def _force_writer(space: pymunk.Space, buf: pb.Buffer):
         arr.num = n
 
     return write
+
+
+def _space_stepper(space: pymunk.Space):
+    """``space.step`` as one call of Chipmunk's cpSpaceStep (about 1 us less per call).
+
+    What pymunk's Space.step does besides that call is for bodies and shapes added or
+    removed during a step, post-step callbacks and the threaded solver; the world uses
+    none of them (its callbacks only append records). Falls back to ``space.step`` if
+    pymunk's internals differ or the space is threaded."""
+    try:
+        lib, cspace = pb.lib, space._space
+        step = lib.cpSpaceStep
+        plain = not space.threaded
+    except AttributeError:  # pragma: no cover - other pymunk builds
+        return space.step
+    if not plain:  # pragma: no cover
+        return space.step
+    return lambda h: step(cspace, h)
+
+
+def _engine_calls(space: pymunk.Space, force_buf: pb.Buffer):
+    """(addresses, the force buffer's count, the record they point to) for
+    :func:`testbed.compiled._substeps_step`: the space, cpSpaceEachBody, pymunk's batched
+    force setter, its prepared record, cpSpaceStep and the number of floats it writes, as
+    int64; the count ``arr.num`` as an int32 view. The caller keeps the record (and the
+    buffer) alive as long as it uses the addresses. None if pymunk's internals differ."""
+    try:
+        ffi, lib = pb.ffi, pb.lib
+        if space.threaded or ffi.offsetof("pmFloatArray", "num") != 0 or ffi.sizeof("int") != 4:
+            return None
+        data = ffi.new("pmBatchedData *")
+        data.fields = pb.BodyFields.FORCE.value
+        data.floatArray = force_buf._float_arr
+        data.intArray = force_buf._int_arr
+        arr = force_buf._float_arr
+
+        def addr(p) -> int:
+            return int(ffi.cast("uintptr_t", p))
+
+        calls = np.array([addr(space._space), addr(ffi.addressof(lib, "cpSpaceEachBody")),
+                          addr(ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")),
+                          addr(data), addr(ffi.addressof(lib, "cpSpaceStep")), int(arr.num)],
+                         dtype=np.int64)
+        num = np.frombuffer(ffi.buffer(arr, 4), dtype=np.int32)  # arr.num
+    except (AttributeError, TypeError, pb.ffi.error):  # pragma: no cover - other pymunk builds
+        return None
+    calls.setflags(write=False)
+    return calls, num, data
 
 
 def all_finite(a: np.ndarray) -> bool:

@@ -228,3 +228,68 @@ def test_world_passes_match_numpy(n, subs):
     split_k(buf, x, v)
     np.testing.assert_array_equal(x, buf[:, :2])
     np.testing.assert_array_equal(v, buf[:, 2:])
+
+
+def _public_substeps(world):
+    """The world's substeps through pymunk's public API: batch.set_space_bodies and
+    Space.step (the reference for the compiled loop and for cpSpaceStep called directly)."""
+    import pymunk.batch as pb
+
+    def substep(h):
+        pb.set_space_bodies(world.space, pb.BodyFields.FORCE, world._force_buf)
+        world.space.step(h)
+
+    world._substep_fn = substep
+    world._engine = None
+    return world
+
+
+@pytest.mark.parametrize("respond", [True, False])
+def test_engine_substeps_match_pymunks_public_step(respond):
+    # two UAVs flown into each other and into an obstacle: the compiled substep loop stops
+    # at the substep with the first callback record, the Python loop takes over; bodies,
+    # records (tagged with their substep) and ledger must equal the public API's
+    from testbed.world import World
+
+    x0 = np.array([[0.0, 0.0], [3.0, 0.2], [0.0, 6.0]])
+    v0 = np.array([[4.0, 0.0], [-4.0, 0.0], [0.0, 0.0]])
+    args = (x0, v0, np.full(3, 0.5), np.ones(3), np.array([[0.0, 9.0]]), np.array([1.5]))
+    fast = World(*args, respond=respond, compiled=True)
+    ref = _public_substeps(World(*args, respond=respond, compiled=True))
+    assert fast._engine is not None
+    accel = np.array([[2.0, 0.0], [-2.0, 0.0], [0.0, 5.0]])
+    subs = 7
+    tags = set()
+    for k in range(80):
+        a = fast.advance(accel, 0.01, subs, k, 0.01 * k)
+        b = ref.advance(accel, 0.01, subs, k, 0.01 * k)
+        assert a == b
+        assert fast._events == ref._events, f"records at step {k}"
+        tags |= {ev[4] for ev in fast._events}
+        # the audit's path: read back from the engine after the first record
+        assert fast.min_swept_separation == ref.min_swept_separation
+        assert fast.min_swept_clearance == ref.min_swept_clearance
+        sa, sb = fast.read(), ref.read()
+        np.testing.assert_array_equal(sa.positions, sb.positions)
+        np.testing.assert_array_equal(sa.velocities, sb.velocities)
+    kinds = {e.kind for e in fast.ledger}
+    assert kinds == {"uav_uav", "uav_obstacle"}, kinds
+    assert fast.ledger == ref.ledger
+    assert len(tags) > 1  # records from several substeps, each tagged with its own
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_engine_floor_step_matches_pymunks_public_step(kernels):
+    # the compiled loop, and without it cpSpaceStep called directly from Python
+    from testbed.world import World
+
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(0.0, 40.0, (30, 2))
+    args = (x0, rng.normal(0.0, 3.0, (30, 2)), np.full(30, 0.5), np.ones(30))
+    fast, ref = World(*args, compiled=kernels), _public_substeps(World(*args, compiled=True))
+    assert (fast._engine is not None) == kernels
+    for _ in range(50):
+        accel = rng.normal(0.0, 5.0, (30, 2))
+        fast.floor_step(accel, 0.01, 20)
+        ref.floor_step(accel, 0.01, 20)
+    np.testing.assert_array_equal(fast._read_state(), ref._read_state())
