@@ -10,6 +10,9 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   repulsion with the variable weight, inter-UAV collision, damping, their sum), for the
   options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
   summation), from per-item terms the kernel writes;
+- :func:`paper_complete_kernel`: for small swarms, whose neighbour lists hold every pair,
+  the protocol's whole step in one call: the speeds and d0, both lists' evaluation and the
+  law;
 - :func:`admissible_kernel`: eq. (14), ``limits.admissible``;
 - :func:`pair_eval_kernel`, :func:`obstacle_eval_kernel`: the evaluation of the neighbour
   lists' candidates (``spatial.PairList``, ``spatial.ObstaclePairList``);
@@ -260,6 +263,45 @@ def _obstacle_eval(x, ci, ck, cc, cr, reach, surf_all, oi, ok, osurf, orel, odis
     res[1] = k
 
 
+def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals,
+                         att_mask, ptr, idx, val, cons_in, e0, e1, v0, prm, flg,
+                         speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel, odist, ores,
+                         pi, pj, pd, prel, pres,
+                         cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
+                         dv):
+    """The paper protocol's whole step with complete neighbour lists (small swarms): the
+    speeds, d0 = d0_min + k0 s (dprm = [d0_min, k0]) and the reach min(d0, cap), the
+    speeds' extremes ext = [min, max] (nan-propagating, as numpy's reductions), then
+    :func:`_obstacle_eval` (reach) and :func:`_pair_eval` (cut2) on every pair, then
+    :func:`_paper_step` on the pairs they keep: the same operations as PaperProtocol's
+    numpy form. u_rep and u_pair get the kept pairs' terms first."""
+    n = x.shape[0]
+    capped, cap = flg[F_CAPPED], prm[P_CAP]
+    d0_min, k0 = dprm[0], dprm[1]
+    lo = math.inf
+    hi = -math.inf
+    for i in range(n):
+        sp = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1])
+        speeds[i] = sp
+        d = d0_min + k0 * sp
+        d0[i] = d
+        reach[i] = (cap if cap < d else d) if capped else d
+        if lo == lo and (sp < lo or sp != sp):
+            lo = sp
+        if hi == hi and (sp > hi or sp != sp):
+            hi = sp
+    ext[0] = lo
+    ext[1] = hi
+    _obstacle_eval_i(x, oci, ock, occ, ocr, reach, surf_all, oi, ok, osurf, orel, odist, ores)
+    _pair_eval_i(x, pci, pcj, cut2, pi, pj, pd, prel, pres)
+    ko = int(ores[1])
+    kp = int(pres[1])
+    _paper_step_i(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, d0,
+                  oi[:ko], osurf[:ko], orel[:ko], odist[:ko], pi[:kp], pj[:kp], pd[:kp],
+                  prel[:kp], v0, prm, flg, cons, att, rep, coll, damp, u, weight_on, e_edges,
+                  u_att, u_rep[:ko], u_pair[:kp], dv)
+
+
 # ---------------------------------------------------------------- metrics
 def _spread_py(a):
     """(mean of the rows, max_i |a_i - mean|^2) of an (N, 2) array: the rows summed one
@@ -284,6 +326,8 @@ def _spread_py(a):
 
 
 _spread = _spread_py  # compiled (inlined) by _compile before the kernels
+# the fused kernel's parts, compiled by _compile before it
+_obstacle_eval_i = _pair_eval_i = _paper_step_i = None
 
 
 def _spread_step(pf, v, out):
@@ -382,6 +426,10 @@ _SIGNATURES = {
     "_paper_step": (
         "rf2 rf2 rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf1 ri1 rf1 rf2 rf1 ri1 ri1 rf1 rf2 rf2 "
         "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
+    "_paper_complete_step": (
+        "rf2 rf2 rf1 ri1 ri1 rf2 rf1 ri1 ri1 f rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf2 rf1 ri1 "
+        "wf1 wf1 wf1 wf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1 wi1 wi1 wf1 wf2 wf1 "
+        "wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
     "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
     "_pair_eval": "rf2 ri1 ri1 f wi1 wi1 wf1 wf2 wf1",
@@ -416,12 +464,20 @@ def _compile(name: str):
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py)):
         if g[helper] is py:
             g[helper] = nb.njit(inline="always", cache=True)(py)
+    for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):  # parts of a fused kernel
+        if g.get(inner + "_i") is None:
+            g[inner + "_i"] = nb.njit(cache=True)(g[inner])
     return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
 
 
 def paper_kernel():
     """The compiled :func:`_paper_step` (compiled on first use, then cached on disk)."""
     return _compile("_paper_step")
+
+
+def paper_complete_kernel():
+    """The compiled :func:`_paper_complete_step` (compiled on first use, then cached)."""
+    return _compile("_paper_complete_step")
 
 
 def pair_eval_kernel():

@@ -260,6 +260,23 @@ class PairList:
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
+    def complete_for(self, positions: np.ndarray) -> bool:
+        """Whether the list holds every pair of ``positions`` (built complete, for this
+        many points, without the gap bound): a call would evaluate all its candidates."""
+        return (self.complete and not self.gap_bound and self._ref is not None
+                and self._ref.shape == positions.shape)
+
+    @property
+    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate pairs (i, j), i < j (read-only)."""
+        return self._ci, self._cj
+
+    def evaluated_elsewhere(self, best_d2: float) -> None:
+        """A complete list's candidates were evaluated by the caller (a fused kernel, as
+        :meth:`__call__` does): record their smallest squared distance (None for no pair,
+        as there)."""
+        self.min_d2 = best_d2 if len(self._ci) else None
+
     def _evaluate_compiled(self, positions, cutoff, motion, geometry):
         """The evaluation branch of :meth:`__call__` with the compiled kernel."""
         p = len(self._ci)
@@ -398,6 +415,26 @@ class ObstaclePairList:
                 return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
             else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+
+    def complete_for(self, positions: np.ndarray) -> bool:
+        """Whether the list holds every UAV-obstacle pair of ``positions`` (built complete,
+        for this many UAVs and at least one obstacle, without the gap bound)."""
+        return (self.complete and not self.gap_bound and len(self.index) > 0
+                and self._ref is not None and self._ref.shape == positions.shape)
+
+    @property
+    def candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The candidate pairs' UAVs, obstacles, obstacle centres and radii (read-only)."""
+        return self._ci, self._ck, self._cc, self._cr
+
+    def evaluated_elsewhere(self, surf_all: np.ndarray) -> None:
+        """A complete list's candidates were evaluated by the caller (a fused kernel, as
+        :meth:`__call__` does): record every candidate's surface distance."""
+        if len(self._ci):
+            self.all_i, self.all_surf, self.room = self._ci, surf_all, math.inf
+        else:
+            self.all_i = self.all_surf = None
+            self.room = -math.inf
 
     def _evaluate_compiled(self, positions, reach, motion, reach_max, geometry):
         """The evaluation branch of :meth:`__call__` with the compiled kernel."""

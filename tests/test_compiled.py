@@ -7,6 +7,7 @@ trajectory and ledger.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -18,6 +19,7 @@ from testbed.limits import DynamicLimits, admissible
 from testbed.protocol.paper import PaperProtocol
 from testbed.scenario import load_scenario, parse_scenario
 from testbed.sim import simulate
+from testbed.state import SwarmState
 
 FIELDS = ("velocity", "accel", "heading_clamped", "speed_clamped")
 
@@ -293,3 +295,45 @@ def test_engine_floor_step_matches_pymunks_public_step(kernels):
         fast.floor_step(accel, 0.01, 20)
         ref.floor_step(accel, 0.01, 20)
     np.testing.assert_array_equal(fast._read_state(), ref._read_state())
+
+
+def _outputs_equal(a, b) -> bool:
+    """Every field of two ControlOutputs the same (nan where nan)."""
+    def eq(x, y):
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if x is None or y is None:
+                return x is y
+            return x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+        return x == y or (x != x and y != y)
+
+    return (set(vars(a)) == set(vars(b)) and list(a.terms) == list(b.terms)
+            and all(eq(a.terms[k], b.terms[k]) for k in a.terms)
+            and all(eq(getattr(a, f), getattr(b, f)) for f in vars(a) if f != "terms"))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("where", ["velocity", "position"])
+def test_small_swarm_fused_step_with_non_finite_states(bad, where):
+    # complete neighbour lists: speeds, d0, the lists and the law in one kernel; a
+    # non-finite state must give numpy's values too (nan-propagating extremes and reach)
+    sc = load_scenario("scenarios/case2.toml")
+    fast = PaperProtocol.from_scenario(sc, compiled=True)
+    ref = PaperProtocol.from_scenario(sc, compiled=False)
+    calls = []
+    fused = fast._fused
+    fast._fused = lambda *a: (calls.append(1), fused(*a))[1]
+    rng = np.random.default_rng(7)
+    for k in range(8):
+        x = np.array(sc.positions0) + rng.normal(0.0, 3.0, (5, 2))
+        x[1] = sc.obstacle_centers[0] + [16.0, 0.0]  # within reach of obstacle 1
+        x[2] = x[1] + [4.0, 1.0]  # within d_safe of UAV 2
+        v = rng.normal(0.0, 5.0, (5, 2))
+        if k >= 2:
+            (v if where == "velocity" else x)[k % 5, k % 2] = bad
+        st = SwarmState(x, v)
+        with np.errstate(all="ignore"):  # as in simulate
+            a, b = fast(st, 0.01 * k), ref(st, 0.01 * k)
+        assert _outputs_equal(a, b), f"step {k}"
+        if k < 2:
+            assert len(a.obstacle_i) and len(a.pair_i)
+    assert len(calls) == 7  # every call after the lists' first (building) one

@@ -220,6 +220,7 @@ class PaperProtocol:
         # the compiled step (testbed.compiled) for the options it covers; the same bits
         self._kernel = (_compiled.paper_kernel()
                         if _compiled.use(compiled) and self._kernel_covers() else None)
+        self._fused = None if self._kernel is None else _compiled.paper_complete_kernel()
         if self._kernel is not None:
             self._prm = np.array([
                 params.k2, params.eta, params.n, params.k_collision, params.d_safe, params.k4,
@@ -230,6 +231,10 @@ class PaperProtocol:
                                   not self._d0_uncapped, params.gradients == "exact"],
                                  dtype=np.int64)
             self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
+            # small swarms (complete neighbour lists): the whole step as one kernel
+            self._dprm = np.array([float(params.d0_min), float(params.k0)])
+            self._cut2 = float(params.d_safe) * float(params.d_safe)  # the pair list's cut2
+            self._scratch: dict[tuple, tuple] = {}  # the fused kernel's work arrays
             self._csr: dict[int, tuple | None] = {}  # id(edges) -> L's CSR arrays (or None)
 
     def _kernel_covers(self) -> bool:
@@ -283,6 +288,9 @@ class PaperProtocol:
         p = self.p
         x, v = state.positions, state.velocities
         n = self.n
+        if self._fused is not None and self._uav_pairs.complete_for(x) \
+                and self._obstacle_pairs.complete_for(x):
+            return self._fused_call(x, v, t)
         speeds = np.sqrt(row_norms2(v))
         d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
         d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
@@ -441,23 +449,7 @@ class PaperProtocol:
         numpy's, over the per-item terms the kernel writes."""
         p, n = self.p, self.n
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
-        lap, e0, e1 = self._edge_data(edges)
-        flg = self._flg
-        key = id(edges)
-        if key not in self._csr:  # L's CSR arrays, indices as int64 (the kernel's signature)
-            m = lap.matrix
-            self._csr[key] = (None if isinstance(m, np.ndarray) else
-                              (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
-        csr = self._csr[key]
-        if csr is None:  # dense L (small N): its BLAS product, as numpy's
-            flg[2] = 0
-            cons_in = lap.product(x - self.offsets)
-            ptr = idx = _NO_INDEX
-            val = _NO_VALUE
-        else:
-            flg[2] = 1
-            cons_in = _NO_ROWS
-            ptr, idx, val = csr
+        ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
         cons, att, rep, coll, damp, u = (np.empty((n, 2)) for _ in range(6))
         weight_on = np.empty(n, dtype=bool)
         e_edges, u_att, u_rep, u_pair = (np.empty(len(e0)), np.empty(n), np.empty(len(oi)),
@@ -466,10 +458,78 @@ class PaperProtocol:
         self._kernel(x, v, self.offsets, self._goals_arg, self.att_mask, ptr, idx, val, cons_in,
                      e0, e1, d0, oi, surf, orel, odist, pi, pj, pair_d, prel,
                      v0 if self._v0 is not None else np.asarray(v0, dtype=float).reshape(1, 2),
-                     self._prm, flg, cons, att, rep, coll, damp, u, weight_on, e_edges, u_att,
-                     u_rep, u_pair, dv)
+                     self._prm, self._flg, cons, att, rep, coll, damp, u, weight_on, e_edges,
+                     u_att, u_rep, u_pair, dv)
+        return self._kernel_output(edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj,
+                                   pair_d, cons, att, rep, coll, damp, u, weight_on, e_edges,
+                                   u_att, u_rep, u_pair, dv)
+
+    def _consensus_input(self, x, edges):
+        """(L's CSR arrays, or the dense L's product (L (x - r)) for the kernels) and the
+        edges' endpoints; sets the kernels' CSR flag."""
+        lap, e0, e1 = self._edge_data(edges)
+        key = id(edges)
+        if key not in self._csr:  # L's CSR arrays, indices as int64 (the kernel's signature)
+            m = lap.matrix
+            self._csr[key] = (None if isinstance(m, np.ndarray) else
+                              (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
+        csr = self._csr[key]
+        if csr is None:  # dense L (small N): its BLAS product, as numpy's
+            self._flg[2] = 0
+            return _NO_INDEX, _NO_INDEX, _NO_VALUE, lap.product(x - self.offsets), e0, e1
+        self._flg[2] = 1
+        return csr + (_NO_ROWS, e0, e1)
+
+    def _fused_call(self, x, v, t) -> ControlOutput:
+        """:meth:`__call__` with complete neighbour lists as one compiled kernel (speeds,
+        d0, both lists' evaluation and the law: ``compiled._paper_complete_step``); the
+        same values, bit for bit, and the lists left as their own call leaves them."""
+        p, n = self.p, self.n
+        edges = self.edges_at(t)
+        v0 = self._v0 if self._v0 is not None else p.v0.at(t)
+        self._x_prev = x.copy()
+        ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
+        oci, ock, occ, ocr = self._obstacle_pairs.candidates
+        pci, pcj = self._uav_pairs.candidates
+        po, pp = len(oci), len(pci)
+        # fresh arrays for what the output holds, reused ones for the kernel's scratch
+        speeds, d0, surf_all, osurf, pd = (np.empty(k) for k in (n, n, po, po, pp))
+        oi, pi, pj = (np.empty(k, dtype=np.intp) for k in (po, pp, pp))
+        cons, att, rep, coll, damp, u = (np.empty((n, 2)) for _ in range(6))
+        weight_on = np.empty(n, dtype=bool)
+        key = (po, pp, len(e0))
+        scratch = self._scratch.get(key)
+        if scratch is None:
+            scratch = self._scratch[key] = (
+                np.empty(n), np.empty(2), np.empty(2), np.empty(2), np.empty(po, dtype=np.intp),
+                np.empty((po, 2)), np.empty(po), np.empty((pp, 2)), np.empty(n), np.empty(po),
+                np.empty(pp), np.empty((n, 2)), np.empty(len(e0)))
+        reach, ext, ores, pres, ok, orel, odist, prel, u_att, u_rep, u_pair, dv, e_edges = scratch
+        self._fused(x, v, self._dprm, oci, ock, occ, ocr, pci, pcj, self._cut2, self.offsets,
+                    self._goals_arg, self.att_mask, ptr, idx, val, cons_in, e0, e1,
+                    v0 if self._v0 is not None else np.asarray(v0, dtype=float).reshape(1, 2),
+                    self._prm, self._flg, speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel,
+                    odist, ores, pi, pj, pd, prel, pres, cons, att, rep, coll, damp, u,
+                    weight_on, e_edges, u_att, u_rep, u_pair, dv)
+        self._obstacle_pairs.evaluated_elsewhere(surf_all)
+        self._uav_pairs.evaluated_elsewhere(float(pres[0]))
+        ko, kp = int(ores[1]), int(pres[1])
+        s_min, s_max = float(ext[0]), float(ext[1])
+        r_lo = p.d0_min + p.k0 * s_min  # as __call__: the reach's lower extreme
+        if not self._d0_uncapped:
+            r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
+        return self._kernel_output(edges, d0, speeds, s_min, s_max, r_lo, oi[:ko], osurf[:ko],
+                                   pi[:kp], pj[:kp], pd[:kp], cons, att, rep, coll, damp, u,
+                                   weight_on, e_edges, u_att, u_rep[:ko], u_pair[:kp], dv)
+
+    def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
+                       cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
+                       dv) -> ControlOutput:
+        """The ControlOutput of a kernel's step: the energy summed by numpy from the
+        per-item terms, the terms that are exactly zero as the shared zero array."""
+        p, n = self.p, self.n
         energy = 0.0
-        if len(e0):
+        if len(e_edges):
             energy += 0.5 * p.k1 * float(asum(e_edges))
         if self.goals is not None:
             energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
