@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from testbed import compiled
-from testbed.limits import DynamicLimits, admissible
+from testbed.limits import DynamicLimits, _tan_inside, admissible
 
 if not compiled.available():  # pragma: no cover - the probe's one requirement
     sys.exit("compiled_probe.py: needs numba (pip install -e '.[fast]')")
@@ -39,7 +39,7 @@ def _inputs(n: int, seed: int):
 def _compiled(v, u, dt, lim, out):
     theta = lim.max_turn_rate * dt
     compiled.admissible_kernel()(v, u, dt, lim.min_speed, lim.max_speed, theta,
-                                 lim.hover_speed, lim.max_accel, *out)
+                                 _tan_inside(theta), lim.hover_speed, lim.max_accel, *out)
 
 
 def main() -> int:

@@ -23,9 +23,11 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   cpSpaceStep called by address (the same C calls in the same order; no arithmetic).
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
-+, -, *, /, sqrt, min/max, atan2, cos, sin (checked against numpy's on this machine by the
-tests), squares as products, no fused multiply-add (numba does not contract without
-fastmath), and no reduction whose order numpy chooses. The kernels compile on first use
++, -, *, /, sqrt, min/max, copysign, squares as products, no fused multiply-add (numba
+does not contract without fastmath), no transcendental function (numpy's arctan2 and the
+C library's atan2 differ in the last bit on about 7 % of inputs on this machine: eq. (14)
+tests a turn without atan2 and gets cos, sin and tan of theta from numpy, once), and no
+reduction whose order numpy chooses. The kernels compile on first use
 and are cached on disk by numba.
 """
 
@@ -381,7 +383,11 @@ def _split_step(buf, x, v):
 
 
 # ---------------------------------------------------------------- eq. (14)
-def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc, sc):
+def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
+                     vel, acc, hc, sc):
+    """eq. (14), as limits.admissible's numpy form; the turn test is limits._turn_clamped
+    (kind: TURN_ACUTE 0, TURN_OBTUSE 1, TURN_NEVER 2, TURN_ALWAYS 3), the clamped turn's
+    rotation cos(theta), copysign(sin(theta), e x zc)."""
     for i in range(v.shape[0]):
         vx, vy = v[i, 0], v[i, 1]
         zx = vx + u[i, 0] * dt
@@ -391,19 +397,31 @@ def _admissible_step(v, u, dt, min_s, max_s, theta, hover, max_acc, vel, acc, hc
             ex, ey = vx / s, vy / s
         else:
             ex, ey = 1.0, 0.0
-        clamped = False
-        dpsi = 0.0
-        if theta[i] != math.inf:
-            dpsi = math.atan2(ex * zy - ey * zx, ex * zx + ey * zy)
-            clamped = abs(dpsi) > theta[i] and s >= hover[i]
         zn = math.sqrt(zx * zx + zy * zy)
+        cr = ex * zy - ey * zx
+        dot = ex * zx + ey * zy
+        kd = kind[i]
+        back = math.copysign(1.0, dot) < 0.0  # signbit
+        if kd == 0:
+            if dot > 0.0:
+                clamped = abs(cr) > dot * tan_t[i]
+            else:
+                clamped = (cr != 0.0 or back) and dot <= 0.0 and cr == cr
+        elif kd == 1:
+            clamped = (dot < 0.0 and abs(cr) < -dot * tan_t[i]) or \
+                (cr == 0.0 and back and dot == dot)
+        elif kd == 3:
+            clamped = cr == cr and dot == dot
+        else:
+            clamped = False
+        clamped = clamped and s >= hover[i]
         if zn > 0.0:
             hx, hy = zx / zn, zy / zn
         else:
             hx, hy = ex, ey
         if clamped:
-            th = math.copysign(theta[i], dpsi)
-            c, sn = math.cos(th), math.sin(th)
+            c = cos_t[i]
+            sn = math.copysign(sin_t[i], cr)
             hx, hy = ex * c + -(ey * sn), ey * c + ex * sn
         proj = zx * hx + zy * hy
         s_new = min(max(proj, min_s[i]), max_s[i])
@@ -430,7 +448,7 @@ _SIGNATURES = {
         "rf2 rf2 rf1 ri1 ri1 rf2 rf1 ri1 ri1 f rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf2 rf1 ri1 "
         "wf1 wf1 wf1 wf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1 wi1 wi1 wf1 wf2 wf1 "
         "wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
-    "_admissible_step": "rf2 rf2 f rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
+    "_admissible_step": "rf2 rf2 f rf1 rf1 ri1 rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
     "_pair_eval": "rf2 ri1 ri1 f wi1 wi1 wf1 wf2 wf1",
     "_obstacle_eval": "rf2 ri1 ri1 rf2 rf1 rf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1",

@@ -68,19 +68,79 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
+# the turn test's kinds of theta (per UAV), see _turn_clamped
+TURN_ACUTE, TURN_OBTUSE, TURN_NEVER, TURN_ALWAYS = range(4)
+
+
+@dataclass(frozen=True)
+class _Turns:
+    """The turn limit's constants of one (limits, dt): theta = max_turn_rate dt, its kind
+    (TURN_*), tan theta (acute) or tan(pi - theta) (obtuse), cos theta and sin theta (the
+    clamped turn's rotation)."""
+
+    theta: np.ndarray
+    kind: np.ndarray  # int64
+    tan: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    all_acute: bool
+
+    @classmethod
+    def of(cls, theta: np.ndarray) -> "_Turns":
+        with np.errstate(invalid="ignore"):
+            kind = np.select([theta < 0.0, theta < 0.5 * np.pi, theta < np.pi],
+                             [TURN_ALWAYS, TURN_ACUTE, TURN_OBTUSE], TURN_NEVER).astype(np.int64)
+            finite = np.where(np.isfinite(theta), theta, 0.0)
+            # acute: tan(theta); obtuse: tan(pi - theta), the room left to a U-turn
+            arg = np.select([kind == TURN_ACUTE, kind == TURN_OBTUSE], [finite, np.pi - finite],
+                            0.0)
+            tan = np.where((kind == TURN_ACUTE) | (kind == TURN_OBTUSE), np.tan(arg), np.nan)
+            return cls(theta, kind, tan, np.cos(finite), np.sin(finite),
+                       bool(np.all(kind == TURN_ACUTE)))
+
+
+def _turn_clamped(cross: np.ndarray, dot: np.ndarray, turns: _Turns) -> np.ndarray:
+    """|atan2(cross, dot)| > theta (the heading change beyond the limit), without atan2.
+
+    With cross = e x zc and dot = e . zc for the unit heading e: theta < pi/2:
+    |cross| > dot tan(theta) where dot > 0, and every turn of pi/2 or more (dot <= 0);
+    pi/2 <= theta < pi: within pi - theta of a U-turn, |cross| < -dot tan(pi - theta) where
+    dot < 0; never for theta >= pi; always for theta < 0. (Tangents, not cosines: a cosine
+    cannot resolve angles near 0 or pi.)
+    Signed zeros as atan2's: zc = 0 with dot = -0 is a turn of pi (atan2(+-0, -0) = +-pi),
+    with dot = +0 none. nan gives no clamp, as atan2's nan does. The
+    decision is atan2's up to rounding (1e-16 of the angle for an acute theta) and the
+    same in the compiled form: numpy's arctan2 and the C library's atan2 differ in the
+    last bit on some inputs, which would move a turn at the limit.
+    """
+    back = np.signbit(dot)  # dot < 0, or -0: atan2(+-0, -0) = +-pi
+    acute = np.where(dot > 0.0, np.abs(cross) > dot * turns.tan,
+                     ((cross != 0.0) | back) & (dot <= 0.0) & (cross == cross))
+    if turns.all_acute:
+        return acute
+    kind = turns.kind
+    obtuse = ((dot < 0.0) & (np.abs(cross) < -dot * turns.tan)) \
+        | ((cross == 0.0) & back & (dot == dot))
+    always = (cross == cross) & (dot == dot)
+    return np.select([kind == TURN_ACUTE, kind == TURN_OBTUSE, kind == TURN_ALWAYS],
+                     [acute, obtuse, always], False)
+
+
 def _step_constants(lim: DynamicLimits, dt: float):
-    """(theta = max_turn_rate dt, turns never clamped, hover irrelevant, accel limited,
-    the common theta or None) of one (limits, dt), computed once."""
+    """(the turn constants, turns never clamped, hover irrelevant, accel limited, the
+    common theta's (cos, sin) or None, dt as a 0-d array) of one (limits, dt), computed
+    once."""
     c = lim._cache.get(dt)
     if c is None:
-        theta = lim.max_turn_rate * dt
+        turns = _Turns.of(lim.max_turn_rate * dt)
+        theta = turns.theta
         same = len(theta) > 0 and bool(np.all(theta == theta[0]))
         c = lim._cache[dt] = (
-            theta,
-            bool(np.all(theta == np.inf)),  # |dpsi| > inf never holds
+            turns,
+            bool(np.all(turns.kind == TURN_NEVER)),  # |dpsi| <= pi: never beyond theta
             bool(np.all(lim.hover_speed <= 0.0)),  # speed >= hover_speed unless speed is nan
             bool(np.isfinite(lim.max_accel).any()),
-            float(theta[0]) if same else None,  # one theta for all: theta[idx] is that value
+            (float(turns.cos[0]), float(turns.sin[0])) if same else None,
             np.array(float(dt)),  # dt as a 0-d array (no scalar conversion per operation)
         )
     return c
@@ -91,8 +151,9 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
                compiled: bool | None = None) -> Admissible:
     """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
 
-    The heading change is measured as atan2(e x zc, e . zc) from the current heading e
-    (wrap-free); a clamped turn rotates e by +-theta. A UAV at rest that may not hover
+    The heading change is atan2(e x zc, e . zc) from the current heading e (wrap-free),
+    compared with theta without computing it (:func:`_turn_clamped`); a clamped turn
+    rotates e by +-theta. A UAV at rest that may not hover
     keeps heading +x (atan2(0, 0) = 0). ``speed``, ``speed_min``: |velocities| per row and
     its minimum when the caller has them (the same values this function would compute).
 
@@ -103,13 +164,14 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     ``compiled``: the compiled form (``testbed.compiled``, the same bits) when numba is
     installed (None), always (True) or never (False).
     """
-    theta, turn_free, hover_free, accel_limited, theta0, dt0 = _step_constants(lim, dt)
+    turns, turn_free, hover_free, accel_limited, rot0, dt0 = _step_constants(lim, dt)
     if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):
         n = len(velocities)
         vel, acc = np.empty((n, 2)), np.empty((n, 2))
         hc, sc = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
         _compiled.admissible_kernel()(velocities, u, float(dt), lim.min_speed, lim.max_speed,
-                                      theta, lim.hover_speed, lim.max_accel, vel, acc, hc, sc)
+                                      turns.kind, turns.tan, turns.cos, turns.sin,
+                                      lim.hover_speed, lim.max_accel, vel, acc, hc, sc)
         return Admissible(vel, acc, hc, sc)
     zc = velocities + u * dt0
     if speed is None:
@@ -136,11 +198,11 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
             cross = crossed[:, 0] - crossed[:, 1]
         else:
             cross = ex * zc[:, 1] - ey * zc[:, 0]
-        dpsi = np.arctan2(cross, straight[:, 0] + straight[:, 1])
-        heading_clamped = np.abs(dpsi) > theta
+    zn = np.sqrt(row_norms2(zc))
+    if not turn_free:
+        heading_clamped = _turn_clamped(cross, straight[:, 0] + straight[:, 1], turns)
         if not hover_free:
             heading_clamped &= speed >= lim.hover_speed
-    zn = np.sqrt(row_norms2(zc))
     zpos = zn > 0.0
     if np.count_nonzero(zpos) == n:
         h = div_rows(zc, zn)
@@ -151,9 +213,14 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
         h[:, 1] = np.where(zpos, zc[:, 1] / zsafe, ey)
     if not turn_free and np.count_nonzero(heading_clamped):
         # e rotated by +-theta: [c ex - s ey, s ex + c ey], as [c ex, c ey] + [-(s ey), s ex]
+        # (cos and sin of +-theta, the sign of the turn's: cos(theta), copysign(sin(theta),
+        # cross), as cos is even and sin odd)
         idx = heading_clamped.nonzero()[0]
-        th = np.copysign(theta0 if theta0 is not None else theta[idx], dpsi[idx])
-        c, s = np.cos(th), np.sin(th)
+        if rot0 is not None:
+            c = np.full(len(idx), rot0[0])
+            s = np.copysign(rot0[1], cross[idx])
+        else:
+            c, s = turns.cos[idx], np.copysign(turns.sin[idx], cross[idx])
         ei = e.take(idx, axis=0)
         turned = ei * c[:, None]
         other = ei[:, ::-1] * s[:, None]

@@ -337,3 +337,36 @@ def test_small_swarm_fused_step_with_non_finite_states(bad, where):
         if k < 2:
             assert len(a.obstacle_i) and len(a.pair_i)
     assert len(calls) == 7  # every call after the lists' first (building) one
+
+
+@pytest.mark.parametrize("theta", [0.0, 1e-7, 0.005, 0.3, 1.4999, 1.5, 2.0, 3.2])
+def test_admissible_kernel_at_the_turn_limit(theta):
+    # turns a few ulps to 1e-6 (relative) either side of theta, and exactly at it: the
+    # compiled form's test without atan2 must not move a single decision
+    rng = np.random.default_rng(int(theta * 1e4))
+    n = 4000
+    head = rng.uniform(-math.pi, math.pi, n)
+    s = rng.uniform(0.5, 15.0, n)
+    v = np.stack([s * np.cos(head), s * np.sin(head)], axis=1)
+    rel = rng.choice([-1e-6, -1e-9, -1e-12, -1e-15, 0.0, 1e-15, 1e-12, 1e-9, 1e-6], n)
+    turn = rng.choice([-1.0, 1.0], n) * theta * (1.0 + rel)
+    z = s * rng.uniform(0.5, 1.5, n)  # the candidate velocity, turned by `turn`
+    zc = np.stack([z * np.cos(head + turn), z * np.sin(head + turn)], axis=1)
+    dt = 0.01
+    u = (zc - v) / dt
+    lim = DynamicLimits(np.zeros(n), np.full(n, 20.0), np.full(n, theta / dt), np.zeros(n),
+                        np.full(n, np.inf))
+    ref = admissible(v, u, dt, lim, compiled=False)
+    got = admissible(v, u, dt, lim, compiled=True)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
+    if 0.0 < theta < math.pi:  # turns on both sides of the limit
+        assert 0 < int(ref.heading_clamped.sum()) < n
+    # candidates exactly zero (dt = 0.5, u = -2 v) and exactly backwards: signed zeros
+    u2 = -2.0 * v
+    u2[::2] = -4.0 * v[::2]
+    lim2 = replace(lim, max_turn_rate=np.full(n, theta / 0.5))
+    ref = admissible(v, u2, 0.5, lim2, compiled=False)
+    got = admissible(v, u2, 0.5, lim2, compiled=True)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)

@@ -266,3 +266,43 @@ def test_wrap_angle_range():
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
     np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+
+
+@pytest.mark.parametrize("theta", [-0.1, 0.0, 1e-9, 0.005, 0.7, 0.5 * math.pi - 1e-9,
+                                   0.5 * math.pi, 0.5 * math.pi + 1e-9, 2.5, math.pi - 1e-9,
+                                   math.pi, 4.0, math.inf])
+def test_turn_test_is_atan2s_decision(theta):
+    # the heading test without atan2 (limits._turn_clamped) against |atan2(cross, dot)| >
+    # theta itself, for unit headings and candidates in every direction, zero, backwards
+    # and nan; they may differ only where atan2 lies within rounding of theta
+    from testbed.limits import _Turns, _turn_clamped
+
+    rng = np.random.default_rng(11)
+    n = 20000
+    head = rng.uniform(-math.pi, math.pi, n)
+    e = np.stack([np.cos(head), np.sin(head)], axis=1)
+    e /= np.sqrt((e * e).sum(axis=1))[:, None]
+    ang = head + np.where(rng.random(n) < 0.5, rng.uniform(-math.pi, math.pi, n),
+                          rng.choice([-1.0, 1.0], n) * min(abs(theta), 3.0)
+                          * (1.0 + rng.normal(0.0, 1e-6, n)))
+    zc = rng.uniform(0.0, 30.0, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    zc[:200] = 0.0
+    zc[200:400] = -3.0 * e[200:400]  # exactly backwards
+    zc[400:450] = np.nan
+    zc[450:500, 0] = np.nan
+    cross = e[:, 0] * zc[:, 1] - e[:, 1] * zc[:, 0]
+    dot = e[:, 0] * zc[:, 0] + e[:, 1] * zc[:, 1]
+    got = _turn_clamped(cross, dot, _Turns.of(np.full(n, theta)))
+    dpsi = np.abs(np.arctan2(cross, dot))
+    want = dpsi > theta
+    near = np.abs(dpsi - theta) <= 1e-12 * max(1.0, abs(theta)) + 1e-12
+    differ = got != want
+    assert not np.any(differ & ~near), np.flatnonzero(differ & ~near)[:5]
+    assert not np.any(got[400:500])  # nan: no clamp
+    # zero candidates follow atan2's signed zeros (+-pi for dot = -0) exactly
+    np.testing.assert_array_equal(got[:200], want[:200])
+    if 0.0 <= theta < math.pi:
+        assert np.all(got[200:400])  # exactly backwards: clamped
+        assert 0 < np.count_nonzero(got[:200]) < 200  # both signs of zero occur
+    if 0.0 < theta < 3.0:  # random turns both sides of the limit
+        assert 0 < np.count_nonzero(want[500:]) < n - 500
