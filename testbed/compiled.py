@@ -36,6 +36,8 @@ from __future__ import annotations
 import math
 from functools import cache
 
+import numpy as np
+
 RHO_MIN = 1e-3  # as protocol.potentials
 COINCIDENT = 1e-6
 
@@ -263,6 +265,86 @@ def _obstacle_eval(x, ci, ck, cc, cr, reach, surf_all, oi, ok, osurf, orel, odis
             k += 1
     res[0] = m
     res[1] = k
+
+
+def _grid_pairs(x, r2, cell_w, max_cells, status):
+    """Pairs (i, j), i < j, with |x_i - x_j|^2 <= r2 (as spatial.uav_pairs' brute force), in
+    canonical order (by i, then j), from a uniform grid over the points' bounding box:
+    point i in cell (floor((x - x0) / cell_w), floor((y - y0) / cell_w)), cells at least as
+    wide as the reach, so a pair within it lies in neighbouring cells. Every point finite.
+    status[0] = 1, or 0 with no pairs when the grid would need more than max_cells cells."""
+    n = x.shape[0]
+    x0 = x[0, 0]
+    y0 = x[0, 1]
+    x1 = x0
+    y1 = y0
+    for i in range(1, n):
+        x0 = min(x0, x[i, 0])
+        x1 = max(x1, x[i, 0])
+        y0 = min(y0, x[i, 1])
+        y1 = max(y1, x[i, 1])
+    inv = 1.0 / cell_w
+    sw = (x1 - x0) * inv + 1.0
+    sh = (y1 - y0) * inv + 1.0
+    if not sw * sh <= max_cells:
+        status[0] = 0
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    status[0] = 1
+    w = int(sw)
+    h = int(sh)
+    cells = w * h
+    cell = np.empty(n, dtype=np.int64)
+    start = np.zeros(cells + 1, dtype=np.int64)
+    for i in range(n):
+        cx = min(int((x[i, 0] - x0) * inv), w - 1)
+        cy = min(int((x[i, 1] - y0) * inv), h - 1)
+        c = cx * h + cy
+        cell[i] = c
+        start[c + 1] += 1
+    for c in range(cells):
+        start[c + 1] += start[c]
+    fill = start[:cells].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):  # each cell's points in increasing index
+        c = cell[i]
+        members[fill[c]] = i
+        fill[c] += 1
+    buf = np.empty(n, dtype=np.int64)
+    cap = 4 * n + 16
+    oi = np.empty(cap, dtype=np.int64)
+    oj = np.empty(cap, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        c = cell[i]
+        cx, cy = c // h, c % h
+        m = 0
+        for gx in range(max(cx - 1, 0), min(cx + 2, w)):
+            for gy in range(max(cy - 1, 0), min(cy + 2, h)):
+                g = gx * h + gy
+                for t in range(start[g], start[g + 1]):
+                    j = members[t]
+                    if j > i:
+                        dx = x[i, 0] - x[j, 0]
+                        dy = x[i, 1] - x[j, 1]
+                        if dx * dx + dy * dy <= r2:
+                            q = m  # insertion: the j's of i in increasing order
+                            while q > 0 and buf[q - 1] > j:
+                                buf[q] = buf[q - 1]
+                                q -= 1
+                            buf[q] = j
+                            m += 1
+        if k + m > cap:
+            cap = 2 * (k + m)
+            ni = np.empty(cap, dtype=np.int64)
+            nj = np.empty(cap, dtype=np.int64)
+            ni[:k] = oi[:k]
+            nj[:k] = oj[:k]
+            oi, oj = ni, nj
+        for q in range(m):
+            oi[k] = i
+            oj[k] = buf[q]
+            k += 1
+    return oi[:k].copy(), oj[:k].copy()
 
 
 def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals,
@@ -496,6 +578,19 @@ def paper_kernel():
 def paper_complete_kernel():
     """The compiled :func:`_paper_complete_step` (compiled on first use, then cached)."""
     return _compile("_paper_complete_step")
+
+
+@cache
+def grid_pairs_kernel():
+    """The compiled :func:`_grid_pairs` (compiled on first use, then cached on disk)."""
+    nb = _numba()
+    if nb is None:
+        raise RuntimeError("numba is not installed")
+    t = nb.types
+    out = t.Array(t.int64, 1, "C")
+    sig = t.UniTuple(out, 2)(t.Array(t.float64, 2, "A", readonly=True), t.float64, t.float64,
+                            t.float64, t.Array(t.int64, 1, "C"))
+    return nb.njit(sig, cache=True, nogil=True)(_grid_pairs)
 
 
 def pair_eval_kernel():

@@ -47,8 +47,18 @@ def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
-def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (i, j), i < j, with |xi_i - xi_j| <= reach. Two (P,) index arrays."""
+GRID_CELLS_PER_POINT = 64  # the compiled grid search up to this many cells a point
+GRID_MAX_CELLS = 1 << 22  # and this many in all
+GRID_WIDEN = 1e-9  # the grid's cells are this much (relative) wider than the reach
+
+
+def uav_pairs(positions: np.ndarray, reach: float, grid=None) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, j), i < j, with |xi_i - xi_j| <= reach. Two (P,) index arrays.
+
+    ``grid``: the compiled grid search (``compiled.grid_pairs_kernel()``), used above the
+    brute-force sizes while the swarm's extent needs at most GRID_CELLS_PER_POINT cells a
+    point (and GRID_MAX_CELLS): the brute force's pairs (d^2 <= reach^2), in the same
+    order (cKDTree's may differ from them by rounding at exactly the reach)."""
     n = len(positions)
     if n < 2:
         e = np.empty(0, dtype=np.intp)
@@ -63,13 +73,29 @@ def uav_pairs(positions: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarr
         # neighbour (their distances are nan or inf, as in the brute force); cKDTree
         # refuses them
         idx = np.flatnonzero(ok)
-        i, j = uav_pairs(positions[idx], reach)
+        i, j = uav_pairs(positions[idx], reach, grid)
         return idx[i], idx[j]
+    if grid is not None and reach > 0.0:
+        found = _grid_search(grid, positions, reach)
+        if found is not None:
+            return found
     pairs = _tree(positions).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
         e = np.empty(0, dtype=np.intp)
         return e, e
     return _canonical(pairs[:, 0], pairs[:, 1])
+
+
+def _grid_search(grid, positions: np.ndarray, reach: float):
+    """uav_pairs by the compiled grid (finite positions), or None when the swarm's extent
+    would need too many cells."""
+    status = np.empty(1, dtype=np.int64)
+    # cells a little wider than the reach: a pair within it is in neighbouring cells
+    i, j = grid(positions, reach * reach, reach * (1.0 + GRID_WIDEN),
+                float(min(GRID_CELLS_PER_POINT * len(positions) + 64, GRID_MAX_CELLS)), status)
+    if not status[0]:
+        return None
+    return i.astype(np.intp, copy=False), j.astype(np.intp, copy=False)
 
 
 def _finite_rows(positions: np.ndarray) -> np.ndarray | None:
@@ -164,6 +190,7 @@ class PairList:
         self.cutoff = cutoff
         # the candidates' evaluation compiled (testbed.compiled; the same values)
         self._eval = _compiled.pair_eval_kernel() if _compiled.use(compiled) else None
+        self._grid = _compiled.grid_pairs_kernel() if self._eval is not None else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf  # lower bound of every candidate's distance now (gap_bound)
@@ -222,7 +249,7 @@ class PairList:
                 self._ci, self._cj = _triu(n)
             else:
                 self._radius = cutoff + self.skin
-                self._ci, self._cj = uav_pairs(positions, self._radius)
+                self._ci, self._cj = uav_pairs(positions, self._radius, self._grid)
                 self._ci.flags.writeable = self._cj.flags.writeable = False
             self._ref = positions.copy()
             self._bound_abs = self._bound_rel = 0.0

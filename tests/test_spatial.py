@@ -112,3 +112,52 @@ def test_searches_of_a_blown_up_state_equal_the_brute_force():
     bi, bk = np.nonzero(surf <= reach[:, None])
     assert list(zip(i.tolist(), k.tolist())) == list(zip(bi.tolist(), bk.tolist()))
     assert 9 in i.tolist() and (i == 9).sum() == m  # an infinite reach holds every obstacle
+
+
+def _brute_pairs(x, reach):
+    ii, jj = np.triu_indices(len(x), k=1)
+    d2 = ((x[ii] - x[jj]) ** 2).sum(axis=1)
+    keep = d2 <= reach * reach
+    return ii[keep], jj[keep]
+
+
+@pytest.mark.parametrize("case", ["uniform", "lattice", "duplicates", "line", "clustered",
+                                  "wide", "nan"])
+def test_grid_search_gives_the_brute_forces_pairs_in_order(case):
+    # the compiled grid (PairList's builds with the compiled step): the brute force's
+    # pairs d^2 <= reach^2, canonical order, on sets with pairs exactly at the reach
+    # (a lattice of the reach's spacing), coincident points, a line, clusters, an extent
+    # too wide for the grid (the tree path) and non-finite rows
+    from testbed import compiled
+
+    grid = compiled.grid_pairs_kernel()
+    rng = np.random.default_rng(len(case))
+    reach = 4.0
+    n = 900
+    if case == "uniform":
+        x = rng.uniform(0.0, 120.0, (n, 2))
+    elif case == "lattice":
+        g = np.arange(30, dtype=float) * reach
+        x = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    elif case == "duplicates":
+        x = np.repeat(rng.uniform(0.0, 60.0, (n // 3, 2)), 3, axis=0)
+    elif case == "line":
+        x = np.stack([rng.uniform(0.0, 2000.0, n), np.full(n, 5.0)], axis=1)
+    elif case == "clustered":
+        x = rng.normal(0.0, 3.0, (n, 2)) + rng.choice([0.0, 500.0], (n, 1))
+    elif case == "wide":
+        x = rng.uniform(0.0, 1e7, (n, 2))
+        x[:5] = x[5] + rng.normal(0.0, 1.0, (5, 2))
+    else:
+        x = rng.uniform(0.0, 100.0, (n, 2))
+        x[[4, 40]] = np.nan
+        x[7, 1] = -np.inf
+    for r in (reach, 0.5 * reach, 2.5 * reach):
+        want = _brute_pairs(x, r)
+        got = uav_pairs(x, r, grid)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[0].dtype == np.intp
+    assert len(want[0]) > 0
+    if case == "lattice":  # pairs exactly at the reach are in
+        assert len(_brute_pairs(x, reach)[0]) == 2 * 30 * 29
