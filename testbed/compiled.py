@@ -61,6 +61,13 @@ def version() -> str | None:
     return None if nb is None else nb.__version__
 
 
+def _require_numba():
+    nb = _numba()
+    if nb is None:
+        raise RuntimeError("numba is not installed")
+    return nb
+
+
 def use(compiled: bool | None) -> bool:
     """The kernels run: ``compiled`` True (an error without numba), False (never) or None
     (when numba is installed)."""
@@ -557,9 +564,7 @@ def _signature(nb, spec: str):
 
 @cache
 def _compile(name: str):
-    nb = _numba()
-    if nb is None:
-        raise RuntimeError("numba is not installed")
+    nb = _require_numba()
     g = globals()
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py)):
         if g[helper] is py:
@@ -583,9 +588,7 @@ def paper_complete_kernel():
 @cache
 def grid_pairs_kernel():
     """The compiled :func:`_grid_pairs` (compiled on first use, then cached on disk)."""
-    nb = _numba()
-    if nb is None:
-        raise RuntimeError("numba is not installed")
+    nb = _require_numba()
     t = nb.types
     out = t.Array(t.int64, 1, "C")
     sig = t.UniTuple(out, 2)(t.Array(t.float64, 2, "A", readonly=True), t.float64, t.float64,
@@ -647,9 +650,7 @@ def _substeps_step(calls, num, h, first, last, flag, stop):
 @cache
 def substeps_kernel():
     """The compiled :func:`_substeps_step` (compiled on first use, then cached on disk)."""
-    nb = _numba()
-    if nb is None:
-        raise RuntimeError("numba is not installed")
+    nb = _require_numba()
     from llvmlite import ir
 
     t = nb.types
