@@ -274,57 +274,92 @@ def _obstacle_eval(x, ci, ck, cc, cr, reach, surf_all, oi, ok, osurf, orel, odis
     res[1] = k
 
 
-def _grid_pairs(x, r2, cell_w, max_cells, status):
-    """Pairs (i, j), i < j, with |x_i - x_j|^2 <= r2 (as spatial.uav_pairs' brute force), in
-    canonical order (by i, then j), from a uniform grid over the points' bounding box:
-    point i in cell (floor((x - x0) / cell_w), floor((y - y0) / cell_w)), cells at least as
-    wide as the reach, so a pair within it lies in neighbouring cells. Every point finite.
-    status[0] = 1, or 0 with no pairs when the grid would need more than max_cells cells."""
-    n = x.shape[0]
-    x0 = x[0, 0]
-    y0 = x[0, 1]
+def _grid_bins_py(p, cell_w, max_cells):
+    """A uniform grid over the points p's bounding box, cells cell_w wide (point i in
+    cell (floor((x - x0) / cell_w), floor((y - y0) / cell_w))): (x0, y0, 1 / cell_w, w, h,
+    each point's cell, each cell's start in ``members``, the points by cell in increasing
+    index), or w = 0 when it would need more than max_cells cells. Finite points."""
+    m = p.shape[0]
+    x0 = p[0, 0]
+    y0 = p[0, 1]
     x1 = x0
     y1 = y0
-    for i in range(1, n):
-        x0 = min(x0, x[i, 0])
-        x1 = max(x1, x[i, 0])
-        y0 = min(y0, x[i, 1])
-        y1 = max(y1, x[i, 1])
+    for k in range(1, m):
+        x0 = min(x0, p[k, 0])
+        x1 = max(x1, p[k, 0])
+        y0 = min(y0, p[k, 1])
+        y1 = max(y1, p[k, 1])
     inv = 1.0 / cell_w
     sw = (x1 - x0) * inv + 1.0
     sh = (y1 - y0) * inv + 1.0
     if not sw * sh <= max_cells:
-        status[0] = 0
-        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
-    status[0] = 1
+        e = np.empty(0, dtype=np.int64)
+        return x0, y0, inv, 0, 0, e, e, e
     w = int(sw)
     h = int(sh)
     cells = w * h
-    cell = np.empty(n, dtype=np.int64)
+    cell = np.empty(m, dtype=np.int64)
     start = np.zeros(cells + 1, dtype=np.int64)
-    for i in range(n):
-        cx = min(int((x[i, 0] - x0) * inv), w - 1)
-        cy = min(int((x[i, 1] - y0) * inv), h - 1)
-        c = cx * h + cy
-        cell[i] = c
+    for k in range(m):
+        c = min(int((p[k, 0] - x0) * inv), w - 1) * h + min(int((p[k, 1] - y0) * inv), h - 1)
+        cell[k] = c
         start[c + 1] += 1
     for c in range(cells):
         start[c + 1] += start[c]
     fill = start[:cells].copy()
-    members = np.empty(n, dtype=np.int64)
-    for i in range(n):  # each cell's points in increasing index
-        c = cell[i]
-        members[fill[c]] = i
-        fill[c] += 1
+    members = np.empty(m, dtype=np.int64)
+    for k in range(m):
+        members[fill[cell[k]]] = k
+        fill[cell[k]] += 1
+    return x0, y0, inv, w, h, cell, start, members
+
+
+def _insert_py(buf, q, k):
+    """buf[:q] sorted, then k inserted in order; returns q + 1."""
+    p = q
+    while p > 0 and buf[p - 1] > k:
+        buf[p] = buf[p - 1]
+        p -= 1
+    buf[p] = k
+    return q + 1
+
+
+def _append_py(oi, oj, cnt, i, buf, q):
+    """(oi, oj) with the pairs (i, buf[:q]) written from cnt on (grown when full)."""
+    if cnt + q > oi.shape[0]:
+        cap = 2 * (cnt + q)
+        ni = np.empty(cap, dtype=np.int64)
+        nj = np.empty(cap, dtype=np.int64)
+        ni[:cnt] = oi[:cnt]
+        nj[:cnt] = oj[:cnt]
+        oi, oj = ni, nj
+    for p in range(q):
+        oi[cnt + p] = i
+        oj[cnt + p] = buf[p]
+    return oi, oj
+
+
+_grid_bins = _grid_bins_py  # compiled (inlined) by _compile_helpers before the kernels
+_insert = _insert_py
+_append = _append_py
+
+
+def _grid_pairs(x, r2, cell_w, max_cells, status):
+    """Pairs (i, j), i < j, with |x_i - x_j|^2 <= r2 (as spatial.uav_pairs' brute force), in
+    canonical order (by i, then j), from a uniform grid (:func:`_grid_bins`) of cells at
+    least as wide as the reach, so a pair within it lies in neighbouring cells. Every
+    point finite. status[0] = 1, or 0 with no pairs when the grid would need more than
+    max_cells cells."""
+    n = x.shape[0]
+    x0, y0, inv, w, h, cell, start, members = _grid_bins(x, cell_w, max_cells)
+    status[0] = 1 if w else 0
     buf = np.empty(n, dtype=np.int64)
-    cap = 4 * n + 16
-    oi = np.empty(cap, dtype=np.int64)
-    oj = np.empty(cap, dtype=np.int64)
-    k = 0
-    for i in range(n):
-        c = cell[i]
-        cx, cy = c // h, c % h
-        m = 0
+    oi = np.empty(4 * n + 16 if w else 0, dtype=np.int64)
+    oj = np.empty(oi.shape[0], dtype=np.int64)
+    cnt = 0
+    for i in range(n if w else 0):
+        cx, cy = cell[i] // h, cell[i] % h
+        q = 0
         for gx in range(max(cx - 1, 0), min(cx + 2, w)):
             for gy in range(max(cy - 1, 0), min(cy + 2, h)):
                 g = gx * h + gy
@@ -334,24 +369,44 @@ def _grid_pairs(x, r2, cell_w, max_cells, status):
                         dx = x[i, 0] - x[j, 0]
                         dy = x[i, 1] - x[j, 1]
                         if dx * dx + dy * dy <= r2:
-                            q = m  # insertion: the j's of i in increasing order
-                            while q > 0 and buf[q - 1] > j:
-                                buf[q] = buf[q - 1]
-                                q -= 1
-                            buf[q] = j
-                            m += 1
-        if k + m > cap:
-            cap = 2 * (k + m)
-            ni = np.empty(cap, dtype=np.int64)
-            nj = np.empty(cap, dtype=np.int64)
-            ni[:k] = oi[:k]
-            nj[:k] = oj[:k]
-            oi, oj = ni, nj
-        for q in range(m):
-            oi[k] = i
-            oj[k] = buf[q]
-            k += 1
-    return oi[:k].copy(), oj[:k].copy()
+                            q = _insert(buf, q, j)
+        oi, oj = _append(oi, oj, cnt, i, buf, q)
+        cnt += q
+    return oi[:cnt].copy(), oj[:cnt].copy()
+
+
+def _grid_near(x, reach, centers, radii, cell_w, max_cells, status):
+    """UAV-obstacle pairs (i, k) with |x_i - c_k| - R_k <= reach_i (as ObstacleIndex.near's
+    brute force), in canonical order (by i, then k), from a uniform grid over the obstacles'
+    centres (:func:`_grid_bins`) with cells at least max_i reach_i + max_k R_k wide, so
+    every obstacle within reach of a UAV is in the UAV's cell or a neighbouring one. Every
+    position and reach finite. status[0] = 1, or 0 with no pairs when the grid would need
+    more than max_cells cells."""
+    n, m = x.shape[0], centers.shape[0]
+    x0, y0, inv, w, h, _, start, members = _grid_bins(centers, cell_w, max_cells)
+    status[0] = 1 if w else 0
+    buf = np.empty(m, dtype=np.int64)
+    oi = np.empty(2 * n + 16 if w else 0, dtype=np.int64)
+    ok = np.empty(oi.shape[0], dtype=np.int64)
+    cnt = 0
+    for i in range(n if w else 0):
+        fx = math.floor((x[i, 0] - x0) * inv)  # the UAV's cell, maybe outside the grid
+        fy = math.floor((x[i, 1] - y0) * inv)
+        q = 0
+        if -2.0 < fx < w + 1.0 and -2.0 < fy < h + 1.0:
+            cx, cy = int(fx), int(fy)
+            for gx in range(max(cx - 1, 0), min(cx + 2, w)):
+                for gy in range(max(cy - 1, 0), min(cy + 2, h)):
+                    g = gx * h + gy
+                    for t in range(start[g], start[g + 1]):
+                        k = members[t]
+                        dx = x[i, 0] - centers[k, 0]
+                        dy = x[i, 1] - centers[k, 1]
+                        if math.sqrt(dx * dx + dy * dy) - radii[k] <= reach[i]:
+                            q = _insert(buf, q, k)
+        oi, ok = _append(oi, ok, cnt, i, buf, q)
+        cnt += q
+    return oi[:cnt].copy(), ok[:cnt].copy()
 
 
 def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals,
@@ -562,13 +617,20 @@ def _signature(nb, spec: str):
     return t.void(*args)
 
 
+def _compile_helpers(nb) -> None:
+    """The kernels' helpers compiled (inlined into the kernels), once."""
+    g = globals()
+    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_grid_bins", _grid_bins_py),
+                       ("_insert", _insert_py), ("_append", _append_py)):
+        if g[helper] is py:
+            g[helper] = nb.njit(inline="always", cache=True)(py)
+
+
 @cache
 def _compile(name: str):
     nb = _require_numba()
     g = globals()
-    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py)):
-        if g[helper] is py:
-            g[helper] = nb.njit(inline="always", cache=True)(py)
+    _compile_helpers(nb)
     for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):  # parts of a fused kernel
         if g.get(inner + "_i") is None:
             g[inner + "_i"] = nb.njit(cache=True)(g[inner])
@@ -589,11 +651,24 @@ def paper_complete_kernel():
 def grid_pairs_kernel():
     """The compiled :func:`_grid_pairs` (compiled on first use, then cached on disk)."""
     nb = _require_numba()
+    _compile_helpers(nb)
     t = nb.types
     out = t.Array(t.int64, 1, "C")
     sig = t.UniTuple(out, 2)(t.Array(t.float64, 2, "A", readonly=True), t.float64, t.float64,
                             t.float64, t.Array(t.int64, 1, "C"))
     return nb.njit(sig, cache=True, nogil=True)(_grid_pairs)
+
+
+@cache
+def grid_near_kernel():
+    """The compiled :func:`_grid_near` (compiled on first use, then cached on disk)."""
+    nb = _require_numba()
+    _compile_helpers(nb)
+    t = nb.types
+    out, rd1, rd2 = (t.Array(t.int64, 1, "C"), t.Array(t.float64, 1, "A", readonly=True),
+                     t.Array(t.float64, 2, "A", readonly=True))
+    sig = t.UniTuple(out, 2)(rd2, rd1, rd2, rd1, t.float64, t.float64, t.Array(t.int64, 1, "C"))
+    return nb.njit(sig, cache=True, nogil=True)(_grid_near)
 
 
 def pair_eval_kernel():

@@ -122,7 +122,10 @@ class ObstacleIndex:
     def __len__(self) -> int:
         return len(self.radii)
 
-    def near(self, positions: np.ndarray, reach) -> tuple[np.ndarray, np.ndarray]:
+    def near(self, positions: np.ndarray, reach, grid=None) -> tuple[np.ndarray, np.ndarray]:
+        """``grid``: the compiled grid search (``compiled.grid_near_kernel()``), used where
+        the tree would be, while the obstacles' extent needs at most GRID_CELLS_PER_POINT
+        cells an obstacle: the brute force's pairs, in the same order."""
         n, m = len(positions), len(self.radii)
         reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
         if m == 0 or n == 0:
@@ -139,12 +142,19 @@ class ObstacleIndex:
             # (cKDTree refuses them), the others by the tree; in canonical order
             ok = np.isfinite(positions).all(axis=1) & np.isfinite(reach)
             good, bad = np.flatnonzero(ok), np.flatnonzero(~ok)
-            gi, gk = self.near(positions[good], reach[good]) if len(good) else (bad[:0], bad[:0])
+            gi, gk = (self.near(positions[good], reach[good], grid) if len(good)
+                      else (bad[:0], bad[:0]))
             rel = positions[bad][:, None, :] - self.centers[None, :, :]
             surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - self.radii[None, :]
             bi, bk = np.nonzero(surf <= reach[bad][:, None])
             return _canonical(np.concatenate((good[gi], bad[bi])), np.concatenate((gk, bk)))
         r = float(reach.max()) + self.r_max
+        if grid is not None and r > 0.0:
+            status = np.empty(1, dtype=np.int64)
+            i, k = grid(positions, reach, self.centers, self.radii, r * (1.0 + GRID_WIDEN),
+                        float(min(GRID_CELLS_PER_POINT * m + 64, GRID_MAX_CELLS)), status)
+            if status[0]:
+                return i.astype(np.intp, copy=False), k.astype(np.intp, copy=False)
         coo = _tree(positions).sparse_distance_matrix(self._tree, r, output_type="ndarray")
         i, k = coo["i"].astype(np.intp), coo["j"].astype(np.intp)
         # sparse_distance_matrix omits exact zero distances; a UAV centred on an obstacle
@@ -356,6 +366,7 @@ class ObstaclePairList:
                  gap_bound: bool = False, compiled: bool | None = None):
         self.index = index
         self._eval = _compiled.obstacle_eval_kernel() if _compiled.use(compiled) else None
+        self._grid = _compiled.grid_near_kernel() if self._eval is not None else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf
@@ -409,7 +420,7 @@ class ObstaclePairList:
                 self._ck = np.tile(np.arange(m, dtype=np.intp), n)
             else:
                 self._built = reach + self.skin
-                self._ci, self._ck = self.index.near(positions, self._built)
+                self._ci, self._ck = self.index.near(positions, self._built, self._grid)
             self._ci.flags.writeable = self._ck.flags.writeable = False
             self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
             self._cr = self.index.radii[self._ck]

@@ -161,3 +161,50 @@ def test_grid_search_gives_the_brute_forces_pairs_in_order(case):
     assert len(want[0]) > 0
     if case == "lattice":  # pairs exactly at the reach are in
         assert len(_brute_pairs(x, reach)[0]) == 2 * 30 * 29
+
+
+def _brute_near(x, reach, centers, radii):
+    rel = x[:, None, :] - centers[None, :, :]
+    surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[None, :]
+    return np.nonzero(surf <= reach[:, None])
+
+
+@pytest.mark.parametrize("case", ["uniform", "far_uavs", "exact", "one_cell", "wide", "nan"])
+def test_obstacle_grid_search_gives_the_brute_forces_pairs_in_order(case):
+    # the compiled grid for UAV-obstacle pairs (ObstaclePairList's builds with the compiled
+    # step): the brute force's pairs in canonical order, with UAVs far outside the
+    # obstacles' grid, surface distances exactly at the reach, every obstacle in one cell,
+    # an extent too wide for the grid (the tree path) and non-finite rows
+    from testbed import compiled
+
+    grid = compiled.grid_near_kernel()
+    rng = np.random.default_rng(len(case) + 100)
+    n, m = 1500, 60
+    centers = rng.uniform(0.0, 300.0, (m, 2))
+    radii = rng.uniform(0.5, 4.0, m)
+    x = rng.uniform(-20.0, 320.0, (n, 2))
+    reach = rng.uniform(2.0, 15.0, n)
+    if case == "far_uavs":
+        x[::3] += 5000.0
+    elif case == "exact":  # UAVs on the circle surf = reach (axis-aligned: exact floats)
+        k = rng.integers(0, m, n)
+        radii = np.round(radii)
+        reach = np.round(reach)
+        x = centers[k] + np.stack([radii[k] + reach, np.zeros(n)], axis=1)
+    elif case == "one_cell":
+        centers = rng.uniform(0.0, 3.0, (m, 2))
+        x = rng.uniform(-10.0, 13.0, (n, 2))
+    elif case == "wide":
+        centers = rng.uniform(0.0, 1e7, (m, 2))
+        x[:20] = centers[:20] + 1.0
+    elif case == "nan":
+        x[[3, 30]] = np.nan
+        reach[[5, 8]] = [np.nan, np.inf]
+    index = ObstacleIndex(centers, radii)
+    want = _brute_near(x, reach, centers, radii)
+    got = index.near(x, reach, grid)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert len(want[0]) > 0 and got[0].dtype == np.intp
+    if case == "exact":
+        assert len(want[0]) >= n  # each UAV at exactly its reach from its obstacle
