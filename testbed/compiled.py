@@ -631,9 +631,9 @@ def _compile(name: str):
     nb = _require_numba()
     g = globals()
     _compile_helpers(nb)
-    for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):  # parts of a fused kernel
-        if g.get(inner + "_i") is None:
-            g[inner + "_i"] = nb.njit(cache=True)(g[inner])
+    if name == "_paper_complete_step":  # its parts: the kernels with their signatures
+        for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
+            g[inner + "_i"] = _compile(inner)
     return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
 
 
