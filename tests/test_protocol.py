@@ -79,7 +79,7 @@ def random_repulsion_case(rng, P=400, rho_frac=(0.1, 0.9), goal=True):
 
 
 def make_protocol(offsets, params, *, target=None, centers=None, radii=None, edges=(),
-                  leader=None):
+                  leader=None, compiled=None):
     return PaperProtocol(
         offsets=np.asarray(offsets, dtype=float).reshape(-1, 2),
         params=params,
@@ -89,6 +89,7 @@ def make_protocol(offsets, params, *, target=None, centers=None, radii=None, edg
         topology=Topology(edges=tuple(tuple(map(int, e)) for e in edges)),
         leader=leader,
         dt=0.01,
+        compiled=compiled,
     )
 
 
@@ -504,8 +505,12 @@ class _CountingTree(neighbours.cKDTree):
         super().__init__(*a, **kw)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("gradients", ["exact", "printed"])
-def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients):
+def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients, compiled):
+    # above the brute-force sizes the lists build from k-d trees (numpy forms) or from the
+    # compiled grids (compiled.grid_pairs_kernel, grid_near_kernel): both give the brute
+    # force's pairs
     rng = np.random.default_rng(400)
     N, n_obs, box = 400, 101, 220.0
     x, v, offsets, centers, radii, edges = random_swarm(rng, N, n_obs, box, obstacle_gap=8.0,
@@ -518,13 +523,16 @@ def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients):
 
     def run():
         ctrl = make_protocol(offsets, params, target=target, centers=centers, radii=radii,
-                             edges=edges, leader=0)
+                             edges=edges, leader=0, compiled=compiled)
         return ctrl(state(x, v), 1.3)
 
     monkeypatch.setattr(neighbours, "cKDTree", _CountingTree)
     _CountingTree.calls = 0
     tree_out = run()
-    assert _CountingTree.calls >= 3  # obstacle index, its query, and the UAV pairs
+    if compiled:  # only the obstacle index's own tree: the lists' searches are the grids
+        assert _CountingTree.calls == 1
+    else:
+        assert _CountingTree.calls >= 3  # obstacle index, its query, and the UAV pairs
     monkeypatch.setattr(neighbours, "BRUTE_MAX_PAIRS", 10**12)
     monkeypatch.setattr(neighbours, "BRUTE_MAX_OBSTACLE_PAIRS", 10**12)
     _CountingTree.calls = 0
