@@ -13,9 +13,10 @@ less within one):
 - ``full``: the complete step (protocol, limits, world, contact ledger and audit,
   metrics) with recording to a file, timed to the recording's close (its last flush);
 - ``norecord``: the same without recording;
-- ``naive``: the same loop with the plain per-UAV Python-loop protocol of
-  ``benchmarks/naive_protocol.py`` as the controller (N <= 1000; the tests check it gives
-  the package's forces).
+- ``naive``: the same complete step, recording to a file as ``full`` does, with the plain
+  per-UAV Python-loop protocol of ``benchmarks/naive_protocol.py`` as the controller
+  (N <= 1000; the tests check it gives the package's forces): naive / full is the cost
+  of the protocol's implementation, everything else equal.
 Ratios measured in one run are the result; absolute times depend on the machine's load.
 """
 
@@ -168,7 +169,9 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
             rnd["full_us"] = _time_loop(sc, warmup, recorder=rec) * 1e6
             rnd["norecord_us"] = _time_loop(sc, warmup) * 1e6
             if naive_sc is not None:
-                rnd["naive_us"] = _time_loop(naive_sc, 1, controller=naive_cls(naive_sc)) * 1e6
+                rec = RerunRecorder(Path(tmp) / f"naive{n}.rrd")
+                rnd["naive_us"] = _time_loop(naive_sc, 1, recorder=rec,
+                                             controller=naive_cls(naive_sc)) * 1e6
             rounds.append(rnd)
         floor, full, norec = (statistics.median(r[key] for r in rounds) / 1e6
                               for key in ("floor_us", "full_us", "norecord_us"))
