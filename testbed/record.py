@@ -73,6 +73,7 @@ Read back without a viewer with :func:`read_recording` and :func:`read_positions
 
 from __future__ import annotations
 
+import _signal
 import os
 import signal
 import threading
@@ -254,6 +255,12 @@ _DEFERRED_SIGNALS = frozenset(
 )
 
 
+# signal.signal and signal.getsignal without their enum conversions of every number (the
+# same C functions; a flush swaps handlers around each of its sends)
+_setsignal = getattr(_signal, "signal", signal.signal)
+_getsignal = getattr(_signal, "getsignal", signal.getsignal)
+
+
 class _DeferSignals:
     """Hold back Python-level signal handlers (SIGINT's KeyboardInterrupt, a SIGTERM handler)
     for the block; a signal that arrives meanwhile is handled right after it.
@@ -271,17 +278,17 @@ class _DeferSignals:
         if threading.current_thread() is not threading.main_thread():
             return  # handlers run in the main thread only: nothing can interrupt us here
         for sig in _DEFERRED_SIGNALS:
-            handler = signal.getsignal(sig)
+            handler = _getsignal(sig)
             if callable(handler):
                 self.saved[sig] = handler
-                signal.signal(sig, self._record)
+                _setsignal(sig, self._record)
 
     def _record(self, signum: int, frame: Any) -> None:
         self.pending.append(signum)
 
     def __exit__(self, *exc: object) -> None:
         for sig, handler in self.saved.items():
-            signal.signal(sig, handler)
+            _setsignal(sig, handler)
         for sig in self.pending:
             self.saved[sig](sig, None)  # may raise (KeyboardInterrupt), now that we are done
 
