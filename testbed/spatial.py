@@ -200,7 +200,6 @@ class PairList:
         self.cutoff = cutoff
         # the candidates' evaluation compiled (testbed.compiled; the same values)
         self._eval = _compiled.pair_eval_kernel() if _compiled.use(compiled) else None
-        self._grid = _compiled.grid_pairs_kernel() if self._eval is not None else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf  # lower bound of every candidate's distance now (gap_bound)
@@ -259,7 +258,10 @@ class PairList:
                 self._ci, self._cj = _triu(n)
             else:
                 self._radius = cutoff + self.skin
-                self._ci, self._cj = uav_pairs(positions, self._radius, self._grid)
+                # the compiled grid above the brute-force sizes (compiled when first used)
+                grid = (_compiled.grid_pairs_kernel()
+                        if self._eval is not None and n * (n - 1) // 2 > BRUTE_MAX_PAIRS else None)
+                self._ci, self._cj = uav_pairs(positions, self._radius, grid)
                 self._ci.flags.writeable = self._cj.flags.writeable = False
             self._ref = positions.copy()
             self._bound_abs = self._bound_rel = 0.0
@@ -366,7 +368,6 @@ class ObstaclePairList:
                  gap_bound: bool = False, compiled: bool | None = None):
         self.index = index
         self._eval = _compiled.obstacle_eval_kernel() if _compiled.use(compiled) else None
-        self._grid = _compiled.grid_near_kernel() if self._eval is not None else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf
@@ -420,7 +421,10 @@ class ObstaclePairList:
                 self._ck = np.tile(np.arange(m, dtype=np.intp), n)
             else:
                 self._built = reach + self.skin
-                self._ci, self._ck = self.index.near(positions, self._built, self._grid)
+                grid = (_compiled.grid_near_kernel()  # where the tree would be (compiled then)
+                        if self._eval is not None and self.index._tree is not None
+                        and n * m > BRUTE_MAX_OBSTACLE_PAIRS else None)
+                self._ci, self._ck = self.index.near(positions, self._built, grid)
             self._ci.flags.writeable = self._ck.flags.writeable = False
             self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
             self._cr = self.index.radii[self._ck]
