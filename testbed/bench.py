@@ -9,7 +9,8 @@ rounds of that round's ratio (the load of a shared machine drifts between rounds
 less within one):
 
 - ``floor``: the bare engine on the same bodies: batch read, then substeps x (batch force
-  write + ``space.step``); no control law (``World.floor_step``);
+  write + Chipmunk's step, as the world drives them: from the compiled substep loop when
+  numba is there); no control law (``World.floor_step``);
 - ``full``: the complete step (protocol, limits, world, contact ledger and audit,
   metrics) with recording to a file, timed to the recording's close (its last flush);
 - ``norecord``: the same without recording;

@@ -301,7 +301,8 @@ class World:
 
     def floor_step(self, accel: np.ndarray, dt: float, substeps: int) -> SwarmState:
         """The engine's floor for one control step, for benchmarks: batch read, then
-        ``substeps`` x (batch force write + ``space.step``); no audit, no ledger update."""
+        ``substeps`` x (batch force write + Chipmunk's step, by the world's own substep
+        loop); no audit, no ledger update."""
         state = self.read()
         np.multiply(self._mass2, accel, out=self._force[: self.n])
         h = dt / substeps
