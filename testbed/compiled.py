@@ -314,6 +314,19 @@ def _grid_bins_py(p, cell_w, max_cells):
     return x0, y0, inv, w, h, cell, start, members
 
 
+def _gather_py(cx, cy, w, h, start, members, out):
+    """The members of grid cell (cx, cy) and its neighbours (within the w x h grid) into
+    out, cell by cell; returns their count."""
+    q = 0
+    for gx in range(max(cx - 1, 0), min(cx + 2, w)):
+        for gy in range(max(cy - 1, 0), min(cy + 2, h)):
+            g = gx * h + gy
+            for t in range(start[g], start[g + 1]):
+                out[q] = members[t]
+                q += 1
+    return q
+
+
 def _insert_py(buf, q, k):
     """buf[:q] sorted, then k inserted in order; returns q + 1."""
     p = q
@@ -340,6 +353,7 @@ def _append_py(oi, oj, cnt, i, buf, q):
 
 
 _grid_bins = _grid_bins_py  # compiled (inlined) by _compile_helpers before the kernels
+_gather = _gather_py
 _insert = _insert_py
 _append = _append_py
 
@@ -353,23 +367,19 @@ def _grid_pairs(x, r2, cell_w, max_cells, status):
     n = x.shape[0]
     x0, y0, inv, w, h, cell, start, members = _grid_bins(x, cell_w, max_cells)
     status[0] = 1 if w else 0
-    buf = np.empty(n, dtype=np.int64)
+    buf, near = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
     oi = np.empty(4 * n + 16 if w else 0, dtype=np.int64)
     oj = np.empty(oi.shape[0], dtype=np.int64)
     cnt = 0
     for i in range(n if w else 0):
-        cx, cy = cell[i] // h, cell[i] % h
         q = 0
-        for gx in range(max(cx - 1, 0), min(cx + 2, w)):
-            for gy in range(max(cy - 1, 0), min(cy + 2, h)):
-                g = gx * h + gy
-                for t in range(start[g], start[g + 1]):
-                    j = members[t]
-                    if j > i:
-                        dx = x[i, 0] - x[j, 0]
-                        dy = x[i, 1] - x[j, 1]
-                        if dx * dx + dy * dy <= r2:
-                            q = _insert(buf, q, j)
+        for t in range(_gather(cell[i] // h, cell[i] % h, w, h, start, members, near)):
+            j = near[t]
+            if j > i:
+                dx = x[i, 0] - x[j, 0]
+                dy = x[i, 1] - x[j, 1]
+                if dx * dx + dy * dy <= r2:
+                    q = _insert(buf, q, j)
         oi, oj = _append(oi, oj, cnt, i, buf, q)
         cnt += q
     return oi[:cnt].copy(), oj[:cnt].copy()
@@ -385,7 +395,7 @@ def _grid_near(x, reach, centers, radii, cell_w, max_cells, status):
     n, m = x.shape[0], centers.shape[0]
     x0, y0, inv, w, h, _, start, members = _grid_bins(centers, cell_w, max_cells)
     status[0] = 1 if w else 0
-    buf = np.empty(m, dtype=np.int64)
+    buf, near = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
     oi = np.empty(2 * n + 16 if w else 0, dtype=np.int64)
     ok = np.empty(oi.shape[0], dtype=np.int64)
     cnt = 0
@@ -394,16 +404,12 @@ def _grid_near(x, reach, centers, radii, cell_w, max_cells, status):
         fy = math.floor((x[i, 1] - y0) * inv)
         q = 0
         if -2.0 < fx < w + 1.0 and -2.0 < fy < h + 1.0:
-            cx, cy = int(fx), int(fy)
-            for gx in range(max(cx - 1, 0), min(cx + 2, w)):
-                for gy in range(max(cy - 1, 0), min(cy + 2, h)):
-                    g = gx * h + gy
-                    for t in range(start[g], start[g + 1]):
-                        k = members[t]
-                        dx = x[i, 0] - centers[k, 0]
-                        dy = x[i, 1] - centers[k, 1]
-                        if math.sqrt(dx * dx + dy * dy) - radii[k] <= reach[i]:
-                            q = _insert(buf, q, k)
+            for t in range(_gather(int(fx), int(fy), w, h, start, members, near)):
+                k = near[t]
+                dx = x[i, 0] - centers[k, 0]
+                dy = x[i, 1] - centers[k, 1]
+                if math.sqrt(dx * dx + dy * dy) - radii[k] <= reach[i]:
+                    q = _insert(buf, q, k)
         oi, ok = _append(oi, ok, cnt, i, buf, q)
         cnt += q
     return oi[:cnt].copy(), ok[:cnt].copy()
@@ -621,7 +627,7 @@ def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_grid_bins", _grid_bins_py),
-                       ("_insert", _insert_py), ("_append", _append_py)):
+                       ("_gather", _gather_py), ("_insert", _insert_py), ("_append", _append_py)):
         if g[helper] is py:
             g[helper] = nb.njit(inline="always", cache=True)(py)
 
