@@ -237,6 +237,12 @@ class PaperProtocol:
             self._scratch: dict[tuple, tuple] = {}  # the fused kernel's work arrays
             self._csr: dict[int, tuple | None] = {}  # id(edges) -> L's CSR arrays (or None)
 
+    def _reach_at(self, speed: float) -> float:
+        """min(d0_min + k0 speed, cap): the reach of a UAV at this speed (no detection
+        range), by the operations of the per-UAV arrays."""
+        r = self.p.d0_min + self.p.k0 * speed
+        return r if self._d0_uncapped or not self.d0_cap < r else self.d0_cap
+
     def _kernel_covers(self) -> bool:
         """The options the compiled step does: every listed obstacle pair detected (no
         detection range), no escape or right-hand rule, n of 1 or 2 (d_G^n as a product,
@@ -315,10 +321,7 @@ class PaperProtocol:
         if p.detection_range is None and p.k0 >= 0.0:
             # reach = min(d0_min + k0 s, cap) is monotone in s: its extremes are those of
             # the slowest and fastest UAV, by the same operations
-            r_lo, r_hi = p.d0_min + p.k0 * s_min, p.d0_min + p.k0 * s_max
-            if not self._d0_uncapped:
-                r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
-                r_hi = self.d0_cap if self.d0_cap < r_hi else r_hi
+            r_lo, r_hi = self._reach_at(s_min), self._reach_at(s_max)
         else:
             r_lo, r_hi = (float(reach.min()), float(reach.max())) if n else (math.inf, math.inf)
         oi, ok, surf, orel, odist = self._obstacle_pairs(x, reach, geometry=True, motion=motion,
@@ -515,12 +518,10 @@ class PaperProtocol:
         self._uav_pairs.evaluated_elsewhere(float(pres[0]))
         ko, kp = int(ores[1]), int(pres[1])
         s_min, s_max = float(ext[0]), float(ext[1])
-        r_lo = p.d0_min + p.k0 * s_min  # as __call__: the reach's lower extreme
-        if not self._d0_uncapped:
-            r_lo = self.d0_cap if self.d0_cap < r_lo else r_lo
-        return self._kernel_output(edges, d0, speeds, s_min, s_max, r_lo, oi[:ko], osurf[:ko],
-                                   pi[:kp], pj[:kp], pd[:kp], cons, att, rep, coll, damp, u,
-                                   weight_on, e_edges, u_att, u_rep[:ko], u_pair[:kp], dv)
+        return self._kernel_output(edges, d0, speeds, s_min, s_max, self._reach_at(s_min),
+                                   oi[:ko], osurf[:ko], pi[:kp], pj[:kp], pd[:kp], cons, att,
+                                   rep, coll, damp, u, weight_on, e_edges, u_att, u_rep[:ko],
+                                   u_pair[:kp], dv)
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
