@@ -159,29 +159,31 @@ class World:
 
     # ------------------------------------------------------------------ callbacks
     # They only append raw records; the ledger is updated after the step.
+    def _record(self, what: str, kind: str, a: int, b: int, data) -> None:
+        """One raw record, tagged with the running substep; flags that a callback ran
+        (the compiled substep loop hands over to Python after this substep)."""
+        flag = self._flag
+        flag[1] = 1
+        self._events.append((what, kind, a, b, int(flag[0]), data))
+
     def _begin_obs(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
-        self._flag[1] = 1
-        self._events.append(("begin", "uav_obstacle", a.uav_index, b.obstacle_index,
-                             int(self._flag[0]), _point_depth(arb)))
+        self._record("begin", "uav_obstacle", a.uav_index, b.obstacle_index, _point_depth(arb))
 
     def _presolve_obs(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
-        self._flag[1] = 1
-        self._events.append(("depth", "uav_obstacle", a.uav_index, b.obstacle_index,
-                             int(self._flag[0]), _point_depth(arb)))
+        self._record("depth", "uav_obstacle", a.uav_index, b.obstacle_index, _point_depth(arb))
 
     def _separate_obs(self, arb, space, data):
         a, b = arb.shapes
         i, k = getattr(a, "uav_index", None), getattr(b, "obstacle_index", None)
         if i is None or k is None:
             return  # the space is being freed: Pymunk hands over bare shapes
-        self._flag[1] = 1
-        self._events.append(("separate", "uav_obstacle", i, k, int(self._flag[0]), None))
+        self._record("separate", "uav_obstacle", i, k, None)
 
     def _uav_pair(self, arb):
         a, b = arb.shapes
@@ -192,23 +194,20 @@ class World:
         if not self.respond:
             arb.process_collision = False
         i, j = self._uav_pair(arb)
-        self._flag[1] = 1
-        self._events.append(("begin", "uav_uav", i, j, int(self._flag[0]), _point_depth(arb)))
+        self._record("begin", "uav_uav", i, j, _point_depth(arb))
 
     def _presolve_uav(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         i, j = self._uav_pair(arb)
-        self._flag[1] = 1
-        self._events.append(("depth", "uav_uav", i, j, int(self._flag[0]), _point_depth(arb)))
+        self._record("depth", "uav_uav", i, j, _point_depth(arb))
 
     def _separate_uav(self, arb, space, data):
         a, b = arb.shapes
         if getattr(a, "uav_index", None) is None or getattr(b, "uav_index", None) is None:
             return  # the space is being freed
         i, j = self._uav_pair(arb)
-        self._flag[1] = 1
-        self._events.append(("separate", "uav_uav", i, j, int(self._flag[0]), None))
+        self._record("separate", "uav_uav", i, j, None)
 
     # ------------------------------------------------------------------ batch I/O
     def read(self) -> SwarmState:
