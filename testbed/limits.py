@@ -108,10 +108,11 @@ def _turn_clamped(cross: np.ndarray, dot: np.ndarray, turns: _Turns) -> np.ndarr
     dot < 0; never for theta >= pi; always for theta < 0. (Tangents, not cosines: a cosine
     cannot resolve angles near 0 or pi.)
     Signed zeros as atan2's: zc = 0 with dot = -0 is a turn of pi (atan2(+-0, -0) = +-pi),
-    with dot = +0 none. nan gives no clamp, as atan2's nan does. The
-    decision is atan2's up to rounding (1e-16 of the angle for an acute theta) and the
-    same in the compiled form: numpy's arctan2 and the C library's atan2 differ in the
-    last bit on some inputs, which would move a turn at the limit.
+    with dot = +0 none. nan gives no clamp, as atan2's nan does.
+
+    The decision is atan2's up to rounding (1e-16 of the angle for an acute theta) and the
+    same in the compiled form: numpy's arctan2 and the C library's atan2 differ in the last
+    bit on some inputs, which would move a turn at the limit.
     """
     back = np.signbit(dot)  # dot < 0, or -0: atan2(+-0, -0) = +-pi
     acute = np.where(dot > 0.0, np.abs(cross) > dot * turns.tan,

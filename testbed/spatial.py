@@ -1,10 +1,12 @@
 """Neighbour search: which UAV pairs and UAV-obstacle pairs are within a reach.
 
-Pure numpy/scipy, shared by the protocol, the world's audit and the metrics.
+Numpy/scipy, shared by the protocol, the world's audit and the metrics; the lists use the
+compiled forms of ``testbed.compiled`` when numba is installed.
 
 Brute force for small problems (vectorised numpy), scipy's cKDTree above a size where
-it wins. Both return the same pairs in the same canonical order (sorted by i, then j), so
-results never depend on which path ran.
+it wins, or there a compiled uniform grid (the lists' rebuilds, with numba). All return
+the same pairs in the same canonical order (sorted by i, then j), so results never depend
+on which path ran.
 """
 
 from __future__ import annotations
