@@ -16,6 +16,9 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
 - :func:`admissible_kernel`: eq. (14), ``limits.admissible``;
 - :func:`pair_eval_kernel`, :func:`obstacle_eval_kernel`: the evaluation of the neighbour
   lists' candidates (``spatial.PairList``, ``spatial.ObstaclePairList``);
+- :func:`grid_pairs_kernel`, :func:`grid_near_kernel`: the lists' rebuilds above the
+  brute-force sizes, from uniform grids: the brute force's pairs in canonical order (a
+  search, no value the numpy form computes differently);
 - :func:`spread_kernel`: the metrics' formation centre and formation / velocity errors;
 - :func:`world_kernels`: the world's closed-form substep path, the audit's travel per UAV,
   the split of the state read;
@@ -27,8 +30,8 @@ Only operations whose numpy and compiled results are the same IEEE-754 operation
 does not contract without fastmath), no transcendental function (numpy's arctan2 and the
 C library's atan2 differ in the last bit on about 7 % of inputs on this machine: eq. (14)
 tests a turn without atan2 and gets cos, sin and tan of theta from numpy, once), and no
-reduction whose order numpy chooses. The kernels compile on first use
-and are cached on disk by numba.
+reduction whose order numpy chooses. The kernels compile on first use and are cached on
+disk by numba.
 """
 
 from __future__ import annotations
