@@ -330,6 +330,16 @@ def _gather_py(cx, cy, w, h, start, members, out):
     return q
 
 
+def _search_buffers_py(items, cap, w, status):
+    """A grid search's work arrays: two of ``items`` (a row's sorted hits, a neighbourhood)
+    and the output pairs' two of ``cap``; status[0] = 1 for a grid (w > 0), else 0 and no
+    output room."""
+    status[0] = 1 if w else 0
+    buf, near = np.empty(items, dtype=np.int64), np.empty(items, dtype=np.int64)
+    oi = np.empty(cap if w else 0, dtype=np.int64)
+    return buf, near, oi, np.empty(oi.shape[0], dtype=np.int64)
+
+
 def _insert_py(buf, q, k):
     """buf[:q] sorted, then k inserted in order; returns q + 1."""
     p = q
@@ -357,6 +367,7 @@ def _append_py(oi, oj, cnt, i, buf, q):
 
 _grid_bins = _grid_bins_py  # compiled (inlined) by _compile_helpers before the kernels
 _gather = _gather_py
+_search_buffers = _search_buffers_py
 _insert = _insert_py
 _append = _append_py
 
@@ -369,10 +380,7 @@ def _grid_pairs(x, r2, cell_w, max_cells, status):
     max_cells cells."""
     n = x.shape[0]
     x0, y0, inv, w, h, cell, start, members = _grid_bins(x, cell_w, max_cells)
-    status[0] = 1 if w else 0
-    buf, near = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-    oi = np.empty(4 * n + 16 if w else 0, dtype=np.int64)
-    oj = np.empty(oi.shape[0], dtype=np.int64)
+    buf, near, oi, oj = _search_buffers(n, 4 * n + 16, w, status)
     cnt = 0
     for i in range(n if w else 0):
         q = 0
@@ -397,10 +405,7 @@ def _grid_near(x, reach, centers, radii, cell_w, max_cells, status):
     more than max_cells cells."""
     n, m = x.shape[0], centers.shape[0]
     x0, y0, inv, w, h, _, start, members = _grid_bins(centers, cell_w, max_cells)
-    status[0] = 1 if w else 0
-    buf, near = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
-    oi = np.empty(2 * n + 16 if w else 0, dtype=np.int64)
-    ok = np.empty(oi.shape[0], dtype=np.int64)
+    buf, near, oi, ok = _search_buffers(m, 2 * n + 16, w, status)
     cnt = 0
     for i in range(n if w else 0):
         fx = math.floor((x[i, 0] - x0) * inv)  # the UAV's cell, maybe outside the grid
@@ -630,7 +635,8 @@ def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_grid_bins", _grid_bins_py),
-                       ("_gather", _gather_py), ("_insert", _insert_py), ("_append", _append_py)):
+                       ("_gather", _gather_py), ("_search_buffers", _search_buffers_py),
+                       ("_insert", _insert_py), ("_append", _append_py)):
         if g[helper] is py:
             g[helper] = nb.njit(inline="always", cache=True)(py)
 
