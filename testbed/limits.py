@@ -22,6 +22,7 @@ import numpy as np
 
 from . import compiled as _compiled
 from .arrays import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
+from .state import built
 
 _MINUS_PLUS = np.array([-1.0, 1.0])
 
@@ -168,12 +169,12 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     turns, turn_free, hover_free, accel_limited, rot0, dt0 = _step_constants(lim, dt)
     if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):
         n = len(velocities)
-        vel, acc = np.empty((n, 2)), np.empty((n, 2))
-        hc, sc = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
+        va, flags = np.empty((2, n, 2)), np.empty((2, n), dtype=bool)  # [vel, acc], [hc, sc]
+        vel, acc, hc, sc = va[0], va[1], flags[0], flags[1]
         _compiled.admissible_kernel()(velocities, u, float(dt), lim.min_speed, lim.max_speed,
                                       turns.kind, turns.tan, turns.cos, turns.sin,
                                       lim.hover_speed, lim.max_accel, vel, acc, hc, sc)
-        return Admissible(vel, acc, hc, sc)
+        return built(Admissible, velocity=vel, accel=acc, heading_clamped=hc, speed_clamped=sc)
     zc = velocities + u * dt0
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import operator
 import os
 import time
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from .limits import DynamicLimits, admissible
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
-from .state import ContactEvent, StepFrame
+from .state import ContactEvent, StepFrame, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
@@ -191,6 +192,8 @@ def simulate(
         for w in warnings:
             recorder.log_warning(w, 0, 0.0)
 
+    count = np.count_nonzero
+    recorded = operator.itemgetter(*RECORDED_SCALARS)
     completed, failure, signum = False, None, None
     reached = -1  # last sample index observed
     prev_edges, prev_d0 = None, None
@@ -207,28 +210,31 @@ def simulate(
             state = world.read()
             out = ctrl(state, t)
             finite = all_finite(out.u) and world.state_finite()
+            edges, d0 = out.edges, out.d0
+            # what broke V's assumptions over the transition (k-1 -> k): see metrics
+            flags = {
+                "topology_switched": int(prev_edges is not None and edges is not prev_edges),
+                "d0_changed": (int(count(out.weight_on & (d0 != prev_d0)))
+                               if prev_d0 is not None and getattr(out, "weight_count", None) != 0
+                               else 0),
+                "contact": int(bool(began) or world.open_contacts > 0),
+            }
             if k < K and finite:
                 adm = limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
                             getattr(out, "speed_min", None))
-                flags = {"heading_clamped": int(np.count_nonzero(adm.heading_clamped)),
-                         "speed_clamped": int(np.count_nonzero(adm.speed_clamped))}
+                flags["heading_clamped"] = int(count(adm.heading_clamped))
+                flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
-                adm, flags = None, {}
-            # what broke V's assumptions over the transition (k-1 -> k): see metrics
-            flags["topology_switched"] = int(prev_edges is not None and out.edges is not prev_edges)
-            flags["d0_changed"] = (
-                int(np.count_nonzero(out.weight_on & (out.d0 != prev_d0)))
-                if prev_d0 is not None and getattr(out, "weight_count", None) != 0 else 0)
-            flags["contact"] = int(bool(began) or world.open_contacts > 0)
-            prev_edges, prev_d0 = out.edges, out.d0
+                adm = None
+            prev_edges, prev_d0 = edges, d0
             scalars = tracker.observe(k, t, state, out, flags)
             if pos is not None:
                 pos[k], vel[k] = state.positions, state.velocities
             if recorder is not None:
-                recorder.log_step(StepFrame(
-                    k=k, t=t, positions=state.positions, velocities=state.velocities, u=out.u,
-                    weight_on=out.weight_on, d0=out.d0, edges=out.edges,
-                    scalars={key: scalars[key] for key in RECORDED_SCALARS},
+                recorder.log_step(built(
+                    StepFrame, k=k, t=t, positions=state.positions,
+                    velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
+                    edges=edges, scalars=dict(zip(RECORDED_SCALARS, recorded(scalars))),
                     contacts=tuple(began),
                 ))
             reached = k  # sample k is in every output

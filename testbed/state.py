@@ -11,6 +11,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def built(cls, **values):
+    """``cls(**values)`` for a frozen dataclass given every field: the same instance,
+    without the generated ``__init__``'s ``object.__setattr__`` per field (for the objects
+    made every control step)."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(values)
+    return obj
+
+
 @dataclass(frozen=True)
 class SwarmState:
     """The swarm at one instant.

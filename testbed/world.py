@@ -32,7 +32,7 @@ import pymunk.batch as pb
 from . import compiled as _compiled
 from .arrays import row_norms2
 from .spatial import ObstacleIndex, ObstaclePairList, PairList
-from .state import ContactEvent, SwarmState
+from .state import ContactEvent, SwarmState, built
 
 UAV_TYPE = 1
 OBSTACLE_TYPE = 2
@@ -214,9 +214,10 @@ class World:
         """Current positions and velocities, (N, 2) each (copies)."""
         arr = self._read_state()
         if self._kernels is not None:
-            x, v = np.empty((self.n, 2)), np.empty((self.n, 2))
+            xv = np.empty((2, self.n, 2))
+            x, v = xv[0], xv[1]
             self._kernels[2](arr, x, v)
-            self._last = SwarmState(x, v)
+            self._last = built(SwarmState, positions=x, velocities=v)
         else:
             self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
         self._last_raw = arr
