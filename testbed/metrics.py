@@ -246,7 +246,7 @@ class MetricsTracker:
     """Observes one sample per control step and keeps running extremes and times.
 
     Everything the summary needs is O(1) memory; ``keep_series`` also keeps the per-sample
-    series (lists of floats) for figures.
+    series (one tuple of floats per sample) for figures.
     """
 
     def __init__(self, scenario, keep_series: bool = True, compiled: bool | None = None):
@@ -262,7 +262,7 @@ class MetricsTracker:
         # the formation centre and errors in one compiled pass (testbed.compiled)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
         self._spread_out = np.empty(4)
-        self.series: dict[str, list[float]] = {k: [] for k in SERIES} if keep_series else {}
+        self._rows: list[tuple] = []  # the series: one tuple per sample (keep_series)
         self.samples = 0
         self.min_sep = math.nan
         self.min_clear = math.nan
@@ -382,8 +382,11 @@ class MetricsTracker:
             if speeds is None:
                 speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
             s_min, s_max = float(amin(speeds)), float(amax(speeds))
-        self.min_sep = _nanmin(self.min_sep, sep)
-        self.min_clear = _nanmin(self.min_clear, clr)
+        # running minima, nan meaning "no value yet" (_nanmin, inline)
+        if sep == sep and not sep >= self.min_sep:
+            self.min_sep = sep
+        if clr == clr and not clr >= self.min_clear:
+            self.min_clear = clr
         tol = self.sc.formation.tolerance
         if ef <= tol:
             if self._form_ok_from is None:
@@ -436,23 +439,13 @@ class MetricsTracker:
                 self.energy_rise_max = max(self.energy_rise_max, rise)
         self._prev_energy = energy
         self._prev_clamped = bool(flags.get("heading_clamped", 0) or flags.get("speed_clamped", 0))
-        sample = {
-            "time": t, "formation_error": ef, "velocity_error": ev, "goal_distance": gd,
-            "min_separation": sep, "min_clearance": clr,
-            "energy": energy,
-            "weight_on_count": float(weight_count),
-            "speed_min": s_min, "speed_max": s_max,
-            "centre_x": float(centre[0]), "centre_y": float(centre[1]),
-            "heading_clamped": float(flags.get("heading_clamped", 0)),
-            "speed_clamped": float(flags.get("speed_clamped", 0)),
-            "topology_switched": float(flags.get("topology_switched", 0)),
-            "d0_changed": float(flags.get("d0_changed", 0)),
-            "contact": float(flags.get("contact", 0)),
-        }
+        row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max,
+               float(centre[0]), float(centre[1]), float(flags.get("heading_clamped", 0)),
+               float(flags.get("speed_clamped", 0)), float(flags.get("topology_switched", 0)),
+               float(flags.get("d0_changed", 0)), float(flags.get("contact", 0)))
         if self.keep_series:
-            for key, val in sample.items():
-                self.series[key].append(val)
-        self.last = sample
+            self._rows.append(row)  # one tuple per sample, in SERIES order
+        self.last = sample = dict(zip(SERIES, row))
         self.samples += 1
         return sample
 
@@ -507,8 +500,10 @@ class MetricsTracker:
 
     def truncate(self, m: int) -> None:
         """Keep the first m samples of every series (a run stopped mid-sample)."""
-        for v in self.series.values():
-            del v[m:]
+        del self._rows[m:]
 
     def series_arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, dtype=float) for k, v in self.series.items()}
+        if not self.keep_series:
+            return {}
+        table = np.array(self._rows, dtype=float).reshape(-1, len(SERIES))
+        return {k: table[:, j].copy() for j, k in enumerate(SERIES)}
