@@ -11,8 +11,8 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
   summation), from per-item terms the kernel writes;
 - :func:`paper_complete_kernel`: for small swarms, whose neighbour lists hold every pair,
-  the protocol's whole step in one call: the speeds and d0, both lists' evaluation and the
-  law;
+  the protocol's whole step in one call: the speeds and d0, both lists' evaluation, the
+  law and the energy (numpy's pairwise summation, replicated: :func:`_pairwise_sum`);
 - :func:`admissible_kernel`: eq. (14), ``limits.admissible``;
 - :func:`pair_eval_kernel`, :func:`obstacle_eval_kernel`: the evaluation of the neighbour
   lists' candidates (``spatial.PairList``, ``spatial.ObstaclePairList``);
@@ -30,8 +30,9 @@ Only operations whose numpy and compiled results are the same IEEE-754 operation
 does not contract without fastmath), no transcendental function (numpy's arctan2 and the
 C library's atan2 differ in the last bit on about 7 % of inputs on this machine: eq. (14)
 tests a turn without atan2 and gets cos, sin and tan of theta from numpy, once), and no
-reduction whose order numpy chooses. The kernels compile on first use and are cached on
-disk by numba.
+reduction whose order numpy chooses, except 1-D sums in the order of numpy's pairwise
+summation (:func:`_pairwise_sum`, tested against numpy). The kernels compile on first use
+and are cached on disk by numba.
 """
 
 from __future__ import annotations
@@ -423,6 +424,80 @@ def _grid_near(x, reach, centers, radii, cell_w, max_cells, status):
     return oi[:cnt].copy(), ok[:cnt].copy()
 
 
+def _block_sum_py(a, lo, n):
+    """numpy's ``pairwise_sum`` of a[lo:lo + n] for n <= 128: fewer than 8 terms one after
+    the other from 0, else 8 accumulators over the multiples of 8, combined as a tree,
+    then the rest one after the other."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        j = lo + i
+        r0 += a[j]
+        r1 += a[j + 1]
+        r2 += a[j + 2]
+        r3 += a[j + 3]
+        r4 += a[j + 4]
+        r5 += a[j + 5]
+        r6 += a[j + 6]
+        r7 += a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+_block_sum = _block_sum_py  # compiled (inlined) by _compile before the kernels
+
+
+def _pairwise_sum_py(a, n):
+    """a[:n].sum() of a float64 array as numpy's add.reduce of a contiguous 1-D array
+    computes it (numpy's ``pairwise_sum``): blocks of up to 128 terms (:func:`_block_sum`),
+    a longer range split at half its length rounded down to a multiple of 8 and the two
+    halves' sums added. The recursion runs on an explicit stack (a compiled recursive
+    function and numba's disk cache do not mix)."""
+    if n <= 128:
+        return _block_sum(a, 0, n)
+    lo_s = np.empty(64, dtype=np.int64)  # ranges; the depth is below log2(n / 128) + 1
+    n_s = np.empty(64, dtype=np.int64)
+    stage = np.empty(64, dtype=np.int64)  # 0: neither half summed, 1: the first, 2: both
+    vals = np.empty(64)  # sums of finished ranges, in order
+    top, nv = 0, 0
+    lo_s[0], n_s[0], stage[0] = 0, n, 0
+    while top >= 0:
+        lo, m = lo_s[top], n_s[top]
+        if m <= 128:
+            vals[nv] = _block_sum(a, lo, m)
+            nv += 1
+            top -= 1
+            continue
+        h = m // 2
+        h -= h % 8
+        if stage[top] == 0:
+            stage[top] = 1
+            top += 1
+            lo_s[top], n_s[top], stage[top] = lo, h, 0
+        elif stage[top] == 1:
+            stage[top] = 2
+            top += 1
+            lo_s[top], n_s[top], stage[top] = lo + h, m - h, 0
+        else:
+            nv -= 1
+            vals[nv - 1] = vals[nv - 1] + vals[nv]
+            top -= 1
+    return vals[0]
+
+
+_pairwise_sum = _pairwise_sum_py  # compiled (a call, not inlined) by _compile
+
+
 def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals,
                          att_mask, ptr, idx, val, cons_in, e0, e1, v0, prm, flg,
                          speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel, odist, ores,
@@ -434,7 +509,9 @@ def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets
     speeds' extremes ext = [min, max] (nan-propagating, as numpy's reductions), then
     :func:`_obstacle_eval` (reach) and :func:`_pair_eval` (cut2) on every pair, then
     :func:`_paper_step` on the pairs they keep: the same operations as PaperProtocol's
-    numpy form. u_rep and u_pair get the kept pairs' terms first."""
+    numpy form. u_rep and u_pair get the kept pairs' terms first. ext = [min, max, V,
+    weight count]: V of eq. (20) summed as PaperProtocol's numpy form does (numpy's
+    pairwise sums, :func:`_pairwise_sum`; reach is its work array after the lists)."""
     n = x.shape[0]
     capped, cap = flg[F_CAPPED], prm[P_CAP]
     d0_min, k0 = dprm[0], dprm[1]
@@ -460,6 +537,32 @@ def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets
                   oi[:ko], osurf[:ko], orel[:ko], odist[:ko], pi[:kp], pj[:kp], pd[:kp],
                   prel[:kp], v0, prm, flg, cons, att, rep, coll, damp, u, weight_on, e_edges,
                   u_att, u_rep[:ko], u_pair[:kp], dv)
+    # V: 0.5 k1 sum e_edges + k3 sum u_att (attracted UAVs) + sum u_rep + k4 sum u_pair
+    # + 0.5 sum |dv_i|^2, in this order (PaperProtocol._kernel_output)
+    energy = 0.0
+    ne = e_edges.shape[0]
+    if ne:
+        energy += 0.5 * -prm[P_NEG_K1] * _pairwise_sum(e_edges, ne)
+    if flg[F_USE_GOAL]:
+        m = 0
+        for i in range(n):
+            if flg[F_ATT_ALL] or att_mask[i]:
+                reach[m] = u_att[i]
+                m += 1
+        energy += prm[P_K3] * _pairwise_sum(reach, m)
+    count = 0
+    if ko:
+        energy += _pairwise_sum(u_rep, ko)
+        for i in range(n):
+            if weight_on[i]:
+                count += 1
+    if kp:
+        energy += prm[P_K4] * _pairwise_sum(u_pair, kp)
+    for i in range(n):
+        reach[i] = dv[i, 0] * dv[i, 0] + dv[i, 1] * dv[i, 1]
+    energy += 0.5 * _pairwise_sum(reach, n)
+    ext[2] = energy
+    ext[3] = count
 
 
 # ---------------------------------------------------------------- metrics
@@ -634,11 +737,14 @@ def _signature(nb, spec: str):
 def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
-    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_grid_bins", _grid_bins_py),
+    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_block_sum", _block_sum_py),
+                       ("_grid_bins", _grid_bins_py),
                        ("_gather", _gather_py), ("_search_buffers", _search_buffers_py),
                        ("_insert", _insert_py), ("_append", _append_py)):
         if g[helper] is py:
             g[helper] = nb.njit(inline="always", cache=True)(py)
+    if g["_pairwise_sum"] is _pairwise_sum_py:
+        g["_pairwise_sum"] = nb.njit(cache=True)(_pairwise_sum_py)
 
 
 @cache

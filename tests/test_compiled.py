@@ -370,3 +370,22 @@ def test_admissible_kernel_at_the_turn_limit(theta):
     got = admissible(v, u2, 0.5, lim2, compiled=True)
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 9, 15, 16, 17, 127, 128, 129, 135, 136, 255, 256,
+                               257, 1000, 1023, 1024, 1025, 4097, 100_003])
+def test_pairwise_sum_is_numpys_sum(n):
+    """The fused kernel sums the energy's terms as numpy's add.reduce does (pairwise, in
+    blocks of 128 with 8 accumulators): the same bits on terms of mixed magnitudes and
+    signs, where another order would round differently."""
+    pytest.importorskip("numba")
+    compiled.paper_complete_kernel()  # compiles the helpers
+    rng = np.random.default_rng(n)
+    for _ in range(30):
+        a = rng.standard_normal(n) * 10.0 ** rng.integers(-8, 9, size=n)
+        want = np.add.reduce(a)
+        assert compiled._pairwise_sum(a, n) == want
+        if n <= 1025:
+            assert compiled._pairwise_sum_py(a, n) == want
+    a = np.array([1.0, 1e-16] * (n // 2 + 1))[:n]  # one after the other: the tiny terms vanish
+    assert compiled._pairwise_sum(a, n) == np.add.reduce(a)

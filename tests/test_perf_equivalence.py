@@ -161,7 +161,7 @@ def ref_control(ctrl: PaperProtocol, state: SwarmState, t: float) -> dict:
     terms["collision"] = coll
     dv = v - v0
     terms["damping"] = -p.kv * dv
-    energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
+    energy += 0.5 * float(np.einsum("ij,ij->i", dv, dv).sum())
     u = np.zeros((n, 2))
     for name in TERMS:
         u += terms[name]

@@ -415,7 +415,7 @@ class PaperProtocol:
         dv = v - v0 if self._v0 is not None else sub_row(v, v0)
         damp = self._c_neg_kv * dv
         terms["damping"] = damp
-        energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
+        energy += 0.5 * float(asum(row_norms2(dv)))  # pairwise over |dv_i|^2, as compiled
 
         # u = the terms summed in TERMS order from zeros
         u = cons + rep if rep is not None else cons + self._c_zero  # rep (a bincount) is never -0.0
@@ -504,7 +504,7 @@ class PaperProtocol:
         scratch = self._scratch.get(key)
         if scratch is None:
             scratch = self._scratch[key] = (
-                np.empty(n), np.empty(2), np.empty(2), np.empty(2), np.empty(po, dtype=np.intp),
+                np.empty(n), np.empty(4), np.empty(2), np.empty(2), np.empty(po, dtype=np.intp),
                 np.empty((po, 2)), np.empty(po), np.empty((pp, 2)), np.empty(n), np.empty(po),
                 np.empty(pp), np.empty((n, 2)), np.empty(len(e0)))
         reach, ext, ores, pres, ok, orel, odist, prel, u_att, u_rep, u_pair, dv, e_edges = scratch
@@ -517,31 +517,37 @@ class PaperProtocol:
         self._obstacle_pairs.evaluated_elsewhere(surf_all)
         self._uav_pairs.evaluated_elsewhere(float(pres[0]))
         ko, kp = int(ores[1]), int(pres[1])
-        s_min, s_max = float(ext[0]), float(ext[1])
+        s_min, s_max, energy, count = ext.tolist()
         return self._kernel_output(edges, d0, speeds, s_min, s_max, self._reach_at(s_min),
                                    oi[:ko], osurf[:ko], pi[:kp], pj[:kp], pd[:kp], cons, att,
                                    rep, coll, damp, u, weight_on, e_edges, u_att, u_rep[:ko],
-                                   u_pair[:kp], dv)
+                                   u_pair[:kp], dv, (energy, int(count)))
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
-                       dv) -> ControlOutput:
+                       dv, summed=None) -> ControlOutput:
         """The ControlOutput of a kernel's step: the energy summed by numpy from the
-        per-item terms, the terms that are exactly zero as the shared zero array."""
+        per-item terms (or ``summed`` = (energy, weight count), the same sums done by the
+        fused kernel), the terms that are exactly zero as the shared zero array."""
         p, n = self.p, self.n
-        energy = 0.0
-        if len(e_edges):
-            energy += 0.5 * p.k1 * float(asum(e_edges))
-        if self.goals is not None:
-            energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
-        if len(oi):
-            energy += float(asum(u_rep))
-            weight_count = int(np.count_nonzero(weight_on))
+        if summed is not None:
+            energy, weight_count = summed
+            if not len(oi):
+                weight_on = self._no_weight
         else:
-            weight_on, weight_count = self._no_weight, 0
-        if len(pi):
-            energy += p.k4 * float(asum(u_pair))
-        energy += 0.5 * float(np.einsum("ij,ij->", dv, dv))
+            energy = 0.0
+            if len(e_edges):
+                energy += 0.5 * p.k1 * float(asum(e_edges))
+            if self.goals is not None:
+                energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
+            if len(oi):
+                energy += float(asum(u_rep))
+                weight_count = int(np.count_nonzero(weight_on))
+            else:
+                weight_on, weight_count = self._no_weight, 0
+            if len(pi):
+                energy += p.k4 * float(asum(u_pair))
+            energy += 0.5 * float(asum(row_norms2(dv)))
         zero = self._zero_term
         terms = {
             "consensus": cons,
