@@ -309,7 +309,9 @@ class RerunRecorder:
     spawn: start a local viewer (default port 9876) and stream to it.
     connect: stream to a running viewer: ``host:port`` or ``rerun+http://host:port/proxy``.
     ``path``, ``spawn`` and ``connect`` combine (one sink each); at least one is needed.
-    flush_every: steps buffered between ``send_columns`` flushes, at most.
+    flush_every: steps buffered between ``send_columns`` flushes, at most (default 2,000:
+    each flush costs a fixed ~0.4 ms per entity, ~3 us a step for a small swarm at this
+    default; a live viewer gets a flush every ~0.2-0.5 s of wall time in Case 2).
     flush_bytes: bytes of step data buffered between flushes, at most (default 8 MiB):
     for large swarms it flushes sooner than ``flush_every`` (N = 1,000: every ~220 steps,
     N = 10,000: every ~22),
@@ -325,7 +327,7 @@ class RerunRecorder:
         *,
         spawn: bool = False,
         connect: str | None = None,
-        flush_every: int = 500,
+        flush_every: int = 2000,
         flush_bytes: int = 8 << 20,
         strict: bool = False,
         application_id: str = "testbed",

@@ -390,7 +390,7 @@ def test_longrun_memory_stays_flat(tmp_path):
 @pytest.mark.slow
 def test_longrun_memory_with_recording_stays_within_the_logging_buffer(tmp_path):
     """Recording on: memory does not grow with the number of steps beyond the buffer
-    (the recorder flushes every 500 steps)."""
+    (the recorder flushes every 2,000 steps)."""
     proc = subprocess.run([sys.executable, str(LONGRUN), "--steps", "100000", "--record"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=3600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
