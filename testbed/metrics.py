@@ -354,29 +354,40 @@ class MetricsTracker:
             sp = self._spread_out
             self._spread(pf, v, sp)
             centre = sp[:2].copy()
-            ef, ev = math.sqrt(float(sp[2])), math.sqrt(float(sp[3]))
-        elif len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
-            a = np.concatenate((pf, v), axis=1)
-            mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
-            sq = a - mean
-            sq *= sq
-            centre = mean[:2]
-            # |p_i - p_0|^2 and |zeta_i - zeta_mean|^2 (each the sum of its two squares, as
-            # row_norms2), then both maxima in one reduction
-            big = np.maximum.reduce(np.add.reduce(sq.reshape(-1, 2, 2), axis=2), axis=0)
-            ef, ev = math.sqrt(float(big[0])), math.sqrt(float(big[1]))
+            cx, cy, ef2, ev2 = sp.tolist()
+            ef, ev = math.sqrt(ef2), math.sqrt(ev2)
         else:
-            centre = _mean0(pf)
-            ef = _max_row_norm(sub_row(pf, centre))
-            ev = _max_row_norm(sub_row(v, _mean0(v)))
-        if self.target is None:
+            if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
+                a = np.concatenate((pf, v), axis=1)
+                mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
+                sq = a - mean
+                sq *= sq
+                centre = mean[:2]
+                # |p_i - p_0|^2 and |zeta_i - zeta_mean|^2 (each the sum of its two squares,
+                # as row_norms2), then both maxima in one reduction
+                big = np.maximum.reduce(np.add.reduce(sq.reshape(-1, 2, 2), axis=2), axis=0)
+                ef, ev = math.sqrt(float(big[0])), math.sqrt(float(big[1]))
+            else:
+                centre = _mean0(pf)
+                ef = _max_row_norm(sub_row(pf, centre))
+                ev = _max_row_norm(sub_row(v, _mean0(v)))
+            cx, cy = float(centre[0]), float(centre[1])
+        target = self.target
+        if target is None:
             gd = math.nan
         else:
-            dc = centre - self.target  # np.linalg.norm of a vector: sqrt(x . x)
+            dc = centre - target  # np.linalg.norm of a vector: sqrt(x . x)
             gd = math.sqrt(float(dc.dot(dc)))
         sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
-        s_min = None if out is None else getattr(out, "speed_min", None)
-        s_max = None if out is None else getattr(out, "speed_max", None)
+        if out is None:
+            s_min = s_max = None
+            weight_count, energy = 0, math.nan
+        else:
+            s_min, s_max = getattr(out, "speed_min", None), getattr(out, "speed_max", None)
+            weight_count = getattr(out, "weight_count", None)
+            if weight_count is None:
+                weight_count = int(np.count_nonzero(out.weight_on))
+            energy = float(out.energy)
         if s_min is None or s_max is None:
             speeds = None if out is None else getattr(out, "speeds", None)
             if speeds is None:
@@ -387,25 +398,23 @@ class MetricsTracker:
             self.min_sep = sep
         if clr == clr and not clr >= self.min_clear:
             self.min_clear = clr
-        tol = self.sc.formation.tolerance
-        if ef <= tol:
+        if ef <= self.sc.formation.tolerance:
             if self._form_ok_from is None:
                 self._form_ok_from = t
         else:
             self._form_ok_from = None
-        if self.target is not None and self.goal_time is None and gd <= self.sc.target.tolerance:
+        if target is not None and self.goal_time is None and gd <= self.sc.target.tolerance:
             self.goal_time = t
-        flags = flags or {}
-        spread = s_max - s_min
+        if flags:
+            get = flags.get
+            hc, sc, switched = get("heading_clamped", 0), get("speed_clamped", 0), \
+                get("topology_switched", 0)
+            d0c, contact = get("d0_changed", 0), get("contact", 0)
+        else:
+            hc = sc = switched = d0c = contact = 0
         if self.settle_time is not None and t >= self.settle_time - 1e-9:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
-            self.spread_max_after = _nanmax(self.spread_max_after, spread)
-        if out is None:
-            weight_count = 0
-        else:
-            weight_count = getattr(out, "weight_count", None)
-            if weight_count is None:
-                weight_count = int(np.count_nonzero(out.weight_on))
+            self.spread_max_after = _nanmax(self.spread_max_after, s_max - s_min)
         weight = weight_count > 0
         if weight:
             self.avoid_samples += 1
@@ -414,22 +423,21 @@ class MetricsTracker:
             self.t_leave = t
         self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
-            about = self.target if self.target is not None else np.zeros(2)
+            about = target if target is not None else np.zeros(2)
             dc = centre - about
             rad = math.sqrt(float(dc.dot(dc)))
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)
-        energy = math.nan if out is None else float(out.energy)
+        prev = self._prev_energy
         if self.samples == 0:
             self.energy_initial = energy
-        elif math.isfinite(energy) and math.isfinite(self._prev_energy) \
-                and self._prev_energy > ENERGY_FLOOR * abs(self.energy_initial):
+        elif math.isfinite(energy) and math.isfinite(prev) \
+                and prev > ENERGY_FLOOR * abs(self.energy_initial):
             # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
             # switch, no d0 change inside an influence region, no contact impulse
-            broken = self._prev_clamped or flags.get("topology_switched", 0) \
-                or flags.get("d0_changed", 0) or flags.get("contact", 0)
-            rise = (energy - self._prev_energy) / max(abs(self._prev_energy), 1e-300)
+            broken = self._prev_clamped or switched or d0c or contact
+            rise = (energy - prev) / max(abs(prev), 1e-300)
             if rise > ENERGY_RISE_TOL:
                 if broken:
                     self.energy_rises_broken += 1
@@ -438,11 +446,9 @@ class MetricsTracker:
             if not broken:
                 self.energy_rise_max = max(self.energy_rise_max, rise)
         self._prev_energy = energy
-        self._prev_clamped = bool(flags.get("heading_clamped", 0) or flags.get("speed_clamped", 0))
-        row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max,
-               float(centre[0]), float(centre[1]), float(flags.get("heading_clamped", 0)),
-               float(flags.get("speed_clamped", 0)), float(flags.get("topology_switched", 0)),
-               float(flags.get("d0_changed", 0)), float(flags.get("contact", 0)))
+        self._prev_clamped = bool(hc or sc)
+        row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max, cx, cy,
+               float(hc), float(sc), float(switched), float(d0c), float(contact))
         if self.keep_series:
             self._rows.append(row)  # one tuple per sample, in SERIES order
         self.last = sample = dict(zip(SERIES, row))
