@@ -129,6 +129,7 @@ class World:
             step(h)
 
         self._substep_fn = substep
+        self._work: dict[str, np.ndarray] = {}  # work arrays reused across steps (_scratch)
         # [substep running, a callback ran]: written by the substep loop and the callbacks
         self._flag = np.zeros(2, dtype=np.int64)
         # the substep loop compiled (testbed.compiled): the same C calls without the
@@ -254,7 +255,7 @@ class World:
         self._step, self._time = step, time
         np.multiply(self._mass2, accel, out=self._force[: self.n])
         start = self._last if self._last is not None else self.read()
-        path = np.empty((substeps + 1, self.n, 2))
+        path = self._scratch("path", (substeps + 1, self.n, 2))  # read by the audit only
         path[0] = start.positions
         events = self._events
         events.clear()
@@ -289,6 +290,13 @@ class World:
                 out += c2 * accel
         self._last = None
         return self._settle(path, h)
+
+    def _scratch(self, name: str, shape: tuple) -> np.ndarray:
+        """A work array of one step, reused by the next (float64, uninitialised)."""
+        a = self._work.get(name)
+        if a is None or a.shape != shape:
+            a = self._work[name] = np.empty(shape)
+        return a
 
     def _closed_form_coefficients(self, m_max: int, h: float):
         """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays (cached)."""
@@ -405,7 +413,8 @@ class World:
         p0 = path[0]
         S = len(path) - 1
         if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
-            seg, travel, tmax = np.empty((S, self.n, 2)), np.empty(self.n), np.empty(1)
+            seg, travel, tmax = (self._scratch("seg", (S, self.n, 2)),
+                                 self._scratch("travel", (self.n,)), self._scratch("tmax", (1,)))
             self._kernels[1](path, seg, travel, tmax)
             travel_max = float(tmax[0])
         else:
