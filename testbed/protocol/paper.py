@@ -495,11 +495,17 @@ class PaperProtocol:
         oci, ock, occ, ocr = self._obstacle_pairs.candidates
         pci, pcj = self._uav_pairs.candidates
         po, pp = len(oci), len(pci)
-        # fresh arrays for what the output holds, reused ones for the kernel's scratch
-        speeds, d0, surf_all, osurf, pd = (np.empty(k) for k in (n, n, po, po, pp))
-        oi, pi, pj = (np.empty(k, dtype=np.intp) for k in (po, pp, pp))
-        cons, att, rep, coll, damp, u = (np.empty((n, 2)) for _ in range(6))
-        weight_on = np.empty(n, dtype=bool)
+        # fresh arrays for what the output holds (rows of a few allocations), reused ones
+        # for the kernel's scratch
+        a = np.empty((2, n))
+        speeds, d0 = a[0], a[1]
+        a = np.empty((2, po))
+        surf_all, osurf = a[0], a[1]
+        a = np.empty((2, pp), dtype=np.intp)
+        pi, pj = a[0], a[1]
+        pd, oi, weight_on = np.empty(pp), np.empty(po, dtype=np.intp), np.empty(n, dtype=bool)
+        a = np.empty((6, n, 2))
+        cons, att, rep, coll, damp, u = a[0], a[1], a[2], a[3], a[4], a[5]
         key = (po, pp, len(e0))
         scratch = self._scratch.get(key)
         if scratch is None:
