@@ -21,7 +21,8 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   search, no value the numpy form computes differently);
 - :func:`spread_kernel`: the metrics' formation centre and formation / velocity errors;
 - :func:`world_kernels`: the world's closed-form substep path, the audit's travel per UAV,
-  the split of the state read;
+  the split of the state read, and for small swarms the whole swept audit by brute force
+  (the neighbour lists' criteria, the same pairs);
 - :func:`substeps_kernel`: the world's substep loop, Chipmunk's batch force write and
   cpSpaceStep called by address (the same C calls in the same order; no arithmetic).
 
@@ -634,6 +635,94 @@ def _travel_step(path, seg, travel, out):
     out[0] = m
 
 
+def _segment_distance_py(a0, a1, d0, d1, c0, c1):
+    """(distance, closest point) from (c0, c1) to the segment a + s d, s in [0, 1], as
+    world._segment_point_distance computes each element."""
+    dd = d0 * d0 + d1 * d1
+    w0 = c0 - a0
+    w1 = c1 - a1
+    s = (w0 * d0 + w1 * d1) / dd if dd > 0.0 else 0.0
+    if s < 0.0:
+        s = 0.0
+    elif s > 1.0:
+        s = 1.0
+    p0 = a0 + s * d0
+    p1 = a1 + s * d1
+    e0 = c0 - p0
+    e1 = c1 - p1
+    return math.sqrt(e0 * e0 + e1 * e1), p0, p1
+
+
+_segment_distance = _segment_distance_py  # compiled (inlined) by _compile before the kernels
+
+
+def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, hits, depth,
+                res, mins):
+    """World._audit's broad and narrow phases by brute force over every pair (small
+    swarms), with the lists' criteria (UAV-obstacle: |x_i - c_k| - R_k <= travel_i + r_i;
+    UAV-UAV: |x_i - x_j|^2 <= reach_p^2, at the step's start) and the numpy form's
+    segment distances. Candidates in the lists' order (by i, then k or j); hits
+    (clearance or gap < 0) by substep, then candidate: hits[h] = [substep, a, b], depth[h]
+    = [x, y, depth], the UAV-obstacle hits first. res = [UAV-obstacle candidates, UAV
+    pairs, UAV-obstacle hits, UAV-UAV hits]; mins = the candidates' smallest clearance and
+    distance (nan-propagating, as numpy's minimum)."""
+    n_sub, n, m = seg.shape[0], seg.shape[1], centers.shape[0]
+    po = 0
+    for i in range(n):
+        r = travel[i] + radii[i]
+        for k in range(m):
+            rx = path[0, i, 0] - centers[k, 0]
+            ry = path[0, i, 1] - centers[k, 1]
+            if math.sqrt(rx * rx + ry * ry) - oradii[k] <= r:
+                ci[po] = i
+                ck[po] = k
+                po += 1
+    h = 0
+    lo = math.inf
+    for s in range(n_sub):
+        for p in range(po):
+            i, k = ci[p], ck[p]
+            dist, q0, q1 = _segment_distance(path[s, i, 0], path[s, i, 1], seg[s, i, 0],
+                                             seg[s, i, 1], centers[k, 0], centers[k, 1])
+            c = dist - (oradii[k] + radii[i])
+            if lo == lo and (c < lo or c != c):
+                lo = c
+            if c < 0.0:
+                hits[h, 0], hits[h, 1], hits[h, 2] = s, i, k
+                depth[h, 0], depth[h, 1], depth[h, 2] = q0, q1, -c
+                h += 1
+    mins[0] = lo
+    ho = h
+    cut2 = reach_p * reach_p
+    pp = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            rx = path[0, i, 0] - path[0, j, 0]
+            ry = path[0, i, 1] - path[0, j, 1]
+            if rx * rx + ry * ry <= cut2:
+                ci[po + pp] = i
+                cj[pp] = j
+                pp += 1
+    lo = math.inf
+    for s in range(n_sub):
+        for p in range(pp):
+            i, j = ci[po + p], cj[p]
+            dist, q0, q1 = _segment_distance(
+                path[s, i, 0] - path[s, j, 0], path[s, i, 1] - path[s, j, 1],
+                seg[s, i, 0] - seg[s, j, 0], seg[s, i, 1] - seg[s, j, 1], 0.0, 0.0)
+            if lo == lo and (dist < lo or dist != dist):
+                lo = dist
+            g = dist - (radii[i] + radii[j])
+            if g < 0.0:
+                hits[h, 0], hits[h, 1], hits[h, 2] = s, i, j
+                depth[h, 0] = 0.5 * (path[s, i, 0] + path[s, j, 0])
+                depth[h, 1] = 0.5 * (path[s, i, 1] + path[s, j, 1])
+                depth[h, 2] = -g
+                h += 1
+    mins[1] = lo
+    res[0], res[1], res[2], res[3] = po, pp, ho, h - ho
+
+
 def _split_step(buf, x, v):
     """The (N, 4) [x, y, vx, vy] read buffer into positions and velocities."""
     for i in range(x.shape[0]):
@@ -716,6 +805,7 @@ _SIGNATURES = {
     "_path_step": "rf2 rf2 rf2 rf1 rf1 wf3 i",
     "_travel_step": "rf3 wf3 wf1 wf1",
     "_split_step": "rf2 wf2 wf2",
+    "_audit_step": "rf3 rf3 rf1 rf1 rf2 rf1 f wi1 wi1 wi1 wi2 wf2 wi1 wf1",
 }
 
 
@@ -738,6 +828,7 @@ def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_block_sum", _block_sum_py),
+                       ("_segment_distance", _segment_distance_py),
                        ("_grid_bins", _grid_bins_py),
                        ("_gather", _gather_py), ("_search_buffers", _search_buffers_py),
                        ("_insert", _insert_py), ("_append", _append_py)):
@@ -808,8 +899,10 @@ def spread_kernel():
 
 
 def world_kernels():
-    """The compiled (:func:`_path_step`, :func:`_travel_step`, :func:`_split_step`)."""
-    return _compile("_path_step"), _compile("_travel_step"), _compile("_split_step")
+    """The compiled (:func:`_path_step`, :func:`_travel_step`, :func:`_split_step`,
+    :func:`_audit_step`)."""
+    return (_compile("_path_step"), _compile("_travel_step"), _compile("_split_step"),
+            _compile("_audit_step"))
 
 
 def admissible_kernel():

@@ -38,6 +38,8 @@ UAV_TYPE = 1
 OBSTACLE_TYPE = 2
 UAV_CATEGORY = 0b01
 OBSTACLE_CATEGORY = 0b10
+AUDIT_BRUTE_MAX = 256  # up to this many UAV-obstacle and UAV-UAV pairs each: the compiled
+# audit checks every pair (no lists)
 
 
 @dataclass
@@ -130,6 +132,16 @@ class World:
 
         self._substep_fn = substep
         self._work: dict[str, np.ndarray] = {}  # work arrays reused across steps (_scratch)
+        # small swarms: the audit by the compiled brute force over every pair (its work
+        # arrays: candidates, hits, counts, minima), else through the lists above
+        m, pairs = len(self.obstacles), self.n * (self.n - 1) // 2
+        self._audit_work = None
+        if self._kernels is not None and self.n >= 2 and self.n * m <= AUDIT_BRUTE_MAX \
+                and pairs <= AUDIT_BRUTE_MAX:
+            self._audit_work = (np.empty(self.n * m + pairs, dtype=np.int64),
+                                np.empty(self.n * m, dtype=np.int64),
+                                np.empty(pairs, dtype=np.int64), np.empty((0, 3), np.int64),
+                                np.empty((0, 3)), np.empty(4, dtype=np.int64), np.empty(2))
         # [substep running, a callback ran]: written by the substep loop and the callbacks
         self._flag = np.zeros(2, dtype=np.int64)
         # the substep loop compiled (testbed.compiled): the same C calls without the
@@ -426,6 +438,8 @@ class World:
         # engine's own integration (ulps of the coordinates per substep)
         self._scale += travel_max
         self._motion = travel_max + 1e-6 + 1e-12 * S * self._scale
+        if self._audit_work is not None:  # small swarm: every pair, compiled
+            return self._audit_compiled(path, seg, travel, travel_max)
         # UAV-obstacle: segment against disc of radius R + r
         if len(self.obstacles):
             i, k, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
@@ -456,6 +470,31 @@ class World:
                     mid = 0.5 * (path[s, i[p]] + path[s, j[p]])
                     out.append(("swept", "uav_uav", int(i[p]), int(j[p]), int(s),
                                 (tuple(map(float, mid)), float(-gap[s, p]))))
+        return out
+
+    def _audit_compiled(self, path, seg, travel, travel_max) -> list[tuple]:
+        """:meth:`_audit`'s pairs and segment distances by the compiled brute force
+        (``compiled._audit_step``): the pairs the lists give (their criteria, their order),
+        the same distances, minima and records."""
+        ci, ck, cj, hits, depth, res, mins = self._audit_work
+        S = len(seg)
+        if len(hits) < S * len(ci):
+            hits, depth = np.empty((S * len(ci), 3), dtype=np.int64), np.empty((S * len(ci), 3))
+            self._audit_work = (ci, ck, cj, hits, depth, res, mins)
+        reach = 2.0 * self._r_max + 2.0 * travel_max
+        self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
+                         self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
+        po, pp, ho, hp = res.tolist()
+        if po:
+            self.min_swept_clearance = min(self.min_swept_clearance, float(mins[0]))
+        if pp:
+            self.min_swept_separation = min(self.min_swept_separation, float(mins[1]))
+        if not ho + hp:
+            return []
+        out = []
+        for h, (sub, a, b) in enumerate(hits[: ho + hp].tolist()):
+            x, y, d = depth[h].tolist()
+            out.append(("swept", "uav_obstacle" if h < ho else "uav_uav", a, b, sub, ((x, y), d)))
         return out
 
     @property

@@ -212,7 +212,7 @@ def test_world_passes_match_numpy(n, subs):
     np.multiply(mh, v0, out=out)
     np.add(x0, out, out=out)
     out += c2 * a
-    path_k, travel_k, split_k = compiled.world_kernels()
+    path_k, travel_k, split_k, _ = compiled.world_kernels()
     got = np.empty_like(want)
     got[0] = x0
     path_k(x0, v0, a, mh.reshape(-1), c2.reshape(-1), got, subs)
@@ -389,3 +389,40 @@ def test_pairwise_sum_is_numpys_sum(n):
             assert compiled._pairwise_sum_py(a, n) == want
     a = np.array([1.0, 1e-16] * (n // 2 + 1))[:n]  # one after the other: the tiny terms vanish
     assert compiled._pairwise_sum(a, n) == np.add.reduce(a)
+
+
+@pytest.mark.parametrize("n,m,subs,seed", [(2, 1, 1, 0), (5, 2, 20, 1), (12, 6, 3, 2),
+                                           (22, 11, 2, 3), (3, 0, 4, 4)])
+def test_compiled_audit_matches_the_lists(n, m, subs, seed):
+    """Small swarms' swept audit by the compiled brute force (compiled._audit_step) gives
+    the lists' audit exactly: the same records (kind, pair, substep, point, depth) in the
+    same order and the same swept minima, along a trajectory of crossing, grazing and
+    penetrating paths (the lists reused across steps, rebuilt as they move)."""
+    from testbed.world import World
+
+    rng = np.random.default_rng(seed)
+    centers = rng.uniform(0.0, 12.0, (m, 2))
+    x0 = rng.uniform(0.0, 12.0 if m else 3.0, (n, 2))
+    radii = rng.uniform(0.2, 0.6, n)
+    args = (x0, np.zeros((n, 2)), radii, np.ones(n), centers, rng.uniform(0.5, 2.0, m))
+    fast, ref = World(*args, compiled=True), World(*args, compiled=True)
+    assert fast._audit_work is not None
+    ref._audit_work = None  # the lists' path
+    x, v = x0.copy(), rng.normal(0.0, 2.0, (n, 2))
+    hits = 0
+    for k in range(150):
+        path = np.empty((subs + 1, n, 2))
+        path[0] = x
+        for s in range(subs):
+            path[s + 1] = path[s] + v * (0.05 / subs) + rng.normal(0.0, 1e-3, (n, 2))
+        if k % 37 == 5:  # a UAV at rest: segments of length 0
+            path[1:, 0] = path[0, 0]
+        a, b = fast._audit(path), ref._audit(path)
+        assert a == b, f"step {k}"
+        assert fast.min_swept_clearance == ref.min_swept_clearance
+        assert fast.min_swept_separation == ref.min_swept_separation
+        hits += len(a)
+        x = path[-1]
+        v += rng.normal(0.0, 0.5, (n, 2))
+        v -= 0.02 * (x - (6.0 if m else 1.5))  # stay around the obstacles (each other)
+    assert hits > 0  # the trajectory does touch: records were compared
