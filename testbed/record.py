@@ -293,6 +293,14 @@ class _DeferSignals:
             self.saved[sig](sig, None)  # may raise (KeyboardInterrupt), now that we are done
 
 
+def _float32_rows(a: Any) -> np.ndarray:
+    """np.array(a, dtype=np.float32).reshape(-1, 2): a fresh float32 copy of (N, 2) rows
+    (astype for the usual float64 (N, 2) array, the same values)."""
+    if type(a) is np.ndarray and a.ndim == 2 and a.shape[1] == 2:
+        return a.astype(np.float32)
+    return np.array(a, dtype=np.float32).reshape(-1, 2)
+
+
 def _contact_label(kind: str, a: int, b: int) -> str:
     if kind == "uav_obstacle":
         return f"UAV{a + 1}-obstacle{b + 1}"
@@ -574,8 +582,7 @@ class RerunRecorder:
         """Buffer one step; every ``flush_every`` steps (or ``flush_bytes``) the buffer is sent."""
         if self._closed:
             return
-        pos = np.array(frame.positions, dtype=np.float32).reshape(-1, 2)
-        vel = np.array(frame.velocities, dtype=np.float32).reshape(-1, 2)
+        pos, vel = _float32_rows(frame.positions), _float32_rows(frame.velocities)
         n = len(pos)
         if self._n is None:
             self._n = n
@@ -592,11 +599,13 @@ class RerunRecorder:
                 raise ValueError(f"step {frame.k}: edges index outside 0..{n - 1}")
             self._links = edge_trails(edges)
             self._set_flush_at(n)
-        w = (
-            np.zeros(n, dtype=bool)
-            if frame.weight_on is None
-            else np.array(frame.weight_on, dtype=bool).reshape(-1)
-        )
+        w = frame.weight_on
+        if w is None:
+            w = np.zeros(n, dtype=bool)
+        elif type(w) is np.ndarray and w.dtype == np.bool_ and w.ndim == 1:
+            w = w.copy()  # (a fresh copy: the caller may reuse its array)
+        else:
+            w = np.array(w, dtype=bool).reshape(-1)
         if frame.d0 is None:
             d0 = np.zeros(n, dtype=np.float32)
         else:  # a fresh float32 (N,) array; a scalar d0 holds for every UAV
