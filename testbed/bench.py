@@ -158,7 +158,9 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
                             limits=_big_limits())
         naive_sc = None
         if naive_cls is not None and n <= naive_max:
-            kn = max(3, min(k, int(2000 / n)))
+            # as many steps as full where affordable (~1 s a round), so that the recording's
+            # fixed cost (its set-up and close, ~10-20 ms) weighs the same per step
+            kn = max(3, min(k, int(5e5 / n ** 1.5)))
             naive_sc = parse_scenario(bench_scenario_dict(n, kn + 2), source=f"<bench {n}>",
                                       limits=_big_limits())
         # rounds of floor, full, norecord (and naive) back to back: the machine's load
