@@ -266,6 +266,8 @@ class PaperProtocol:
         )
 
     def edges_at(self, t: float) -> np.ndarray:
+        if len(self.schedule) == 1:
+            return self.schedule[0][1]
         current = self.schedule[0][1]
         for at, edges in self.schedule[1:]:
             if at <= t:
@@ -520,14 +522,31 @@ class PaperProtocol:
                     self._prm, self._flg, speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel,
                     odist, ores, pi, pj, pd, prel, pres, cons, att, rep, coll, damp, u,
                     weight_on, e_edges, u_att, u_rep, u_pair, dv)
-        self._obstacle_pairs.evaluated_elsewhere(surf_all)
-        self._uav_pairs.evaluated_elsewhere(float(pres[0]))
-        ko, kp = int(ores[1]), int(pres[1])
+        obst, pairs = self._obstacle_pairs, self._uav_pairs
+        best_d2, kp = pres.tolist()
+        obst.evaluated_elsewhere(surf_all)
+        pairs.evaluated_elsewhere(best_d2)
+        ko, kp = int(ores[1]), int(kp)
         s_min, s_max, energy, count = ext.tolist()
-        return self._kernel_output(edges, d0, speeds, s_min, s_max, self._reach_at(s_min),
-                                   oi[:ko], osurf[:ko], pi[:kp], pj[:kp], pd[:kp], cons, att,
-                                   rep, coll, damp, u, weight_on, e_edges, u_att, u_rep[:ko],
-                                   u_pair[:kp], dv, (energy, int(count)))
+        # the ControlOutput of _kernel_output and _output (every field), built at once
+        zero, d2 = self._zero_term, pairs.min_d2
+        out = _new(ControlOutput)
+        out.__dict__.update({
+            "u": u, "terms": {
+                "consensus": cons, "attraction": att if self.goals is not None else zero,
+                "repulsion": rep if ko else zero, "escape": zero,
+                "collision": coll if kp else zero, "damping": damp},
+            "weight_on": weight_on if ko else self._no_weight, "d0": d0, "edges": edges,
+            "pair_i": pi[:kp], "pair_j": pj[:kp], "pair_d": pd[:kp], "energy": energy,
+            "escaping": self._not_escaping, "obstacle_i": oi[:ko], "obstacle_surf": osurf[:ko],
+            "obstacle_horizon": self._reach_at(s_min) if n else math.inf,
+            "pair_horizon": p.d_safe, "speeds": speeds, "weight_count": int(count),
+            "speed_min": s_min, "speed_max": s_max,
+            "min_pair_distance": None if d2 is None else math.sqrt(d2),
+            "all_obstacle_i": obst.all_i, "all_obstacle_surf": obst.all_surf,
+            "obstacle_room": obst.room,
+        })
+        return out
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
