@@ -123,6 +123,7 @@ class World:
         self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
         self._force_buf = pb.Buffer()
         self._force_buf.set_float_buf(self._force.reshape(-1))
+        self._force_n = self._force[: self.n]  # the UAVs' rows
         self._write_forces = _force_writer(self.space, self._force_buf)
         write, step = self._write_forces, _space_stepper(self.space)
 
@@ -132,6 +133,7 @@ class World:
 
         self._substep_fn = substep
         self._work: dict[str, np.ndarray] = {}  # work arrays reused across steps (_scratch)
+        self._travel_work: dict[int, tuple] = {}  # substeps -> the audit's seg, travel, max
         # small swarms: the audit by the compiled brute force over every pair (its work
         # arrays: candidates, hits, counts, minima), else through the lists above
         m, pairs = len(self.obstacles), self.n * (self.n - 1) // 2
@@ -265,7 +267,7 @@ class World:
         """
         h = dt / substeps
         self._step, self._time = step, time
-        np.multiply(self._mass2, accel, out=self._force[: self.n])
+        np.multiply(self._mass2, accel, out=self._force_n)
         start = self._last if self._last is not None else self.read()
         path = self._scratch("path", (substeps + 1, self.n, 2))  # read by the audit only
         path[0] = start.positions
@@ -291,10 +293,10 @@ class World:
                 self._read_positions(path[s + 1])
         if first_event > 0:
             # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
-            mh, c2 = self._closed_form_coefficients(first_event, h)
+            mh, c2, mh_flat, c2_flat = self._closed_form_coefficients(first_event, h)
             if self._kernels is not None:
-                self._kernels[0](start.positions, start.velocities, accel, mh.reshape(-1),
-                                 c2.reshape(-1), path, first_event)
+                self._kernels[0](start.positions, start.velocities, accel, mh_flat, c2_flat,
+                                 path, first_event)
             else:
                 out = path[1 : first_event + 1]
                 np.multiply(mh, start.velocities, out=out)
@@ -311,12 +313,14 @@ class World:
         return a
 
     def _closed_form_coefficients(self, m_max: int, h: float):
-        """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays (cached)."""
+        """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays, then both
+        flattened (cached)."""
         key = (m_max, h)
         c = self._closed_form.get(key)
         if c is None:
             m = np.arange(1, m_max + 1, dtype=float)[:, None, None]
-            c = self._closed_form[key] = (m * h, (0.5 * h * h) * (m * (m - 1.0)))
+            mh, c2 = m * h, (0.5 * h * h) * (m * (m - 1.0))
+            c = self._closed_form[key] = (mh, c2, mh.reshape(-1), c2.reshape(-1))
         return c
 
     def floor_step(self, accel: np.ndarray, dt: float, substeps: int) -> SwarmState:
@@ -324,7 +328,7 @@ class World:
         ``substeps`` x (batch force write + Chipmunk's step, by the world's own substep
         loop); no audit, no ledger update."""
         state = self.read()
-        np.multiply(self._mass2, accel, out=self._force[: self.n])
+        np.multiply(self._mass2, accel, out=self._force_n)
         h = dt / substeps
         if self._engine is not None:
             kernel, calls, num, _ = self._engine
@@ -425,8 +429,11 @@ class World:
         p0 = path[0]
         S = len(path) - 1
         if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
-            seg, travel, tmax = (self._scratch("seg", (S, self.n, 2)),
-                                 self._scratch("travel", (self.n,)), self._scratch("tmax", (1,)))
+            work = self._travel_work.get(S)
+            if work is None:
+                work = self._travel_work[S] = (np.empty((S, self.n, 2)), np.empty(self.n),
+                                               np.empty(1))
+            seg, travel, tmax = work
             self._kernels[1](path, seg, travel, tmax)
             travel_max = float(tmax[0])
         else:
