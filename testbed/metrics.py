@@ -394,9 +394,9 @@ class MetricsTracker:
                 speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
             s_min, s_max = float(amin(speeds)), float(amax(speeds))
         # running minima, nan meaning "no value yet" (_nanmin, inline)
-        if sep == sep and not sep >= self.min_sep:
+        if not math.isnan(sep) and not sep >= self.min_sep:
             self.min_sep = sep
-        if clr == clr and not clr >= self.min_clear:
+        if not math.isnan(clr) and not clr >= self.min_clear:
             self.min_clear = clr
         if ef <= self.sc.formation.tolerance:
             if self._form_ok_from is None:
