@@ -132,6 +132,7 @@ def result_table(summary: dict) -> str:
         ("goal time [s]", summary["goal_time"]),
         ("goal reached", summary["goal_reached"]),
         ("wall time [s]", summary.get("wall_time")),
+        ("  of which set-up [s]", summary.get("setup_time")),
         ("realtime factor", summary.get("realtime_factor")),
     ]
     w = max(len(r[0]) for r in rows)

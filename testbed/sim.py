@@ -28,6 +28,8 @@ from .state import ContactEvent, StepFrame, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
+# summary keys that are wall-clock measurements (they differ between identical runs)
+TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor")
 
 
 class RunInterrupted(Exception):
@@ -202,6 +204,7 @@ def simulate(
     # overflow is reported by the run itself (the first non-finite step), not as warnings
     errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
     errstate.__enter__()
+    setup = time.perf_counter() - wall0  # world, controller, kernels loaded, recorder begun
     try:
         for k in range(K + 1):
             if stop is not None and stop.signum:
@@ -276,6 +279,7 @@ def simulate(
         "substeps": S,
         "seed": scenario.seed,
         "wall_time": wall,
+        "setup_time": setup,
         "realtime_factor": (steps * dt / wall) if wall > 0 else None,
     }
     if failure is not None:

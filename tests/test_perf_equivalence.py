@@ -24,6 +24,7 @@ from testbed.protocol import potentials as pot
 from testbed.protocol.consensus import LaplacianOperator
 from testbed.protocol.paper import TERMS
 from testbed.scenario import V0, ProtocolParams, Topology
+from testbed.sim import TIMING_KEYS
 from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList
 from testbed.state import SwarmState
 from testbed.world import all_finite
@@ -510,8 +511,8 @@ def test_simulation_is_deterministic_and_the_floor_matches_the_step():
     sc = parse_scenario(bench_scenario_dict(150, 60))
     a, b = simulate(sc), simulate(sc)
     bits_equal(a.positions, b.positions), bits_equal(a.velocities, b.velocities)
-    assert {k: v for k, v in a.summary.items() if k not in ("wall_time", "realtime_factor")} \
-        == {k: v for k, v in b.summary.items() if k not in ("wall_time", "realtime_factor")}
+    assert {k: v for k, v in a.summary.items() if k not in TIMING_KEYS} \
+        == {k: v for k, v in b.summary.items() if k not in TIMING_KEYS}
 
 
 def test_control_law_with_the_escape_rule_active_equals_the_plain_form():

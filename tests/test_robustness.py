@@ -37,7 +37,7 @@ from testbed.cli import main
 from testbed.protocol.paper import TERMS
 from testbed.record import RerunRecorder, read_positions, read_recording
 from testbed.scenario import load_scenario
-from testbed.sim import RunInterrupted, simulate
+from testbed.sim import TIMING_KEYS, RunInterrupted, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
@@ -133,7 +133,7 @@ def _hash_arrays(npz: Path) -> str:
 
 def _run_hashes(out: Path) -> dict[str, str]:
     summary = json.loads((out / "summary.json").read_text())
-    for volatile in ("wall_time", "realtime_factor"):
+    for volatile in TIMING_KEYS:
         summary.pop(volatile, None)
     return {
         "arrays": _hash_arrays(out / "series.npz"),

@@ -11,6 +11,7 @@ import pytest
 
 from testbed import load_scenario, simulate
 from testbed.scenario import parse_scenario
+from testbed.sim import TIMING_KEYS
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 SCENARIOS = sorted(SCENARIO_DIR.glob("*.toml"))
@@ -95,7 +96,7 @@ def test_two_runs_give_identical_arrays():
     for key in a.series:
         assert np.array_equal(a.series[key], b.series[key], equal_nan=True), key
     assert a.ledger == b.ledger
-    strip = {"wall_time", "realtime_factor"}
+    strip = set(TIMING_KEYS)
     assert {k: v for k, v in a.summary.items() if k not in strip} == \
         {k: v for k, v in b.summary.items() if k not in strip}
 
