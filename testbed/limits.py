@@ -148,6 +148,17 @@ def _step_constants(lim: DynamicLimits, dt: float):
     return c
 
 
+def _kernel_args(lim: DynamicLimits, dt: float) -> tuple:
+    """(the compiled eq. (14), then its constant arguments) of one (limits, dt), once."""
+    c = lim._cache.get(("kernel", dt))
+    if c is None:
+        turns = _step_constants(lim, dt)[0]
+        c = lim._cache[("kernel", dt)] = (
+            _compiled.admissible_kernel(), float(dt), lim.min_speed, lim.max_speed, turns.kind,
+            turns.tan, turns.cos, turns.sin, lim.hover_speed, lim.max_accel)
+    return c
+
+
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
                speed: np.ndarray | None = None, speed_min: float | None = None,
                compiled: bool | None = None) -> Admissible:
@@ -166,15 +177,14 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     ``compiled``: the compiled form (``testbed.compiled``, the same bits) when numba is
     installed (None), always (True) or never (False).
     """
-    turns, turn_free, hover_free, accel_limited, rot0, dt0 = _step_constants(lim, dt)
     if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):
+        kernel, dt_f, lo, hi, kind, tan, cos, sin, hover, max_acc = _kernel_args(lim, dt)
         n = len(velocities)
         va, flags = np.empty((2, n, 2)), np.empty((2, n), dtype=bool)  # [vel, acc], [hc, sc]
         vel, acc, hc, sc = va[0], va[1], flags[0], flags[1]
-        _compiled.admissible_kernel()(velocities, u, float(dt), lim.min_speed, lim.max_speed,
-                                      turns.kind, turns.tan, turns.cos, turns.sin,
-                                      lim.hover_speed, lim.max_accel, vel, acc, hc, sc)
+        kernel(velocities, u, dt_f, lo, hi, kind, tan, cos, sin, hover, max_acc, vel, acc, hc, sc)
         return built(Admissible, velocity=vel, accel=acc, heading_clamped=hc, speed_clamped=sc)
+    turns, turn_free, hover_free, accel_limited, rot0, dt0 = _step_constants(lim, dt)
     zc = velocities + u * dt0
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))
