@@ -109,7 +109,8 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
     k2, eta, npow, kc, dsafe, k4 = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     neg_kv, neg_k1, neg_eps, k3, half_eps, cap = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11]
     # consensus (L (x - r)) (-k1): CSR rows accumulated from 0 in index order, as scipy's
-    # csr_matvecs; a dense L (small N) comes in as its product (BLAS), cons_in
+    # csr_matvecs (the protocol's Laplacian is CSR at every size); with use_csr = 0 the
+    # product comes in precomputed, cons_in
     if use_csr:
         for i in range(n):
             y0 = 0.0

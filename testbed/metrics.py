@@ -81,6 +81,13 @@ def formation_centre(positions: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return (positions - offsets).mean(axis=0)
 
 
+def goal_distance(centre, target) -> float:
+    """|xi_0 - xi_G| [m] as sqrt(dx dx + dy dy): plain arithmetic, not numpy's dot (BLAS),
+    whose rounding depends on the CPU's kernel."""
+    dx, dy = float(centre[0]) - float(target[0]), float(centre[1]) - float(target[1])
+    return math.sqrt(dx * dx + dy * dy)
+
+
 def formation_error(positions: np.ndarray, offsets: np.ndarray) -> float:
     """e_f = max_i |xi_i - r_i - xi_0| [m]."""
     p = positions - offsets
@@ -258,6 +265,7 @@ class MetricsTracker:
         self._tree = cKDTree(self.centers) if len(self.obstacle_radii) > 64 else None
         self._r_max = float(self.radii.max()) if len(self.radii) else 0.0
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
+        self._target_xy = None if self.target is None else tuple(map(float, self.target))
         self.keep_series = keep_series
         # the formation centre and errors in one compiled pass (testbed.compiled)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
@@ -353,7 +361,6 @@ class MetricsTracker:
         if self._spread is not None and len(x):  # compiled, the same bits as below
             sp = self._spread_out
             self._spread(pf, v, sp)
-            centre = sp[:2].copy()
             cx, cy, ef2, ev2 = sp.tolist()
             ef, ev = math.sqrt(ef2), math.sqrt(ev2)
         else:
@@ -375,9 +382,9 @@ class MetricsTracker:
         target = self.target
         if target is None:
             gd = math.nan
-        else:
-            dc = centre - target  # np.linalg.norm of a vector: sqrt(x . x)
-            gd = math.sqrt(float(dc.dot(dc)))
+        else:  # goal_distance(centre, target), inline
+            dx, dy = cx - self._target_xy[0], cy - self._target_xy[1]
+            gd = math.sqrt(dx * dx + dy * dy)
         sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
         if out is None:
             s_min = s_max = None
@@ -423,9 +430,9 @@ class MetricsTracker:
             self.t_leave = t
         self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
-            about = target if target is not None else np.zeros(2)
-            dc = centre - about
-            rad = math.sqrt(float(dc.dot(dc)))
+            ax, ay = self._target_xy if target is not None else (0.0, 0.0)
+            dx, dy = cx - ax, cy - ay
+            rad = math.sqrt(dx * dx + dy * dy)
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)

@@ -98,7 +98,7 @@ def bench(size: int, steps: int, **protocol) -> object:
 
 
 @pytest.mark.parametrize("scenario", [
-    pytest.param(lambda: bench(5, 120), id="bench5-dense"),
+    pytest.param(lambda: bench(5, 120), id="bench5"),
     pytest.param(lambda: bench(300, 60), id="bench300-csr"),
     pytest.param(lambda: bench(30, 120, gradients="printed", n=1.0, d0_clamp=False),
                  id="printed-n1"),

@@ -18,7 +18,8 @@ import pytest
 from testbed import arrays
 from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
-                             formation_error, min_clearance, min_separation, velocity_error)
+                             formation_error, goal_distance, min_clearance, min_separation,
+                             velocity_error)
 from testbed.protocol import PaperProtocol, influence_distance
 from testbed.protocol import potentials as pot
 from testbed.protocol.consensus import LaplacianOperator
@@ -497,7 +498,7 @@ def test_metrics_sample_equals_the_plain_functions():
             assert s["min_separation"] == min_separation(x)
             assert s["min_clearance"] == min_clearance(x, sc.radii, sc.obstacle_centers,
                                                        sc.obstacle_radii)
-            assert s["goal_distance"] == float(np.linalg.norm(c - np.asarray(sc.target.position)))
+            assert s["goal_distance"] == goal_distance(c, sc.target.position)
             assert s["weight_on_count"] == float(out.weight_on.sum())
             x = x + rng.normal(0, 1.0, x.shape)
             v = v + rng.normal(0, 0.5, v.shape)

@@ -16,7 +16,6 @@ try:
 except ImportError:  # pragma: no cover - other scipy versions
     _csr_matvecs = None
 
-DENSE_MAX = 256  # up to this many UAVs the Laplacian is a dense matrix, above it CSR
 
 
 def edge_array(edges) -> np.ndarray:
@@ -73,8 +72,11 @@ def second_order_consensus(
 
 
 class LaplacianOperator:
-    """L = D - A of one edge set as a matrix (dense for small N, CSR above), so the
-    consensus term is one product: sum_j a_ij (v_j - v_i) = -(L v)_i."""
+    """L = D - A of one edge set as a CSR matrix, so the consensus term is one product:
+    sum_j a_ij (v_j - v_i) = -(L v)_i. CSR at every size: its product is scipy's plain
+    loop over each row's entries in order, the same on every CPU (a dense matrix's product
+    goes through BLAS, whose kernels, chosen by CPU, round differently), and the compiled
+    kernels do the same loop."""
 
     def __init__(self, n: int, edges: np.ndarray):
         edges = edge_array(edges)
@@ -84,25 +86,17 @@ class LaplacianOperator:
         a.sum_duplicates()
         a.data[:] = 1.0  # an edge listed twice is still one link (0/1 adjacency)
         lap = sparse.diags(np.asarray(a.sum(axis=1)).ravel()) - a
-        self.matrix = lap.toarray() if n <= DENSE_MAX else lap.tocsr()
+        self.matrix = lap.tocsr()
 
     def action(self, values: np.ndarray) -> np.ndarray:
         """-(L values): (N, 2) -> (N, 2)."""
         return -(self.matrix @ values)
 
     def product(self, values: np.ndarray) -> np.ndarray:
-        """L values: (N, 2) -> (N, 2) (so c (-(L v)) = (L v) (-c), bit for bit).
-
-        CSR: the routine ``matrix @ values`` ends in (scipy's csr_matvecs into zeros),
-        called directly, without scipy's dispatch layers."""
+        """L values: (N, 2) -> (N, 2) (so c (-(L v)) = (L v) (-c), bit for bit): the
+        routine ``matrix @ values`` ends in (scipy's csr_matvecs into zeros), called
+        directly, without scipy's dispatch layers."""
         m = self.matrix
-        if isinstance(m, np.ndarray):
-            # np.dot and @ of two C-ordered float matrices are the same BLAS gemm call;
-            # np.dot has the shorter way there
-            if m.dtype == np.float64 and values.dtype == np.float64 and values.ndim == 2 \
-                    and m.flags.c_contiguous and values.flags.c_contiguous:
-                return np.dot(m, values)
-            return m @ values
         if _csr_matvecs is None or values.ndim != 2 or values.dtype != np.float64 \
                 or m.dtype != np.float64:
             return m @ values

@@ -30,9 +30,7 @@ from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
 from ..spatial import ObstacleIndex, ObstaclePairList, PairList
 from .. import compiled as _compiled
 
-_NO_INDEX = np.zeros(1, dtype=np.int64)  # placeholders of the kernel's unused arguments
-_NO_VALUE = np.zeros(1)
-_NO_ROWS = np.zeros((1, 2))
+_NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precomputed product
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 
@@ -235,7 +233,7 @@ class PaperProtocol:
             self._dprm = np.array([float(params.d0_min), float(params.k0)])
             self._cut2 = float(params.d_safe) * float(params.d_safe)  # the pair list's cut2
             self._scratch: dict[tuple, tuple] = {}  # the fused kernel's work arrays
-            self._csr: dict[int, tuple | None] = {}  # id(edges) -> L's CSR arrays (or None)
+            self._csr: dict[int, tuple] = {}  # id(edges) -> the kernels' consensus arguments
 
     def _reach_at(self, speed: float) -> float:
         """min(d0_min + k0 speed, cap): the reach of a UAV at this speed (no detection
@@ -470,20 +468,17 @@ class PaperProtocol:
                                    u_att, u_rep, u_pair, dv)
 
     def _consensus_input(self, x, edges):
-        """(L's CSR arrays, or the dense L's product (L (x - r)) for the kernels) and the
-        edges' endpoints; sets the kernels' CSR flag."""
-        lap, e0, e1 = self._edge_data(edges)
-        key = id(edges)
-        if key not in self._csr:  # L's CSR arrays, indices as int64 (the kernel's signature)
+        """L's CSR arrays (indices as int64, the kernel's signature), a placeholder for
+        the kernel's unused precomputed product, and the edges' endpoints, once per edge
+        set; sets the kernels' CSR flag."""
+        args = self._csr.get(id(edges))
+        if args is None:
+            lap, e0, e1 = self._edge_data(edges)
             m = lap.matrix
-            self._csr[key] = (None if isinstance(m, np.ndarray) else
-                              (m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data))
-        csr = self._csr[key]
-        if csr is None:  # dense L (small N): its BLAS product, as numpy's
-            self._flg[2] = 0
-            return _NO_INDEX, _NO_INDEX, _NO_VALUE, lap.product(x - self.offsets), e0, e1
+            args = self._csr[id(edges)] = (m.indptr.astype(np.int64), m.indices.astype(np.int64),
+                                           m.data, _NO_ROWS, e0, e1)
         self._flg[2] = 1
-        return csr + (_NO_ROWS, e0, e1)
+        return args
 
     def _fused_call(self, x, v, t) -> ControlOutput:
         """:meth:`__call__` with complete neighbour lists as one compiled kernel (speeds,
