@@ -382,9 +382,8 @@ class MetricsTracker:
         target = self.target
         if target is None:
             gd = math.nan
-        else:  # goal_distance(centre, target), inline
-            dx, dy = cx - self._target_xy[0], cy - self._target_xy[1]
-            gd = math.sqrt(dx * dx + dy * dy)
+        else:
+            gd = goal_distance((cx, cy), self._target_xy)
         sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
         if out is None:
             s_min = s_max = None
@@ -430,9 +429,7 @@ class MetricsTracker:
             self.t_leave = t
         self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
-            ax, ay = self._target_xy if target is not None else (0.0, 0.0)
-            dx, dy = cx - ax, cy - ay
-            rad = math.sqrt(dx * dx + dy * dy)
+            rad = goal_distance((cx, cy), self._target_xy if target is not None else (0.0, 0.0))
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)

@@ -132,8 +132,7 @@ class World:
             step(h)
 
         self._substep_fn = substep
-        self._work: dict[str, np.ndarray] = {}  # work arrays reused across steps (_scratch)
-        self._travel_work: dict[int, tuple] = {}  # substeps -> the audit's seg, travel, max
+        self._work: dict[int, tuple] = {}  # substeps -> work arrays reused (_step_arrays)
         # small swarms: the audit by the compiled brute force over every pair (its work
         # arrays: candidates, hits, counts, minima), else through the lists above
         m, pairs = len(self.obstacles), self.n * (self.n - 1) // 2
@@ -269,7 +268,7 @@ class World:
         self._step, self._time = step, time
         np.multiply(self._mass2, accel, out=self._force_n)
         start = self._last if self._last is not None else self.read()
-        path = self._scratch("path", (substeps + 1, self.n, 2))  # read by the audit only
+        path = self._step_arrays(substeps)[0]  # read by the audit only
         path[0] = start.positions
         events = self._events
         events.clear()
@@ -305,12 +304,15 @@ class World:
         self._last = None
         return self._settle(path, h)
 
-    def _scratch(self, name: str, shape: tuple) -> np.ndarray:
-        """A work array of one step, reused by the next (float64, uninitialised)."""
-        a = self._work.get(name)
-        if a is None or a.shape != shape:
-            a = self._work[name] = np.empty(shape)
-        return a
+    def _step_arrays(self, substeps: int) -> tuple:
+        """A control step's work arrays, reused by the next: the substep path (S + 1, N, 2),
+        the audit's segments (S, N, 2), travel (N,) and its maximum (1,)."""
+        w = self._work.get(substeps)
+        if w is None:
+            n = self.n
+            w = self._work[substeps] = (np.empty((substeps + 1, n, 2)),
+                                        np.empty((substeps, n, 2)), np.empty(n), np.empty(1))
+        return w
 
     def _closed_form_coefficients(self, m_max: int, h: float):
         """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays, then both
@@ -429,11 +431,7 @@ class World:
         p0 = path[0]
         S = len(path) - 1
         if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
-            work = self._travel_work.get(S)
-            if work is None:
-                work = self._travel_work[S] = (np.empty((S, self.n, 2)), np.empty(self.n),
-                                               np.empty(1))
-            seg, travel, tmax = work
+            _, seg, travel, tmax = self._step_arrays(S)
             self._kernels[1](path, seg, travel, tmax)
             travel_max = float(tmax[0])
         else:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..state import SwarmState
+from ..state import SwarmState, built
 from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array
 from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
@@ -79,17 +79,6 @@ class ControlOutput:
     all_obstacle_i: np.ndarray | None = None  # every UAV-obstacle pair's UAV and surface
     all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
     obstacle_room: float = math.inf  # all_obstacle_*: every pair with surf <= this
-
-
-_new = object.__new__
-
-
-def _control_output(**values) -> ControlOutput:
-    """ControlOutput(**values) for values of every field: the same frozen instance, built
-    without the dataclass __init__'s object.__setattr__ per field (it runs every step)."""
-    out = _new(ControlOutput)
-    out.__dict__.update(values)
-    return out
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
@@ -225,7 +214,7 @@ class PaperProtocol:
                 -float(params.kv), -float(params.k1), -float(params.epsilon), params.k3,
                 0.5 * params.epsilon, self.d0_cap if self.d0_cap != math.inf else 0.0,
             ], dtype=float)
-            self._flg = np.array([self.goals is not None, self._att_all, 0,
+            self._flg = np.array([self.goals is not None, self._att_all, 1,  # 1: L as CSR
                                   not self._d0_uncapped, params.gradients == "exact"],
                                  dtype=np.int64)
             self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
@@ -439,7 +428,8 @@ class PaperProtocol:
         """The step's ControlOutput: ``values`` and what the neighbour lists know."""
         d2 = self._uav_pairs.min_d2
         obst = self._obstacle_pairs
-        return _control_output(
+        return built(
+            ControlOutput,
             **values, pair_horizon=self.p.d_safe,
             min_pair_distance=None if d2 is None else math.sqrt(d2),
             all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
@@ -470,14 +460,13 @@ class PaperProtocol:
     def _consensus_input(self, x, edges):
         """L's CSR arrays (indices as int64, the kernel's signature), a placeholder for
         the kernel's unused precomputed product, and the edges' endpoints, once per edge
-        set; sets the kernels' CSR flag."""
+        set."""
         args = self._csr.get(id(edges))
         if args is None:
             lap, e0, e1 = self._edge_data(edges)
             m = lap.matrix
             args = self._csr[id(edges)] = (m.indptr.astype(np.int64), m.indices.astype(np.int64),
                                            m.data, _NO_ROWS, e0, e1)
-        self._flg[2] = 1
         return args
 
     def _fused_call(self, x, v, t) -> ControlOutput:
@@ -525,23 +514,19 @@ class PaperProtocol:
         s_min, s_max, energy, count = ext.tolist()
         # the ControlOutput of _kernel_output and _output (every field), built at once
         zero, d2 = self._zero_term, pairs.min_d2
-        out = _new(ControlOutput)
-        out.__dict__.update({
-            "u": u, "terms": {
+        return built(
+            ControlOutput, u=u, terms={
                 "consensus": cons, "attraction": att if self.goals is not None else zero,
                 "repulsion": rep if ko else zero, "escape": zero,
                 "collision": coll if kp else zero, "damping": damp},
-            "weight_on": weight_on if ko else self._no_weight, "d0": d0, "edges": edges,
-            "pair_i": pi[:kp], "pair_j": pj[:kp], "pair_d": pd[:kp], "energy": energy,
-            "escaping": self._not_escaping, "obstacle_i": oi[:ko], "obstacle_surf": osurf[:ko],
-            "obstacle_horizon": self._reach_at(s_min) if n else math.inf,
-            "pair_horizon": p.d_safe, "speeds": speeds, "weight_count": int(count),
-            "speed_min": s_min, "speed_max": s_max,
-            "min_pair_distance": None if d2 is None else math.sqrt(d2),
-            "all_obstacle_i": obst.all_i, "all_obstacle_surf": obst.all_surf,
-            "obstacle_room": obst.room,
-        })
-        return out
+            weight_on=weight_on if ko else self._no_weight, d0=d0, edges=edges,
+            pair_i=pi[:kp], pair_j=pj[:kp], pair_d=pd[:kp], energy=energy,
+            escaping=self._not_escaping, obstacle_i=oi[:ko], obstacle_surf=osurf[:ko],
+            obstacle_horizon=self._reach_at(s_min) if n else math.inf,
+            pair_horizon=p.d_safe, speeds=speeds, weight_count=int(count),
+            speed_min=s_min, speed_max=s_max,
+            min_pair_distance=None if d2 is None else math.sqrt(d2),
+            all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room)
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
