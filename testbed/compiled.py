@@ -24,7 +24,12 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   the split of the state read, and for small swarms the whole swept audit by brute force
   (the neighbour lists' criteria, the same pairs);
 - :func:`substeps_kernel`: the world's substep loop, Chipmunk's batch force write and
-  cpSpaceStep called by address (the same C calls in the same order; no arithmetic).
+  cpSpaceStep called by address (the same C calls in the same order; no arithmetic);
+- :func:`control_step_kernel`: for the paper protocol on a small swarm, a whole control
+  step of ``sim.simulate``'s loop in one call (``_control_step``: the complete step above,
+  eq. (14), the force write, the substeps, the closed-form path and the audit), its
+  constant arrays passed by address (``_control_packed``: a call's cost is mostly the
+  conversion of each array argument).
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
 +, -, *, /, sqrt, min/max, copysign, squares as products, no fused multiply-add (numba
@@ -500,13 +505,16 @@ def _pairwise_sum_py(a, n):
 _pairwise_sum = _pairwise_sum_py  # compiled (a call, not inlined) by _compile
 
 
-def _paper_complete_step(x, v, dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals,
-                         att_mask, ptr, idx, val, cons_in, e0, e1, v0, prm, flg,
-                         speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel, odist, ores,
-                         pi, pj, pd, prel, pres,
-                         cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
-                         dv):
-    """The paper protocol's whole step with complete neighbour lists (small swarms): the
+def _paper_complete_step(x, v, v0,
+                         speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp,
+                         u, weight_on,
+                         dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals, att_mask,
+                         ptr, idx, val, cons_in, e0, e1, prm, flg,
+                         reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep,
+                         u_pair, dv):
+    """The paper protocol's whole step with complete neighbour lists (small swarms), its
+    arguments in three groups: the state, the outputs (fresh each step), the constants
+    and work arrays: the
     speeds, d0 = d0_min + k0 s (dprm = [d0_min, k0]) and the reach min(d0, cap), the
     speeds' extremes ext = [min, max] (nan-propagating, as numpy's reductions), then
     :func:`_obstacle_eval` (reach) and :func:`_pair_eval` (cut2) on every pair, then
@@ -786,19 +794,209 @@ def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, m
         acc[i, 1] = (vel[i, 1] - vy) / dt
 
 
+# ---------------------------------------------------------------- one control step
+_paper_complete_i = _admissible_i = _substeps_i = _path_i = _travel_i = _audit_i = None
+
+
+def _control_step(x, v, v0,
+                  speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u,
+                  weight_on, vel, acc, hc, sc,
+                  dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals, att_mask,
+                  ptr, idx, val, cons_in, e0, e1, prm, flg,
+                  reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep, u_pair,
+                  dv,
+                  dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
+                  mass2, force, calls, num, h, n_sub, flag, path, mh, c2, seg, travel, tmax,
+                  radii, centers, oradii, r_max, ci, ck, cj, hits, depth, res, mins):
+    """One control step of the simulation loop for the paper protocol on a small swarm,
+    in one call, as the loop's parts do it one after the other: the protocol
+    (:func:`_paper_complete_step`), the finiteness of the state and of u (when either is
+    not finite, returns -1 here), eq. (14) (:func:`_admissible_step`), the force
+    ``mass2 * acc`` into the engine's force buffer, the substeps (:func:`_substeps_step`,
+    stopping after the first substep with a callback record) and, if no callback ran,
+    World.advance's closed-form path, the audit's travel and the brute-force audit
+    (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`). Returns the index of
+    the next substep to run (n_sub when every substep ran)."""
+    _paper_complete_i(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep,
+                      coll, damp, u, weight_on, dprm, oci, ock, occ, ocr, pci, pcj, cut2,
+                      offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, prm, flg,
+                      reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep,
+                      u_pair, dv)
+    n = x.shape[0]
+    for i in range(n):
+        for c in range(2):
+            if not (math.isfinite(u[i, c]) and math.isfinite(x[i, c])
+                    and math.isfinite(v[i, c])):
+                return -1
+    _admissible_i(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
+                  vel, acc, hc, sc)
+    for i in range(n):
+        for c in range(2):
+            force[i, c] = mass2[i, c] * acc[i, c]
+            path[0, i, c] = x[i, c]
+    flag[1] = 0
+    s0 = _substeps_i(calls, num, h, 0, n_sub, flag, True)
+    if flag[1] != 0:
+        return s0
+    _path_i(x, v, acc, mh, c2, path, n_sub)
+    _travel_i(path, seg, travel, tmax)
+    _audit_i(path, seg, travel, radii, centers, oradii, 2.0 * r_max + 2.0 * tmax[0], ci, ck,
+             cj, hits, depth, res, mins)
+    return n_sub
+
+
+def _control_packed(x, v, v0, fb, ib, bb, pk, cut2, dt, h, n_sub, r_max):
+    """:func:`_control_step` with 12 arguments instead of 87 (each array argument costs
+    its conversion on every call): the outputs in three fresh blocks laid out as
+    :func:`step_blocks` says (float, int, bool), the 60 constant and work arrays by
+    address (pk, :func:`pack_arrays`)."""
+    n, po, pp = x.shape[0], pk[4 * 1 + 1], pk[4 * 5 + 1]  # UAVs, oci's and pci's lengths
+    o = 2 * n + 2 * po + pp
+    f2 = fb[o : o + 16 * n].reshape((8, n, 2))
+    b2 = bb.reshape((3, n))
+    return _control_step_i(
+        x, v, v0, fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po],
+        fb[2 * n + po : 2 * n + 2 * po], ib[po : po + pp], ib[po + pp : po + 2 * pp],
+        fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3], f2[4], f2[5], b2[0], f2[6], f2[7],
+        b2[1], b2[2],
+        _vf1(pk, 0), _vi1(pk, 1), _vi1(pk, 2), _vf2(pk, 3), _vf1(pk, 4), _vi1(pk, 5),
+        _vi1(pk, 6), cut2, _vf2(pk, 7), _vf2(pk, 8), _vb1(pk, 9), _vi1(pk, 10), _vi1(pk, 11),
+        _vf1(pk, 12), _vf2(pk, 13), _vi1(pk, 14), _vi1(pk, 15), _vf1(pk, 16), _vi1(pk, 17),
+        _vf1(pk, 18), _vf1(pk, 19), _vi1(pk, 20), _vf2(pk, 21), _vf1(pk, 22), _vf1(pk, 23),
+        _vf2(pk, 24), _vf1(pk, 25), _vf1(pk, 26), _vf1(pk, 27), _vf1(pk, 28), _vf1(pk, 29),
+        _vf2(pk, 30), dt, _vf1(pk, 31), _vf1(pk, 32), _vi1(pk, 33), _vf1(pk, 34), _vf1(pk, 35),
+        _vf1(pk, 36), _vf1(pk, 37), _vf1(pk, 38), _vf2(pk, 39), _vf2(pk, 40), _vi1(pk, 41),
+        _vj1(pk, 42), h, n_sub, _vi1(pk, 43), _vf3(pk, 44), _vf1(pk, 45), _vf1(pk, 46),
+        _vf3(pk, 47), _vf1(pk, 48), _vf1(pk, 49), _vf1(pk, 50), _vf2(pk, 51), _vf1(pk, 52),
+        r_max, _vi1(pk, 53), _vi1(pk, 54), _vi1(pk, 55), _vi2(pk, 56), _vf2(pk, 57),
+        _vi1(pk, 58), _vf1(pk, 59))
+
+
+def step_blocks(n: int, po: int, pp: int):
+    """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
+    UAV pairs, and their parts as _control_step's outputs: (fb, ib, bb), (speeds, d0,
+    surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u, weight_on), (vel, acc,
+    heading_clamped, speed_clamped)."""
+    o = 2 * n + 2 * po + pp
+    fb, ib, bb = np.empty(o + 16 * n), np.empty(po + 2 * pp, dtype=np.int64), \
+        np.empty(3 * n, dtype=bool)
+    f2, b2 = fb[o:].reshape(8, n, 2), bb.reshape(3, n)
+    return (fb, ib, bb), (
+        fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po], fb[2 * n + po : 2 * n + 2 * po],
+        ib[po : po + pp], ib[po + pp :], fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3],
+        f2[4], f2[5], b2[0]), (f2[6], f2[7], b2[1], b2[2])
+
+
+# _control_packed's constants, in order (the array arguments of _control_step after its
+# outputs): their element types and dimensions, checked by pack_arrays
+_PACKED = None
+
+
+def pack_arrays(arrays) -> np.ndarray:
+    """[address, dim 0, dim 1, dim 2] (int64) of each array for :func:`_control_packed`,
+    flat: every array C-contiguous with the element type and dimensions of its argument
+    (a ValueError otherwise). The caller keeps the arrays alive while it uses the pack."""
+    spec = _PACKED
+    if len(arrays) != len(spec):
+        raise ValueError(f"{len(arrays)} arrays for {len(spec)} arguments")
+    dtypes = {"f": np.float64, "i": np.int64, "j": np.int32, "b": np.bool_}
+    out = np.zeros((len(spec), 4), dtype=np.int64)
+    for j, (a, sp) in enumerate(zip(arrays, spec)):
+        if not (isinstance(a, np.ndarray) and a.dtype == dtypes[sp[1]] and a.ndim == int(sp[2])
+                and a.flags.c_contiguous and (sp[0] == "r" or a.flags.writeable)):
+            raise ValueError(f"argument {j} is not a C-contiguous {sp} array")
+        out[j, 0] = a.__array_interface__["data"][0]
+        out[j, 1 : 1 + a.ndim] = a.shape
+    return out.reshape(-1)
+
+
+def pack_constants(values) -> tuple[np.ndarray, tuple]:
+    """_control_step's 65 constant and work arguments after its outputs, in order, as
+    :func:`_control_packed` takes them: (the arrays' pack, :func:`pack_arrays`; the 5
+    scalars)."""
+    if len(values) != len(_CONSTANTS):
+        raise ValueError(f"{len(values)} values for {len(_CONSTANTS)} arguments")
+    arrays = [a for a, sp in zip(values, _CONSTANTS) if sp not in ("f", "i")]
+    scalars = tuple(float(a) if sp == "f" else int(a) for a, sp in zip(values, _CONSTANTS)
+                    if sp in ("f", "i"))
+    return pack_arrays(arrays), scalars
+
+
+_carray = _ptr_f8 = _ptr_i8 = _ptr_i4 = _ptr_b1 = None  # made by _pointer_helpers
+
+
+def _vf1_py(pk, j):
+    return _carray(_ptr_f8(pk[4 * j]), (pk[4 * j + 1],))
+
+
+def _vf2_py(pk, j):
+    return _carray(_ptr_f8(pk[4 * j]), (pk[4 * j + 1], pk[4 * j + 2]))
+
+
+def _vf3_py(pk, j):
+    return _carray(_ptr_f8(pk[4 * j]), (pk[4 * j + 1], pk[4 * j + 2], pk[4 * j + 3]))
+
+
+def _vi1_py(pk, j):
+    return _carray(_ptr_i8(pk[4 * j]), (pk[4 * j + 1],))
+
+
+def _vi2_py(pk, j):
+    return _carray(_ptr_i8(pk[4 * j]), (pk[4 * j + 1], pk[4 * j + 2]))
+
+
+def _vj1_py(pk, j):
+    return _carray(_ptr_i4(pk[4 * j]), (pk[4 * j + 1],))
+
+
+def _vb1_py(pk, j):
+    return _carray(_ptr_b1(pk[4 * j]), (pk[4 * j + 1],))
+
+
+_vf1, _vf2, _vf3, _vi1, _vi2, _vj1, _vb1 = (_vf1_py, _vf2_py, _vf3_py, _vi1_py, _vi2_py,
+                                              _vj1_py, _vb1_py)
+_control_step_i = None
+
+
+def _pointer_helpers(nb) -> None:
+    """The packed arrays' views (an int64 address made a typed pointer, then numba.carray),
+    compiled once."""
+    g = globals()
+    if g["_carray"] is not None:
+        return
+    t = nb.types
+
+    def pointer(elem):
+        ptr_t = t.CPointer(elem)
+
+        @nb.extending.intrinsic
+        def make(typingctx, addr):
+            def codegen(context, builder, signature, args):
+                return builder.inttoptr(args[0], context.get_value_type(ptr_t))
+            return ptr_t(t.int64), codegen
+        return make
+
+    g["_carray"] = nb.carray
+    g["_ptr_f8"], g["_ptr_i8"], g["_ptr_i4"], g["_ptr_b1"] = (
+        pointer(t.float64), pointer(t.int64), pointer(t.int32), pointer(t.boolean))
+    for name in ("_vf1", "_vf2", "_vf3", "_vi1", "_vi2", "_vj1", "_vb1"):
+        g[name] = nb.njit(inline="always", cache=True)(g[name + "_py"])
+
+
 # argument types of each kernel, in order: r (read) or w (written), then the array's
-# element type and dimensions ("f2": float64 2-D, "i1": int64 1-D, "b1": bool 1-D), or "f"
-# / "i" for a float / int scalar. One signature, compiled once: read arrays are typed read-only with
-# any layout, which every array converts to (no new compilation for a read-only or strided
-# argument).
+# element type and dimensions ("f2": float64 2-D, "i1": int64 1-D, "j1": int32 1-D, "b1":
+# bool 1-D), or "f" / "i" for a float / int scalar. One signature, compiled once: read
+# arrays are typed read-only with any layout, which every array converts to (no new
+# compilation for a read-only or strided argument).
 _SIGNATURES = {
     "_paper_step": (
         "rf2 rf2 rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf1 ri1 rf1 rf2 rf1 ri1 ri1 rf1 rf2 rf2 "
         "rf1 ri1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
     "_paper_complete_step": (
-        "rf2 rf2 rf1 ri1 ri1 rf2 rf1 ri1 ri1 f rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf2 rf1 ri1 "
-        "wf1 wf1 wf1 wf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1 wi1 wi1 wf1 wf2 wf1 "
-        "wf2 wf2 wf2 wf2 wf2 wf2 wb1 wf1 wf1 wf1 wf1 wf2"),
+        "rf2 rf2 rf2 "  # x, v, v0
+        "wf1 wf1 wf1 wi1 wf1 wi1 wi1 wf1 wf2 wf2 wf2 wf2 wf2 wf2 wb1 "  # speeds .. weight_on
+        "rf1 ri1 ri1 rf2 rf1 ri1 ri1 f rf2 rf2 rb1 ri1 ri1 rf1 rf2 ri1 ri1 rf1 ri1 "  # dprm .. flg
+        "wf1 wf1 wi1 wf2 wf1 wf1 wf2 wf1 wf1 wf1 wf1 wf1 wf2"),  # reach .. dv
     "_admissible_step": "rf2 rf2 f rf1 rf1 ri1 rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
     "_pair_eval": "rf2 ri1 ri1 f wi1 wi1 wf1 wf2 wf1",
@@ -808,11 +1006,22 @@ _SIGNATURES = {
     "_split_step": "rf2 wf2 wf2",
     "_audit_step": "rf3 rf3 rf1 rf1 rf2 rf1 f wi1 wi1 wi1 wi2 wf2 wi1 wf1",
 }
+# _control_step's: the protocol's state and outputs, eq. (14)'s outputs, then the constant
+# and work arguments (_CONSTANTS): the protocol's, eq. (14)'s, the world's
+_p, _a = _SIGNATURES["_paper_complete_step"].split(), _SIGNATURES["_admissible_step"].split()
+_CONSTANTS = tuple(_p[18:] + _a[2:11] + [
+    "rf2", "wf2", "ri1", "wj1", "f", "i", "wi1", "wf3", "rf1", "rf1", "wf3", "wf1", "wf1", "rf1",
+    "rf2", "rf1", "f", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1"])
+_SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + list(_CONSTANTS))
+_PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
+_SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 ri1 f f f i f"
+del _p, _a
 
 
-def _signature(nb, spec: str):
+
+def _signature(nb, spec: str, ret=None):
     t = nb.types
-    elem = {"f": t.float64, "i": t.int64, "b": t.boolean}
+    elem = {"f": t.float64, "i": t.int64, "j": t.int32, "b": t.boolean}
     args = []
     for a in spec.split():
         if a == "f":
@@ -822,7 +1031,7 @@ def _signature(nb, spec: str):
         else:
             read = a[0] == "r"
             args.append(t.Array(elem[a[1]], int(a[2]), "A" if read else "C", readonly=read))
-    return t.void(*args)
+    return (t.void if ret is None else ret)(*args)
 
 
 def _compile_helpers(nb) -> None:
@@ -847,6 +1056,19 @@ def _compile(name: str):
     if name == "_paper_complete_step":  # its parts: the kernels with their signatures
         for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
             g[inner + "_i"] = _compile(inner)
+    if name == "_control_packed":
+        _pointer_helpers(nb)
+        g["_control_step_i"] = _compile("_control_step")
+        return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
+    if name == "_control_step":
+        g["_paper_complete_i"] = _compile("_paper_complete_step")
+        g["_admissible_i"] = _compile("_admissible_step")
+        g["_substeps_i"] = substeps_kernel()
+        g["_path_i"], g["_travel_i"], g["_audit_i"] = (
+            _compile("_path_step"), _compile("_travel_step"), _compile("_audit_step"))
+        sig = _signature(nb, _SIGNATURES[name], nb.types.int64)
+        return nb.njit(sig, cache=True)(g[name])  # not nogil:
+        # the substeps run the world's Python callbacks
     return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
 
 
@@ -904,6 +1126,11 @@ def world_kernels():
     :func:`_audit_step`)."""
     return (_compile("_path_step"), _compile("_travel_step"), _compile("_split_step"),
             _compile("_audit_step"))
+
+
+def control_step_kernel():
+    """The compiled :func:`_control_packed` (compiled on first use, then cached on disk)."""
+    return _compile("_control_packed")
 
 
 def admissible_kernel():

@@ -148,6 +148,12 @@ def _step_constants(lim: DynamicLimits, dt: float):
     return c
 
 
+def kernel_constants(lim: DynamicLimits, dt: float) -> tuple:
+    """eq. (14)'s constant arguments of its compiled form (``compiled._admissible_step``'s
+    after v and u, before the outputs) for one (limits, dt), once."""
+    return _kernel_args(lim, dt)[1:]
+
+
 def _kernel_args(lim: DynamicLimits, dt: float) -> tuple:
     """(the compiled eq. (14), then its constant arguments) of one (limits, dt), once."""
     c = lim._cache.get(("kernel", dt))

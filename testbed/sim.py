@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .limits import DynamicLimits, admissible
+from . import compiled as _compiled
+from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
@@ -193,6 +194,11 @@ def simulate(
         recorder.begin(scenario)
         for w in warnings:
             recorder.log_warning(w, 0, 0.0)
+    # the paper protocol on a small swarm: each control step but the last as one compiled
+    # kernel (the same values as the parts below). Not with stage_times, which times the parts.
+    fused = None
+    if hasattr(ctrl, "step_kernel_args") and stage_times is None and _compiled.use(compiled):
+        fused = _FusedStep.make(ctrl, world, lim, dt, S)
 
     count = np.count_nonzero
     recorded = operator.itemgetter(*RECORDED_SCALARS)
@@ -211,8 +217,13 @@ def simulate(
                 raise RunInterrupted(stop.signum)
             t = k * dt
             state = world.read()
-            out = ctrl(state, t)
-            finite = all_finite(out.u) and world.state_finite()
+            step = None if fused is None or k == K else fused(state, k, t)
+            if step is None:
+                out = ctrl(state, t)
+                finite = all_finite(out.u) and world.state_finite()
+            else:  # the protocol, eq. (14) and the engine's substeps have run
+                out, fused_adm, s0 = step
+                finite = s0 >= 0
             edges, d0 = out.edges, out.d0
             # what broke V's assumptions over the transition (k-1 -> k): see metrics
             flags = {
@@ -223,8 +234,9 @@ def simulate(
                 "contact": int(bool(began) or world.open_contacts > 0),
             }
             if k < K and finite:
-                adm = limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
-                            getattr(out, "speed_min", None))
+                adm = fused_adm if step is not None else \
+                    limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
+                          getattr(out, "speed_min", None))
                 flags["heading_clamped"] = int(count(adm.heading_clamped))
                 flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
@@ -248,7 +260,10 @@ def simulate(
             if k == K:
                 completed = True
                 break
-            began = world.advance(adm.accel, dt, S, k, t)
+            if step is None:
+                began = world.advance(adm.accel, dt, S, k, t)
+            else:  # the rest of the step (from a callback's substep on) and the ledger
+                began = world.end_step(s0, state.positions, state.velocities, adm.accel, dt, S)
             prev = (out, adm.accel)
             if progress is not None and k % progress_every == 0:
                 progress(k, K)
@@ -295,6 +310,45 @@ def simulate(
         positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
         series=tracker.series_arrays() if keep_series else {}, warnings=tuple(warnings),
     )
+
+
+class _FusedStep:
+    """A control step of the paper protocol on a small swarm as one compiled kernel
+    (``compiled._control_packed``: the protocol, eq. (14), the force write, the engine's
+    substeps up to the first callback record, the closed-form path and the audit), the
+    same values as the loop's parts. ``step(state, k, t)`` runs control step k from
+    ``state`` (the world's last read) and returns (ControlOutput, Admissible or None when
+    the state or u is not finite, the next substep for ``World.end_step``), or None when
+    the protocol cannot take this step in the kernel (then the parts run it)."""
+
+    @classmethod
+    def make(cls, ctrl, world, lim, dt: float, substeps: int) -> _FusedStep | None:
+        """The step for this run, or None when the world cannot take it."""
+        w = world.step_kernel_args(dt, substeps)
+        if w is None:
+            return None
+        self = cls()
+        self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
+        self.rest = kernel_constants(lim, dt) + w
+        self.n, self.const, self.pack = world.n, None, None
+        return self
+
+    def __call__(self, state, k: int, t: float):
+        parts = self.ctrl.step_kernel_args(state, t)
+        if parts is None:
+            return None
+        v0, const = parts
+        if const is not self.const:  # packed again when the protocol's constants change
+            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
+            self.sizes = (self.n, len(const[2]), len(const[3]))
+        blocks, outs, (vel, acc, hc, sc) = _compiled.step_blocks(*self.sizes)
+        self.world.begin_step(k, t)
+        pk, scalars = self.pack
+        s0 = self.kernel(state.positions, state.velocities, v0, *blocks, pk, *scalars)
+        out = self.ctrl.step_output(const, outs)
+        adm = built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
+                    speed_clamped=sc) if s0 >= 0 else None
+        return out, adm, s0
 
 
 # the parts of a control step that ``simulate(stage_times=...)`` times, and what each is

@@ -270,18 +270,23 @@ class World:
         start = self._last if self._last is not None else self.read()
         path = self._step_arrays(substeps)[0]  # read by the audit only
         path[0] = start.positions
-        events = self._events
-        events.clear()
-        flag = self._flag
-        flag[1] = 0
-        first_event = substeps  # substeps before it follow the closed form
+        self._events.clear()
+        self._flag[1] = 0
         s0 = 0
         if self._engine is not None:  # compiled: up to the first substep with a record
             kernel, calls, num, _ = self._engine
-            s0 = kernel(calls, num, h, 0, substeps, flag, True)
-            if flag[1]:
-                first_event = s0 - 1
-                self._read_positions(path[s0])
+            s0 = kernel(calls, num, h, 0, substeps, self._flag, True)
+        return self._complete(start.positions, start.velocities, accel, path, s0, substeps, h)
+
+    def _complete(self, x0, v0, accel, path, s0: int, substeps: int, h: float):
+        """The rest of a control step whose substeps before s0 ran (the compiled loop's
+        hand-over): the substeps from s0 on, the closed-form path up to the first substep
+        with a record, the ledger and the audit (:meth:`_settle`)."""
+        flag, events = self._flag, self._events
+        first_event = substeps  # substeps before it follow the closed form
+        if flag[1]:  # the compiled loop stopped after the substep with the first record
+            first_event = s0 - 1
+            self._read_positions(path[s0])
         substep = self._substep_fn
         for s in range(s0, substeps):
             flag[0] = s
@@ -294,15 +299,56 @@ class World:
             # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
             mh, c2, mh_flat, c2_flat = self._closed_form_coefficients(first_event, h)
             if self._kernels is not None:
-                self._kernels[0](start.positions, start.velocities, accel, mh_flat, c2_flat,
-                                 path, first_event)
+                self._kernels[0](x0, v0, accel, mh_flat, c2_flat, path, first_event)
             else:
                 out = path[1 : first_event + 1]
-                np.multiply(mh, start.velocities, out=out)
-                np.add(start.positions, out, out=out)
+                np.multiply(mh, v0, out=out)
+                np.add(x0, out, out=out)
                 out += c2 * accel
         self._last = None
         return self._settle(path, h)
+
+    # ------------------------------------------------------------------ one fused step
+    def step_kernel_args(self, dt: float, substeps: int) -> tuple | None:
+        """The world's arguments of ``compiled._control_step`` (its part of a control step:
+        the force write, the substeps, the closed-form path, the travel and the audit) for
+        this (dt, substeps), once; None when the world has no compiled substep loop or
+        audits through its lists (more pairs than AUDIT_BRUTE_MAX)."""
+        if self._engine is None or self._audit_work is None:
+            return None
+        key = ("step", dt, substeps)
+        args = self._work.get(key)
+        if args is None:
+            ci, ck, cj, hits, depth, res, mins = self._audit_work
+            if len(hits) < substeps * len(ci):
+                hits = np.empty((substeps * len(ci), 3), dtype=np.int64)
+                depth = np.empty((substeps * len(ci), 3))
+                self._audit_work = (ci, ck, cj, hits, depth, res, mins)
+            _, calls, num, _ = self._engine
+            path, seg, travel, tmax = self._step_arrays(substeps)
+            _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
+            args = self._work[key] = (
+                self._mass2, self._force_n, calls, num, dt / substeps, substeps, self._flag,
+                path, mh, c2, seg, travel, tmax, self.radii, self.obstacles.centers,
+                self.obstacles.radii, self._r_max, ci, ck, cj, hits, depth, res, mins)
+        return args
+
+    def begin_step(self, step: int, time: float) -> None:
+        """Before ``compiled._control_step`` runs control step ``step`` (start ``time``)."""
+        self._step, self._time = step, time
+        self._events.clear()
+
+    def end_step(self, s0: int, x0, v0, accel, dt: float, substeps: int) -> list[ContactEvent]:
+        """After ``compiled._control_step`` ran control step :meth:`begin_step` from the
+        state (x0, v0) with ``accel`` up to substep s0: what :meth:`advance` does after its
+        compiled loop (the rest of the substeps when a callback ran, else the audit's
+        results). Returns the contact episodes that began."""
+        path, _, _, tmax = self._step_arrays(substeps)
+        if self._flag[1]:
+            return self._complete(x0, v0, accel, path, s0, substeps, dt / substeps)
+        self._last = None
+        self._moved(float(tmax[0]), substeps)
+        return self._merge(self._audit_records(), dt / substeps)
 
     def _step_arrays(self, substeps: int) -> tuple:
         """A control step's work arrays, reused by the next: the substep path (S + 1, N, 2),
@@ -352,7 +398,10 @@ class World:
         contact under the engine's position correction, and that is one contact. Returns
         the episodes that began in this control step.
         """
-        swept = self._audit(path)
+        return self._merge(self._audit(path), h)
+
+    def _merge(self, swept: list[tuple], h: float) -> list[ContactEvent]:
+        """:meth:`_settle`'s merge of the engine's records and the audit's."""
         if not self._events and not swept:
             return []
         by_sub: dict[int, list] = {}
@@ -438,13 +487,10 @@ class World:
             seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
             travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
             travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
-        motion = self._motion  # bound on the motion since the previous audit
-        # next audit: this step's path plus the round-off between the closed form and the
-        # engine's own integration (ulps of the coordinates per substep)
-        self._scale += travel_max
-        self._motion = travel_max + 1e-6 + 1e-12 * S * self._scale
+        motion = self._moved(travel_max, S)  # bound on the motion since the previous audit
         if self._audit_work is not None:  # small swarm: every pair, compiled
-            return self._audit_compiled(path, seg, travel, travel_max)
+            self._audit_compiled(path, seg, travel, travel_max)
+            return self._audit_records()
         # UAV-obstacle: segment against disc of radius R + r
         if len(self.obstacles):
             i, k, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
@@ -477,10 +523,19 @@ class World:
                                 (tuple(map(float, mid)), float(-gap[s, p]))))
         return out
 
-    def _audit_compiled(self, path, seg, travel, travel_max) -> list[tuple]:
+    def _moved(self, travel_max: float, substeps: int) -> float | None:
+        """Note a control step's largest travel for the next audit's lists: its path plus
+        the round-off between the closed form and the engine's own integration (ulps of the
+        coordinates per substep). Returns the bound noted for this audit."""
+        motion = self._motion
+        self._scale += travel_max
+        self._motion = travel_max + 1e-6 + 1e-12 * substeps * self._scale
+        return motion
+
+    def _audit_compiled(self, path, seg, travel, travel_max) -> None:
         """:meth:`_audit`'s pairs and segment distances by the compiled brute force
         (``compiled._audit_step``): the pairs the lists give (their criteria, their order),
-        the same distances, minima and records."""
+        the same distances, minima and records (:meth:`_audit_records`)."""
         ci, ck, cj, hits, depth, res, mins = self._audit_work
         S = len(seg)
         if len(hits) < S * len(ci):
@@ -489,6 +544,10 @@ class World:
         reach = 2.0 * self._r_max + 2.0 * travel_max
         self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
                          self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
+
+    def _audit_records(self) -> list[tuple]:
+        """The compiled audit's results (its work arrays): the minima noted, the records."""
+        _, _, _, hits, depth, res, mins = self._audit_work
         po, pp, ho, hp = res.tolist()
         if po:
             self.min_swept_clearance = min(self.min_swept_clearance, float(mins[0]))

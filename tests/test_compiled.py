@@ -426,3 +426,97 @@ def test_compiled_audit_matches_the_lists(n, m, subs, seed):
         v += rng.normal(0.0, 0.5, (n, 2))
         v -= 0.02 * (x - (6.0 if m else 1.5))  # stay around the obstacles (each other)
     assert hits > 0  # the trajectory does touch: records were compared
+
+
+# ----------------------------------------------------------------- the compiled control step
+def _scenario_with(name: str, sets: list[str], **extra):
+    d = load_scenario(f"scenarios/{name}.toml", sets).to_dict()
+    for key, value in extra.items():
+        section, _, field = key.partition("__")
+        d[section][field] = value
+    return parse_scenario(d)
+
+
+# (scenario, overrides, extra fields, simulate's options): each takes another branch of
+# sim._FusedStep and World.end_step
+FUSED_RUNS = {
+    "engine contacts (hand-back mid-step)": ("case2", ["protocol.k2=0", "protocol.k4=0",
+                                                       "duration=40"], {}, {}),
+    "swept-only contacts": ("case2", ["protocol.k2=0", "protocol.k4=0", "substeps=1",
+                                      "dt=0.1", "duration=60"], {}, {}),
+    "no contact response": ("case2", ["protocol.k2=0", "duration=30"], {}, {"respond": False}),
+    "topology switch, rotating v0": ("case2", ["duration=40"], {
+        "topology__switch": [{"at": 10.0, "edges": [[0, 1], [1, 2], [2, 3], [3, 4]]},
+                             {"at": 20.0, "edges": [[0, 1], [0, 2], [0, 3], [0, 4]]}],
+        "protocol__v0": {"speed": 3.0, "period": 40.0}}, {}),
+    "20 UAVs, obstacles": ("ring20", ["duration=20"], {}, {}),
+    "state blow-up": ("case2", ["uav.mass=1.5e305", "duration=10"], {}, {}),
+}
+
+
+@pytest.mark.parametrize("case", list(FUSED_RUNS))
+def test_compiled_control_step_gives_the_parts_results(case, monkeypatch):
+    # sim._FusedStep (protocol, eq. (14), substeps, path and audit in one kernel) against
+    # the same run through the loop's parts, compiled (stage_times turns the fusion off)
+    # and numpy: every sample, series value, contact and summary value the same
+    import testbed.sim as sim_mod
+
+    name, sets, extra, opts = FUSED_RUNS[case]
+    sc = _scenario_with(name, sets, **extra)
+    ran = []
+    call = sim_mod._FusedStep.__call__
+
+    def counted(self, state, k, t):
+        res = call(self, state, k, t)
+        ran.append(res is not None)
+        return res
+
+    monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
+    fused = simulate(sc, **opts)
+    assert len(ran) >= fused.summary["steps"] - 1 and sum(ran) >= len(ran) - 1, \
+        "the compiled step must run every control step but the first"
+    ran.clear()
+    runs = [simulate(sc, stage_times={}, **opts), simulate(sc, compiled=False, **opts)]
+    assert not ran
+    strip = set(sim_mod.TIMING_KEYS)
+    want = {k: v for k, v in fused.summary.items() if k not in strip}
+    for other in runs:
+        assert {k: v for k, v in other.summary.items() if k not in strip} == want
+        assert other.ledger == fused.ledger
+        np.testing.assert_array_equal(other.positions, fused.positions)
+        np.testing.assert_array_equal(other.velocities, fused.velocities)
+        for key, series in fused.series.items():
+            np.testing.assert_array_equal(other.series[key], series, err_msg=key)
+    if "contacts" in case:
+        assert fused.ledger, "the negative control must touch"
+        if case.startswith("swept"):
+            assert any(e.source == "swept" for e in fused.ledger)
+        else:
+            assert all(e.source == "engine" for e in fused.ledger)
+    if case == "state blow-up":
+        assert not fused.completed and "non-finite" in fused.failure
+
+
+def test_pack_arrays_takes_only_the_arguments_types():
+    spec = compiled._PACKED
+    good = []
+    for sp in spec:
+        dtype = {"f": float, "i": np.int64, "j": np.int32, "b": bool}[sp[1]]
+        good.append(np.zeros((3,) * int(sp[2]), dtype=dtype))
+    pk = compiled.pack_arrays(good)
+    assert pk.shape == (4 * len(spec),) and (pk[0::4] != 0).all()
+    assert pk[1] == 3 and (pk[2] == 3) == (int(spec[0][2]) > 1)
+    for j, bad in ((0, lambda a: a.astype(np.float32)), (1, lambda a: a.astype(np.int32)),
+                   (3, lambda a: np.zeros((3, 4))[:, ::2]), (3, lambda a: a[None])):
+        arrays = list(good)
+        arrays[j] = bad(good[j])
+        with pytest.raises(ValueError, match=f"argument {j} "):
+            compiled.pack_arrays(arrays)
+    ro = list(good)
+    w = spec.index("wf1")
+    ro[w] = good[w].copy()
+    ro[w].flags.writeable = False
+    with pytest.raises(ValueError, match=f"argument {w} "):
+        compiled.pack_arrays(ro)
+    with pytest.raises(ValueError, match="arrays for"):
+        compiled.pack_arrays(good[:-1])

@@ -201,6 +201,11 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
                 raise RunInterrupted(signal.SIGTERM)
             return super().advance(accel, dt, substeps, step, time)
 
+        def end_step(self, s0, x0, v0, accel, dt, substeps):  # the compiled step's rest
+            if where == "advance" and self._step == k:
+                raise RunInterrupted(signal.SIGTERM)
+            return super().end_step(s0, x0, v0, accel, dt, substeps)
+
     class Tracker(sim_mod.MetricsTracker):
         def observe(self, kk, *args, **kw):
             if where == "observe_start" and kk == k:

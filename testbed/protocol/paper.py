@@ -221,7 +221,7 @@ class PaperProtocol:
             # small swarms (complete neighbour lists): the whole step as one kernel
             self._dprm = np.array([float(params.d0_min), float(params.k0)])
             self._cut2 = float(params.d_safe) * float(params.d_safe)  # the pair list's cut2
-            self._scratch: dict[tuple, tuple] = {}  # the fused kernel's work arrays
+            self._step_const = None  # the fused kernel's constants (_fused_args)
             self._csr: dict[int, tuple] = {}  # id(edges) -> the kernels' consensus arguments
 
     def _reach_at(self, speed: float) -> float:
@@ -473,39 +473,60 @@ class PaperProtocol:
         """:meth:`__call__` with complete neighbour lists as one compiled kernel (speeds,
         d0, both lists' evaluation and the law: ``compiled._paper_complete_step``); the
         same values, bit for bit, and the lists left as their own call leaves them."""
-        p, n = self.p, self.n
+        v0, const = self._fused_args(x, t)
+        outs = _compiled.step_blocks(self.n, len(const[2]), len(const[3]))[1]
+        self._fused(x, v, v0, *outs, *const[0])
+        return self.step_output(const, outs)
+
+    def step_kernel_args(self, state: SwarmState, t: float):
+        """What a compiled kernel of the whole control step (``compiled._control_step``)
+        needs from the protocol at this state and time: (v0, the constants: the
+        protocol's constant and work arguments of ``compiled._paper_complete_step``
+        after its outputs, then the edges and the lists' candidates they were made for,
+        then the work arrays read back). The kernel's outputs become the ControlOutput by
+        :meth:`step_output`. None when :meth:`__call__` would not take its fused path
+        (compiled forms off, options the kernel does not cover, incomplete neighbour
+        lists): then only :meth:`__call__` computes this step."""
+        x = state.positions
+        if self._fused is None or not (self._uav_pairs.complete_for(x)
+                                       and self._obstacle_pairs.complete_for(x)):
+            return None
+        return self._fused_args(x, t)
+
+    def _fused_args(self, x, t):
+        """(v0, the constants of :meth:`step_kernel_args`, made again only when the edges
+        or a candidate list changed)."""
+        n = self.n
         edges = self.edges_at(t)
-        v0 = self._v0 if self._v0 is not None else p.v0.at(t)
+        v0 = self._v0 if self._v0 is not None else \
+            np.asarray(self.p.v0.at(t), dtype=float).reshape(1, 2)
         self._x_prev = x.copy()
-        ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
         oci, ock, occ, ocr = self._obstacle_pairs.candidates
         pci, pcj = self._uav_pairs.candidates
-        po, pp = len(oci), len(pci)
-        # fresh arrays for what the output holds (rows of a few allocations), reused ones
-        # for the kernel's scratch
-        a = np.empty((2, n))
-        speeds, d0 = a[0], a[1]
-        a = np.empty((2, po))
-        surf_all, osurf = a[0], a[1]
-        a = np.empty((2, pp), dtype=np.intp)
-        pi, pj = a[0], a[1]
-        pd, oi, weight_on = np.empty(pp), np.empty(po, dtype=np.intp), np.empty(n, dtype=bool)
-        a = np.empty((6, n, 2))
-        cons, att, rep, coll, damp, u = a[0], a[1], a[2], a[3], a[4], a[5]
-        key = (po, pp, len(e0))
-        scratch = self._scratch.get(key)
-        if scratch is None:
-            scratch = self._scratch[key] = (
+        const = self._step_const
+        if const is None or const[1] is not edges or const[2] is not oci or const[3] is not pci:
+            ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
+            po, pp = len(oci), len(pci)
+            reach, ext, ores, pres, ok, orel, odist, prel, u_att, u_rep, u_pair, dv, e_edges = (
                 np.empty(n), np.empty(4), np.empty(2), np.empty(2), np.empty(po, dtype=np.intp),
                 np.empty((po, 2)), np.empty(po), np.empty((pp, 2)), np.empty(n), np.empty(po),
                 np.empty(pp), np.empty((n, 2)), np.empty(len(e0)))
-        reach, ext, ores, pres, ok, orel, odist, prel, u_att, u_rep, u_pair, dv, e_edges = scratch
-        self._fused(x, v, self._dprm, oci, ock, occ, ocr, pci, pcj, self._cut2, self.offsets,
-                    self._goals_arg, self.att_mask, ptr, idx, val, cons_in, e0, e1,
-                    v0 if self._v0 is not None else np.asarray(v0, dtype=float).reshape(1, 2),
-                    self._prm, self._flg, speeds, d0, reach, ext, surf_all, oi, ok, osurf, orel,
-                    odist, ores, pi, pj, pd, prel, pres, cons, att, rep, coll, damp, u,
-                    weight_on, e_edges, u_att, u_rep, u_pair, dv)
+            const = self._step_const = (
+                (self._dprm, oci, ock, occ, ocr, pci, pcj, self._cut2, self.offsets,
+                 self._goals_arg, self.att_mask, ptr, idx, val, cons_in, e0, e1, self._prm,
+                 self._flg, reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att,
+                 u_rep, u_pair, dv),
+                edges, oci, pci, ext, ores, pres)
+        return v0, const
+
+    def step_output(self, const, outs) -> ControlOutput:
+        """The ControlOutput of a fused kernel's run with :meth:`step_kernel_args`'
+        constants and the outputs ``outs`` (``compiled._paper_complete_step``'s, in its
+        order); the lists are told of the evaluation the kernel did for them."""
+        p, n = self.p, self.n
+        speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u, weight_on = \
+            outs
+        _, edges, _, _, ext, ores, pres = const
         obst, pairs = self._obstacle_pairs, self._uav_pairs
         best_d2, kp = pres.tolist()
         obst.evaluated_elsewhere(surf_all)
