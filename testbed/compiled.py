@@ -872,19 +872,36 @@ def _control_packed(x, v, v0, fb, ib, bb, pk, cut2, dt, h, n_sub, r_max):
         _vi1(pk, 58), _vf1(pk, 59))
 
 
-def step_blocks(n: int, po: int, pp: int):
+def step_blocks(n: int, po: int, pp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
-    UAV pairs, and their parts as _control_step's outputs: (fb, ib, bb), (speeds, d0,
-    surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u, weight_on), (vel, acc,
-    heading_clamped, speed_clamped)."""
+    UAV pairs: float (speeds, d0 (n each), surf_all, osurf (po each), pd (pp), then eight
+    (n, 2) arrays: the five terms, u, the admissible velocity and acceleration), int (oi
+    (po), pi, pj (pp each)), bool (weight_on, heading_clamped, speed_clamped (n each))."""
+    return (np.empty(2 * n + 2 * po + pp + 16 * n), np.empty(po + 2 * pp, dtype=np.int64),
+            np.empty(3 * n, dtype=bool))
+
+
+def step_outputs(blocks, n: int, po: int, pp: int, ko: int | None = None,
+                 kp: int | None = None) -> tuple:
+    """The outputs in :func:`step_blocks`' blocks, as views: (speeds, d0, surf_all, oi,
+    osurf, pi, pj, pd, the (8, n, 2) block of the terms, u, velocity and acceleration,
+    the (3, n) block of weight_on, heading_clamped, speed_clamped); oi and osurf cut to
+    their first ko items, pi, pj and pd to kp (all when None)."""
+    fb, ib, bb = blocks
+    ko = po if ko is None else ko
+    kp = pp if kp is None else kp
     o = 2 * n + 2 * po + pp
-    fb, ib, bb = np.empty(o + 16 * n), np.empty(po + 2 * pp, dtype=np.int64), \
-        np.empty(3 * n, dtype=bool)
-    f2, b2 = fb[o:].reshape(8, n, 2), bb.reshape(3, n)
-    return (fb, ib, bb), (
-        fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po], fb[2 * n + po : 2 * n + 2 * po],
-        ib[po : po + pp], ib[po + pp :], fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3],
-        f2[4], f2[5], b2[0]), (f2[6], f2[7], b2[1], b2[2])
+    return (fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:ko],
+            fb[2 * n + po : 2 * n + po + ko], ib[po : po + kp], ib[po + pp : po + pp + kp],
+            fb[o - pp : o - pp + kp], fb[o:].reshape(8, n, 2), bb.reshape(3, n))
+
+
+def step_admissible(blocks, n: int) -> tuple:
+    """eq. (14)'s outputs in :func:`step_blocks`' blocks, as views: (velocity,
+    acceleration, heading_clamped, speed_clamped)."""
+    fb, bb = blocks[0], blocks[2]
+    return fb[-4 * n : -2 * n].reshape(n, 2), fb[-2 * n :].reshape(n, 2), bb[n : 2 * n], \
+        bb[2 * n :]
 
 
 # _control_packed's constants, in order (the array arguments of _control_step after its

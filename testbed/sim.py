@@ -341,14 +341,16 @@ class _FusedStep:
         if const is not self.const:  # packed again when the protocol's constants change
             self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
             self.sizes = (self.n, len(const[2]), len(const[3]))
-        blocks, outs, (vel, acc, hc, sc) = _compiled.step_blocks(*self.sizes)
+        blocks = _compiled.step_blocks(*self.sizes)
         self.world.begin_step(k, t)
         pk, scalars = self.pack
         s0 = self.kernel(state.positions, state.velocities, v0, *blocks, pk, *scalars)
-        out = self.ctrl.step_output(const, outs)
-        adm = built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
-                    speed_clamped=sc) if s0 >= 0 else None
-        return out, adm, s0
+        out = self.ctrl.step_output(const, blocks)
+        if s0 < 0:
+            return out, None, s0
+        vel, acc, hc, sc = _compiled.step_admissible(blocks, self.n)
+        return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
+                          speed_clamped=sc), s0
 
 
 # the parts of a control step that ``simulate(stage_times=...)`` times, and what each is

@@ -474,9 +474,13 @@ class PaperProtocol:
         d0, both lists' evaluation and the law: ``compiled._paper_complete_step``); the
         same values, bit for bit, and the lists left as their own call leaves them."""
         v0, const = self._fused_args(x, t)
-        outs = _compiled.step_blocks(self.n, len(const[2]), len(const[3]))[1]
-        self._fused(x, v, v0, *outs, *const[0])
-        return self.step_output(const, outs)
+        n, po, pp = self.n, len(const[2]), len(const[3])
+        blocks = _compiled.step_blocks(n, po, pp)
+        speeds, d0, surf_all, oi, osurf, pi, pj, pd, f2, b2 = _compiled.step_outputs(
+            blocks, n, po, pp)
+        self._fused(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, f2[0], f2[1], f2[2],
+                    f2[3], f2[4], f2[5], b2[0], *const[0])
+        return self.step_output(const, blocks)
 
     def step_kernel_args(self, state: SwarmState, t: float):
         """What a compiled kernel of the whole control step (``compiled._control_step``)
@@ -519,30 +523,30 @@ class PaperProtocol:
                 edges, oci, pci, ext, ores, pres)
         return v0, const
 
-    def step_output(self, const, outs) -> ControlOutput:
+    def step_output(self, const, blocks) -> ControlOutput:
         """The ControlOutput of a fused kernel's run with :meth:`step_kernel_args`'
-        constants and the outputs ``outs`` (``compiled._paper_complete_step``'s, in its
-        order); the lists are told of the evaluation the kernel did for them."""
+        constants and its outputs in ``blocks`` (``compiled.step_blocks``); the lists are
+        told of the evaluation the kernel did for them."""
         p, n = self.p, self.n
-        speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u, weight_on = \
-            outs
-        _, edges, _, _, ext, ores, pres = const
-        obst, pairs = self._obstacle_pairs, self._uav_pairs
+        _, edges, oci, pci, ext, ores, pres = const
         best_d2, kp = pres.tolist()
+        ko, kp = int(ores[1]), int(kp)
+        speeds, d0, surf_all, oi, osurf, pi, pj, pd, f2, b2 = _compiled.step_outputs(
+            blocks, n, len(oci), len(pci), ko, kp)
+        obst, pairs = self._obstacle_pairs, self._uav_pairs
         obst.evaluated_elsewhere(surf_all)
         pairs.evaluated_elsewhere(best_d2)
-        ko, kp = int(ores[1]), int(kp)
         s_min, s_max, energy, count = ext.tolist()
         # the ControlOutput of _kernel_output and _output (every field), built at once
         zero, d2 = self._zero_term, pairs.min_d2
         return built(
-            ControlOutput, u=u, terms={
-                "consensus": cons, "attraction": att if self.goals is not None else zero,
-                "repulsion": rep if ko else zero, "escape": zero,
-                "collision": coll if kp else zero, "damping": damp},
-            weight_on=weight_on if ko else self._no_weight, d0=d0, edges=edges,
-            pair_i=pi[:kp], pair_j=pj[:kp], pair_d=pd[:kp], energy=energy,
-            escaping=self._not_escaping, obstacle_i=oi[:ko], obstacle_surf=osurf[:ko],
+            ControlOutput, u=f2[5], terms={
+                "consensus": f2[0], "attraction": f2[1] if self.goals is not None else zero,
+                "repulsion": f2[2] if ko else zero, "escape": zero,
+                "collision": f2[3] if kp else zero, "damping": f2[4]},
+            weight_on=b2[0] if ko else self._no_weight, d0=d0, edges=edges,
+            pair_i=pi, pair_j=pj, pair_d=pd, energy=energy,
+            escaping=self._not_escaping, obstacle_i=oi, obstacle_surf=osurf,
             obstacle_horizon=self._reach_at(s_min) if n else math.inf,
             pair_horizon=p.d_safe, speeds=speeds, weight_count=int(count),
             speed_min=s_min, speed_max=s_max,
