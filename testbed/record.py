@@ -293,6 +293,12 @@ class _DeferSignals:
             self.saved[sig](sig, None)  # may raise (KeyboardInterrupt), now that we are done
 
 
+def _float32(a: np.ndarray) -> np.ndarray:
+    """a as float32 (itself when it is: owned frames' float64 rows are converted here, the
+    others' were when logged; the same values either way)."""
+    return a if a.dtype == np.float32 else a.astype(np.float32)
+
+
 def _float32_rows(a: Any) -> np.ndarray:
     """np.array(a, dtype=np.float32).reshape(-1, 2): a fresh float32 copy of (N, 2) rows
     (astype for the usual float64 (N, 2) array, the same values)."""
@@ -354,6 +360,7 @@ class RerunRecorder:
         self.flush_every = int(flush_every)
         self.flush_bytes = int(flush_bytes)
         self._flush_at = self.flush_every  # steps per flush for this swarm and topology
+        self._owned = False  # whether an owned frame (float64 rows kept) was logged
         self._rec = rr.RecordingStream(application_id)
         self._closed = False
         self._disconnected = False
@@ -582,8 +589,16 @@ class RerunRecorder:
         """Buffer one step; every ``flush_every`` steps (or ``flush_bytes``) the buffer is sent."""
         if self._closed:
             return
-        pos, vel = _float32_rows(frame.positions), _float32_rows(frame.velocities)
+        owned = frame.owned
+        if owned:  # the frame's own arrays, kept as they are (made float32 when sent)
+            pos, vel = frame.positions, frame.velocities
+        else:
+            pos, vel = _float32_rows(frame.positions), _float32_rows(frame.velocities)
         n = len(pos)
+        if owned and not self._owned:
+            self._owned = True
+            if self._metric_names is not None:
+                self._set_flush_at(n)
         if self._n is None:
             self._n = n
         # links: the same edge array object step after step is converted once
@@ -603,7 +618,8 @@ class RerunRecorder:
         if w is None:
             w = np.zeros(n, dtype=bool)
         elif type(w) is np.ndarray and w.dtype == np.bool_ and w.ndim == 1:
-            w = w.copy()  # (a fresh copy: the caller may reuse its array)
+            if not owned:
+                w = w.copy()  # (a fresh copy: the caller may reuse its array)
         else:
             w = np.array(w, dtype=bool).reshape(-1)
         if frame.d0 is None:
@@ -634,10 +650,11 @@ class RerunRecorder:
 
     def _set_flush_at(self, n: int) -> None:
         """Steps per flush: flush_every, or fewer when that many steps of data would pass
-        flush_bytes. A step's bytes: positions and velocities (float32 pairs), d0
-        (float32), weights (bool), the links' points (8 bytes each), the metrics (float64,
-        8 bytes on 64-bit builds for each reference) and the tuple."""
-        step_bytes = 21 * n + 8 * len(self._links[0]) + 16 * len(self._metric_names or ()) + 128
+        flush_bytes. A step's bytes: positions and velocities (float32 pairs; float64 once
+        an owned frame came), d0 (float32), weights (bool), the links' points (8 bytes
+        each), the metrics (float64, 8 bytes on 64-bit builds for each reference) and the
+        tuple."""
+        step_bytes = (37 if self._owned else 21) * n + 8 * len(self._links[0]) + 16 * len(self._metric_names or ()) + 128
         self._flush_at = max(1, min(self.flush_every, self.flush_bytes // step_bytes))
 
     def _log_metric_names(self) -> None:
@@ -698,7 +715,7 @@ class RerunRecorder:
         n_pts = np.fromiter((len(b[2]) for b in buf), dtype=np.int64, count=m)
         first = np.zeros(m, dtype=np.int64)
         np.cumsum(n_pts[:-1], out=first[1:])
-        pos = np.concatenate([b[2] for b in buf])  # (sum n, 2) float32
+        pos = _float32(np.concatenate([b[2] for b in buf]))  # (sum n, 2)
         pos_arrow = _vec2(pos)
 
         def index(k: np.ndarray = ks, t: np.ndarray = ts) -> list[rr.TimeColumn]:
@@ -712,7 +729,7 @@ class RerunRecorder:
             )
 
         def velocity() -> _Send:
-            vel = _vec2(np.concatenate([b[3] for b in buf]))
+            vel = _vec2(_float32(np.concatenate([b[3] for b in buf])))
             return (
                 ENTITIES["velocity"],
                 index(),

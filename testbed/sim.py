@@ -250,7 +250,7 @@ def simulate(
                     StepFrame, k=k, t=t, positions=state.positions,
                     velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
                     edges=edges, scalars=dict(zip(RECORDED_SCALARS, recorded(scalars))),
-                    contacts=tuple(began),
+                    contacts=tuple(began), owned=step is not None,
                 ))
             reached = k  # sample k is in every output
             if not finite:

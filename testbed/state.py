@@ -71,6 +71,8 @@ class StepFrame:
     edges: (E, 2) int, communication links in force.
     scalars: metric name -> value for this step (``formation_error`` [m], ...).
     contacts: contact episodes that began during this step.
+    owned: positions, velocities and weight_on are arrays made for this frame that nobody
+    writes afterwards (the recorder may keep them instead of copies).
     """
 
     k: int
@@ -83,3 +85,4 @@ class StepFrame:
     edges: np.ndarray
     scalars: dict[str, float] = field(default_factory=dict)
     contacts: tuple[ContactEvent, ...] = ()
+    owned: bool = False

@@ -17,6 +17,7 @@ from testbed import compiled
 from testbed.bench import bench_scenario_dict
 from testbed.limits import DynamicLimits, admissible
 from testbed.protocol.paper import PaperProtocol
+from testbed.record import RerunRecorder
 from testbed.scenario import load_scenario, parse_scenario
 from testbed.sim import simulate
 from testbed.state import SwarmState
@@ -454,8 +455,21 @@ FUSED_RUNS = {
 }
 
 
+def _recording(path):
+    """Every 2-D entity's per-step points and the entity row counts of a recording."""
+    from testbed.record import read_positions, read_recording
+
+    out = {"rows": read_recording(path)}
+    for entity, component in (("world/uavs", None), ("world/velocity", None),
+                              ("world/velocity", "Arrows2D:vectors"), ("world/influence", None),
+                              ("world/influence", "Ellipses2D:half_sizes")):
+        steps, pts = read_positions(path, entity, component)
+        out[entity, component] = (steps, np.concatenate(pts) if pts else np.zeros((0, 2)))
+    return out
+
+
 @pytest.mark.parametrize("case", list(FUSED_RUNS))
-def test_compiled_control_step_gives_the_parts_results(case, monkeypatch):
+def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_path):
     # sim._FusedStep (protocol, eq. (14), substeps, path and audit in one kernel) against
     # the same run through the loop's parts, compiled (stage_times turns the fusion off)
     # and numpy: every sample, series value, contact and summary value the same
@@ -472,12 +486,20 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch):
         return res
 
     monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
-    fused = simulate(sc, **opts)
+    fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"), **opts)
     assert len(ran) >= fused.summary["steps"] - 1 and sum(ran) >= len(ran) - 1, \
         "the compiled step must run every control step but the first"
     ran.clear()
-    runs = [simulate(sc, stage_times={}, **opts), simulate(sc, compiled=False, **opts)]
+    runs = [simulate(sc, RerunRecorder(tmp_path / "parts.rrd"), stage_times={}, **opts),
+            simulate(sc, compiled=False, **opts)]
     assert not ran
+    # the recorder keeps the compiled step's own arrays (StepFrame.owned): the same recording
+    got, want_rec = _recording(tmp_path / "fused.rrd"), _recording(tmp_path / "parts.rrd")
+    assert got["rows"] == want_rec["rows"] and got["rows"]["world/uavs"] == len(fused.positions)
+    for key in want_rec:
+        if key != "rows":
+            np.testing.assert_array_equal(got[key][0], want_rec[key][0], err_msg=str(key))
+            np.testing.assert_array_equal(got[key][1], want_rec[key][1], err_msg=str(key))
     strip = set(sim_mod.TIMING_KEYS)
     want = {k: v for k, v in fused.summary.items() if k not in strip}
     for other in runs:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import math
 import signal
+from dataclasses import replace
 
 import numpy as np
 import pyarrow as pa
@@ -340,7 +341,7 @@ def test_flush_bytes_bounds_the_buffer_for_large_swarms(tmp_path):
     path = tmp_path / "bytes.rrd"
     cap = 40 * 21 * N  # 40 steps of positions, velocities, d0 and weights (21 bytes a UAV)
 
-    def flush_sizes(**kw) -> list[int]:
+    def flush_sizes(owned: bool = False, **kw) -> list[int]:
         rec = RerunRecorder(path, strict=True, flush_every=500, **kw)
         rec.begin(tiny_scenario())
         sizes = []
@@ -353,7 +354,7 @@ def test_flush_bytes_bounds_the_buffer_for_large_swarms(tmp_path):
 
         rec._rec.send_columns = counting
         for k in range(K):
-            rec.log_step(frame(k))
+            rec.log_step(replace(frame(k), owned=owned))
         rec.close()
         np.testing.assert_array_equal(read_positions(path)[0], np.arange(K))  # each step once
         return sizes
@@ -362,6 +363,9 @@ def test_flush_bytes_bounds_the_buffer_for_large_swarms(tmp_path):
     assert sum(sizes) == K
     assert max(sizes) <= 40 and min(sizes[:-1]) >= 5, sizes  # bounded by the bytes
     assert flush_sizes() == [500, 500, K - 1000]  # the default cap: a small swarm by steps
+    # owned frames (their float64 rows kept, not float32 copies) count for what they hold
+    owned = flush_sizes(flush_bytes=cap, owned=True)
+    assert sum(owned) == K and max(owned) <= 40 * 21 // 37 + 1, owned
     with pytest.raises(ValueError, match="flush_bytes"):
         RerunRecorder(tmp_path / "x.rrd", flush_bytes=0)
 
