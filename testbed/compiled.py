@@ -800,14 +800,15 @@ _paper_complete_i = _admissible_i = _substeps_i = _path_i = _travel_i = _audit_i
 
 def _control_step(x, v, v0,
                   speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u,
-                  weight_on, vel, acc, hc, sc,
+                  weight_on, vel, acc, hc, sc, xv, cnt,
                   dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals, att_mask,
                   ptr, idx, val, cons_in, e0, e1, prm, flg,
                   reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep, u_pair,
                   dv,
                   dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
                   mass2, force, calls, num, h, n_sub, flag, path, mh, c2, seg, travel, tmax,
-                  radii, centers, oradii, r_max, ci, ck, cj, hits, depth, res, mins):
+                  radii, centers, oradii, r_max, ci, ck, cj, hits, depth, res, mins,
+                  rcalls, fnum, inum, raw):
     """One control step of the simulation loop for the paper protocol on a small swarm,
     in one call, as the loop's parts do it one after the other: the protocol
     (:func:`_paper_complete_step`), the finiteness of the state and of u (when either is
@@ -815,8 +816,12 @@ def _control_step(x, v, v0,
     ``mass2 * acc`` into the engine's force buffer, the substeps (:func:`_substeps_step`,
     stopping after the first substep with a callback record) and, if no callback ran,
     World.advance's closed-form path, the audit's travel and the brute-force audit
-    (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`). Returns the index of
-    the next substep to run (n_sub when every substep ran)."""
+    (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`), then the next state
+    read from the engine as World.read does (pymunk's batched getter for the record
+    rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
+    xv = [positions, velocities]. cnt = [heading clamps, speed clamps, 1 when xv was
+    read]. Returns the index of the next substep to run (n_sub when every substep ran)."""
+    cnt[2] = 0
     _paper_complete_i(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep,
                       coll, damp, u, weight_on, dprm, oci, ock, occ, ocr, pci, pcj, cut2,
                       offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, prm, flg,
@@ -830,7 +835,11 @@ def _control_step(x, v, v0,
                 return -1
     _admissible_i(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
                   vel, acc, hc, sc)
+    cnt[0] = 0
+    cnt[1] = 0
     for i in range(n):
+        cnt[0] += hc[i]
+        cnt[1] += sc[i]
         for c in range(2):
             force[i, c] = mass2[i, c] * acc[i, c]
             path[0, i, c] = x[i, c]
@@ -842,14 +851,23 @@ def _control_step(x, v, v0,
     _travel_i(path, seg, travel, tmax)
     _audit_i(path, seg, travel, radii, centers, oradii, 2.0 * r_max + 2.0 * tmax[0], ci, ck,
              cj, hits, depth, res, mins)
+    fnum[0] = 0  # the getter writes the buffer from its start
+    inum[0] = 0
+    _c_call3(calls[C_EACH], calls[C_SPACE], rcalls[0], rcalls[1])
+    for i in range(n):
+        xv[0, i, 0] = raw[i, 0]
+        xv[0, i, 1] = raw[i, 1]
+        xv[1, i, 0] = raw[i, 2]
+        xv[1, i, 1] = raw[i, 3]
+    cnt[2] = 1
     return n_sub
 
 
-def _control_packed(x, v, v0, fb, ib, bb, pk, cut2, dt, h, n_sub, r_max):
-    """:func:`_control_step` with 12 arguments instead of 87 (each array argument costs
+def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
+    """:func:`_control_step` with 13 arguments instead of 93 (each array argument costs
     its conversion on every call): the outputs in three fresh blocks laid out as
-    :func:`step_blocks` says (float, int, bool), the 60 constant and work arrays by
-    address (pk, :func:`pack_arrays`)."""
+    :func:`step_blocks` says (float, int, bool) and the next state's xv, the 64 constant
+    and work arrays by address (pk, :func:`pack_arrays`)."""
     n, po, pp = x.shape[0], pk[4 * 1 + 1], pk[4 * 5 + 1]  # UAVs, oci's and pci's lengths
     o = 2 * n + 2 * po + pp
     f2 = fb[o : o + 16 * n].reshape((8, n, 2))
@@ -858,7 +876,7 @@ def _control_packed(x, v, v0, fb, ib, bb, pk, cut2, dt, h, n_sub, r_max):
         x, v, v0, fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po],
         fb[2 * n + po : 2 * n + 2 * po], ib[po : po + pp], ib[po + pp : po + 2 * pp],
         fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3], f2[4], f2[5], b2[0], f2[6], f2[7],
-        b2[1], b2[2],
+        b2[1], b2[2], xv, ib[po + 2 * pp : po + 2 * pp + 3],
         _vf1(pk, 0), _vi1(pk, 1), _vi1(pk, 2), _vf2(pk, 3), _vf1(pk, 4), _vi1(pk, 5),
         _vi1(pk, 6), cut2, _vf2(pk, 7), _vf2(pk, 8), _vb1(pk, 9), _vi1(pk, 10), _vi1(pk, 11),
         _vf1(pk, 12), _vf2(pk, 13), _vi1(pk, 14), _vi1(pk, 15), _vf1(pk, 16), _vi1(pk, 17),
@@ -869,15 +887,16 @@ def _control_packed(x, v, v0, fb, ib, bb, pk, cut2, dt, h, n_sub, r_max):
         _vj1(pk, 42), h, n_sub, _vi1(pk, 43), _vf3(pk, 44), _vf1(pk, 45), _vf1(pk, 46),
         _vf3(pk, 47), _vf1(pk, 48), _vf1(pk, 49), _vf1(pk, 50), _vf2(pk, 51), _vf1(pk, 52),
         r_max, _vi1(pk, 53), _vi1(pk, 54), _vi1(pk, 55), _vi2(pk, 56), _vf2(pk, 57),
-        _vi1(pk, 58), _vf1(pk, 59))
+        _vi1(pk, 58), _vf1(pk, 59), _vi1(pk, 60), _vj1(pk, 61), _vj1(pk, 62), _vf2(pk, 63))
 
 
 def step_blocks(n: int, po: int, pp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
     UAV pairs: float (speeds, d0 (n each), surf_all, osurf (po each), pd (pp), then eight
     (n, 2) arrays: the five terms, u, the admissible velocity and acceleration), int (oi
-    (po), pi, pj (pp each)), bool (weight_on, heading_clamped, speed_clamped (n each))."""
-    return (np.empty(2 * n + 2 * po + pp + 16 * n), np.empty(po + 2 * pp, dtype=np.int64),
+    (po), pi, pj (pp each), then _control_step's cnt (3)), bool (weight_on,
+    heading_clamped, speed_clamped (n each))."""
+    return (np.empty(2 * n + 2 * po + pp + 16 * n), np.empty(po + 2 * pp + 3, dtype=np.int64),
             np.empty(3 * n, dtype=bool))
 
 
@@ -928,8 +947,8 @@ def pack_arrays(arrays) -> np.ndarray:
 
 
 def pack_constants(values) -> tuple[np.ndarray, tuple]:
-    """_control_step's 65 constant and work arguments after its outputs, in order, as
-    :func:`_control_packed` takes them: (the arrays' pack, :func:`pack_arrays`; the 5
+    """_control_step's constant and work arguments after its outputs, in order, as
+    :func:`_control_packed` takes them: (the arrays' pack, :func:`pack_arrays`; the
     scalars)."""
     if len(values) != len(_CONSTANTS):
         raise ValueError(f"{len(values)} values for {len(_CONSTANTS)} arguments")
@@ -1028,10 +1047,11 @@ _SIGNATURES = {
 _p, _a = _SIGNATURES["_paper_complete_step"].split(), _SIGNATURES["_admissible_step"].split()
 _CONSTANTS = tuple(_p[18:] + _a[2:11] + [
     "rf2", "wf2", "ri1", "wj1", "f", "i", "wi1", "wf3", "rf1", "rf1", "wf3", "wf1", "wf1", "rf1",
-    "rf2", "rf1", "f", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1"])
-_SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + list(_CONSTANTS))
+    "rf2", "rf1", "f", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1",
+    "ri1", "wj1", "wj1", "rf2"])
+_SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1"] + list(_CONSTANTS))
 _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
-_SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 ri1 f f f i f"
+_SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f"
 del _p, _a
 
 

@@ -25,7 +25,7 @@ from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
-from .state import ContactEvent, StepFrame, built
+from .state import ContactEvent, StepFrame, SwarmState, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
@@ -216,13 +216,16 @@ def simulate(
             if stop is not None and stop.signum:
                 raise RunInterrupted(stop.signum)
             t = k * dt
-            state = world.read()
+            if fused is not None and fused.pending is not None:  # read by the last step
+                state, fused.pending = fused.pending, None
+            else:
+                state = world.read()
             step = None if fused is None or k == K else fused(state, k, t)
             if step is None:
                 out = ctrl(state, t)
                 finite = all_finite(out.u) and world.state_finite()
             else:  # the protocol, eq. (14) and the engine's substeps have run
-                out, fused_adm, s0 = step
+                out, fused_adm, s0, clamps = step
                 finite = s0 >= 0
             edges, d0 = out.edges, out.d0
             # what broke V's assumptions over the transition (k-1 -> k): see metrics
@@ -234,11 +237,14 @@ def simulate(
                 "contact": int(bool(began) or world.open_contacts > 0),
             }
             if k < K and finite:
-                adm = fused_adm if step is not None else \
-                    limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
-                          getattr(out, "speed_min", None))
-                flags["heading_clamped"] = int(count(adm.heading_clamped))
-                flags["speed_clamped"] = int(count(adm.speed_clamped))
+                if step is not None:
+                    adm = fused_adm
+                    flags["heading_clamped"], flags["speed_clamped"] = clamps
+                else:
+                    adm = limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
+                                getattr(out, "speed_min", None))
+                    flags["heading_clamped"] = int(count(adm.heading_clamped))
+                    flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
                 adm = None
             prev_edges, prev_d0 = edges, d0
@@ -318,8 +324,10 @@ class _FusedStep:
     substeps up to the first callback record, the closed-form path and the audit), the
     same values as the loop's parts. ``step(state, k, t)`` runs control step k from
     ``state`` (the world's last read) and returns (ControlOutput, Admissible or None when
-    the state or u is not finite, the next substep for ``World.end_step``), or None when
-    the protocol cannot take this step in the kernel (then the parts run it)."""
+    the state or u is not finite, the next substep for ``World.end_step``, the counts of
+    heading and speed clamps), or None when the protocol cannot take this step in the
+    kernel (then the parts run it). When every substep ran in the kernel, it also read the
+    next state: ``pending`` (the world has adopted it), else None."""
 
     @classmethod
     def make(cls, ctrl, world, lim, dt: float, substeps: int) -> _FusedStep | None:
@@ -330,7 +338,7 @@ class _FusedStep:
         self = cls()
         self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
         self.rest = kernel_constants(lim, dt) + w
-        self.n, self.const, self.pack = world.n, None, None
+        self.n, self.const, self.pack, self.pending = world.n, None, None, None
         return self
 
     def __call__(self, state, k: int, t: float):
@@ -341,16 +349,20 @@ class _FusedStep:
         if const is not self.const:  # packed again when the protocol's constants change
             self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
             self.sizes = (self.n, len(const[2]), len(const[3]))
-        blocks = _compiled.step_blocks(*self.sizes)
+        blocks, xv = _compiled.step_blocks(*self.sizes), np.empty((2, self.n, 2))
         self.world.begin_step(k, t)
         pk, scalars = self.pack
-        s0 = self.kernel(state.positions, state.velocities, v0, *blocks, pk, *scalars)
+        s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
         out = self.ctrl.step_output(const, blocks)
         if s0 < 0:
-            return out, None, s0
+            return out, None, s0, (0, 0)
+        hc_n, sc_n, read = blocks[1][-3:].tolist()
+        if read:
+            self.pending = built(SwarmState, positions=xv[0], velocities=xv[1])
+            self.world.adopt(self.pending)
         vel, acc, hc, sc = _compiled.step_admissible(blocks, self.n)
         return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
-                          speed_clamped=sc), s0
+                          speed_clamped=sc), s0, (hc_n, sc_n)
 
 
 # the parts of a control step that ``simulate(stage_times=...)`` times, and what each is

@@ -116,8 +116,8 @@ class World:
         # batch I/O buffers
         self._read_fields = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
         self._read_buf = pb.Buffer()
-        self._read_state = _state_reader(self.space, self._read_fields, self._read_buf, self.n,
-                                         self._read_state_public)
+        self._read_state, self._read_calls = _state_reader(
+            self.space, self._read_fields, self._read_buf, self.n, self._read_state_public)
         self._pos_fields = pb.BodyFields.POSITION
         self._pos_buf = pb.Buffer()
         self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
@@ -311,10 +311,11 @@ class World:
     # ------------------------------------------------------------------ one fused step
     def step_kernel_args(self, dt: float, substeps: int) -> tuple | None:
         """The world's arguments of ``compiled._control_step`` (its part of a control step:
-        the force write, the substeps, the closed-form path, the travel and the audit) for
-        this (dt, substeps), once; None when the world has no compiled substep loop or
-        audits through its lists (more pairs than AUDIT_BRUTE_MAX)."""
-        if self._engine is None or self._audit_work is None:
+        the force write, the substeps, the closed-form path, the travel, the audit and the
+        next state's read) for this (dt, substeps), once; None when the world has no
+        compiled substep loop or audits through its lists (more pairs than
+        AUDIT_BRUTE_MAX)."""
+        if self._engine is None or self._audit_work is None or self._read_calls is None:
             return None
         key = ("step", dt, substeps)
         args = self._work.get(key)
@@ -327,11 +328,19 @@ class World:
             _, calls, num, _ = self._engine
             path, seg, travel, tmax = self._step_arrays(substeps)
             _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
+            reader = self._read_calls()
+            if reader is None:  # pragma: no cover - other pymunk builds
+                return None
             args = self._work[key] = (
                 self._mass2, self._force_n, calls, num, dt / substeps, substeps, self._flag,
                 path, mh, c2, seg, travel, tmax, self.radii, self.obstacles.centers,
-                self.obstacles.radii, self._r_max, ci, ck, cj, hits, depth, res, mins)
+                self.obstacles.radii, self._r_max, ci, ck, cj, hits, depth, res, mins) + reader
         return args
+
+    def adopt(self, state: SwarmState) -> None:
+        """``state``, read by ``compiled._control_step`` at the end of a control step, is
+        the world's current state (as :meth:`read` would return it)."""
+        self._last = state
 
     def begin_step(self, step: int, time: float) -> None:
         """Before ``compiled._control_step`` runs control step ``step`` (start ``time``)."""
@@ -663,7 +672,7 @@ def _state_reader(space: pymunk.Space, fields, buf: pb.Buffer, n: int, public):
         func = pb.ffi.addressof(pb.lib, "pmSpaceBodyGetIteratorFuncBatched")
         ffi = pb.ffi
     except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
-        return public
+        return public, None
     view = [None, None, -1]  # numpy view, the buffer pointer and float count it shows
 
     def read() -> np.ndarray:
@@ -677,7 +686,22 @@ def _state_reader(space: pymunk.Space, fields, buf: pb.Buffer, n: int, public):
             view[1], view[2] = ptr, num
         return view[0]
 
-    return read
+    def calls():
+        """For a compiled read (``compiled._control_step``): ([the getter's address, the
+        record's], the float and int counts as int32 views, the buffer's (N, 4) view),
+        after a read here (it sizes the buffer: its memory stays put while the bodies are
+        the same); None if pymunk's internals differ."""
+        if ffi.offsetof("pmFloatArray", "num") != 0 or ffi.offsetof("pmIntArray", "num") != 0 \
+                or ffi.sizeof("int") != 4:
+            return None  # pragma: no cover - other pymunk builds
+        raw = read()
+        addr = np.array([int(ffi.cast("uintptr_t", func)), int(ffi.cast("uintptr_t", data))],
+                        dtype=np.int64)
+        addr.setflags(write=False)
+        return (addr, np.frombuffer(ffi.buffer(farr, 4), dtype=np.int32),
+                np.frombuffer(ffi.buffer(iarr, 4), dtype=np.int32), raw)
+
+    return read, calls
 
 
 def _segment_point_distance(a: np.ndarray, d: np.ndarray, c: np.ndarray):

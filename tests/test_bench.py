@@ -73,12 +73,12 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
     assert prof["floor_us"] > 0 and all(v > 0 for v in prof["stages_us"].values())
     groups = prof["groups"]
     assert abs(sum(groups.values()) - 1.0) < 1e-9
-    # every part of the step is seen (at N = 5 eq. (14) runs inside the compiled step,
-    # sim._FusedStep, so it is part of "compiled kernels" there; the stages time it alone)
-    for part in ("protocol", "compiled kernels", "world + audit", "engine (pymunk)", "metrics",
-                 "recording"):
+    # every part of the step is seen (at N = 5 eq. (14), the engine's substeps and the state
+    # read run inside the compiled step, sim._FusedStep, so they are part of "compiled
+    # kernels" there; the stages time them alone)
+    for part in ("protocol", "compiled kernels", "world + audit", "metrics", "recording"):
         assert groups.get(part, 0.0) > 0.0, part
-    assert prof["stages_us"]["limits"] > 0.0
+    assert prof["stages_us"]["limits"] > 0.0 and prof["stages_us"]["read"] > 0.0
     assert 0 < len(prof["top"]) <= 12
     assert "own time by part of the step" in capsys.readouterr().out
 
