@@ -8,6 +8,7 @@ SIGTERM (outputs up to the last finished step are written).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import operator
@@ -232,9 +233,13 @@ def cmd_run(args) -> int:
     stop = StopRequest()
     old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     progress = Progress(not args.quiet)
+    # the objects made so far (mostly the libraries' modules, ~150,000) are left out of the
+    # collector's full passes during the run: one such pass over them takes 50-70 ms here
+    gc.freeze()
     try:
         result = simulate(sc, recorder, progress=progress, stop=stop)
     finally:
+        gc.unfreeze()
         for sig, handler in old.items():
             signal.signal(sig, handler)
         progress.done()

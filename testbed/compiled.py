@@ -52,13 +52,14 @@ RHO_MIN = 1e-3  # as protocol.potentials
 COINCIDENT = 1e-6
 
 
-@cache
+try:  # optional (the ``fast`` extra), imported with the package as its other libraries are
+    import numba as _numba_module
+except ImportError:  # pragma: no cover - exercised without the extra
+    _numba_module = None
+
+
 def _numba():
-    try:
-        import numba
-    except ImportError:
-        return None
-    return numba
+    return _numba_module
 
 
 def available() -> bool:
@@ -800,7 +801,7 @@ _paper_complete_i = _admissible_i = _substeps_i = _path_i = _travel_i = _audit_i
 
 def _control_step(x, v, v0,
                   speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep, coll, damp, u,
-                  weight_on, vel, acc, hc, sc, xv, cnt,
+                  weight_on, vel, acc, hc, sc, xv, cnt, clr,
                   dprm, oci, ock, occ, ocr, pci, pcj, cut2, offsets, goals, att_mask,
                   ptr, idx, val, cons_in, e0, e1, prm, flg,
                   reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep, u_pair,
@@ -820,13 +821,27 @@ def _control_step(x, v, v0,
     read from the engine as World.read does (pymunk's batched getter for the record
     rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
     xv = [positions, velocities]. cnt = [heading clamps, speed clamps, 1 when xv was
-    read]. Returns the index of the next substep to run (n_sub when every substep ran)."""
+    read]; clr = the smallest surface clearance osurf - r_i of the kept UAV-obstacle pairs
+    and surf_all - r_i of every candidate (nan-propagating, as numpy's minimum; inf for
+    none). Returns the index of the next substep to run (n_sub when every substep ran)."""
     cnt[2] = 0
     _paper_complete_i(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep,
                       coll, damp, u, weight_on, dprm, oci, ock, occ, ocr, pci, pcj, cut2,
                       offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, prm, flg,
                       reach, ext, ok, orel, odist, ores, prel, pres, e_edges, u_att, u_rep,
                       u_pair, dv)
+    lo = math.inf
+    for p in range(int(ores[1])):
+        c = osurf[p] - radii[oi[p]]
+        if lo == lo and (c < lo or c != c):
+            lo = c
+    clr[0] = lo
+    lo = math.inf
+    for p in range(oci.shape[0]):
+        c = surf_all[p] - radii[oci[p]]
+        if lo == lo and (c < lo or c != c):
+            lo = c
+    clr[1] = lo
     n = x.shape[0]
     for i in range(n):
         for c in range(2):
@@ -876,7 +891,7 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
         x, v, v0, fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po],
         fb[2 * n + po : 2 * n + 2 * po], ib[po : po + pp], ib[po + pp : po + 2 * pp],
         fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3], f2[4], f2[5], b2[0], f2[6], f2[7],
-        b2[1], b2[2], xv, ib[po + 2 * pp : po + 2 * pp + 3],
+        b2[1], b2[2], xv, ib[po + 2 * pp : po + 2 * pp + 3], fb[o + 16 * n : o + 16 * n + 2],
         _vf1(pk, 0), _vi1(pk, 1), _vi1(pk, 2), _vf2(pk, 3), _vf1(pk, 4), _vi1(pk, 5),
         _vi1(pk, 6), cut2, _vf2(pk, 7), _vf2(pk, 8), _vb1(pk, 9), _vi1(pk, 10), _vi1(pk, 11),
         _vf1(pk, 12), _vf2(pk, 13), _vi1(pk, 14), _vi1(pk, 15), _vf1(pk, 16), _vi1(pk, 17),
@@ -893,11 +908,12 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
 def step_blocks(n: int, po: int, pp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
     UAV pairs: float (speeds, d0 (n each), surf_all, osurf (po each), pd (pp), then eight
-    (n, 2) arrays: the five terms, u, the admissible velocity and acceleration), int (oi
+    (n, 2) arrays: the five terms, u, the admissible velocity and acceleration, then
+    _control_step's clr (2)), int (oi
     (po), pi, pj (pp each), then _control_step's cnt (3)), bool (weight_on,
     heading_clamped, speed_clamped (n each))."""
-    return (np.empty(2 * n + 2 * po + pp + 16 * n), np.empty(po + 2 * pp + 3, dtype=np.int64),
-            np.empty(3 * n, dtype=bool))
+    return (np.empty(2 * n + 2 * po + pp + 16 * n + 2),
+            np.empty(po + 2 * pp + 3, dtype=np.int64), np.empty(3 * n, dtype=bool))
 
 
 def step_outputs(blocks, n: int, po: int, pp: int, ko: int | None = None,
@@ -912,15 +928,21 @@ def step_outputs(blocks, n: int, po: int, pp: int, ko: int | None = None,
     o = 2 * n + 2 * po + pp
     return (fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:ko],
             fb[2 * n + po : 2 * n + po + ko], ib[po : po + kp], ib[po + pp : po + pp + kp],
-            fb[o - pp : o - pp + kp], fb[o:].reshape(8, n, 2), bb.reshape(3, n))
+            fb[o - pp : o - pp + kp], fb[o : o + 16 * n].reshape(8, n, 2), bb.reshape(3, n))
 
 
 def step_admissible(blocks, n: int) -> tuple:
     """eq. (14)'s outputs in :func:`step_blocks`' blocks, as views: (velocity,
     acceleration, heading_clamped, speed_clamped)."""
     fb, bb = blocks[0], blocks[2]
-    return fb[-4 * n : -2 * n].reshape(n, 2), fb[-2 * n :].reshape(n, 2), bb[n : 2 * n], \
-        bb[2 * n :]
+    o = len(fb) - 2 - 4 * n
+    return fb[o : o + 2 * n].reshape(n, 2), fb[o + 2 * n : o + 4 * n].reshape(n, 2), \
+        bb[n : 2 * n], bb[2 * n :]
+
+
+def step_clearances(blocks) -> list[float]:
+    """_control_step's clr in :func:`step_blocks`' blocks, as floats."""
+    return blocks[0][-2:].tolist()
 
 
 # _control_packed's constants, in order (the array arguments of _control_step after its
@@ -1049,7 +1071,8 @@ _CONSTANTS = tuple(_p[18:] + _a[2:11] + [
     "rf2", "wf2", "ri1", "wj1", "f", "i", "wi1", "wf3", "rf1", "rf1", "wf3", "wf1", "wf1", "rf1",
     "rf2", "rf1", "f", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1",
     "ri1", "wj1", "wj1", "rf2"])
-_SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1"] + list(_CONSTANTS))
+_SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1", "wf1"]
+                                        + list(_CONSTANTS))
 _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
 _SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f"
 del _p, _a

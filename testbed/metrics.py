@@ -329,8 +329,9 @@ class MetricsTracker:
         if len(self.obstacle_radii) == 0:
             return math.nan
         if out is not None and len(out.obstacle_surf):
-            c = out.obstacle_surf - self.radii[out.obstacle_i]
-            best = float(amin(c))
+            best = getattr(out, "obstacle_clearance", None)  # the same value, when computed
+            if best is None:
+                best = float(amin(out.obstacle_surf - self.radii[out.obstacle_i]))
             if best <= out.obstacle_horizon - self._r_max:
                 return best
         all_surf = None if out is None else getattr(out, "all_obstacle_surf", None)
@@ -338,10 +339,12 @@ class MetricsTracker:
             # the pairs the controller evaluated hold every pair with surf <= room: their
             # smallest clearance is the smallest of all if within room - r_max (min_clearance's
             # value, the same bits)
-            ai = out.all_obstacle_i
-            if ai is not self._all_i:  # the UAV radius of every pair, once per pair list
-                self._all_i, self._all_r = ai, self.radii[ai]
-            best = float(amin(all_surf - self._all_r))
+            best = getattr(out, "all_obstacle_clearance", None)
+            if best is None:
+                ai = out.all_obstacle_i
+                if ai is not self._all_i:  # the UAV radius of every pair, once per pair list
+                    self._all_i, self._all_r = ai, self.radii[ai]
+                best = float(amin(all_surf - self._all_r))
             room = getattr(out, "obstacle_room", math.inf)
             if room == math.inf or best <= room - self._r_max:
                 return best

@@ -353,7 +353,7 @@ class _FusedStep:
         self.world.begin_step(k, t)
         pk, scalars = self.pack
         s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
-        out = self.ctrl.step_output(const, blocks)
+        out = self.ctrl.step_output(const, blocks, _compiled.step_clearances(blocks))
         if s0 < 0:
             return out, None, s0, (0, 0)
         hc_n, sc_n, read = blocks[1][-3:].tolist()

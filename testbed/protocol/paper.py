@@ -54,7 +54,10 @@ class ControlOutput:
     candidates' smallest within the list's proven radius); all_obstacle_i,
     all_obstacle_surf: the UAV-obstacle pairs the controller evaluated, which hold every
     pair with a surface distance <= obstacle_room (inf: every pair); all computed as the
-    metrics' brute force does.
+    metrics' brute force does. obstacle_clearance, all_obstacle_clearance: the smallest
+    surface clearance obstacle_surf - r_i over obstacle_i's pairs and over
+    all_obstacle_i's (nan if any is nan, as numpy's minimum), when a compiled step
+    computed them (None: the metrics do).
     """
 
     u: np.ndarray
@@ -79,6 +82,8 @@ class ControlOutput:
     all_obstacle_i: np.ndarray | None = None  # every UAV-obstacle pair's UAV and surface
     all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
     obstacle_room: float = math.inf  # all_obstacle_*: every pair with surf <= this
+    obstacle_clearance: float | None = None  # min(obstacle_surf - r_i), when computed
+    all_obstacle_clearance: float | None = None  # min(all_obstacle_surf - r_i), when computed
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
@@ -433,6 +438,7 @@ class PaperProtocol:
             **values, pair_horizon=self.p.d_safe,
             min_pair_distance=None if d2 is None else math.sqrt(d2),
             all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
+            obstacle_clearance=None, all_obstacle_clearance=None,
         )
 
     def _compiled_call(self, x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, orel, odist,
@@ -523,10 +529,11 @@ class PaperProtocol:
                 edges, oci, pci, ext, ores, pres)
         return v0, const
 
-    def step_output(self, const, blocks) -> ControlOutput:
+    def step_output(self, const, blocks, clearances=(None, None)) -> ControlOutput:
         """The ControlOutput of a fused kernel's run with :meth:`step_kernel_args`'
         constants and its outputs in ``blocks`` (``compiled.step_blocks``); the lists are
-        told of the evaluation the kernel did for them."""
+        told of the evaluation the kernel did for them. clearances: (obstacle_clearance,
+        all_obstacle_clearance) when the kernel computed them."""
         p, n = self.p, self.n
         _, edges, oci, pci, ext, ores, pres = const
         best_d2, kp = pres.tolist()
@@ -551,7 +558,8 @@ class PaperProtocol:
             pair_horizon=p.d_safe, speeds=speeds, weight_count=int(count),
             speed_min=s_min, speed_max=s_max,
             min_pair_distance=None if d2 is None else math.sqrt(d2),
-            all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room)
+            all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
+            obstacle_clearance=clearances[0], all_obstacle_clearance=clearances[1])
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
