@@ -1,5 +1,8 @@
 """The control loop of DESIGN.md: scenario -> world -> controller -> limits -> physics.
 
+For the paper protocol on a small swarm with obstacles the controller, the limits and the
+world's step run as one compiled kernel (:class:`_FusedStep`), with the same values.
+
 Sample k is the state at t = k dt (k = 0..K, K = duration / dt); after sample k < K the
 control step k acts over [t_k, t_{k+1}] in ``substeps`` Pymunk steps. Every sample is
 observed by the metrics and logged by the recorder, so a recording has K + 1 frames on
@@ -329,17 +332,17 @@ class _FusedStep:
     kernel (then the parts run it). When every substep ran in the kernel, it also read the
     next state: ``pending`` (the world has adopted it), else None."""
 
+    def __init__(self, ctrl, world, lim, dt: float, world_args: tuple):
+        self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
+        self.rest = kernel_constants(lim, dt) + world_args  # eq. (14)'s and the world's
+        self.n, self.const, self.pack, self.sizes = world.n, None, None, None
+        self.pending: SwarmState | None = None
+
     @classmethod
     def make(cls, ctrl, world, lim, dt: float, substeps: int) -> _FusedStep | None:
         """The step for this run, or None when the world cannot take it."""
         w = world.step_kernel_args(dt, substeps)
-        if w is None:
-            return None
-        self = cls()
-        self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
-        self.rest = kernel_constants(lim, dt) + w
-        self.n, self.const, self.pack, self.pending = world.n, None, None, None
-        return self
+        return None if w is None else cls(ctrl, world, lim, dt, w)
 
     def __call__(self, state, k: int, t: float):
         parts = self.ctrl.step_kernel_args(state, t)

@@ -320,11 +320,7 @@ class World:
         key = ("step", dt, substeps)
         args = self._work.get(key)
         if args is None:
-            ci, ck, cj, hits, depth, res, mins = self._audit_work
-            if len(hits) < substeps * len(ci):
-                hits = np.empty((substeps * len(ci), 3), dtype=np.int64)
-                depth = np.empty((substeps * len(ci), 3))
-                self._audit_work = (ci, ck, cj, hits, depth, res, mins)
+            ci, ck, cj, hits, depth, res, mins = self._audit_arrays(substeps)
             _, calls, num, _ = self._engine
             path, seg, travel, tmax = self._step_arrays(substeps)
             _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
@@ -545,14 +541,20 @@ class World:
         """:meth:`_audit`'s pairs and segment distances by the compiled brute force
         (``compiled._audit_step``): the pairs the lists give (their criteria, their order),
         the same distances, minima and records (:meth:`_audit_records`)."""
-        ci, ck, cj, hits, depth, res, mins = self._audit_work
-        S = len(seg)
-        if len(hits) < S * len(ci):
-            hits, depth = np.empty((S * len(ci), 3), dtype=np.int64), np.empty((S * len(ci), 3))
-            self._audit_work = (ci, ck, cj, hits, depth, res, mins)
+        ci, ck, cj, hits, depth, res, mins = self._audit_arrays(len(seg))
         reach = 2.0 * self._r_max + 2.0 * travel_max
         self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
                          self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
+
+    def _audit_arrays(self, substeps: int) -> tuple:
+        """The compiled audit's work arrays, with room for the hits of ``substeps``
+        substeps (made larger when needed, then kept)."""
+        ci, ck, cj, hits, depth, res, mins = self._audit_work
+        if len(hits) < substeps * len(ci):
+            hits = np.empty((substeps * len(ci), 3), dtype=np.int64)
+            depth = np.empty((substeps * len(ci), 3))
+            self._audit_work = (ci, ck, cj, hits, depth, res, mins)
+        return self._audit_work
 
     def _audit_records(self) -> list[tuple]:
         """The compiled audit's results (its work arrays): the minima noted, the records."""
