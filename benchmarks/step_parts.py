@@ -62,11 +62,11 @@ def run(scenario, steps: int, out: Path) -> dict[str, float]:
         res = fused(state, k, t)
         if res is None or res[1] is None:
             raise SystemExit(f"step_parts.py: step {k} left the compiled step")
-        out_, adm, s0, (hc, sc_n) = res
+        out_, adm, s0, (hc, sc_n), spread = res
         t1 = clock()
         flags = {"topology_switched": 0, "d0_changed": 0, "contact": int(world.open_contacts > 0),
                  "heading_clamped": hc, "speed_clamped": sc_n}
-        scalars = tracker.observe(k, t, state, out_, flags)
+        scalars = tracker.observe(k, t, state, out_, flags, spread)
         t2 = clock()
         rec.log_step(built(StepFrame, k=k, t=t, positions=state.positions,
                            velocities=state.velocities, u=out_.u, weight_on=out_.weight_on,

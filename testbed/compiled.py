@@ -821,9 +821,10 @@ def _control_step(x, v, v0,
     read from the engine as World.read does (pymunk's batched getter for the record
     rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
     xv = [positions, velocities]. cnt = [heading clamps, speed clamps, 1 when xv was
-    read]; clr = the smallest surface clearance osurf - r_i of the kept UAV-obstacle pairs
+    read]; clr = [the smallest surface clearance osurf - r_i of the kept UAV-obstacle pairs
     and surf_all - r_i of every candidate (nan-propagating, as numpy's minimum; inf for
-    none). Returns the index of the next substep to run (n_sub when every substep ran)."""
+    none), then :func:`_spread_step`'s values for x - offsets and v]. Returns the index of
+    the next substep to run (n_sub when every substep ran)."""
     cnt[2] = 0
     _paper_complete_i(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep,
                       coll, damp, u, weight_on, dprm, oci, ock, occ, ocr, pci, pcj, cut2,
@@ -843,6 +844,11 @@ def _control_step(x, v, v0,
             lo = c
     clr[1] = lo
     n = x.shape[0]
+    for i in range(n):  # the metrics' spreads of x - offsets and v (dv is free now)
+        for c in range(2):
+            dv[i, c] = x[i, c] - offsets[i, c]
+    clr[2], clr[3], clr[4] = _spread(dv)
+    clr[5] = _spread(v)[2]
     for i in range(n):
         for c in range(2):
             if not (math.isfinite(u[i, c]) and math.isfinite(x[i, c])
@@ -891,7 +897,7 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
         x, v, v0, fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po],
         fb[2 * n + po : 2 * n + 2 * po], ib[po : po + pp], ib[po + pp : po + 2 * pp],
         fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3], f2[4], f2[5], b2[0], f2[6], f2[7],
-        b2[1], b2[2], xv, ib[po + 2 * pp : po + 2 * pp + 3], fb[o + 16 * n : o + 16 * n + 2],
+        b2[1], b2[2], xv, ib[po + 2 * pp : po + 2 * pp + 3], fb[o + 16 * n : o + 16 * n + 6],
         _vf1(pk, 0), _vi1(pk, 1), _vi1(pk, 2), _vf2(pk, 3), _vf1(pk, 4), _vi1(pk, 5),
         _vi1(pk, 6), cut2, _vf2(pk, 7), _vf2(pk, 8), _vb1(pk, 9), _vi1(pk, 10), _vi1(pk, 11),
         _vf1(pk, 12), _vf2(pk, 13), _vi1(pk, 14), _vi1(pk, 15), _vf1(pk, 16), _vi1(pk, 17),
@@ -909,10 +915,10 @@ def step_blocks(n: int, po: int, pp: int) -> tuple[np.ndarray, np.ndarray, np.nd
     """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
     UAV pairs: float (speeds, d0 (n each), surf_all, osurf (po each), pd (pp), then eight
     (n, 2) arrays: the five terms, u, the admissible velocity and acceleration, then
-    _control_step's clr (2)), int (oi
+    _control_step's clr (6)), int (oi
     (po), pi, pj (pp each), then _control_step's cnt (3)), bool (weight_on,
     heading_clamped, speed_clamped (n each))."""
-    return (np.empty(2 * n + 2 * po + pp + 16 * n + 2),
+    return (np.empty(2 * n + 2 * po + pp + 16 * n + 6),
             np.empty(po + 2 * pp + 3, dtype=np.int64), np.empty(3 * n, dtype=bool))
 
 
@@ -935,14 +941,16 @@ def step_admissible(blocks, n: int) -> tuple:
     """eq. (14)'s outputs in :func:`step_blocks`' blocks, as views: (velocity,
     acceleration, heading_clamped, speed_clamped)."""
     fb, bb = blocks[0], blocks[2]
-    o = len(fb) - 2 - 4 * n
+    o = len(fb) - 6 - 4 * n
     return fb[o : o + 2 * n].reshape(n, 2), fb[o + 2 * n : o + 4 * n].reshape(n, 2), \
         bb[n : 2 * n], bb[2 * n :]
 
 
-def step_clearances(blocks) -> list[float]:
-    """_control_step's clr in :func:`step_blocks`' blocks, as floats."""
-    return blocks[0][-2:].tolist()
+def step_metrics(blocks) -> list[float]:
+    """_control_step's clr in :func:`step_blocks`' blocks, as floats: [obstacle_clearance,
+    all_obstacle_clearance, centre x, centre y, max |p_i - centre|^2, max |zeta_i -
+    mean|^2]."""
+    return blocks[0][-6:].tolist()
 
 
 # _control_packed's constants, in order (the array arguments of _control_step after its

@@ -354,19 +354,25 @@ class MetricsTracker:
             return self._clear_list(x)
         return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)
 
-    def observe(self, k: int, t: float, state, out, flags=None) -> dict[str, float]:
+    def observe(self, k: int, t: float, state, out, flags=None, spread=None) -> dict[str, float]:
         """Record sample k (state at time t, controller output ``out``). Returns this
-        sample's scalars (for the recorder)."""
+        sample's scalars (for the recorder). spread: (centre x, centre y, max |p_i -
+        centre|^2, max |zeta_i - mean zeta|^2) of this state when computed elsewhere (the
+        compiled control step: the compiled spreads' values)."""
         x, v = state.positions, state.velocities
         # formation_error, velocity_error, formation_centre and the speeds, sharing p = xi - r
         # and its mean (the same operations as those functions)
-        pf = x - self.offsets
-        if self._spread is not None and len(x):  # compiled, the same bits as below
+        if spread is not None:
+            cx, cy, ef2, ev2 = spread
+            ef, ev = math.sqrt(ef2), math.sqrt(ev2)
+        elif self._spread is not None and len(x):  # compiled, the same bits as below
+            pf = x - self.offsets
             sp = self._spread_out
             self._spread(pf, v, sp)
             cx, cy, ef2, ev2 = sp.tolist()
             ef, ev = math.sqrt(ef2), math.sqrt(ev2)
         else:
+            pf = x - self.offsets
             if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
                 a = np.concatenate((pf, v), axis=1)
                 mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta

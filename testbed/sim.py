@@ -228,7 +228,7 @@ def simulate(
                 out = ctrl(state, t)
                 finite = all_finite(out.u) and world.state_finite()
             else:  # the protocol, eq. (14) and the engine's substeps have run
-                out, fused_adm, s0, clamps = step
+                out, fused_adm, s0, clamps, spread = step
                 finite = s0 >= 0
             edges, d0 = out.edges, out.d0
             # what broke V's assumptions over the transition (k-1 -> k): see metrics
@@ -251,7 +251,8 @@ def simulate(
             else:
                 adm = None
             prev_edges, prev_d0 = edges, d0
-            scalars = tracker.observe(k, t, state, out, flags)
+            scalars = tracker.observe(k, t, state, out, flags,
+                                      None if step is None else spread)
             if pos is not None:
                 pos[k], vel[k] = state.positions, state.velocities
             if recorder is not None:
@@ -328,8 +329,8 @@ class _FusedStep:
     same values as the loop's parts. ``step(state, k, t)`` runs control step k from
     ``state`` (the world's last read) and returns (ControlOutput, Admissible or None when
     the state or u is not finite, the next substep for ``World.end_step``, the counts of
-    heading and speed clamps), or None when the protocol cannot take this step in the
-    kernel (then the parts run it). When every substep ran in the kernel, it also read the
+    heading and speed clamps, the metrics' spreads of the state), or None when the protocol
+    cannot take this step in the kernel (then the parts run it). When every substep ran in the kernel, it also read the
     next state: ``pending`` (the world has adopted it), else None."""
 
     def __init__(self, ctrl, world, lim, dt: float, world_args: tuple):
@@ -356,16 +357,18 @@ class _FusedStep:
         self.world.begin_step(k, t)
         pk, scalars = self.pack
         s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
-        out = self.ctrl.step_output(const, blocks, _compiled.step_clearances(blocks))
+        m = _compiled.step_metrics(blocks)
+        out = self.ctrl.step_output(const, blocks, (m[0], m[1]))
+        spread = (m[2], m[3], m[4], m[5])
         if s0 < 0:
-            return out, None, s0, (0, 0)
+            return out, None, s0, (0, 0), spread
         hc_n, sc_n, read = blocks[1][-3:].tolist()
         if read:
             self.pending = built(SwarmState, positions=xv[0], velocities=xv[1])
             self.world.adopt(self.pending)
         vel, acc, hc, sc = _compiled.step_admissible(blocks, self.n)
         return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
-                          speed_clamped=sc), s0, (hc_n, sc_n)
+                          speed_clamped=sc), s0, (hc_n, sc_n), spread
 
 
 # the parts of a control step that ``simulate(stage_times=...)`` times, and what each is
