@@ -542,3 +542,33 @@ def test_pack_arrays_takes_only_the_arguments_types():
         compiled.pack_arrays(ro)
     with pytest.raises(ValueError, match="arrays for"):
         compiled.pack_arrays(good[:-1])
+
+
+def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
+    # the compiled step is the base protocol's law: a subclass that changes __call__ must
+    # get its own law on every step, not the fused kernel's
+    import testbed.sim as sim_mod
+
+    class Pushed(PaperProtocol):
+        def __call__(self, state, t):
+            out = super().__call__(state, t)
+            return replace(out, u=out.u + 0.5)
+
+    sc = load_scenario("scenarios/case2.toml", ["duration=5"])
+    ran = []  # per control step: whether the compiled step ran it
+    call = sim_mod._FusedStep.__call__
+
+    def counted(self, *args):
+        res = call(self, *args)
+        ran.append(res is not None)
+        return res
+
+    monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
+    pushed = simulate(sc, controller=Pushed.from_scenario(sc))
+    assert ran and not any(ran)
+    ran.clear()
+    plain = simulate(sc, controller=PaperProtocol.from_scenario(sc))
+    assert sum(ran) >= len(ran) - 1  # the plain protocol takes the compiled step
+    assert not np.array_equal(pushed.positions, plain.positions)
+    ref = simulate(sc, controller=Pushed.from_scenario(sc), stage_times={})  # the parts
+    np.testing.assert_array_equal(ref.positions, pushed.positions)

@@ -496,10 +496,11 @@ class PaperProtocol:
         then the work arrays read back). The kernel's outputs become the ControlOutput by
         :meth:`step_output`. None when :meth:`__call__` would not take its fused path
         (compiled forms off, options the kernel does not cover, incomplete neighbour
-        lists): then only :meth:`__call__` computes this step."""
+        lists, or a subclass's own ``__call__``): then only :meth:`__call__` computes this
+        step."""
         x = state.positions
-        if self._fused is None or not (self._uav_pairs.complete_for(x)
-                                       and self._obstacle_pairs.complete_for(x)):
+        if self._fused is None or type(self).__call__ is not PaperProtocol.__call__ \
+                or not (self._uav_pairs.complete_for(x) and self._obstacle_pairs.complete_for(x)):
             return None
         return self._fused_args(x, t)
 
