@@ -911,6 +911,166 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
         _vi1(pk, 58), _vf1(pk, 59), _vi1(pk, 60), _vj1(pk, 61), _vj1(pk, 62), _vf2(pk, 63))
 
 
+
+_control_packed_i = None
+
+
+def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, k0, mprm, rows,
+                   world):
+    """Control steps k0, k0 + 1, ... of the simulation loop in one call, each as
+    :func:`_control_packed` does it: row j of fbs, ibs and bbs is step k0 + j's three
+    blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1]. Stops after a step
+    the loop must finish itself (a callback ran, the state or u is not finite, or the
+    audit recorded a touch) or after the last row; returns the steps run.
+
+    For each step it writes the metrics' sample rows[j] (``metrics.SERIES`` order: the
+    time, the spreads, the goal distance (mprm = [has a target, its x, its y]), the
+    smallest separation and clearance as ``MetricsTracker.observe`` takes them from a
+    complete list's evaluation, V, the weight count, the speed extremes, the centre, the
+    clamp counts; topology_switched, d0_changed and contact 0) and world[j] = [the
+    audit's largest travel, its smallest clearance and separation (inf for none), the
+    index of the next substep to run (as :func:`_control_packed` returns it)].
+
+    The clearance is all_obstacle_clearance's value (every UAV-obstacle pair, as the
+    metrics take it from a complete list) for a finite state: when obstacle_clearance is
+    within obstacle_horizon - r_max the metrics take it instead, and then it is the same
+    number (a pair not kept is beyond its UAV's reach, which is at least the horizon)."""
+    n = xvs.shape[2]
+    po, pp = pk[4 * 1 + 1], pk[4 * 5 + 1]  # oci's and pci's lengths
+    o = 2 * n + 2 * po + pp
+    ext, pres = _vf1(pk, 19), _vf1(pk, 25)
+    tmax, res, mins = _vf1(pk, 49), _vi1(pk, 58), _vf1(pk, 59)
+    for j in range(fbs.shape[0]):
+        fb, ib = fbs[j], ibs[j]
+        s0 = _control_packed_i(xvs[j, 0], xvs[j, 1], v0, fb, ib, bbs[j], xvs[j + 1], pk, cut2,
+                               dt, h, n_sub, r_max)
+        clr = fb[o + 16 * n : o + 16 * n + 6]
+        cnt = ib[po + 2 * pp : po + 2 * pp + 3]
+        r = rows[j]
+        r[0] = (k0 + j) * dt
+        r[1] = math.sqrt(clr[4])
+        r[2] = math.sqrt(clr[5])
+        if mprm[0] != 0.0:
+            dx = clr[2] - mprm[1]
+            dy = clr[3] - mprm[2]
+            r[3] = math.sqrt(dx * dx + dy * dy)
+        else:
+            r[3] = math.nan
+        kp = int(pres[1])
+        if kp > 0:  # amin(pair_d): nan-propagating
+            lo = math.inf
+            for p in range(kp):
+                c = fb[2 * n + 2 * po + p]
+                if lo == lo and (c < lo or c != c):
+                    lo = c
+            r[4] = lo
+        elif pp > 0:  # min_pair_distance
+            r[4] = math.sqrt(pres[0])
+        else:
+            r[4] = math.nan
+        r[5] = clr[1]
+        r[6] = ext[2]
+        r[7] = ext[3]
+        r[8] = ext[0]
+        r[9] = ext[1]
+        r[10] = clr[2]
+        r[11] = clr[3]
+        r[12] = cnt[0]
+        r[13] = cnt[1]
+        r[14] = 0.0
+        r[15] = 0.0
+        r[16] = 0.0
+        w = world[j]
+        w[0] = tmax[0]
+        w[1] = mins[0] if res[0] > 0 else math.inf
+        w[2] = mins[1] if res[1] > 0 else math.inf
+        w[3] = s0
+        if s0 != n_sub or cnt[2] == 0 or res[2] + res[3] > 0:
+            return j + 1
+    return fbs.shape[0]
+
+
+# the state of MetricsTracker's running values for _observe_rows, in this order (None: nan)
+OBSERVED = (
+    "min_sep", "min_clear", "_form_ok_from", "goal_time", "ef_max_after", "spread_max_after",
+    "avoid_samples", "ef_max_avoid", "t_leave", "_prev_weight", "_orbit_sum", "_orbit_n",
+    "_orbit_min", "_orbit_max", "_prev_energy", "_prev_clamped", "energy_initial",
+    "energy_increases", "energy_rise_max", "energy_rises_broken", "samples")
+
+
+def _nanmax_py(a, b):
+    """metrics._nanmax: max(a, b) as Python's max, nan meaning no value yet."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return b if b > a else a
+
+
+_nanmax = _nanmax_py
+
+
+def _observe_rows(rows, st, cfg):
+    """``MetricsTracker.observe``'s running values (st, in OBSERVED's order) carried over
+    the samples ``rows`` (``metrics.SERIES`` order), one after the other, by the same
+    operations. cfg = [formation tolerance, has a target, its tolerance, has a settle
+    time, settle_time - 1e-9, has orbit_after, orbit_after - 1e-9, the orbit's centre x,
+    y, ENERGY_FLOOR, ENERGY_RISE_TOL]."""
+    for j in range(rows.shape[0]):
+        r = rows[j]
+        t, ef, gd, sep, clr, energy = r[0], r[1], r[3], r[4], r[5], r[6]
+        count, s_min, s_max, cx, cy = r[7], r[8], r[9], r[10], r[11]
+        hc, sc, switched, d0c, contact = r[12], r[13], r[14], r[15], r[16]
+        if sep == sep and not sep >= st[0]:
+            st[0] = sep
+        if clr == clr and not clr >= st[1]:
+            st[1] = clr
+        if ef <= cfg[0]:
+            if st[2] != st[2]:
+                st[2] = t
+        else:
+            st[2] = math.nan
+        if cfg[1] != 0.0 and st[3] != st[3] and gd <= cfg[2]:
+            st[3] = t
+        if cfg[3] != 0.0 and t >= cfg[4]:
+            st[4] = _nanmax(st[4], ef)
+            st[5] = _nanmax(st[5], s_max - s_min)
+        weight = count > 0.0
+        if weight:
+            st[6] += 1.0
+            st[7] = _nanmax(st[7], ef)
+        elif st[9] != 0.0:
+            st[8] = t
+        st[9] = 1.0 if weight else 0.0
+        if cfg[5] != 0.0 and t >= cfg[6]:
+            dx = cx - cfg[7]
+            dy = cy - cfg[8]
+            rad = math.sqrt(dx * dx + dy * dy)
+            st[10] += rad
+            st[11] += 1.0
+            if rad < st[12]:
+                st[12] = rad
+            if rad > st[13]:
+                st[13] = rad
+        prev = st[14]
+        if st[20] == 0.0:
+            st[16] = energy
+        elif math.isfinite(energy) and math.isfinite(prev) and prev > cfg[9] * abs(st[16]):
+            broken = st[15] != 0.0 or switched != 0.0 or d0c != 0.0 or contact != 0.0
+            ap = abs(prev)
+            rise = (energy - prev) / (1e-300 if 1e-300 > ap else ap)
+            if rise > cfg[10]:
+                if broken:
+                    st[19] += 1.0
+                else:
+                    st[17] += 1.0
+            if not broken and rise > st[18]:
+                st[18] = rise
+        st[14] = energy
+        st[15] = 1.0 if (hc != 0.0 or sc != 0.0) else 0.0
+        st[20] += 1.0
+
+
 def step_blocks(n: int, po: int, pp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fresh output blocks of :func:`_control_packed` for n UAVs, po UAV-obstacle and pp
     UAV pairs: float (speeds, d0 (n each), surf_all, osurf (po each), pd (pp), then eight
@@ -1083,6 +1243,8 @@ _SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1", "wf1"
                                         + list(_CONSTANTS))
 _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
 _SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f"
+_SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i rf1 wf2 wf2"
+_SIGNATURES["_observe_rows"] = "rf2 wf1 rf1"
 del _p, _a
 
 
@@ -1105,7 +1267,8 @@ def _signature(nb, spec: str, ret=None):
 def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
-    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_block_sum", _block_sum_py),
+    for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_nanmax", _nanmax_py),
+                       ("_block_sum", _block_sum_py),
                        ("_segment_distance", _segment_distance_py),
                        ("_grid_bins", _grid_bins_py),
                        ("_gather", _gather_py), ("_search_buffers", _search_buffers_py),
@@ -1124,6 +1287,10 @@ def _compile(name: str):
     if name == "_paper_complete_step":  # its parts: the kernels with their signatures
         for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
             g[inner + "_i"] = _compile(inner)
+    if name == "_control_chunk":
+        _pointer_helpers(nb)
+        g["_control_packed_i"] = _compile("_control_packed")
+        return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
     if name == "_control_packed":
         _pointer_helpers(nb)
         g["_control_step_i"] = _compile("_control_step")
@@ -1199,6 +1366,16 @@ def world_kernels():
 def control_step_kernel():
     """The compiled :func:`_control_packed` (compiled on first use, then cached on disk)."""
     return _compile("_control_packed")
+
+
+def control_chunk_kernel():
+    """The compiled :func:`_control_chunk` (compiled on first use, then cached on disk)."""
+    return _compile("_control_chunk")
+
+
+def observe_rows_kernel():
+    """The compiled :func:`_observe_rows` (compiled on first use, then cached on disk)."""
+    return _compile("_observe_rows")
 
 
 def admissible_kernel():

@@ -270,6 +270,7 @@ class MetricsTracker:
         # the formation centre and errors in one compiled pass (testbed.compiled)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
         self._spread_out = np.empty(4)
+        self._observe_rows = self._observe_cfg = None  # observe_rows' kernel, its constants
         self._rows: list[tuple] = []  # the series: one tuple per sample (keep_series)
         self.samples = 0
         self.min_sep = math.nan
@@ -467,6 +468,44 @@ class MetricsTracker:
         self.last = sample = dict(zip(SERIES, row))
         self.samples += 1
         return sample
+
+    def observe_rows(self, rows: np.ndarray) -> None:
+        """Record samples whose values were computed elsewhere (``sim``'s compiled chunk of
+        control steps): ``rows`` (m, len(SERIES)), one sample per row in SERIES order, the
+        values :meth:`observe` would take for them. The running values go through the
+        compiled :func:`testbed.compiled._observe_rows`, the same operations as
+        :meth:`observe` (numba needed)."""
+        if not len(rows):
+            return
+        if self._observe_rows is None:
+            self._observe_rows = _compiled.observe_rows_kernel()
+            sc, inf = self.sc, math.inf
+            self._observe_cfg = np.array([
+                sc.formation.tolerance, self.target is not None,
+                sc.target.tolerance if self.target is not None else inf,
+                self.settle_time is not None,
+                self.settle_time - 1e-9 if self.settle_time is not None else inf,
+                self.orbit_after is not None,
+                self.orbit_after - 1e-9 if self.orbit_after is not None else inf,
+                *(self._target_xy if self.target is not None else (0.0, 0.0)),
+                ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
+        st = np.array([math.nan if v is None else float(v)
+                       for v in map(self.__dict__.__getitem__, _compiled.OBSERVED)])
+        self._observe_rows(rows, st, self._observe_cfg)
+        back = dict(zip(_compiled.OBSERVED, st.tolist()))
+        for name in ("_form_ok_from", "goal_time", "t_leave"):
+            if math.isnan(back[name]):
+                back[name] = None
+        for name in ("avoid_samples", "_orbit_n", "energy_increases", "energy_rises_broken",
+                     "samples"):
+            back[name] = int(back[name])
+        back["_prev_weight"], back["_prev_clamped"] = (bool(back["_prev_weight"]),
+                                                       bool(back["_prev_clamped"]))
+        self.__dict__.update(back)
+        table = rows.tolist()
+        if self.keep_series:
+            self._rows.extend(table)
+        self.last = dict(zip(SERIES, table[-1]))
 
     def summary(self) -> dict:
         """The contract's summary keys (see spec/scenario-format.md) and the project's

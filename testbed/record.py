@@ -87,7 +87,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
-from .state import StepFrame
+from .state import StepColumns, StepFrame
 
 __all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording"]
 
@@ -595,25 +595,8 @@ class RerunRecorder:
         else:
             pos, vel = _float32_rows(frame.positions), _float32_rows(frame.velocities)
         n = len(pos)
-        if owned and not self._owned:
-            self._owned = True
-            if self._metric_names is not None:
-                self._set_flush_at(n)
-        if self._n is None:
-            self._n = n
-        # links: the same edge array object step after step is converted once
-        e = frame.edges
-        if e is not self._edges_src:
-            self._edges_src = e
-            edges = (
-                np.zeros((0, 2), dtype=np.int64)
-                if e is None
-                else np.array(e, dtype=np.int64).reshape(-1, 2)
-            )
-            if len(edges) and (edges.min() < 0 or edges.max() >= n):
-                raise ValueError(f"step {frame.k}: edges index outside 0..{n - 1}")
-            self._links = edge_trails(edges)
-            self._set_flush_at(n)
+        scal = frame.scalars or {}
+        self._prepare(n, owned, frame.edges, scal, frame.k)
         w = frame.weight_on
         if w is None:
             w = np.zeros(n, dtype=bool)
@@ -628,23 +611,72 @@ class RerunRecorder:
             d0 = np.array(frame.d0, dtype=np.float32)
             if d0.shape != (n,):
                 d0 = np.full(n, d0, dtype=np.float32) if d0.size == 1 else d0.reshape(n)
-        scal = frame.scalars or {}
-        if self._metric_names is None:
-            self._metric_names = tuple(scal)
-            self._metric_set = frozenset(scal)
-            self._log_metric_names()
-            self._set_flush_at(n)
         # the values as given (None: not defined at this step); made floats, None -> nan,
         # for the whole buffer at once when it is sent
         vals = tuple(map(scal.get, self._metric_names))
         if not self._metric_set.issuperset(scal):
-            self._warn_new_metrics(scal, frame)
+            self._warn_new_metrics(scal, frame.k, frame.t)
         contacts = tuple(frame.contacts) if frame.contacts else ()
         # one atomic append: an interrupt leaves either the whole step or none of it
         self._buf.append(
             (int(frame.k), float(frame.t), pos, vel, self._links, w, d0, vals, contacts)
         )
         self.steps_logged += 1
+        if len(self._buf) >= self._flush_at:
+            self.flush()
+
+    def _prepare(self, n: int, owned: bool, e, scal: dict, k: int) -> None:
+        """What a step of n UAVs with links ``e`` and metrics ``scal`` changes before it is
+        buffered: the step size once frames are owned, the links' trails (converted once
+        for the same edge array object), the metric names (the first step's)."""
+        if owned and not self._owned:
+            self._owned = True
+            if self._metric_names is not None:
+                self._set_flush_at(n)
+        if self._n is None:
+            self._n = n
+        if e is not self._edges_src:
+            self._edges_src = e
+            edges = (
+                np.zeros((0, 2), dtype=np.int64)
+                if e is None
+                else np.array(e, dtype=np.int64).reshape(-1, 2)
+            )
+            if len(edges) and (edges.min() < 0 or edges.max() >= n):
+                raise ValueError(f"step {k}: edges index outside 0..{n - 1}")
+            self._links = edge_trails(edges)
+            self._set_flush_at(n)
+        if self._metric_names is None:
+            self._metric_names = tuple(scal)
+            self._metric_set = frozenset(scal)
+            self._log_metric_names()
+            self._set_flush_at(n)
+
+    def log_steps(self, steps: StepColumns) -> None:
+        """Buffer consecutive steps given as columns, each as :meth:`log_step` buffers a
+        frame (the same recording), in one append; sent when the buffer is full."""
+        if self._closed:
+            return
+        m, n, owned = len(steps.t), steps.positions.shape[1], steps.owned
+        pos, vel, w = steps.positions, steps.velocities, steps.weight_on
+        if not owned:  # copies, as log_step makes them
+            pos, vel = (np.array(a, dtype=np.float32) for a in (pos, vel))
+            w = np.array(w, dtype=bool)
+        if not (type(w) is np.ndarray and w.dtype == np.bool_ and w.shape == (m, n)):
+            w = np.array(w, dtype=bool).reshape(m, n)
+        d0 = np.array(steps.d0, dtype=np.float32).reshape(m, n)
+        self._prepare(n, owned, steps.edges, steps.scalars, steps.k)
+        if not self._metric_set.issuperset(steps.scalars):
+            self._warn_new_metrics(steps.scalars, steps.k, float(steps.t[0]))
+        # the metrics in the first step's order (None: not given), as log_step keeps them
+        cols = [steps.scalars.get(name) for name in self._metric_names]
+        vals = zip(*(c.tolist() if c is not None else [None] * m for c in cols))
+        links = self._links
+        rows = [(k, t, p, v, links, wj, dj, vj, ())
+                for k, t, p, v, wj, dj, vj in zip(
+                    range(steps.k, steps.k + m), steps.t.tolist(), pos, vel, w, d0, vals)]
+        self._buf.extend(rows)  # one atomic append: an interrupt leaves all or none
+        self.steps_logged += m
         if len(self._buf) >= self._flush_at:
             self.flush()
 
@@ -661,15 +693,15 @@ class RerunRecorder:
         for m in self._metric_names or ():
             self._rec.log(f"{ENTITIES['metrics']}/{m}", rr.SeriesLines(names=m), static=True)
 
-    def _warn_new_metrics(self, scal: dict, frame: StepFrame) -> None:
+    def _warn_new_metrics(self, scal: dict, k: int, t: float) -> None:
         new = [m for m in scal if m not in self._metric_names and m not in self._ignored_metrics]
         if new:
             self._ignored_metrics.update(new)
             self.log_warning(
-                f"metric(s) {', '.join(new)} first appeared at step {frame.k}: not recorded "
+                f"metric(s) {', '.join(new)} first appeared at step {k}: not recorded "
                 "(metric names are fixed by the first frame)",
-                k=frame.k,
-                t=frame.t,
+                k=k,
+                t=t,
             )
 
     def log_warning(self, text: str, k: int | None = None, t: float | None = None) -> None:
@@ -867,6 +899,9 @@ class NullRecorder:
         pass
 
     def log_step(self, frame: StepFrame) -> None:
+        pass
+
+    def log_steps(self, steps: StepColumns) -> None:
         pass
 
     def log_warning(self, text: str, k: int | None = None, t: float | None = None) -> None:

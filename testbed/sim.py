@@ -20,15 +20,16 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from . import compiled as _compiled
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
-from .metrics import RECORDED_SCALARS, MetricsTracker
+from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
 from .protocol import make_controller
 from .protocol.paper import TERMS
-from .state import ContactEvent, StepFrame, SwarmState, built
+from .state import ContactEvent, StepColumns, StepFrame, SwarmState, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
@@ -157,6 +158,7 @@ def simulate(
     stop: StopRequest | None = None,
     stage_times: dict[str, float] | None = None,
     compiled: bool | None = None,
+    chunk_steps: int = 256,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
@@ -170,6 +172,9 @@ def simulate(
     compiled: the compiled forms of the protocol, the limits, the metrics' spreads and the
     world's array passes (``testbed.compiled``; the same results bit for bit) when numba
     is installed (None), always (True) or never (False).
+    chunk_steps: with the compiled control step, up to this many control steps in a row run
+    as one compiled call while nothing needs the loop between them (``_FusedStep.chunk``;
+    the same results); 0 or 1: one call per step.
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
     wall0 = time.perf_counter()
@@ -214,8 +219,15 @@ def simulate(
     errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
     errstate.__enter__()
     setup = time.perf_counter() - wall0  # world, controller, kernels loaded, recorder begun
+    # steps in a row as one compiled call (_FusedStep.chunk) while nothing needs the loop
+    # between them: no contact open or begun, the protocol's edges and v0 the same
+    chunked = (fused is not None and chunk_steps > 1 and hasattr(ctrl, "steady_steps")
+               and (recorder is None or hasattr(recorder, "log_steps")))
+    mprm = _chunk_target(scenario)
     try:
-        for k in range(K + 1):
+        k = -1
+        while k < K:
+            k += 1
             if stop is not None and stop.signum:
                 raise RunInterrupted(stop.signum)
             t = k * dt
@@ -223,7 +235,28 @@ def simulate(
                 state, fused.pending = fused.pending, None
             else:
                 state = world.read()
-            step = None if fused is None or k == K else fused(state, k, t)
+            step = None
+            if fused is not None and k < K:
+                span = (min(chunk_steps, ctrl.steady_steps(k, dt, K - k))
+                        if chunked and not began and world.open_contacts == 0 else 0)
+                ch = fused.chunk(state, k, t, span, mprm) if span > 1 else None
+                if ch is not None:
+                    if ch.done:  # as the loop below does for each of these steps
+                        prev_d0 = _take_chunk(ch, tracker, recorder, world.n, pos, vel,
+                                              prev_edges, prev_d0)
+                        reached = ch.k + ch.done - 1  # these samples are in every output
+                        world.steps_done(ch.world[: ch.done], S)
+                        prev_edges = ch.edges
+                        if progress is not None:
+                            for j in range(ch.k, ch.k + ch.done):
+                                if j % progress_every == 0:
+                                    progress(j, K)
+                        if ch.result[1] is None:  # for the blow-up message
+                            prev = _chunk_step_before(fused, ch)
+                    k, state, step = ch.k + ch.done, ch.last, ch.result
+                    t = k * dt
+                else:
+                    step = fused(state, k, t)
             if step is None:
                 out = ctrl(state, t)
                 finite = all_finite(out.u) and world.state_finite()
@@ -322,6 +355,56 @@ def simulate(
     )
 
 
+def _chunk_target(scenario) -> np.ndarray:
+    """``compiled._control_chunk``'s mprm: [has a target, its x, its y]."""
+    if scenario.target is None:
+        return np.array([0.0, 0.0, 0.0])
+    x, y = map(float, scenario.target.position)
+    return np.array([1.0, x, y])
+
+
+def _take_chunk(ch, tracker, recorder, n: int, pos, vel, prev_edges, prev_d0):
+    """The loop's work for the samples of the steps of a :class:`_Chunk` it did not see
+    one by one (their flags, samples, trajectory rows and recording), as it does it step
+    by step. Returns the last one's d0."""
+    m, k0 = ch.done, ch.k
+    rows, d0, w = ch.rows[:m], ch.fbs[:m, n : 2 * n], ch.bbs[:m, :n]
+    # the flags the loop sets: the edges' switch before the first, d0 changed under a weight
+    rows[0, _SWITCHED] = int(prev_edges is not None and ch.edges is not prev_edges)
+    changed = np.zeros(m)
+    if m > 1:
+        changed[1:] = np.count_nonzero(w[1:] & (d0[1:] != d0[:-1]), axis=1)
+    if prev_d0 is not None:
+        changed[0] = np.count_nonzero(w[0] & (d0[0] != prev_d0))
+    changed[rows[:, _WEIGHTS] == 0.0] = 0.0
+    rows[:, _D0_CHANGED] = changed
+    tracker.observe_rows(rows)
+    xv = ch.xvs[:m]
+    if pos is not None:
+        pos[k0 : k0 + m], vel[k0 : k0 + m] = xv[:, 0], xv[:, 1]
+    if recorder is not None:
+        recorder.log_steps(built(
+            StepColumns, k=k0, t=rows[:, 0], positions=xv[:, 0], velocities=xv[:, 1],
+            weight_on=w, d0=d0, edges=ch.edges,
+            scalars={name: rows[:, j] for name, j in _RECORDED_COLUMNS}, owned=True))
+    return d0[m - 1]
+
+
+_SWITCHED, _D0_CHANGED, _WEIGHTS = (SERIES.index(name) for name in (
+    "topology_switched", "d0_changed", "weight_on_count"))
+_RECORDED_COLUMNS = tuple((name, SERIES.index(name)) for name in RECORDED_SCALARS)
+
+
+def _chunk_step_before(fused, ch):
+    """(an object with the ControlOutput's ``terms``, the admissible acceleration) of the
+    step before a chunk's last, for :func:`_blowup_message`."""
+    j, n = ch.done - 1, fused.n
+    f2 = _compiled.step_outputs((ch.fbs[j], np.zeros(0, dtype=np.int64), ch.bbs[j]), n,
+                                *fused.sizes[1:], 0, 0)[8]
+    accel = _compiled.step_admissible((ch.fbs[j], None, ch.bbs[j]), n)[1]
+    return SimpleNamespace(terms=fused.ctrl.step_terms(f2)), accel
+
+
 class _FusedStep:
     """A control step of the paper protocol on a small swarm as one compiled kernel
     (``compiled._control_packed``: the protocol, eq. (14), the force write, the engine's
@@ -335,6 +418,7 @@ class _FusedStep:
 
     def __init__(self, ctrl, world, lim, dt: float, world_args: tuple):
         self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
+        self.chunk_kernel, self.dt = _compiled.control_chunk_kernel(), dt
         self.rest = kernel_constants(lim, dt) + world_args  # eq. (14)'s and the world's
         self.n, self.const, self.pack, self.sizes = world.n, None, None, None
         self.pending: SwarmState | None = None
@@ -350,13 +434,20 @@ class _FusedStep:
         if parts is None:
             return None
         v0, const = parts
-        if const is not self.const:  # packed again when the protocol's constants change
-            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
-            self.sizes = (self.n, len(const[2]), len(const[3]))
+        self._packed(const)
         blocks, xv = _compiled.step_blocks(*self.sizes), np.empty((2, self.n, 2))
         self.world.begin_step(k, t)
         pk, scalars = self.pack
         s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
+        return self._result(const, blocks, xv, s0)
+
+    def _packed(self, const) -> None:
+        if const is not self.const:  # packed again when the protocol's constants change
+            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
+            self.sizes = (self.n, len(const[2]), len(const[3]))
+
+    def _result(self, const, blocks, xv, s0: int):
+        """:meth:`__call__`'s result for the kernel's outputs ``blocks`` and ``xv``."""
         m = _compiled.step_metrics(blocks)
         out = self.ctrl.step_output(const, blocks, (m[0], m[1]))
         spread = (m[2], m[3], m[4], m[5])
@@ -369,6 +460,58 @@ class _FusedStep:
         vel, acc, hc, sc = _compiled.step_admissible(blocks, self.n)
         return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
                           speed_clamped=sc), s0, (hc_n, sc_n), spread
+
+    def chunk(self, state, k: int, t: float, steps: int, mprm: np.ndarray):
+        """Control steps k, k + 1, ... (at most ``steps``) in one compiled call
+        (``compiled._control_chunk``), the same values as :meth:`__call__` step by step.
+        None when the protocol cannot take step k in the kernel. Else a :class:`_Chunk`:
+        the steps the loop need not see one by one (their samples, blocks and states),
+        then the last step run, which the loop finishes as a step of :meth:`__call__`
+        (``last``: the state it ran from and :meth:`__call__`'s result)."""
+        parts = self.ctrl.step_kernel_args(state, t)
+        if parts is None:
+            return None
+        v0, const = parts
+        self._packed(const)
+        lf, li, lb = (len(b) for b in _compiled.step_blocks(*self.sizes))
+        n = self.n
+        fbs, ibs, bbs = (np.empty((steps, lf)), np.empty((steps, li), dtype=np.int64),
+                         np.empty((steps, lb), dtype=bool))
+        xvs = np.empty((steps + 1, 2, n, 2))
+        xvs[0, 0], xvs[0, 1] = state.positions, state.velocities
+        rows, world = np.empty((steps, len(SERIES))), np.empty((steps, 4))
+        self.world.begin_step(k, t)
+        pk, scalars = self.pack
+        m = self.chunk_kernel(v0, fbs, ibs, bbs, xvs, pk, *scalars, k, mprm, rows, world)
+        k_last = k + m - 1
+        t_last = k_last * self.dt
+        last = built(SwarmState, positions=xvs[m - 1, 0], velocities=xvs[m - 1, 1])
+        if m > 1:  # the protocol's state as after its step k_last's arguments
+            self.ctrl.step_kernel_args(last, t_last)
+            self.world.at_step(k_last, t_last)
+        result = self._result(const, (fbs[m - 1], ibs[m - 1], bbs[m - 1]), xvs[m],
+                              int(world[m - 1, 3]))
+        return _Chunk(k, m - 1, rows, fbs, bbs, xvs, world, const[1], last, result)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """What :meth:`_FusedStep.chunk` ran: steps k .. k + done - 1, their metrics samples
+    rows[:done] (``metrics.SERIES`` order), blocks (fbs, bbs: ``compiled.step_blocks``'
+    float and bool blocks), states xvs[:done] (positions, velocities) and world rows
+    (travel, swept minima, next substep), the edges in force; then step k + done from
+    the state ``last`` with ``_FusedStep.__call__``'s ``result``."""
+
+    k: int
+    done: int
+    rows: np.ndarray
+    fbs: np.ndarray
+    bbs: np.ndarray
+    xvs: np.ndarray
+    world: np.ndarray
+    edges: np.ndarray
+    last: SwarmState
+    result: tuple
 
 
 # the parts of a control step that ``simulate(stage_times=...)`` times, and what each is

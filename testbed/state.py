@@ -86,3 +86,25 @@ class StepFrame:
     scalars: dict[str, float] = field(default_factory=dict)
     contacts: tuple[ContactEvent, ...] = ()
     owned: bool = False
+
+
+@dataclass(frozen=True)
+class StepColumns:
+    """What the recorder receives for m consecutive control steps at once: the
+    :class:`StepFrame` fields of steps k, k + 1, ..., k + m - 1 stacked along a first axis.
+
+    k: the first step's index; t: (m,) sim times [s]; positions, velocities: (m, N, 2);
+    weight_on: (m, N) bool; d0: (m, N) [m]; edges: (E, 2) int, the links in force for all
+    m steps; scalars: metric name -> (m,) values. No contact began in any of these steps.
+    owned: as :attr:`StepFrame.owned`, for every array here.
+    """
+
+    k: int
+    t: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    weight_on: np.ndarray
+    d0: np.ndarray
+    edges: np.ndarray
+    scalars: dict[str, np.ndarray] = field(default_factory=dict)
+    owned: bool = False

@@ -343,6 +343,24 @@ class World:
         self._step, self._time = step, time
         self._events.clear()
 
+    def at_step(self, step: int, time: float) -> None:
+        """``compiled._control_chunk`` ran control steps from :meth:`begin_step`'s on, and
+        its last one, which :meth:`end_step` finishes, is ``step`` (start ``time``): no
+        record came before it."""
+        self._step, self._time = step, time
+
+    def steps_done(self, rows: np.ndarray, substeps: int) -> None:
+        """What :meth:`end_step` notes for control steps the compiled chunk ran to their
+        end without a record, one row per step: [the audit's largest travel, its smallest
+        clearance, separation (inf for none), the next substep]."""
+        for travel_max in rows[:, 0].tolist():
+            self._moved(travel_max, substeps)
+        c, s = float(rows[:, 1].min()), float(rows[:, 2].min())
+        if c != math.inf:
+            self.min_swept_clearance = min(self.min_swept_clearance, c)
+        if s != math.inf:
+            self.min_swept_separation = min(self.min_swept_separation, s)
+
     def end_step(self, s0: int, x0, v0, accel, dt: float, substeps: int) -> list[ContactEvent]:
         """After ``compiled._control_step`` ran control step :meth:`begin_step` from the
         state (x0, v0) with ``accel`` up to substep s0: what :meth:`advance` does after its

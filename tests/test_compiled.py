@@ -456,16 +456,33 @@ FUSED_RUNS = {
 
 
 def _recording(path):
-    """Every 2-D entity's per-step points and the entity row counts of a recording."""
-    from testbed.record import read_positions, read_recording
+    """Every temporal column of every entity of a recording (its rows in order; row ids
+    left out), and the entity row counts."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    from testbed.record import read_recording
 
     out = {"rows": read_recording(path)}
-    for entity, component in (("world/uavs", None), ("world/velocity", None),
-                              ("world/velocity", "Arrows2D:vectors"), ("world/influence", None),
-                              ("world/influence", "Ellipses2D:half_sizes")):
-        steps, pts = read_positions(path, entity, component)
-        out[entity, component] = (steps, np.concatenate(pts) if pts else np.zeros((0, 2)))
+    for ch in RrdReader(path).stream():
+        if ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        for name in rb.schema.names:
+            col = rb.column(name)
+            if "RowId" in name or pa.types.is_timestamp(col.type):  # ids, wall-clock times
+                continue
+            if pa.types.is_duration(col.type):
+                col = col.cast(pa.int64())
+            out.setdefault((ch.entity_path, name), []).extend(_nan_named(col.to_pylist()))
     return out
+
+
+def _nan_named(x):
+    """x with every float nan as the string "nan" (comparable with ==)."""
+    if isinstance(x, list):
+        return [_nan_named(v) for v in x]
+    return "nan" if isinstance(x, float) and math.isnan(x) else x
 
 
 @pytest.mark.parametrize("case", list(FUSED_RUNS))
@@ -477,29 +494,46 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
 
     name, sets, extra, opts = FUSED_RUNS[case]
     sc = _scenario_with(name, sets, **extra)
-    ran = []
-    call = sim_mod._FusedStep.__call__
+    ran, chunked = [], []
+    call, chunk = sim_mod._FusedStep.__call__, sim_mod._FusedStep.chunk
 
     def counted(self, state, k, t):
         res = call(self, state, k, t)
         ran.append(res is not None)
         return res
 
+    def counted_chunk(self, state, k, t, steps, mprm):
+        ch = chunk(self, state, k, t, steps, mprm)
+        if ch is not None:
+            chunked.append(ch.done + 1)  # the steps its call ran
+        return ch
+
     monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
+    monkeypatch.setattr(sim_mod._FusedStep, "chunk", counted_chunk)
     fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"), **opts)
-    assert len(ran) >= fused.summary["steps"] - 1 and sum(ran) >= len(ran) - 1, \
+    steps = fused.summary["steps"]
+    assert sum(ran) + sum(chunked) >= steps - 1 and sum(ran) >= len(ran) - 1, \
         "the compiled step must run every control step but the first"
+    if "rotating v0" in case:  # v0 changes every step: one call per step
+        assert not chunked
+    else:  # steps in a row as one call (_FusedStep.chunk) where nothing stops them
+        assert sum(chunked) >= steps // 2 and max(chunked) > 1, chunked[:10]
     ran.clear()
     runs = [simulate(sc, RerunRecorder(tmp_path / "parts.rrd"), stage_times={}, **opts),
             simulate(sc, compiled=False, **opts)]
     assert not ran
+    one_by_one = simulate(sc, RerunRecorder(tmp_path / "steps.rrd"), chunk_steps=0, **opts)
+    assert len(ran) >= steps - 1 and sum(ran) >= len(ran) - 1
+    runs.append(one_by_one)
     # the recorder keeps the compiled step's own arrays (StepFrame.owned): the same recording
-    got, want_rec = _recording(tmp_path / "fused.rrd"), _recording(tmp_path / "parts.rrd")
-    assert got["rows"] == want_rec["rows"] and got["rows"]["world/uavs"] == len(fused.positions)
-    for key in want_rec:
-        if key != "rows":
-            np.testing.assert_array_equal(got[key][0], want_rec[key][0], err_msg=str(key))
-            np.testing.assert_array_equal(got[key][1], want_rec[key][1], err_msg=str(key))
+    want_rec = _recording(tmp_path / "parts.rrd")
+    for rec in ("fused.rrd", "steps.rrd"):
+        got = _recording(tmp_path / rec)
+        assert got["rows"] == want_rec["rows"]
+        assert got["rows"]["world/uavs"] == len(fused.positions)
+        assert got.keys() == want_rec.keys()
+        for key in want_rec:
+            assert got[key] == want_rec[key], (rec, key)
     strip = set(sim_mod.TIMING_KEYS)
     want = {k: v for k, v in fused.summary.items() if k not in strip}
     for other in runs:

@@ -42,8 +42,8 @@ from testbed.sim import TIMING_KEYS, RunInterrupted, simulate
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
 LONGRUN = ROOT / "benchmarks" / "longrun.py"
-CASE2_STEPS = 30000
 DT = 0.01
+LONG_S = 3000.0  # a run of case2 that lasts a few seconds
 PER_STEP = ("world/uavs", "world/velocity", "world/links", "world/influence")
 METRICS = ("formation_error", "velocity_error", "goal_distance", "min_separation",
            "min_clearance", "energy", "weight_on_count", "speed_min", "speed_max")
@@ -147,7 +147,9 @@ def _run_hashes(out: Path) -> dict[str, str]:
                          ids=["SIGTERM", "SIGINT"])
 def test_signal_to_a_real_run_flushes_outputs_up_to_the_step_reached(tmp_path, sig, code):
     out = tmp_path / "out"
-    proc = _popen(["run", CASE2, "--out", out, "--quiet"], cwd=tmp_path)
+    # ten times Case 2's duration: it runs long enough (~10 s) to be signalled after 3 s
+    proc = _popen(["run", CASE2, "--out", out, "--quiet", "--set", f"duration={LONG_S}"],
+                  cwd=tmp_path)
     try:
         _wait_until_running(proc, out / "run.rrd")
         proc.send_signal(sig)
@@ -162,7 +164,7 @@ def test_signal_to_a_real_run_flushes_outputs_up_to_the_step_reached(tmp_path, s
     steps = s["steps"]
     assert s["completed"] is False
     assert s["interrupted"] == int(sig)
-    assert 0 < steps < CASE2_STEPS
+    assert 0 < steps < LONG_S / DT
     assert s["failure"] == f"interrupted by signal {int(sig)} after step {steps}"
     assert s["sim_time"] == pytest.approx(steps * DT)
     assert f"interrupted by signal {int(sig)} after step {steps}" in stderr
@@ -182,18 +184,34 @@ class _Stop(Exception):
     pass
 
 
-def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
+def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int = 0):
     """Run case2 in process with RunInterrupted raised at sample/step ``k`` at ``where``:
-    the positions a signal handler's exception can take in the loop of sim.simulate."""
+    the positions a signal handler's exception can take in the loop of sim.simulate. With
+    chunk_steps > 1 the steps in a row the compiled step runs as one call
+    (``_FusedStep.chunk``) are taken by the loop at once: then it is raised at the same
+    position for the steps that hold k (observe_rows, log_steps, World.steps_done), and
+    returns which step's work it interrupted (None: no chunk held k)."""
     import testbed.sim as sim_mod
 
     path = tmp_path / "run.rrd"
+    hit = []
+
+    def holds(k0, m):
+        if k0 <= k < k0 + m and not hit:
+            hit.append(k0)
+            return True
+        return False
 
     class Recorder(RerunRecorder):
         def log_step(self, frame):
             if where == "log_step" and frame.k == k:
                 raise RunInterrupted(signal.SIGTERM)  # lands on log_step's first bytecode
             super().log_step(frame)
+
+        def log_steps(self, steps):
+            if where == "log_step" and holds(steps.k, len(steps.t)):
+                raise RunInterrupted(signal.SIGTERM)
+            super().log_steps(steps)
 
     class World(sim_mod.World):
         def advance(self, accel, dt, substeps, step, time):
@@ -206,6 +224,11 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
                 raise RunInterrupted(signal.SIGTERM)
             return super().end_step(s0, x0, v0, accel, dt, substeps)
 
+        def steps_done(self, rows, substeps):  # a chunk's steps before its last
+            if where == "advance" and holds(self._step - len(rows), len(rows)):
+                raise RunInterrupted(signal.SIGTERM)
+            return super().steps_done(rows, substeps)
+
     class Tracker(sim_mod.MetricsTracker):
         def observe(self, kk, *args, **kw):
             if where == "observe_start" and kk == k:
@@ -215,6 +238,14 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
                 raise RunInterrupted(signal.SIGTERM)  # after the sample is stored
             return out
 
+        def observe_rows(self, rows):
+            k0 = self.samples
+            if where == "observe_start" and holds(k0, len(rows)):
+                raise RunInterrupted(signal.SIGTERM)
+            super().observe_rows(rows)
+            if where == "observe_end" and holds(k0, len(rows)):
+                raise RunInterrupted(signal.SIGTERM)
+
     monkeypatch.setattr(sim_mod, "World", World)
     monkeypatch.setattr(sim_mod, "MetricsTracker", Tracker)
 
@@ -222,33 +253,57 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int):
         if where == "progress" and kk == k:
             raise RunInterrupted(signal.SIGTERM)
 
-    result = simulate(_short_case2(), Recorder(path), progress=progress)
-    return result, read_recording(path)
+    result = simulate(_short_case2(), Recorder(path), progress=progress,
+                      chunk_steps=chunk_steps)
+    return result, read_recording(path), (hit[0] if hit else None)
+
+
+def _consistent(result, counts) -> int:
+    """Every output holds samples 0..steps (the summary's): the recording, the positions,
+    the series. Returns steps."""
+    s = result.summary
+    assert s["completed"] is False and s["interrupted"] == signal.SIGTERM
+    steps = s["steps"]
+    assert counts["world/uavs"] == steps + 1
+    assert len(result.positions) == steps + 1
+    assert {len(v) for v in result.series.values()} == {steps + 1}
+    return steps
 
 
 @pytest.mark.parametrize("where", ["observe_start", "advance", "progress"])
 def test_interrupt_between_samples_keeps_every_output_consistent(tmp_path, monkeypatch, where):
     k = 200
-    result, counts = _interrupted_run(tmp_path, monkeypatch, where, k)
-    s = result.summary
-    assert s["completed"] is False and s["interrupted"] == signal.SIGTERM
-    assert s["steps"] == (k - 1 if where == "observe_start" else k)
-    steps = s["steps"]
-    assert counts["world/uavs"] == steps + 1
-    assert len(result.positions) == steps + 1
-    assert {len(v) for v in result.series.values()} == {steps + 1}
+    result, counts, _ = _interrupted_run(tmp_path, monkeypatch, where, k)
+    assert _consistent(result, counts) == (k - 1 if where == "observe_start" else k)
+
+
+@pytest.mark.parametrize("where", ["observe_start", "observe_end", "log_step", "advance",
+                                   "progress"])
+def test_interrupt_in_a_chunk_of_steps_keeps_every_output_consistent(tmp_path, monkeypatch,
+                                                                     where):
+    # steps in a row taken at once (the compiled chunk): an interrupt in the middle of the
+    # loop's work for them leaves the outputs at the sample before that work, or after it
+    k = 200
+    result, counts, k0 = _interrupted_run(tmp_path, monkeypatch, where, k, chunk_steps=64)
+    steps = _consistent(result, counts)
+    if where == "progress":  # called for each step once the chunk's samples are out
+        assert steps >= k
+    else:
+        assert k0 is not None and k0 <= k, "no chunk of steps held step k"
+        # before the chunk's samples are in every output: the sample before it; after
+        assert steps >= k if where == "advance" else steps == k0 - 1
 
 
 def test_interrupt_before_the_sample_is_logged_keeps_recording_and_steps_consistent(
         tmp_path, monkeypatch):
     k = 200
-    result, counts = _interrupted_run(tmp_path, monkeypatch, "log_step", k)
+    result, counts, _ = _interrupted_run(tmp_path, monkeypatch, "log_step", k)
     assert counts["world/uavs"] == result.summary["steps"] + 1
 
 
 def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path, monkeypatch):
     k = 200
-    result, counts = _interrupted_run(tmp_path, monkeypatch, "observe_end", k)
+    result, counts, _ = _interrupted_run(tmp_path, monkeypatch, "observe_end", k)
     steps = result.summary["steps"]
     assert {len(v) for v in result.series.values()} == {len(result.positions)} == {steps + 1}
 

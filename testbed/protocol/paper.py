@@ -546,12 +546,9 @@ class PaperProtocol:
         pairs.evaluated_elsewhere(best_d2)
         s_min, s_max, energy, count = ext.tolist()
         # the ControlOutput of _kernel_output and _output (every field), built at once
-        zero, d2 = self._zero_term, pairs.min_d2
+        d2 = pairs.min_d2
         return built(
-            ControlOutput, u=f2[5], terms={
-                "consensus": f2[0], "attraction": f2[1] if self.goals is not None else zero,
-                "repulsion": f2[2] if ko else zero, "escape": zero,
-                "collision": f2[3] if kp else zero, "damping": f2[4]},
+            ControlOutput, u=f2[5], terms=self.step_terms(f2, ko, kp),
             weight_on=b2[0] if ko else self._no_weight, d0=d0, edges=edges,
             pair_i=pi, pair_j=pj, pair_d=pd, energy=energy,
             escaping=self._not_escaping, obstacle_i=oi, obstacle_surf=osurf,
@@ -561,6 +558,30 @@ class PaperProtocol:
             min_pair_distance=None if d2 is None else math.sqrt(d2),
             all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
             obstacle_clearance=clearances[0], all_obstacle_clearance=clearances[1])
+
+    def step_terms(self, f2, ko: int = 1, kp: int = 1) -> dict[str, np.ndarray]:
+        """The ControlOutput's terms from a fused kernel's (8, n, 2) block ``f2``, the
+        shared zero array for those exactly zero: repulsion without kept obstacle pairs
+        (ko = 0), collision without kept UAV pairs (kp = 0). The kernel writes zeros
+        there, so the defaults give the same values without the counts."""
+        zero = self._zero_term
+        return {"consensus": f2[0], "attraction": f2[1] if self.goals is not None else zero,
+                "repulsion": f2[2] if ko else zero, "escape": zero,
+                "collision": f2[3] if kp else zero, "damping": f2[4]}
+
+    def steady_steps(self, k: int, dt: float, limit: int) -> int:
+        """How many control steps from step k on (time k dt; at most ``limit``) have the
+        edges and v0 of step k: 0 when v0 turns with time."""
+        if self._v0 is None:
+            return 0
+        t = k * dt
+        nxt = next((at for at, _ in self.schedule[1:] if at > t), None)
+        if nxt is None:
+            return limit
+        j = 1  # edges_at((k + i) dt) is step k's while (k + i) dt < nxt
+        while j < limit and (k + j) * dt < nxt:
+            j += 1
+        return j
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
