@@ -446,6 +446,9 @@ FUSED_RUNS = {
     "swept-only contacts": ("case2", ["protocol.k2=0", "protocol.k4=0", "substeps=1",
                                       "dt=0.1", "duration=60"], {}, {}),
     "no contact response": ("case2", ["protocol.k2=0", "duration=30"], {}, {"respond": False}),
+    "topology switches": ("case2", ["duration=40"], {
+        "topology__switch": [{"at": 10.0, "edges": [[0, 1], [1, 2], [2, 3], [3, 4]]},
+                             {"at": 20.005, "edges": [[0, 1], [0, 2], [0, 3], [0, 4]]}]}, {}),
     "topology switch, rotating v0": ("case2", ["duration=40"], {
         "topology__switch": [{"at": 10.0, "edges": [[0, 1], [1, 2], [2, 3], [3, 4]]},
                              {"at": 20.0, "edges": [[0, 1], [0, 2], [0, 3], [0, 4]]}],
