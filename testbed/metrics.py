@@ -502,10 +502,13 @@ class MetricsTracker:
         back["_prev_weight"], back["_prev_clamped"] = (bool(back["_prev_weight"]),
                                                        bool(back["_prev_clamped"]))
         self.__dict__.update(back)
-        table = rows.tolist()
         if self.keep_series:
+            table = rows.tolist()
             self._rows.extend(table)
-        self.last = dict(zip(SERIES, table[-1]))
+            last = table[-1]
+        else:
+            last = rows[-1].tolist()
+        self.last = dict(zip(SERIES, last))
 
     def summary(self) -> dict:
         """The contract's summary keys (see spec/scenario-format.md) and the project's

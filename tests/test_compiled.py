@@ -511,8 +511,16 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
             chunked.append(ch.done + 1)  # the steps its call ran
         return ch
 
+    worlds = []
+
+    class World(sim_mod.World):
+        def __init__(self, *args, **kw):
+            super().__init__(*args, **kw)
+            worlds.append(self)
+
     monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
     monkeypatch.setattr(sim_mod._FusedStep, "chunk", counted_chunk)
+    monkeypatch.setattr(sim_mod, "World", World)
     fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"), **opts)
     steps = fused.summary["steps"]
     assert sum(ran) + sum(chunked) >= steps - 1 and sum(ran) >= len(ran) - 1, \
@@ -528,6 +536,9 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
     one_by_one = simulate(sc, RerunRecorder(tmp_path / "steps.rrd"), chunk_steps=0, **opts)
     assert len(ran) >= steps - 1 and sum(ran) >= len(ran) - 1
     runs.append(one_by_one)
+    # the world's notes of the steps a chunk ran (World.steps_done) as step by step
+    for name in ("_scale", "_motion", "min_swept_clearance", "min_swept_separation"):
+        assert getattr(worlds[0], name) == getattr(worlds[-1], name), name
     # the recorder keeps the compiled step's own arrays (StepFrame.owned): the same recording
     want_rec = _recording(tmp_path / "parts.rrd")
     for rec in ("fused.rrd", "steps.rrd"):
@@ -609,3 +620,36 @@ def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
     assert not np.array_equal(pushed.positions, plain.positions)
     ref = simulate(sc, controller=Pushed.from_scenario(sc), stage_times={})  # the parts
     np.testing.assert_array_equal(ref.positions, pushed.positions)
+
+
+@pytest.mark.parametrize("name", ["case1", "case2"])
+def test_observe_rows_carries_the_running_values_as_observe(name):
+    # the samples of a run (its series, observed one by one by MetricsTracker.observe)
+    # given to MetricsTracker.observe_rows in two parts, split at every sample: the same
+    # summary as the run's, and the same running values whatever the split
+    from testbed.metrics import SERIES, MetricsTracker
+
+    sc = load_scenario(f"scenarios/{name}.toml",
+                       ["duration=160" if name == "case1" else "duration=80"])
+    run = simulate(sc, compiled=False, keep_trajectory=False)
+    rows = np.column_stack([run.series[k] for k in SERIES])
+    whole = MetricsTracker(sc)
+    whole.observe_rows(rows)
+    got = whole.summary()
+    assert got == {k: run.summary[k] for k in got}
+    np.testing.assert_array_equal(whole.series_arrays()["energy"], run.series["energy"])
+    np.testing.assert_array_equal(np.array(whole._rows), rows)
+    assert whole.samples == len(rows)
+    want = [_nan_named(getattr(whole, k)) for k in compiled.OBSERVED]
+    # the splits: where the weight goes off or the sample before had a clamp (the values
+    # the next sample reads of the one before), and every 97th sample
+    weight, clamped = rows[:, SERIES.index("weight_on_count")] > 0, (
+        rows[:, SERIES.index("heading_clamped")] + rows[:, SERIES.index("speed_clamped")]) > 0
+    off, after_clamp = np.flatnonzero(weight[:-1] & ~weight[1:]) + 1, np.flatnonzero(clamped) + 1
+    splits = sorted({*off.tolist(), *after_clamp[:40].tolist(), *range(1, len(rows), 97)})
+    assert name == "case1" or len(off), "the weight must go off somewhere"
+    for j in splits:
+        parts = MetricsTracker(sc, keep_series=False)
+        parts.observe_rows(rows[:j])
+        parts.observe_rows(rows[j:])
+        assert [_nan_named(getattr(parts, k)) for k in compiled.OBSERVED] == want, j
