@@ -13,7 +13,10 @@ temporary file) and reads the clock around each of its parts:
 - ``world``: ``World.end_step`` (the ledger; the rest of the substeps after a contact).
 
 Times per control step, the middle of ``--repeats`` runs; each part costs two clock
-reads more. Not run in CI.
+reads more. A run takes most steps in chunks instead (``_FusedStep.chunk``: steps in a
+row as one compiled call, their samples and recording taken at once), so the script
+also times ``simulate`` itself over the same steps, with chunks and with one call per
+step (``chunk_steps=0``), from the loop's start to the recording's close. Not run in CI.
 
     python benchmarks/step_parts.py [scenarios/case2.toml] [--steps 6000]
 """
@@ -33,7 +36,7 @@ from testbed.limits import DynamicLimits
 from testbed.metrics import RECORDED_SCALARS, MetricsTracker
 from testbed.protocol import make_controller
 from testbed.record import RerunRecorder
-from testbed.sim import _FusedStep, initial_positions
+from testbed.sim import _FusedStep, initial_positions, simulate
 from testbed.state import StepFrame, built
 from testbed.world import World
 
@@ -102,6 +105,15 @@ def main() -> None:
     for name, v in mid.items():
         print(f"  {name:<14} {v * 1e6:7.1f}  {v / total:6.1%}")
     print(f"  {'total':<14} {total * 1e6:7.1f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, chunk in (("chunks of 256", 256), ("one call per step", 0)):
+            per = []
+            for i in range(args.repeats):
+                r = simulate(sc, RerunRecorder(Path(tmp) / f"s{i}.rrd"), chunk_steps=chunk,
+                             keep_trajectory=False)
+                per.append((r.summary["wall_time"] - r.summary["setup_time"]) / steps)
+            print(f"simulate, {label}: {sorted(per)[len(per) // 2] * 1e6:7.1f} us per control"
+                  " step (set-up left out)")
 
 
 if __name__ == "__main__":
