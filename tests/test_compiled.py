@@ -653,3 +653,30 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
         parts.observe_rows(rows[:j])
         parts.observe_rows(rows[j:])
         assert [_nan_named(getattr(parts, k)) for k in compiled.OBSERVED] == want, j
+
+
+def test_a_recorder_without_log_steps_gets_every_frame():
+    # a recorder of one's own (begin/log_step/log_warning/close only) gets one frame per
+    # step: the loop then runs one compiled call per step, with the same results
+    class Frames:
+        def __init__(self):
+            self.ks = []
+
+        def begin(self, scenario):
+            pass
+
+        def log_step(self, frame):
+            self.ks.append((frame.k, frame.scalars["energy"]))
+
+        def log_warning(self, text, k=None, t=None):
+            pass
+
+        def close(self):
+            pass
+
+    sc = load_scenario("scenarios/case2.toml", ["duration=20"])
+    rec = Frames()
+    got, want = simulate(sc, rec), simulate(sc)
+    assert [k for k, _ in rec.ks] == list(range(sc.n_steps + 1))
+    np.testing.assert_array_equal([e for _, e in rec.ks], want.series["energy"])
+    np.testing.assert_array_equal(got.positions, want.positions)
