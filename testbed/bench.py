@@ -95,20 +95,23 @@ def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
     """Seconds per control step of simulate() after ``warmup`` steps, to its return: the
     recorder's closing flush (it holds the last steps' columns and waits for Rerun's
     writer) is part of the cost. The warm-up's samples are flushed before the clock
-    starts."""
+    starts. The clock starts at the first progress report of a step >= warmup: steps run
+    in a chunk (one compiled call) are reported once, for the chunk's last, so the timed
+    steps are counted from the step reported."""
     from .sim import simulate
 
     stamps: list[tuple[int, float]] = []
 
     def stamp(k, total):
-        if k == warmup and recorder is not None:
+        if k >= warmup and not stamps and recorder is not None:
             recorder.flush()
-        stamps.append((k, time.perf_counter()))
+        if k >= warmup and not stamps:
+            stamps.append((k, time.perf_counter()))
 
     simulate(scenario, recorder=recorder, keep_trajectory=False, keep_series=False,
              progress=stamp, progress_every=1, **kw)
     t_end = time.perf_counter()
-    k0, t0 = stamps[min(warmup, len(stamps) - 1)]
+    k0, t0 = stamps[0] if stamps else (0, t_end)
     return (t_end - t0) / max(scenario.n_steps - k0, 1)
 
 
@@ -235,8 +238,8 @@ def _group_of(filename: str, name: str) -> str:
 
 def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> dict:
     """cProfile of the full step (recording on) for the bench scenario of size n: the
-    ``steps`` control steps after ``warmup``, and the recording's close (set-up is left
-    out). Own time per part of the step, and the ``top`` functions by own time. The
+    control steps after ``warmup`` (at least ``steps``; the count profiled is returned),
+    and the recording's close (set-up is left out). Own time per part of the step, and the ``top`` functions by own time. The
     profiler's overhead inflates small calls, so the shares are indicative; the table's
     times are not profiled."""
     import cProfile
@@ -245,7 +248,9 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     from .record import RerunRecorder
     from .sim import STAGES, simulate
 
-    sc = parse_scenario(bench_scenario_dict(n, steps + warmup), source=f"<bench {n}>",
+    # a chunk's steps (sim._FusedStep.chunk) are reported together, at its end: room for
+    # one past the warm-up, so that at least ``steps`` steps are profiled
+    sc = parse_scenario(bench_scenario_dict(n, steps + warmup + 256), source=f"<bench {n}>",
                         limits=_big_limits())
     tmp = tempfile.mkdtemp(prefix="testbed-profile-")
     rrd = Path(tmp) / "profile.rrd"
@@ -259,13 +264,17 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     rrd.unlink(missing_ok=True)
     prof = cProfile.Profile()
 
-    def start(k, total):  # from the end of step `warmup` on, to the recording's close
-        if k == warmup:
+    started = []
+
+    def start(k, total):  # from the end of step `warmup` on (or the first step reported
+        if k >= warmup and not started:  # after it: a chunk's), to the recording's close
+            started.append(k)
             prof.enable()
 
     simulate(sc, keep_trajectory=False, keep_series=False, recorder=RerunRecorder(rrd),
              progress=start, progress_every=1)
     prof.disable()
+    steps = sc.n_steps - (started[0] if started else 0)  # the steps profiled
     rrd.unlink(missing_ok=True)
     os.rmdir(tmp)
     stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tottime, cumtime, callers)

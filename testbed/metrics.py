@@ -474,9 +474,13 @@ class MetricsTracker:
         control steps): ``rows`` (m, len(SERIES)), one sample per row in SERIES order, the
         values :meth:`observe` would take for them. The running values go through the
         compiled :func:`testbed.compiled._observe_rows`, the same operations as
-        :meth:`observe` (numba needed)."""
-        if not len(rows):
-            return
+        :meth:`observe` (numba needed). :meth:`rows_state` then :meth:`take_rows`."""
+        if len(rows):
+            self.take_rows(rows, self.rows_state(rows))
+
+    def rows_state(self, rows: np.ndarray) -> dict:
+        """The tracker's running values after the samples ``rows`` (see
+        :meth:`observe_rows`), computed without changing the tracker."""
         if self._observe_rows is None:
             self._observe_rows = _compiled.observe_rows_kernel()
             sc, inf = self.sc, math.inf
@@ -501,14 +505,16 @@ class MetricsTracker:
             back[name] = int(back[name])
         back["_prev_weight"], back["_prev_clamped"] = (bool(back["_prev_weight"]),
                                                        bool(back["_prev_clamped"]))
-        self.__dict__.update(back)
+        back["last"] = dict(zip(SERIES, rows[-1].tolist()))
+        return back
+
+    def take_rows(self, rows: np.ndarray, state: dict) -> None:
+        """Record the samples ``rows`` with :meth:`rows_state`'s running values after them:
+        the series (keep_series), then the values at once (an interrupt between the two
+        leaves series rows that :meth:`truncate` drops)."""
         if self.keep_series:
-            table = rows.tolist()
-            self._rows.extend(table)
-            last = table[-1]
-        else:
-            last = rows[-1].tolist()
-        self.last = dict(zip(SERIES, last))
+            self._rows.extend(rows.tolist())
+        self.__dict__.update(state)
 
     def summary(self) -> dict:
         """The contract's summary keys (see spec/scenario-format.md) and the project's

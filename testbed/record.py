@@ -654,9 +654,15 @@ class RerunRecorder:
 
     def log_steps(self, steps: StepColumns) -> None:
         """Buffer consecutive steps given as columns, each as :meth:`log_step` buffers a
-        frame (the same recording), in one append; sent when the buffer is full."""
+        frame (the same recording), in one append. A full buffer is sent before it, not
+        after, so these steps stay in the buffer until the next call or the close (the
+        caller counts them as recorded right after this returns), and a flush sends
+        ``flush_every`` steps at most per send: the buffer can hold one call's steps more
+        than a flush."""
         if self._closed:
             return
+        if len(self._buf) >= self._flush_at:
+            self.flush()
         m, n, owned = len(steps.t), steps.positions.shape[1], steps.owned
         pos, vel, w = steps.positions, steps.velocities, steps.weight_on
         if not owned:  # copies, as log_step makes them
@@ -677,8 +683,6 @@ class RerunRecorder:
                     range(steps.k, steps.k + m), steps.t.tolist(), pos, vel, w, d0, vals)]
         self._buf.extend(rows)  # one atomic append: an interrupt leaves all or none
         self.steps_logged += m
-        if len(self._buf) >= self._flush_at:
-            self.flush()
 
     def _set_flush_at(self, n: int) -> None:
         """Steps per flush: flush_every, or fewer when that many steps of data would pass
@@ -723,7 +727,9 @@ class RerunRecorder:
         if self._disconnected:
             return
         if self._buf:
-            jobs = [_Job(f) for f in self._build_jobs(self._buf)]  # interruptible: buffer intact
+            at, buf = self._flush_at, self._buf  # (more than flush_at only after log_steps)
+            jobs = [_Job(f) for i in range(0, len(buf), at)  # interruptible: buffer intact
+                    for f in self._build_jobs(buf[i : i + at])]
             with _DeferSignals():
                 self._jobs, self._buf = self._jobs + jobs, []
         # A job builds its columns (interruptible: rebuilt if interrupted), then is sent and

@@ -222,7 +222,7 @@ def simulate(
     # steps in a row as one compiled call (_FusedStep.chunk) while nothing needs the loop
     # between them: no contact open or begun, the protocol's edges and v0 the same
     chunked = (fused is not None and chunk_steps > 1 and hasattr(ctrl, "steady_steps")
-               and (recorder is None or hasattr(recorder, "log_steps")))
+               and (recorder is None or _takes_columns(recorder)))
     mprm = _chunk_target(scenario)
     try:
         k = -1
@@ -242,15 +242,16 @@ def simulate(
                 ch = fused.chunk(state, k, t, span, mprm) if span > 1 else None
                 if ch is not None:
                     if ch.done:  # as the loop below does for each of these steps
-                        prev_d0 = _take_chunk(ch, tracker, recorder, world.n, pos, vel,
-                                              prev_edges, prev_d0)
+                        prev_d0, observed = _take_chunk(ch, tracker, recorder, world.n, pos,
+                                                        vel, prev_edges, prev_d0)
+                        tracker.take_rows(ch.rows[: ch.done], observed)
                         reached = ch.k + ch.done - 1  # these samples are in every output
                         world.steps_done(ch.world[: ch.done], S)
                         prev_edges = ch.edges
-                        if progress is not None:
-                            for j in range(ch.k, ch.k + ch.done):
-                                if j % progress_every == 0:
-                                    progress(j, K)
+                        if progress is not None:  # once, for the last step due
+                            j = reached - reached % progress_every
+                            if j >= ch.k:
+                                progress(j, K)
                         if ch.result[1] is None:  # for the blow-up message
                             prev = _chunk_step_before(fused, ch)
                     k, state, step = ch.k + ch.done, ch.last, ch.result
@@ -355,6 +356,16 @@ def simulate(
     )
 
 
+def _takes_columns(recorder) -> bool:
+    """Whether ``recorder`` has ``log_steps`` defined where its ``log_step`` is or below (a
+    subclass that overrides only ``log_step`` gets every step through it)."""
+    def owner(name):
+        return next((c for c in type(recorder).__mro__ if name in c.__dict__), None)
+
+    columns, frames = owner("log_steps"), owner("log_step")
+    return columns is not None and (frames is None or issubclass(columns, frames))
+
+
 def _chunk_target(scenario) -> np.ndarray:
     """``compiled._control_chunk``'s mprm: [has a target, its x, its y]."""
     if scenario.target is None:
@@ -365,8 +376,10 @@ def _chunk_target(scenario) -> np.ndarray:
 
 def _take_chunk(ch, tracker, recorder, n: int, pos, vel, prev_edges, prev_d0):
     """The loop's work for the samples of the steps of a :class:`_Chunk` it did not see
-    one by one (their flags, samples, trajectory rows and recording), as it does it step
-    by step. Returns the last one's d0."""
+    one by one (their flags, trajectory rows and recording), as it does it step by step.
+    Returns the last one's d0 and the tracker's running values after them
+    (``MetricsTracker.rows_state``), for the caller to take with the samples once they
+    are recorded (so that an interrupt here leaves every output at the sample before)."""
     m, k0 = ch.done, ch.k
     rows, d0, w = ch.rows[:m], ch.fbs[:m, n : 2 * n], ch.bbs[:m, :n]
     # the flags the loop sets: the edges' switch before the first, d0 changed under a weight
@@ -378,7 +391,7 @@ def _take_chunk(ch, tracker, recorder, n: int, pos, vel, prev_edges, prev_d0):
         changed[0] = np.count_nonzero(w[0] & (d0[0] != prev_d0))
     changed[rows[:, _WEIGHTS] == 0.0] = 0.0
     rows[:, _D0_CHANGED] = changed
-    tracker.observe_rows(rows)
+    observed = tracker.rows_state(rows)  # taken by the caller once they are recorded
     xv = ch.xvs[:m]
     if pos is not None:
         pos[k0 : k0 + m], vel[k0 : k0 + m] = xv[:, 0], xv[:, 1]
@@ -387,7 +400,7 @@ def _take_chunk(ch, tracker, recorder, n: int, pos, vel, prev_edges, prev_d0):
             StepColumns, k=k0, t=rows[:, 0], positions=xv[:, 0], velocities=xv[:, 1],
             weight_on=w, d0=d0, edges=ch.edges,
             scalars={name: rows[:, j] for name, j in _RECORDED_COLUMNS}, owned=True))
-    return d0[m - 1]
+    return d0[m - 1], observed
 
 
 _SWITCHED, _D0_CHANGED, _WEIGHTS = (SERIES.index(name) for name in (

@@ -355,11 +355,10 @@ class World:
         clearance, separation (inf for none), the next substep]."""
         for travel_max in rows[:, 0].tolist():
             self._moved(travel_max, substeps)
-        c, s = float(rows[:, 1].min()), float(rows[:, 2].min())
-        if c != math.inf:
-            self.min_swept_clearance = min(self.min_swept_clearance, c)
-        if s != math.inf:
-            self.min_swept_separation = min(self.min_swept_separation, s)
+        # the smallest of the steps' minima, a nan skipped as min(current, nan) skips it
+        c, s = (float(np.fmin.reduce(rows[:, j])) for j in (1, 2))
+        self.min_swept_clearance = min(self.min_swept_clearance, c)
+        self.min_swept_separation = min(self.min_swept_separation, s)
 
     def end_step(self, s0: int, x0, v0, accel, dt: float, substeps: int) -> list[ContactEvent]:
         """After ``compiled._control_step`` ran control step :meth:`begin_step` from the

@@ -69,7 +69,8 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "--quick", "--profile", "5", "--json", str(out)]) == 0
     (prof,) = json.loads(out.read_text())["profiles"]
-    assert prof["n"] == 5 and prof["steps"] == 40 and prof["profiled_us_per_step"] > 0
+    assert prof["n"] == 5 and 40 <= prof["steps"] <= 40 + 256  # (a chunk's steps together)
+    assert prof["profiled_us_per_step"] > 0
     assert prof["floor_us"] > 0 and all(v > 0 for v in prof["stages_us"].values())
     groups = prof["groups"]
     assert abs(sum(groups.values()) - 1.0) < 1e-9

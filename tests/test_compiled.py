@@ -680,3 +680,53 @@ def test_a_recorder_without_log_steps_gets_every_frame():
     assert [k for k, _ in rec.ks] == list(range(sc.n_steps + 1))
     np.testing.assert_array_equal([e for _, e in rec.ks], want.series["energy"])
     np.testing.assert_array_equal(got.positions, want.positions)
+
+
+def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path):
+    # a recorder subclass that overrides only log_step gets every frame through it, and a
+    # protocol subclass with its own edges_at has it asked on every step: no chunks then
+    import testbed.sim as sim_mod
+    from testbed.protocol.paper import PaperProtocol
+
+    class Frames(RerunRecorder):
+        def log_step(self, frame):
+            self.ks = getattr(self, "ks", []) + [frame.k]
+            super().log_step(frame)
+
+    sc = load_scenario("scenarios/case2.toml", ["duration=20"])
+    rec = Frames(tmp_path / "a.rrd")
+    simulate(sc, rec)
+    assert rec.ks == list(range(sc.n_steps + 1))
+    assert not sim_mod._takes_columns(rec) and sim_mod._takes_columns(
+        RerunRecorder(tmp_path / "b.rrd"))
+
+    asked = []
+
+    class Late(PaperProtocol):  # the second link set from t = 5 s on, whatever the schedule
+        def edges_at(self, t):
+            asked.append(t)
+            return self.schedule[0][1] if t < 5.0 else self.schedule[0][1][:4]
+
+    ctrl = Late.from_scenario(sc)
+    assert ctrl.steady_steps(10, sc.dt, 100) == 0
+    got = simulate(sc, controller=ctrl)
+    assert len(asked) >= sc.n_steps
+    want = simulate(sc, controller=Late.from_scenario(sc), chunk_steps=0)
+    np.testing.assert_array_equal(got.positions, want.positions)
+    assert got.summary["steps"] == want.summary["steps"]
+
+
+def test_chunks_keep_the_recorders_flush_size(tmp_path):
+    # steps taken as columns (RerunRecorder.log_steps, up to 256 at once) are sent
+    # flush_every at most per send, as frame by frame
+    from rerun.chunk import RrdReader
+
+    sc = load_scenario("scenarios/case2.toml", ["duration=10"])
+    sizes = {}
+    for chunk in (256, 0):
+        path = tmp_path / f"{chunk}.rrd"
+        simulate(sc, RerunRecorder(path, flush_every=50), chunk_steps=chunk)
+        sizes[chunk] = [c.num_rows for c in RrdReader(path).stream()
+                        if not c.is_static and c.entity_path == "/world/uavs"]
+    assert sum(sizes[256]) == sum(sizes[0]) == sc.n_steps + 1
+    assert max(sizes[0]) == 50 and max(sizes[256]) <= 50, sizes

@@ -238,19 +238,20 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
                 raise RunInterrupted(signal.SIGTERM)  # after the sample is stored
             return out
 
-        def observe_rows(self, rows):
-            k0 = self.samples
-            if where == "observe_start" and holds(k0, len(rows)):
+        def rows_state(self, rows):  # a chunk's samples, before they are recorded
+            if where == "observe_start" and holds(self.samples, len(rows)):
                 raise RunInterrupted(signal.SIGTERM)
-            super().observe_rows(rows)
-            if where == "observe_end" and holds(k0, len(rows)):
-                raise RunInterrupted(signal.SIGTERM)
+            state = super().rows_state(rows)
+            if where == "observe_end" and holds(self.samples, len(rows)):
+                raise RunInterrupted(signal.SIGTERM)  # computed, not yet taken
+            return state
 
     monkeypatch.setattr(sim_mod, "World", World)
     monkeypatch.setattr(sim_mod, "MetricsTracker", Tracker)
 
-    def progress(kk, total):
-        if where == "progress" and kk == k:
+    def progress(kk, total):  # the first report of a step >= k (a chunk reports its last)
+        if where == "progress" and kk >= k and not hit:
+            hit.append(kk)
             raise RunInterrupted(signal.SIGTERM)
 
     result = simulate(_short_case2(), Recorder(path), progress=progress,
@@ -286,12 +287,15 @@ def test_interrupt_in_a_chunk_of_steps_keeps_every_output_consistent(tmp_path, m
     k = 200
     result, counts, k0 = _interrupted_run(tmp_path, monkeypatch, where, k, chunk_steps=64)
     steps = _consistent(result, counts)
-    if where == "progress":  # called for each step once the chunk's samples are out
-        assert steps >= k
+    if where == "progress":  # a chunk reports its last step due, once its samples are out
+        assert steps >= k0 >= k
     else:
         assert k0 is not None and k0 <= k, "no chunk of steps held step k"
         # before the chunk's samples are in every output: the sample before it; after
         assert steps >= k if where == "advance" else steps == k0 - 1
+    if where != "advance":  # the summary's values are of the samples kept, too
+        assert result.summary["energy_final"] == result.series["energy"][-1]
+        assert result.summary["formation_error_final"] == result.series["formation_error"][-1]
 
 
 def test_interrupt_before_the_sample_is_logged_keeps_recording_and_steps_consistent(

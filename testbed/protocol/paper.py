@@ -571,8 +571,9 @@ class PaperProtocol:
 
     def steady_steps(self, k: int, dt: float, limit: int) -> int:
         """How many control steps from step k on (time k dt; at most ``limit``) have the
-        edges and v0 of step k: 0 when v0 turns with time."""
-        if self._v0 is None:
+        edges and v0 of step k: 0 when v0 turns with time, or when a subclass has its own
+        form of a method the compiled step calls each step (then each step calls it)."""
+        if self._v0 is None or self._own_step_methods():
             return 0
         t = k * dt
         nxt = next((at for at, _ in self.schedule[1:] if at > t), None)
@@ -582,6 +583,12 @@ class PaperProtocol:
         while j < limit and (k + j) * dt < nxt:
             j += 1
         return j
+
+    def _own_step_methods(self) -> bool:
+        cls = type(self)
+        return any(getattr(cls, m) is not getattr(PaperProtocol, m) for m in (
+            "__call__", "edges_at", "step_kernel_args", "_fused_args", "step_output",
+            "step_terms"))
 
     def _kernel_output(self, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj, pair_d,
                        cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair,
