@@ -654,16 +654,16 @@ class RerunRecorder:
 
     def log_steps(self, steps: StepColumns) -> None:
         """Buffer consecutive steps given as columns, each as :meth:`log_step` buffers a
-        frame (the same recording), in one append. A full buffer is sent before it, not
-        after, so these steps stay in the buffer until the next call or the close (the
-        caller counts them as recorded right after this returns), and a flush sends
-        ``flush_every`` steps at most per send: the buffer can hold one call's steps more
-        than a flush."""
+        frame (the same recording), in one append. The buffer is sent before it when these
+        steps would fill it, not after, so they stay in the buffer until the next call or
+        the close (the caller counts them as recorded right after this returns); a flush
+        sends ``flush_every`` steps at most per send (more steps than that in one call are
+        sent in parts)."""
         if self._closed:
             return
-        if len(self._buf) >= self._flush_at:
-            self.flush()
         m, n, owned = len(steps.t), steps.positions.shape[1], steps.owned
+        if self._buf and len(self._buf) + m > self._flush_at:  # full with these steps
+            self.flush()
         pos, vel, w = steps.positions, steps.velocities, steps.weight_on
         if not owned:  # copies, as log_step makes them
             pos, vel = (np.array(a, dtype=np.float32) for a in (pos, vel))
