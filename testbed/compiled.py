@@ -29,7 +29,11 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   step of ``sim.simulate``'s loop in one call (``_control_step``: the complete step above,
   eq. (14), the force write, the substeps, the closed-form path and the audit), its
   constant arrays passed by address (``_control_packed``: a call's cost is mostly the
-  conversion of each array argument).
+  conversion of each array argument);
+- :func:`control_chunk_kernel`: control steps in a row, each as ``_control_packed``, with
+  each step's metrics sample and the world's notes (``sim._FusedStep.chunk``), until a
+  step the loop must finish itself; :func:`observe_rows_kernel`: the metrics' running
+  values over such samples (``MetricsTracker.rows_state``), ``observe``'s operations.
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
 +, -, *, /, sqrt, min/max, copysign, squares as products, no fused multiply-add (numba

@@ -1,7 +1,9 @@
 """The control loop of DESIGN.md: scenario -> world -> controller -> limits -> physics.
 
 For the paper protocol on a small swarm with obstacles the controller, the limits and the
-world's step run as one compiled kernel (:class:`_FusedStep`), with the same values.
+world's step run as one compiled kernel (:class:`_FusedStep`), with the same values; while
+nothing needs the loop between steps, up to ``chunk_steps`` of them run in one call
+(:meth:`_FusedStep.chunk`) and the loop takes their samples at once.
 
 Sample k is the state at t = k dt (k = 0..K, K = duration / dt); after sample k < K the
 control step k acts over [t_k, t_{k+1}] in ``substeps`` Pymunk steps. Every sample is
