@@ -552,8 +552,17 @@ def _paper_complete_step(x, v, v0,
                   oi[:ko], osurf[:ko], orel[:ko], odist[:ko], pi[:kp], pj[:kp], pd[:kp],
                   prel[:kp], v0, prm, flg, cons, att, rep, coll, damp, u, weight_on, e_edges,
                   u_att, u_rep[:ko], u_pair[:kp], dv)
-    # V: 0.5 k1 sum e_edges + k3 sum u_att (attracted UAVs) + sum u_rep + k4 sum u_pair
-    # + 0.5 sum |dv_i|^2, in this order (PaperProtocol._kernel_output)
+    _energy_i(e_edges, u_att, att_mask, u_rep[:ko], u_pair[:kp], dv, weight_on, prm, flg,
+              reach, ext)
+
+
+def _energy_step(e_edges, u_att, att_mask, u_rep, u_pair, dv, weight_on, prm, flg, work, ext):
+    """ext[2] = V: 0.5 k1 sum e_edges + k3 sum u_att (attracted UAVs) + sum u_rep + k4 sum
+    u_pair + 0.5 sum |dv_i|^2, in this order and with numpy's pairwise summation
+    (PaperProtocol._kernel_output), and ext[3] = the weight count (0 without obstacle
+    pairs); work: n floats."""
+    n = dv.shape[0]
+    ko, kp = u_rep.shape[0], u_pair.shape[0]
     energy = 0.0
     ne = e_edges.shape[0]
     if ne:
@@ -562,9 +571,9 @@ def _paper_complete_step(x, v, v0,
         m = 0
         for i in range(n):
             if flg[F_ATT_ALL] or att_mask[i]:
-                reach[m] = u_att[i]
+                work[m] = u_att[i]
                 m += 1
-        energy += prm[P_K3] * _pairwise_sum(reach, m)
+        energy += prm[P_K3] * _pairwise_sum(work, m)
     count = 0
     if ko:
         energy += _pairwise_sum(u_rep, ko)
@@ -574,10 +583,41 @@ def _paper_complete_step(x, v, v0,
     if kp:
         energy += prm[P_K4] * _pairwise_sum(u_pair, kp)
     for i in range(n):
-        reach[i] = dv[i, 0] * dv[i, 0] + dv[i, 1] * dv[i, 1]
-    energy += 0.5 * _pairwise_sum(reach, n)
+        work[i] = dv[i, 0] * dv[i, 0] + dv[i, 1] * dv[i, 1]
+    energy += 0.5 * _pairwise_sum(work, n)
     ext[2] = energy
     ext[3] = count
+
+
+def _speeds_step(x, v, xp, dprm, cap, motion_on, speeds, d0, reach, ext):
+    """The paper protocol's step before its neighbour lists (PaperProtocol.__call__):
+    speeds |v_i|, d0 = d0_min + k0 s (dprm = [d0_min, k0]), reach = min(d0, cap) (cap inf:
+    d0), ext = [min speed, max speed, with motion_on sqrt(max |x_i - xp_i|^2)], the extremes
+    nan-propagating as numpy's reductions."""
+    d0_min, k0 = dprm[0], dprm[1]
+    lo = math.inf
+    hi = -math.inf
+    for i in range(v.shape[0]):
+        sp = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1])
+        speeds[i] = sp
+        d = d0_min + k0 * sp
+        d0[i] = d
+        reach[i] = cap if cap < d else d
+        if lo == lo and (sp < lo or sp != sp):
+            lo = sp
+        if hi == hi and (sp > hi or sp != sp):
+            hi = sp
+    ext[0] = lo
+    ext[1] = hi
+    if motion_on:
+        m = -math.inf
+        for i in range(x.shape[0]):
+            dx = x[i, 0] - xp[i, 0]
+            dy = x[i, 1] - xp[i, 1]
+            q = dx * dx + dy * dy
+            if m == m and (q > m or q != q):
+                m = q
+        ext[2] = math.sqrt(m)
 
 
 # ---------------------------------------------------------------- metrics
@@ -801,6 +841,7 @@ def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, m
 
 # ---------------------------------------------------------------- one control step
 _paper_complete_i = _admissible_i = _substeps_i = _path_i = _travel_i = _audit_i = None
+_energy_i = None
 
 
 def _control_step(x, v, v0,
@@ -1229,6 +1270,8 @@ _SIGNATURES = {
         "wf1 wf1 wi1 wf2 wf1 wf1 wf2 wf1 wf1 wf1 wf1 wf1 wf2"),  # reach .. dv
     "_admissible_step": "rf2 rf2 f rf1 rf1 ri1 rf1 rf1 rf1 rf1 rf1 wf2 wf2 wb1 wb1",
     "_spread_step": "rf2 rf2 wf1",
+    "_energy_step": "rf1 rf1 rb1 rf1 rf1 rf2 rb1 rf1 ri1 wf1 wf1",
+    "_speeds_step": "rf2 rf2 rf2 rf1 f i wf1 wf1 wf1 wf1",
     "_pair_eval": "rf2 ri1 ri1 f wi1 wi1 wf1 wf2 wf1",
     "_obstacle_eval": "rf2 ri1 ri1 rf2 rf1 rf1 wf1 wi1 wi1 wf1 wf2 wf1 wf1",
     "_path_step": "rf2 rf2 rf2 rf1 rf1 wf3 i",
@@ -1291,6 +1334,7 @@ def _compile(name: str):
     if name == "_paper_complete_step":  # its parts: the kernels with their signatures
         for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
             g[inner + "_i"] = _compile(inner)
+        g["_energy_i"] = _compile("_energy_step")
     if name == "_control_chunk":
         _pointer_helpers(nb)
         g["_control_packed_i"] = _compile("_control_packed")
@@ -1314,6 +1358,16 @@ def _compile(name: str):
 def paper_kernel():
     """The compiled :func:`_paper_step` (compiled on first use, then cached on disk)."""
     return _compile("_paper_step")
+
+
+def energy_kernel():
+    """The compiled :func:`_energy_step` (compiled on first use, then cached on disk)."""
+    return _compile("_energy_step")
+
+
+def speeds_kernel():
+    """The compiled :func:`_speeds_step` (compiled on first use, then cached on disk)."""
+    return _compile("_speeds_step")
 
 
 def paper_complete_kernel():

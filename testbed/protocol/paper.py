@@ -213,6 +213,8 @@ class PaperProtocol:
         self._kernel = (_compiled.paper_kernel()
                         if _compiled.use(compiled) and self._kernel_covers() else None)
         self._fused = None if self._kernel is None else _compiled.paper_complete_kernel()
+        self._speeds = self._energy = None  # compiled._speeds_step, _energy_step (loaded
+        self._around = False  # on the first call that needs them), with the kernel
         if self._kernel is not None:
             self._prm = np.array([
                 params.k2, params.eta, params.n, params.k_collision, params.d_safe, params.k4,
@@ -228,6 +230,11 @@ class PaperProtocol:
             self._cut2 = float(params.d_safe) * float(params.d_safe)  # the pair list's cut2
             self._step_const = None  # the fused kernel's constants (_fused_args)
             self._csr: dict[int, tuple] = {}  # id(edges) -> the kernels' consensus arguments
+            # the speeds, d0 and motion before the lists, V's sums after the law (larger
+            # swarms: the step of __call__ around the kernel)
+            self._around = True
+            self._speeds_out, self._energy_out = np.empty(3), np.empty(4)
+            self._energy_work = np.empty(self.n)
 
     def _reach_at(self, speed: float) -> float:
         """min(d0_min + k0 speed, cap): the reach of a UAV at this speed (no detection
@@ -291,9 +298,30 @@ class PaperProtocol:
         if self._fused is not None and self._uav_pairs.complete_for(x) \
                 and self._obstacle_pairs.complete_for(x):
             return self._fused_call(x, v, t)
-        speeds = np.sqrt(row_norms2(v))
-        d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
-        d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
+        # how far any UAV moved since the previous call: lets the neighbour lists skip their
+        # displacement checks while the accumulated motion shows they hold
+        xp = self._x_prev
+        moved = (not (self._obstacle_pairs.complete and self._uav_pairs.complete)
+                 and xp is not None and xp.shape == x.shape and n > 0)
+        if self._around and self._speeds is None:  # (small swarms never need them)
+            self._speeds, self._energy = _compiled.speeds_kernel(), _compiled.energy_kernel()
+        if self._speeds is not None:  # the numpy lines below, in one compiled pass
+            speeds, d0, ext = np.empty(n), np.empty(n), self._speeds_out
+            d0_eff = d0 if self._d0_uncapped else np.empty(n)
+            self._speeds(x, v, xp if moved else x, self._dprm, self.d0_cap, moved, speeds, d0,
+                         d0_eff, ext)
+            s_min, s_max, motion = ext.tolist()
+            if not n:
+                s_min = s_max = math.nan
+            if not moved:
+                motion = None
+        else:
+            speeds = np.sqrt(row_norms2(v))
+            d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
+            d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
+            motion = math.sqrt(float(amax(row_norms2(x - xp)))) if moved else None
+            s_min = float(amin(speeds)) if n else math.nan
+            s_max = float(amax(speeds)) if n else math.nan
         edges = self.edges_at(t)
         v0 = self._v0 if self._v0 is not None else p.v0.at(t)
         # obstacles: variable weight + improved repulsion
@@ -302,16 +330,7 @@ class PaperProtocol:
         else:
             detect = self._detect
             reach = np.maximum(d0_eff, detect)
-        # how far any UAV moved since the previous call: lets the neighbour lists skip their
-        # displacement checks while the accumulated motion shows they hold
-        motion = None
-        if not (self._obstacle_pairs.complete and self._uav_pairs.complete):
-            xp = self._x_prev
-            if xp is not None and xp.shape == x.shape and n:
-                motion = math.sqrt(float(amax(row_norms2(x - xp))))
         self._x_prev = x.copy()  # (a copy: the caller may reuse its arrays)
-        s_min = float(amin(speeds)) if n else math.nan
-        s_max = float(amax(speeds)) if n else math.nan
         if p.detection_range is None and p.k0 >= 0.0:
             # reach = min(d0_min + k0 s, cap) is monotone in s: its extremes are those of
             # the slowest and fastest UAV, by the same operations
@@ -445,7 +464,8 @@ class PaperProtocol:
                        motion, v0) -> ControlOutput:
         """The rest of :meth:`__call__` as one compiled kernel (``testbed.compiled``), for
         the options ``_kernel_covers``: the same values, bit for bit. The energy's sums are
-        numpy's, over the per-item terms the kernel writes."""
+        numpy's pairwise sums, replicated (``compiled._energy_step``), over the per-item
+        terms the kernel writes."""
         p, n = self.p, self.n
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
         ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
@@ -459,9 +479,12 @@ class PaperProtocol:
                      v0 if self._v0 is not None else np.asarray(v0, dtype=float).reshape(1, 2),
                      self._prm, self._flg, cons, att, rep, coll, damp, u, weight_on, e_edges,
                      u_att, u_rep, u_pair, dv)
+        ext = self._energy_out  # V's sums as _kernel_output's numpy does them
+        self._energy(e_edges, u_att, self.att_mask, u_rep, u_pair, dv, weight_on, self._prm,
+                     self._flg, self._energy_work, ext)
         return self._kernel_output(edges, d0, speeds, s_min, s_max, r_lo, oi, surf, pi, pj,
                                    pair_d, cons, att, rep, coll, damp, u, weight_on, e_edges,
-                                   u_att, u_rep, u_pair, dv)
+                                   u_att, u_rep, u_pair, dv, summed=(float(ext[2]), int(ext[3])))
 
     def _consensus_input(self, x, edges):
         """L's CSR arrays (indices as int64, the kernel's signature), a placeholder for
