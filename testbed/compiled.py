@@ -528,22 +528,8 @@ def _paper_complete_step(x, v, v0,
     weight count]: V of eq. (20) summed as PaperProtocol's numpy form does (numpy's
     pairwise sums, :func:`_pairwise_sum`; reach is its work array after the lists)."""
     n = x.shape[0]
-    capped, cap = flg[F_CAPPED], prm[P_CAP]
-    d0_min, k0 = dprm[0], dprm[1]
-    lo = math.inf
-    hi = -math.inf
-    for i in range(n):
-        sp = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1])
-        speeds[i] = sp
-        d = d0_min + k0 * sp
-        d0[i] = d
-        reach[i] = (cap if cap < d else d) if capped else d
-        if lo == lo and (sp < lo or sp != sp):
-            lo = sp
-        if hi == hi and (sp > hi or sp != sp):
-            hi = sp
-    ext[0] = lo
-    ext[1] = hi
+    _speeds_i(x, v, x, dprm, prm[P_CAP] if flg[F_CAPPED] else math.inf, False, speeds, d0,
+              reach, ext)
     _obstacle_eval_i(x, oci, ock, occ, ocr, reach, surf_all, oi, ok, osurf, orel, odist, ores)
     _pair_eval_i(x, pci, pcj, cut2, pi, pj, pd, prel, pres)
     ko = int(ores[1])
@@ -841,7 +827,7 @@ def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, m
 
 # ---------------------------------------------------------------- one control step
 _paper_complete_i = _admissible_i = _substeps_i = _path_i = _travel_i = _audit_i = None
-_energy_i = None
+_energy_i = _speeds_i = None
 
 
 def _control_step(x, v, v0,
@@ -1334,7 +1320,7 @@ def _compile(name: str):
     if name == "_paper_complete_step":  # its parts: the kernels with their signatures
         for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
             g[inner + "_i"] = _compile(inner)
-        g["_energy_i"] = _compile("_energy_step")
+        g["_energy_i"], g["_speeds_i"] = _compile("_energy_step"), _compile("_speeds_step")
     if name == "_control_chunk":
         _pointer_helpers(nb)
         g["_control_packed_i"] = _compile("_control_packed")
