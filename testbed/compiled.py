@@ -839,7 +839,7 @@ def _control_step(x, v, v0,
                   dv,
                   dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
                   mass2, force, calls, num, h, n_sub, flag, path, mh, c2, seg, travel, tmax,
-                  radii, centers, oradii, r_max, ci, ck, cj, hits, depth, res, mins,
+                  radii, centers, oradii, r_max, audit, ci, ck, cj, hits, depth, res, mins,
                   rcalls, fnum, inum, raw):
     """One control step of the simulation loop for the paper protocol on a small swarm,
     in one call, as the loop's parts do it one after the other: the protocol
@@ -847,7 +847,8 @@ def _control_step(x, v, v0,
     not finite, returns -1 here), eq. (14) (:func:`_admissible_step`), the force
     ``mass2 * acc`` into the engine's force buffer, the substeps (:func:`_substeps_step`,
     stopping after the first substep with a callback record) and, if no callback ran,
-    World.advance's closed-form path, the audit's travel and the brute-force audit
+    World.advance's closed-form path, the audit's travel and, with ``audit`` (else the
+    world audits through its lists after this returns), the brute-force audit
     (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`), then the next state
     read from the engine as World.read does (pymunk's batched getter for the record
     rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
@@ -901,8 +902,9 @@ def _control_step(x, v, v0,
         return s0
     _path_i(x, v, acc, mh, c2, path, n_sub)
     _travel_i(path, seg, travel, tmax)
-    _audit_i(path, seg, travel, radii, centers, oradii, 2.0 * r_max + 2.0 * tmax[0], ci, ck,
-             cj, hits, depth, res, mins)
+    if audit != 0:
+        _audit_i(path, seg, travel, radii, centers, oradii, 2.0 * r_max + 2.0 * tmax[0], ci,
+                 ck, cj, hits, depth, res, mins)
     fnum[0] = 0  # the getter writes the buffer from its start
     inum[0] = 0
     _c_call3(calls[C_EACH], calls[C_SPACE], rcalls[0], rcalls[1])
@@ -915,8 +917,8 @@ def _control_step(x, v, v0,
     return n_sub
 
 
-def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
-    """:func:`_control_step` with 13 arguments instead of 93 (each array argument costs
+def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max, audit):
+    """:func:`_control_step` with 14 arguments instead of 94 (each array argument costs
     its conversion on every call): the outputs in three fresh blocks laid out as
     :func:`step_blocks` says (float, int, bool) and the next state's xv, the 64 constant
     and work arrays by address (pk, :func:`pack_arrays`)."""
@@ -938,7 +940,7 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
         _vf1(pk, 36), _vf1(pk, 37), _vf1(pk, 38), _vf2(pk, 39), _vf2(pk, 40), _vi1(pk, 41),
         _vj1(pk, 42), h, n_sub, _vi1(pk, 43), _vf3(pk, 44), _vf1(pk, 45), _vf1(pk, 46),
         _vf3(pk, 47), _vf1(pk, 48), _vf1(pk, 49), _vf1(pk, 50), _vf2(pk, 51), _vf1(pk, 52),
-        r_max, _vi1(pk, 53), _vi1(pk, 54), _vi1(pk, 55), _vi2(pk, 56), _vf2(pk, 57),
+        r_max, audit, _vi1(pk, 53), _vi1(pk, 54), _vi1(pk, 55), _vi2(pk, 56), _vf2(pk, 57),
         _vi1(pk, 58), _vf1(pk, 59), _vi1(pk, 60), _vj1(pk, 61), _vj1(pk, 62), _vf2(pk, 63))
 
 
@@ -946,11 +948,12 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max):
 _control_packed_i = None
 
 
-def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, k0, mprm, rows,
-                   world):
+def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit, k0, mprm,
+                   rows, world):
     """Control steps k0, k0 + 1, ... of the simulation loop in one call, each as
     :func:`_control_packed` does it: row j of fbs, ibs and bbs is step k0 + j's three
-    blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1]. Stops after a step
+    blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1] (``audit`` must be
+    set: the loop finishes the audit through lists itself). Stops after a step
     the loop must finish itself (a callback ran, the state or u is not finite, or the
     audit recorded a touch) or after the last row; returns the steps run.
 
@@ -974,7 +977,7 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, k0, mp
     for j in range(fbs.shape[0]):
         fb, ib = fbs[j], ibs[j]
         s0 = _control_packed_i(xvs[j, 0], xvs[j, 1], v0, fb, ib, bbs[j], xvs[j + 1], pk, cut2,
-                               dt, h, n_sub, r_max)
+                               dt, h, n_sub, r_max, audit)
         clr = fb[o + 16 * n : o + 16 * n + 6]
         cnt = ib[po + 2 * pp : po + 2 * pp + 3]
         r = rows[j]
@@ -1270,13 +1273,13 @@ _SIGNATURES = {
 _p, _a = _SIGNATURES["_paper_complete_step"].split(), _SIGNATURES["_admissible_step"].split()
 _CONSTANTS = tuple(_p[18:] + _a[2:11] + [
     "rf2", "wf2", "ri1", "wj1", "f", "i", "wi1", "wf3", "rf1", "rf1", "wf3", "wf1", "wf1", "rf1",
-    "rf2", "rf1", "f", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1",
+    "rf2", "rf1", "f", "i", "wi1", "wi1", "wi1", "wi2", "wf2", "wi1", "wf1",
     "ri1", "wj1", "wj1", "rf2"])
 _SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1", "wf1"]
                                         + list(_CONSTANTS))
 _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
-_SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f"
-_SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i rf1 wf2 wf2"
+_SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f i"
+_SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i i rf1 wf2 wf2"
 _SIGNATURES["_observe_rows"] = "rf2 wf1 rf1"
 del _p, _a
 

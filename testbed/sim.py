@@ -224,7 +224,7 @@ def simulate(
     # steps in a row as one compiled call (_FusedStep.chunk) while nothing needs the loop
     # between them: no contact open or begun, the protocol's edges and v0 the same
     chunked = (fused is not None and chunk_steps > 1 and hasattr(ctrl, "steady_steps")
-               and (recorder is None or _takes_columns(recorder)))
+               and world.audits_in_kernel and (recorder is None or _takes_columns(recorder)))
     mprm = _chunk_target(scenario)
     try:
         k = -1
@@ -445,7 +445,7 @@ class _FusedStep:
         return None if w is None else cls(ctrl, world, lim, dt, w)
 
     def __call__(self, state, k: int, t: float):
-        parts = self.ctrl.step_kernel_args(state, t)
+        parts = self.ctrl.step_kernel_args(state, t, lists=True)
         if parts is None:
             return None
         v0, const = parts

@@ -252,23 +252,7 @@ class PairList:
         cutoff = float(self.cutoff if cutoff is None else cutoff)
         if self.gap_bound:
             self._gap = -math.inf if motion is None else self._gap - 2.0 * motion - self.MARGIN
-        if not self._valid(positions, cutoff, motion):
-            n = len(positions)
-            self.complete = n * (n - 1) // 2 <= self.complete_max
-            if self.complete:
-                self._radius = math.inf
-                self._ci, self._cj = _triu(n)
-            else:
-                self._radius = cutoff + self.skin
-                # the compiled grid above the brute-force sizes (compiled when first used)
-                grid = (_compiled.grid_pairs_kernel()
-                        if self._eval is not None and n * (n - 1) // 2 > BRUTE_MAX_PAIRS else None)
-                self._ci, self._cj = uav_pairs(positions, self._radius, grid)
-                self._ci.flags.writeable = self._cj.flags.writeable = False
-            self._ref = positions.copy()
-            self._bound_abs = self._bound_rel = 0.0
-            self._gap = -math.inf
-            self.builds += 1
+        self._refresh(positions, cutoff, motion)
         self.min_d2 = None
         if len(self._ci) and not self.complete and self._gap > cutoff + self.MARGIN:
             self.skipped += 1  # every candidate still farther than the cutoff
@@ -301,6 +285,36 @@ class PairList:
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
+    def prepare(self, positions: np.ndarray, cutoff: float | None = None, *,
+                motion: float | None = None) -> None:
+        """What a call does before it evaluates the candidates: the displacement check and,
+        when the list no longer holds every pair within ``cutoff``, the rebuild. For a
+        caller that evaluates them itself (a fused kernel), then tells
+        :meth:`evaluated_elsewhere`; not with the gap bound."""
+        if self.gap_bound:
+            raise ValueError("prepare: a list with the gap bound is evaluated by its call")
+        self._refresh(positions, float(self.cutoff if cutoff is None else cutoff), motion)
+
+    def _refresh(self, positions: np.ndarray, cutoff: float, motion) -> None:
+        if self._valid(positions, cutoff, motion):
+            return
+        n = len(positions)
+        self.complete = n * (n - 1) // 2 <= self.complete_max
+        if self.complete:
+            self._radius = math.inf
+            self._ci, self._cj = _triu(n)
+        else:
+            self._radius = cutoff + self.skin
+            # the compiled grid above the brute-force sizes (compiled when first used)
+            grid = (_compiled.grid_pairs_kernel()
+                    if self._eval is not None and n * (n - 1) // 2 > BRUTE_MAX_PAIRS else None)
+            self._ci, self._cj = uav_pairs(positions, self._radius, grid)
+            self._ci.flags.writeable = self._cj.flags.writeable = False
+        self._ref = positions.copy()
+        self._bound_abs = self._bound_rel = 0.0
+        self._gap = -math.inf
+        self.builds += 1
+
     def complete_for(self, positions: np.ndarray) -> bool:
         """Whether the list holds every pair of ``positions`` (built complete, for this
         many points, without the gap bound): a call would evaluate all its candidates."""
@@ -312,11 +326,20 @@ class PairList:
         """The candidate pairs (i, j), i < j (read-only)."""
         return self._ci, self._cj
 
-    def evaluated_elsewhere(self, best_d2: float) -> None:
-        """A complete list's candidates were evaluated by the caller (a fused kernel, as
-        :meth:`__call__` does): record their smallest squared distance (None for no pair,
-        as there)."""
-        self.min_d2 = best_d2 if len(self._ci) else None
+    def evaluated_elsewhere(self, best_d2: float, kept: int = 0) -> None:
+        """The candidates were evaluated by the caller (a fused kernel, as
+        :meth:`__call__` does, after :meth:`prepare` or with a complete list): their
+        smallest squared distance ``best_d2`` and how many pairs were within the cutoff
+        set ``min_d2`` as the call sets it."""
+        self.min_d2 = None
+        if not len(self._ci):
+            return
+        if self.complete:
+            self.min_d2 = best_d2
+        elif not kept:  # none within the cutoff: the smallest of all, if proven
+            exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
+            if math.sqrt(best_d2) <= exact:
+                self.min_d2 = best_d2
 
     def _evaluate_compiled(self, positions, cutoff, motion, geometry):
         """The evaluation branch of :meth:`__call__` with the compiled kernel."""
@@ -414,26 +437,7 @@ class ObstaclePairList:
         if self.gap_bound:
             self._gap = -math.inf if motion is None or reach_max is None \
                 else self._gap - motion - self.MARGIN
-        if not self._valid(positions, reach, motion, reach_max):
-            m = len(self.index)
-            self.complete = n * m <= self.complete_max
-            if self.complete:  # all pairs in the order of near's brute force: by i, then k
-                self._built = np.full(n, math.inf)
-                self._ci = np.repeat(np.arange(n, dtype=np.intp), m)
-                self._ck = np.tile(np.arange(m, dtype=np.intp), n)
-            else:
-                self._built = reach + self.skin
-                grid = (_compiled.grid_near_kernel()  # where the tree would be (compiled then)
-                        if self._eval is not None and self.index._tree is not None
-                        and n * m > BRUTE_MAX_OBSTACLE_PAIRS else None)
-                self._ci, self._ck = self.index.near(positions, self._built, grid)
-            self._ci.flags.writeable = self._ck.flags.writeable = False
-            self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
-            self._cr = self.index.radii[self._ck]
-            self._ref = positions.copy()
-            self._room = float(self._built.min()) if motion is not None else -math.inf
-            self._gap = -math.inf
-            self.builds += 1
+        self._refresh(positions, reach, motion, reach_max)
         self.all_i = self.all_surf = None
         self.room = -math.inf
         if len(self._ci) and not self.complete and self._gap > -math.inf \
@@ -460,6 +464,39 @@ class ObstaclePairList:
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
             else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
+    def prepare(self, positions: np.ndarray, reach: np.ndarray, *, motion: float | None = None,
+                reach_max: float | None = None) -> None:
+        """What a call does before it evaluates the candidates (``reach``: (N,) float64,
+        at least one UAV and obstacle): the displacement check and, when the list no longer
+        holds every pair within reach, the rebuild. For a caller that evaluates them itself
+        (a fused kernel), then tells :meth:`evaluated_elsewhere`; not with the gap bound."""
+        if self.gap_bound:
+            raise ValueError("prepare: a list with the gap bound is evaluated by its call")
+        self._refresh(positions, reach, motion, reach_max)
+
+    def _refresh(self, positions, reach, motion, reach_max) -> None:
+        if self._valid(positions, reach, motion, reach_max):
+            return
+        n, m = len(positions), len(self.index)
+        self.complete = n * m <= self.complete_max
+        if self.complete:  # all pairs in the order of near's brute force: by i, then k
+            self._built = np.full(n, math.inf)
+            self._ci = np.repeat(np.arange(n, dtype=np.intp), m)
+            self._ck = np.tile(np.arange(m, dtype=np.intp), n)
+        else:
+            self._built = reach + self.skin
+            grid = (_compiled.grid_near_kernel()  # where the tree would be (compiled then)
+                    if self._eval is not None and self.index._tree is not None
+                    and n * m > BRUTE_MAX_OBSTACLE_PAIRS else None)
+            self._ci, self._ck = self.index.near(positions, self._built, grid)
+        self._ci.flags.writeable = self._ck.flags.writeable = False
+        self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
+        self._cr = self.index.radii[self._ck]
+        self._ref = positions.copy()
+        self._room = float(self._built.min()) if motion is not None else -math.inf
+        self._gap = -math.inf
+        self.builds += 1
+
     def complete_for(self, positions: np.ndarray) -> bool:
         """Whether the list holds every UAV-obstacle pair of ``positions`` (built complete,
         for this many UAVs and at least one obstacle, without the gap bound)."""
@@ -472,10 +509,12 @@ class ObstaclePairList:
         return self._ci, self._ck, self._cc, self._cr
 
     def evaluated_elsewhere(self, surf_all: np.ndarray) -> None:
-        """A complete list's candidates were evaluated by the caller (a fused kernel, as
-        :meth:`__call__` does): record every candidate's surface distance."""
+        """The candidates were evaluated by the caller (a fused kernel, as :meth:`__call__`
+        does, after :meth:`prepare` or with a complete list): record every candidate's
+        surface distance and the room they cover."""
         if len(self._ci):
-            self.all_i, self.all_surf, self.room = self._ci, surf_all, math.inf
+            self.all_i, self.all_surf = self._ci, surf_all
+            self.room = math.inf if self.complete else self._room
         else:
             self.all_i = self.all_surf = None
             self.room = -math.inf

@@ -311,16 +311,21 @@ class World:
     # ------------------------------------------------------------------ one fused step
     def step_kernel_args(self, dt: float, substeps: int) -> tuple | None:
         """The world's arguments of ``compiled._control_step`` (its part of a control step:
-        the force write, the substeps, the closed-form path, the travel, the audit and the
-        next state's read) for this (dt, substeps), once; None when the world has no
-        compiled substep loop or audits through its lists (more pairs than
-        AUDIT_BRUTE_MAX)."""
-        if self._engine is None or self._audit_work is None or self._read_calls is None:
+        the force write, the substeps, the closed-form path, the travel, the audit by brute
+        force when the swarm is small (:attr:`audits_in_kernel`; else :meth:`end_step`
+        audits through the lists) and the next state's read) for this (dt, substeps), once;
+        None when the world has no compiled substep loop and array passes."""
+        if self._engine is None or self._read_calls is None or self._kernels is None \
+                or self.n < 2:
             return None
         key = ("step", dt, substeps)
         args = self._work.get(key)
         if args is None:
-            ci, ck, cj, hits, depth, res, mins = self._audit_arrays(substeps)
+            if self.audits_in_kernel:
+                ci, ck, cj, hits, depth, res, mins = self._audit_arrays(substeps)
+            else:  # unused by the kernel
+                ci = ck = cj = res = np.empty(0, dtype=np.int64)
+                hits, depth, mins = np.empty((0, 3), np.int64), np.empty((0, 3)), np.empty(0)
             _, calls, num, _ = self._engine
             path, seg, travel, tmax = self._step_arrays(substeps)
             _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
@@ -330,8 +335,15 @@ class World:
             args = self._work[key] = (
                 self._mass2, self._force_n, calls, num, dt / substeps, substeps, self._flag,
                 path, mh, c2, seg, travel, tmax, self.radii, self.obstacles.centers,
-                self.obstacles.radii, self._r_max, ci, ck, cj, hits, depth, res, mins) + reader
+                self.obstacles.radii, self._r_max, int(self.audits_in_kernel), ci, ck, cj, hits,
+                depth, res, mins) + reader
         return args
+
+    @property
+    def audits_in_kernel(self) -> bool:
+        """Whether ``compiled._control_step`` runs the swept audit (by brute force over
+        every pair: small swarms); else :meth:`end_step` runs it through the lists."""
+        return self._audit_work is not None
 
     def adopt(self, state: SwarmState) -> None:
         """``state``, read by ``compiled._control_step`` at the end of a control step, is
@@ -365,10 +377,13 @@ class World:
         state (x0, v0) with ``accel`` up to substep s0: what :meth:`advance` does after its
         compiled loop (the rest of the substeps when a callback ran, else the audit's
         results). Returns the contact episodes that began."""
-        path, _, _, tmax = self._step_arrays(substeps)
+        path, seg, travel, tmax = self._step_arrays(substeps)
         if self._flag[1]:
             return self._complete(x0, v0, accel, path, s0, substeps, dt / substeps)
         self._last = None
+        if self._audit_work is None:  # the kernel left the audit to the lists
+            return self._merge(self._audit_lists(path, seg, travel, float(tmax[0])),
+                               dt / substeps)
         self._moved(float(tmax[0]), substeps)
         return self._merge(self._audit_records(), dt / substeps)
 
@@ -498,8 +513,6 @@ class World:
         """Exact touches along each substep's straight-line motion, as raw records
         ("swept", kind, a, b, substep, (point, depth)). Also tracks the smallest swept
         clearance and separation among the candidates it checks."""
-        out: list[tuple] = []
-        p0 = path[0]
         S = len(path) - 1
         if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
             _, seg, travel, tmax = self._step_arrays(S)
@@ -509,10 +522,18 @@ class World:
             seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
             travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
             travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
-        motion = self._moved(travel_max, S)  # bound on the motion since the previous audit
         if self._audit_work is not None:  # small swarm: every pair, compiled
+            self._moved(travel_max, S)
             self._audit_compiled(path, seg, travel, travel_max)
             return self._audit_records()
+        return self._audit_lists(path, seg, travel, travel_max)
+
+    def _audit_lists(self, path, seg, travel, travel_max: float) -> list[tuple]:
+        """:meth:`_audit` through the neighbour lists, from the substeps' segments ``seg``,
+        each UAV's ``travel`` and its maximum."""
+        out: list[tuple] = []
+        p0 = path[0]
+        motion = self._moved(travel_max, len(seg))  # bound on the motion since the last audit
         # UAV-obstacle: segment against disc of radius R + r
         if len(self.obstacles):
             i, k, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,

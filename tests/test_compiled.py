@@ -438,8 +438,29 @@ def _scenario_with(name: str, sets: list[str], **extra):
     return parse_scenario(d)
 
 
+def _lists_scenario(contacts: bool = False, radius: float = 2.0, speed: float | None = None,
+                    **fields):
+    """The bench's 100 UAVs and 5 obstacles: more pairs than the complete lists hold (the
+    protocol's lists and the audit's check and rebuild). contacts: the obstacles (of this
+    radius) moved onto the UAVs' rows and no repulsion (the negative control's touches);
+    speed: every UAV's initial speed along x."""
+    from testbed.bench import bench_scenario_dict
+
+    d = bench_scenario_dict(100, 300)
+    if speed is not None:
+        for u in d["uavs"]:
+            u["velocity"] = [speed, 0.0]
+    if contacts:
+        for o in d["obstacles"]:
+            o["center"][1] -= 7.0
+            o["radius"] = radius
+        d["protocol"].update(k2=0.0, k4=0.0)
+    d.update(fields)
+    return parse_scenario(d)
+
+
 # (scenario, overrides, extra fields, simulate's options): each takes another branch of
-# sim._FusedStep and World.end_step
+# sim._FusedStep and World.end_step; a scenario made by a function: the lists' branches
 FUSED_RUNS = {
     "engine contacts (hand-back mid-step)": ("case2", ["protocol.k2=0", "protocol.k4=0",
                                                        "duration=40"], {}, {}),
@@ -455,6 +476,12 @@ FUSED_RUNS = {
         "protocol__v0": {"speed": 3.0, "period": 40.0}}, {}),
     "20 UAVs, obstacles": ("ring20", ["duration=20"], {}, {}),
     "state blow-up": ("case2", ["uav.mass=1.5e305", "duration=10"], {}, {}),
+    "lists: 100 UAVs": (_lists_scenario, [], {}, {}),
+    "lists: engine contacts": (_lists_scenario, [], {"contacts": True}, {}),
+    "lists: swept contacts": (_lists_scenario, [], {
+        "contacts": True, "radius": 0.3, "speed": 12.0, "substeps": 1, "dt": 0.2,
+        "duration": 20.0}, {}),
+    "lists: no contact response": (_lists_scenario, [], {"contacts": True}, {"respond": False}),
 }
 
 
@@ -496,13 +523,15 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
     import testbed.sim as sim_mod
 
     name, sets, extra, opts = FUSED_RUNS[case]
-    sc = _scenario_with(name, sets, **extra)
-    ran, chunked = [], []
+    sc = name(**extra) if callable(name) else _scenario_with(name, sets, **extra)
+    ran, chunked, complete = [], [], []
     call, chunk = sim_mod._FusedStep.__call__, sim_mod._FusedStep.chunk
 
     def counted(self, state, k, t):
         res = call(self, state, k, t)
         ran.append(res is not None)
+        lists = self.ctrl._obstacle_pairs, self.ctrl._uav_pairs
+        complete.append((lists[0].complete, lists[1].complete, self.world.audits_in_kernel))
         return res
 
     def counted_chunk(self, state, k, t, steps, mprm):
@@ -525,7 +554,9 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
     steps = fused.summary["steps"]
     assert sum(ran) + sum(chunked) >= steps - 1 and sum(ran) >= len(ran) - 1, \
         "the compiled step must run every control step but the first"
-    if "rotating v0" in case:  # v0 changes every step: one call per step
+    if case.startswith("lists"):  # one call per step, the lists checked between them
+        assert not chunked and not any(any(c) for c in complete), complete[:3]
+    elif "rotating v0" in case:  # v0 changes every step: one call per step
         assert not chunked
     else:  # steps in a row as one call (_FusedStep.chunk) where nothing stops them
         assert sum(chunked) >= steps // 2 and max(chunked) > 1, chunked[:10]
@@ -559,7 +590,7 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
             np.testing.assert_array_equal(other.series[key], series, err_msg=key)
     if "contacts" in case:
         assert fused.ledger, "the negative control must touch"
-        if case.startswith("swept"):
+        if "swept" in case:
             assert any(e.source == "swept" for e in fused.ledger)
         else:
             assert all(e.source == "engine" for e in fused.ledger)

@@ -298,30 +298,7 @@ class PaperProtocol:
         if self._fused is not None and self._uav_pairs.complete_for(x) \
                 and self._obstacle_pairs.complete_for(x):
             return self._fused_call(x, v, t)
-        # how far any UAV moved since the previous call: lets the neighbour lists skip their
-        # displacement checks while the accumulated motion shows they hold
-        xp = self._x_prev
-        moved = (not (self._obstacle_pairs.complete and self._uav_pairs.complete)
-                 and xp is not None and xp.shape == x.shape and n > 0)
-        if self._around and self._speeds is None:  # (small swarms never need them)
-            self._speeds, self._energy = _compiled.speeds_kernel(), _compiled.energy_kernel()
-        if self._speeds is not None:  # the numpy lines below, in one compiled pass
-            speeds, d0, ext = np.empty(n), np.empty(n), self._speeds_out
-            d0_eff = d0 if self._d0_uncapped else np.empty(n)
-            self._speeds(x, v, xp if moved else x, self._dprm, self.d0_cap, moved, speeds, d0,
-                         d0_eff, ext)
-            s_min, s_max, motion = ext.tolist()
-            if not n:
-                s_min = s_max = math.nan
-            if not moved:
-                motion = None
-        else:
-            speeds = np.sqrt(row_norms2(v))
-            d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
-            d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
-            motion = math.sqrt(float(amax(row_norms2(x - xp)))) if moved else None
-            s_min = float(amin(speeds)) if n else math.nan
-            s_max = float(amax(speeds)) if n else math.nan
+        speeds, d0, d0_eff, s_min, s_max, motion = self._speeds_pass(x, v)
         edges = self.edges_at(t)
         v0 = self._v0 if self._v0 is not None else p.v0.at(t)
         # obstacles: variable weight + improved repulsion
@@ -448,6 +425,36 @@ class PaperProtocol:
             speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
         )
 
+    def _speeds_pass(self, x, v):
+        """(speeds, d0, min(d0, cap), their smallest and largest speed, how far any UAV
+        moved since the previous call or None): the step's quantities before the lists.
+        The motion lets the neighbour lists skip their displacement checks while the
+        accumulated motion shows they hold."""
+        n = self.n
+        xp = self._x_prev
+        moved = (not (self._obstacle_pairs.complete and self._uav_pairs.complete)
+                 and xp is not None and xp.shape == x.shape and n > 0)
+        if self._around and self._speeds is None:  # (small swarms never need them)
+            self._speeds, self._energy = _compiled.speeds_kernel(), _compiled.energy_kernel()
+        if self._speeds is not None:  # the numpy lines below, in one compiled pass
+            speeds, d0, ext = np.empty(n), np.empty(n), self._speeds_out
+            d0_eff = d0 if self._d0_uncapped else np.empty(n)
+            self._speeds(x, v, xp if moved else x, self._dprm, self.d0_cap, moved, speeds, d0,
+                         d0_eff, ext)
+            s_min, s_max, motion = ext.tolist()
+            if not n:
+                s_min = s_max = math.nan
+            if not moved:
+                motion = None
+        else:
+            speeds = np.sqrt(row_norms2(v))
+            d0 = influence_distance(speeds, self._c_d0_min, self._c_k0)
+            d0_eff = d0 if self._d0_uncapped else np.minimum(d0, self._c_cap)
+            motion = math.sqrt(float(amax(row_norms2(x - xp)))) if moved else None
+            s_min = float(amin(speeds)) if n else math.nan
+            s_max = float(amax(speeds)) if n else math.nan
+        return speeds, d0, d0_eff, s_min, s_max, motion
+
     def _output(self, **values) -> ControlOutput:
         """The step's ControlOutput: ``values`` and what the neighbour lists know."""
         d2 = self._uav_pairs.min_d2
@@ -511,7 +518,7 @@ class PaperProtocol:
                     f2[3], f2[4], f2[5], b2[0], *const[0])
         return self.step_output(const, blocks)
 
-    def step_kernel_args(self, state: SwarmState, t: float):
+    def step_kernel_args(self, state: SwarmState, t: float, lists: bool = False):
         """What a compiled kernel of the whole control step (``compiled._control_step``)
         needs from the protocol at this state and time: (v0, the constants: the
         protocol's constant and work arguments of ``compiled._paper_complete_step``
@@ -520,11 +527,19 @@ class PaperProtocol:
         :meth:`step_output`. None when :meth:`__call__` would not take its fused path
         (compiled forms off, options the kernel does not cover, incomplete neighbour
         lists, or a subclass's own ``__call__``): then only :meth:`__call__` computes this
-        step."""
+        step. lists=True: also with incomplete lists (larger swarms, with obstacles), which
+        it brings up to date for this state as :meth:`__call__` would (their displacement
+        checks and rebuilds); the kernel then evaluates their candidates."""
         x = state.positions
-        if self._fused is None or type(self).__call__ is not PaperProtocol.__call__ \
-                or not (self._uav_pairs.complete_for(x) and self._obstacle_pairs.complete_for(x)):
+        if self._fused is None or type(self).__call__ is not PaperProtocol.__call__:
             return None
+        obst, pairs = self._obstacle_pairs, self._uav_pairs
+        if not (pairs.complete_for(x) and obst.complete_for(x)):
+            if not (lists and self.n and len(self.obstacles)):
+                return None
+            _, _, d0_eff, _, s_max, motion = self._speeds_pass(x, state.velocities)
+            obst.prepare(x, d0_eff, motion=motion, reach_max=self._reach_at(s_max))
+            pairs.prepare(x, motion=motion)
         return self._fused_args(x, t)
 
     def _fused_args(self, x, t):
@@ -566,7 +581,7 @@ class PaperProtocol:
             blocks, n, len(oci), len(pci), ko, kp)
         obst, pairs = self._obstacle_pairs, self._uav_pairs
         obst.evaluated_elsewhere(surf_all)
-        pairs.evaluated_elsewhere(best_d2)
+        pairs.evaluated_elsewhere(best_d2, kp)
         s_min, s_max, energy, count = ext.tolist()
         # the ControlOutput of _kernel_output and _output (every field), built at once
         d2 = pairs.min_d2
