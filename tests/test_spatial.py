@@ -47,6 +47,67 @@ def _max_motion(a, b):
     return float(np.sqrt(((a - b) ** 2).sum(axis=1).max()))
 
 
+def test_lists_prepared_and_evaluated_elsewhere_end_as_their_calls_leave_them():
+    # a fused kernel evaluates the candidates itself: prepare() + evaluated_elsewhere()
+    # must leave a list as its own call does (candidates, min_d2, all_i, all_surf, room)
+    rng = np.random.default_rng(11)
+    x = rng.uniform(0, 300, (300, 2))
+    v = rng.normal(0, 1.0, (300, 2))
+    index = ObstacleIndex(rng.uniform(0, 300, (30, 2)), rng.uniform(0.5, 3.0, 30))
+    pa, pb = PairList(6.0, skin=2.0), PairList(6.0, skin=2.0)
+    oa, ob = ObstaclePairList(index, skin=2.0), ObstaclePairList(index, skin=2.0)
+    x_prev, seen_min, seen_none = None, 0, 0
+    for step in range(80):
+        motion = None if x_prev is None else _max_motion(x, x_prev)
+        cutoff = 6.0 if step % 3 else 0.5  # often no pair within it: min_d2 from the list
+        reach = np.full(len(x), 5.0 + np.sin(step / 9.0))
+        pa(x, cutoff, motion=motion)
+        pb.prepare(x, cutoff, motion=motion)
+        ci, cj = pb.candidates
+        np.testing.assert_array_equal(ci, pa.candidates[0])
+        d2 = ((x[ci] - x[cj]) ** 2).sum(axis=1)
+        pb.evaluated_elsewhere(float(d2.min()), int((d2 <= cutoff * cutoff).sum()))
+        assert (pa.min_d2 is None) == (pb.min_d2 is None)
+        if pa.min_d2 is not None:
+            seen_min += 1
+            np.testing.assert_allclose(pb.min_d2, pa.min_d2, rtol=1e-14)
+        else:
+            seen_none += 1
+        oa(x, reach, motion=motion, reach_max=float(reach.max()))
+        ob.prepare(x, reach, motion=motion, reach_max=float(reach.max()))
+        ki, kk, kc, kr = ob.candidates
+        np.testing.assert_array_equal(kk, oa.candidates[1])
+        ob.evaluated_elsewhere(np.sqrt(((x[ki] - kc) ** 2).sum(axis=1)) - kr)
+        np.testing.assert_array_equal(ob.all_i, oa.all_i)
+        np.testing.assert_allclose(ob.all_surf, oa.all_surf, rtol=0, atol=1e-12)
+        assert ob.room == oa.room
+        x_prev, x = x, x + 0.3 * v
+    assert pa.builds == pb.builds > 1 and oa.builds == ob.builds > 1
+    assert seen_min and seen_none  # both of min_d2's cases came
+    # pairs drifting apart: the candidates' smallest distance soon no longer proven the
+    # smallest of all (min_d2 None), then the list rebuilt
+    a = np.array([[30.0 * i, 0.0] for i in range(40)])
+    x = np.concatenate([a, a + [7.0, 0.0]])
+    step_v = np.array([[-0.15, 0.0]] * 40 + [[0.15, 0.0]] * 40)
+    pa, pb = PairList(6.0, skin=2.0), PairList(6.0, skin=2.0)
+    proven = []
+    for step in range(12):
+        cutoff = 6.0 if step == 0 else 0.5
+        motion = None if step == 0 else 0.15
+        pa(x, cutoff, motion=motion)
+        pb.prepare(x, cutoff, motion=motion)
+        ci, cj = pb.candidates
+        d2 = ((x[ci] - x[cj]) ** 2).sum(axis=1)
+        pb.evaluated_elsewhere(float(d2.min()) if len(d2) else np.inf,
+                               int((d2 <= cutoff * cutoff).sum()))
+        assert (pa.min_d2 is None) == (pb.min_d2 is None)
+        proven.append(pa.min_d2 is not None)
+        x = x + step_v
+    assert proven[1] and not all(proven[2:])
+    with pytest.raises(ValueError, match="gap bound"):
+        PairList(6.0, gap_bound=True).prepare(x)
+
+
 @pytest.mark.parametrize("compiled", [False, True])
 def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff(compiled):
     # two sparse grids closing on each other: far apart at first (calls answered by the bound),
