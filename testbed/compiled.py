@@ -1152,16 +1152,22 @@ def step_metrics(blocks) -> list[float]:
 _PACKED = None
 
 
-def pack_arrays(arrays) -> np.ndarray:
+def pack_arrays(arrays, prev: tuple | None = None) -> np.ndarray:
     """[address, dim 0, dim 1, dim 2] (int64) of each array for :func:`_control_packed`,
     flat: every array C-contiguous with the element type and dimensions of its argument
-    (a ValueError otherwise). The caller keeps the arrays alive while it uses the pack."""
+    (a ValueError otherwise). The caller keeps the arrays alive while it uses the pack.
+    prev: (arrays, their pack) of an earlier call, whose rows are taken for the same array
+    objects (packed when they were checked; an array's address and shape do not change)."""
     spec = _PACKED
     if len(arrays) != len(spec):
         raise ValueError(f"{len(arrays)} arrays for {len(spec)} arguments")
     dtypes = {"f": np.float64, "i": np.int64, "j": np.int32, "b": np.bool_}
     out = np.zeros((len(spec), 4), dtype=np.int64)
+    old_arrays, old = (None, None) if prev is None else (prev[0], prev[1].reshape(-1, 4))
     for j, (a, sp) in enumerate(zip(arrays, spec)):
+        if old_arrays is not None and old_arrays[j] is a:
+            out[j] = old[j]
+            continue
         if not (isinstance(a, np.ndarray) and a.dtype == dtypes[sp[1]] and a.ndim == int(sp[2])
                 and a.flags.c_contiguous and (sp[0] == "r" or a.flags.writeable)):
             raise ValueError(f"argument {j} is not a C-contiguous {sp} array")
@@ -1170,16 +1176,17 @@ def pack_arrays(arrays) -> np.ndarray:
     return out.reshape(-1)
 
 
-def pack_constants(values) -> tuple[np.ndarray, tuple]:
+def pack_constants(values, prev: tuple | None = None) -> tuple[np.ndarray, tuple, list]:
     """_control_step's constant and work arguments after its outputs, in order, as
     :func:`_control_packed` takes them: (the arrays' pack, :func:`pack_arrays`; the
-    scalars)."""
+    scalars; the arrays packed). prev: an earlier call's result, whose rows are reused
+    for the same array objects."""
     if len(values) != len(_CONSTANTS):
         raise ValueError(f"{len(values)} values for {len(_CONSTANTS)} arguments")
     arrays = [a for a, sp in zip(values, _CONSTANTS) if sp not in ("f", "i")]
     scalars = tuple(float(a) if sp == "f" else int(a) for a, sp in zip(values, _CONSTANTS)
                     if sp in ("f", "i"))
-    return pack_arrays(arrays), scalars
+    return pack_arrays(arrays, None if prev is None else (prev[2], prev[0])), scalars, arrays
 
 
 _carray = _ptr_f8 = _ptr_i8 = _ptr_i4 = _ptr_b1 = None  # made by _pointer_helpers

@@ -452,13 +452,14 @@ class _FusedStep:
         self._packed(const)
         blocks, xv = _compiled.step_blocks(*self.sizes), np.empty((2, self.n, 2))
         self.world.begin_step(k, t)
-        pk, scalars = self.pack
+        pk, scalars = self.pack[:2]
         s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
         return self._result(const, blocks, xv, s0)
 
     def _packed(self, const) -> None:
         if const is not self.const:  # packed again when the protocol's constants change
-            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest)
+            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest,
+                                                                    self.pack)
             self.sizes = (self.n, len(const[2]), len(const[3]))
 
     def _result(self, const, blocks, xv, s0: int):
@@ -496,7 +497,7 @@ class _FusedStep:
         xvs[0, 0], xvs[0, 1] = state.positions, state.velocities
         rows, world = np.empty((steps, len(SERIES))), np.empty((steps, 4))
         self.world.begin_step(k, t)
-        pk, scalars = self.pack
+        pk, scalars = self.pack[:2]
         m = self.chunk_kernel(v0, fbs, ibs, bbs, xvs, pk, *scalars, k, mprm, rows, world)
         k_last = k + m - 1
         t_last = k_last * self.dt

@@ -621,6 +621,15 @@ def test_pack_arrays_takes_only_the_arguments_types():
         compiled.pack_arrays(ro)
     with pytest.raises(ValueError, match="arrays for"):
         compiled.pack_arrays(good[:-1])
+    # with an earlier pack: its rows for the same arrays, the others packed (and checked)
+    again = list(good)
+    again[1] = good[1].copy()
+    pk2 = compiled.pack_arrays(again, (good, pk))
+    assert pk2[4] != pk[4] and (np.delete(pk2, range(4, 8)) == np.delete(pk, range(4, 8))).all()
+    np.testing.assert_array_equal(pk2, compiled.pack_arrays(again))
+    again[2] = good[2].astype(np.int32)
+    with pytest.raises(ValueError, match="argument 2 "):
+        compiled.pack_arrays(again, (good, pk))
 
 
 def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
