@@ -391,6 +391,12 @@ class RerunRecorder:
         self._ignored_metrics: set[str] = set()
         # buffer: one tuple per step; pending send jobs of an interrupted flush
         self._buf: list[tuple] = []
+        # the buffer's first steps' rows, float32 and stacked as a flush sends them
+        # (positions, velocities, weights, d0: (flush_at, N, ...) each), so that a flush
+        # takes them as they are: _staged steps are there, each buffered step's arrays
+        # being its rows' views; handed to the flush's jobs with the buffer
+        self._stage: tuple[np.ndarray, ...] | None = None
+        self._staged = 0
         self._jobs: list[_Job] = []
         self._edges_src: Any = _UNSET  # (None is a frame's 'no links')
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
@@ -590,13 +596,39 @@ class RerunRecorder:
         if self._closed:
             return
         owned = frame.owned
-        if owned:  # the frame's own arrays, kept as they are (made float32 when sent)
+        n = len(frame.positions)
+        scal = frame.scalars or {}
+        self._prepare(n, owned, frame.edges, scal, frame.k)
+        staged = self._stage_step(frame, n)
+        if staged is not None:
+            pos, vel, w, d0 = staged
+        else:
+            pos, vel, w, d0 = self._step_arrays(frame, n, owned)
+        # the values as given (None: not defined at this step); made floats, None -> nan,
+        # for the whole buffer at once when it is sent
+        vals = tuple(map(scal.get, self._metric_names))
+        if not self._metric_set.issuperset(scal):
+            self._warn_new_metrics(scal, frame.k, frame.t)
+        contacts = tuple(frame.contacts) if frame.contacts else ()
+        # one atomic append: an interrupt leaves either the whole step or none of it (a
+        # staged step not counted as staged is sent as the others are)
+        self._buf.append(
+            (int(frame.k), float(frame.t), pos, vel, self._links, w, d0, vals, contacts)
+        )
+        if staged is not None:
+            self._staged += 1
+        self.steps_logged += 1
+        if len(self._buf) >= self._flush_at:
+            self.flush()
+
+    def _step_arrays(self, frame: StepFrame, n: int, owned: bool) -> tuple:
+        """A step's (positions, velocities, weights, d0) as it is buffered when not staged:
+        float32 copies (an owned frame's own position and velocity arrays, made float32
+        when sent)."""
+        if owned:
             pos, vel = frame.positions, frame.velocities
         else:
             pos, vel = _float32_rows(frame.positions), _float32_rows(frame.velocities)
-        n = len(pos)
-        scal = frame.scalars or {}
-        self._prepare(n, owned, frame.edges, scal, frame.k)
         w = frame.weight_on
         if w is None:
             w = np.zeros(n, dtype=bool)
@@ -611,19 +643,32 @@ class RerunRecorder:
             d0 = np.array(frame.d0, dtype=np.float32)
             if d0.shape != (n,):
                 d0 = np.full(n, d0, dtype=np.float32) if d0.size == 1 else d0.reshape(n)
-        # the values as given (None: not defined at this step); made floats, None -> nan,
-        # for the whole buffer at once when it is sent
-        vals = tuple(map(scal.get, self._metric_names))
-        if not self._metric_set.issuperset(scal):
-            self._warn_new_metrics(scal, frame.k, frame.t)
-        contacts = tuple(frame.contacts) if frame.contacts else ()
-        # one atomic append: an interrupt leaves either the whole step or none of it
-        self._buf.append(
-            (int(frame.k), float(frame.t), pos, vel, self._links, w, d0, vals, contacts)
-        )
-        self.steps_logged += 1
-        if len(self._buf) >= self._flush_at:
-            self.flush()
+        return pos, vel, w, d0
+
+    def _stage_step(self, frame: StepFrame, n: int) -> tuple | None:
+        """The step copied into the next rows of the staging arrays (float32 as
+        :meth:`_step_arrays` makes them, the same values): their views, or None when it
+        is not staged (an earlier step of the buffer was not, the stage is full, or the
+        frame's arrays are not the usual (N, 2), (N, 2), (N,) bool and (N,) d0)."""
+        j = len(self._buf)
+        if self._staged != j:
+            return None
+        p, v, w, d = frame.positions, frame.velocities, frame.weight_on, frame.d0
+        if not (type(p) is np.ndarray and p.shape == (n, 2) and type(v) is np.ndarray
+                and v.shape == (n, 2) and type(w) is np.ndarray and w.dtype == np.bool_
+                and w.shape == (n,) and type(d) is np.ndarray and d.shape == (n,)):
+            return None
+        st = self._stage
+        if st is None or st[0].shape[1] != n or j >= len(st[0]):
+            if j:
+                return None
+            cap = self._flush_at
+            st = self._stage = (np.empty((cap, n, 2), np.float32),
+                                np.empty((cap, n, 2), np.float32),
+                                np.empty((cap, n), dtype=bool), np.empty((cap, n), np.float32))
+        sp, sv, sw, sd = st
+        sp[j], sv[j], sw[j], sd[j] = p, v, w, d
+        return sp[j], sv[j], sw[j], sd[j]
 
     def _prepare(self, n: int, owned: bool, e, scal: dict, k: int) -> None:
         """What a step of n UAVs with links ``e`` and metrics ``scal`` changes before it is
@@ -728,10 +773,13 @@ class RerunRecorder:
             return
         if self._buf:
             at, buf = self._flush_at, self._buf  # (more than flush_at only after log_steps)
+            stage = self._stage if self._staged == len(buf) else None
             jobs = [_Job(f) for i in range(0, len(buf), at)  # interruptible: buffer intact
-                    for f in self._build_jobs(buf[i : i + at])]
-            with _DeferSignals():
+                    for f in self._build_jobs(buf[i : i + at],
+                                              None if stage is None else (stage, i))]
+            with _DeferSignals():  # the stage goes with the jobs: the next steps get another
                 self._jobs, self._buf = self._jobs + jobs, []
+                self._stage, self._staged = None, 0
         # A job builds its columns (interruptible: rebuilt if interrupted), then is sent and
         # marked done with signal handlers held back: a signal arriving during the native
         # send_columns call would otherwise raise right after it returns, before the job is
@@ -746,14 +794,21 @@ class RerunRecorder:
                         job.done = True
             self._jobs = self._jobs[1:]
 
-    def _build_jobs(self, buf: list[tuple]) -> list[Callable[[], _Send]]:
+    def _build_jobs(self, buf: list[tuple], stage: tuple | None = None
+                    ) -> list[Callable[[], _Send]]:
+        """The send jobs of the buffered steps ``buf``; stage: (the staging arrays, the row
+        of buf's first step) when every step of buf is staged there."""
         m = len(buf)
         ks = np.fromiter((b[0] for b in buf), dtype=np.int64, count=m)
         ts = _nanos(np.fromiter((b[1] for b in buf), dtype=np.float64, count=m))
         n_pts = np.fromiter((len(b[2]) for b in buf), dtype=np.int64, count=m)
         first = np.zeros(m, dtype=np.int64)
         np.cumsum(n_pts[:-1], out=first[1:])
-        pos = _float32(np.concatenate([b[2] for b in buf]))  # (sum n, 2)
+        rows = None if stage is None else tuple(a[stage[1] : stage[1] + m] for a in stage[0])
+        if rows is not None:  # the steps' rows as they are: (sum n, 2) float32 views
+            pos = rows[0].reshape(-1, 2)
+        else:
+            pos = _float32(np.concatenate([b[2] for b in buf]))  # (sum n, 2)
         pos_arrow = _vec2(pos)
 
         def index(k: np.ndarray = ks, t: np.ndarray = ts) -> list[rr.TimeColumn]:
@@ -767,7 +822,8 @@ class RerunRecorder:
             )
 
         def velocity() -> _Send:
-            vel = _vec2(_float32(np.concatenate([b[3] for b in buf])))
+            vel = _vec2(rows[1].reshape(-1, 2) if rows is not None
+                        else _float32(np.concatenate([b[3] for b in buf])))
             return (
                 ENTITIES["velocity"],
                 index(),
@@ -806,8 +862,12 @@ class RerunRecorder:
             )
 
         def influence() -> _Send:
-            mask = np.concatenate([b[5] for b in buf])
-            d0 = np.concatenate([b[6] for b in buf])[mask]
+            if rows is not None:
+                mask = rows[2].reshape(-1)
+                d0 = rows[3].reshape(-1)[mask]
+            else:
+                mask = np.concatenate([b[5] for b in buf])
+                d0 = np.concatenate([b[6] for b in buf])[mask]
             counts = np.add.reduceat(mask, first) if len(mask) else np.zeros(m, dtype=np.int64)
             counts[n_pts == 0] = 0
             return (
