@@ -235,6 +235,7 @@ def _nanos(seconds: np.ndarray) -> np.ndarray:
 
 
 _UNSET = object()
+_SCALARS = rr.Scalars.descriptor_scalars()
 _Send = tuple[str, list, list]  # (entity path, index columns, component columns)
 
 
@@ -888,13 +889,14 @@ class RerunRecorder:
         names = self._metric_names or ()
         if names:
             vals = np.array([b[7] for b in buf], dtype=np.float64).reshape(m, len(names))
+            ones = np.ones(m, dtype=np.int64)  # one scalar a step (rr.Scalars.columns' rows)
             for j, name in enumerate(names):
 
                 def metric(j: int = j, name: str = name) -> _Send:
                     return (
                         f"{ENTITIES['metrics']}/{name}",
                         index(),
-                        rr.Scalars.columns(scalars=vals[:, j]),
+                        [_column(_SCALARS, pa.array(np.ascontiguousarray(vals[:, j])), ones)],
                     )
 
                 jobs.append(metric)
