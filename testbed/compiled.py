@@ -700,13 +700,10 @@ def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, 
                 res, mins):
     """World._audit's broad and narrow phases by brute force over every pair (small
     swarms), with the lists' criteria (UAV-obstacle: |x_i - c_k| - R_k <= travel_i + r_i;
-    UAV-UAV: |x_i - x_j|^2 <= reach_p^2, at the step's start) and the numpy form's
-    segment distances. Candidates in the lists' order (by i, then k or j); hits
-    (clearance or gap < 0) by substep, then candidate: hits[h] = [substep, a, b], depth[h]
-    = [x, y, depth], the UAV-obstacle hits first. res = [UAV-obstacle candidates, UAV
-    pairs, UAV-obstacle hits, UAV-UAV hits]; mins = the candidates' smallest clearance and
-    distance (nan-propagating, as numpy's minimum)."""
-    n_sub, n, m = seg.shape[0], seg.shape[1], centers.shape[0]
+    UAV-UAV: |x_i - x_j|^2 <= reach_p^2, at the step's start), then
+    :func:`_audit_narrow_step` on the candidates. Candidates in the lists' order (by i,
+    then k or j)."""
+    n, m = seg.shape[1], centers.shape[0]
     po = 0
     for i in range(n):
         r = travel[i] + radii[i]
@@ -717,6 +714,29 @@ def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, 
                 ci[po] = i
                 ck[po] = k
                 po += 1
+    cut2 = reach_p * reach_p
+    pp = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            rx = path[0, i, 0] - path[0, j, 0]
+            ry = path[0, i, 1] - path[0, j, 1]
+            if rx * rx + ry * ry <= cut2:
+                ci[po + pp] = i
+                cj[pp] = j
+                pp += 1
+    _audit_narrow_i(path, seg, radii, centers, oradii, ci, ck, cj, po, pp, hits, depth, res,
+                    mins)
+
+
+def _audit_narrow_step(path, seg, radii, centers, oradii, ci, ck, cj, po, pp, hits, depth,
+                       res, mins):
+    """World._audit's narrow phase, its numpy form's segment distances, on the candidates:
+    UAV ci[p] and obstacle ck[p] for p < po, UAVs ci[po + p] and cj[p] for p < pp. Hits
+    (clearance or gap < 0) by substep, then candidate: hits[h] = [substep, a, b], depth[h]
+    = [x, y, depth], the UAV-obstacle hits first. res = [UAV-obstacle candidates, UAV
+    pairs, UAV-obstacle hits, UAV-UAV hits]; mins = the candidates' smallest clearance and
+    distance (nan-propagating, as numpy's minimum)."""
+    n_sub = seg.shape[0]
     h = 0
     lo = math.inf
     for s in range(n_sub):
@@ -733,16 +753,6 @@ def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, 
                 h += 1
     mins[0] = lo
     ho = h
-    cut2 = reach_p * reach_p
-    pp = 0
-    for i in range(n):
-        for j in range(i + 1, n):
-            rx = path[0, i, 0] - path[0, j, 0]
-            ry = path[0, i, 1] - path[0, j, 1]
-            if rx * rx + ry * ry <= cut2:
-                ci[po + pp] = i
-                cj[pp] = j
-                pp += 1
     lo = math.inf
     for s in range(n_sub):
         for p in range(pp):
@@ -761,6 +771,9 @@ def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, 
                 h += 1
     mins[1] = lo
     res[0], res[1], res[2], res[3] = po, pp, ho, h - ho
+
+
+_audit_narrow_i = None
 
 
 def _split_step(buf, x, v):
@@ -1274,6 +1287,7 @@ _SIGNATURES = {
     "_travel_step": "rf3 wf3 wf1 wf1",
     "_split_step": "rf2 wf2 wf2",
     "_audit_step": "rf3 rf3 rf1 rf1 rf2 rf1 f wi1 wi1 wi1 wi2 wf2 wi1 wf1",
+    "_audit_narrow_step": "rf3 rf3 rf1 rf2 rf1 ri1 ri1 ri1 i i wi2 wf2 wi1 wf1",
 }
 # _control_step's: the protocol's state and outputs, eq. (14)'s outputs, then the constant
 # and work arguments (_CONSTANTS): the protocol's, eq. (14)'s, the world's
@@ -1331,6 +1345,8 @@ def _compile(name: str):
         for inner in ("_obstacle_eval", "_pair_eval", "_paper_step"):
             g[inner + "_i"] = _compile(inner)
         g["_energy_i"], g["_speeds_i"] = _compile("_energy_step"), _compile("_speeds_step")
+    if name == "_audit_step":
+        g["_audit_narrow_i"] = _compile("_audit_narrow_step")
     if name == "_control_chunk":
         _pointer_helpers(nb)
         g["_control_packed_i"] = _compile("_control_packed")
@@ -1412,9 +1428,9 @@ def spread_kernel():
 
 def world_kernels():
     """The compiled (:func:`_path_step`, :func:`_travel_step`, :func:`_split_step`,
-    :func:`_audit_step`)."""
+    :func:`_audit_step`, :func:`_audit_narrow_step`)."""
     return (_compile("_path_step"), _compile("_travel_step"), _compile("_split_step"),
-            _compile("_audit_step"))
+            _compile("_audit_step"), _compile("_audit_narrow_step"))
 
 
 def control_step_kernel():

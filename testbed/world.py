@@ -534,36 +534,38 @@ class World:
         out: list[tuple] = []
         p0 = path[0]
         motion = self._moved(travel_max, len(seg))  # bound on the motion since the last audit
-        # UAV-obstacle: segment against disc of radius R + r
+        io = ko = ip = jp = _NO_PAIRS
         if len(self.obstacles):
-            i, k, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
-                                            reach_max=travel_max + self._r_max)
-            if len(i):
-                c = self.obstacles.centers[k]
-                lim = self.obstacles.radii[k] + self.radii[i]
-                a = path[:-1, i]  # (S, P, 2)
-                d = seg[:, i]
-                dist, closest = _segment_point_distance(a, d, c[None])
-                clearance = dist - lim[None]
-                self.min_swept_clearance = min(self.min_swept_clearance, float(clearance.min()))
-                for s, p in zip(*np.nonzero(clearance < 0.0)):
-                    out.append(("swept", "uav_obstacle", int(i[p]), int(k[p]), int(s),
-                                (tuple(map(float, closest[s, p])), float(-clearance[s, p]))))
-        # UAV-UAV: closest approach of relative linear motion against r_i + r_j
+            io, ko, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
+                                              reach_max=travel_max + self._r_max)
         if self.n > 1:
             reach = 2.0 * self._r_max + 2.0 * travel_max
-            i, j, _ = self._audit_pairs(p0, reach, motion=motion)
-            if len(i):
-                rel0 = path[:-1, i] - path[:-1, j]  # (S, P, 2)
-                drel = seg[:, i] - seg[:, j]
-                dist, _ = _segment_point_distance(rel0, drel, np.zeros((1, 1, 2)))
-                self.min_swept_separation = min(self.min_swept_separation, float(dist.min()))
-                lim = self.radii[i] + self.radii[j]
-                gap = dist - lim[None]
-                for s, p in zip(*np.nonzero(gap < 0.0)):
-                    mid = 0.5 * (path[s, i[p]] + path[s, j[p]])
-                    out.append(("swept", "uav_uav", int(i[p]), int(j[p]), int(s),
-                                (tuple(map(float, mid)), float(-gap[s, p]))))
+            ip, jp, _ = self._audit_pairs(p0, reach, motion=motion)
+        if not (len(io) or len(ip)):
+            return out
+        if self._kernels is not None:  # the narrow phase compiled: the same values
+            return self._audit_narrow(path, seg, io, ko, ip, jp)
+        # UAV-obstacle: segment against disc of radius R + r
+        if len(io):
+            c = self.obstacles.centers[ko]
+            lim = self.obstacles.radii[ko] + self.radii[io]
+            dist, closest = _segment_point_distance(path[:-1, io], seg[:, io], c[None])
+            clearance = dist - lim[None]  # (S, P)
+            self.min_swept_clearance = min(self.min_swept_clearance, float(clearance.min()))
+            for s, p in zip(*np.nonzero(clearance < 0.0)):
+                out.append(("swept", "uav_obstacle", int(io[p]), int(ko[p]), int(s),
+                            (tuple(map(float, closest[s, p])), float(-clearance[s, p]))))
+        # UAV-UAV: closest approach of relative linear motion against r_i + r_j
+        if len(ip):
+            rel0 = path[:-1, ip] - path[:-1, jp]  # (S, P, 2)
+            drel = seg[:, ip] - seg[:, jp]
+            dist, _ = _segment_point_distance(rel0, drel, np.zeros((1, 1, 2)))
+            self.min_swept_separation = min(self.min_swept_separation, float(dist.min()))
+            gap = dist - (self.radii[ip] + self.radii[jp])[None]
+            for s, p in zip(*np.nonzero(gap < 0.0)):
+                mid = 0.5 * (path[s, ip[p]] + path[s, jp[p]])
+                out.append(("swept", "uav_uav", int(ip[p]), int(jp[p]), int(s),
+                            (tuple(map(float, mid)), float(-gap[s, p]))))
         return out
 
     def _moved(self, travel_max: float, substeps: int) -> float | None:
@@ -584,6 +586,20 @@ class World:
         self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
                          self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
 
+    def _audit_narrow(self, path, seg, io, ko, ip, jp) -> list[tuple]:
+        """:meth:`_audit_lists`' narrow phase by ``compiled._audit_narrow_step`` on the
+        lists' UAV-obstacle pairs (io, ko) and UAV pairs (ip, jp): the same distances,
+        minima and records."""
+        po, pp = len(io), len(ip)
+        ci = np.concatenate((io, ip)).astype(np.int64, copy=False)
+        cap = len(seg) * (po + pp)
+        hits, depth = np.empty((cap, 3), dtype=np.int64), np.empty((cap, 3))
+        res, mins = np.empty(4, dtype=np.int64), np.empty(2)
+        self._kernels[4](path, seg, self.radii, self.obstacles.centers, self.obstacles.radii,
+                         ci, ko.astype(np.int64, copy=False), jp.astype(np.int64, copy=False),
+                         po, pp, hits, depth, res, mins)
+        return self._narrow_records(hits, depth, res, mins)
+
     def _audit_arrays(self, substeps: int) -> tuple:
         """The compiled audit's work arrays, with room for the hits of ``substeps``
         substeps (made larger when needed, then kept)."""
@@ -596,7 +612,10 @@ class World:
 
     def _audit_records(self) -> list[tuple]:
         """The compiled audit's results (its work arrays): the minima noted, the records."""
-        _, _, _, hits, depth, res, mins = self._audit_work
+        return self._narrow_records(*self._audit_work[3:])
+
+    def _narrow_records(self, hits, depth, res, mins) -> list[tuple]:
+        """A compiled narrow phase's results: the minima noted, the records."""
         po, pp, ho, hp = res.tolist()
         if po:
             self.min_swept_clearance = min(self.min_swept_clearance, float(mins[0]))
@@ -613,6 +632,10 @@ class World:
     @property
     def open_contacts(self) -> int:
         return len(self._open)
+
+
+_NO_PAIRS = np.empty(0, dtype=np.intp)
+_NO_PAIRS.flags.writeable = False
 
 
 def _force_writer(space: pymunk.Space, buf: pb.Buffer):

@@ -213,7 +213,7 @@ def test_world_passes_match_numpy(n, subs):
     np.multiply(mh, v0, out=out)
     np.add(x0, out, out=out)
     out += c2 * a
-    path_k, travel_k, split_k, _ = compiled.world_kernels()
+    path_k, travel_k, split_k, *_ = compiled.world_kernels()
     got = np.empty_like(want)
     got[0] = x0
     path_k(x0, v0, a, mh.reshape(-1), c2.reshape(-1), got, subs)
