@@ -101,8 +101,9 @@ def velocity_error(velocities: np.ndarray) -> float:
     return float(np.sqrt(np.einsum("ij,ij->i", d, d)).max())
 
 
-def min_separation(positions: np.ndarray) -> float:
-    """Smallest centre distance between two UAVs [m]; nan for N < 2."""
+def min_separation(positions: np.ndarray, grid=None) -> float:
+    """Smallest centre distance between two UAVs [m]; nan for N < 2. grid: the compiled
+    grid search (``compiled.grid_pairs_kernel()``) for large swarms, the same number."""
     n = len(positions)
     if n < 2:
         return math.nan
@@ -112,8 +113,28 @@ def min_separation(positions: np.ndarray) -> float:
         return float(np.sqrt(np.einsum("ij,ij->i", rel, rel).min()))
     if not np.isfinite(positions).all():  # a blown-up state (its last sample): nan
         return math.nan
+    if grid is not None:
+        best = _grid_min_separation(positions, grid)
+        if best is not None:
+            return best
     d, _ = cKDTree(positions).query(positions, k=2)
     return float(d[:, 1].min())
+
+
+def _grid_min_separation(positions: np.ndarray, grid) -> float | None:
+    """:func:`min_separation` of finite positions from the pairs within a radius, doubled
+    from the swarm's typical spacing until a pair is within it: the smallest distance is
+    that of a pair found, sqrt(dx dx + dy dy) as cKDTree's query gives it. None when the
+    points coincide (no radius to start from)."""
+    extent = np.maximum.reduce(positions, axis=0) - np.minimum.reduce(positions, axis=0)
+    r = float(amax(extent)) / math.sqrt(len(positions))
+    if not r > 0.0:
+        return None
+    while True:
+        i, j = uav_pairs(positions, r, grid)
+        if len(i):
+            return math.sqrt(float(amin(row_norms2(rows(positions, i) - rows(positions, j)))))
+        r *= 2.0
 
 
 class _SeparationList:
@@ -131,8 +152,9 @@ class _SeparationList:
 
     MARGIN = 1e-9
 
-    def __init__(self, skin: float = 2.0):
+    def __init__(self, skin: float = 2.0, grid=None):
         self.skin = float(skin)
+        self.grid = grid  # the compiled grid search for the builds (the same values)
         self._ref = None
         self._i = self._j = None
         self._radius = -math.inf
@@ -149,12 +171,12 @@ class _SeparationList:
             d = math.sqrt(float(amax(row_norms2(sub_row(moved, moved[0])))))
             if best + 2.0 * d + self.MARGIN <= self._radius:
                 return best
-        best = min_separation(positions)
+        best = min_separation(positions, self.grid)
         if not math.isfinite(best):
             self._ref = None
             return best
         self._radius = best + self.skin
-        self._i, self._j = uav_pairs(positions, self._radius + self.MARGIN)
+        self._i, self._j = uav_pairs(positions, self._radius + self.MARGIN, self.grid)
         self._ref = None if not len(self._i) else positions.copy()
         self.builds += 1
         return best
@@ -297,7 +319,9 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
-        self._sep_list = _SeparationList()
+        grid = (_compiled.grid_pairs_kernel()  # large swarms: for the exact searches' builds
+                if _compiled.use(compiled) and len(self.radii) > 400 else None)
+        self._sep_list = _SeparationList(grid=grid)
         self._all_i = self._all_r = None
         self._clear_list = _ClearanceList(
             ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree)

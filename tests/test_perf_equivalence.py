@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from testbed import arrays
+from testbed import arrays, compiled
 from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, goal_distance, min_clearance, min_separation,
@@ -435,6 +435,35 @@ def test_metric_candidate_lists_equal_the_searches(n, m):
         if step % 13 == 12:
             x = x + rng.normal(0, 2.0, (n, 2))
     assert sep.builds < 20 and clr.builds < 20
+
+
+@pytest.mark.parametrize("shape", ["uniform", "clustered", "line", "lattice", "duplicates"])
+def test_min_separation_by_the_compiled_grid_is_the_trees(shape):
+    # large swarms: the fallback's smallest distance from the grid's pairs (a radius
+    # doubled until a pair is within it) is the number cKDTree's query gives
+    pytest.importorskip("numba")
+    grid = compiled.grid_pairs_kernel()
+    rng = np.random.default_rng(5)
+    for n in (401, 1500, 6000):
+        if shape == "uniform":
+            x = rng.uniform(0, 14.0 * math.sqrt(n), (n, 2))
+        elif shape == "clustered":  # a dense knot in a sparse field: the first radius holds no
+            x = np.concatenate([rng.uniform(0, 1e4, (n - 20, 2)),  # pair of the field
+                                rng.uniform(5e3, 5e3 + 0.5, (20, 2))])
+        elif shape == "line":
+            x = np.stack([np.sort(rng.uniform(0, 1e5, n)), np.full(n, 3.0)], axis=1)
+        elif shape == "lattice":  # every nearest distance about the same
+            side = math.ceil(math.sqrt(n))
+            x = np.array([(c % side, c // side) for c in range(n)], float) * 14.0 + 1e3
+        else:
+            x = rng.uniform(0, 100.0, (n, 2))
+            x[n // 2] = x[3]
+        want = min_separation(x)
+        got = min_separation(x, grid)
+        assert got == want and (got == 0.0) == (shape == "duplicates"), (n, got, want)
+        sep = _SeparationList(grid=grid)
+        assert sep(x) == want and sep(x + 0.01) == min_separation(x + 0.01)
+    assert min_separation(np.zeros((500, 2)), grid) == 0.0  # coincident points: the tree
 
 
 # ============================================================================ small helpers
