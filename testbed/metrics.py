@@ -195,11 +195,13 @@ class _ClearanceList:
 
     MARGIN = 1e-9
 
-    def __init__(self, index: ObstacleIndex, radii: np.ndarray, tree, skin: float = 2.0):
+    def __init__(self, index: ObstacleIndex, radii: np.ndarray, tree, skin: float = 2.0,
+                 grid=None):
         self.index = index
         self.radii = radii
         self.tree = tree
         self.skin = float(skin)
+        self.grid = grid  # compiled.grid_near_kernel() for the builds' searches (the same values)
         self._ref = None
         self._limit = -math.inf
         self.builds = 0
@@ -213,12 +215,16 @@ class _ClearanceList:
             if best + d + self.MARGIN <= self._limit:
                 return best
         ix = self.index
-        best = min_clearance(positions, self.radii, ix.centers, ix.radii, self.tree)
+        if self.grid is not None and len(positions) * len(ix) > 40_000 \
+                and np.isfinite(positions).all():
+            best = self._near_min(positions)
+        else:
+            best = min_clearance(positions, self.radii, ix.centers, ix.radii, self.tree)
         if not math.isfinite(best):
             self._ref = None
             return best
         self._limit = best + self.skin
-        self._ci, ck = ix.near(positions, self._limit + self.MARGIN + self.radii)
+        self._ci, ck = ix.near(positions, self._limit + self.MARGIN + self.radii, self.grid)
         if not len(self._ci):
             self._ref = None
             return best
@@ -227,6 +233,23 @@ class _ClearanceList:
         self._ref = positions.copy()
         self.builds += 1
         return best
+
+
+    def _near_min(self, positions: np.ndarray) -> float:
+        """:func:`min_clearance` of finite positions from the pairs with a clearance within
+        a threshold, doubled from the obstacles' typical spacing until a pair is within it
+        (the grid's search): that pair's (|xi - c| - R) - r, as the brute force computes
+        it."""
+        ix = self.index
+        c = ix.centers
+        t = float(amax(np.maximum.reduce(c, axis=0) - np.minimum.reduce(c, axis=0)))
+        t = t / math.sqrt(len(ix)) if t > 0.0 else 1.0  # (one obstacle: any start will do)
+        while True:
+            i, k = ix.near(positions, t + self.radii, self.grid)
+            if len(i):
+                rel = rows(positions, i) - rows(c, k)
+                return float(amin((np.sqrt(row_norms2(rel)) - ix.radii[k]) - self.radii[i]))
+            t *= 2.0
 
 
 def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,
@@ -324,7 +347,9 @@ class MetricsTracker:
         self._sep_list = _SeparationList(grid=grid)
         self._all_i = self._all_r = None
         self._clear_list = _ClearanceList(
-            ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree)
+            ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree,
+            grid=(_compiled.grid_near_kernel() if grid is not None and len(self.obstacle_radii)
+                  else None))
 
     FALLBACK_STRIDE = 10  # large swarms: exact fallback searches every this many samples
     SEPARATION_LIST_MIN = 32  # from this N on the exact search keeps a candidate list

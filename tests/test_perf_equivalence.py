@@ -466,6 +466,33 @@ def test_min_separation_by_the_compiled_grid_is_the_trees(shape):
     assert min_separation(np.zeros((500, 2)), grid) == 0.0  # coincident points: the tree
 
 
+@pytest.mark.parametrize("shape", ["uniform", "far", "touching", "one obstacle"])
+def test_clearance_list_builds_by_the_compiled_grid_give_min_clearance(shape):
+    # large swarms: the clearance list's exact search by the grid (a clearance threshold
+    # doubled until a pair is within it) is min_clearance's number, varied UAV radii too
+    from scipy.spatial import cKDTree
+
+    pytest.importorskip("numba")
+    grid = compiled.grid_near_kernel()
+    rng = np.random.default_rng(9)
+    n, m = 3000, 1 if shape == "one obstacle" else 60
+    x = rng.uniform(0, 800.0, (n, 2))
+    centers = rng.uniform(0, 800.0, (m, 2)) + (5e3 if shape == "far" else 0.0)
+    oradii = rng.uniform(0.5, 6.0, m)
+    radii = rng.uniform(0.2, 3.0, n)
+    if shape == "touching":  # a UAV inside an obstacle: a negative clearance
+        x[7] = centers[3] + 0.1
+    tree = cKDTree(centers) if m >= 8 else None
+    ix = ObstacleIndex(centers, oradii)
+    for step in range(3):
+        lst = _ClearanceList(ix, radii, tree, grid=grid)
+        want = min_clearance(x, radii, centers, oradii, tree)
+        assert lst(x) == want and lst._near_min(x) == want, (step, want)
+        if shape in ("far", "touching"):
+            assert (want < 0) == (shape == "touching")
+        x = x + rng.normal(0, 3.0, (n, 2))
+
+
 # ============================================================================ small helpers
 @pytest.mark.parametrize("n", [0, 1, 5, 127, 128, 1000])
 def test_array_helpers_equal_numpy_forms(n):
