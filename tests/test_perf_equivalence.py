@@ -491,6 +491,15 @@ def test_clearance_list_builds_by_the_compiled_grid_give_min_clearance(shape):
         if shape in ("far", "touching"):
             assert (want < 0) == (shape == "touching")
         x = x + rng.normal(0, 3.0, (n, 2))
+    # the threshold is on the clearance, not the surface distance: a large UAV farther
+    # from the obstacles than a small one is the closer (the first threshold holds the
+    # small one's pair only by surface distance)
+    c = np.stack([np.linspace(0, 10, 60), np.zeros(60)], axis=1)
+    x = np.concatenate([[[5.0, 1.1], [5.0, -2.9]], rng.uniform(0, 100, (700, 2)) + [0, 50]])
+    r = np.concatenate([[0.2, 2.5], np.full(700, 0.1)])
+    lst = _ClearanceList(ObstacleIndex(c, np.full(60, 0.1)), r, cKDTree(c), grid=grid)
+    want = min_clearance(x, r, c, np.full(60, 0.1), cKDTree(c))
+    assert lst._near_min(x) == want and abs(want - 0.3) < 0.01
 
 
 # ============================================================================ small helpers
