@@ -297,8 +297,9 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
 
 
 def _profile_text(p: dict) -> str:
-    lines = [f"stages N={p['n']} (wall time per control step, not profiled; the engine's "
-             f"floor is {p['floor_us']:.1f} us of 'world'):"]
+    lines = [f"stages N={p['n']} (wall time per control step, not profiled, the parts run one "
+             f"by one, not as the compiled step; the engine's floor is {p['floor_us']:.1f} us "
+             f"of 'world'):"]
     lines += [f"  {stage:<26} {us:9.1f} us" for stage, us in p["stages_us"].items()]
     lines.append(f"profile N={p['n']} ({p['steps']} steps, {p['profiled_us_per_step']:.0f} us "
                  f"per step under cProfile), own time by part of the step:")
