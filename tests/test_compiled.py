@@ -482,6 +482,8 @@ FUSED_RUNS = {
         "contacts": True, "radius": 0.3, "speed": 12.0, "substeps": 1, "dt": 0.2,
         "duration": 20.0}, {}),
     "lists: no contact response": (_lists_scenario, [], {"contacts": True}, {"respond": False}),
+    "lists: state blow-up": (_lists_scenario, [], {"uav": {"radius": 0.5, "mass": 1.5e305},
+                                                   "duration": 1.0}, {}),
 }
 
 
@@ -594,7 +596,7 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
             assert any(e.source == "swept" for e in fused.ledger)
         else:
             assert all(e.source == "engine" for e in fused.ledger)
-    if case == "state blow-up":
+    if case.endswith("state blow-up"):
         assert not fused.completed and "non-finite" in fused.failure
 
 
