@@ -121,20 +121,35 @@ def min_separation(positions: np.ndarray, grid=None) -> float:
     return float(d[:, 1].min())
 
 
+SAMPLES = 32  # points whose nearest neighbour bounds a large swarm's smallest distance
+BOUND_MARGIN = 1e-9  # relative: the search radius above that bound (rounding at the edge)
+
+
+def _sample_rows(n: int) -> np.ndarray:
+    """SAMPLES row indices spread over 0 .. n - 1 (fixed: no random draw)."""
+    return np.unique(np.linspace(0, n - 1, min(SAMPLES, n)).astype(np.intp))
+
+
 def _grid_min_separation(positions: np.ndarray, grid) -> float | None:
-    """:func:`min_separation` of finite positions from the pairs within a radius, doubled
-    from the swarm's typical spacing until a pair is within it: the smallest distance is
-    that of a pair found, sqrt(dx dx + dy dy) as cKDTree's query gives it. None when the
-    points coincide (no radius to start from)."""
-    extent = np.maximum.reduce(positions, axis=0) - np.minimum.reduce(positions, axis=0)
-    r = float(amax(extent)) / math.sqrt(len(positions))
-    if not r > 0.0:
+    """:func:`min_separation` of finite positions by one grid search: the nearest
+    neighbour of SAMPLES spread-out points (brute force) bounds the smallest distance from
+    above, so the pairs within that bound (and a margin) hold the closest pair, whose
+    sqrt(dx dx + dy dy) is the number cKDTree's query gives. The pairs searched are those
+    closer than a sampled point's nearest neighbour, however the swarm is spread. None
+    when the bound or the swarm's extent is not a finite number (the tree then)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # (huge coordinates: the tree)
+        extent = np.maximum.reduce(positions, axis=0) - np.minimum.reduce(positions, axis=0)
+        if not float(np.add.reduce(extent)) < 1e150:  # (its squares would overflow)
+            return None
+        s = _sample_rows(len(positions))
+        rel = positions[None, :, :] - positions[s][:, None, :]  # (S, N, 2)
+        d2 = np.einsum("ijk,ijk->ij", rel, rel)
+    d2[np.arange(len(s)), s] = np.inf  # (each point itself)
+    bound = math.sqrt(float(np.minimum.reduce(d2, axis=None)))
+    if not math.isfinite(bound):
         return None
-    while True:
-        i, j = uav_pairs(positions, r, grid)
-        if len(i):
-            return math.sqrt(float(amin(row_norms2(rows(positions, i) - rows(positions, j)))))
-        r *= 2.0
+    i, j = uav_pairs(positions, bound * (1.0 + BOUND_MARGIN) + 1e-300, grid)
+    return math.sqrt(float(amin(row_norms2(rows(positions, i) - rows(positions, j)))))
 
 
 class _SeparationList:
@@ -215,10 +230,11 @@ class _ClearanceList:
             if best + d + self.MARGIN <= self._limit:
                 return best
         ix = self.index
+        best = None
         if self.grid is not None and len(positions) * len(ix) > 40_000 \
                 and np.isfinite(positions).all():
             best = self._near_min(positions)
-        else:
+        if best is None:
             best = min_clearance(positions, self.radii, ix.centers, ix.radii, self.tree)
         if not math.isfinite(best):
             self._ref = None
@@ -235,21 +251,25 @@ class _ClearanceList:
         return best
 
 
-    def _near_min(self, positions: np.ndarray) -> float:
-        """:func:`min_clearance` of finite positions from the pairs with a clearance within
-        a threshold, doubled from the obstacles' typical spacing until a pair is within it
-        (the grid's search): that pair's (|xi - c| - R) - r, as the brute force computes
-        it."""
+    def _near_min(self, positions: np.ndarray) -> float | None:
+        """:func:`min_clearance` of finite positions by one search of the grid: the
+        smallest clearance of SAMPLES spread-out UAVs (brute force over every obstacle)
+        bounds it from above, so the pairs with a clearance within that bound (and a
+        margin) hold the closest pair, whose (|xi - c| - R) - r is the brute force's
+        number. None when the bound is not a finite number (min_clearance then)."""
         ix = self.index
         c = ix.centers
-        t = float(amax(np.maximum.reduce(c, axis=0) - np.minimum.reduce(c, axis=0)))
-        t = t / math.sqrt(len(ix)) if t > 0.0 else 1.0  # (one obstacle: any start will do)
-        while True:
-            i, k = ix.near(positions, t + self.radii, self.grid)
-            if len(i):
-                rel = rows(positions, i) - rows(c, k)
-                return float(amin((np.sqrt(row_norms2(rel)) - ix.radii[k]) - self.radii[i]))
-            t *= 2.0
+        s = _sample_rows(len(positions))
+        with np.errstate(over="ignore", invalid="ignore"):  # (huge coordinates: not here)
+            rel = positions[s][:, None, :] - c[None, :, :]  # (S, M, 2)
+            surf = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - ix.radii[None, :]
+            bound = float(amin(surf.min(axis=1) - self.radii[s]))
+        if not math.isfinite(bound):
+            return None
+        t = bound + BOUND_MARGIN * (1.0 + abs(bound))
+        i, k = ix.near(positions, t + self.radii, self.grid)
+        rel = rows(positions, i) - rows(c, k)
+        return float(amin((np.sqrt(row_norms2(rel)) - ix.radii[k]) - self.radii[i]))
 
 
 def min_clearance(positions: np.ndarray, radii: np.ndarray, centers: np.ndarray,

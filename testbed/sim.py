@@ -15,6 +15,7 @@ the scenario's seed; no global state.
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import math
 import operator
@@ -437,6 +438,10 @@ class _FusedStep:
         self.rest = kernel_constants(lim, dt) + world_args  # eq. (14)'s and the world's
         self.n, self.const, self.pack, self.sizes = world.n, None, None, None
         self.pending: SwarmState | None = None
+        # larger swarms too (PaperProtocol.step_kernel_args(..., lists=True)), unless a
+        # subclass keeps the method's older two-argument form
+        self.lists = {"lists": True} if "lists" in inspect.signature(
+            ctrl.step_kernel_args).parameters else {}
 
     @classmethod
     def make(cls, ctrl, world, lim, dt: float, substeps: int) -> _FusedStep | None:
@@ -445,7 +450,7 @@ class _FusedStep:
         return None if w is None else cls(ctrl, world, lim, dt, w)
 
     def __call__(self, state, k: int, t: float):
-        parts = self.ctrl.step_kernel_args(state, t, lists=True)
+        parts = self.ctrl.step_kernel_args(state, t, **self.lists)
         if parts is None:
             return None
         v0, const = parts

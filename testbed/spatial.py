@@ -105,7 +105,8 @@ def _finite_rows(positions: np.ndarray) -> np.ndarray | None:
     of the rows whose coordinates are all finite."""
     if math.isfinite(float(np.add.reduce(positions, axis=None))):
         return None
-    return np.isfinite(positions).all(axis=1)
+    ok = np.isfinite(positions).all(axis=1)
+    return None if ok.all() else ok  # (finite coordinates whose sum overflows: all rows)
 
 
 class ObstacleIndex:

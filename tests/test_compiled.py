@@ -758,6 +758,26 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
     assert got.summary["steps"] == want.summary["steps"]
 
 
+def test_a_subclass_with_the_two_argument_step_kernel_args_still_runs():
+    # step_kernel_args(state, t) as it was before its lists argument: the compiled step
+    # runs through it where the lists hold every pair, the loop's parts elsewhere
+    from testbed.bench import bench_scenario_dict
+    from testbed.protocol.paper import PaperProtocol
+
+    class Counted(PaperProtocol):
+        def step_kernel_args(self, state, t):
+            self.asked = getattr(self, "asked", 0) + 1
+            return super().step_kernel_args(state, t)
+
+    for n in (9, 40):  # complete lists, then incomplete ones
+        sc = parse_scenario(bench_scenario_dict(n, 60))
+        ctrl = Counted.from_scenario(sc)
+        got = simulate(sc, controller=ctrl, chunk_steps=0)
+        want = simulate(sc, compiled=False)
+        assert got.summary["completed"] and ctrl.asked >= sc.n_steps
+        np.testing.assert_array_equal(got.positions, want.positions)
+
+
 def test_chunks_keep_the_recorders_flush_size(tmp_path):
     # steps taken as columns (RerunRecorder.log_steps, up to 256 at once) are sent
     # flush_every at most per send, as frame by frame

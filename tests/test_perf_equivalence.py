@@ -463,7 +463,46 @@ def test_min_separation_by_the_compiled_grid_is_the_trees(shape):
         assert got == want and (got == 0.0) == (shape == "duplicates"), (n, got, want)
         sep = _SeparationList(grid=grid)
         assert sep(x) == want and sep(x + 0.01) == min_separation(x + 0.01)
-    assert min_separation(np.zeros((500, 2)), grid) == 0.0  # coincident points: the tree
+    assert min_separation(np.zeros((500, 2)), grid) == 0.0  # coincident points
+
+
+def test_min_separation_by_the_grid_searches_few_pairs_and_takes_extreme_inputs(monkeypatch):
+    # the search radius is a sampled point's nearest neighbour, however the swarm is
+    # spread (a lattice with one UAV 100 km away); coordinates whose extent or sum
+    # overflows give the tree's number
+    import testbed.metrics as metrics_mod
+
+    pytest.importorskip("numba")
+    grid = compiled.grid_pairs_kernel()
+    rng = np.random.default_rng(0)
+    side = 100
+    x = np.array([(c % side, c // side) for c in range(9999)], float) * 14.0
+    x = np.concatenate([x + rng.uniform(-1, 1, x.shape), [[1.5e5, 0.0]]])
+    radii, search = [], metrics_mod.uav_pairs
+
+    def spy(positions, reach, grid=None):
+        radii.append(reach)
+        return search(positions, reach, grid)
+
+    monkeypatch.setattr(metrics_mod, "uav_pairs", spy)
+    assert min_separation(x, grid) == min_separation(x)
+    assert len(radii) == 1 and radii[0] < 14.0  # one search, within a lattice spacing
+    cloud = rng.uniform(0, 1000, (498, 2))
+    for far in ([[1.7e308, 0.0], [-1.7e308, 0.0]], [[1.7e308, 0.0], [1.7e308, 1.0]]):
+        y = np.concatenate([cloud, far])
+        assert min_separation(y, grid) == min_separation(y)
+
+
+def test_finite_rows_of_finite_coordinates_whose_sum_overflows():
+    # the finiteness check sums the coordinates: an overflowing sum of finite ones is not
+    # a blown-up state (uav_pairs recursed on the same array before)
+    from testbed.spatial import _finite_rows
+
+    x = np.array([[1.7e308, 0.0], [1.7e308, 5.0], [1.0, 2.0]])
+    with np.errstate(over="ignore", invalid="ignore"):
+        assert _finite_rows(x) is None
+        x[2, 1] = np.nan
+        np.testing.assert_array_equal(_finite_rows(x), [True, True, False])
 
 
 @pytest.mark.parametrize("shape", ["uniform", "far", "touching", "one obstacle"])
@@ -500,6 +539,16 @@ def test_clearance_list_builds_by_the_compiled_grid_give_min_clearance(shape):
     lst = _ClearanceList(ObstacleIndex(c, np.full(60, 0.1)), r, cKDTree(c), grid=grid)
     want = min_clearance(x, r, c, np.full(60, 0.1), cKDTree(c))
     assert lst._near_min(x) == want and abs(want - 0.3) < 0.01
+    # obstacles in a 4 m knot and one 100 km away, two UAVs whose clearances differ in the
+    # last bits (a large radius and a small one): the search still holds the closer
+    c = np.concatenate([[[0.0, 0.0]], rng.uniform(1.0, 4.0, (15, 2)), [[1e5, 0.0]]])
+    oradii = np.concatenate([[0.0], np.full(16, 0.01)])
+    x = np.concatenate([[[-(1.0 + 2.2), 0.0], [0.0, -np.nextafter(1.0 + 0.7, 2.0)]],
+                        rng.uniform(1e4, 2e4, (3000, 2))])
+    r = np.concatenate([[2.2, 0.7], np.full(3000, 0.5)])
+    lst = _ClearanceList(ObstacleIndex(c, oradii), r, cKDTree(c), grid=grid)
+    want = min_clearance(x, r, c, oradii, cKDTree(c))
+    assert lst._near_min(x) == want == lst(x)
 
 
 # ============================================================================ small helpers
