@@ -549,6 +549,14 @@ def test_clearance_list_builds_by_the_compiled_grid_give_min_clearance(shape):
     lst = _ClearanceList(ObstacleIndex(c, oradii), r, cKDTree(c), grid=grid)
     want = min_clearance(x, r, c, oradii, cKDTree(c))
     assert lst._near_min(x) == want == lst(x)
+    # the sampled bound itself at the search's edge: (s - r) + r rounds below s, so a
+    # threshold without its margin would leave the closest pair out
+    s_, r_ = 5.622773529176418, 1.0073261196212173
+    assert (s_ - r_) + r_ < s_
+    x = np.concatenate([[[s_, 0.0]], rng.uniform(1e4, 2e4, (999, 2))])
+    r = np.concatenate([[r_], np.full(999, 0.5)])
+    lst = _ClearanceList(ObstacleIndex(np.zeros((1, 2)), np.zeros(1)), r, None, grid=grid)
+    assert lst._near_min(x) == min_clearance(x, r, np.zeros((1, 2)), np.zeros(1)) == s_ - r_
 
 
 # ============================================================================ small helpers
