@@ -278,11 +278,7 @@ class PairList:
                 idx = keep.nonzero()[0]
                 i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
                 return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
-            # none within the cutoff: the smallest distance of all pairs, if the list holds it
-            best = float(amin(d2))
-            exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
-            if math.sqrt(best) <= exact:
-                self.min_d2 = best
+            self._note_min(float(amin(d2)), 0)  # none within the cutoff (not complete)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
@@ -333,11 +329,17 @@ class PairList:
         smallest squared distance ``best_d2`` and how many pairs were within the cutoff
         set ``min_d2`` as the call sets it."""
         self.min_d2 = None
-        if not len(self._ci):
-            return
+        if len(self._ci):
+            self._note_min(best_d2, kept)
+
+    def _note_min(self, best_d2: float, kept: int) -> None:
+        """min_d2 after an evaluation of the candidates (their smallest squared distance,
+        the count within the cutoff): all of a complete list's; with none within the
+        cutoff, the smallest of all pairs when the list is proven to hold it (every pair
+        that close is a candidate)."""
         if self.complete:
             self.min_d2 = best_d2
-        elif not kept:  # none within the cutoff: the smallest of all, if proven
+        elif not kept:
             exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
             if math.sqrt(best_d2) <= exact:
                 self.min_d2 = best_d2
@@ -352,15 +354,10 @@ class PairList:
         best, kept = float(res[0]), int(res[1])
         if self.gap_bound and motion is not None:
             self._gap = math.sqrt(best)
-        if self.complete:
-            self.min_d2 = best
+        self._note_min(best, kept)
         if kept:
             return (i[:kept], j[:kept], d[:kept], rel[:kept]) if geometry \
                 else (i[:kept], j[:kept], d[:kept])
-        if not self.complete:  # none within the cutoff: the smallest of all, if proven
-            exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
-            if math.sqrt(best) <= exact:
-                self.min_d2 = best
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
