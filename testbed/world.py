@@ -381,7 +381,7 @@ class World:
         if self._flag[1]:
             return self._complete(x0, v0, accel, path, s0, substeps, dt / substeps)
         self._last = None
-        if self._audit_work is None:  # the kernel left the audit to the lists
+        if not self.audits_in_kernel:  # the kernel left the audit to the lists
             return self._merge(self._audit_lists(path, seg, travel, float(tmax[0])),
                                dt / substeps)
         self._moved(float(tmax[0]), substeps)
