@@ -298,6 +298,87 @@ def cmd_repeat(args) -> int:
     return EXIT_OK
 
 
+def _executor_args(args):
+    return {"jobs": getattr(args, "jobs", None), "dask_local": getattr(args, "dask_local", None),
+            "scheduler": getattr(args, "scheduler", None)}
+
+
+def _signals(handler):
+    """Install handler for SIGINT / SIGTERM; returns the old handlers."""
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def cmd_sweep(args) -> int:
+    from .executors import make_executor
+    from .scenario import ScenarioError
+    from .study import MAX_RUNS, load_study
+    from .sweep import Stop, SweepError, prepare_dir, run_sweep, stats_table
+
+    try:
+        study = load_study(args.study, resolve=resolve_scenario, limits=_limits(args),
+                           max_runs=args.max_runs or MAX_RUNS)
+        specs = study.runs(_limits(args))
+    except ScenarioError as err:
+        print(err, file=sys.stderr)
+        return EXIT_INVALID
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{study.name}"
+    try:
+        done = prepare_dir(study, out, args.resume)
+    except SweepError as err:
+        raise UsageError(str(err))
+    stop = Stop()
+    old = _signals(stop)
+    ex = None
+    try:
+        ex = make_executor(**_executor_args(args))
+        if not args.quiet:
+            print(f"{study.name}: {study.n_runs} runs ({len(done)} done) on {ex.describe()} "
+                  f"-> {out}/", file=sys.stderr)
+        outcome = run_sweep(study, out, ex, specs=specs, resume=args.resume, done=done,
+                            record=args.record, run_log=args.run_log, stop=stop,
+                            progress=not args.quiet)
+    except OSError as err:  # a scheduler that cannot be reached, a directory not writable
+        print(f"testbed sweep: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        if ex is not None:
+            ex.close(kill=bool(stop.count))
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    failed = sum(r.get("status") != "ok" for r in outcome.rows)
+    if not args.quiet:
+        print(stats_table(outcome.stats, list(study.grid)))
+    _write_report(out, args.quiet)
+    print(f"{study.name}: {len(outcome.rows)}/{study.n_runs} runs ({outcome.ran} now, "
+          f"{outcome.skipped} before), {failed} failed, {outcome.wall:.1f} s; {out}/",
+          file=sys.stderr)
+    if outcome.interrupted:
+        print(f"{args.study}: interrupted by signal {outcome.interrupted}; "
+              "finish with --resume", file=sys.stderr)
+        return 128 + outcome.interrupted
+    return EXIT_OK
+
+
+def _write_report(out: Path, quiet: bool) -> None:
+    try:
+        from .report import write_report
+    except ImportError:  # plotly is in the [sweep] extra
+        return
+    path = write_report(out)
+    if not quiet:
+        print(f"  report: {path}", file=sys.stderr)
+
+
+def cmd_report(args) -> int:
+    from .report import ReportError, write_report
+
+    try:
+        print(write_report(Path(args.dir)))
+    except ReportError as err:
+        raise UsageError(str(err))
+    return EXIT_OK
+
+
 def cmd_plot(args) -> int:
     from .plots import write_figures
 
@@ -335,6 +416,26 @@ def _add_limits(p):
     g.add_argument("--max-agent-steps", type=float, metavar="N")
 
 
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    return v
+
+
+def _add_executor(p):
+    g = p.add_argument_group("where the runs go (one of)").add_mutually_exclusive_group()
+    g.add_argument("--jobs", type=_positive, metavar="N",
+                   help="local worker processes (default: one per core)")
+    g.add_argument("--dask-local", type=_positive, metavar="N",
+                   help="a Dask LocalCluster of N worker processes on 127.0.0.1")
+    g.add_argument("--scheduler", metavar="ADDR",
+                   help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="testbed", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -370,6 +471,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
+
+    p = sub.add_parser("sweep", help="a study: runs over seeds, a grid and random draws, "
+                       "on a process pool or a Dask cluster")
+    p.add_argument("study", help="study file (TOML: scenario, seeds, [set], [grid], [random])")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-NAME)")
+    p.add_argument("--resume", action="store_true", help="run only the runs DIR lacks")
+    p.add_argument("--record", action="store_true", help="also write each run's run.rrd and "
+                   "summary.json to DIR/runs/RUN/ (the workers must see DIR)")
+    p.add_argument("--run-log", metavar="FILE", help="each finished run appends a JSON line "
+                   "(run, host, pid, start, end) to FILE")
+    p.add_argument("--max-runs", type=int, metavar="N", help="runs in one study at most")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    _add_executor(p)
+    _add_limits(p)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("report", help="the HTML report of a sweep or falsify directory")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("plot", help="figures (PNG) of an existing run directory")
     p.add_argument("dir", help="a run's --out directory (summary.json, series.npz, scenario.json)")

@@ -1,20 +1,43 @@
-"""Repeated runs of one scenario over seeds, on any executor (Monte Carlo).
+"""Sweeps: the runs of a study on an executor, their rows, their statistics.
 
-A scenario and a summary are plain picklable data, so the work is a pure function
-``run_seed(scenario, seed) -> summary`` mapped over seeds by a
-``concurrent.futures``-style executor: a process pool here, a Dask client's executor
-later. Results come back in seed order whatever the executor's completion order.
+A run is a pure function of its :class:`~testbed.study.RunSpec` (``run_task``), so the
+rows do not depend on the executor or the number of workers. ``run_sweep`` appends one
+JSON line per finished run to ``DIR/results.jsonl`` (flushed and synced: a killed sweep
+loses at most the runs in flight), writes ``DIR/results.parquet`` and ``DIR/stats.json``
+at the end, and with ``resume`` runs only the runs that have no row yet (or whose task
+raised). ``testbed repeat`` is the special case of one grid point and one controller.
+
+Statistics per grid point and controller: for every numeric summary key, the mean with a
+95 % Student-t interval and the median; the success rate (success = a completed run with
+no UAV-UAV or UAV-obstacle contact that reached its goal, or had no target) with a 95 %
+Wilson score interval.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 import math
 import os
+import socket
 import statistics
-from concurrent.futures import Executor, ProcessPoolExecutor
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .executors import Executor, LocalPool, TaskFailed, run_many
+from .study import RunSpec, Study, parse_seeds  # noqa: F401 - parse_seeds: the CLI's import
+
+RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, STUDY_JSON = (
+    "results.jsonl", "results.parquet", "stats.json", "study.json")
+TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor")  # differ between equal runs
+ROW_FIELDS = ("run", "point", "seed", "controller", "status", "success", "failure")
+Z95 = 1.959963984540054  # the normal 97.5 % quantile
 
 
+# ============================================================================= one run
 def run_seed(scenario, seed: int) -> dict:
     """Fly ``scenario`` with ``seed`` (no recording, no trajectory kept); its summary."""
     from .sim import simulate
@@ -23,40 +46,30 @@ def run_seed(scenario, seed: int) -> dict:
     return simulate(sc, keep_trajectory=False, keep_series=False).summary
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"`` -> [0..19]; ``"1,5,9"``; ``"0-3,10"``."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            lo, _, hi = part.partition("-")
-            a, b = int(lo), int(hi)
-            if b < a:
-                raise ValueError(f"seed range {part!r} is empty")
-            seeds.extend(range(a, b + 1))
-        else:
-            seeds.append(int(part))
-    if not seeds:
-        raise ValueError("no seeds")
-    return seeds
+def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None = None) -> dict:
+    """Fly one run of a study; its row. With record_dir, the run's outputs (run.rrd,
+    summary.json, ...) go to ``record_dir/RUN_ID/``; with run_log, a JSON line
+    ``{"run", "host", "pid", "start", "end"}`` is appended to that file when it finishes."""
+    from .sim import simulate, write_outputs
 
+    start = time.time()
+    recorder = None
+    if record_dir is not None:
+        from .record import RerunRecorder
 
-def repeat(scenario, seeds, executor: Executor | None = None, workers: int | None = None) -> list[dict]:
-    """Summaries of ``scenario`` for each seed, in seed order.
-
-    executor: any object with ``map`` (concurrent.futures). Default: a process pool with
-    one worker per core (none when there is one seed or one core).
-    """
-    seeds = list(seeds)
-    if executor is not None:
-        return list(executor.map(run_seed, [scenario] * len(seeds), seeds))
-    workers = workers or min(len(seeds), os.cpu_count() or 1)
-    if workers <= 1:
-        return [run_seed(scenario, s) for s in seeds]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(run_seed, [scenario] * len(seeds), seeds))
+        out = Path(record_dir) / spec.run_id
+        out.mkdir(parents=True, exist_ok=True)
+        recorder = RerunRecorder(out / "run.rrd")
+    result = simulate(spec.scenario, recorder, keep_trajectory=False, keep_series=False)
+    if record_dir is not None:
+        write_outputs(result, Path(record_dir) / spec.run_id)
+    row = make_row(spec, result.summary)
+    if run_log is not None:
+        line = json.dumps({"run": spec.index, "host": socket.gethostname(), "pid": os.getpid(),
+                           "start": start, "end": time.time()}) + "\n"
+        with open(run_log, "a") as f:  # one short append: atomic on a local file
+            f.write(line)
+    return row
 
 
 def flatten(summary: dict, prefix: str = "") -> dict:
@@ -73,6 +86,177 @@ def flatten(summary: dict, prefix: str = "") -> dict:
     return out
 
 
+def _cell(v):
+    """A varied value as a row cell: numbers as floats (one type per column)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return [_cell(x) for x in v] if isinstance(v, (list, tuple)) else v
+    return float(v)
+
+
+def _head(spec: RunSpec) -> dict:
+    return {"run": spec.index, "point": spec.point, "seed": spec.seed,
+            "controller": spec.controller, **{k: _cell(v) for k, v in spec.varied.items()}}
+
+
+def is_success(summary_or_row: dict) -> bool:
+    """A completed run without UAV-UAV / UAV-obstacle contact that reached its goal (or had
+    no target). Takes a summary or a row."""
+    s = summary_or_row
+    if s.get("failure") or not s.get("completed", True):
+        return False
+    contacts = s.get("contacts")
+    uu = contacts["uav_uav"] if isinstance(contacts, dict) else s.get("contacts.uav_uav")
+    uo = contacts["uav_obstacle"] if isinstance(contacts, dict) else s.get("contacts.uav_obstacle")
+    goal = s.get("goal_reached")
+    return bool(uu == 0 and uo == 0 and (goal is None or bool(goal)))
+
+
+def make_row(spec: RunSpec, summary: dict) -> dict:
+    """One row: the run's coordinates, its status, and every numeric summary key."""
+    failure = summary.get("failure")
+    row = _head(spec) | {"status": "failed" if failure else "ok",
+                         "success": is_success(summary), "failure": failure}
+    row |= {k: v for k, v in flatten(summary).items() if k not in row}
+    row["completed"] = bool(summary.get("completed"))
+    return row
+
+
+def error_row(spec: RunSpec, failed: TaskFailed) -> dict:
+    """The row of a run whose task raised (run again by --resume)."""
+    return _head(spec) | {"status": "error", "success": False,
+                          "failure": f"error: {failed.message}", "completed": False}
+
+
+# ============================================================================= results
+class ResultStore:
+    """``DIR/results.jsonl``: one JSON line per finished run, appended, flushed and synced."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / RESULTS_JSONL
+
+    def load(self) -> dict[int, dict]:
+        """Rows by run index (the last line of an index wins); a line cut by a kill is
+        dropped, and the file cut back to its last whole line."""
+        if not self.path.exists():
+            return {}
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            with open(self.path, "r+b") as f:
+                f.truncate(end)
+        rows = {}
+        for line in data[:end].splitlines():
+            if line.strip():
+                row = json.loads(line)
+                rows[int(row["run"])] = row
+        return rows
+
+    def append(self, row: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row, allow_nan=False, default=_jsonable) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _jsonable(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def _finite_row(row: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in row.items()}
+
+
+def write_parquet(rows: list[dict], path: Path) -> Path:
+    """The rows (sorted by run) as a Parquet file (pyarrow): one column per key."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = sorted(rows, key=lambda r: r["run"])
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    table = pa.Table.from_pylist([{k: r.get(k) for k in keys} for r in rows])
+    pq.write_table(table, path)
+    return path
+
+
+def read_rows(out: Path) -> list[dict]:
+    """The rows of a sweep directory (results.parquet, else results.jsonl), by run."""
+    out = Path(out)
+    if (out / RESULTS_PARQUET).exists():
+        import pyarrow.parquet as pq
+
+        rows = pq.read_table(out / RESULTS_PARQUET).to_pylist()
+        return sorted(({k: v for k, v in r.items() if v is not None or k in ROW_FIELDS}
+                       for r in rows), key=lambda r: r["run"])
+    return [r for _, r in sorted(ResultStore(out).load().items())]
+
+
+# ============================================================================= statistics
+def mean_ci(values: list[float]) -> tuple[float, float | None, float | None]:
+    """Mean and its 95 % Student-t interval (None with fewer than 2 values)."""
+    n = len(values)
+    m = statistics.fmean(values)
+    if n < 2:
+        return m, None, None
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, n - 1)) * statistics.stdev(values) / math.sqrt(n)
+    return m, m - half, m + half
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
+    """The Wilson score interval of a proportion k / n (95 % by default)."""
+    if n == 0:
+        return None, None
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def numeric_keys(rows: list[dict]) -> list[str]:
+    """The summary keys with a number in some row (not the run's coordinates)."""
+    skip = set(ROW_FIELDS) | {"completed"}
+    keys = []
+    for r in rows:
+        for k, v in r.items():
+            if (k not in skip and not k.startswith(("grid.", "random.")) and k not in keys
+                    and isinstance(v, (int, float)) and not isinstance(v, bool)):
+                keys.append(k)
+    return keys
+
+
+def group_stats(rows: list[dict], grid_keys=()) -> list[dict]:
+    """Statistics per (grid point, controller), in that order."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in sorted(rows, key=lambda r: r["run"]):
+        groups.setdefault((r["point"], r["controller"]), []).append(r)
+    keys = numeric_keys(rows)
+    out = []
+    for (point, controller), rs in groups.items():
+        k = sum(bool(r.get("success")) for r in rs)
+        lo, hi = wilson(k, len(rs))
+        entry = {"point": point, "controller": controller,
+                 "values": {g: rs[0].get(f"grid.{g}") for g in grid_keys},
+                 "runs": len(rs), "failed": sum(r.get("status") != "ok" for r in rs),
+                 "success": {"k": k, "n": len(rs), "rate": k / len(rs), "lo": lo, "hi": hi},
+                 "keys": {}}
+        for key in keys:
+            vals = [float(r[key]) for r in rs
+                    if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+            if not vals:
+                continue
+            m, clo, chi = mean_ci(vals)
+            entry["keys"][key] = {"n": len(vals), "mean": m, "ci95": [clo, chi],
+                                  "median": statistics.median(vals), "min": min(vals),
+                                  "max": max(vals)}
+        out.append(entry)
+    return out
+
+
 def describe(summaries: list[dict]) -> dict[str, dict]:
     """min / median / max (and how many runs had a value) of every numeric summary key."""
     flat = [flatten(s) for s in summaries]
@@ -85,3 +269,211 @@ def describe(summaries: list[dict]) -> dict[str, dict]:
         table[k] = {"min": min(vals), "median": statistics.median(vals), "max": max(vals),
                     "n": len(vals)}
     return table
+
+
+# ============================================================================= the sweep
+class SweepError(Exception):
+    """A sweep directory that cannot be used (exit 2)."""
+
+
+class Stop:
+    """A signal handler that counts: 1 = finish the runs in flight, then stop; 2 = now."""
+
+    def __init__(self):
+        self.count = 0
+        self.signum = 0
+
+    def __call__(self, signum, frame=None) -> None:
+        self.count += 1
+        self.signum = int(signum)
+
+    def level(self) -> int:
+        return min(self.count, 2)
+
+
+@dataclass
+class SweepOutcome:
+    rows: list[dict]
+    ran: int  # runs run by this call
+    skipped: int  # runs already done (resume)
+    wall: float
+    interrupted: int = 0  # signal number, 0 if it ran to its end
+    stats: list | None = None
+
+
+def prepare_dir(study: Study, out: Path, resume: bool) -> dict[int, dict]:
+    """Check or create the sweep directory; the rows already there (resume)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out}: exists and is not a directory")
+    meta_path = out / STUDY_JSON
+    store = ResultStore(out)
+    if meta_path.exists() or store.path.exists():
+        if not resume:
+            raise SweepError(f"--out {out}: already holds a sweep; use --resume to finish "
+                             "it, or choose another --out")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            raise SweepError(f"--out {out}: {STUDY_JSON} is missing or unreadable") from None
+        if meta.get("fingerprint") != study.fingerprint():
+            raise SweepError(f"--out {out}: holds the results of a different study (or of a "
+                             "changed scenario); choose another --out")
+        try:
+            return store.load()
+        except (ValueError, KeyError) as e:
+            raise SweepError(f"{store.path}: unreadable row ({e})") from None
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path.write_text(json.dumps({"kind": "sweep"} | study.to_dict(), indent=1,
+                                    default=str) + "\n")
+    return {}
+
+
+def run_sweep(study: Study, out: Path, executor: Executor, *, specs: list[RunSpec] | None = None,
+              resume: bool = False, record: bool = False, run_log: str | None = None,
+              stop: Stop | None = None, progress: bool = True,
+              grace: float = 10.0, done: dict[int, dict] | None = None) -> SweepOutcome:
+    """Run every run of ``study`` that has no row in ``out`` yet; rows stream to
+    results.jsonl, and results.parquet and stats.json are written at the end (also when
+    stopped: then with the rows so far). done: the rows ``prepare_dir`` returned, when the
+    caller checked the directory already."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    specs = specs if specs is not None else study.runs()
+    done = prepare_dir(study, out, resume) if done is None else done
+    done = {i: r for i, r in done.items() if r.get("status") != "error"}
+    todo = [s for s in specs if s.index not in done]
+    store = ResultStore(out)
+    rec = str((out / "runs").resolve()) if record else None
+    log = str(Path(run_log).resolve()) if run_log else None
+    tasks = [functools.partial(run_task, s, rec, log) for s in todo]
+    rows = dict(done)
+    failed = sum(r.get("status") != "ok" for r in done.values())
+    bar = _Bar(len(specs), len(done), failed, enabled=progress)
+    interrupted = 0
+    try:
+        for i, res in run_many(tasks, executor, stop=stop.level if stop else None,
+                               grace=grace):
+            spec = todo[i]
+            row = error_row(spec, res) if isinstance(res, TaskFailed) else res
+            store.append(row)
+            rows[spec.index] = row
+            bar.advance(row.get("status") != "ok")
+    finally:
+        bar.close()
+        if stop is not None and stop.level():
+            interrupted = stop.signum or 15
+    result = sorted(rows.values(), key=lambda r: r["run"])
+    write_parquet(result, out / RESULTS_PARQUET)
+    stats = group_stats(result, list(study.grid))
+    write_stats(study, stats, out)
+    return SweepOutcome(result, len(rows) - len(done), len(done), time.perf_counter() - t0,
+                        interrupted, stats)
+
+
+def write_stats(study: Study, stats: list, out: Path) -> Path:
+    doc = {"study": study.name, "grid": list(study.grid), "success": "completed, no UAV-UAV "
+           "or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
+    path = Path(out) / STATS_JSON
+    path.write_text(json.dumps(doc, indent=1, default=_jsonable) + "\n")
+    return path
+
+
+class _Bar:
+    """The progress bar (rich), on stderr when it is a terminal: done, failed, ETA."""
+
+    def __init__(self, total: int, done: int, failed: int, enabled: bool = True):
+        self.failed = failed
+        self.progress = None
+        if not (enabled and sys.stderr.isatty()):
+            return
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        self.progress = Progress(
+            TextColumn("runs"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("failed {task.fields[failed]}"), TimeElapsedColumn(),
+            TextColumn("eta"), TimeRemainingColumn(), console=Console(stderr=True),
+            transient=False)
+        self.task = self.progress.add_task("runs", total=total, completed=done, failed=failed)
+        self.progress.start()
+
+    def advance(self, failed: bool) -> None:
+        self.failed += failed
+        if self.progress is not None:
+            self.progress.update(self.task, advance=1, failed=self.failed)
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
+                                              "goal_time", "formation_error_final")) -> str:
+    """The statistics as a text table (rich): one line per grid point and controller."""
+    import io
+
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(box=None, pad_edge=False)
+    for g in grid_keys:
+        table.add_column(g, justify="right")
+    table.add_column("controller")
+    table.add_column("runs", justify="right")
+    table.add_column("failed", justify="right")
+    table.add_column("success [95% Wilson]", justify="right")
+    shown = [k for k in show if any(k in e["keys"] for e in stats)]
+    for k in shown:
+        table.add_column(f"{k} mean [95% CI] / median", justify="right")
+    for e in stats:
+        s = e["success"]
+        cells = [_fmt(e["values"].get(g)) for g in grid_keys]
+        cells += [e["controller"], str(e["runs"]), str(e["failed"]),
+                  f"{s['rate']:.2f} [{_fmt(s['lo'], 2)}, {_fmt(s['hi'], 2)}]"]
+        for k in shown:
+            v = e["keys"].get(k)
+            cells.append("-" if v is None else f"{_fmt(v['mean'])} [{_fmt(v['ci95'][0])}, "
+                         f"{_fmt(v['ci95'][1])}] / {_fmt(v['median'])}")
+        table.add_row(*cells)
+    buf = io.StringIO()
+    Console(file=buf, width=max(100, 40 + 36 * len(shown)), no_color=True).print(table)
+    return buf.getvalue().rstrip()
+
+
+def _fmt(v, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+# ============================================================================= repeat
+def repeat(scenario, seeds, executor=None, workers: int | None = None) -> list[dict]:
+    """Summaries of ``scenario`` for each seed, in seed order.
+
+    executor: any object with ``map`` (concurrent.futures), or an
+    :class:`~testbed.executors.Executor`. Default: the local pool with one worker per core
+    (none when there is one seed or one core).
+    """
+    seeds = list(seeds)
+    tasks = [functools.partial(run_seed, scenario, s) for s in seeds]
+    if executor is not None and not isinstance(executor, Executor):
+        return list(executor.map(run_seed, [scenario] * len(seeds), seeds))
+    workers = workers or min(len(seeds), os.cpu_count() or 1)
+    if executor is None and workers <= 1:
+        return [t() for t in tasks]
+    out: list = [None] * len(seeds)
+    own = executor is None
+    ex = executor if executor is not None else LocalPool(workers)
+    try:
+        for i, res in run_many(tasks, ex):
+            if isinstance(res, TaskFailed):
+                raise RuntimeError(f"seed {seeds[i]}: {res.message}")
+            out[i] = res
+    finally:
+        if own:
+            ex.close()
+    return out

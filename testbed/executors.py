@@ -1,0 +1,215 @@
+"""Where a batch of independent tasks runs: a local process pool or a Dask cluster.
+
+The only module that imports ``dask`` / ``distributed``. The interface is small:
+
+- ``make_executor(jobs=None, dask_local=None, scheduler=None)`` -> an :class:`Executor`
+  (a context manager): a local process pool of ``jobs`` workers (default: one per core),
+  a ``distributed.LocalCluster`` of ``dask_local`` worker processes on 127.0.0.1, or a
+  client of the running Dask scheduler at ``scheduler`` (``tcp://HOST:PORT``).
+- ``run_many(tasks, executor, stop=None)`` -> an iterator of ``(index, result)`` in the
+  order the tasks finish. A task is a picklable callable of no arguments (e.g.
+  ``functools.partial(fn, spec)``); a task that raised gives a :class:`TaskFailed`
+  result. At most ``executor.window`` tasks are in flight at once, so stopping (``stop()``
+  true, checked twice a second, or closing the iterator) loses only those.
+
+Results do not depend on the executor: a task is a pure function of its arguments.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing
+import os
+import signal
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+
+__all__ = ["Executor", "LocalPool", "DaskExecutor", "TaskFailed", "make_executor", "run_many"]
+
+POLL = 0.5  # [s] between checks of stop()
+
+
+@dataclass(frozen=True)
+class TaskFailed:
+    """A task that raised: the exception's type and message (and its traceback's text)."""
+
+    message: str
+    traceback: str = ""
+
+
+def _call(task):
+    """Run one task in a worker; an exception becomes a TaskFailed result (it pickles)."""
+    try:
+        return task()
+    except Exception as exc:  # noqa: BLE001 - any failure of a task is a result
+        return TaskFailed(f"{type(exc).__name__}: {exc}", traceback.format_exc())
+
+
+def _worker_init() -> None:
+    # Ctrl-C goes to the whole process group: the parent decides what stops, not the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+class Executor:
+    """Base of the executors: ``submit(task) -> future``, ``wait(futures)``, ``close()``."""
+
+    name = "executor"
+    workers = 1
+
+    @property
+    def window(self) -> int:
+        """Tasks kept in flight: enough to keep every worker busy, few enough to lose."""
+        return 2 * self.workers
+
+    def submit(self, task):
+        raise NotImplementedError
+
+    def wait(self, futures, timeout: float):
+        """(done, pending) sets, returning when one finishes or after timeout."""
+        raise NotImplementedError
+
+    def result(self, future):
+        """The task's result; a future that failed outside the task (a lost worker, a
+        broken pool) gives a TaskFailed too."""
+        try:
+            return future.result()
+        except Exception as exc:  # noqa: BLE001
+            return TaskFailed(f"{type(exc).__name__}: {exc}")
+
+    def cancel(self, futures) -> None:
+        for f in futures:
+            f.cancel()
+
+    def close(self, kill: bool = False) -> None:
+        pass
+
+    def describe(self) -> str:
+        return f"{self.name} ({self.workers} worker{'s' * (self.workers != 1)})"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close(kill=exc[0] is not None)
+
+
+class LocalPool(Executor):
+    """A local process pool (forkserver workers with the testbed preloaded)."""
+
+    name = "local pool"
+
+    def __init__(self, jobs: int | None = None):
+        self.workers = max(1, int(jobs or os.cpu_count() or 1))
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["testbed.sweep"])
+        self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=ctx,
+                                            initializer=_worker_init)
+
+    def submit(self, task):
+        return self._pool.submit(_call, task)
+
+    def wait(self, futures, timeout: float):
+        return cf.wait(futures, timeout=timeout, return_when=cf.FIRST_COMPLETED)
+
+    def close(self, kill: bool = False) -> None:
+        if kill:  # the runs in flight are lost: stop their processes now
+            procs = list(getattr(self._pool, "_processes", {}).values())
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(5)
+        else:
+            self._pool.shutdown(wait=True)
+
+
+class DaskExecutor(Executor):
+    """A Dask ``distributed`` client: of a LocalCluster it started, or of a running scheduler."""
+
+    def __init__(self, n_workers: int | None = None, scheduler: str | None = None,
+                 timeout: float = 30.0):
+        from distributed import Client, LocalCluster
+
+        self._cluster = None
+        if scheduler is None:
+            self.name = "dask LocalCluster"
+            self._cluster = LocalCluster(n_workers=int(n_workers or 1), threads_per_worker=1,
+                                         processes=True, host="127.0.0.1",
+                                         dashboard_address=None,
+                                         silence_logs=logging.ERROR)
+            self.client = Client(self._cluster)
+        else:
+            self.name = f"dask scheduler {scheduler}"
+            self.client = Client(scheduler, timeout=timeout)
+        self.workers = max(1, sum(w.get("nthreads", 1) for w in
+                                  self.client.scheduler_info()["workers"].values()))
+
+    def submit(self, task):
+        return self.client.submit(_call, task, pure=False)
+
+    def wait(self, futures, timeout: float):
+        from distributed import wait
+
+        try:
+            res = wait(list(futures), timeout=timeout, return_when="FIRST_COMPLETED")
+        except (TimeoutError, cf.TimeoutError):
+            return set(), set(futures)
+        return set(res.done), set(res.not_done)
+
+    def cancel(self, futures) -> None:
+        if futures:
+            self.client.cancel(list(futures))
+
+    def close(self, kill: bool = False) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(jobs: int | None = None, dask_local: int | None = None,
+                  scheduler: str | None = None) -> Executor:
+    """The executor the flags ask for (at most one of them): the local pool by default."""
+    given = [x is not None for x in (jobs, dask_local, scheduler)]
+    if sum(given) > 1:
+        raise ValueError("give at most one of --jobs, --dask-local, --scheduler")
+    if dask_local is not None:
+        return DaskExecutor(n_workers=dask_local)
+    if scheduler is not None:
+        return DaskExecutor(scheduler=scheduler)
+    return LocalPool(jobs)
+
+
+def run_many(tasks: Sequence[Callable], executor: Executor,
+             stop: Callable[[], int] | None = None,
+             grace: float = 10.0) -> Iterator[tuple[int, object]]:
+    """Run tasks on executor; yield ``(index, result)`` as each finishes (see the module).
+
+    stop: checked between waits; 1 = submit nothing more and let the tasks in flight
+    finish (for at most ``grace`` seconds), 2 = stop now. What is left in flight is
+    cancelled; ``executor.close(kill=True)`` then stops the processes running it.
+    """
+    pending: dict = {}
+    nxt = 0
+    since = None
+    try:
+        while nxt < len(tasks) or pending:
+            level = stop() if stop is not None else 0
+            if level >= 2:
+                return
+            if level >= 1:
+                since = time.monotonic() if since is None else since
+                if not pending or time.monotonic() - since > grace:
+                    return
+            while not level and nxt < len(tasks) and len(pending) < executor.window:
+                pending[executor.submit(tasks[nxt])] = nxt
+                nxt += 1
+            done, _ = executor.wait(set(pending), POLL)
+            for f in sorted(done, key=pending.get):
+                yield pending.pop(f), executor.result(f)
+    finally:
+        executor.cancel(list(pending))

@@ -1,0 +1,531 @@
+"""Study files: a base scenario and what varies over a sweep (``testbed sweep STUDY.toml``).
+
+A study names a scenario, seeds, optional controllers, fixed overrides (``[set]``), a
+cartesian grid of dotted keys (``[grid]``) and seeded per-run draws (``[random]``, with
+``*`` matching every entry of an array). Validation is as strict as a scenario's: every
+problem is a :class:`~testbed.scenario.Problem` ``FILE: field: what is wrong``, unknown
+keys get a "did you mean", and every run's scenario is built (and so validated) before
+the first run starts.
+
+Run ``i`` is fully determined by the study and ``i``: runs are ordered grid point, then
+controller, then seed; the draws of ``[random]`` depend on the seed and the key only
+(``np.random.default_rng([seed, crc32(key)])``), so every grid point and controller flies
+the same family member for one seed (common random numbers), whatever the executor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import hashlib
+import itertools
+import json
+import math
+import numbers
+import tomllib
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import scenario as _sc
+from .scenario import FILE, Limits, Problem, Scenario, ScenarioError
+
+__all__ = ["Study", "RunSpec", "load_study", "parse_study", "parse_seeds", "controller_names",
+           "MAX_RUNS"]
+
+MAX_RUNS = 100_000  # runs in one study at most (raise with --max-runs)
+_KEYS = ("scenario", "name", "description", "seeds", "controllers", "set", "grid", "random")
+_RANDOM_KINDS = ("jitter", "uniform")
+_MAX_LISTED = 20
+
+
+def parse_seeds(text) -> list[int]:
+    """``"0-19"`` -> [0..19]; ``"1,5,9"``; ``"0-3,10"``; an integer; a list of integers."""
+    if isinstance(text, bool):
+        raise ValueError("expected seeds such as \"0-19\", got a boolean")
+    if isinstance(text, numbers.Integral):
+        seeds = [int(text)]
+    elif isinstance(text, list):
+        if not all(isinstance(s, numbers.Integral) and not isinstance(s, bool) for s in text):
+            raise ValueError("a list of seeds must hold integers only")
+        seeds = [int(s) for s in text]
+    elif isinstance(text, str):
+        seeds = []
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            lo, dash, hi = part.partition("-")
+            try:
+                a = int(lo)
+                b = int(hi) if dash else a
+            except ValueError:
+                raise ValueError(f"{part!r} is not a seed or a range such as 0-19") from None
+            if b < a:
+                raise ValueError(f"seed range {part!r} is empty")
+            if b - a >= MAX_RUNS:
+                raise ValueError(f"seed range {part!r} has more than {MAX_RUNS} seeds")
+            seeds.extend(range(a, b + 1))
+    else:
+        raise ValueError(f"expected seeds such as \"0-19\", got {_sc._kind(text)}")
+    if not seeds:
+        raise ValueError("no seeds")
+    if min(seeds) < 0:
+        raise ValueError(f"seeds must be >= 0, got {min(seeds)}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("a seed is listed twice")
+    return seeds
+
+
+def controller_names() -> tuple[str, ...] | None:
+    """The bundled controller names, or None where scenarios have no ``[controller]`` table
+    yet (then only the built-in paper protocol exists)."""
+    if "controller" not in {f.name for f in dataclasses.fields(Scenario)}:
+        return None
+    try:
+        from .control import CONTROLLERS  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return tuple(CONTROLLERS)
+
+
+def scenario_controller(sc: Scenario) -> str:
+    """The name of the controller a scenario flies (``"paper"`` before the controller seam)."""
+    ctrl = getattr(sc, "controller", None)
+    return str(getattr(ctrl, "name", ctrl) or "paper")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a study: its index, the scenario as it flies, and what was varied."""
+
+    index: int
+    point: int  # grid point index
+    seed: int
+    controller: str
+    varied: dict  # {"grid.KEY": value, "random.KEY": value}
+    scenario: Scenario
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.index:05d}"
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study; ``runs()`` builds every :class:`RunSpec` in index order."""
+
+    source: str
+    name: str
+    description: str
+    scenario_path: str
+    base: dict  # the scenario in file form, with [set] applied
+    seeds: tuple[int, ...]
+    controllers: tuple[str, ...] | None  # None: the scenario's own
+    fixed: dict  # [set], dotted key -> value
+    grid: dict  # dotted key -> tuple of values
+    random: dict  # dotted key (with *) -> {"jitter": std} | {"uniform": (lo, hi)}
+    raw: dict  # the study file's table
+
+    @functools.cached_property
+    def points(self) -> list[dict]:
+        """Grid points in order: dicts dotted key -> value (one empty dict without a grid)."""
+        keys = list(self.grid)
+        return [dict(zip(keys, combo, strict=True))
+                for combo in itertools.product(*(self.grid[k] for k in keys))]
+
+    @property
+    def n_runs(self) -> int:
+        return (math.prod(len(v) for v in self.grid.values())
+                * len(self.controllers or (None,)) * len(self.seeds))
+
+    def fingerprint(self) -> str:
+        """A hash of everything that determines the runs (the base scenario included)."""
+        doc = json.dumps({"study": self.raw, "base": self.base}, sort_keys=True, default=str)
+        return hashlib.sha256(doc.encode()).hexdigest()[:16]
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "name": self.name, "description": self.description,
+                "scenario": self.scenario_path, "seeds": list(self.seeds),
+                "controllers": list(self.controllers) if self.controllers else None,
+                "set": self.fixed, "grid": {k: list(v) for k, v in self.grid.items()},
+                "random": self.random, "runs": self.n_runs, "fingerprint": self.fingerprint()}
+
+    def run(self, index: int) -> RunSpec:
+        """The run with this index (its scenario built and validated)."""
+        problems: list[Problem] = []
+        spec = self._build(index, problems)
+        if spec is None:
+            raise ScenarioError(self.source, problems)
+        return spec
+
+    def runs(self, limits: Limits = Limits()) -> list[RunSpec]:
+        """Every run, validated; :class:`ScenarioError` lists the first problems found."""
+        problems: list[Problem] = []
+        out = []
+        for i in range(self.n_runs):
+            spec = self._build(i, problems, limits)
+            if spec is not None:
+                out.append(spec)
+            if len(problems) >= _MAX_LISTED:
+                problems.append(Problem(FILE, "... (first problems only)"))
+                break
+        if problems:
+            raise ScenarioError(self.source, problems)
+        return out
+
+    # ------------------------------------------------------------------ one run
+    def _indices(self, index: int) -> tuple[int, int, int]:
+        n_s = len(self.seeds)
+        n_c = len(self.controllers or (None,))
+        return index // (n_s * n_c), (index // n_s) % n_c, index % n_s
+
+    def _build(self, index: int, problems: list[Problem], limits: Limits = Limits()):
+        g, c, s = self._indices(index)
+        point = self.points[g] if self.grid else {}
+        seed = self.seeds[s]
+        data = dict(self.base)
+        varied = {}
+        where = f"run {index} (seed {seed}"
+        for key, value in point.items():
+            varied[f"grid.{key}"] = value
+            where += f", {key} = {_sc._show(value)}"
+            data = _set(data, key, value, f"grid.{key}", problems)
+        controller = None
+        if self.controllers:
+            controller = self.controllers[c]
+            where += f", controller {controller}"
+            if controller_names() is not None:
+                data = _set(data, "controller.name", controller, f"controllers.{c}", problems)
+        data = _set(data, "seed", seed, "seeds", problems)
+        for pattern, kind in self.random.items():
+            for key, value in _draw(data, pattern, kind, seed, problems).items():
+                varied[f"random.{key}"] = value
+                data = _set(data, key, value, f"random.{pattern}", problems)
+        if data is None:
+            return None
+        where += ")"
+        try:
+            sc = _sc.parse_scenario(data, source=self.scenario_path, limits=limits)
+        except ScenarioError as err:
+            field = _field_of(err.problems[0].path, point, self) if err.problems else FILE
+            for p in err.problems[:3]:
+                problems.append(Problem(field, f"{where}: scenario {p.path}: {p.message}"))
+            return None
+        return RunSpec(index, g, seed, controller or scenario_controller(sc), varied, sc)
+
+
+def _field_of(path: str, point: dict, study: Study) -> str:
+    """The study field that a scenario problem at ``path`` most likely comes from."""
+    for key in point:
+        if _sc._related(path, key):
+            return f"grid.{key}"
+    for pattern in study.random:
+        if _match(pattern, path):
+            return f"random.{pattern}"
+    for key in study.fixed:
+        if _sc._related(path, key):
+            return f"set.{key}"
+    return "scenario"
+
+
+def _match(pattern: str, path: str) -> bool:
+    a, b = pattern.split("."), path.split(".")
+    return all(x == "*" or x == y for x, y in zip(a, b))
+
+
+def _set(data, key: str, value, field: str, problems: list[Problem]):
+    if data is None:
+        return None
+    try:
+        return _sc._set_in(data, key.split("."), value, [])
+    except _sc._Bad as e:
+        problems.append(Problem(field, f"{e.path}: {e}"))
+        return None
+
+
+def _expand(data, segs: list[str], done: list[str]) -> list[tuple[str, object]]:
+    """(dotted key, value) of every existing path matching segs (``*``: every array entry)."""
+    if not segs:
+        return [(".".join(done), data)]
+    seg, rest = segs[0], segs[1:]
+    if seg == "*":
+        if not isinstance(data, (list, tuple)):
+            raise _sc._Bad(f"'*' needs an array at {'.'.join(done) or 'the file'}, found "
+                           f"{_sc._kind(data)}")
+        return [m for i, v in enumerate(data) for m in _expand(v, rest, [*done, str(i)])]
+    if isinstance(data, dict):
+        if seg not in data:
+            return [(".".join([*done, seg, *rest]), None)] if "*" not in rest else []
+        return _expand(data[seg], rest, [*done, seg])
+    if isinstance(data, (list, tuple)):
+        try:
+            i = int(seg)
+        except ValueError:
+            raise _sc._Bad(f"{'.'.join(done)} is an array: index it with a number or '*'") \
+                from None
+        if not 0 <= i < len(data):
+            raise _sc._Bad(f"index {i} out of range: {'.'.join(done)} has {len(data)} entries")
+        return _expand(data[i], rest, [*done, seg])
+    raise _sc._Bad(f"{'.'.join(done)} is {_sc._kind(data)}, not a table")
+
+
+def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) -> dict:
+    """The values a [random] entry gives one run: {dotted key: value}."""
+    if data is None:
+        return {}
+    field = f"random.{pattern}"
+    try:
+        matches = _expand(data, pattern.split("."), [])
+    except _sc._Bad as e:
+        problems.append(Problem(field, str(e)))
+        return {}
+    if not matches:
+        problems.append(Problem(field, "matches no key of the scenario"))
+        return {}
+    rng = np.random.default_rng([seed, zlib.crc32(pattern.encode())])
+    out = {}
+    for key, base in matches:
+        if "jitter" in kind:
+            if base is None:
+                problems.append(Problem(field, f"jitter needs a value at {key}, and the "
+                                        "scenario has none there (give one in [set])"))
+                return {}
+            arr = np.asarray(base, dtype=float) if _numeric(base) else None
+            if arr is None:
+                problems.append(Problem(field, f"jitter needs numbers at {key}, found "
+                                        f"{_sc._kind(base)}"))
+                return {}
+            value = arr + rng.normal(0.0, kind["jitter"], size=arr.shape)
+        else:
+            lo, hi = kind["uniform"]
+            shape = np.shape(base) if base is not None and _numeric(base) else ()
+            value = rng.uniform(lo, hi, size=shape)
+        out[key] = value.tolist() if isinstance(value, np.ndarray) else float(value)
+    return out
+
+
+def _numeric(v) -> bool:
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, numbers.Real):
+        return True
+    return isinstance(v, (list, tuple)) and len(v) > 0 and all(_numeric(x) for x in v)
+
+
+# ============================================================================= loading
+def load_study(path: str | Path, resolve=None, limits: Limits = Limits(),
+               max_runs: int = MAX_RUNS) -> Study:
+    """Read and validate a study file (:class:`ScenarioError` lists every problem).
+
+    resolve: maps the ``scenario`` string to a path (the CLI's bundled-name lookup); a
+    relative path is taken from the study file's folder first.
+    """
+    name = str(path)
+    data = _read_toml(Path(path), name)
+    return parse_study(data, source=name, resolve=resolve, limits=limits, max_runs=max_runs,
+                       folder=Path(path).parent)
+
+
+def _read_toml(p: Path, name: str) -> dict:
+    def fail(message: str) -> ScenarioError:
+        return ScenarioError(name, [Problem(FILE, message)])
+
+    try:
+        if p.is_dir():
+            raise fail("is a directory, not a study file")
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise fail("no such file") from None
+    except OSError as e:
+        raise fail(f"cannot read: {e.strerror or e}") from None
+    if not raw.strip():
+        raise fail("file is empty")
+    if b"\0" in raw:
+        raise fail("binary file (NUL byte), not TOML text")
+    try:
+        text = raw.decode("utf-8").removeprefix("\ufeff")
+    except UnicodeDecodeError as e:
+        raise fail(f"not UTF-8 text: invalid byte at offset {e.start}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise fail(_sc._syntax_message(str(e), text)) from None
+    except RecursionError:
+        raise fail("TOML syntax error: nesting too deep") from None
+
+
+def _flat(table: dict, leaf, prefix: str = "") -> dict:
+    """Nested tables -> dotted keys; ``leaf(value)`` says where a value stops being a table."""
+    out = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and not leaf(v):
+            out.update(_flat(v, leaf, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits = Limits(),
+                max_runs: int = MAX_RUNS, folder: Path | None = None) -> Study:
+    """Validate a study given as a dict; the base scenario is loaded and [set] applied."""
+    problems: list[Problem] = []
+    for key in data:
+        if key not in _KEYS:
+            close = difflib.get_close_matches(str(key), _KEYS, n=1)
+            hint = f"did you mean {close[0]}?" if close else "known: " + ", ".join(_KEYS)
+            problems.append(Problem(str(key), f"unknown key ({hint})"))
+
+    def string(key, required=False):
+        v = data.get(key)
+        if v is None:
+            if required:
+                problems.append(Problem(key, "missing required key"))
+            return None
+        if not isinstance(v, str) or (required and not v.strip()):
+            problems.append(Problem(key, f"expected a string, got {_sc._kind(v)}"))
+            return None
+        return v
+
+    scen = string("scenario", required=True)
+    name = string("name")
+    if name is not None and not all(ch.isalnum() or ch in "_-" for ch in name):
+        problems.append(Problem("name", f"{_sc._show(name)} is not allowed: use letters, "
+                                "digits, '_' and '-'"))
+    description = string("description") or ""
+
+    seeds = (0,)
+    if "seeds" in data:
+        try:
+            seeds = tuple(parse_seeds(data["seeds"]))
+        except ValueError as e:
+            problems.append(Problem("seeds", f"{e} (use e.g. \"0-19\" or [1, 4, 7])"))
+
+    controllers = None
+    if "controllers" in data:
+        v = data["controllers"]
+        if not isinstance(v, list) or not v or not all(isinstance(c, str) and c for c in v):
+            problems.append(Problem("controllers", "expected a non-empty array of controller "
+                                    f"names, got {_sc._kind(v)}"))
+        elif len(set(v)) != len(v):
+            problems.append(Problem("controllers", "a controller is listed twice"))
+        else:
+            controllers = tuple(v)
+            known = controller_names()
+            for i, c in enumerate(controllers):
+                if known is None and c != "paper":
+                    problems.append(Problem(f"controllers.{i}", f"{c!r} is not available: "
+                                            "scenarios of this version fly only 'paper'"))
+                elif known is not None and c not in known and ":" not in c:
+                    close = difflib.get_close_matches(c, known, n=1)
+                    hint = f" (did you mean {close[0]!r}?)" if close else \
+                        f" (known: {', '.join(known)})"
+                    problems.append(Problem(f"controllers.{i}", f"unknown controller {c!r}"
+                                            + hint))
+
+    def table(key) -> dict:
+        v = data.get(key, {})
+        if not isinstance(v, dict):
+            problems.append(Problem(key, f"expected a table [{key}], got {_sc._kind(v)}"))
+            return {}
+        return v
+
+    fixed = _flat(table("set"), leaf=lambda v: False)
+    for key in fixed:
+        if key == "seed":
+            problems.append(Problem("set.seed", "the seed is set by `seeds`"))
+    grid = {}
+    for key, values in _flat(table("grid"), leaf=lambda v: False).items():
+        if key == "seed":
+            problems.append(Problem("grid.seed", "vary the seed with `seeds`"))
+        elif not isinstance(values, list) or not values:
+            problems.append(Problem(f"grid.{key}", "expected a non-empty array of values, got "
+                                    f"{_sc._kind(values)}"))
+        elif key in fixed:
+            problems.append(Problem(f"grid.{key}", "is also in [set]: give it in one place"))
+        else:
+            grid[key] = tuple(values)
+    random = {}
+    raw_random = _flat(table("random"), leaf=lambda v: not any(isinstance(x, dict)
+                                                               for x in v.values()))
+    for key, spec in raw_random.items():
+        field = f"random.{key}"
+        if key == "seed" or key in grid or key in fixed:
+            problems.append(Problem(field, "is also in [set], [grid] or seeds: give it in "
+                                    "one place"))
+            continue
+        if not isinstance(spec, dict):
+            problems.append(Problem(field, "expected a table such as { jitter = 2.0 } or "
+                                    f"{{ uniform = [lo, hi] }}, got {_sc._kind(spec)}"))
+            continue
+        bad = [k for k in spec if k not in _RANDOM_KINDS]
+        if bad or len(spec) != 1:
+            what = bad[0] if bad else None
+            close = difflib.get_close_matches(str(what), _RANDOM_KINDS, n=1) if what else []
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            problems.append(Problem(f"{field}.{what}" if what else field,
+                                    ("unknown key" + hint) if what else
+                                    "expected exactly one of jitter = STD, uniform = [lo, hi]"))
+            continue
+        kind, v = next(iter(spec.items()))
+        if kind == "jitter":
+            try:
+                std = _sc._real(v)
+            except _sc._Bad as e:
+                problems.append(Problem(f"{field}.jitter", str(e)))
+                continue
+            if std < 0:
+                problems.append(Problem(f"{field}.jitter", f"must be >= 0, got {std:g}"))
+                continue
+            random[key] = {"jitter": std}
+        else:
+            try:
+                lo, hi = (_sc._real(x) for x in v) if isinstance(v, list) and len(v) == 2 \
+                    else (None, None)
+            except _sc._Bad as e:
+                problems.append(Problem(f"{field}.uniform", str(e)))
+                continue
+            if lo is None or not hi >= lo:
+                problems.append(Problem(f"{field}.uniform", "expected [lo, hi] with hi >= lo, "
+                                        f"got {_sc._show(v)}"))
+                continue
+            random[key] = {"uniform": [lo, hi]}
+
+    if problems or scen is None:
+        raise ScenarioError(source, problems)
+    n_runs = math.prod(len(v) for v in grid.values()) * len(controllers or (None,)) * len(seeds)
+    if n_runs > max_runs:
+        raise ScenarioError(source, [Problem(FILE, f"{n_runs} runs exceed the limit of "
+                                             f"{max_runs} (raise it with --max-runs N)")])
+
+    path = _resolve(scen, resolve, folder)
+    try:
+        base = _sc.load_scenario(path, limits=limits).to_dict()
+    except ScenarioError as err:
+        raise ScenarioError(source, [Problem("scenario", f"{err.file}: {p}")
+                                     for p in err.problems[:_MAX_LISTED]]) from None
+    for key, value in fixed.items():
+        base = _set(base, key, value, f"set.{key}", problems)
+    if base is not None:
+        try:  # [set] alone must give a valid scenario
+            _sc.parse_scenario(base, source=str(path), limits=limits)
+        except ScenarioError as err:
+            for p in err.problems[:_MAX_LISTED]:
+                field = next((f"set.{k}" for k in fixed if _sc._related(p.path, k)), "set")
+                problems.append(Problem(field, f"scenario {p.path}: {p.message}"))
+    if problems:
+        raise ScenarioError(source, problems)
+    return Study(source=source, name=name or Path(source).stem, description=description,
+                 scenario_path=str(path), base=base, seeds=seeds, controllers=controllers,
+                 fixed=fixed, grid=grid, random=random, raw=data)
+
+
+def _resolve(scen: str, resolve, folder: Path | None) -> Path:
+    p = Path(scen)
+    if folder is not None and not p.is_absolute() and (folder / p).exists():
+        return folder / p
+    return Path(resolve(scen)) if resolve is not None else p
