@@ -1,0 +1,256 @@
+"""The HTML report of a study directory (``testbed report DIR``): one self-contained file.
+
+``write_report(dir) -> Path`` writes ``DIR/report.html`` from what the directory holds;
+the only plotly importer. A directory is any of these (sweep, falsify and compare write
+it; each file is optional but ``study.json``):
+
+- ``study.json``: ``{"kind": "sweep" | "falsify" | "compare" | ..., "name": ...}``, shown
+  as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
+- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.sweep`):
+  ``run``, ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
+  ``random.KEY``, ``vary.KEY``) and the numeric summary keys.
+- ``stats.json``: ``{"groups": [...]}`` of :func:`testbed.sweep.group_stats`, as a table.
+- ``history.json``: a search's ``{"generations": [{"generation", "evaluations", "best",
+  "best_so_far"}, ...], "objective": KEY, "sense": "min" | "max"}``, plotted.
+- ``worst.toml`` / ``worst/``: the worst scenario found and its run (shown and linked).
+- ``runs/RUN/run.rrd``: per-run recordings, linked from the runs table.
+
+The page makes no network request: plotly's script is inlined once (``get_plotlyjs``),
+no fonts, images or scripts are fetched, and plotly's logo link is off.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+
+__all__ = ["write_report", "ReportError", "figures"]
+
+REPORT_HTML = "report.html"
+_PLOT_CONFIG = {"displaylogo": False, "responsive": True}
+# the keys the plots' menus list first
+_FIRST = ("min_separation", "min_clearance", "goal_time", "goal_distance_final",
+          "formation_error_final", "contacts.uav_uav", "contacts.uav_obstacle")
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+
+
+class ReportError(Exception):
+    """A directory that holds nothing to report (exit 2)."""
+
+
+def _varied_keys(rows: list[dict]) -> list[str]:
+    """Columns of varied values with a scalar in every row that has them, varying."""
+    keys = []
+    for r in rows:
+        for k in r:
+            if k.startswith(("grid.", "random.", "vary.")) and k not in keys:
+                keys.append(k)
+    out = []
+    for k in keys:
+        vals = [r.get(k) for r in rows if r.get(k) is not None]
+        if vals and all(isinstance(v, (int, float, str)) and not isinstance(v, bool)
+                        for v in vals) and len(set(vals)) > 1:
+            out.append(k)
+    return out
+
+
+def figures(rows: list[dict], grid: dict | None = None, history: dict | None = None) -> list:
+    """The report's plotly figures: (title, figure, number of traces) per plot."""
+    import plotly.graph_objects as go
+
+    from .sweep import numeric_keys
+
+    out = []
+    keys = numeric_keys(rows)
+    first_keys = [k for k in _FIRST if k in keys]
+    keys = first_keys + [k for k in keys if k not in first_keys]
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    xs = _varied_keys(rows) or (["seed"] if len({r.get("seed") for r in rows}) > 1 else [])
+    for xkey in xs:
+        fig = go.Figure()
+        first = keys[0] if keys else None
+        buttons = []
+        for ci, c in enumerate(controllers):
+            rs = [r for r in rows if r["controller"] == c and r.get(xkey) is not None]
+            colour = _COLOURS[ci % len(_COLOURS)]
+            fig.add_trace(go.Scatter(x=[r[xkey] for r in rs], y=[r.get(first) for r in rs],
+                                     mode="markers", name=f"{c}: runs",
+                                     marker={"color": colour, "opacity": 0.6},
+                                     text=[f"run {r['run']}, seed {r.get('seed')}" for r in rs]))
+            mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
+            fig.add_trace(go.Scatter(x=mx, y=_means(rs, xkey, mx, first), mode="lines+markers",
+                                     name=f"{c}: mean", line={"color": colour}))
+        for key in keys:
+            ys = []
+            for c in controllers:
+                rs = [r for r in rows if r["controller"] == c and r.get(xkey) is not None]
+                mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
+                ys += [[r.get(key) for r in rs], _means(rs, xkey, mx, key)]
+            buttons.append({"label": key, "method": "update",
+                            "args": [{"y": ys}, {"yaxis.title.text": key}]})
+        fig.update_layout(
+            title=f"summary key against {xkey}", xaxis_title=xkey, yaxis_title=first,
+            height=420, margin={"t": 60, "r": 20},
+            updatemenus=[{"buttons": buttons, "x": 1.0, "xanchor": "right", "y": 1.18,
+                          "yanchor": "top", "active": 0}] if buttons else [])
+        out.append((f"vs {xkey}", fig, 2 * len(controllers)))
+    numeric_grid = [k for k, v in (grid or {}).items()
+                    if len(v) > 1 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                          for x in v)]
+    for i, a in enumerate(numeric_grid):
+        for b in numeric_grid[i + 1:]:
+            for c in controllers:
+                va, vb = sorted(set(grid[a])), sorted(set(grid[b]))
+                z = [[_rate([r for r in rows if r["controller"] == c
+                             and r.get(f"grid.{a}") == x and r.get(f"grid.{b}") == y])
+                      for x in va] for y in vb]
+                fig = go.Figure(go.Heatmap(x=[str(v) for v in va], y=[str(v) for v in vb], z=z,
+                                           zmin=0, zmax=1, colorscale="Viridis",
+                                           colorbar={"title": "success"},
+                                           texttemplate="%{z:.2f}"))
+                fig.update_layout(title=f"success rate, {c}: {b} against {a}", xaxis_title=a,
+                                  yaxis_title=b, height=420, margin={"t": 60})
+                out.append((f"success {a} x {b} ({c})", fig, 1))
+    if history and history.get("generations"):
+        gens = history["generations"]
+        fig = go.Figure()
+        fig.add_trace(go.Scatter(x=[g["generation"] for g in gens], y=[g["best"] for g in gens],
+                                 mode="markers", name="best of the generation"))
+        fig.add_trace(go.Scatter(x=[g["generation"] for g in gens],
+                                 y=[g["best_so_far"] for g in gens], mode="lines",
+                                 name="best so far"))
+        fig.update_layout(title=f"search: {history.get('objective')} "
+                          f"({history.get('sense', 'min')}imised) per generation",
+                          xaxis_title="generation", yaxis_title=history.get("objective"),
+                          height=420, margin={"t": 60})
+        out.append(("search history", fig, 2))
+    return out
+
+
+def _means(rs, xkey, xs, key):
+    out = []
+    for x in xs:
+        vals = [r[key] for r in rs if r[xkey] == x and isinstance(r.get(key), (int, float))
+                and math.isfinite(r[key])]
+        out.append(sum(vals) / len(vals) if vals else None)
+    return out
+
+
+def _rate(rs):
+    return sum(bool(r.get("success")) for r in rs) / len(rs) if rs else None
+
+
+def _stats_table(stats: list, grid_keys: list) -> str:
+    show = ("min_separation", "min_clearance", "goal_time", "formation_error_final",
+            "contacts.uav_uav", "contacts.uav_obstacle")
+    shown = [k for k in show if any(k in e["keys"] for e in stats)]
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in
+                   [*grid_keys, "controller", "runs", "failed", "success [95% Wilson]",
+                    *[f"{k}: mean [95% CI], median" for k in shown]])
+    body = []
+    for e in stats:
+        s = e["success"]
+        cells = [_f(e["values"].get(g)) for g in grid_keys]
+        cells += [e["controller"], e["runs"], e["failed"],
+                  f"{s['rate']:.2f} [{_f(s['lo'], 2)}, {_f(s['hi'], 2)}]"]
+        for k in shown:
+            v = e["keys"].get(k)
+            cells.append("-" if v is None else
+                         f"{_f(v['mean'])} [{_f(v['ci95'][0])}, {_f(v['ci95'][1])}], "
+                         f"{_f(v['median'])}")
+        body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+def _f(v, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+
+
+def _runs_table(rows: list[dict], folder: Path, limit: int = 500) -> str:
+    varied = _varied_keys(rows)
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in
+                   ["run", "seed", "controller", *varied, "status", "success",
+                    "min_separation", "recording"])
+    body = []
+    for r in rows[:limit]:
+        rid = f"{int(r['run']):05d}"
+        rrd = folder / "runs" / rid / "run.rrd"
+        link = (f'<a href="runs/{rid}/run.rrd">runs/{rid}/run.rrd</a>' if rrd.exists()
+                else "-")
+        cells = [html.escape(str(x)) for x in
+                 [r["run"], r.get("seed"), r["controller"], *[_f(r.get(k)) for k in varied],
+                  r.get("status"), r.get("success"), _f(r.get("min_separation"))]]
+        body.append("<tr>" + "".join(f"<td>{c}</td>" for c in [*cells, link]) + "</tr>")
+    more = (f"<p>... and {len(rows) - limit} more runs in the results file.</p>"
+            if len(rows) > limit else "")
+    return (f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+            + more)
+
+
+_CSS = """
+body { font-family: sans-serif; margin: 1.5em; color: #222; max-width: 1400px; }
+table { border-collapse: collapse; font-size: 0.85em; margin: 0.5em 0 1.5em; }
+th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
+th { background: #f0f0f0; }
+pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
+.plot { border: 1px solid #e4e4e4; margin: 0.8em 0; }
+"""
+
+
+def write_report(folder: str | Path, title: str | None = None) -> Path:
+    """Write ``folder/report.html`` (see the module for what it reads); its path."""
+    import plotly.offline
+
+    from .sweep import STATS_JSON, STUDY_JSON, read_rows
+
+    folder = Path(folder)
+    if not (folder / STUDY_JSON).exists():
+        raise ReportError(f"{folder}: no {STUDY_JSON}: not a sweep, compare or falsify "
+                          "directory")
+    try:
+        study = json.loads((folder / STUDY_JSON).read_text())
+        rows = read_rows(folder)
+        stats = (json.loads((folder / STATS_JSON).read_text()).get("groups", [])
+                 if (folder / STATS_JSON).exists() else [])
+        history = (json.loads((folder / "history.json").read_text())
+                   if (folder / "history.json").exists() else None)
+    except (OSError, ValueError) as e:
+        raise ReportError(f"{folder}: unreadable ({e})") from None
+    kind = study.get("kind", "study")
+    name = title or f"{kind} {study.get('name', folder.name)}"
+    parts = [f"<h1>{html.escape(name)}</h1>",
+             f"<p>{len(rows)} runs, {sum(r.get('status') != 'ok' for r in rows)} failed, "
+             f"{sum(bool(r.get('success')) for r in rows)} successful (completed, no contact, "
+             "goal reached).</p>",
+             "<h2>Study</h2><pre>" + html.escape(json.dumps(
+                 {k: v for k, v in study.items() if k != "base"}, indent=1, default=str))
+             + "</pre>"]
+    if stats:
+        parts.append("<h2>Statistics per grid point and controller</h2>"
+                     + _stats_table(stats, list(study.get("grid") or {})))
+    if (folder / "worst.toml").exists():
+        parts.append("<h2>Worst scenario found</h2><p><a href=\"worst.toml\">worst.toml</a>"
+                     + (' and its run: <a href="worst/run.rrd">worst/run.rrd</a>'
+                        if (folder / "worst" / "run.rrd").exists() else "") + "</p><pre>"
+                     + html.escape((folder / "worst.toml").read_text()) + "</pre>")
+    figs = figures(rows, study.get("grid"), history) if rows or history else []
+    if figs:
+        parts.append("<h2>Plots</h2><p>Each plot's menu (top right) picks the summary key.</p>")
+    for i, (label, fig, n_traces) in enumerate(figs):
+        div = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"plot{i}",
+                          config=_PLOT_CONFIG)
+        parts.append(f'<div class="plot" data-label="{html.escape(label)}" '
+                     f'data-traces="{n_traces}">{div}</div>')
+    if rows:
+        parts.append("<h2>Runs</h2>" + _runs_table(rows, folder))
+    page = ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(name)}</title><style>{_CSS}</style>"
+            f"<script type=\"text/javascript\">{plotly.offline.get_plotlyjs()}</script>"
+            "</head><body>" + "\n".join(parts) + "</body></html>\n")
+    path = folder / REPORT_HTML
+    path.write_text(page, encoding="utf-8")
+    return path
