@@ -229,6 +229,11 @@ def _field_of(path: str, point: dict, study: Study) -> str:
     for key in study.fixed:
         if _sc._related(path, key):
             return f"set.{key}"
+    # a problem across keys (an overlap at t = 0, ...): what this run varies
+    if study.random:
+        return f"random.{next(iter(study.random))}"
+    if point:
+        return f"grid.{next(iter(point))}"
     return "scenario"
 
 
