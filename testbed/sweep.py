@@ -49,10 +49,11 @@ def run_seed(scenario, seed: int) -> dict:
 def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None = None) -> dict:
     """Fly one run of a study; its row. With record_dir, the run's outputs (run.rrd,
     summary.json, ...) go to ``record_dir/RUN_ID/``; with run_log, a JSON line
-    ``{"run", "host", "pid", "start", "end"}`` is appended to that file when it finishes."""
+    ``{"run", "host", "pid", "start", "end", "cpu"}`` (cpu: the process's CPU seconds
+    in the run) is appended to that file when it finishes."""
     from .sim import simulate, write_outputs
 
-    start = time.time()
+    start, cpu = time.time(), time.process_time()
     recorder = None
     if record_dir is not None:
         from .record import RerunRecorder
@@ -66,7 +67,8 @@ def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None =
     row = make_row(spec, result.summary)
     if run_log is not None:
         line = json.dumps({"run": spec.index, "host": socket.gethostname(), "pid": os.getpid(),
-                           "start": start, "end": time.time()}) + "\n"
+                           "start": start, "end": time.time(),
+                           "cpu": time.process_time() - cpu}) + "\n"
         with open(run_log, "a") as f:  # one short append: atomic on a local file
             f.write(line)
     return row
