@@ -226,9 +226,9 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
              f"<p>{len(rows)} runs, {sum(r.get('status') != 'ok' for r in rows)} failed, "
              f"{sum(bool(r.get('success')) for r in rows)} successful (completed, no contact, "
              "goal reached).</p>",
-             "<h2>Study</h2><pre>" + html.escape(json.dumps(
-                 {k: v for k, v in study.items() if k != "base"}, indent=1, default=str))
-             + "</pre>"]
+             "<h2>Study</h2><pre>" + html.escape("\n".join(
+                 f"{k} = {json.dumps(v, default=str)}" for k, v in study.items()
+                 if k != "base")) + "</pre>"]
     if stats:
         parts.append("<h2>Statistics per grid point and controller</h2>"
                      + _stats_table(stats, list(study.get("grid") or {})))

@@ -428,7 +428,7 @@ def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
     table.add_column("success [95% Wilson]", justify="right")
     shown = [k for k in show if any(k in e["keys"] for e in stats)]
     for k in shown:
-        table.add_column(f"{k} mean [95% CI] / median", justify="right")
+        table.add_column(f"{k}: mean ±95% (median)", justify="right")
     for e in stats:
         s = e["success"]
         cells = [_fmt(e["values"].get(g)) for g in grid_keys]
@@ -436,12 +436,13 @@ def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
                   f"{s['rate']:.2f} [{_fmt(s['lo'], 2)}, {_fmt(s['hi'], 2)}]"]
         for k in shown:
             v = e["keys"].get(k)
-            cells.append("-" if v is None else f"{_fmt(v['mean'])} [{_fmt(v['ci95'][0])}, "
-                         f"{_fmt(v['ci95'][1])}] / {_fmt(v['median'])}")
+            half = None if v is None or v["ci95"][1] is None else v["ci95"][1] - v["mean"]
+            cells.append("-" if v is None else f"{_fmt(v['mean'])} ±{_fmt(half, 2)} "
+                         f"({_fmt(v['median'])})")
         table.add_row(*cells)
     buf = io.StringIO()
-    Console(file=buf, width=max(100, 40 + 36 * len(shown)), no_color=True).print(table)
-    return buf.getvalue().rstrip()
+    Console(file=buf, width=1000, no_color=True).print(table)
+    return "\n".join(line.rstrip() for line in buf.getvalue().splitlines())
 
 
 def _fmt(v, digits: int = 4) -> str:
