@@ -5,8 +5,8 @@ it) and the benchmark's ``naive`` baseline (``testbed bench``: :class:`NaiveProt
 plugged into the same loop as the package's controller). Kept out of the package.
 
 Deliberately naive: Python loops over UAVs i, j and obstacles k, scalar ``math`` only, no
-numpy in the law itself and nothing imported from ``testbed.protocol``. The vectorised
-:class:`testbed.protocol.PaperProtocol` must agree with it.
+numpy in the law itself and nothing imported from ``testbed.control``. The vectorised
+:class:`testbed.control.PaperProtocol` must agree with it.
 
 Sections follow protocol.md:
 - attraction eqs. (4)-(5): g_i = xi_G + r_i ("slots"/"leader"), xi_G ("common");
@@ -207,7 +207,7 @@ class NaiveProtocol:
     def __call__(self, state, t):
         import numpy as np
 
-        from testbed.protocol import ControlOutput
+        from testbed.control import ControlOutput
 
         edges = self.sc.topology.edges_at(t)
         out = reference_control(

@@ -34,7 +34,7 @@ import numpy as np
 from testbed import load_scenario
 from testbed.limits import DynamicLimits
 from testbed.metrics import RECORDED_SCALARS, MetricsTracker
-from testbed.protocol import make_controller
+from testbed.control import make_controller
 from testbed.record import RerunRecorder
 from testbed.sim import _FusedStep, initial_positions, simulate
 from testbed.state import StepFrame, built

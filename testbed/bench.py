@@ -212,7 +212,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
 # (matched on the function's file, first match wins)
 PROFILE_GROUPS = (
     ("compiled kernels", ("testbed/compiled.py",)),
-    ("protocol", ("testbed/protocol/",)),
+    ("protocol", ("testbed/control/",)),
     ("neighbour lists", ("testbed/spatial.py",)),
     ("limits", ("testbed/limits.py",)),
     ("world + audit", ("testbed/world.py",)),

@@ -30,8 +30,8 @@ import numpy as np
 from . import compiled as _compiled
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
-from .protocol import make_controller
-from .protocol.paper import TERMS
+from .control import make_controller
+from .control.paper import TERMS
 from .state import ContactEvent, StepColumns, StepFrame, SwarmState, built
 from .world import World, all_finite
 

@@ -16,7 +16,7 @@ import pytest
 from testbed import compiled
 from testbed.bench import bench_scenario_dict
 from testbed.limits import DynamicLimits, admissible
-from testbed.protocol.paper import PaperProtocol
+from testbed.control.paper import PaperProtocol
 from testbed.record import RerunRecorder
 from testbed.scenario import load_scenario, parse_scenario
 from testbed.sim import simulate
@@ -728,7 +728,7 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
     # a recorder subclass that overrides only log_step gets every frame through it, and a
     # protocol subclass with its own edges_at has it asked on every step: no chunks then
     import testbed.sim as sim_mod
-    from testbed.protocol.paper import PaperProtocol
+    from testbed.control.paper import PaperProtocol
 
     class Frames(RerunRecorder):
         def log_step(self, frame):
@@ -762,7 +762,7 @@ def test_a_subclass_with_the_two_argument_step_kernel_args_still_runs():
     # step_kernel_args(state, t) as it was before its lists argument: the compiled step
     # runs through it where the lists hold every pair, the loop's parts elsewhere
     from testbed.bench import bench_scenario_dict
-    from testbed.protocol.paper import PaperProtocol
+    from testbed.control.paper import PaperProtocol
 
     class Counted(PaperProtocol):
         def step_kernel_args(self, state, t):

@@ -20,10 +20,10 @@ from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, goal_distance, min_clearance, min_separation,
                              velocity_error)
-from testbed.protocol import PaperProtocol, influence_distance
-from testbed.protocol import potentials as pot
-from testbed.protocol.consensus import LaplacianOperator
-from testbed.protocol.paper import TERMS
+from testbed.control import PaperProtocol, influence_distance
+from testbed.control import potentials as pot
+from testbed.control.consensus import LaplacianOperator
+from testbed.control.paper import TERMS
 from testbed.scenario import V0, ProtocolParams, Topology
 from testbed.sim import TIMING_KEYS
 from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList
@@ -595,7 +595,7 @@ def test_array_helpers_equal_numpy_forms(n):
 def test_metrics_sample_equals_the_plain_functions():
     from testbed import load_scenario
     from testbed.metrics import MetricsTracker
-    from testbed.protocol import make_controller
+    from testbed.control import make_controller
 
     for n_keep in (5, 80):
         sc = load_scenario("scenarios/case2.toml") if n_keep == 5 else None

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import naive_protocol as ref  # benchmarks/naive_protocol.py (see conftest.py)
-from testbed.protocol import PaperProtocol, influence_distance, placement_bound
+from testbed.control import PaperProtocol, influence_distance, placement_bound
 from testbed import spatial as neighbours
-from testbed.protocol import potentials as pot
+from testbed.control import potentials as pot
 from testbed.scenario import V0, ProtocolParams, Topology
 from testbed.state import SwarmState
 

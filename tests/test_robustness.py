@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from testbed.cli import main
-from testbed.protocol.paper import TERMS
+from testbed.control.paper import TERMS
 from testbed.record import RerunRecorder, read_positions, read_recording
 from testbed.scenario import load_scenario
 from testbed.sim import TIMING_KEYS, RunInterrupted, simulate
