@@ -207,7 +207,7 @@ class NaiveProtocol:
     def __call__(self, state, t):
         import numpy as np
 
-        from testbed.control import ControlOutput
+        from testbed.control import ControlOutput, MetricHints
 
         edges = self.sc.topology.edges_at(t)
         out = reference_control(
@@ -221,6 +221,8 @@ class NaiveProtocol:
         return ControlOutput(
             u=np.array(out["u"]), terms={k: np.array(v) for k, v in out["terms"].items()},
             weight_on=np.array(out["weight_on"]), d0=np.array(out["d0"]),
-            edges=np.array(edges, dtype=np.intp).reshape(-1, 2), pair_i=pi, pair_j=pj,
-            pair_d=np.linalg.norm(pos[pi] - pos[pj], axis=1) if len(pairs) else np.empty(0),
-            energy=out["energy"])
+            edges=np.array(edges, dtype=np.intp).reshape(-1, 2), energy=out["energy"],
+            hints=MetricHints(
+                pair_i=pi, pair_j=pj,
+                pair_d=np.linalg.norm(pos[pi] - pos[pj], axis=1) if len(pairs) else np.empty(0),
+                obstacle_i=np.zeros(0, dtype=np.intp), obstacle_surf=np.zeros(0)))

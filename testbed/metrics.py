@@ -35,6 +35,11 @@ RECORDED_SCALARS = (
     "formation_error", "velocity_error", "goal_distance", "min_separation", "min_clearance",
     "energy", "weight_on_count", "speed_min", "speed_max",
 )
+# summary keys of the paper's notions: left out for a controller that does not report them
+WEIGHT_KEYS = ("avoidance_time", "formation_error_max_during_avoidance", "avoidance_end_time",
+               "reform_time")
+ENERGY_KEYS = ("energy_initial", "energy_final", "energy_ratio_final", "energy_increases",
+               "energy_rise_max", "energy_rises_with_broken_assumptions")
 ENERGY_RISE_TOL = 1e-12  # relative rise of V per step that counts as an increase
 # Below eps * V(0) the energy is round-off (the state's differences are then ~1e-8 of
 # their starting size and V's last digits are noise): rises there are not counted.
@@ -362,6 +367,10 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
+        # whether the controller reports V (energy) and the obstacle weights (weight_on):
+        # the summary keys built on them are left out when it does not (None: not yet seen)
+        self.reports_energy: bool | None = None
+        self.reports_weight: bool | None = None
         grid = (_compiled.grid_pairs_kernel()  # large swarms: for the exact searches' builds
                 if _compiled.use(compiled) and len(self.radii) > 400 else None)
         self._sep_list = _SeparationList(grid=grid)
@@ -380,9 +389,10 @@ class MetricsTracker:
         search of its own (every sample for N <= 400, every FALLBACK_STRIDE-th above; nan
         on the others: the value is then known to exceed d_safe). The search keeps a
         candidate list from SEPARATION_LIST_MIN UAVs on (the same values)."""
-        if out is not None and len(out.pair_d):
-            return float(amin(out.pair_d))
-        known = None if out is None else getattr(out, "min_pair_distance", None)
+        h = None if out is None else out.hints
+        if h is not None and len(h.pair_d):
+            return float(amin(h.pair_d))
+        known = None if h is None else h.min_pair_distance
         if known is not None:
             return known  # the smallest of all pairs: min_separation's value, the same bits
         n = len(x)
@@ -398,24 +408,25 @@ class MetricsTracker:
         on)."""
         if len(self.obstacle_radii) == 0:
             return math.nan
-        if out is not None and len(out.obstacle_surf):
-            best = getattr(out, "obstacle_clearance", None)  # the same value, when computed
+        h = None if out is None else out.hints
+        if h is not None and len(h.obstacle_surf):
+            best = h.obstacle_clearance  # the same value, when computed
             if best is None:
-                best = float(amin(out.obstacle_surf - self.radii[out.obstacle_i]))
-            if best <= out.obstacle_horizon - self._r_max:
+                best = float(amin(h.obstacle_surf - self.radii[h.obstacle_i]))
+            if best <= h.obstacle_horizon - self._r_max:
                 return best
-        all_surf = None if out is None else getattr(out, "all_obstacle_surf", None)
+        all_surf = None if h is None else h.all_obstacle_surf
         if all_surf is not None and len(all_surf):
             # the pairs the controller evaluated hold every pair with surf <= room: their
             # smallest clearance is the smallest of all if within room - r_max (min_clearance's
             # value, the same bits)
-            best = getattr(out, "all_obstacle_clearance", None)
+            best = h.all_obstacle_clearance
             if best is None:
-                ai = out.all_obstacle_i
+                ai = h.all_obstacle_i
                 if ai is not self._all_i:  # the UAV radius of every pair, once per pair list
                     self._all_i, self._all_r = ai, self.radii[ai]
                 best = float(amin(all_surf - self._all_r))
-            room = getattr(out, "obstacle_room", math.inf)
+            room = h.obstacle_room
             if room == math.inf or best <= room - self._r_max:
                 return best
         if len(x) > 400 and k % self.FALLBACK_STRIDE:
@@ -464,17 +475,20 @@ class MetricsTracker:
         else:
             gd = goal_distance((cx, cy), self._target_xy)
         sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
-        if out is None:
-            s_min = s_max = None
-            weight_count, energy = 0, math.nan
-        else:
-            s_min, s_max = getattr(out, "speed_min", None), getattr(out, "speed_max", None)
-            weight_count = getattr(out, "weight_count", None)
-            if weight_count is None:
-                weight_count = int(np.count_nonzero(out.weight_on))
-            energy = float(out.energy)
+        h = None if out is None else out.hints
+        s_min = s_max = speeds = weight_count = None
+        if h is not None:
+            s_min, s_max, speeds, weight_count = h.speed_min, h.speed_max, h.speeds, \
+                h.weight_count
+        if out is None or out.weight_on is None:  # a controller without obstacle weights
+            weight_count = 0 if out is None else math.nan
+        elif weight_count is None:
+            weight_count = int(np.count_nonzero(out.weight_on))
+        energy = math.nan if out is None or out.energy is None else float(out.energy)
+        if out is not None:
+            self.reports_energy = out.energy is not None
+            self.reports_weight = out.weight_on is not None
         if s_min is None or s_max is None:
-            speeds = None if out is None else getattr(out, "speeds", None)
             if speeds is None:
                 speeds = np.sqrt(np.einsum("ij,ij->i", v, v))
             s_min, s_max = float(amin(speeds)), float(amax(speeds))
@@ -500,7 +514,7 @@ class MetricsTracker:
         if self.settle_time is not None and t >= self.settle_time - 1e-9:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
             self.spread_max_after = _nanmax(self.spread_max_after, s_max - s_min)
-        weight = weight_count > 0
+        weight = weight_count > 0  # (nan: never)
         if weight:
             self.avoid_samples += 1
             self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
@@ -619,6 +633,12 @@ class MetricsTracker:
             "energy_rise_max": self.energy_rise_max,
             "energy_rises_with_broken_assumptions": self.energy_rises_broken,
         }
+        if self.reports_weight is False:
+            for key in WEIGHT_KEYS:
+                del extra[key]
+        if self.reports_energy is False:
+            for key in ENERGY_KEYS:
+                del extra[key]
         return {
             "min_separation": num(self.min_sep),
             "min_clearance": num(self.min_clear),

@@ -103,6 +103,7 @@ ENTITIES = {
     "contact_log": "log/contacts",
     "warnings": "log/warnings",
     "metrics": "metrics",
+    "terms": "world/terms",
 }
 TRAIL_SECONDS = 10.0
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
@@ -400,6 +401,7 @@ class RerunRecorder:
         self._staged = 0
         self._jobs: list[_Job] = []
         self._edges_src: Any = _UNSET  # (None is a frame's 'no links')
+        self._terms: dict[str, list] = {}  # name -> staged (k, t, origins, vectors) rows
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
 
@@ -611,6 +613,8 @@ class RerunRecorder:
         if not self._metric_set.issuperset(scal):
             self._warn_new_metrics(scal, frame.k, frame.t)
         contacts = tuple(frame.contacts) if frame.contacts else ()
+        if frame.terms:
+            self._stage_terms(frame)
         # one atomic append: an interrupt leaves either the whole step or none of it (a
         # staged step not counted as staged is sent as the others are)
         self._buf.append(
@@ -621,6 +625,28 @@ class RerunRecorder:
         self.steps_logged += 1
         if len(self._buf) >= self._flush_at:
             self.flush()
+
+    def _stage_terms(self, frame: StepFrame) -> None:
+        """A step's control terms, kept until the next flush sends them as columns."""
+        pos = np.asarray(frame.positions, dtype=np.float32)
+        for name, term in frame.terms.items():
+            self._terms.setdefault(name, []).append(
+                (int(frame.k), float(frame.t), pos, np.asarray(term, dtype=np.float32)))
+
+    def _send_terms(self) -> None:
+        """Every staged term as one ``send_columns`` per name (``world/terms/<name>``)."""
+        terms, self._terms = self._terms, {}
+        for name, rows in terms.items():
+            ks = np.array([r[0] for r in rows], dtype=np.int64)
+            ts = _nanos(np.array([r[1] for r in rows]))
+            origins = np.concatenate([r[2] for r in rows]).reshape(-1, 2)
+            vectors = np.concatenate([r[3] for r in rows]).reshape(-1, 2)
+            self._rec.send_columns(
+                f"{ENTITIES['terms']}/{name}",
+                indexes=[rr.TimeColumn("step", sequence=ks),
+                         rr.TimeColumn("sim_time", duration=ts)],
+                columns=rr.Arrows2D.columns(origins=origins, vectors=vectors).partition(
+                    [len(r[2]) for r in rows]))
 
     def _step_arrays(self, frame: StepFrame, n: int, owned: bool) -> tuple:
         """A step's (positions, velocities, weights, d0) as it is buffered when not staged:
@@ -772,6 +798,8 @@ class RerunRecorder:
         """Send everything buffered now (one ``send_columns`` per entity)."""
         if self._disconnected:
             return
+        if self._terms:
+            self._send_terms()
         if self._buf:
             at, buf = self._flush_at, self._buf  # (more than flush_at only after log_steps)
             stage = self._stage if self._staged == len(buf) else None

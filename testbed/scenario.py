@@ -143,6 +143,25 @@ class MetricsParams:
 
 
 @dataclass(frozen=True)
+class ControllerSpec:
+    """Optional `[controller]` table: the controller and safety filter a run flies.
+
+    name: a bundled controller (``testbed.control.CONTROLLERS``) or "package.module:factory";
+    filter: "none", a bundled filter (``testbed.control.FILTERS``) or "package.module:factory";
+    params, filter_params: keyword arguments of their factories."""
+
+    name: str = "paper"
+    filter: str = "none"
+    params: dict = field(default_factory=dict)
+    filter_params: dict = field(default_factory=dict)
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's own law, unfiltered, with its parameters from [protocol] only."""
+        return self.name == "paper" and self.filter == "none" and not self.params
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     duration: float  # [s]
@@ -158,6 +177,7 @@ class Scenario:
     jitter: float = 0.0  # [m]
     description: str = ""
     metrics: MetricsParams = field(default_factory=MetricsParams)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
     source: str = ""  # file it came from ("" when built in code)
 
     def to_dict(self) -> dict:
@@ -633,6 +653,40 @@ def _v0(value, path, problems):
 
 _GE0, _GT0 = _number(ge=0), _number(gt=0)
 
+
+def _params(value, path, problems):
+    """A factory's keyword arguments: a table of keys that are Python identifiers."""
+    if not isinstance(value, dict):
+        problems.append(Problem(path, f"expected a table, got {_kind(value)}"))
+        return _INVALID
+    for key in value:
+        if not str(key).isidentifier():
+            problems.append(Problem(f"{path}.{key}", "not a keyword argument name"))
+            return _INVALID
+    return dict(value)
+
+
+def _check_controller(spec: dict, problems: list[Problem]) -> None:
+    """The controller and filter names resolve, and their factories take the params."""
+    from .control import CONTROLLERS, FILTERS
+    from .control.base import ChoiceError, check_params, resolve
+
+    for key, params_key, bundled in (("name", "params", CONTROLLERS),
+                                     ("filter", "filter_params", FILTERS)):
+        name = spec.get(key, "paper" if key == "name" else "none")
+        params = spec.get(params_key, {})
+        if not isinstance(name, str) or params is _INVALID:
+            continue
+        try:
+            factory = resolve(name, bundled, f"controller.{key}")
+            if factory is not None:
+                check_params(factory, params, f"controller.{params_key}")
+            elif params:
+                raise ChoiceError(f"controller.{params_key}", f"filter {name!r} takes no "
+                                  "parameters")
+        except ChoiceError as exc:
+            problems.append(Problem(exc.field, exc.message))
+
 # keys of [uav] and of every [[uavs]] entry; names are UAVSpec fields
 _UAV_KEYS = {
     "radius": _Key(_GT0),
@@ -701,6 +755,12 @@ _TOP = _table(
         ),
         "protocol": _Key(_table(_PROTOCOL)),
         "metrics": _Key(_table({"settle_time": _Key(_GE0), "orbit_after": _Key(_GE0)})),
+        "controller": _Key(_table({
+            "name": _Key(_string()),
+            "filter": _Key(_string()),
+            "params": _Key(_params),
+            "filter_params": _Key(_params),
+        })),
     }
 )
 
@@ -955,6 +1015,10 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
                 and all(e is not None for _, e in switches)):
             _check_connected(n, edges, [e for _, e in switches], problems)
 
+    controller = c.get("controller")
+    if isinstance(controller, dict):
+        _check_controller(controller, problems)
+
     if problems:
         return None
     scenario = Scenario(
@@ -971,6 +1035,7 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
         target=Target(**target) if target is not None else None,
         obstacles=tuple(Obstacle(**o) for o in obstacles),
         metrics=MetricsParams(**c.get("metrics", {})),
+        controller=ControllerSpec(**c.get("controller", {})),
         source=source,
     )
     agent_steps = scenario.n_uavs * scenario.n_steps * _substeps_bound(scenario)
@@ -1060,4 +1125,8 @@ def _scenario_to_dict(s: Scenario) -> dict:
     metrics = {fld.name: getattr(s.metrics, fld.name) for fld in fields(MetricsParams)}
     if any(v is not None for v in metrics.values()):
         d["metrics"] = {k: v for k, v in metrics.items() if v is not None}
+    if s.controller != ControllerSpec():
+        c = s.controller
+        d["controller"] = {"name": c.name, "filter": c.filter, "params": dict(c.params),
+                           "filter_params": dict(c.filter_params)}
     return d

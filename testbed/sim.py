@@ -14,6 +14,7 @@ the scenario's seed; no global state.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import json
@@ -30,14 +31,16 @@ import numpy as np
 from . import compiled as _compiled
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
-from .control import make_controller
+from .control import make_controller, make_filter
+from .control.base import ControlOutput, as_output
 from .control.paper import TERMS
 from .state import ContactEvent, StepColumns, StepFrame, SwarmState, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
-TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor")
+TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor", "controller_time_per_step",
+               "filter_time_per_step")
 
 
 class RunInterrupted(Exception):
@@ -135,7 +138,7 @@ def _blowup_message(k: int, t: float, out, state, prev=None, masses=None) -> str
             msg += (f" after step {k - 1}: {cause}; largest control term there: '{big}' "
                     f"({mags[big]:.3g} m/s^2)")
         return msg
-    for name in TERMS:
+    for name in (*TERMS, *(k for k in out.terms if k not in TERMS)):
         term = out.terms.get(name)
         if term is None:
             continue
@@ -153,6 +156,7 @@ def simulate(
     recorder=None,
     *,
     controller=None,
+    safety_filter=None,
     keep_trajectory: bool = True,
     keep_series: bool = True,
     respond: bool = True,
@@ -166,8 +170,10 @@ def simulate(
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
     recorder: an object with begin/log_step/log_warning/close (``record.RerunRecorder``),
-    or None. controller: a callable ``(state, t) -> ControlOutput`` (default: the paper's
-    protocol). respond=False counts contacts without the engine pushing bodies apart.
+    or None. controller: a controller by the contract of :mod:`testbed.control.base`,
+    ``(state, t) -> (N, 2) array | ControlOutput`` (default: the one the scenario's
+    ``[controller]`` names). safety_filter: ``(state, t, u_nominal) -> u`` after it (default:
+    the scenario's ``[controller] filter``). respond=False counts contacts without the engine pushing bodies apart.
     progress: optional callable ``(k, K)`` called every ``progress_every`` steps.
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
     stage_times: a dict that receives the wall time [s] spent in each part of the step over
@@ -189,12 +195,17 @@ def simulate(
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
     )
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
+    filt = safety_filter if safety_filter is not None else make_filter(scenario)
+    # the paper's own law, built here from the scenario and unfiltered, may take the fused
+    # compiled step; every other controller takes the plain step (and has its terms recorded)
+    paper_own = controller is None and filt is None and scenario.controller.is_paper
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
     limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
             stage_times, world, ctrl, tracker, recorder, limit)
+    control = _PlainControl(ctrl, filt, n, scenario.topology)
     warnings = substep_warnings(scenario)
     if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
         keep_trajectory = False
@@ -208,7 +219,7 @@ def simulate(
     # the paper protocol on a small swarm: each control step but the last as one compiled
     # kernel (the same values as the parts below). Not with stage_times, which times the parts.
     fused = None
-    if hasattr(ctrl, "step_kernel_args") and stage_times is None and _compiled.use(compiled):
+    if paper_own and stage_times is None and _compiled.use(compiled):
         fused = _FusedStep.make(ctrl, world, lim, dt, S)
 
     count = np.count_nonzero
@@ -224,8 +235,7 @@ def simulate(
     setup = time.perf_counter() - wall0  # world, controller, kernels loaded, recorder begun
     # steps in a row as one compiled call (_FusedStep.chunk) while nothing needs the loop
     # between them: no contact open or begun, the protocol's edges and v0 the same
-    chunked = (fused is not None and chunk_steps > 1 and hasattr(ctrl, "steady_steps")
-               and world.audits_in_kernel and (recorder is None or _takes_columns(recorder)))
+    chunked = (fused is not None and chunk_steps > 1 and world.audits_in_kernel and (recorder is None or _takes_columns(recorder)))
     mprm = _chunk_target(scenario)
     try:
         k = -1
@@ -262,17 +272,20 @@ def simulate(
                 else:
                     step = fused(state, k, t)
             if step is None:
-                out = ctrl(state, t)
+                out = control(state, t)
                 finite = all_finite(out.u) and world.state_finite()
             else:  # the protocol, eq. (14) and the engine's substeps have run
                 out, fused_adm, s0, clamps, spread = step
                 finite = s0 >= 0
-            edges, d0 = out.edges, out.d0
+            edges, d0, hints = out.edges, out.d0, out.hints
+            if edges is None:  # a controller that does not say: the scenario's graph
+                edges = control.edges_at(t)
             # what broke V's assumptions over the transition (k-1 -> k): see metrics
             flags = {
                 "topology_switched": int(prev_edges is not None and edges is not prev_edges),
                 "d0_changed": (int(count(out.weight_on & (d0 != prev_d0)))
-                               if prev_d0 is not None and getattr(out, "weight_count", None) != 0
+                               if prev_d0 is not None and out.weight_on is not None
+                               and (hints is None or hints.weight_count != 0)
                                else 0),
                 "contact": int(bool(began) or world.open_contacts > 0),
             }
@@ -281,8 +294,9 @@ def simulate(
                     adm = fused_adm
                     flags["heading_clamped"], flags["speed_clamped"] = clamps
                 else:
-                    adm = limit(state.velocities, out.u, dt, lim, getattr(out, "speeds", None),
-                                getattr(out, "speed_min", None))
+                    adm = limit(state.velocities, out.u, dt, lim,
+                                None if hints is None else hints.speeds,
+                                None if hints is None else hints.speed_min)
                     flags["heading_clamped"] = int(count(adm.heading_clamped))
                     flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
@@ -298,6 +312,7 @@ def simulate(
                     velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
                     edges=edges, scalars=dict(zip(RECORDED_SCALARS, recorded(scalars))),
                     contacts=tuple(began), owned=step is not None,
+                    terms=None if paper_own else out.terms,
                 ))
             reached = k  # sample k is in every output
             if not finite:
@@ -338,6 +353,7 @@ def simulate(
             "missed_by_engine": sum(1 for e in ledger if e.source == "swept"),
         },
         **tracker.summary(),
+        **control.summary(),
         "substeps": S,
         "seed": scenario.seed,
         "wall_time": wall,
@@ -357,6 +373,55 @@ def simulate(
         positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
         series=tracker.series_arrays() if keep_series else {}, warnings=tuple(warnings),
     )
+
+
+class _PlainControl:
+    """A control step by the contract (:mod:`testbed.control.base`): the controller, then
+    the safety filter when there is one, as one :class:`ControlOutput` whose ``u`` is the
+    filter's and whose terms gain ``filter`` = u - u_nominal. Times both calls, and gives
+    the edges in force of the scenario's graph to controllers that report none."""
+
+    def __init__(self, ctrl, filt, n: int, topology):
+        self.ctrl, self.filt, self.n = ctrl, filt, n
+        self.ctrl_time = self.filt_time = 0.0
+        self.calls = 0
+        self._at = [-math.inf] + [w.at for w in topology.switches]
+        self._edges = [np.array(e, dtype=np.intp).reshape(-1, 2)
+                       for e in (topology.edges, *(w.edges for w in topology.switches))]
+
+    def __call__(self, state, t: float) -> ControlOutput:
+        clock = time.perf_counter
+        t0 = clock()
+        out = as_output(self.ctrl(state, t), self.n, "the controller")
+        t1 = clock()
+        self.ctrl_time += t1 - t0
+        self.calls += 1
+        if self.filt is None:
+            return out
+        f = as_output(self.filt(state, t, out.u), self.n, "the safety filter")
+        self.filt_time += clock() - t1
+        terms = {**out.terms, **f.terms, "filter": f.u - out.u}
+        return dataclasses.replace(out, u=f.u, terms=terms)
+
+    def edges_at(self, t: float) -> np.ndarray:
+        """The scenario's links in force at t (the same array object while they hold)."""
+        j = 0
+        while j + 1 < len(self._at) and self._at[j + 1] <= t:
+            j += 1
+        return self._edges[j]
+
+    def summary(self) -> dict:
+        """The controller's and filter's own summary keys (their optional ``summary()``) and
+        their mean compute time per control step [s] (None when the fused step ran them)."""
+        out = {}
+        for part in (self.ctrl, self.filt):
+            report = getattr(part, "summary", None)
+            if callable(report):
+                out.update(report())
+        out["controller_time_per_step"] = self.ctrl_time / self.calls if self.calls else None
+        if self.filt is not None:
+            out["filter_time_per_step"] = self.filt_time / self.calls if self.calls else None
+        return out
 
 
 def _takes_columns(recorder) -> bool:

@@ -73,6 +73,7 @@ class StepFrame:
     contacts: contact episodes that began during this step.
     owned: positions, velocities and weight_on are arrays made for this frame that nobody
     writes afterwards (the recorder may keep them instead of copies).
+    terms: control terms to record under ``world/terms/<name>`` (arrows at the UAVs), or None.
     """
 
     k: int
@@ -86,6 +87,7 @@ class StepFrame:
     scalars: dict[str, float] = field(default_factory=dict)
     contacts: tuple[ContactEvent, ...] = ()
     owned: bool = False
+    terms: dict[str, np.ndarray] | None = None  # name -> (N, 2) [m/s^2], recorded when given
 
 
 @dataclass(frozen=True)

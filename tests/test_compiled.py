@@ -68,17 +68,18 @@ def twin_run(scenario) -> dict:
     def ctrl(state, t):
         a, b = ref(state, t), fast(state, t)
         seen["steps"] += 1
-        seen["obstacle_pairs"] += len(a.obstacle_i)
-        seen["uav_pairs"] += len(a.pair_i)
-        lists_same = all(np.array_equal(getattr(a, f), getattr(b, f)) for f in (
-            "pair_i", "pair_j", "pair_d", "obstacle_i", "obstacle_surf", "speeds", "d0"))
-        lists_same = lists_same and a.min_pair_distance == b.min_pair_distance \
-            and a.obstacle_room == b.obstacle_room \
-            and (a.all_obstacle_surf is None) == (b.all_obstacle_surf is None) \
-            and (a.all_obstacle_surf is None
-                 or np.array_equal(a.all_obstacle_surf, b.all_obstacle_surf))
+        seen["obstacle_pairs"] += len(a.hints.obstacle_i)
+        seen["uav_pairs"] += len(a.hints.pair_i)
+        lists_same = all(np.array_equal(getattr(a.hints, f), getattr(b.hints, f)) for f in (
+            "pair_i", "pair_j", "pair_d", "obstacle_i", "obstacle_surf", "speeds")) \
+            and np.array_equal(a.d0, b.d0)
+        lists_same = lists_same and a.hints.min_pair_distance == b.hints.min_pair_distance \
+            and a.hints.obstacle_room == b.hints.obstacle_room \
+            and (a.hints.all_obstacle_surf is None) == (b.hints.all_obstacle_surf is None) \
+            and (a.hints.all_obstacle_surf is None
+                 or np.array_equal(a.hints.all_obstacle_surf, b.hints.all_obstacle_surf))
         same = (lists_same and np.array_equal(a.u, b.u) and a.energy == b.energy
-                and np.array_equal(a.weight_on, b.weight_on) and a.weight_count == b.weight_count
+                and np.array_equal(a.weight_on, b.weight_on) and a.hints.weight_count == b.hints.weight_count
                 and list(a.terms) == list(b.terms)
                 and all(np.array_equal(a.terms[k], b.terms[k]) for k in a.terms))
         x = admissible(state.velocities, a.u, scenario.dt, lim, compiled=False)
@@ -309,7 +310,9 @@ def _outputs_equal(a, b) -> bool:
 
     return (set(vars(a)) == set(vars(b)) and list(a.terms) == list(b.terms)
             and all(eq(a.terms[k], b.terms[k]) for k in a.terms)
-            and all(eq(getattr(a, f), getattr(b, f)) for f in vars(a) if f != "terms"))
+            and all(eq(getattr(a, f), getattr(b, f)) for f in vars(a) if f not in ("terms", "hints"))
+            and set(vars(a.hints)) == set(vars(b.hints))
+            and all(eq(getattr(a.hints, f), getattr(b.hints, f)) for f in vars(a.hints)))
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
@@ -336,7 +339,7 @@ def test_small_swarm_fused_step_with_non_finite_states(bad, where):
             a, b = fast(st, 0.01 * k), ref(st, 0.01 * k)
         assert _outputs_equal(a, b), f"step {k}"
         if k < 2:
-            assert len(a.obstacle_i) and len(a.pair_i)
+            assert len(a.hints.obstacle_i) and len(a.hints.pair_i)
     assert len(calls) == 7  # every call after the lists' first (building) one
 
 
@@ -655,10 +658,14 @@ def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
 
     monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
     pushed = simulate(sc, controller=Pushed.from_scenario(sc))
-    assert ran and not any(ran)
+    assert not ran  # never the fused step
     ran.clear()
-    plain = simulate(sc, controller=PaperProtocol.from_scenario(sc))
-    assert sum(ran) >= len(ran) - 1  # the plain protocol takes the compiled step
+    plain = simulate(sc)
+    assert sum(ran) >= len(ran) - 1  # the scenario's own paper law takes the compiled step
+    ran.clear()
+    given = simulate(sc, controller=PaperProtocol.from_scenario(sc))
+    assert not ran  # a controller handed in is flown by the contract's plain step
+    np.testing.assert_array_equal(given.positions, plain.positions)
     assert not np.array_equal(pushed.positions, plain.positions)
     ref = simulate(sc, controller=Pushed.from_scenario(sc), stage_times={})  # the parts
     np.testing.assert_array_equal(ref.positions, pushed.positions)
@@ -756,26 +763,6 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
     want = simulate(sc, controller=Late.from_scenario(sc), chunk_steps=0)
     np.testing.assert_array_equal(got.positions, want.positions)
     assert got.summary["steps"] == want.summary["steps"]
-
-
-def test_a_subclass_with_the_two_argument_step_kernel_args_still_runs():
-    # step_kernel_args(state, t) as it was before its lists argument: the compiled step
-    # runs through it where the lists hold every pair, the loop's parts elsewhere
-    from testbed.bench import bench_scenario_dict
-    from testbed.control.paper import PaperProtocol
-
-    class Counted(PaperProtocol):
-        def step_kernel_args(self, state, t):
-            self.asked = getattr(self, "asked", 0) + 1
-            return super().step_kernel_args(state, t)
-
-    for n in (9, 40):  # complete lists, then incomplete ones
-        sc = parse_scenario(bench_scenario_dict(n, 60))
-        ctrl = Counted.from_scenario(sc)
-        got = simulate(sc, controller=ctrl, chunk_steps=0)
-        want = simulate(sc, compiled=False)
-        assert got.summary["completed"] and ctrl.asked >= sc.n_steps
-        np.testing.assert_array_equal(got.positions, want.positions)
 
 
 def test_chunks_keep_the_recorders_flush_size(tmp_path):

@@ -258,29 +258,31 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
         for name in TERMS:
             bits_equal(out.terms[name] + 0.0, want["terms"][name] + 0.0, name)
         bits_equal(out.u, want["u"], "u")
-        for key in ("weight_on", "d0", "pair_i", "pair_j", "pair_d", "escaping", "obstacle_i",
-                    "obstacle_surf", "speeds"):
+        for key in ("weight_on", "d0", "escaping"):
             bits_equal(getattr(out, key), want[key], key)
+        for key in ("pair_i", "pair_j", "pair_d", "obstacle_i", "obstacle_surf", "speeds"):
+            bits_equal(getattr(out.hints, key), want[key], key)
         assert out.energy == want["energy"] or (math.isnan(out.energy) and math.isnan(want["energy"]))
-        assert out.obstacle_horizon == want["obstacle_horizon"]
+        assert out.hints.obstacle_horizon == want["obstacle_horizon"]
         assert set(vars(out)) == {f.name for f in dataclasses.fields(out)}  # every field set
-        assert out.weight_count == int(want["weight_on"].sum())
+        assert set(vars(out.hints)) == {f.name for f in dataclasses.fields(out.hints)}
+        assert out.hints.weight_count == int(want["weight_on"].sum())
         seen_obstacles += int(len(want["obstacle_i"]) > 0)
         seen_pairs += int(len(want["pair_i"]) > 0)
-        assert (out.speed_min, out.speed_max) == (float(want["speeds"].min()), float(want["speeds"].max()))
-        if out.min_pair_distance is not None:
-            assert out.min_pair_distance == min_separation(x)
+        assert (out.hints.speed_min, out.hints.speed_max) == (float(want["speeds"].min()), float(want["speeds"].max()))
+        if out.hints.min_pair_distance is not None:
+            assert out.hints.min_pair_distance == min_separation(x)
             seen_min_pair += 1
-        if out.all_obstacle_surf is not None and len(out.all_obstacle_surf):
+        if out.hints.all_obstacle_surf is not None and len(out.hints.all_obstacle_surf):
             # the evaluated pairs hold every pair with surf <= obstacle_room ...
             rel = x[:, None, :] - centers[None, :, :]
             surf_all = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[None, :]
-            listed = set(zip(out.all_obstacle_i.tolist(), out.all_obstacle_surf.tolist()))
-            for i, kk in zip(*np.nonzero(surf_all <= out.obstacle_room)):
+            listed = set(zip(out.hints.all_obstacle_i.tolist(), out.hints.all_obstacle_surf.tolist()))
+            for i, kk in zip(*np.nonzero(surf_all <= out.hints.obstacle_room)):
                 assert (int(i), float(surf_all[i, kk])) in listed
             # ... so their smallest clearance is the smallest of all when within that
-            best = float((out.all_obstacle_surf - 0.5).min())
-            if best <= out.obstacle_room - 0.5:
+            best = float((out.hints.all_obstacle_surf - 0.5).min())
+            if best <= out.hints.obstacle_room - 0.5:
                 assert best == min_clearance(x, np.full(n, 0.5), centers, radii)
                 seen_room += 1
         # move: mostly together, some UAVs jump, sometimes far (lists rebuild)
@@ -680,8 +682,8 @@ def test_control_law_with_arrays_reused_in_place_by_the_caller():
         out = fast(SwarmState(x, v), 0.0)
         want = ref_control(plain, SwarmState(x, v), 0.0)
         bits_equal(out.u, want["u"], "u")
-        bits_equal(out.pair_i, want["pair_i"], "pairs")
-        bits_equal(out.obstacle_i, want["obstacle_i"], "obstacles")
+        bits_equal(out.hints.pair_i, want["pair_i"], "pairs")
+        bits_equal(out.hints.obstacle_i, want["obstacle_i"], "obstacles")
         x += rng.normal(0, 4.0, (n, 2))  # in place, far
 
 

@@ -376,7 +376,7 @@ def test_pair_force_exactly_zero_at_and_beyond_d_safe():
     params = ProtocolParams(d_safe=d_safe, k_collision=k)
     ctrl = make_protocol(np.zeros((3, 2)), params)
     out = ctrl(state([[0.0, 0.0], [10.0, 0.0], [0.0, 10.5]]), 0.0)
-    assert list(zip(out.pair_i.tolist(), out.pair_j.tolist())) == [(0, 1)]
+    assert list(zip(out.hints.pair_i.tolist(), out.hints.pair_j.tolist())) == [(0, 1)]
     assert np.all(out.terms["collision"] == 0.0)
 
 
@@ -403,7 +403,7 @@ def test_collision_term_sums_to_zero(gradients, right_hand_rule):
         params = ProtocolParams(gradients=gradients, right_hand_rule=right_hand_rule, kappa=0.7)
         out = make_protocol(np.zeros((N, 2)), params)(state(x, v), 0.0)
         coll = out.terms["collision"]
-        assert len(out.pair_i) > 0
+        assert len(out.hints.pair_i) > 0
         total = np.abs(coll).sum()
         assert total > 0
         assert np.all(np.abs(coll.sum(axis=0)) <= 1e-9 * total), coll.sum(axis=0)
@@ -470,7 +470,7 @@ def assert_matches_reference(out, want, N):
                                atol=1e-12 * (1.0 + np.abs(exp_u).max(initial=0.0)), err_msg="u")
     assert out.weight_on.tolist() == want["weight_on"]
     np.testing.assert_allclose(out.d0, want["d0"], rtol=1e-14)
-    assert list(zip(out.pair_i.tolist(), out.pair_j.tolist())) == want["pairs"]
+    assert list(zip(out.hints.pair_i.tolist(), out.hints.pair_j.tolist())) == want["pairs"]
     assert out.energy == pytest.approx(want["energy"], rel=1e-10, abs=1e-12)
 
 
@@ -494,7 +494,7 @@ def test_protocol_equals_double_loop_reference(N, case):
     assert_matches_reference(out, want, N)
     if N >= 7:  # the random case really exercises the obstacle and pair terms
         assert np.any(np.abs(out.terms["repulsion"]) > 0)
-        assert len(out.pair_i) > 0
+        assert len(out.hints.pair_i) > 0
 
 
 class _CountingTree(neighbours.cKDTree):
@@ -539,9 +539,9 @@ def test_kdtree_path_equals_brute_force_and_reference(monkeypatch, gradients, co
     brute_out = run()
     assert _CountingTree.calls == 1  # only the obstacle index built in the constructor
 
-    assert len(tree_out.pair_i) > 50
-    np.testing.assert_array_equal(tree_out.pair_i, brute_out.pair_i)
-    np.testing.assert_array_equal(tree_out.pair_j, brute_out.pair_j)
+    assert len(tree_out.hints.pair_i) > 50
+    np.testing.assert_array_equal(tree_out.hints.pair_i, brute_out.hints.pair_i)
+    np.testing.assert_array_equal(tree_out.hints.pair_j, brute_out.hints.pair_j)
     np.testing.assert_array_equal(tree_out.weight_on, brute_out.weight_on)
     for name in tree_out.terms:
         np.testing.assert_allclose(tree_out.terms[name], brute_out.terms[name], rtol=1e-12,
@@ -626,7 +626,7 @@ def test_energy_rate_along_the_flow(N, v0):
     ctrl = make_protocol(offsets, params, target=target, centers=centers, radii=radii,
                          edges=edges)
     out = ctrl(state(x, v), 0.0)
-    assert np.any(out.terms["repulsion"] != 0) and len(out.pair_i) > 0
+    assert np.any(out.terms["repulsion"] != 0) and len(out.hints.pair_i) > 0
     h = 1e-7
     plus = ctrl(state(x + h * v, v + h * out.u), 0.0).energy
     minus = ctrl(state(x - h * v, v - h * out.u), 0.0).energy
@@ -657,7 +657,7 @@ def test_energy_never_increases_with_v0_zero():
     for _ in range(400):
         out = ctrl(state(x, v), 0.0)
         energies.append(out.energy)
-        pairs_seen += len(out.pair_i)
+        pairs_seen += len(out.hints.pair_i)
         rep_seen += int(np.any(out.terms["repulsion"] != 0))
         k1x, k1v = f(x, v)
         k2x, k2v = f(x + 0.5 * dt * k1x, v + 0.5 * dt * k1v)

@@ -1,23 +1,62 @@
-"""Control laws as pure functions of arrays (no pymunk, no rerun).
+"""Control laws as pure functions of arrays (no pymunk, no rerun), and the names that pick them.
 
-A controller is any callable ``ctrl(state: SwarmState, t: float) -> ControlOutput``;
-:class:`PaperProtocol` is the paper's combined protocol. Baselines added later follow the
-same interface, and :func:`make_controller` picks one by name.
+The contract is in :mod:`testbed.control.base`: a controller is ``factory(scenario,
+**params)`` called as ``controller(state, t) -> (N, 2) array | ControlOutput``; a safety
+filter is ``filter_factory(scenario, **params)`` called as ``filter(state, t, u_nominal)``.
+:data:`CONTROLLERS` and :data:`FILTERS` map the bundled names to their factories; any other
+name is ``"package.module:factory"``.
 """
 
-from .paper import ControlOutput, PaperProtocol, influence_distance, placement_bound
+from __future__ import annotations
 
-CONTROLLERS = {"paper": PaperProtocol}
+import dataclasses
+import inspect
+
+from .base import ChoiceError, ControlOutput, MetricHints, as_output, check_params, resolve
+from ..scenario import ProtocolParams
+from .paper import PaperProtocol, influence_distance, placement_bound
 
 
-def make_controller(scenario, name: str = "paper", compiled: bool | None = None):
-    """A fresh controller for one run of ``scenario`` (controllers may hold per-run state).
-    compiled: use the compiled step where the controller has one (None: if numba is
-    installed; the results are the same bit for bit)."""
-    return CONTROLLERS[name].from_scenario(scenario, compiled=compiled)
+def paper(scenario, **protocol):
+    """The paper's combined protocol, eqs. (15)-(17), with the gains of ``[protocol]``;
+    keyword arguments override them (e.g. ``gradients = "printed"`` flies the paper's law as
+    printed)."""
+    sc = scenario
+    if protocol:
+        sc = dataclasses.replace(scenario, protocol=dataclasses.replace(scenario.protocol,
+                                                                        **protocol))
+    return PaperProtocol.from_scenario(sc)
+
+
+paper.__signature__ = inspect.Signature(
+    [inspect.Parameter("scenario", inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    + [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=None)
+       for f in dataclasses.fields(ProtocolParams)])
+
+CONTROLLERS = {"paper": paper}
+FILTERS = {"none": None}
+
+
+def make_controller(scenario, compiled: bool | None = None):
+    """A fresh controller for one run of ``scenario`` (controllers may hold per-run state),
+    as its ``[controller]`` table names it. compiled: for the paper's law, use its compiled
+    forms (None: if numba is installed; the results are the same bit for bit)."""
+    spec = scenario.controller
+    if spec.name == "paper" and not spec.params:
+        return PaperProtocol.from_scenario(scenario, compiled=compiled)
+    factory = resolve(spec.name, CONTROLLERS, "controller.name")
+    return factory(scenario, **spec.params)
+
+
+def make_filter(scenario):
+    """A fresh safety filter for one run of ``scenario``, or None for ``filter = "none"``."""
+    spec = scenario.controller
+    factory = resolve(spec.filter, FILTERS, "controller.filter")
+    return None if factory is None else factory(scenario, **spec.filter_params)
 
 
 __all__ = [
-    "CONTROLLERS", "ControlOutput", "PaperProtocol", "influence_distance",
-    "make_controller", "placement_bound",
+    "CONTROLLERS", "ChoiceError", "ControlOutput", "FILTERS", "MetricHints", "PaperProtocol",
+    "as_output", "check_params", "influence_distance", "make_controller", "make_filter",
+    "paper", "placement_bound", "resolve",
 ]

@@ -19,11 +19,11 @@ rule's timers, so one instance belongs to one run.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..state import SwarmState, built
+from .base import ControlOutput, MetricHints
 from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array
 from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
@@ -33,57 +33,8 @@ from .. import compiled as _compiled
 _NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precomputed product
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
-
-
-@dataclass(frozen=True)
-class ControlOutput:
-    """What a controller returns for one control step.
-
-    u: (N, 2) desired acceleration [m/s^2]. terms: name -> (N, 2) contribution (u is their
-    sum). weight_on: (N,) bool, obstacle weight on (Remark 2). d0: (N,) influence distance
-    eq. (7) before the clamp [m]. edges: (E, 2) links in force. pair_i, pair_j: UAV pairs
-    within d_safe (i < j). pair_d: their distances [m]. energy: V of eq. (20), corrected.
-    escaping: (N,) bool, escape rule active. obstacle_i, obstacle_surf: UAV index and
-    surface distance |xi - c| - R [m] of every UAV-obstacle pair within the UAV's reach;
-    the list is complete below ``obstacle_horizon`` [m], as pair_d is below
-    ``pair_horizon`` (= d_safe). Metrics use them to avoid a second search. speeds: the
-    state's |zeta_i| (with its extremes speed_min, speed_max) and weight_count:
-    weight_on.sum(), when the controller has them (limits and metrics reuse them; None:
-    they compute their own). min_pair_distance: the smallest distance of all UAV pairs,
-    when the controller's list shows it (all pairs evaluated, or none within d_safe and the
-    candidates' smallest within the list's proven radius); all_obstacle_i,
-    all_obstacle_surf: the UAV-obstacle pairs the controller evaluated, which hold every
-    pair with a surface distance <= obstacle_room (inf: every pair); all computed as the
-    metrics' brute force does. obstacle_clearance, all_obstacle_clearance: the smallest
-    surface clearance obstacle_surf - r_i over obstacle_i's pairs and over
-    all_obstacle_i's (nan if any is nan, as numpy's minimum), when a compiled step
-    computed them (None: the metrics do).
-    """
-
-    u: np.ndarray
-    terms: dict[str, np.ndarray]
-    weight_on: np.ndarray
-    d0: np.ndarray
-    edges: np.ndarray
-    pair_i: np.ndarray
-    pair_j: np.ndarray
-    pair_d: np.ndarray
-    energy: float
-    escaping: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    obstacle_i: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
-    obstacle_surf: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    obstacle_horizon: float = 0.0
-    pair_horizon: float = 0.0
-    speeds: np.ndarray | None = None  # (N,) |zeta_i| of the state [m/s], when computed
-    weight_count: int | None = None  # weight_on.sum(), when computed
-    speed_min: float | None = None  # speeds.min(), speeds.max(), when computed
-    speed_max: float | None = None
-    min_pair_distance: float | None = None  # smallest distance of all UAV pairs, when known
-    all_obstacle_i: np.ndarray | None = None  # every UAV-obstacle pair's UAV and surface
-    all_obstacle_surf: np.ndarray | None = None  # distance |xi - c| - R, when known
-    obstacle_room: float = math.inf  # all_obstacle_*: every pair with surf <= this
-    obstacle_clearance: float | None = None  # min(obstacle_surf - r_i), when computed
-    all_obstacle_clearance: float | None = None  # min(all_obstacle_surf - r_i), when computed
+# the ControlOutput's own fields (the rest of a step's values are MetricHints)
+_MEANING = ("u", "terms", "weight_on", "d0", "edges", "energy", "escaping")
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:
@@ -459,13 +410,14 @@ class PaperProtocol:
         """The step's ControlOutput: ``values`` and what the neighbour lists know."""
         d2 = self._uav_pairs.min_d2
         obst = self._obstacle_pairs
-        return built(
-            ControlOutput,
+        meaning = {k: values.pop(k) for k in _MEANING}
+        return built(ControlOutput, **meaning, hints=built(
+            MetricHints,
             **values, pair_horizon=self.p.d_safe,
             min_pair_distance=None if d2 is None else math.sqrt(d2),
             all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
             obstacle_clearance=None, all_obstacle_clearance=None,
-        )
+        ))
 
     def _compiled_call(self, x, v, edges, d0, speeds, s_min, s_max, r_lo, oi, surf, orel, odist,
                        motion, v0) -> ControlOutput:
@@ -587,15 +539,16 @@ class PaperProtocol:
         d2 = pairs.min_d2
         return built(
             ControlOutput, u=f2[5], terms=self.step_terms(f2, ko, kp),
-            weight_on=b2[0] if ko else self._no_weight, d0=d0, edges=edges,
-            pair_i=pi, pair_j=pj, pair_d=pd, energy=energy,
-            escaping=self._not_escaping, obstacle_i=oi, obstacle_surf=osurf,
-            obstacle_horizon=self._reach_at(s_min) if n else math.inf,
-            pair_horizon=p.d_safe, speeds=speeds, weight_count=int(count),
-            speed_min=s_min, speed_max=s_max,
-            min_pair_distance=None if d2 is None else math.sqrt(d2),
-            all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
-            obstacle_clearance=clearances[0], all_obstacle_clearance=clearances[1])
+            weight_on=b2[0] if ko else self._no_weight, d0=d0, edges=edges, energy=energy,
+            escaping=self._not_escaping, hints=built(
+                MetricHints, pair_i=pi, pair_j=pj, pair_d=pd, obstacle_i=oi,
+                obstacle_surf=osurf, obstacle_horizon=self._reach_at(s_min) if n else math.inf,
+                pair_horizon=p.d_safe, speeds=speeds, weight_count=int(count),
+                speed_min=s_min, speed_max=s_max,
+                min_pair_distance=None if d2 is None else math.sqrt(d2),
+                all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf,
+                obstacle_room=obst.room, obstacle_clearance=clearances[0],
+                all_obstacle_clearance=clearances[1]))
 
     def step_terms(self, f2, ko: int = 1, kp: int = 1) -> dict[str, np.ndarray]:
         """The ControlOutput's terms from a fused kernel's (8, n, 2) block ``f2``, the
