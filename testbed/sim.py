@@ -51,6 +51,11 @@ class RunInterrupted(Exception):
         self.signum = signum
 
 
+class ControlError(Exception):
+    """A controller or safety filter raised, or returned something that is not an
+    acceleration: the run stops there and says so in its summary's ``failure``."""
+
+
 class StopRequest:
     """A stop asked for from outside (a signal handler): ``stop(signum, frame)`` only
     records the signal; the run checks it between control steps and stops cleanly there.
@@ -329,6 +334,8 @@ def simulate(
             prev = (out, adm.accel)
             if progress is not None and k % progress_every == 0:
                 progress(k, K)
+    except ControlError as exc:
+        failure = f"step {reached + 1} (t = {(reached + 1) * dt:.6g} s): {exc}"
     except (KeyboardInterrupt, RunInterrupted) as exc:
         # RunInterrupted comes between steps; a bare KeyboardInterrupt (library use with
         # Python's default SIGINT handler) can land mid-sample: keep samples 0..reached
@@ -392,13 +399,13 @@ class _PlainControl:
     def __call__(self, state, t: float) -> ControlOutput:
         clock = time.perf_counter
         t0 = clock()
-        out = as_output(self.ctrl(state, t), self.n, "the controller")
+        out = _called(self.ctrl, "the controller", self.n, state, t)
         t1 = clock()
         self.ctrl_time += t1 - t0
         self.calls += 1
         if self.filt is None:
             return out
-        f = as_output(self.filt(state, t, out.u), self.n, "the safety filter")
+        f = _called(self.filt, "the safety filter", self.n, state, t, out.u)
         self.filt_time += clock() - t1
         terms = {**out.terms, **f.terms, "filter": f.u - out.u}
         return dataclasses.replace(out, u=f.u, terms=terms)
@@ -422,6 +429,14 @@ class _PlainControl:
         if self.filt is not None:
             out["filter_time_per_step"] = self.filt_time / self.calls if self.calls else None
         return out
+
+
+def _called(fn, what: str, n: int, *args) -> ControlOutput:
+    """``fn(*args)`` as a ControlOutput; whatever it raises becomes a :class:`ControlError`."""
+    try:
+        return as_output(fn(*args), n, what)
+    except Exception as exc:  # noqa: BLE001 - a user's law may raise anything
+        raise ControlError(f"{what} raised {type(exc).__name__}: {exc}") from exc
 
 
 def _takes_columns(recorder) -> bool:
