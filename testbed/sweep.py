@@ -28,11 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .executors import Executor, LocalPool, TaskFailed, run_many
+from .sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
 from .study import RunSpec, Study, parse_seeds  # noqa: F401 - parse_seeds: the CLI's import
 
 RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, STUDY_JSON = (
     "results.jsonl", "results.parquet", "stats.json", "study.json")
-TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor")  # differ between equal runs
 ROW_FIELDS = ("run", "point", "seed", "controller", "status", "success", "failure")
 Z95 = 1.959963984540054  # the normal 97.5 % quantile
 
@@ -212,6 +212,8 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
     """The Wilson score interval of a proportion k / n (95 % by default)."""
     if n == 0:
         return None, None
+    if k == 0 or k == n:  # the interval's closed form at the ends (no round-off)
+        return (0.0, z * z / (n + z * z)) if k == 0 else (n / (n + z * z), 1.0)
     p = k / n
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d
