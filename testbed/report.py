@@ -68,6 +68,23 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
     keys = first_keys + [k for k in keys if k not in first_keys]
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     xs = _varied_keys(rows) or (["seed"] if len({r.get("seed") for r in rows}) > 1 else [])
+    numeric_grid = [k for k, v in (grid or {}).items()
+                    if len(v) > 1 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                          for x in v)]
+    for i, a in enumerate(numeric_grid):
+        for b in numeric_grid[i + 1:]:
+            for c in controllers:
+                va, vb = sorted(set(grid[a])), sorted(set(grid[b]))
+                z = [[_rate([r for r in rows if r["controller"] == c
+                             and r.get(f"grid.{a}") == x and r.get(f"grid.{b}") == y])
+                      for x in va] for y in vb]
+                fig = go.Figure(go.Heatmap(x=[str(v) for v in va], y=[str(v) for v in vb], z=z,
+                                           zmin=0, zmax=1, colorscale="Viridis",
+                                           colorbar={"title": "success"},
+                                           texttemplate="%{z:.2f}"))
+                fig.update_layout(title=f"success rate, {c}: {b} against {a}", xaxis_title=a,
+                                  yaxis_title=b, height=420, margin={"t": 60})
+                out.append((f"success {a} x {b} ({c})", fig, 1))
     for xkey in xs:
         fig = go.Figure()
         first = keys[0] if keys else None
@@ -96,23 +113,6 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
             updatemenus=[{"buttons": buttons, "x": 1.0, "xanchor": "right", "y": 1.18,
                           "yanchor": "top", "active": 0}] if buttons else [])
         out.append((f"vs {xkey}", fig, 2 * len(controllers)))
-    numeric_grid = [k for k, v in (grid or {}).items()
-                    if len(v) > 1 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                          for x in v)]
-    for i, a in enumerate(numeric_grid):
-        for b in numeric_grid[i + 1:]:
-            for c in controllers:
-                va, vb = sorted(set(grid[a])), sorted(set(grid[b]))
-                z = [[_rate([r for r in rows if r["controller"] == c
-                             and r.get(f"grid.{a}") == x and r.get(f"grid.{b}") == y])
-                      for x in va] for y in vb]
-                fig = go.Figure(go.Heatmap(x=[str(v) for v in va], y=[str(v) for v in vb], z=z,
-                                           zmin=0, zmax=1, colorscale="Viridis",
-                                           colorbar={"title": "success"},
-                                           texttemplate="%{z:.2f}"))
-                fig.update_layout(title=f"success rate, {c}: {b} against {a}", xaxis_title=a,
-                                  yaxis_title=b, height=420, margin={"t": 60})
-                out.append((f"success {a} x {b} ({c})", fig, 1))
     if history and history.get("generations"):
         gens = history["generations"]
         fig = go.Figure()
@@ -143,12 +143,12 @@ def _rate(rs):
 
 
 def _stats_table(stats: list, grid_keys: list) -> str:
-    show = ("min_separation", "min_clearance", "goal_time", "formation_error_final",
-            "contacts.uav_uav", "contacts.uav_obstacle")
+    show = ("min_separation", "min_clearance", "goal_time", "contacts.uav_uav",
+            "contacts.uav_obstacle")
     shown = [k for k in show if any(k in e["keys"] for e in stats)]
     head = "".join(f"<th>{html.escape(h)}</th>" for h in
                    [*grid_keys, "controller", "runs", "failed", "success [95% Wilson]",
-                    *[f"{k}: mean [95% CI], median" for k in shown]])
+                    *[f"{k}: mean ±95% (median)" for k in shown]])
     body = []
     for e in stats:
         s = e["success"]
@@ -157,9 +157,9 @@ def _stats_table(stats: list, grid_keys: list) -> str:
                   f"{s['rate']:.2f} [{_f(s['lo'], 2)}, {_f(s['hi'], 2)}]"]
         for k in shown:
             v = e["keys"].get(k)
+            half = None if v is None or v["ci95"][1] is None else v["ci95"][1] - v["mean"]
             cells.append("-" if v is None else
-                         f"{_f(v['mean'])} [{_f(v['ci95'][0])}, {_f(v['ci95'][1])}], "
-                         f"{_f(v['median'])}")
+                         f"{_f(v['mean'])} ±{_f(half, 2)} ({_f(v['median'])})")
         body.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
@@ -239,7 +239,8 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
                      + html.escape((folder / "worst.toml").read_text()) + "</pre>")
     figs = figures(rows, study.get("grid"), history) if rows or history else []
     if figs:
-        parts.append("<h2>Plots</h2><p>Each plot's menu (top right) picks the summary key.</p>")
+        parts.append("<h2>Plots</h2><p>Success rates over the grid, then a summary key "
+                     "against each varied key: the menu (top right) picks the key.</p>")
     for i, (label, fig, n_traces) in enumerate(figs):
         div = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"plot{i}",
                           config=_PLOT_CONFIG)

@@ -299,6 +299,13 @@ def load_scenario(
     ``overrides`` are ``--set`` strings ``"dotted.key=VALUE"`` (VALUE in TOML syntax, else a
     plain string), applied before validation.
     """
+    data = read_toml(path, "scenario")
+    return parse_scenario(data, source=str(path), overrides=overrides, limits=limits)
+
+
+def read_toml(path: str | Path, what: str = "scenario") -> dict:
+    """A TOML file's table; :class:`ScenarioError` (one problem) for a file that cannot be
+    read or is not TOML text. what: the kind of file, for the messages."""
     name = str(path)
 
     def fail(message: str) -> ScenarioError:
@@ -307,7 +314,7 @@ def load_scenario(
     p = Path(path)
     try:
         if p.is_dir():
-            raise fail("is a directory, not a scenario file")
+            raise fail(f"is a directory, not a {what} file")
         raw = p.read_bytes()
     except FileNotFoundError:
         raise fail("no such file") from None
@@ -326,12 +333,11 @@ def load_scenario(
             f"not UTF-8 text: invalid byte 0x{raw[e.start]:02x} at offset {e.start} (line {line})"
         ) from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise fail(_syntax_message(str(e), text)) from None
     except RecursionError:
         raise fail("TOML syntax error: nesting too deep") from None
-    return parse_scenario(data, source=name, overrides=overrides, limits=limits)
 
 
 def _syntax_message(message: str, text: str) -> str:

@@ -23,7 +23,6 @@ import itertools
 import json
 import math
 import numbers
-import tomllib
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,38 +328,9 @@ def load_study(path: str | Path, resolve=None, limits: Limits = Limits(),
     resolve: maps the ``scenario`` string to a path (the CLI's bundled-name lookup); a
     relative path is taken from the study file's folder first.
     """
-    name = str(path)
-    data = _read_toml(Path(path), name)
-    return parse_study(data, source=name, resolve=resolve, limits=limits, max_runs=max_runs,
+    data = _sc.read_toml(path, "study")
+    return parse_study(data, source=str(path), resolve=resolve, limits=limits, max_runs=max_runs,
                        folder=Path(path).parent)
-
-
-def _read_toml(p: Path, name: str) -> dict:
-    def fail(message: str) -> ScenarioError:
-        return ScenarioError(name, [Problem(FILE, message)])
-
-    try:
-        if p.is_dir():
-            raise fail("is a directory, not a study file")
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise fail("no such file") from None
-    except OSError as e:
-        raise fail(f"cannot read: {e.strerror or e}") from None
-    if not raw.strip():
-        raise fail("file is empty")
-    if b"\0" in raw:
-        raise fail("binary file (NUL byte), not TOML text")
-    try:
-        text = raw.decode("utf-8").removeprefix("\ufeff")
-    except UnicodeDecodeError as e:
-        raise fail(f"not UTF-8 text: invalid byte at offset {e.start}") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise fail(_sc._syntax_message(str(e), text)) from None
-    except RecursionError:
-        raise fail("TOML syntax error: nesting too deep") from None
 
 
 def _flat(table: dict, leaf, prefix: str = "") -> dict:
