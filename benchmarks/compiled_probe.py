@@ -1,4 +1,4 @@
-"""What the compiled form of eq. (14) buys, per call (testbed.compiled, numba).
+"""What the compiled form of eq. (14) buys, per call (testbed.fast.kernels, numba).
 
 It times ``testbed.limits.admissible`` in its numpy form and the compiled kernel that
 replaces it when numba is installed, per call and in one process:
@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from testbed import compiled
+from testbed.fast import kernels as compiled
 from testbed.limits import DynamicLimits, _tan_inside, admissible
 
 if not compiled.available():  # pragma: no cover - the probe's one requirement

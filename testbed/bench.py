@@ -135,7 +135,7 @@ def machine() -> str:
     installed distributions, so this module imports neither pymunk nor rerun."""
     from importlib.metadata import version
 
-    from . import compiled
+    from .fast import kernels as compiled
 
     kernels = (f"numba {compiled.version()} (compiled step)" if compiled.available()
                else "no numba (numpy step)")
@@ -203,7 +203,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
     for f in Path(tmp).glob("*.rrd"):
         f.unlink()
     os.rmdir(tmp)
-    from . import compiled
+    from .fast import kernels as compiled
 
     return {"machine": machine(), "compiled": compiled.available(), "results": results}
 
@@ -211,7 +211,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
 # where the time goes: cProfile's own time grouped by the part of the step it belongs to
 # (matched on the function's file, first match wins)
 PROFILE_GROUPS = (
-    ("compiled kernels", ("testbed/compiled.py",)),
+    ("compiled kernels", ("testbed/fast/",)),
     ("protocol", ("testbed/control/",)),
     ("neighbour lists", ("testbed/spatial.py",)),
     ("limits", ("testbed/limits.py",)),

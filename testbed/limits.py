@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import compiled as _compiled
+from .fast import kernels as _compiled
 from .arrays import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
 from .state import built
 
@@ -180,7 +180,7 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     arrays where each element is the same product, quotient or sum; the ``where`` guards
     are skipped when no row needs them (their result is then the unguarded value).
 
-    ``compiled``: the compiled form (``testbed.compiled``, the same bits) when numba is
+    ``compiled``: the compiled form (``testbed.fast.kernels``, the same bits) when numba is
     installed (None), always (True) or never (False).
     """
     if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):

@@ -20,7 +20,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import compiled as _compiled
+from .fast import kernels as _compiled
 from .arrays import amax, amin, row_norms2, rows, sub_row
 from .spatial import ObstacleIndex, _triu, uav_pairs
 
@@ -337,7 +337,7 @@ class MetricsTracker:
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self._target_xy = None if self.target is None else tuple(map(float, self.target))
         self.keep_series = keep_series
-        # the formation centre and errors in one compiled pass (testbed.compiled)
+        # the formation centre and errors in one compiled pass (testbed.fast.kernels)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
         self._spread_out = np.empty(4)
         self._observe_rows = self._observe_cfg = None  # observe_rows' kernel, its constants
@@ -556,7 +556,7 @@ class MetricsTracker:
         """Record samples whose values were computed elsewhere (``sim``'s compiled chunk of
         control steps): ``rows`` (m, len(SERIES)), one sample per row in SERIES order, the
         values :meth:`observe` would take for them. The running values go through the
-        compiled :func:`testbed.compiled._observe_rows`, the same operations as
+        compiled :func:`testbed.fast.kernels._observe_rows`, the same operations as
         :meth:`observe` (numba needed). :meth:`rows_state` then :meth:`take_rows`."""
         if len(rows):
             self.take_rows(rows, self.rows_state(rows))

@@ -157,8 +157,8 @@ class ControllerSpec:
 
     @property
     def is_paper(self) -> bool:
-        """The paper's own law, unfiltered, with its parameters from [protocol] only."""
-        return self.name == "paper" and self.filter == "none" and not self.params
+        """The paper's own law, unfiltered."""
+        return self.name == "paper" and self.filter == "none"
 
 
 @dataclass(frozen=True)

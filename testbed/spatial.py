@@ -1,7 +1,7 @@
 """Neighbour search: which UAV pairs and UAV-obstacle pairs are within a reach.
 
 Numpy/scipy, shared by the protocol, the world's audit and the metrics; the lists use the
-compiled forms of ``testbed.compiled`` when numba is installed.
+compiled forms of ``testbed.fast.kernels`` when numba is installed.
 
 Brute force for small problems (vectorised numpy), scipy's cKDTree above a size where
 it wins, or there a compiled uniform grid (the lists' rebuilds, with numba). All return
@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import compiled as _compiled
+from .fast import kernels as _compiled
 from .arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I, amax, amin, row_norms2, rows, sub_row  # noqa: F401
 
 BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 below this: brute force
@@ -201,7 +201,7 @@ class PairList:
     def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0,
                  gap_bound: bool = False, compiled: bool | None = None):
         self.cutoff = cutoff
-        # the candidates' evaluation compiled (testbed.compiled; the same values)
+        # the candidates' evaluation compiled (testbed.fast.kernels; the same values)
         self._eval = _compiled.pair_eval_kernel() if _compiled.use(compiled) else None
         self.skin = float(skin)
         self.gap_bound = gap_bound

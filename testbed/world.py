@@ -13,7 +13,7 @@ obstacles, closest approach of two linearly moving points for UAV pairs): a touc
 engine's discrete step did not report becomes a ledger entry with ``source = "swept"``.
 
 The substeps are the same C calls (the batch force write, cpSpaceStep) from a compiled loop
-when numba is there (``testbed.compiled.substeps_kernel``), else from Python; the loop
+when numba is there (``testbed.fast.kernels.substeps_kernel``), else from Python; the loop
 hands over to Python at the first substep with a callback record.
 
 Chipmunk moves bodies with their old velocity first and then applies forces, so within a
@@ -29,7 +29,7 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
-from . import compiled as _compiled
+from .fast import kernels as _compiled
 from .arrays import row_norms2
 from .spatial import ObstacleIndex, ObstaclePairList, PairList
 from .state import ContactEvent, SwarmState, built
@@ -71,7 +71,7 @@ class World:
         compiled: bool | None = None,
     ):
         self.n = len(positions)
-        # compiled array passes (testbed.compiled; the same bits): the closed-form path,
+        # compiled array passes (testbed.fast.kernels; the same bits): the closed-form path,
         # the audit's travel, the split of the read buffer
         self._kernels = _compiled.world_kernels() if _compiled.use(compiled) else None
         self.radii = np.asarray(radii, dtype=float)
@@ -145,7 +145,7 @@ class World:
                                 np.empty((0, 3)), np.empty(4, dtype=np.int64), np.empty(2))
         # [substep running, a callback ran]: written by the substep loop and the callbacks
         self._flag = np.zeros(2, dtype=np.int64)
-        # the substep loop compiled (testbed.compiled): the same C calls without the
+        # the substep loop compiled (testbed.fast.kernels): the same C calls without the
         # interpreter between them (None: the Python loop)
         self._engine = None
         if self._kernels is not None:
@@ -684,7 +684,7 @@ def _space_stepper(space: pymunk.Space):
 
 def _engine_calls(space: pymunk.Space, force_buf: pb.Buffer):
     """(addresses, the force buffer's count, the record they point to) for
-    :func:`testbed.compiled._substeps_step`: the space, cpSpaceEachBody, pymunk's batched
+    :func:`testbed.fast.kernels._substeps_step`: the space, cpSpaceEachBody, pymunk's batched
     force setter, its prepared record, cpSpaceStep and the number of floats it writes, as
     int64; the count ``arr.num`` as an int32 view. The caller keeps the record (and the
     buffer) alive as long as it uses the addresses. None if pymunk's internals differ."""

@@ -75,7 +75,7 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
     groups = prof["groups"]
     assert abs(sum(groups.values()) - 1.0) < 1e-9
     # every part of the step is seen (at N = 5 eq. (14), the engine's substeps and the state
-    # read run inside the compiled step, sim._FusedStep, so they are part of "compiled
+    # read run inside the compiled step, fast.stepper.FusedStep, so they are part of "compiled
     # kernels" there; the stages time them alone)
     for part in ("protocol", "compiled kernels", "world + audit", "metrics", "recording"):
         assert groups.get(part, 0.0) > 0.0, part

@@ -1,4 +1,4 @@
-"""The compiled step (testbed.compiled) gives the numpy forms' results bit for bit.
+"""The compiled step (testbed.fast.kernels) gives the numpy forms' results bit for bit.
 
 Each law is run both ways on the same inputs, every step of whole runs, and compared with
 array_equal (not a tolerance); runs with and without the kernels must fly the same
@@ -13,10 +13,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from testbed import compiled
+from testbed.fast import kernels as compiled
 from testbed.bench import bench_scenario_dict
 from testbed.limits import DynamicLimits, admissible
 from testbed.control.paper import PaperProtocol
+from testbed.fast.paper import CompiledPaperProtocol, make_paper
 from testbed.record import RerunRecorder
 from testbed.scenario import load_scenario, parse_scenario
 from testbed.sim import simulate
@@ -60,8 +61,8 @@ def twin_run(scenario) -> dict:
     """Fly ``scenario`` with the numpy protocol and limits, evaluating the compiled forms on
     every step's same state; returns counts of what the steps exercised and any mismatch."""
     ref = PaperProtocol.from_scenario(scenario, compiled=False)
-    fast = PaperProtocol.from_scenario(scenario, compiled=True)
-    assert fast._kernel is not None and ref._kernel is None
+    fast = CompiledPaperProtocol.from_scenario(scenario, compiled=True)
+    assert fast._kernel is not None and not isinstance(ref, CompiledPaperProtocol)
     lim = DynamicLimits.from_uavs(scenario.uavs)
     seen = {"steps": 0, "obstacle_pairs": 0, "uav_pairs": 0, "mismatch": []}
 
@@ -146,17 +147,17 @@ def test_options_the_kernel_does_not_cover_use_numpy():
     for extra in ({"escape": True}, {"right_hand_rule": True}, {"detection_range": 20.0},
                   {"n": 3.0}):
         d = {**base, "protocol": {**base["protocol"], **extra}}
-        assert PaperProtocol.from_scenario(parse_scenario(d), compiled=True)._kernel is None
-    assert PaperProtocol.from_scenario(parse_scenario(base), compiled=True)._kernel is not None
-    assert PaperProtocol.from_scenario(parse_scenario(base), compiled=False)._kernel is None
+        assert CompiledPaperProtocol.from_scenario(parse_scenario(d), compiled=True)._kernel is None
+    assert CompiledPaperProtocol.from_scenario(parse_scenario(base), compiled=True)._kernel is not None
+    assert CompiledPaperProtocol.from_scenario(parse_scenario(base), compiled=False)._kernel is None
 
 
 def test_without_numba_the_numpy_forms_run(monkeypatch):
     monkeypatch.setattr(compiled, "available", lambda: False)
     sc = parse_scenario(bench_scenario_dict(9, 10))
-    assert PaperProtocol.from_scenario(sc)._kernel is None
+    assert type(make_paper(sc)) is PaperProtocol
     with pytest.raises(RuntimeError, match="numba"):
-        PaperProtocol.from_scenario(sc, compiled=True)
+        CompiledPaperProtocol.from_scenario(sc, compiled=True)
     v, u, lim = limits_inputs(9, 0)
     ref = admissible(v, u, 0.01, lim, compiled=False)
     got = admissible(v, u, 0.01, lim)  # None: numpy here
@@ -321,7 +322,7 @@ def test_small_swarm_fused_step_with_non_finite_states(bad, where):
     # complete neighbour lists: speeds, d0, the lists and the law in one kernel; a
     # non-finite state must give numpy's values too (nan-propagating extremes and reach)
     sc = load_scenario("scenarios/case2.toml")
-    fast = PaperProtocol.from_scenario(sc, compiled=True)
+    fast = CompiledPaperProtocol.from_scenario(sc, compiled=True)
     ref = PaperProtocol.from_scenario(sc, compiled=False)
     calls = []
     fused = fast._fused
@@ -463,7 +464,7 @@ def _lists_scenario(contacts: bool = False, radius: float = 2.0, speed: float | 
 
 
 # (scenario, overrides, extra fields, simulate's options): each takes another branch of
-# sim._FusedStep and World.end_step; a scenario made by a function: the lists' branches
+# fast.stepper.FusedStep and World.end_step; a scenario made by a function: the lists' branches
 FUSED_RUNS = {
     "engine contacts (hand-back mid-step)": ("case2", ["protocol.k2=0", "protocol.k4=0",
                                                        "duration=40"], {}, {}),
@@ -522,15 +523,16 @@ def _nan_named(x):
 
 @pytest.mark.parametrize("case", list(FUSED_RUNS))
 def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_path):
-    # sim._FusedStep (protocol, eq. (14), substeps, path and audit in one kernel) against
+    # fast.stepper.FusedStep (protocol, eq. (14), substeps, path and audit in one kernel) against
     # the same run through the loop's parts, compiled (stage_times turns the fusion off)
     # and numpy: every sample, series value, contact and summary value the same
+    import testbed.fast.stepper as stepper_mod
     import testbed.sim as sim_mod
 
     name, sets, extra, opts = FUSED_RUNS[case]
     sc = name(**extra) if callable(name) else _scenario_with(name, sets, **extra)
     ran, chunked, complete = [], [], []
-    call, chunk = sim_mod._FusedStep.__call__, sim_mod._FusedStep.chunk
+    call, chunk = stepper_mod.FusedStep.__call__, stepper_mod.FusedStep.chunk
 
     def counted(self, state, k, t):
         res = call(self, state, k, t)
@@ -539,8 +541,8 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
         complete.append((lists[0].complete, lists[1].complete, self.world.audits_in_kernel))
         return res
 
-    def counted_chunk(self, state, k, t, steps, mprm):
-        ch = chunk(self, state, k, t, steps, mprm)
+    def counted_chunk(self, state, k, t, steps):
+        ch = chunk(self, state, k, t, steps)
         if ch is not None:
             chunked.append(ch.done + 1)  # the steps its call ran
         return ch
@@ -552,8 +554,8 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
             super().__init__(*args, **kw)
             worlds.append(self)
 
-    monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
-    monkeypatch.setattr(sim_mod._FusedStep, "chunk", counted_chunk)
+    monkeypatch.setattr(stepper_mod.FusedStep, "__call__", counted)
+    monkeypatch.setattr(stepper_mod.FusedStep, "chunk", counted_chunk)
     monkeypatch.setattr(sim_mod, "World", World)
     fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"), **opts)
     steps = fused.summary["steps"]
@@ -640,7 +642,7 @@ def test_pack_arrays_takes_only_the_arguments_types():
 def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
     # the compiled step is the base protocol's law: a subclass that changes __call__ must
     # get its own law on every step, not the fused kernel's
-    import testbed.sim as sim_mod
+    import testbed.fast.stepper as stepper_mod
 
     class Pushed(PaperProtocol):
         def __call__(self, state, t):
@@ -649,14 +651,14 @@ def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
 
     sc = load_scenario("scenarios/case2.toml", ["duration=5"])
     ran = []  # per control step: whether the compiled step ran it
-    call = sim_mod._FusedStep.__call__
+    call = stepper_mod.FusedStep.__call__
 
     def counted(self, *args):
         res = call(self, *args)
         ran.append(res is not None)
         return res
 
-    monkeypatch.setattr(sim_mod._FusedStep, "__call__", counted)
+    monkeypatch.setattr(stepper_mod.FusedStep, "__call__", counted)
     pushed = simulate(sc, controller=Pushed.from_scenario(sc))
     assert not ran  # never the fused step
     ran.clear()
@@ -733,8 +735,8 @@ def test_a_recorder_without_log_steps_gets_every_frame():
 
 def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path):
     # a recorder subclass that overrides only log_step gets every frame through it, and a
-    # protocol subclass with its own edges_at has it asked on every step: no chunks then
-    import testbed.sim as sim_mod
+    # protocol subclass with its own edges_at has it asked on every step
+    import testbed.fast.stepper as stepper_mod
     from testbed.control.paper import PaperProtocol
 
     class Frames(RerunRecorder):
@@ -746,7 +748,7 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
     rec = Frames(tmp_path / "a.rrd")
     simulate(sc, rec)
     assert rec.ks == list(range(sc.n_steps + 1))
-    assert not sim_mod._takes_columns(rec) and sim_mod._takes_columns(
+    assert not stepper_mod.takes_columns(rec) and stepper_mod.takes_columns(
         RerunRecorder(tmp_path / "b.rrd"))
 
     asked = []
@@ -756,8 +758,7 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
             asked.append(t)
             return self.schedule[0][1] if t < 5.0 else self.schedule[0][1][:4]
 
-    ctrl = Late.from_scenario(sc)
-    assert ctrl.steady_steps(10, sc.dt, 100) == 0
+    ctrl = Late.from_scenario(sc)  # handed in: flown by the plain step, its own law
     got = simulate(sc, controller=ctrl)
     assert len(asked) >= sc.n_steps
     want = simulate(sc, controller=Late.from_scenario(sc), chunk_steps=0)

@@ -15,12 +15,14 @@ import math
 import numpy as np
 import pytest
 
-from testbed import arrays, compiled
+from testbed import arrays
+from testbed.fast import kernels as compiled
 from testbed.limits import DynamicLimits, admissible
 from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, goal_distance, min_clearance, min_separation,
                              velocity_error)
 from testbed.control import PaperProtocol, influence_distance
+from testbed.fast.paper import CompiledPaperProtocol
 from testbed.control import potentials as pot
 from testbed.control.consensus import LaplacianOperator
 from testbed.control.paper import TERMS
@@ -243,12 +245,12 @@ def test_control_law_equals_the_plain_form_along_a_run(n, case):
     params = ProtocolParams(**opt)
     topo = Topology(edges=tuple(ring), switches=())
 
-    def make():
-        return PaperProtocol(offsets=offsets, params=params, target=target,
-                             obstacle_centers=centers, obstacle_radii=radii, topology=topo,
-                             leader=leader, dt=0.05)
+    def make(cls=PaperProtocol):
+        return cls(offsets=offsets, params=params, target=target,
+                   obstacle_centers=centers, obstacle_radii=radii, topology=topo,
+                   leader=leader, dt=0.05)
 
-    fast, plain = make(), make()
+    fast, plain = make(CompiledPaperProtocol), make()
     drift = rng.normal(0.0, 1.0, (n, 2))
     seen_obstacles = seen_pairs = seen_min_pair = seen_room = 0
     for k in range(25):
@@ -304,7 +306,7 @@ def test_control_law_handles_signed_zeros_and_coincident_uavs():
     x = np.array([[1.0, -0.0], [1.0, -0.0], [4.0, 2.0]])
     v = np.array([[0.0, -0.0], [-0.0, 0.0], [0.0, 0.0]])
     for target in (None, (1.0, -0.0)):
-        a = PaperProtocol(offsets=offsets, params=params, target=target, topology=topo)
+        a = CompiledPaperProtocol(offsets=offsets, params=params, target=target, topology=topo)
         b = PaperProtocol(offsets=offsets, params=params, target=target, topology=topo)
         st = SwarmState(x, v)
         out, want = a(st, 0.0), ref_control(b, st, 0.0)
@@ -648,11 +650,11 @@ def test_control_law_with_the_escape_rule_active_equals_the_plain_form():
     params = ProtocolParams(escape=True, right_hand_rule=True, kv=4.0)
     topo = Topology(edges=((0, 1), (1, 2)), switches=())
 
-    def make():
-        return PaperProtocol(offsets=offsets, params=params, target=(80.0, 0.0),
-                             obstacle_centers=centers, obstacle_radii=radii, topology=topo)
+    def make(cls=PaperProtocol):
+        return cls(offsets=offsets, params=params, target=(80.0, 0.0),
+                   obstacle_centers=centers, obstacle_radii=radii, topology=topo)
 
-    fast, plain = make(), make()
+    fast, plain = make(CompiledPaperProtocol), make()
     rng = np.random.default_rng(9)
     active = 0
     for k in range(80):
@@ -677,7 +679,7 @@ def test_control_law_with_arrays_reused_in_place_by_the_caller():
     centers, radii = rng.uniform(0, 80, (6, 2)), rng.uniform(1, 3, 6)
     kw = dict(offsets=offsets, params=ProtocolParams(), target=(200.0, 40.0),
               obstacle_centers=centers, obstacle_radii=radii)
-    fast, plain = PaperProtocol(**kw), PaperProtocol(**kw)
+    fast, plain = CompiledPaperProtocol(**kw), PaperProtocol(**kw)
     for k in range(15):
         out = fast(SwarmState(x, v), 0.0)
         want = ref_control(plain, SwarmState(x, v), 0.0)

@@ -189,7 +189,7 @@ def test_grid_search_gives_the_brute_forces_pairs_in_order(case):
     # pairs d^2 <= reach^2, canonical order, on sets with pairs exactly at the reach
     # (a lattice of the reach's spacing), coincident points, a line, clusters, an extent
     # too wide for the grid (the tree path) and non-finite rows
-    from testbed import compiled
+    from testbed.fast import kernels as compiled
 
     grid = compiled.grid_pairs_kernel()
     rng = np.random.default_rng(len(case))
@@ -236,7 +236,7 @@ def test_obstacle_grid_search_gives_the_brute_forces_pairs_in_order(case):
     # step): the brute force's pairs in canonical order, with UAVs far outside the
     # obstacles' grid, surface distances exactly at the reach, every obstacle in one cell,
     # an extent too wide for the grid (the tree path) and non-finite rows
-    from testbed import compiled
+    from testbed.fast import kernels as compiled
 
     grid = compiled.grid_near_kernel()
     rng = np.random.default_rng(len(case) + 100)

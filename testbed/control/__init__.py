@@ -17,15 +17,18 @@ from ..scenario import ProtocolParams
 from .paper import PaperProtocol, influence_distance, placement_bound
 
 
-def paper(scenario, **protocol):
+def paper(scenario, *, compiled: bool | None = None, **protocol):
     """The paper's combined protocol, eqs. (15)-(17), with the gains of ``[protocol]``;
     keyword arguments override them (e.g. ``gradients = "printed"`` flies the paper's law as
-    printed)."""
+    printed). Its compiled form (the same values) where numba is installed; compiled=False:
+    the numpy law."""
     sc = scenario
     if protocol:
         sc = dataclasses.replace(scenario, protocol=dataclasses.replace(scenario.protocol,
                                                                         **protocol))
-    return PaperProtocol.from_scenario(sc)
+    from ..fast.paper import make_paper  # the one place the law's compiled form is chosen
+
+    return make_paper(sc, compiled)
 
 
 paper.__signature__ = inspect.Signature(
@@ -42,8 +45,8 @@ def make_controller(scenario, compiled: bool | None = None):
     as its ``[controller]`` table names it. compiled: for the paper's law, use its compiled
     forms (None: if numba is installed; the results are the same bit for bit)."""
     spec = scenario.controller
-    if spec.name == "paper" and not spec.params:
-        return PaperProtocol.from_scenario(scenario, compiled=compiled)
+    if spec.name == "paper":
+        return paper(scenario, compiled=compiled, **spec.params)
     factory = resolve(spec.name, CONTROLLERS, "controller.name")
     return factory(scenario, **spec.params)
 

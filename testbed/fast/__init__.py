@@ -1,0 +1,37 @@
+"""Everything that exists only for speed, behind one seam: :func:`make_stepper`.
+
+- :mod:`testbed.fast.kernels`: the compiled forms (numba; the only numba importer). Each
+  mirrors a numpy law of the readable modules in the same floating-point operations, and
+  ``tests/test_compiled.py`` / ``tests/test_perf_equivalence.py`` check them equal bit for bit.
+- :mod:`testbed.fast.paper`: the paper's law with its compiled step, and what the fused
+  kernel needs from it (its packed constants, its outputs as a ControlOutput).
+- :mod:`testbed.fast.stepper`: the fused stepper (a control step, or steps in a row, of
+  the paper's law as one compiled call).
+
+:func:`make_stepper` is the one place a run's way of stepping is chosen: the fused stepper
+for the paper's own law flown unfiltered where numba is installed, else None (the loop's
+plain step: the controller by the contract, the filter, eq. (14), the world's substeps).
+"""
+
+from __future__ import annotations
+
+from . import kernels
+
+
+def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
+                 compiled: bool | None, chunk_steps: int, timed: bool):
+    """The fused stepper for this run (:class:`testbed.fast.stepper.FusedStep`), or None.
+
+    paper_own: the controller is the scenario's paper law built for this run, unfiltered
+    (decided from the scenario's ``[controller]``, never by looking at the object).
+    timed: the run times its parts one by one (``simulate(stage_times=...)``): no fusion.
+    chunk_steps: up to this many steps in a row per compiled call (0 or 1: one per step).
+    """
+    if not paper_own or timed or not kernels.use(compiled):
+        return None
+    from .stepper import FusedStep
+
+    return FusedStep.make(scenario, ctrl, world, lim, recorder, chunk_steps)
+
+
+__all__ = ["kernels", "make_stepper"]

@@ -1,0 +1,207 @@
+"""The fused stepper: control steps of the paper's own law as compiled calls.
+
+For the paper's law flown unfiltered, with numba installed, a control step (the protocol,
+eq. (14), the force write, the engine's substeps up to the first callback record, the
+closed-form path and the audit) runs as one compiled kernel (:class:`FusedStep`), with the
+same values as the loop's parts; while nothing needs the loop between steps, up to
+``chunk_steps`` of them run in one call (:meth:`FusedStep.chunk`) and the loop takes their
+samples at once (:func:`take_chunk`). :func:`testbed.fast.make_stepper` chooses it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..limits import Admissible, kernel_constants
+from ..metrics import RECORDED_SCALARS, SERIES
+from ..state import StepColumns, SwarmState, built
+from . import kernels as _compiled
+
+
+def takes_columns(recorder) -> bool:
+    """Whether ``recorder`` has ``log_steps`` defined where its ``log_step`` is or below (a
+    subclass that overrides only ``log_step`` gets every step through it)."""
+    def owner(name):
+        return next((c for c in type(recorder).__mro__ if name in c.__dict__), None)
+
+    columns, frames = owner("log_steps"), owner("log_step")
+    return columns is not None and (frames is None or issubclass(columns, frames))
+
+
+def chunk_target(scenario) -> np.ndarray:
+    """``compiled._control_chunk``'s mprm: [has a target, its x, its y]."""
+    if scenario.target is None:
+        return np.array([0.0, 0.0, 0.0])
+    x, y = map(float, scenario.target.position)
+    return np.array([1.0, x, y])
+
+
+def take_chunk(ch, tracker, recorder, n: int, pos, vel, prev_edges, prev_d0):
+    """The loop's work for the samples of the steps of a :class:`Chunk` it did not see
+    one by one (their flags, trajectory rows and recording), as it does it step by step.
+    Returns the last one's d0 and the tracker's running values after them
+    (``MetricsTracker.rows_state``), for the caller to take with the samples once they
+    are recorded (so that an interrupt here leaves every output at the sample before)."""
+    m, k0 = ch.done, ch.k
+    rows, d0, w = ch.rows[:m], ch.fbs[:m, n : 2 * n], ch.bbs[:m, :n]
+    # the flags the loop sets: the edges' switch before the first, d0 changed under a weight
+    rows[0, _SWITCHED] = int(prev_edges is not None and ch.edges is not prev_edges)
+    changed = np.zeros(m)
+    if m > 1:
+        changed[1:] = np.count_nonzero(w[1:] & (d0[1:] != d0[:-1]), axis=1)
+    if prev_d0 is not None:
+        changed[0] = np.count_nonzero(w[0] & (d0[0] != prev_d0))
+    changed[rows[:, _WEIGHTS] == 0.0] = 0.0
+    rows[:, _D0_CHANGED] = changed
+    observed = tracker.rows_state(rows)  # taken by the caller once they are recorded
+    xv = ch.xvs[:m]
+    if pos is not None:
+        pos[k0 : k0 + m], vel[k0 : k0 + m] = xv[:, 0], xv[:, 1]
+    if recorder is not None:
+        recorder.log_steps(built(
+            StepColumns, k=k0, t=rows[:, 0], positions=xv[:, 0], velocities=xv[:, 1],
+            weight_on=w, d0=d0, edges=ch.edges,
+            scalars={name: rows[:, j] for name, j in _RECORDED_COLUMNS}, owned=True))
+    return d0[m - 1], observed
+
+
+_SWITCHED, _D0_CHANGED, _WEIGHTS = (SERIES.index(name) for name in (
+    "topology_switched", "d0_changed", "weight_on_count"))
+_RECORDED_COLUMNS = tuple((name, SERIES.index(name)) for name in RECORDED_SCALARS)
+
+
+def chunk_step_before(fused, ch):
+    """(an object with the ControlOutput's ``terms``, the admissible acceleration) of the
+    step before a chunk's last, for :func:`_blowup_message`."""
+    j, n = ch.done - 1, fused.n
+    f2 = _compiled.step_outputs((ch.fbs[j], np.zeros(0, dtype=np.int64), ch.bbs[j]), n,
+                                *fused.sizes[1:], 0, 0)[8]
+    accel = _compiled.step_admissible((ch.fbs[j], None, ch.bbs[j]), n)[1]
+    return SimpleNamespace(terms=fused.ctrl.step_terms(f2)), accel
+
+
+class FusedStep:
+    """A control step of the paper protocol on a small swarm as one compiled kernel
+    (``compiled._control_packed``: the protocol, eq. (14), the force write, the engine's
+    substeps up to the first callback record, the closed-form path and the audit), the
+    same values as the loop's parts. ``step(state, k, t)`` runs control step k from
+    ``state`` (the world's last read) and returns (ControlOutput, Admissible or None when
+    the state or u is not finite, the next substep for ``World.end_step``, the counts of
+    heading and speed clamps, the metrics' spreads of the state), or None when the protocol
+    cannot take this step in the kernel (then the parts run it). When every substep ran in the kernel, it also read the
+    next state: ``pending`` (the world has adopted it), else None."""
+
+    def __init__(self, ctrl, world, lim, dt: float, world_args: tuple, chunk_steps: int,
+                 chunked: bool, mprm: np.ndarray):
+        self.ctrl, self.world, self.kernel = ctrl, world, _compiled.control_step_kernel()
+        self.chunk_kernel, self.dt = _compiled.control_chunk_kernel(), dt
+        self.rest = kernel_constants(lim, dt) + world_args  # eq. (14)'s and the world's
+        self.n, self.const, self.pack, self.sizes = world.n, None, None, None
+        self.pending: SwarmState | None = None
+        self.chunk_steps, self.chunked, self.mprm = chunk_steps, chunked, mprm
+
+    @classmethod
+    def make(cls, scenario, ctrl, world, lim, recorder, chunk_steps: int) -> FusedStep | None:
+        """The step for this run, or None when the world cannot take it. Steps in a row
+        (:meth:`chunk`) while nothing needs the loop between them, for small swarms (the
+        world audits in the kernel) and a recorder that takes columns."""
+        dt = scenario.dt
+        w = world.step_kernel_args(dt, scenario.resolved_substeps)
+        if w is None:
+            return None
+        chunked = (chunk_steps > 1 and world.audits_in_kernel
+                   and (recorder is None or takes_columns(recorder)))
+        return cls(ctrl, world, lim, dt, w, chunk_steps, chunked, chunk_target(scenario))
+
+    def steady_steps(self, k: int, limit: int) -> int:
+        """How many control steps from step k on (at most ``limit`` and ``chunk_steps``)
+        have the edges and v0 of step k: 0 when v0 turns with time."""
+        return min(self.chunk_steps, self.ctrl.steady_steps(k, self.dt, limit))
+
+    def __call__(self, state, k: int, t: float):
+        parts = self.ctrl.step_kernel_args(state, t, lists=True)
+        if parts is None:
+            return None
+        v0, const = parts
+        self._packed(const)
+        blocks, xv = _compiled.step_blocks(*self.sizes), np.empty((2, self.n, 2))
+        self.world.begin_step(k, t)
+        pk, scalars = self.pack[:2]
+        s0 = self.kernel(state.positions, state.velocities, v0, *blocks, xv, pk, *scalars)
+        return self._result(const, blocks, xv, s0)
+
+    def _packed(self, const) -> None:
+        if const is not self.const:  # packed again when the protocol's constants change
+            self.const, self.pack = const, _compiled.pack_constants(const[0] + self.rest,
+                                                                    self.pack)
+            self.sizes = (self.n, len(const[2]), len(const[3]))
+
+    def _result(self, const, blocks, xv, s0: int):
+        """:meth:`__call__`'s result for the kernel's outputs ``blocks`` and ``xv``."""
+        m = _compiled.step_metrics(blocks)
+        out = self.ctrl.step_output(const, blocks, (m[0], m[1]))
+        spread = (m[2], m[3], m[4], m[5])
+        if s0 < 0:
+            return out, None, s0, (0, 0), spread
+        hc_n, sc_n, read = blocks[1][-3:].tolist()
+        if read:
+            self.pending = built(SwarmState, positions=xv[0], velocities=xv[1])
+            self.world.adopt(self.pending)
+        vel, acc, hc, sc = _compiled.step_admissible(blocks, self.n)
+        return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
+                          speed_clamped=sc), s0, (hc_n, sc_n), spread
+
+    def chunk(self, state, k: int, t: float, steps: int):
+        """Control steps k, k + 1, ... (at most ``steps``) in one compiled call
+        (``compiled._control_chunk``), the same values as :meth:`__call__` step by step.
+        None when the protocol cannot take step k in the kernel. Else a :class:`Chunk`:
+        the steps the loop need not see one by one (their samples, blocks and states),
+        then the last step run, which the loop finishes as a step of :meth:`__call__`
+        (``last``: the state it ran from and :meth:`__call__`'s result)."""
+        parts = self.ctrl.step_kernel_args(state, t)
+        if parts is None:
+            return None
+        v0, const = parts
+        self._packed(const)
+        lf, li, lb = (len(b) for b in _compiled.step_blocks(*self.sizes))
+        n = self.n
+        fbs, ibs, bbs = (np.empty((steps, lf)), np.empty((steps, li), dtype=np.int64),
+                         np.empty((steps, lb), dtype=bool))
+        xvs = np.empty((steps + 1, 2, n, 2))
+        xvs[0, 0], xvs[0, 1] = state.positions, state.velocities
+        rows, world = np.empty((steps, len(SERIES))), np.empty((steps, 4))
+        self.world.begin_step(k, t)
+        pk, scalars = self.pack[:2]
+        m = self.chunk_kernel(v0, fbs, ibs, bbs, xvs, pk, *scalars, k, self.mprm, rows, world)
+        k_last = k + m - 1
+        t_last = k_last * self.dt
+        last = built(SwarmState, positions=xvs[m - 1, 0], velocities=xvs[m - 1, 1])
+        if m > 1:  # the protocol's state as after its step k_last's arguments
+            self.ctrl.step_kernel_args(last, t_last)
+            self.world.at_step(k_last, t_last)
+        result = self._result(const, (fbs[m - 1], ibs[m - 1], bbs[m - 1]), xvs[m],
+                              int(world[m - 1, 3]))
+        return Chunk(k, m - 1, rows, fbs, bbs, xvs, world, const[1], last, result)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """What :meth:`FusedStep.chunk` ran: steps k .. k + done - 1, their metrics samples
+    rows[:done] (``metrics.SERIES`` order), blocks (fbs, bbs: ``compiled.step_blocks``'
+    float and bool blocks), states xvs[:done] (positions, velocities) and world rows
+    (travel, swept minima, next substep), the edges in force; then step k + done from
+    the state ``last`` with ``FusedStep.__call__``'s ``result``."""
+
+    k: int
+    done: int
+    rows: np.ndarray
+    fbs: np.ndarray
+    bbs: np.ndarray
+    xvs: np.ndarray
+    world: np.ndarray
+    edges: np.ndarray
+    last: SwarmState
+    result: tuple
