@@ -6,7 +6,8 @@ Runs the bundled ``case1``, ``case2``, ``corridor``, ``ring20``, the bench's 100
 Case 2 with a topology switch, each with a Rerun recording, and writes one hash per output
 (the summary without its wall-clock keys). Two checkouts' files are equal when their runs are
 equal bit for bit; ``python benchmarks/fingerprint.py --compare A.json B.json`` says where
-they differ. ``--plain`` flies the paper's law through the plain loop (no fused stepper).
+they differ (``--allow-extra``: outputs only B has, such as a plain run's recorded terms,
+are no difference). ``--plain`` flies the paper's law through the plain loop (no fused stepper).
 """
 
 from __future__ import annotations
@@ -98,16 +99,26 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default="")
     ap.add_argument("--plain", action="store_true")
     ap.add_argument("--compare", nargs=2)
+    ap.add_argument("--allow-extra", action="store_true",
+                    help="with --compare: outputs only in the second file are not a difference")
     args = ap.parse_args(argv)
     if args.compare:
         a, b = (json.loads(Path(p).read_text()) for p in args.compare)
         bad = 0
         for run in sorted(set(a) | set(b)):
             ka, kb = a.get(run, {}), b.get(run, {})
-            diff = [k for k in sorted(set(ka) | set(kb)) if not k.startswith("_")
-                    and ka.get(k) != kb.get(k)]
-            print(f"{run}: {'equal' if not diff else 'DIFFERENT: ' + ', '.join(diff[:8])}")
-            bad += bool(diff)
+            diff = [k for k in sorted(set(ka) & set(kb)) if not k.startswith("_")
+                    and ka[k] != kb[k]]
+            missing = sorted(set(ka) - set(kb))
+            extra = sorted(k for k in set(kb) - set(ka) if not k.startswith("_"))
+            words = "equal" if not diff else "DIFFERENT: " + ", ".join(diff[:8])
+            if missing:
+                words += f"; {len(missing)} only in {args.compare[0]}: " + ", ".join(missing[:4])
+            if extra:
+                words += f"; {len(extra)} more in {args.compare[1]} (" + \
+                    ", ".join(sorted({k.split("|")[0] for k in extra})) + ")"
+            print(f"{run}: {words}")
+            bad += bool(diff or missing or (extra and not args.allow_extra))
         return 1 if bad else 0
     only = set(filter(None, args.only.split(",")))
     doc = {name: fingerprint(sc, args.plain) for name, sc in scenarios().items()

@@ -1,0 +1,56 @@
+"""The two steppers fly the same runs bit for bit: the fused compiled step of the paper's
+law (testbed.fast) and the plain step of the controller contract (sim._PlainControl)."""
+
+from __future__ import annotations
+
+import pytest
+
+import numpy as np
+
+from testbed.bench import bench_scenario_dict
+from testbed.control import make_controller
+from testbed.record import RerunRecorder
+from testbed.scenario import load_scenario, parse_scenario
+from testbed.sim import TIMING_KEYS, simulate
+
+from test_compiled import _recording
+
+SWITCH = ("topology.switch=[{at = 4.0, edges = [[0, 1], [0, 2], [1, 3], [2, 4]]}, "
+          "{at = 9.0, edges = [[0, 1], [0, 2], [0, 3], [0, 4], [1, 3], [3, 2], [2, 4], [4, 1]]}]")
+RUNS = {
+    "case1": lambda: load_scenario("scenarios/case1.toml", ["duration=15"]),
+    "case2": lambda: load_scenario("scenarios/case2.toml", ["duration=25"]),
+    "corridor": lambda: load_scenario("scenarios/corridor.toml", ["duration=12"]),
+    "ring20": lambda: load_scenario("scenarios/ring20.toml", ["duration=10"]),
+    "bench100": lambda: parse_scenario(bench_scenario_dict(100, 150), source="<bench 100>"),
+    "case2_switch": lambda: load_scenario("scenarios/case2.toml", ["duration=12", SWITCH]),
+}
+
+
+@pytest.mark.parametrize("name", list(RUNS))
+def test_the_plain_contract_and_the_fused_stepper_fly_the_same_run(name, tmp_path):
+    sc = RUNS[name]()
+    fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"))
+    ctrl = make_controller(sc)
+    plain = simulate(sc, RerunRecorder(tmp_path / "plain.rrd"),
+                     controller=lambda state, t: ctrl(state, t))
+    assert fused.summary["completed"] and plain.summary["completed"]
+    np.testing.assert_array_equal(plain.positions, fused.positions)
+    np.testing.assert_array_equal(plain.velocities, fused.velocities)
+    assert set(plain.series) == set(fused.series)
+    for key, series in fused.series.items():
+        np.testing.assert_array_equal(plain.series[key], series, err_msg=key)
+    assert plain.ledger == fused.ledger
+    strip = set(TIMING_KEYS)
+    assert ({k: v for k, v in plain.summary.items() if k not in strip}
+            == {k: v for k, v in fused.summary.items() if k not in strip})
+    a, b = _recording(tmp_path / "fused.rrd"), _recording(tmp_path / "plain.rrd")
+    terms = {k for k in b if k != "rows" and k[0].strip("/").startswith("world/terms/")}
+    assert terms  # the plain step records the law's terms besides
+    assert set(a) == set(b) - terms
+    for key in a:
+        if key == "rows":
+            assert {e: c for e, c in b["rows"].items() if not e.startswith("world/terms/")} \
+                == a["rows"]
+        else:
+            assert a[key] == b[key], key
