@@ -35,6 +35,13 @@ RECORDED_SCALARS = (
     "formation_error", "velocity_error", "goal_distance", "min_separation", "min_clearance",
     "energy", "weight_on_count", "speed_min", "speed_max",
 )
+# MetricsTracker's running values, in the order its compiled form (fast.kernels._observe_rows)
+# carries them over a chunk's samples (None as nan)
+RUNNING = (
+    "min_sep", "min_clear", "_form_ok_from", "goal_time", "ef_max_after", "spread_max_after",
+    "avoid_samples", "ef_max_avoid", "t_leave", "_prev_weight", "_orbit_sum", "_orbit_n",
+    "_orbit_min", "_orbit_max", "_prev_energy", "_prev_clamped", "energy_initial",
+    "energy_increases", "energy_rise_max", "energy_rises_broken", "samples")
 # summary keys of the paper's notions: left out for a controller that does not report them
 WEIGHT_KEYS = ("avoidance_time", "formation_error_max_during_avoidance", "avoidance_end_time",
                "reform_time")
@@ -577,9 +584,9 @@ class MetricsTracker:
                 *(self._target_xy if self.target is not None else (0.0, 0.0)),
                 ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
         st = np.array([math.nan if v is None else float(v)
-                       for v in map(self.__dict__.__getitem__, _compiled.OBSERVED)])
+                       for v in map(self.__dict__.__getitem__, RUNNING)])
         self._observe_rows(rows, st, self._observe_cfg)
-        back = dict(zip(_compiled.OBSERVED, st.tolist()))
+        back = dict(zip(RUNNING, st.tolist()))
         for name in ("_form_ok_from", "goal_time", "t_leave"):
             if math.isnan(back[name]):
                 back[name] = None

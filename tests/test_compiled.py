@@ -17,6 +17,7 @@ from testbed.fast import kernels as compiled
 from testbed.bench import bench_scenario_dict
 from testbed.limits import DynamicLimits, admissible
 from testbed.control.paper import PaperProtocol
+from testbed.metrics import RUNNING
 from testbed.fast.paper import CompiledPaperProtocol, make_paper
 from testbed.record import RerunRecorder
 from testbed.scenario import load_scenario, parse_scenario
@@ -691,7 +692,7 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
     np.testing.assert_array_equal(whole.series_arrays()["energy"], run.series["energy"])
     np.testing.assert_array_equal(np.array(whole._rows), rows)
     assert whole.samples == len(rows)
-    want = [_nan_named(getattr(whole, k)) for k in compiled.OBSERVED]
+    want = [_nan_named(getattr(whole, k)) for k in RUNNING]
     # the splits: where the weight goes off or the sample before had a clamp (the values
     # the next sample reads of the one before), and every 97th sample
     weight, clamped = rows[:, SERIES.index("weight_on_count")] > 0, (
@@ -703,7 +704,7 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
         parts = MetricsTracker(sc, keep_series=False)
         parts.observe_rows(rows[:j])
         parts.observe_rows(rows[j:])
-        assert [_nan_named(getattr(parts, k)) for k in compiled.OBSERVED] == want, j
+        assert [_nan_named(getattr(parts, k)) for k in RUNNING] == want, j
 
 
 def test_a_recorder_without_log_steps_gets_every_frame():

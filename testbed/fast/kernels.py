@@ -1037,14 +1037,6 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit,
     return fbs.shape[0]
 
 
-# the state of MetricsTracker's running values for _observe_rows, in this order (None: nan)
-OBSERVED = (
-    "min_sep", "min_clear", "_form_ok_from", "goal_time", "ef_max_after", "spread_max_after",
-    "avoid_samples", "ef_max_avoid", "t_leave", "_prev_weight", "_orbit_sum", "_orbit_n",
-    "_orbit_min", "_orbit_max", "_prev_energy", "_prev_clamped", "energy_initial",
-    "energy_increases", "energy_rise_max", "energy_rises_broken", "samples")
-
-
 def _nanmax_py(a, b):
     """metrics._nanmax: max(a, b) as Python's max, nan meaning no value yet."""
     if a != a:
@@ -1058,7 +1050,7 @@ _nanmax = _nanmax_py
 
 
 def _observe_rows(rows, st, cfg):
-    """``MetricsTracker.observe``'s running values (st, in OBSERVED's order) carried over
+    """``MetricsTracker.observe``'s running values (st, in ``metrics.RUNNING``'s order) carried over
     the samples ``rows`` (``metrics.SERIES`` order), one after the other, by the same
     operations. cfg = [formation tolerance, has a target, its tolerance, has a settle
     time, settle_time - 1e-9, has orbit_after, orbit_after - 1e-9, the orbit's centre x,
