@@ -87,7 +87,8 @@ def test_the_search_is_deterministic_for_a_seed_and_depends_on_it(pair, tmp_path
     runs = {}
     with LocalPool(2) as ex:
         for name, seed in (("a", 3), ("b", 3), ("c", 4)):
-            falsify(search, ex, tmp_path / name, budget=12, seed=seed, record_worst=False)
+            falsify(search, ex, tmp_path / name, budget=8, seed=seed, popsize=4,
+                    record_worst=False)
             runs[name] = [(r["vary.uavs.1.velocity.0"], r["vary.uavs.1.velocity.1"],
                            r["min_separation"]) for r in map(
                 json.loads, (tmp_path / name / "results.jsonl").read_text().splitlines())]

@@ -18,6 +18,11 @@ OWNERS = {
     "matplotlib": ("plots.py",),
     "dask": ("executors.py",),
     "distributed": ("executors.py",),
+    "plotly": ("report.py",),
+    "cma": ("falsify.py",),
+    "tomli_w": ("falsify.py",),
+    "pyarrow": ("record.py", "sweep.py"),  # rerun speaks Arrow; the rows as Parquet
+    "rich": ("sweep.py",),
     "pettingzoo": ("env.py",),
     "gymnasium": ("env.py",),
     "daqp": ("control/cbf.py",),

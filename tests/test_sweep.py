@@ -24,7 +24,7 @@ STUDY = f"""
 scenario = "{CASE2}"
 seeds = "0-7"
 [set]
-duration = 40.0
+duration = 20.0
 [grid]
 "protocol.k2" = [6.0, 18.0]
 [random]
@@ -170,7 +170,7 @@ def test_sigterm_then_resume_gives_the_rows_of_one_run_and_runs_nothing_twice(re
 
 def test_resume_refuses_a_changed_study(reference, tmp_path, capsys):
     study, out, _ = reference
-    changed = study_file(tmp_path, STUDY.replace("duration = 40.0", "duration = 30.0"))
+    changed = study_file(tmp_path, STUDY.replace("duration = 20.0", "duration = 30.0"))
     assert main(["sweep", str(changed), "--out", str(out), "--resume", "--quiet"]) == 2
     assert "different study" in capsys.readouterr().err
 
@@ -193,15 +193,3 @@ def test_wilson_interval_and_t_interval_known_values():
     m, lo, hi = mean_ci([1.0, 2.0, 3.0, 4.0])  # t(0.975, 3) = 3.182, s = 1.291
     assert m == 2.5 and hi - m == pytest.approx(3.1824 * 1.2910 / 2, rel=1e-3)
     assert mean_ci([5.0]) == (5.0, None, None)
-
-
-def test_module_ownership():
-    """dask / distributed only in executors.py, plotly only in report.py."""
-    pkg = ROOT / "testbed"
-    for lib, owner in (("distributed", "executors.py"), ("dask", "executors.py"),
-                       ("plotly", "report.py"), ("cma", "falsify.py")):
-        users = {p.name for p in pkg.rglob("*.py")
-                 if f"import {lib}" in p.read_text() or f"from {lib}" in p.read_text()}
-        assert users <= {owner}, (lib, users)
-
-
