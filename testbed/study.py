@@ -210,7 +210,9 @@ class Study:
         try:
             sc = _sc.parse_scenario(data, source=self.scenario_path, limits=limits)
         except ScenarioError as err:
-            field = _field_of(err.problems[0].path, point, self) if err.problems else FILE
+            first = err.problems[0].path if err.problems else FILE
+            field = (f"controllers.{c}" if self.controllers and first.startswith("controller")
+                     else _field_of(first, point, self))
             for p in err.problems[:3]:
                 problems.append(Problem(field, f"{where}: scenario {p.path}: {p.message}"))
             return None

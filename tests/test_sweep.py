@@ -60,6 +60,8 @@ def study_file(tmp_path, text, name="study.toml"):
      "random.obstacles.*.center.jitter", "must be >= 0"),
     ('scenario = "case2"\nseeds = "5-2"\n', "seeds", "empty"),
     ('scenario = "case2"\ncontrollers = ["paper", "papr"]\n', "controllers.1", "papr"),
+    ('scenario = "case2"\ncontrollers = ["paper", "no_such_mod:make"]\n', "controllers.1",
+     "cannot import"),
     ('scenario = "no-such-case"\n', "scenario", "no such file"),
     ('scenario = "case2"\n[grid]\nseed = [1, 2]\n', "grid.seed", "seeds"),
     ('scenario = "case2"\n[random]\n"obstacles.*.center" = { uniform = [0.0, 1.0] }\n',
