@@ -195,3 +195,16 @@ def test_wilson_interval_and_t_interval_known_values():
     m, lo, hi = mean_ci([1.0, 2.0, 3.0, 4.0])  # t(0.975, 3) = 3.182, s = 1.291
     assert m == 2.5 and hi - m == pytest.approx(3.1824 * 1.2910 / 2, rel=1e-3)
     assert mean_ci([5.0]) == (5.0, None, None)
+
+
+def test_controllers_are_an_axis_between_grid_points_and_seeds(tmp_path):
+    s = load_study(study_file(tmp_path, 'scenario = "case2"\nseeds = "0-1"\n'
+                              'controllers = ["paper", "testbed.control:paper"]\n'
+                              '[grid]\n"protocol.k2" = [6.0, 18.0]\n'))
+    runs = s.runs()
+    assert len(runs) == 8
+    assert [(r.point, r.controller, r.seed) for r in runs[:4]] == [
+        (0, "paper", 0), (0, "paper", 1), (0, "testbed.control:paper", 0),
+        (0, "testbed.control:paper", 1)]
+    assert [r.scenario.controller.name for r in runs[:4]] == [
+        "paper", "paper", "testbed.control:paper", "testbed.control:paper"]
