@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from testbed.cli import main
+from testbed.cli import main, resolve_scenario
 from testbed.study import load_study
 from testbed.sweep import RESULTS_JSONL, TIMING_KEYS, mean_ci, read_rows, wilson
 
@@ -200,7 +200,8 @@ def test_wilson_interval_and_t_interval_known_values():
 def test_controllers_are_an_axis_between_grid_points_and_seeds(tmp_path):
     s = load_study(study_file(tmp_path, 'scenario = "case2"\nseeds = "0-1"\n'
                               'controllers = ["paper", "testbed.control:paper"]\n'
-                              '[grid]\n"protocol.k2" = [6.0, 18.0]\n'))
+                              '[grid]\n"protocol.k2" = [6.0, 18.0]\n'),
+                   resolve=resolve_scenario)
     runs = s.runs()
     assert len(runs) == 8
     assert [(r.point, r.controller, r.seed) for r in runs[:4]] == [
