@@ -1,0 +1,458 @@
+"""A PettingZoo ``ParallelEnv`` over the testbed's own world, limits, contact ledger and
+recorder, and the adapter that flies a policy trained in it as a controller.
+
+The only module that imports pettingzoo and gymnasium (the ``[env]`` extra).
+
+One agent per UAV, ``"uav_0"`` ... ``"uav_{N-1}"``, in the scenario's order. A step of the
+environment is one control step of ``testbed run``: the agents' actions are the desired
+accelerations u_i [m/s^2]; eq. (14) and the speed bounds (:func:`testbed.limits.admissible`)
+make them admissible, and the world (:class:`testbed.world.World`: Pymunk's substeps, the
+contact ledger and the swept audit) flies them over dt. Nothing here integrates motion or
+detects contacts of its own.
+
+Actions: ``Box(-a_i, a_i, (2,), float64)`` per UAV with a_i = 2 max_speed_i / dt, the
+largest acceleration eq. (14) can let act over one control step (|zeta+ - zeta| <=
+2 max_speed). Actions outside the box are clipped to it (``clip_actions=True``, the
+default) or passed to eq. (14) as given (``clip_actions=False``: the paper's law, whose
+collision term can command thousands of m/s^2, is then flown exactly as ``testbed run``
+flies it).
+
+Observations: ``Box(-inf, inf, (4 + 6 k_uavs + 6 k_obstacles,), float64)`` per UAV i, see
+:class:`Observer`. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
+step just run), ``time`` (its end [s]) and ``contacts``, the contact episodes (ledger
+entries, :class:`testbed.state.ContactEvent`) that began in that step and involve the UAV.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from .limits import DynamicLimits, admissible
+from .metrics import RECORDED_SCALARS, MetricsTracker
+from .state import StepFrame, SwarmState, built
+from .world import World, all_finite
+
+__all__ = [
+    "Observer", "Reward", "SwarmEnv", "agent_names", "action_bounds", "parallel_env",
+    "policy_controller", "resolve",
+]
+
+K_UAVS, K_OBSTACLES, SENSING_RANGE = 4, 2, 30.0  # observation defaults: counts, [m]
+SLOT_FEATURES = 6  # per neighbour / obstacle: dx, dy, dvx, dvy, radius, present
+_BLOCK = 1 << 20  # pair distances computed per block of rows, at most (memory bound)
+
+
+def resolve(scenario, overrides=()):
+    """A Scenario from a Scenario, a path or the name of a bundled scenario, with
+    ``overrides`` (``--set`` strings, ``"protocol.k2=0"``) applied."""
+    from .scenario import Scenario, load_scenario, parse_scenario
+
+    if isinstance(scenario, Scenario):
+        if not overrides:
+            return scenario
+        return parse_scenario(scenario.to_dict(), source=scenario.source or scenario.name,
+                              overrides=overrides)
+    from .cli import resolve_scenario
+
+    return load_scenario(resolve_scenario(str(scenario)), overrides=overrides)
+
+
+def agent_names(n: int) -> list[str]:
+    return [f"uav_{i}" for i in range(n)]
+
+
+def action_bounds(scenario) -> np.ndarray:
+    """(N,) a_i = 2 max_speed_i / dt [m/s^2]: the bound of each UAV's action box."""
+    return np.array([2.0 * u.max_speed / scenario.dt for u in scenario.uavs])
+
+
+class Observer:
+    """The observation of every UAV from the swarm's state: ``obs(positions, velocities)
+    -> (N, size)`` float64, row i UAV i's, all relative quantities in the world frame:
+
+    - [0:2] x_i - g_i, its position relative to its slot goal g_i = xi_G + r_i (the target
+      plus its formation offset; without a target, the formation centre xi_0 = mean_j
+      (x_j - r_j) plus r_i);
+    - [2:4] zeta_i, its velocity;
+    - then ``k_uavs`` slots, the nearest other UAVs by surface gap |x_j - x_i| - r_j whose
+      gap is <= ``sensing_range``, nearest first: x_j - x_i, zeta_j - zeta_i, r_j, 1;
+    - then ``k_obstacles`` slots, the nearest obstacles the same way (gap |c - x_i| - R):
+      c - x_i, -zeta_i (static obstacles), R, 1.
+    Empty slots (fewer within range) are zeros, so their last entry tells them apart.
+    """
+
+    def __init__(self, scenario, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
+                 sensing_range: float = SENSING_RANGE):
+        if k_uavs < 0 or k_obstacles < 0:
+            raise ValueError(f"k_uavs, k_obstacles must be >= 0, got {k_uavs}, {k_obstacles}")
+        if not sensing_range >= 0.0:
+            raise ValueError(f"sensing_range must be >= 0 [m], got {sensing_range}")
+        self.n = scenario.n_uavs
+        self.k_uavs, self.k_obstacles = int(k_uavs), int(k_obstacles)
+        self.sensing_range = float(sensing_range)
+        self.offsets = scenario.offsets
+        self.radii = scenario.radii
+        self.centers = scenario.obstacle_centers
+        self.obstacle_radii = scenario.obstacle_radii
+        self.goals = (None if scenario.target is None
+                      else np.asarray(scenario.target.position, dtype=float) + self.offsets)
+        self.size = 4 + SLOT_FEATURES * (self.k_uavs + self.k_obstacles)
+
+    def slot_goals(self, positions: np.ndarray) -> np.ndarray:
+        """(N, 2) g_i [m] (see the class)."""
+        if self.goals is not None:
+            return self.goals
+        return (positions - self.offsets).mean(axis=0) + self.offsets
+
+    def __call__(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+        n = self.n
+        out = np.zeros((n, self.size))
+        out[:, 0:2] = positions - self.slot_goals(positions)
+        out[:, 2:4] = velocities
+        col = 4
+        if self.k_uavs and n > 1:
+            self._nearest(out, col, self.k_uavs, positions, velocities, positions, self.radii,
+                          velocities, same=True)
+        col += SLOT_FEATURES * self.k_uavs
+        if self.k_obstacles and len(self.obstacle_radii):
+            self._nearest(out, col, self.k_obstacles, positions, velocities, self.centers,
+                          self.obstacle_radii, None, same=False)
+        return out
+
+    def _nearest(self, out, col, k, x, v, other, radii, other_v, same: bool) -> None:
+        """Fill ``k`` slots from column ``col`` with the nearest of ``other`` (centres,
+        radii, velocities or None for static) within range, for every row of x."""
+        n, m = len(x), len(other)
+        take = min(k, m - 1 if same else m)
+        if take <= 0:
+            return
+        rows = max(1, _BLOCK // max(m, 1))
+        for lo in range(0, n, rows):
+            hi = min(n, lo + rows)
+            rel = other[None, :, :] - x[lo:hi, None, :]  # (B, M, 2)
+            gap = np.sqrt(np.einsum("bmk,bmk->bm", rel, rel)) - radii[None, :]
+            if same:
+                gap[np.arange(hi - lo), np.arange(lo, hi)] = np.inf
+            gap[~(gap <= self.sensing_range)] = np.inf  # out of range (and nan)
+            if take < m:
+                idx = np.argpartition(gap, take - 1, axis=1)[:, :take]
+            else:
+                idx = np.broadcast_to(np.arange(m), (hi - lo, m))
+            g = np.take_along_axis(gap, idx, axis=1)
+            order = np.argsort(g, axis=1, kind="stable")
+            idx, g = np.take_along_axis(idx, order, axis=1), np.take_along_axis(g, order, axis=1)
+            seen = np.isfinite(g)  # (B, take)
+            r = np.take_along_axis(rel, idx[:, :, None], axis=1)  # (B, take, 2)
+            if other_v is None:
+                dv = np.broadcast_to(-v[lo:hi, None, :], r.shape)
+            else:
+                dv = other_v[idx] - v[lo:hi, None, :]
+            slots = np.concatenate((r, dv, radii[idx][:, :, None], np.ones_like(g)[:, :, None]),
+                                   axis=2)
+            slots[~seen] = 0.0
+            out[lo:hi, col : col + SLOT_FEATURES * take] = slots.reshape(hi - lo, -1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reward:
+    """r_i of one step from the state x before it to x+ after it:
+
+        r_i = progress (|x_i - g_i| - |x+_i - g_i|)      [per m of approach to the slot]
+              - formation |x+_i - r_i - xi_0(x+)|          [per m of formation error]
+              - contact  c_i                                [per contact episode]
+
+    with xi_0 = mean_j (x_j - r_j) the formation centre (the metrics' formation error
+    e_f is the largest of these per-UAV errors) and c_i the number of contact episodes
+    involving UAV i that began in the step: the world's ledger entries, from the engine or
+    the swept audit. ``parallel_env(..., reward={"contact": 50.0})`` changes a weight.
+    """
+
+    progress: float = 1.0
+    formation: float = 0.01
+    contact: float = 100.0
+
+    @classmethod
+    def of(cls, spec) -> "Reward":
+        if spec is None:
+            return cls()
+        if isinstance(spec, Reward):
+            return spec
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = set(spec) - names
+        if bad:
+            raise ValueError(f"reward: unknown weight(s) {sorted(bad)}; known: {sorted(names)}")
+        return cls(**{k: float(v) for k, v in spec.items()})
+
+
+class SwarmEnv(ParallelEnv):
+    """The environment (see the module). Build it with :func:`parallel_env`."""
+
+    metadata = {"name": "testbed_swarm_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario, *, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
+                 sensing_range: float = SENSING_RANGE, reward=None,
+                 terminate_on_contact: bool = False, clip_actions: bool = True,
+                 respond: bool = True, record=None, compiled: bool | None = None,
+                 overrides=()):
+        sc = self.scenario = resolve(scenario, overrides)
+        self.n, self.dt, self.substeps = sc.n_uavs, sc.dt, sc.resolved_substeps
+        self.n_steps = sc.n_steps
+        self.observer = Observer(sc, k_uavs, k_obstacles, sensing_range)
+        self.reward = Reward.of(reward)
+        self.terminate_on_contact = bool(terminate_on_contact)
+        self.clip_actions = bool(clip_actions)
+        self.respond, self.compiled = respond, compiled
+        self.record = None if record is None else Path(record)
+        self.render_mode = None
+        self.possible_agents = agent_names(self.n)
+        self.agents: list[str] = []
+        self.bounds = action_bounds(sc)
+        self._bound2 = np.repeat(self.bounds, 2).reshape(self.n, 2)
+        self.action_spaces = {a: spaces.Box(-b, b, shape=(2,), dtype=np.float64)
+                              for a, b in zip(self.possible_agents, self.bounds)}
+        obs_box = spaces.Box(-np.inf, np.inf, shape=(self.observer.size,), dtype=np.float64)
+        self.observation_spaces = {a: obs_box for a in self.possible_agents}
+        self.state_space = spaces.Box(-np.inf, np.inf, shape=(4 * self.n,), dtype=np.float64)
+        self.limits = DynamicLimits.from_uavs(sc.uavs)
+        self._rng = None
+        self.episodes = 0
+        self.world = self._recorder = self._tracker = None
+        self._schedule = [(-math.inf, sc.topology.edges)] + [
+            (s.at, s.edges) for s in sc.topology.switches]
+        self._edges = [np.array(e, dtype=np.int64).reshape(-1, 2) for _, e in self._schedule]
+        self._zeros_w, self._zeros_d0 = np.zeros(self.n, dtype=bool), np.zeros(self.n)
+
+    # ------------------------------------------------------------------ PettingZoo API
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """A new episode: the world of ``testbed run`` with the scenario's jitter drawn from
+        ``seed`` (the first reset without a seed: the scenario's own seed, as ``testbed
+        run``; later ones go on with the generator of the last seeded reset)."""
+        from .sim import initial_positions
+
+        self.close()
+        sc = self.scenario
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(sc.seed if seed is None else seed)
+        self.world = World(
+            initial_positions(sc, self._rng), sc.velocities0, sc.radii, sc.masses,
+            sc.obstacle_centers, sc.obstacle_radii, respond=self.respond,
+            compiled=self.compiled,
+        )
+        self._k = 0
+        self._state = self.world.read()
+        self._began: list = []
+        self._dist = self._slot_distance(self._state.positions)
+        self.agents = list(self.possible_agents)
+        if self.record is not None:
+            self._start_recording()
+        self.episodes += 1
+        obs = self._observations()
+        return obs, {a: {"step": 0, "time": 0.0, "contacts": ()} for a in self.agents}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() on an episode that has ended: call reset() first")
+        u = self._actions(actions)
+        k, dt, state = self._k, self.dt, self._state
+        t = k * dt
+        adm = admissible(state.velocities, u, dt, self.limits, compiled=self.compiled)
+        if self._recorder is not None:
+            self._log(k, t, state, u, adm)
+        began = self.world.advance(adm.accel, dt, self.substeps, k, t)
+        self._k = k = k + 1
+        self._state = state = self.world.read()
+        self._began = began
+        finite = self.world.state_finite()
+        x = state.positions
+        dist = self._slot_distance(x)
+        contacts = self._per_uav(began)
+        w = self.reward
+        rew = w.progress * (self._dist - dist)
+        if w.formation:
+            rew -= w.formation * self._formation_errors(x)
+        if w.contact:
+            rew -= w.contact * np.array([len(c) for c in contacts], dtype=float)
+        self._dist = dist
+        done_term = (not finite) or (self.terminate_on_contact and bool(began))
+        done_trunc = k >= self.n_steps
+        agents = self.agents
+        obs = self._observations()
+        rewards = dict(zip(agents, rew.tolist()))
+        terms = dict.fromkeys(agents, done_term)
+        truncs = dict.fromkeys(agents, done_trunc and not done_term)
+        tk = k * dt
+        infos = {a: {"step": k - 1, "time": tk, "contacts": contacts[i]}
+                 for i, a in enumerate(agents)}
+        if not finite:
+            for info in infos.values():
+                info["failure"] = f"non-finite state after step {k - 1}"
+        if done_term or done_trunc:
+            if self._recorder is not None:
+                self._log(k, tk, state, np.zeros((self.n, 2)), None)
+                self._recorder.close()
+                self._recorder = None
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        """The global state: [x_0, y_0, vx_0, vy_0, x_1, ...] (4 N,)."""
+        s = self._state
+        return np.concatenate((s.positions, s.velocities), axis=1).reshape(-1)
+
+    def close(self):
+        if self._recorder is not None:
+            self._recorder.close()
+            self._recorder = None
+
+    # ------------------------------------------------------------------ for callers
+    @property
+    def swarm_state(self) -> SwarmState:
+        """The world's state now (what a controller of ``testbed run`` is given)."""
+        return self._state
+
+    @property
+    def time(self) -> float:
+        """The time [s] of the current state, k dt."""
+        return self._k * self.dt
+
+    @property
+    def ledger(self):
+        """The world's contact ledger of this episode (as ``RunResult.ledger``)."""
+        return tuple(self.world.ledger) if self.world is not None else ()
+
+    # ------------------------------------------------------------------ parts
+    def _actions(self, actions: dict) -> np.ndarray:
+        try:
+            u = np.array([actions[a] for a in self.possible_agents], dtype=float)
+        except KeyError as err:
+            raise KeyError(f"step(): no action for agent {err.args[0]!r} (every UAV needs "
+                           f"one)") from None
+        if u.shape != (self.n, 2):
+            raise ValueError(f"step(): each action must be 2 numbers (ax, ay) [m/s^2]; got "
+                             f"shape {u.shape[1:]}")
+        if not all_finite(u):
+            i = int(np.argmax(~np.isfinite(u).all(axis=1)))
+            raise ValueError(f"step(): the action of {self.possible_agents[i]} is not finite: "
+                             f"{u[i].tolist()}")
+        if self.clip_actions:
+            np.clip(u, -self._bound2, self._bound2, out=u)
+        return u
+
+    def _observations(self) -> dict:
+        obs = self.observer(self._state.positions, self._state.velocities)
+        return dict(zip(self.possible_agents, obs))
+
+    def _slot_distance(self, x: np.ndarray) -> np.ndarray:
+        d = x - self.observer.slot_goals(x)
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+    def _formation_errors(self, x: np.ndarray) -> np.ndarray:
+        p = x - self.observer.offsets
+        d = p - p.mean(axis=0)
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+    def _per_uav(self, began) -> list[tuple]:
+        per = [[] for _ in range(self.n)]
+        for ev in began:
+            per[ev.a].append(ev)
+            if ev.kind == "uav_uav":
+                per[ev.b].append(ev)
+        return [tuple(p) for p in per]
+
+    def _start_recording(self) -> None:
+        from .record import RerunRecorder
+
+        e = self.episodes
+        path = self.record if e == 0 else self.record.with_stem(f"{self.record.stem}-{e}")
+        self._recorder = RerunRecorder(path)
+        self._recorder.begin(self.scenario)
+        self._tracker = MetricsTracker(self.scenario, keep_series=False,
+                                       compiled=self.compiled)
+
+    def _edges_at(self, t: float) -> np.ndarray:
+        j = 0
+        for i, (at, _) in enumerate(self._schedule):
+            if at <= t:
+                j = i
+        return self._edges[j]
+
+    def _log(self, k: int, t: float, state, u, adm) -> None:
+        """Sample k to the metrics and the recording, as ``testbed run`` logs it."""
+        began = self._began
+        flags = {"contact": int(bool(began) or self.world.open_contacts > 0)}
+        if adm is not None:
+            flags["heading_clamped"] = int(np.count_nonzero(adm.heading_clamped))
+            flags["speed_clamped"] = int(np.count_nonzero(adm.speed_clamped))
+        scalars = self._tracker.observe(k, t, state, None, flags)
+        self._recorder.log_step(built(
+            StepFrame, k=k, t=t, positions=state.positions, velocities=state.velocities, u=u,
+            weight_on=self._zeros_w, d0=self._zeros_d0, edges=self._edges_at(t),
+            scalars={name: scalars[name] for name in RECORDED_SCALARS if name in scalars},
+            contacts=tuple(began), owned=False))
+
+
+def parallel_env(scenario, **options) -> SwarmEnv:
+    """The PettingZoo ParallelEnv of ``scenario`` (a Scenario, a path or a bundled name).
+
+    options: k_uavs, k_obstacles, sensing_range [m] (the observation, :class:`Observer`);
+    reward (a dict of :class:`Reward` weights); terminate_on_contact (every agent is
+    terminated at the end of a step in which a contact began); clip_actions (see the
+    module); respond (False: contacts are counted, not resolved); record (a path: each
+    episode's Rerun recording, the first there, the next ones as STEM-1.rrd, ...);
+    compiled (the world's compiled loops, as ``simulate``); overrides (``--set``
+    strings applied to the scenario)."""
+    return SwarmEnv(scenario, **options)
+
+
+def policy_controller(policy, *, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
+                      sensing_range: float = SENSING_RANGE, clip_actions: bool = True,
+                      batched: bool = False):
+    """A controller factory (``factory(scenario, **params) -> controller(state, t)``,
+    returning (N, 2) desired accelerations) that flies ``policy``: given the environment's
+    observations, ``{"uav_0": obs, ...}``, it returns ``{"uav_0": (ax, ay), ...}``
+    (``batched=True``: given the (N, size) array, it returns an (N, 2) array). The
+    observation options and clip_actions are the environment's (``params`` override them),
+    so a policy trained in :func:`parallel_env` sees what it saw there.
+
+    In a module ``mypolicies.py``: ``factory = policy_controller(trained_policy)``, then in
+    a scenario ``[controller] name = "mypolicies:factory"``."""
+    defaults = {"k_uavs": k_uavs, "k_obstacles": k_obstacles, "sensing_range": sensing_range,
+                "clip_actions": clip_actions, "batched": batched}
+
+    def factory(scenario, **params):
+        bad = set(params) - set(defaults)
+        if bad:
+            raise ValueError(f"policy controller: unknown parameter(s) {sorted(bad)}; "
+                             f"known: {sorted(defaults)}")
+        p = {**defaults, **params}
+        observer = Observer(scenario, p["k_uavs"], p["k_obstacles"], p["sensing_range"])
+        agents = agent_names(scenario.n_uavs)
+        bound = np.repeat(action_bounds(scenario), 2).reshape(-1, 2)
+        clip, batch = bool(p["clip_actions"]), bool(p["batched"])
+
+        def controller(state, t):
+            obs = observer(state.positions, state.velocities)
+            if batch:
+                u = np.array(policy(obs), dtype=float).reshape(len(agents), 2)
+            else:
+                acts = policy(dict(zip(agents, obs)))
+                u = np.array([acts[a] for a in agents], dtype=float).reshape(len(agents), 2)
+            if clip:
+                np.clip(u, -bound, bound, out=u)
+            return u
+
+        return controller
+
+    return factory
