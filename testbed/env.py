@@ -17,7 +17,7 @@ default) or passed to eq. (14) as given (``clip_actions=False``: the paper's law
 collision term can command thousands of m/s^2, is then flown exactly as ``testbed run``
 flies it).
 
-Observations: ``Box(-inf, inf, (4 + 6 k_uavs + 6 k_obstacles,), float64)`` per UAV i, see
+Observations: ``Box(-inf, inf, (4 + 8 k_uavs + 6 k_obstacles,), float64)`` per UAV i, see
 :class:`Observer`. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
 step just run), ``time`` (its end [s]) and ``contacts``, the contact episodes (ledger
 entries, :class:`testbed.state.ContactEvent`) that began in that step and involve the UAV.
@@ -44,8 +44,10 @@ __all__ = [
 ]
 
 K_UAVS, K_OBSTACLES, SENSING_RANGE = 4, 2, 30.0  # observation defaults: counts, [m]
-SLOT_FEATURES = 6  # per neighbour / obstacle: dx, dy, dvx, dvy, radius, present
+UAV_FEATURES = 8  # per neighbour: dx, dy, dvx, dvy, its slot error relative (2), radius, present
+OBSTACLE_FEATURES = 6  # per obstacle: dx, dy, dvx, dvy, radius, present
 _BLOCK = 1 << 20  # pair distances computed per block of rows, at most (memory bound)
+_SORT_ALL = 64  # up to this many candidates per row a full sort, beyond a partition first
 
 
 def resolve(scenario, overrides=()):
@@ -80,10 +82,12 @@ class Observer:
       plus its formation offset; without a target, the formation centre xi_0 = mean_j
       (x_j - r_j) plus r_i);
     - [2:4] zeta_i, its velocity;
-    - then ``k_uavs`` slots, the nearest other UAVs by surface gap |x_j - x_i| - r_j whose
-      gap is <= ``sensing_range``, nearest first: x_j - x_i, zeta_j - zeta_i, r_j, 1;
-    - then ``k_obstacles`` slots, the nearest obstacles the same way (gap |c - x_i| - R):
-      c - x_i, -zeta_i (static obstacles), R, 1.
+    - then ``k_uavs`` slots of 8, the nearest other UAVs by surface gap |x_j - x_i| - r_j
+      whose gap is <= ``sensing_range``, nearest first: x_j - x_i, zeta_j - zeta_i,
+      (x_j - r_j) - (x_i - r_i) (where it is in the formation relative to UAV i: the
+      consensus term's quantity), r_j, 1;
+    - then ``k_obstacles`` slots of 6, the nearest obstacles the same way (gap |c - x_i| -
+      R): c - x_i, -zeta_i (static obstacles), R, 1.
     Empty slots (fewer within range) are zeros, so their last entry tells them apart.
     """
 
@@ -102,7 +106,7 @@ class Observer:
         self.obstacle_radii = scenario.obstacle_radii
         self.goals = (None if scenario.target is None
                       else np.asarray(scenario.target.position, dtype=float) + self.offsets)
-        self.size = 4 + SLOT_FEATURES * (self.k_uavs + self.k_obstacles)
+        self.size = 4 + UAV_FEATURES * self.k_uavs + OBSTACLE_FEATURES * self.k_obstacles
 
     def slot_goals(self, positions: np.ndarray) -> np.ndarray:
         """(N, 2) g_i [m] (see the class)."""
@@ -119,7 +123,7 @@ class Observer:
         if self.k_uavs and n > 1:
             self._nearest(out, col, self.k_uavs, positions, velocities, positions, self.radii,
                           velocities, same=True)
-        col += SLOT_FEATURES * self.k_uavs
+        col += UAV_FEATURES * self.k_uavs
         if self.k_obstacles and len(self.obstacle_radii):
             self._nearest(out, col, self.k_obstacles, positions, velocities, self.centers,
                           self.obstacle_radii, None, same=False)
@@ -135,28 +139,31 @@ class Observer:
         rows = max(1, _BLOCK // max(m, 1))
         for lo in range(0, n, rows):
             hi = min(n, lo + rows)
+            b = hi - lo
             rel = other[None, :, :] - x[lo:hi, None, :]  # (B, M, 2)
             gap = np.sqrt(np.einsum("bmk,bmk->bm", rel, rel)) - radii[None, :]
             if same:
-                gap[np.arange(hi - lo), np.arange(lo, hi)] = np.inf
+                gap[np.arange(b), np.arange(lo, hi)] = np.inf
             gap[~(gap <= self.sensing_range)] = np.inf  # out of range (and nan)
-            if take < m:
+            ri = np.arange(b)[:, None]
+            if take < m and m > _SORT_ALL:  # the nearest take, then in order
                 idx = np.argpartition(gap, take - 1, axis=1)[:, :take]
+                idx = idx[ri, np.argsort(gap[ri, idx], axis=1, kind="stable")]
             else:
-                idx = np.broadcast_to(np.arange(m), (hi - lo, m))
-            g = np.take_along_axis(gap, idx, axis=1)
-            order = np.argsort(g, axis=1, kind="stable")
-            idx, g = np.take_along_axis(idx, order, axis=1), np.take_along_axis(g, order, axis=1)
-            seen = np.isfinite(g)  # (B, take)
-            r = np.take_along_axis(rel, idx[:, :, None], axis=1)  # (B, take, 2)
+                idx = np.argsort(gap, axis=1, kind="stable")[:, :take]
+            seen = np.isfinite(gap[ri, idx])  # (B, take)
+            f = UAV_FEATURES if same else OBSTACLE_FEATURES
+            slots = out[lo:hi, col : col + f * take].reshape(b, take, f)
+            slots[:, :, 0:2] = r = rel[ri, idx]
             if other_v is None:
-                dv = np.broadcast_to(-v[lo:hi, None, :], r.shape)
+                slots[:, :, 2:4] = -v[lo:hi, None, :]
             else:
-                dv = other_v[idx] - v[lo:hi, None, :]
-            slots = np.concatenate((r, dv, radii[idx][:, :, None], np.ones_like(g)[:, :, None]),
-                                   axis=2)
+                slots[:, :, 2:4] = other_v[idx] - v[lo:hi, None, :]
+            if same:  # (x_j - r_j) - (x_i - r_i)
+                slots[:, :, 4:6] = r - (self.offsets[idx] - self.offsets[lo:hi, None, :])
+            slots[:, :, f - 2] = radii[idx]
+            slots[:, :, f - 1] = 1.0
             slots[~seen] = 0.0
-            out[lo:hi, col : col + SLOT_FEATURES * take] = slots.reshape(hi - lo, -1)
 
 
 @dataclasses.dataclass(frozen=True)

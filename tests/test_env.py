@@ -196,7 +196,7 @@ def test_observer_nearest_within_range_padded():
         "name": "obs", "duration": 1.0, "dt": 0.01,
         "uavs": [{"position": [0.0, 0.0]}, {"position": [3.0, 0.0], "velocity": [1.0, 0.0]},
                  {"position": [0.0, -2.0], "radius": 1.0}, {"position": [40.0, 0.0]}],
-        "formation": {"offsets": [[0.0, 0.0], [3.0, 0.0], [0.0, -2.0], [40.0, 0.0]]},
+        "formation": {"offsets": [[0.0, 0.0], [3.0, 0.0], [0.0, -2.5], [40.0, 0.0]]},
         "topology": {"edges": [[0, 1], [1, 2], [2, 3]]},
         "target": {"position": [100.0, 0.0]},
         "obstacles": [{"center": [0.0, 10.0], "radius": 2.0}],
@@ -204,16 +204,17 @@ def test_observer_nearest_within_range_padded():
     ob = Observer(sc, k_uavs=3, k_obstacles=2, sensing_range=20.0)
     x, v = sc.positions0, sc.velocities0
     o = ob(x, v)
-    assert o.shape == (4, 4 + 6 * 5)
+    assert o.shape == (4, 4 + 8 * 3 + 6 * 2)
     np.testing.assert_array_equal(o[0, 0:4], [-100.0, 0.0, 0.0, 0.0])
-    # UAV 0: UAV 2 (gap 1 m), then UAV 1 (gap 2.5 m); UAV 3 (39.5 m) out of range: padding
-    np.testing.assert_array_equal(o[0, 4:10], [0.0, -2.0, 0.0, 0.0, 1.0, 1.0])
-    np.testing.assert_array_equal(o[0, 10:16], [3.0, 0.0, 1.0, 0.0, 0.5, 1.0])
-    np.testing.assert_array_equal(o[0, 16:22], np.zeros(6))
+    # UAV 0: UAV 2 (gap 1 m), then UAV 1 (gap 2.5 m); UAV 3 (39.5 m) out of range: padding.
+    # UAV 2 sits 0.5 m off its slot relative to UAV 0's: (x_2 - r_2) - (x_0 - r_0)
+    np.testing.assert_array_equal(o[0, 4:12], [0.0, -2.0, 0.0, 0.0, 0.0, 0.5, 1.0, 1.0])
+    np.testing.assert_array_equal(o[0, 12:20], [3.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 1.0])
+    np.testing.assert_array_equal(o[0, 20:28], np.zeros(8))
     # the obstacle (gap 8 m), then an empty slot
-    np.testing.assert_array_equal(o[0, 22:28], [0.0, 10.0, 0.0, 0.0, 2.0, 1.0])
-    np.testing.assert_array_equal(o[0, 28:34], np.zeros(6))
-    np.testing.assert_array_equal(o[1, 22:28], [-3.0, 10.0, -1.0, 0.0, 2.0, 1.0])
+    np.testing.assert_array_equal(o[0, 28:34], [0.0, 10.0, 0.0, 0.0, 2.0, 1.0])
+    np.testing.assert_array_equal(o[0, 34:40], np.zeros(6))
+    np.testing.assert_array_equal(o[1, 28:34], [-3.0, 10.0, -1.0, 0.0, 2.0, 1.0])
     assert not o[3, 4:].any()  # UAV 3 sees nothing within 20 m
     # the blocked computation (rows in blocks) gives the same rows
     import testbed.env as tenv
@@ -251,7 +252,7 @@ def test_policy_controller_flies_what_the_env_flies():
     assert clipped  # the clip to the action box was exercised
     with pytest.raises(ValueError, match="unknown parameter"):
         policy_controller(batched)(sc, k_uav=3)
-    assert Observer(sc, 1, 0).size == 10
+    assert Observer(sc, 1, 0).size == 12 and Observer(sc, 0, 1).size == 10
 
 
 def test_recording_holds_every_sample(tmp_path):
