@@ -153,7 +153,7 @@ class Observer:
                 idx = np.argsort(gap, axis=1, kind="stable")[:, :take]
             seen = np.isfinite(gap[ri, idx])  # (B, take)
             f = UAV_FEATURES if same else OBSTACLE_FEATURES
-            slots = out[lo:hi, col : col + f * take].reshape(b, take, f)
+            slots = np.empty((b, take, f))
             slots[:, :, 0:2] = r = rel[ri, idx]
             if other_v is None:
                 slots[:, :, 2:4] = -v[lo:hi, None, :]
@@ -164,6 +164,7 @@ class Observer:
             slots[:, :, f - 2] = radii[idx]
             slots[:, :, f - 1] = 1.0
             slots[~seen] = 0.0
+            out[lo:hi, col : col + f * take] = slots.reshape(b, take * f)
 
 
 @dataclasses.dataclass(frozen=True)

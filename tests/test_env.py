@@ -269,3 +269,27 @@ def test_recording_holds_every_sample(tmp_path):
     steps_run, rows_run = read_positions(tmp_path / "run.rrd")
     np.testing.assert_array_equal(steps, steps_run)
     np.testing.assert_array_equal(np.array(rows), np.array(rows_run))
+
+
+def test_example_imitation_smoke(tmp_path, capsys, monkeypatch):
+    """examples/imitate_paper.py end to end at tiny sizes: demonstrations, least squares,
+    one round flown by the policy, and both flights through `testbed run`."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "imitate_paper.py"
+    spec = importlib.util.spec_from_file_location("imitate_paper", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(__import__("sys").modules, "imitate_paper", mod)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "imitation"
+    assert mod.main(["--scenario", "case2", "--steps", "30", "--every", "2", "--dagger", "1",
+                     "--fly-duration", "0.2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "75 (UAV, step) samples" in text and "round 1" in text
+    data = np.load(out / "policy.npz")
+    assert data["w"].shape == (4 + 8 * 4 + 6 * 2 + 1 + 2 * 2 * 6, 2)
+    import json
+    for run in ("paper", "imitation"):
+        summary = json.loads((out / run / "summary.json").read_text())
+        assert summary["steps"] == 20 and summary["completed"]
