@@ -10,7 +10,9 @@
 2. The policy: a linear map of a few features of the observation (the observation itself,
    a constant, and for each neighbour / obstacle slot its unit direction times exp(-gap /
    s) at two scales s), fitted to the demonstrations by least squares (``numpy.linalg.
-   lstsq``).
+   lstsq``). Then ``--dagger`` rounds: the policy flies, the law labels the states it
+   reaches (clipped to the largest |u| of the law's own flight), and the policy is fitted
+   again to all samples so far.
 3. The flight: the weights go to ``OUT/policy.npz``, and ``testbed run`` flies the
    scenario with ``--set controller.name="imitate_paper:factory" --set
    controller.params.weights=".../policy.npz"`` (as ``[controller]`` and
@@ -146,13 +148,16 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     k_slots = (args.k_uavs, args.k_obstacles)
     X, Y, _ = demonstrations(args.scenario, args.steps, args.every, opts)
+    # the labels of later rounds clipped to what the law commands on its own flight: far
+    # from it (a UAV about to hit another) it commands far more, which would swamp the fit
+    cap = float(np.abs(Y).max())
     w, r2 = fit(X, Y, k_slots)
     print(f"demonstrations: {len(X)} (UAV, step) samples from {args.steps} steps of the "
           f"protocol on {args.scenario}; least squares on {len(w)} features: R^2 = {r2:.3f}")
     for i in range(args.dagger):  # the policy flies, the protocol labels what it reaches
         Xi, Yi, contacts = demonstrations(args.scenario, args.steps, args.every, opts,
                                           LinearPolicy(w, *k_slots))
-        X, Y = np.concatenate((X, Xi)), np.concatenate((Y, Yi))
+        X, Y = np.concatenate((X, Xi)), np.concatenate((Y, np.clip(Yi, -cap, cap)))
         w, r2 = fit(X, Y, k_slots)
         print(f"  round {i + 1}: the policy flew {args.steps} steps ({contacts} contacts); "
               f"{len(X)} samples, R^2 = {r2:.3f}")
