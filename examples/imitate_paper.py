@@ -70,7 +70,7 @@ class LinearPolicy:
         return features(obs, *self.k) @ self.w
 
 
-def factory(scenario, weights: str, **options):
+def factory(scenario, weights: str, clip_actions: bool = True):
     """The controller factory named in the scenario: ``[controller] name =
     "imitate_paper:factory"``, ``[controller.params] weights = "policy.npz"``."""
     data = np.load(weights)
@@ -78,7 +78,7 @@ def factory(scenario, weights: str, **options):
     policy = LinearPolicy(data["w"], k_uavs, k_obstacles)
     return policy_controller(policy, k_uavs=k_uavs, k_obstacles=k_obstacles,
                              sensing_range=float(data["sensing_range"]), batched=True,
-                             **options)(scenario)
+                             clip_actions=clip_actions)(scenario)
 
 
 def demonstrations(scenario: str, steps: int, every: int, observer_opts: dict, policy=None):

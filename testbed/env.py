@@ -33,6 +33,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from .control import make_filter
+from .control.base import as_output
 from .limits import DynamicLimits, admissible
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .state import StepFrame, SwarmState, built
@@ -230,11 +232,10 @@ class SwarmEnv(ParallelEnv):
         self.limits = DynamicLimits.from_uavs(sc.uavs)
         self._rng = None
         self.episodes = 0
-        self.world = self._recorder = self._tracker = None
+        self.world = self._recorder = self._tracker = self._filter = None
         self._schedule = [(-math.inf, sc.topology.edges)] + [
             (s.at, s.edges) for s in sc.topology.switches]
         self._edges = [np.array(e, dtype=np.int64).reshape(-1, 2) for _, e in self._schedule]
-        self._zeros_w, self._zeros_d0 = np.zeros(self.n, dtype=bool), np.zeros(self.n)
 
     # ------------------------------------------------------------------ PettingZoo API
     def observation_space(self, agent):
@@ -258,6 +259,7 @@ class SwarmEnv(ParallelEnv):
             sc.obstacle_centers, sc.obstacle_radii, respond=self.respond,
             compiled=self.compiled,
         )
+        self._filter = make_filter(sc)  # fresh per episode (a filter may keep state)
         self._k = 0
         self._state = self.world.read()
         self._began: list = []
@@ -275,9 +277,13 @@ class SwarmEnv(ParallelEnv):
         u = self._actions(actions)
         k, dt, state = self._k, self.dt, self._state
         t = k * dt
+        terms = None
+        if self._filter is not None:  # the scenario's safety filter, as in `testbed run`
+            f = as_output(self._filter(state, t, u), self.n, "the safety filter").u
+            terms, u = {"filter": f - u}, f
         adm = admissible(state.velocities, u, dt, self.limits, compiled=self.compiled)
         if self._recorder is not None:
-            self._log(k, t, state, u, adm)
+            self._log(k, t, state, u, adm, terms)
         began = self.world.advance(adm.accel, dt, self.substeps, k, t)
         self._k = k = k + 1
         self._state = state = self.world.read()
@@ -396,7 +402,7 @@ class SwarmEnv(ParallelEnv):
                 j = i
         return self._edges[j]
 
-    def _log(self, k: int, t: float, state, u, adm) -> None:
+    def _log(self, k: int, t: float, state, u, adm, terms=None) -> None:
         """Sample k to the metrics and the recording, as ``testbed run`` logs it."""
         began = self._began
         flags = {"contact": int(bool(began) or self.world.open_contacts > 0)}
@@ -406,9 +412,9 @@ class SwarmEnv(ParallelEnv):
         scalars = self._tracker.observe(k, t, state, None, flags)
         self._recorder.log_step(built(
             StepFrame, k=k, t=t, positions=state.positions, velocities=state.velocities, u=u,
-            weight_on=self._zeros_w, d0=self._zeros_d0, edges=self._edges_at(t),
+            weight_on=None, d0=None, edges=self._edges_at(t),
             scalars={name: scalars[name] for name in RECORDED_SCALARS if name in scalars},
-            contacts=tuple(began), owned=False))
+            contacts=tuple(began), owned=False, terms=terms))
 
 
 def parallel_env(scenario, **options) -> SwarmEnv:
@@ -431,32 +437,27 @@ def policy_controller(policy, *, k_uavs: int = K_UAVS, k_obstacles: int = K_OBST
     returning (N, 2) desired accelerations) that flies ``policy``: given the environment's
     observations, ``{"uav_0": obs, ...}``, it returns ``{"uav_0": (ax, ay), ...}``
     (``batched=True``: given the (N, size) array, it returns an (N, 2) array). The
-    observation options and clip_actions are the environment's (``params`` override them),
-    so a policy trained in :func:`parallel_env` sees what it saw there.
+    observation options and clip_actions are the environment's (the factory's keyword
+    parameters, ``[controller.params]``, override them), so a policy trained in
+    :func:`parallel_env` sees what it saw there.
 
     In a module ``mypolicies.py``: ``factory = policy_controller(trained_policy)``, then in
     a scenario ``[controller] name = "mypolicies:factory"``."""
-    defaults = {"k_uavs": k_uavs, "k_obstacles": k_obstacles, "sensing_range": sensing_range,
-                "clip_actions": clip_actions, "batched": batched}
-
-    def factory(scenario, **params):
-        bad = set(params) - set(defaults)
-        if bad:
-            raise ValueError(f"policy controller: unknown parameter(s) {sorted(bad)}; "
-                             f"known: {sorted(defaults)}")
-        p = {**defaults, **params}
-        observer = Observer(scenario, p["k_uavs"], p["k_obstacles"], p["sensing_range"])
+    def factory(scenario, *, k_uavs: int = k_uavs, k_obstacles: int = k_obstacles,
+                sensing_range: float = sensing_range, clip_actions: bool = clip_actions):
+        observer = Observer(scenario, k_uavs, k_obstacles, sensing_range)
         agents = agent_names(scenario.n_uavs)
+        n = len(agents)
         bound = np.repeat(action_bounds(scenario), 2).reshape(-1, 2)
-        clip, batch = bool(p["clip_actions"]), bool(p["batched"])
+        clip = bool(clip_actions)
 
         def controller(state, t):
             obs = observer(state.positions, state.velocities)
-            if batch:
-                u = np.array(policy(obs), dtype=float).reshape(len(agents), 2)
+            if batched:
+                u = np.array(policy(obs), dtype=float).reshape(n, 2)
             else:
                 acts = policy(dict(zip(agents, obs)))
-                u = np.array([acts[a] for a in agents], dtype=float).reshape(len(agents), 2)
+                u = np.array([acts[a] for a in agents], dtype=float).reshape(n, 2)
             if clip:
                 np.clip(u, -bound, bound, out=u)
             return u

@@ -250,7 +250,7 @@ def test_policy_controller_flies_what_the_env_flies():
         clipped |= bool(np.abs(rows @ w).max() > 3000.0)
         obs, *_ = env.step(acts)
     assert clipped  # the clip to the action box was exercised
-    with pytest.raises(ValueError, match="unknown parameter"):
+    with pytest.raises(TypeError, match="k_uav"):
         policy_controller(batched)(sc, k_uav=3)
     assert Observer(sc, 1, 0).size == 12 and Observer(sc, 0, 1).size == 10
 
@@ -293,3 +293,61 @@ def test_example_imitation_smoke(tmp_path, capsys, monkeypatch):
     for run in ("paper", "imitation"):
         summary = json.loads((out / run / "summary.json").read_text())
         assert summary["steps"] == 20 and summary["completed"]
+
+
+POLICIES = '''
+import numpy as np
+from testbed.env import policy_controller
+
+W = np.random.default_rng(3).normal(size=(4 + 8 * 4 + 6 * 2, 2))
+
+
+def linear(obs):
+    return obs @ W
+
+
+factory = policy_controller(linear, batched=True)
+
+
+def capped(scenario, cap=0.5):
+    return lambda state, t, u: np.clip(u, -cap, cap)
+'''
+
+
+@pytest.fixture()
+def policies(tmp_path, monkeypatch):
+    import sys
+
+    (tmp_path / "env_policies.py").write_text(POLICIES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "env_policies"
+    sys.modules.pop("env_policies", None)
+
+
+def test_a_policy_named_in_a_scenario_flies_what_the_env_flew(policies):
+    import importlib
+
+    mod = importlib.import_module(policies)
+    sc = resolve("case2", ["duration=3.0", f'controller.name="{policies}:factory"'])
+    run = simulate(sc, keep_series=False)  # the scenario's [controller]: the policy
+    assert run.completed
+    env = parallel_env(sc)
+    obs, _ = env.reset()
+    xs = [env.swarm_state.positions]
+    while env.agents:
+        rows = np.array([obs[a] for a in env.possible_agents])
+        u = mod.linear(rows)
+        obs, *_ = env.step({a: u[i] for i, a in enumerate(env.possible_agents)})
+        xs.append(env.swarm_state.positions)
+    np.testing.assert_array_equal(np.array(xs), run.positions)
+    assert not np.array_equal(run.positions, simulate(resolve("case2", ["duration=3.0"]),
+                                                      keep_series=False).positions)
+
+
+def test_the_scenarios_safety_filter_acts_in_the_env(policies):
+    sc = resolve("case2", ["duration=3.0", f'controller.filter="{policies}:capped"'])
+    run = simulate(sc, keep_series=False)  # the paper's law, then the filter
+    xs, _, _ = paper_flight(parallel_env(sc, clip_actions=False))
+    np.testing.assert_array_equal(xs, run.positions)
+    unfiltered = resolve("case2", ["duration=3.0"])
+    assert not np.array_equal(xs, simulate(unfiltered, keep_series=False).positions)
