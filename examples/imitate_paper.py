@@ -1,7 +1,7 @@
 """Imitate the paper's law with a small learned policy, then fly the policy like any controller.
 
-    PYTHONPATH=examples python examples/imitate_paper.py [--scenario case2] [--steps 8000]
-        [--every 2] [--out runs/imitation]
+    python examples/imitate_paper.py [--scenario ring20] [--steps 9000] [--every 3]
+        [--dagger 3] [--out runs/imitation]
 
 1. Demonstrations: the paper protocol flies ``--steps`` control steps of the scenario in
    the PettingZoo environment (``testbed.env.parallel_env``); every ``--every``-th step
@@ -16,8 +16,8 @@
 3. The flight: the weights go to ``OUT/policy.npz``, and ``testbed run`` flies the
    scenario with ``--set controller.name="imitate_paper:factory" --set
    controller.params.weights=".../policy.npz"`` (as ``[controller]`` and
-   ``[controller.params]`` in a scenario file; this directory on PYTHONPATH) next to the
-   paper's own run; the two summaries are printed side by side.
+   ``[controller.params]`` in a scenario file, with this directory on PYTHONPATH) next to
+   the paper's own run; the two summaries are printed side by side.
 
 ``factory`` below is the controller factory: ``testbed.env.policy_controller`` makes the
 fitted policy a controller of the project's contract.
@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -113,16 +111,17 @@ def fit(X: np.ndarray, Y: np.ndarray, k: tuple) -> tuple[np.ndarray, float]:
 
 
 def fly(scenario: str, out: Path, *extra: str) -> dict:
-    """``testbed run`` of a scenario (and ``extra`` arguments), this directory on
-    PYTHONPATH; its summary."""
-    env = dict(os.environ)
+    """``testbed run`` of a scenario (and ``extra`` arguments), with this directory on the
+    module path (so that ``imitate_paper:factory`` imports); its summary."""
+    from testbed.cli import main as testbed
+
     here = str(Path(__file__).resolve().parent)
-    env["PYTHONPATH"] = here + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "testbed", "run", scenario, "--out", str(out),
-           "--force", "--quiet", "--no-record", *extra]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if done.returncode not in (0, 1):
-        raise SystemExit(f"{' '.join(cmd)}: exit {done.returncode}\n{done.stderr}")
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    args = ["run", scenario, "--out", str(out), "--force", "--quiet", "--no-record", *extra]
+    code = testbed(args)
+    if code not in (0, 1):
+        raise SystemExit(f"testbed {' '.join(args)}: exit {code}")
     return json.loads((out / "summary.json").read_text())
 
 

@@ -279,8 +279,8 @@ class SwarmEnv(ParallelEnv):
         t = k * dt
         terms = None
         if self._filter is not None:  # the scenario's safety filter, as in `testbed run`
-            f = as_output(self._filter(state, t, u), self.n, "the safety filter").u
-            terms, u = {"filter": f - u}, f
+            f = as_output(self._filter(state, t, u), self.n, "the safety filter")
+            terms, u = {**f.terms, "filter": f.u - u}, f.u
         adm = admissible(state.velocities, u, dt, self.limits, compiled=self.compiled)
         if self._recorder is not None:
             self._log(k, t, state, u, adm, terms)
