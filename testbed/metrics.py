@@ -20,7 +20,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import compiled as _compiled
+from .fast import kernels as _compiled
 from .arrays import amax, amin, row_norms2, rows, sub_row
 from .spatial import ObstacleIndex, _triu, uav_pairs
 
@@ -35,6 +35,13 @@ RECORDED_SCALARS = (
     "formation_error", "velocity_error", "goal_distance", "min_separation", "min_clearance",
     "energy", "weight_on_count", "speed_min", "speed_max",
 )
+# MetricsTracker's running values, in the order its compiled form (fast.kernels._observe_rows)
+# carries them over a chunk's samples (None as nan)
+RUNNING = (
+    "min_sep", "min_clear", "_form_ok_from", "goal_time", "ef_max_after", "spread_max_after",
+    "avoid_samples", "ef_max_avoid", "t_leave", "_prev_weight", "_orbit_sum", "_orbit_n",
+    "_orbit_min", "_orbit_max", "_prev_energy", "_prev_clamped", "energy_initial",
+    "energy_increases", "energy_rise_max", "energy_rises_broken", "samples")
 # summary keys of the paper's notions: left out for a controller that does not report them
 WEIGHT_KEYS = ("avoidance_time", "formation_error_max_during_avoidance", "avoidance_end_time",
                "reform_time")
@@ -337,7 +344,7 @@ class MetricsTracker:
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self._target_xy = None if self.target is None else tuple(map(float, self.target))
         self.keep_series = keep_series
-        # the formation centre and errors in one compiled pass (testbed.compiled)
+        # the formation centre and errors in one compiled pass (testbed.fast.kernels)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
         self._spread_out = np.empty(4)
         self._observe_rows = self._observe_cfg = None  # observe_rows' kernel, its constants
@@ -556,7 +563,7 @@ class MetricsTracker:
         """Record samples whose values were computed elsewhere (``sim``'s compiled chunk of
         control steps): ``rows`` (m, len(SERIES)), one sample per row in SERIES order, the
         values :meth:`observe` would take for them. The running values go through the
-        compiled :func:`testbed.compiled._observe_rows`, the same operations as
+        compiled :func:`testbed.fast.kernels._observe_rows`, the same operations as
         :meth:`observe` (numba needed). :meth:`rows_state` then :meth:`take_rows`."""
         if len(rows):
             self.take_rows(rows, self.rows_state(rows))
@@ -577,9 +584,9 @@ class MetricsTracker:
                 *(self._target_xy if self.target is not None else (0.0, 0.0)),
                 ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
         st = np.array([math.nan if v is None else float(v)
-                       for v in map(self.__dict__.__getitem__, _compiled.OBSERVED)])
+                       for v in map(self.__dict__.__getitem__, RUNNING)])
         self._observe_rows(rows, st, self._observe_cfg)
-        back = dict(zip(_compiled.OBSERVED, st.tolist()))
+        back = dict(zip(RUNNING, st.tolist()))
         for name in ("_form_ok_from", "goal_time", "t_leave"):
             if math.isnan(back[name]):
                 back[name] = None
