@@ -38,7 +38,7 @@ from .control.base import as_output
 from .limits import DynamicLimits, admissible
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .state import StepFrame, SwarmState, built
-from .world import World, all_finite
+from .world import all_finite
 
 __all__ = [
     "Observer", "Reward", "SwarmEnv", "agent_names", "action_bounds", "parallel_env",
@@ -248,17 +248,13 @@ class SwarmEnv(ParallelEnv):
         """A new episode: the world of ``testbed run`` with the scenario's jitter drawn from
         ``seed`` (the first reset without a seed: the scenario's own seed, as ``testbed
         run``; later ones go on with the generator of the last seeded reset)."""
-        from .sim import initial_positions
+        from .sim import make_world
 
         self.close()
         sc = self.scenario
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(sc.seed if seed is None else seed)
-        self.world = World(
-            initial_positions(sc, self._rng), sc.velocities0, sc.radii, sc.masses,
-            sc.obstacle_centers, sc.obstacle_radii, respond=self.respond,
-            compiled=self.compiled,
-        )
+        self.world = make_world(sc, self._rng, respond=self.respond, compiled=self.compiled)
         self._filter = make_filter(sc)  # fresh per episode (a filter may keep state)
         self._k = 0
         self._state = self.world.read()

@@ -102,6 +102,16 @@ def initial_positions(scenario, rng: np.random.Generator) -> np.ndarray:
     return x0
 
 
+def make_world(scenario, rng: np.random.Generator, *, respond: bool = True,
+               compiled: bool | None = None) -> World:
+    """The world of one run of ``scenario``: its UAVs at :func:`initial_positions` (the
+    jitter drawn from rng) and its obstacles (``testbed run`` and ``testbed.env``)."""
+    return World(
+        initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
+        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
+    )
+
+
 def substep_warnings(scenario) -> list[str]:
     """Warn when a fixed substep count lets a UAV move more than its radius per substep."""
     if scenario.substeps == "auto":
@@ -194,10 +204,7 @@ def simulate(
     rng = np.random.default_rng(scenario.seed)
     n, K, dt = scenario.n_uavs, scenario.n_steps, scenario.dt
     S = scenario.resolved_substeps
-    world = World(
-        initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
-        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
-    )
+    world = make_world(scenario, rng, respond=respond, compiled=compiled)
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
     filt = safety_filter if safety_filter is not None else make_filter(scenario)
     # the paper's own law, built here from the scenario and unfiltered, may take the fused
