@@ -401,7 +401,7 @@ class RerunRecorder:
         self._staged = 0
         self._jobs: list[_Job] = []
         self._edges_src: Any = _UNSET  # (None is a frame's 'no links')
-        self._terms: dict[str, list] = {}  # name -> staged (k, t, origins, vectors) rows
+        self._terms: dict[str, tuple] = {}  # name -> staged steps, times, origins, vectors
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
 
@@ -627,26 +627,32 @@ class RerunRecorder:
             self.flush()
 
     def _stage_terms(self, frame: StepFrame) -> None:
-        """A step's control terms, kept until the next flush sends them as columns."""
-        pos = np.asarray(frame.positions, dtype=np.float32)
+        """A step's control terms, kept until the next flush sends them as columns (in
+        plain lists of numbers and arrays: no container object per step for the garbage
+        collector to walk)."""
+        pos = np.array(frame.positions, dtype=np.float32)
+        k, t = int(frame.k), float(frame.t)
         for name, term in frame.terms.items():
-            self._terms.setdefault(name, []).append(
-                (int(frame.k), float(frame.t), pos, np.asarray(term, dtype=np.float32)))
+            rows = self._terms.get(name)
+            if rows is None:
+                rows = self._terms[name] = ([], [], [], [])
+            rows[0].append(k)
+            rows[1].append(t)
+            rows[2].append(pos)
+            rows[3].append(np.array(term, dtype=np.float32))
 
     def _send_terms(self) -> None:
         """Every staged term as one ``send_columns`` per name (``world/terms/<name>``)."""
         terms, self._terms = self._terms, {}
-        for name, rows in terms.items():
-            ks = np.array([r[0] for r in rows], dtype=np.int64)
-            ts = _nanos(np.array([r[1] for r in rows]))
-            origins = np.concatenate([r[2] for r in rows]).reshape(-1, 2)
-            vectors = np.concatenate([r[3] for r in rows]).reshape(-1, 2)
+        for name, (ks, ts, origins, vectors) in terms.items():
             self._rec.send_columns(
                 f"{ENTITIES['terms']}/{name}",
-                indexes=[rr.TimeColumn("step", sequence=ks),
-                         rr.TimeColumn("sim_time", duration=ts)],
-                columns=rr.Arrows2D.columns(origins=origins, vectors=vectors).partition(
-                    [len(r[2]) for r in rows]))
+                indexes=[rr.TimeColumn("step", sequence=np.array(ks, dtype=np.int64)),
+                         rr.TimeColumn("sim_time", duration=_nanos(np.array(ts)))],
+                columns=rr.Arrows2D.columns(
+                    origins=np.concatenate(origins).reshape(-1, 2),
+                    vectors=np.concatenate(vectors).reshape(-1, 2)).partition(
+                    [len(o) for o in origins]))
 
     def _step_arrays(self, frame: StepFrame, n: int, owned: bool) -> tuple:
         """A step's (positions, velocities, weights, d0) as it is buffered when not staged:
