@@ -91,6 +91,9 @@ def test_paper_actions_reproduce_testbed_run_bit_for_bit(name, steps):
         run = simulate(sc, compiled=compiled, keep_series=False)
         assert run.positions.shape == xs.shape
         np.testing.assert_array_equal(xs, run.positions)
+    if name == "ring20":  # the env's world without its compiled loops: the same bits
+        plain, _, _ = paper_flight(parallel_env(sc, clip_actions=False, compiled=False))
+        np.testing.assert_array_equal(plain, xs)
     # the same with the seed of a jittered start
     sc = resolve(name, [f"duration={min(steps, 300) * 0.01}", "jitter=0.3", "seed=5"])
     xs, _, _ = paper_flight(parallel_env(sc, clip_actions=False), seed=5)
