@@ -5,8 +5,9 @@ The only module that imports pettingzoo and gymnasium (the ``[env]`` extra).
 
 One agent per UAV, ``"uav_0"`` ... ``"uav_{N-1}"``, in the scenario's order. A step of the
 environment is one control step of ``testbed run``: the agents' actions are the desired
-accelerations u_i [m/s^2]; eq. (14) and the speed bounds (:func:`testbed.limits.admissible`)
-make them admissible, and the world (:class:`testbed.world.World`: Pymunk's substeps, the
+accelerations u_i [m/s^2]; the scenario's safety filter (``[controller] filter``, when it
+names one), then eq. (14) and the speed bounds (:func:`testbed.limits.admissible`) make
+them admissible, and the world (:class:`testbed.world.World`: Pymunk's substeps, the
 contact ledger and the swept audit) flies them over dt. Nothing here integrates motion or
 detects contacts of its own.
 
