@@ -6,7 +6,8 @@ it; each file is optional but ``study.json``):
 
 - ``study.json``: ``{"kind": "sweep" | "falsify" | "compare" | ..., "name": ...}``, shown
   as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
-- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.sweep`):
+- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.sweep`;
+  each varied key is plotted, with the mean per value for ``grid.`` keys):
   ``run``, ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
   ``random.KEY``, ``vary.KEY``) and the numeric summary keys.
 - ``stats.json``: ``{"groups": [...]}`` of :func:`testbed.sweep.group_stats`, as a table.
@@ -96,6 +97,8 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
                                      mode="markers", name=f"{c}: runs",
                                      marker={"color": colour, "opacity": 0.6},
                                      text=[f"run {r['run']}, seed {r.get('seed')}" for r in rs]))
+            if not xkey.startswith("grid."):  # continuous draws: no mean per value
+                continue
             mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
             fig.add_trace(go.Scatter(x=mx, y=_means(rs, xkey, mx, first), mode="lines+markers",
                                      name=f"{c}: mean", line={"color": colour}))
@@ -103,8 +106,10 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
             ys = []
             for c in controllers:
                 rs = [r for r in rows if r["controller"] == c and r.get(xkey) is not None]
-                mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
-                ys += [[r.get(key) for r in rs], _means(rs, xkey, mx, key)]
+                ys.append([r.get(key) for r in rs])
+                if xkey.startswith("grid."):
+                    mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
+                    ys.append(_means(rs, xkey, mx, key))
             buttons.append({"label": key, "method": "update",
                             "args": [{"y": ys}, {"yaxis.title.text": key}]})
         fig.update_layout(
@@ -112,7 +117,8 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
             height=420, margin={"t": 60, "r": 20},
             updatemenus=[{"buttons": buttons, "x": 1.0, "xanchor": "right", "y": 1.18,
                           "yanchor": "top", "active": 0}] if buttons else [])
-        out.append((f"vs {xkey}", fig, 2 * len(controllers)))
+        per = 2 if xkey.startswith("grid.") else 1
+        out.append((f"vs {xkey}", fig, per * len(controllers)))
     if history and history.get("generations"):
         gens = history["generations"]
         fig = go.Figure()
