@@ -5,6 +5,7 @@ attempted (but the file itself), that nothing was logged as an error, and that e
 drew its traces as SVG (the numbers of traces follow from the study, not from the page).
 """
 
+import os
 import shutil
 from pathlib import Path
 
@@ -65,7 +66,8 @@ def test_report_renders_offline_without_errors(report_dir, tmp_path):
                         drawn: el.querySelectorAll('.scatterlayer .trace, .heatmaplayer .hm').length,
                         svgs: el.querySelectorAll('svg.main-svg').length};
             })""")
-            shot = Path(__import__("os").environ.get("REPORT_SHOT", tmp_path / "report.png"))
+            # REPORT_SHOT: where to keep the screenshot (to look at it); default: tmp_path
+            shot = Path(os.environ.get("REPORT_SHOT", tmp_path / "report.png"))
             page.screenshot(path=str(shot), full_page=True)
         finally:
             browser.close()
