@@ -8,8 +8,20 @@ Python use::
     result.summary["contacts"]
 """
 
-from .scenario import Scenario, ScenarioError, load_scenario, parse_scenario
-from .sim import RunResult, simulate, write_outputs
+import importlib
+
+# loaded on first use, so that `testbed` on the command line starts (and installs its
+# signal handlers) before the engine, the recorder and the compiled kernels are imported
+_LAZY = {"Scenario": "scenario", "ScenarioError": "scenario", "load_scenario": "scenario",
+         "parse_scenario": "scenario", "RunResult": "sim", "simulate": "sim",
+         "write_outputs": "outputs"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "RunResult", "Scenario", "ScenarioError", "load_scenario", "parse_scenario", "simulate",

@@ -41,11 +41,16 @@ def resolve_scenario(arg: str) -> Path:
     return candidate if candidate.exists() else p
 
 
+LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max_file_bytes",
+               "max_nesting", "max_key_segments", "max_key_length", "max_number_digits",
+               "max_coordinate")
+
+
 def _limits(args):
     from .scenario import Limits
 
     kw = {}
-    for name in ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps"):
+    for name in LIMIT_FLAGS:
         v = getattr(args, name, None)
         if v is not None:
             kw[name] = v
@@ -168,6 +173,21 @@ class Progress:
 
 
 # ----------------------------------------------------------------------------- commands
+def _preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
+    """The checks run makes before step 0 (testbed.preflight): the warnings, or None
+    after printing the problems (one line each)."""
+    from .preflight import first_step as fly_first_step, preflight
+    from .scenario import ScenarioError
+
+    problems, warnings = preflight(sc, _limits(args))
+    if not problems and first_step:
+        problems = fly_first_step(sc)
+    if problems:
+        print(ScenarioError(str(path), problems), file=sys.stderr)
+        return None
+    return warnings
+
+
 def cmd_validate(args) -> int:
     from .scenario import ScenarioError
 
@@ -179,6 +199,12 @@ def cmd_validate(args) -> int:
             print(err, file=sys.stderr)
             status = EXIT_INVALID
             continue
+        warnings = _preflight(args, path, sc, first_step=True)
+        if warnings is None:
+            status = EXIT_INVALID
+            continue
+        for w in warnings:
+            print(f"{path}: warning: {w}", file=sys.stderr)
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
                   f"{sc.n_steps} steps x {sc.resolved_substeps} substeps)")
@@ -197,22 +223,42 @@ def cmd_list(args) -> int:
     return EXIT_OK
 
 
-def _prepare_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any((out / f).exists() for f in ("summary.json", "run.rrd")) and not force:
-        raise UsageError(f"--out {out}: already holds a run (summary.json / run.rrd); "
-                         f"use --force to overwrite or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    if force:
-        for f in ("summary.json", "run.rrd", "contacts.json", "series.npz"):
-            (out / f).unlink(missing_ok=True)
+class _Signals:
+    """SIGINT / SIGTERM recorded, never raised: the run stops at its next step boundary
+    (after step 0 at the earliest) and writes its outputs; a second signal meanwhile is
+    only counted, so the final writes are never cut. ``signum``: the first one."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum, self.count, self.old = 0, 0, {}
+
+    def __call__(self, signum, frame=None) -> None:
+        self.signum = self.signum or int(signum)
+        self.count += 1
+
+    def install(self) -> "_Signals":
+        self.old = {sig: signal.signal(sig, self) for sig in self.SIGNALS}
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self.old.items():
+            signal.signal(sig, handler)
+        self.old = {}
 
 
 def cmd_run(args) -> int:
-    from .record import NullRecorder, RerunRecorder
+    # first, before anything slow: a signal from here on is recorded
+    stop = _Signals().install()
+    try:
+        return _run(args, stop)
+    finally:
+        stop.restore()
+
+
+def _run(args, stop) -> int:
+    from .outputs import OutputError, RunDir
     from .scenario import ScenarioError
-    from .sim import StopRequest, simulate, write_outputs
 
     try:
         sc = _load(args, args.file)
@@ -220,35 +266,72 @@ def cmd_run(args) -> int:
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID
+    warnings = _preflight(args, args.file, sc)
+    if warnings is None:
+        return EXIT_INVALID
     out = Path(args.out) if args.out else Path("runs") / sc.name
-    _prepare_out(out, args.force)
+    try:
+        rundir = RunDir(out, args.force)
+    except OutputError as err:
+        raise UsageError(str(err))
+    with rundir:
+        return _fly(args, sc, out, stop, expects)
 
-    if args.no_record and not (args.spawn or args.connect):
+
+def _fly(args, sc, out: Path, stop, expects) -> int:
+    from . import outputs
+
+    live = bool(args.spawn or args.connect)
+    if not live:  # Rerun's own log lines (a full disk...) would repeat what we report
+        os.environ.setdefault("RUST_LOG", "off")
+    from .record import NullRecorder, RerunRecorder
+    from .sim import simulate
+
+    part = None if args.no_record else out / outputs.RECORDING_PART
+    timeout = args.recorder_timeout
+    if args.no_record and not live:
         recorder = NullRecorder()
     else:
-        recorder = RerunRecorder(None if args.no_record else out / "run.rrd",
-                                 spawn=args.spawn, connect=args.connect)
-
-    # SIGINT / SIGTERM only record the request; the run stops at the next step boundary
-    stop = StopRequest()
-    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            inner = outputs.within(timeout, lambda: RerunRecorder(
+                part, spawn=args.spawn, connect=args.connect), "start")
+            recorder = outputs.GuardedRecorder(inner, timeout)
+        except outputs.RecorderHung as err:
+            recorder = outputs.GuardedRecorder(None, timeout)
+            recorder.problem, recorder.hung = str(err), True
+        except (OSError, RuntimeError, ValueError) as err:
+            recorder = outputs.GuardedRecorder(None, timeout)
+            recorder.problem = f"the recorder could not start: {err}"
     progress = Progress(not args.quiet)
     # the objects made so far (mostly the libraries' modules, ~150,000) are left out of the
     # collector's full passes during the run: one such pass over them takes 50-70 ms here
     gc.freeze()
     try:
         result = simulate(sc, recorder, progress=progress, stop=stop)
+    except OSError as err:  # a cache or file the run itself writes (numba's, on a full disk)
+        print(f"{args.file}: run failed: {err.strerror or err}", file=sys.stderr)
+        return _exit(EXIT_FAILED, getattr(recorder, "hung", False))
     finally:
         gc.unfreeze()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
         progress.done()
-    write_outputs(result, out)
-    if args.plots and result.positions is not None:
+    s = result.summary
+    problem = getattr(recorder, "problem", None)
+    if part is not None:
+        problem = outputs.finish_recording(part, out / "run.rrd", s["steps"], problem)
+    if problem:
+        outputs.mark_failed(s, problem)
+    write_error = None
+    try:
+        outputs.write_outputs(result, out)
+    except outputs.OutputError as err:
+        write_error = str(err)
+    if args.plots and result.positions is not None and write_error is None:
         from .plots import write_figures
 
-        write_figures(result, out / "figures")
-    s = result.summary
+        try:
+            write_figures(result, out / "figures")
+        except OSError as err:
+            write_error = f"{out / 'figures'}: could not write: {err.strerror or err}"
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if not args.quiet:
@@ -260,13 +343,27 @@ def cmd_run(args) -> int:
             print(f"  expect {text}: {'PASS' if ok else 'FAIL'} ({detail})")
             if not ok:
                 status = EXIT_FAILED
+    hung = getattr(recorder, "hung", False)
+    if write_error is not None:
+        print(f"{args.file}: run failed: {write_error}", file=sys.stderr)
+        return _exit(EXIT_FAILED, hung)
     if "interrupted" in s:
         print(f"{args.file}: {s['failure']}", file=sys.stderr)
-        return 128 + int(s["interrupted"])
+        return _exit(128 + int(s["interrupted"]), hung)
     if s.get("failure"):
         print(f"{args.file}: run failed: {s['failure']}", file=sys.stderr)
-        return EXIT_FAILED
+        return _exit(EXIT_FAILED, hung)
     return status
+
+
+def _exit(code: int, hard: bool) -> int:
+    """code; with ``hard`` (a recorder left hanging in a native call, whose threads would
+    block the interpreter's exit) the process ends here, its outputs written."""
+    if hard:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def cmd_repeat(args) -> int:
@@ -279,32 +376,72 @@ def cmd_repeat(args) -> int:
         print(err, file=sys.stderr)
         return EXIT_INVALID
     try:
-        seeds = parse_seeds(args.seeds)
+        seeds = parse_seeds(args.seeds, limit=args.max_seeds)
     except ValueError as err:
-        raise UsageError(f"--seeds {args.seeds}: {err} (use e.g. 0-19 or 1,4,7)")
+        raise UsageError(f"--seeds {_short(args.seeds)}: {err} (use e.g. 0-19 or 1,4,7)")
+    if args.json:
+        _check_json_target(Path(args.json))
+    if _preflight(args, args.file, sc) is None:
+        return EXIT_INVALID
     t0 = time.perf_counter()
     summaries = repeat(sc, seeds, workers=args.workers)
     wall = time.perf_counter() - t0
     table = describe(summaries)
     w = max(len(k) for k in table) if table else 10
-    print(f"{sc.name}: {len(seeds)} runs (seeds {args.seeds}) in {wall:.1f} s")
+    print(f"{sc.name}: {len(seeds)} runs (seeds {_short(args.seeds)}) in {wall:.1f} s")
     print(f"  {'key':<{w}}  {'min':>12} {'median':>12} {'max':>12}  n")
     for k, row in table.items():
         print(f"  {k:<{w}}  {row['min']:>12.6g} {row['median']:>12.6g} {row['max']:>12.6g}  {row['n']}")
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            {"scenario": sc.name, "seeds": seeds, "summaries": summaries, "table": table},
-            indent=1) + "\n")
+        from .outputs import OutputError, _jsonable, atomic_write
+
+        doc = {"scenario": sc.name, "seeds": seeds, "summaries": summaries, "table": table}
+        try:
+            atomic_write(Path(args.json),
+                         lambda f: f.write((json.dumps(_jsonable(doc), indent=1) + "\n").encode()))
+        except OutputError as err:
+            print(f"testbed: --json {err}", file=sys.stderr)
+            return EXIT_FAILED
     return EXIT_OK
 
 
+def _short(text: str, n: int = 40) -> str:
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _check_json_target(path: Path) -> None:
+    """--json FILE must be writable before the runs start (not a directory, its folder
+    there and writable)."""
+    if path.is_dir():
+        raise UsageError(f"--json {path}: is a directory")
+    if path.is_symlink():
+        raise UsageError(f"--json {path}: is a symbolic link: refused")
+    parent = path.parent
+    if not parent.is_dir():
+        raise UsageError(f"--json {path}: its directory {parent} does not exist")
+    probe = parent / f".{path.name}.probe{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW))
+        probe.unlink()
+    except OSError as err:
+        raise UsageError(f"--json {path}: cannot be written: {err.strerror or err}")
+
+
 def cmd_plot(args) -> int:
+    from .outputs import RunDirError
     from .plots import write_figures
+    from .scenario import ScenarioError
 
     try:
-        paths = write_figures(Path(args.dir), Path(args.out) if args.out else None)
-    except (FileNotFoundError, ValueError) as err:
-        raise UsageError(str(err))
+        paths = write_figures(Path(args.dir), Path(args.out) if args.out else None,
+                              max_read_bytes=args.max_read_bytes)
+    except (FileNotFoundError, ValueError, RunDirError) as err:
+        raise UsageError(str(err).splitlines()[0])
+    except ScenarioError as err:
+        raise UsageError(f"{str(err).splitlines()[0]} (the run's scenario.json)")
+    except OSError as err:
+        raise UsageError(f"{args.out or args.dir}: cannot write the figures: "
+                         f"{err.strerror or err}")
     for p in paths:
         print(p)
     return EXIT_OK
@@ -333,6 +470,19 @@ def _add_limits(p):
     g.add_argument("--max-steps", type=int, metavar="N")
     g.add_argument("--max-obstacles", type=int, metavar="N")
     g.add_argument("--max-agent-steps", type=float, metavar="N")
+    g = p.add_argument_group("input limits, checked before parsing (docs/limits.md)")
+    g.add_argument("--max-file-bytes", type=int, metavar="N",
+                   help="a scenario file's size (default 4 MiB)")
+    g.add_argument("--max-nesting", type=int, metavar="N",
+                   help="arrays / tables open at once (default 32)")
+    g.add_argument("--max-key-segments", type=int, metavar="N",
+                   help="parts of a dotted key (default 32)")
+    g.add_argument("--max-key-length", type=int, metavar="N",
+                   help="characters of a key (default 256)")
+    g.add_argument("--max-number-digits", type=int, metavar="N",
+                   help="digits of a number (default 100)")
+    g.add_argument("--max-coordinate", type=float, metavar="X",
+                   help="|coordinate| and lengths [m] (default 1e9)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -352,6 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", action="store_true", help="also write figures to DIR/figures/")
     p.add_argument("--spawn", action="store_true", help="stream to a newly spawned Rerun viewer")
     p.add_argument("--connect", metavar="ADDR", help="stream to a running Rerun viewer (gRPC URL)")
+    p.add_argument("--recorder-timeout", type=float, default=20.0, metavar="S",
+                   help="seconds the recorder's start and close may take (default 20)")
     _add_limits(p)
     p.set_defaults(func=cmd_run)
 
@@ -368,12 +520,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE")
     p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
+    p.add_argument("--max-seeds", type=int, default=10_000, metavar="N",
+                   help="seeds in one call at most (default 10,000)")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
 
     p = sub.add_parser("plot", help="figures (PNG) of an existing run directory")
     p.add_argument("dir", help="a run's --out directory (summary.json, series.npz, scenario.json)")
     p.add_argument("--out", metavar="DIR", help="where the PNGs go (default DIR/figures)")
+    p.add_argument("--max-read-bytes", type=int, default=2 << 30, metavar="N",
+                   help="series.npz's arrays, uncompressed, at most (default 2 GiB)")
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="cost per control step against the engine's floor")
@@ -407,6 +563,12 @@ def main(argv=None) -> int:
         return EXIT_INVALID
     except BrokenPipeError:
         return EXIT_OK
+    except KeyboardInterrupt:  # Ctrl-C outside a run (validate, plot, repeat, start-up)
+        print(f"testbed {args.command}: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
+    except MemoryError:
+        print(f"testbed {args.command}: out of memory", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

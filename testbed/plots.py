@@ -28,7 +28,6 @@ approach survive), so a 30,000-step run plots in a couple of seconds.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -65,7 +64,8 @@ _EVENT_FLAGS = (
 class _Run:
     """What the figures need from a run directory."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, max_read_bytes: int | None = None):
+        from .outputs import MAX_READ_BYTES, RunDirError, read_json, read_series
         from .scenario import parse_scenario  # local: keeps `import testbed.plots` light
 
         self.dir: Path | None = run_dir
@@ -79,25 +79,43 @@ class _Run:
         sc_path = run_dir / "scenario.json"
         if not sc_path.is_file():
             raise FileNotFoundError(f"{sc_path}: scenario.json not found")
-        with np.load(npz_path) as z:
-            missing = [k for k in ("positions", "velocities") if k not in z.files]
-            if missing:
-                raise ValueError(
-                    f"{npz_path}: series.npz has no {' / '.join(missing)} array (the "
-                    "trajectory was not kept: keep_trajectory=False or a run too large); "
-                    f"it has: {', '.join(sorted(z.files)) or 'nothing'}")
-            self.positions = np.asarray(z["positions"], dtype=float)
-            self.velocities = np.asarray(z["velocities"], dtype=float)
-            self.series = {k[len("series_"):]: np.asarray(z[k], dtype=float)
-                           for k in z.files if k.startswith("series_")}
+        # every size from a header is checked before anything is read (testbed.outputs)
+        z = read_series(npz_path, MAX_READ_BYTES if max_read_bytes is None else max_read_bytes)
+        missing = [k for k in ("positions", "velocities") if k not in z]
+        if missing:
+            raise ValueError(
+                f"{npz_path}: series.npz has no {' / '.join(missing)} array (the "
+                "trajectory was not kept: keep_trajectory=False or a run too large); "
+                f"it has: {', '.join(sorted(z)) or 'nothing'}")
+        self.positions = np.asarray(z["positions"], dtype=float)
+        self.velocities = np.asarray(z["velocities"], dtype=float)
+        self.series = {k[len("series_"):]: np.asarray(z[k], dtype=float)
+                       for k in z if k.startswith("series_")}
         if self.positions.ndim != 3 or self.positions.shape[-1] != 2:
             raise ValueError(f"{npz_path}: positions has shape {self.positions.shape}, "
                              "expected (K+1, N, 2)")
-        self.scenario = parse_scenario(json.loads(sc_path.read_text()), source=str(sc_path))
+        if self.velocities.shape != self.positions.shape:
+            raise ValueError(f"{npz_path}: velocities has shape {self.velocities.shape}, "
+                             f"positions {self.positions.shape}: not one run")
+        if self.positions.shape[0] == 0 or self.positions.shape[1] == 0:
+            raise RunDirError(f"{npz_path}: positions has shape {self.positions.shape}: no "
+                              "sample to plot")
+        data = read_json(sc_path)
+        if not isinstance(data, dict):
+            raise RunDirError(f"{sc_path}: not a table of the scenario")
+        self.scenario = parse_scenario(data, source=str(sc_path))
+        if self.scenario.n_uavs != self.positions.shape[1]:
+            raise RunDirError(f"{npz_path}: {self.positions.shape[1]} UAVs, the scenario has "
+                              f"{self.scenario.n_uavs}: not one run")
         contacts_path = run_dir / "contacts.json"
-        self.contacts = json.loads(contacts_path.read_text()) if contacts_path.is_file() else []
+        self.contacts = read_json(contacts_path) if contacts_path.is_file() else []
         summary_path = run_dir / "summary.json"
-        self.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        self.summary = read_json(summary_path) if summary_path.is_file() else {}
+        if not isinstance(self.contacts, list) or not all(
+                isinstance(c, dict) for c in self.contacts):
+            raise RunDirError(f"{contacts_path}: not a list of contact records")
+        if not isinstance(self.summary, dict):
+            raise RunDirError(f"{summary_path}: not a table")
         self._finish()
 
     @classmethod
@@ -562,21 +580,23 @@ def _energy(run: _Run, path: Path) -> Path:
 
 
 # ================================================================================ API
-def write_figures(run_dir, out_dir: str | os.PathLike | None = None) -> list[Path]:
+def write_figures(run_dir, out_dir: str | os.PathLike | None = None, *,
+                  max_read_bytes: int | None = None) -> list[Path]:
     """Draw the run in run_dir (a directory as written by ``testbed run --out`` /
     ``write_outputs``) into PNGs in out_dir (default ``run_dir/figures``); returns their
     paths in :data:`FIGURES` order.
 
     run_dir may also be an in-memory ``testbed.RunResult``; out_dir is then required.
     Raises FileNotFoundError (naming the file) when series.npz or scenario.json is
-    missing, ValueError when the positions/velocities were not kept.
+    missing, ValueError when the positions/velocities were not kept,
+    ``testbed.outputs.RunDirError`` for a damaged or crafted directory.
     """
     if hasattr(run_dir, "positions") and hasattr(run_dir, "scenario"):
         if out_dir is None:
             raise ValueError("write_figures(result, out_dir): out_dir is required for a RunResult")
         run = _Run.from_result(run_dir)
     else:
-        run = _Run(Path(run_dir))
+        run = _Run(Path(run_dir), max_read_bytes)
     out = Path(out_dir) if out_dir is not None else run.dir / "figures"
     out.mkdir(parents=True, exist_ok=True)
     drawers = (_trajectories, _velocities, _errors, _separation, _energy)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from testbed import graph
+from testbed import bounds, graph
 
 # ----------------------------------------------------------------------------- types
 Vec2 = tuple[float, float]
@@ -269,6 +269,13 @@ class Limits:
     max_steps: int = 20_000_000  # control steps, duration / dt
     max_obstacles: int = 100_000
     max_agent_steps: float = 5e10  # N * n_steps * substeps
+    # the input itself, checked before it is parsed (testbed.bounds; docs/limits.md)
+    max_file_bytes: int = 4 << 20  # a scenario file's size [bytes]
+    max_nesting: int = 32  # arrays / tables open at once
+    max_key_segments: int = 32  # parts of one dotted key
+    max_key_length: int = 256  # characters of one key (segment)
+    max_number_digits: int = 100  # digits of one number
+    max_coordinate: float = 1e9  # |coordinate| and lengths [m]: positions, centres, radii
 
 
 def load_scenario(
@@ -288,9 +295,13 @@ def load_scenario(
     try:
         if p.is_dir():
             raise fail("is a directory, not a scenario file")
-        raw = p.read_bytes()
+        raw = bounds.read_bounded(p, limits.max_file_bytes)
     except FileNotFoundError:
         raise fail("no such file") from None
+    except IsADirectoryError:
+        raise fail("is a directory, not a scenario file") from None
+    except bounds.InputTooLarge as e:
+        raise fail(str(e)) from None
     except (OSError, ValueError) as e:
         raise fail(f"cannot read: {getattr(e, 'strerror', None) or e}") from None
     if not raw.strip():
@@ -305,12 +316,15 @@ def load_scenario(
         raise fail(
             f"not UTF-8 text: invalid byte 0x{raw[e.start]:02x} at offset {e.start} (line {line})"
         ) from None
+    refused = bounds.scan_toml(text, limits)
+    if refused:
+        raise ScenarioError(name, [Problem(*refused)])
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise fail(_syntax_message(str(e), text)) from None
-    except RecursionError:
-        raise fail("TOML syntax error: nesting too deep") from None
+    except (RecursionError, ValueError) as e:  # ValueError: an integer the scan let through
+        raise fail(f"TOML value refused: {e}"[:200]) from None
     return parse_scenario(data, source=name, overrides=overrides, limits=limits)
 
 
@@ -339,9 +353,10 @@ def parse_scenario(
     if not isinstance(data, dict):
         raise ScenarioError(source, [Problem(FILE, f"expected a table, got {_kind(data)}")])
     problems: list[Problem] = []
-    data, applied = _apply_overrides(data, overrides, problems)
+    data, applied = _apply_overrides(data, overrides, problems, limits)
     scenario = None
-    if not _check_sizes(data, limits, problems):
+    problems += [Problem(path, message) for path, message in bounds.check_values(data, limits)]
+    if not problems and not _check_sizes(data, limits, problems):
         clean = _TOP(data, "", problems)
         scenario = _assemble(clean, source, limits, problems)
     for k, p in enumerate(problems):
@@ -355,7 +370,7 @@ def parse_scenario(
 
 # ----------------------------------------------------------------------------- overrides
 def _apply_overrides(
-    data: dict, overrides: Sequence[str], problems: list[Problem]
+    data: dict, overrides: Sequence[str], problems: list[Problem], limits: Limits = Limits()
 ) -> tuple[dict, list[tuple[str, str]]]:
     """Apply ``--set KEY=VALUE`` strings to a copy of data; returns it and the (key, text) used."""
     applied = []
@@ -370,6 +385,11 @@ def _apply_overrides(
                 Problem("(--set)", f"--set {text!r}: expected KEY=VALUE, e.g. protocol.k2=0")
             )
             continue
+        refused = bounds.check_set_key(segs, limits) or next(
+            (f"value: {m}" for m in (bounds.scan_toml(raw, limits, where="-") or ())[1:]), None)
+        if refused:
+            problems.append(Problem("(--set)", f"--set {_show(text)}: {refused}"))
+            continue
         try:
             data = _set_in(data, segs, _parse_value(raw.strip()), [])
         except _Bad as e:
@@ -383,7 +403,7 @@ def _parse_value(raw: str):
     """A --set VALUE as a TOML value (1, 2.5, true, [1, 2], "s", {a = 1}); else the plain string."""
     try:
         doc = tomllib.loads("v = " + raw)
-    except (tomllib.TOMLDecodeError, RecursionError):
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError):
         return raw
     return doc["v"] if doc.keys() == {"v"} else raw
 

@@ -16,13 +16,10 @@ from __future__ import annotations
 
 import functools
 import inspect
-import json
 import math
 import operator
-import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -231,7 +228,7 @@ def simulate(
         k = -1
         while k < K:
             k += 1
-            if stop is not None and stop.signum:
+            if stop is not None and stop.signum and k > 0:  # sample 0 is always recorded
                 raise RunInterrupted(stop.signum)
             t = k * dt
             if fused is not None and fused.pending is not None:  # read by the last step
@@ -581,32 +578,5 @@ def _timed_stages(times, world, ctrl, tracker, recorder, limit):
     return world, _timed(ctrl, times, "protocol"), tracker, recorder, _timed(limit, times, "limits")
 
 
-def write_outputs(result: RunResult, out_dir: str | os.PathLike) -> Path:
-    """Write summary.json, scenario.json (the scenario as run, file format), contacts.json
-    (the ledger) and, when kept, series.npz (``positions``, ``velocities`` (K+1, N, 2) and
-    ``series_<name>`` (K+1,) per metric) into out_dir."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(_jsonable(result.summary), indent=2) + "\n")
-    (out / "scenario.json").write_text(json.dumps(result.scenario.to_dict(), indent=1) + "\n")
-    (out / "contacts.json").write_text(
-        json.dumps([e.to_dict() for e in result.ledger], indent=1) + "\n")
-    arrays = {f"series_{k}": v for k, v in result.series.items()}
-    if result.positions is not None:
-        arrays["positions"] = result.positions
-        arrays["velocities"] = result.velocities
-    if arrays:
-        np.savez_compressed(out / "series.npz", **arrays)
-    return out
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
+# the run directory's writing lives in testbed.outputs (atomic files, summary last)
+from .outputs import _jsonable, write_outputs  # noqa: E402,F401

@@ -23,21 +23,30 @@ def run_seed(scenario, seed: int) -> dict:
     return simulate(sc, keep_trajectory=False, keep_series=False).summary
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"`` -> [0..19]; ``"1,5,9"``; ``"0-3,10"``."""
+SEED_MAX = 2**63 - 1  # a scenario's seed is a TOML (64-bit) integer
+
+
+def parse_seeds(text: str, limit: int = 10_000) -> list[int]:
+    """``"0-19"`` -> [0..19]; ``"1,5,9"``; ``"0-3,10"``. At most ``limit`` seeds (counted
+    before any list is made), each in 0..2^63-1."""
     seeds: list[int] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part:
-            lo, _, hi = part.partition("-")
-            a, b = int(lo), int(hi)
-            if b < a:
-                raise ValueError(f"seed range {part!r} is empty")
-            seeds.extend(range(a, b + 1))
-        else:
-            seeds.append(int(part))
+        if len(part) > 41:
+            raise ValueError(f"{part[:20]!r}...: not a seed or a range of seeds")
+        lo, dash, hi = part.partition("-")
+        a, b = int(lo), int(hi) if dash else int(lo)
+        for v in (a, b):
+            if not 0 <= v <= SEED_MAX:
+                raise ValueError(f"seed {v} is outside 0..{SEED_MAX}")
+        if b < a:
+            raise ValueError(f"seed range {part!r} is empty")
+        if len(seeds) + (b - a + 1) > limit:
+            raise ValueError(f"{len(seeds) + (b - a + 1)} seeds or more exceed the limit of "
+                             f"{limit} (raise it with --max-seeds N)")
+        seeds.extend(range(a, b + 1))
     if not seeds:
         raise ValueError("no seeds")
     return seeds

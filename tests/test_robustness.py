@@ -77,7 +77,8 @@ def _wait_until_running(proc: subprocess.Popen, rrd: Path, min_s: float = 3.0,
         if proc.poll() is not None:
             out, err = proc.communicate()
             pytest.fail(f"the run ended before the signal (exit {proc.returncode}):\n{err}")
-        size = rrd.stat().st_size if rrd.exists() else 0
+        part = rrd.with_name(rrd.name + ".part")  # the recording's name until it is closed
+        size = part.stat().st_size if part.exists() else 0
         elapsed = time.monotonic() - t0
         if elapsed >= min_s and size > RRD_RUNNING_BYTES:
             return

@@ -1,0 +1,445 @@
+"""A run directory: prepared, locked, written atomically, read back with bounds.
+
+Writing. Every file is written to a temporary name in the same directory, flushed,
+``fsync``-ed and renamed over its final name (then the directory is ``fsync``-ed), so at
+any instant a name holds either the previous complete file or the new complete one, never
+a part. ``summary.json`` is written last: a directory with a summary holds the run the
+summary describes. When any output cannot be written (disk full, a file-size limit,
+permissions) the summary says ``"completed": false`` and ``failure`` names the file and
+the error, and :class:`OutputError` is raised (the command line exits 1 with one line).
+The recording is written by Rerun to ``run.rrd.part`` and renamed to ``run.rrd`` once
+it is closed and read back whole (:func:`finish_recording`).
+
+The directory is locked while a run uses it (``.testbed.lock``, an exclusive
+``flock``): a second run into it is refused, naming the holder. Output names that are
+symbolic links are refused (a planted link would otherwise be written through).
+
+Reading. :func:`read_json` and :func:`read_series` read what a run directory holds
+with every size taken from a header checked first (a crafted ``.npz`` header or a zip
+bomb is refused before anything is allocated); :class:`RunDirError` names the file.
+
+Recorder start and close run under a watchdog (:class:`GuardedRecorder`): Rerun's file
+sink can block for ever when the file cannot be written (a tiny file-size limit); after
+``timeout`` seconds the recorder is abandoned, the run goes on without it and fails.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import math
+import os
+import stat
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["OUTPUT_FILES", "LOCK_NAME", "OutputError", "RunDirError", "RecorderHung",
+           "atomic_write", "write_outputs", "RunDir", "GuardedRecorder", "within",
+           "finish_recording", "read_json", "read_series"]
+
+OUTPUT_FILES = ("summary.json", "scenario.json", "contacts.json", "series.npz", "run.rrd")
+RECORDING_PART = "run.rrd.part"  # the recording while Rerun writes it
+LOCK_NAME = ".testbed.lock"
+RECORDER_TIMEOUT = 20.0  # [s] for the recorder's start and close (--recorder-timeout)
+MAX_JSON_BYTES = 64 << 20  # a run directory's JSON file, read back
+MAX_READ_BYTES = 2 << 30  # series.npz's arrays, uncompressed, read back (--max-read-bytes)
+
+
+class OutputError(Exception):
+    """An output that could not be written or a run directory that cannot be used; the
+    message is one line naming the path."""
+
+
+class RunDirError(Exception):
+    """A damaged or crafted run directory (one line naming the file)."""
+
+
+class RecorderHung(Exception):
+    """The recorder did not start or close within its watchdog's timeout."""
+
+
+def _why(err: OSError) -> str:
+    return err.strerror or str(err)
+
+
+# ----------------------------------------------------------------------------- writing
+def atomic_write(path: Path, write) -> None:
+    """``write(f)`` into a temporary file beside ``path``, then fsync and rename it over
+    ``path``. Raises OutputError (the temporary file removed) when any of it fails."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                write(f)
+                f.flush()
+                os.fsync(f.fileno())
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"{path}: could not write: {_why(err)}") from None
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _json_bytes(obj, indent: int) -> bytes:
+    return (json.dumps(obj, indent=indent) + "\n").encode()
+
+
+def write_outputs(result, out_dir: str | os.PathLike) -> Path:
+    """Write scenario.json (the scenario as run, file format), contacts.json (the ledger),
+    series.npz when kept (``positions``, ``velocities`` (K+1, N, 2) and ``series_<name>``
+    (K+1,) per metric) and, last, summary.json into out_dir, each atomically.
+
+    When one cannot be written the others are still tried, the summary (``result.summary``
+    itself) gets ``"completed": false`` and ``failure``, and OutputError is raised."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{out}: cannot create the output directory: {_why(err)}") from None
+    errors: list[str] = []
+    arrays = {f"series_{k}": v for k, v in result.series.items()}
+    if result.positions is not None:
+        arrays["positions"] = result.positions
+        arrays["velocities"] = result.velocities
+    parts = [
+        ("scenario.json", lambda f: f.write(_json_bytes(result.scenario.to_dict(), 1))),
+        ("contacts.json", lambda f: f.write(_json_bytes([e.to_dict() for e in result.ledger],
+                                                        1))),
+    ]
+    if arrays:
+        parts.append(("series.npz", lambda f: np.savez_compressed(f, **arrays)))
+    for name, write in parts:
+        try:
+            atomic_write(out / name, write)
+        except OutputError as err:
+            errors.append(str(err))
+    return _write_summary(result.summary, out, errors)
+
+
+def _write_summary(summary: dict, out: Path, errors: list[str]) -> Path:
+    if errors:
+        mark_failed(summary, "; ".join(errors))
+    try:
+        atomic_write(out / "summary.json", lambda f: f.write(_json_bytes(_jsonable(summary), 2)))
+    except OutputError as err:
+        errors.append(str(err))
+    if errors:
+        raise OutputError(errors[0] if len(errors) == 1 else
+                          f"{errors[0]} (and {len(errors) - 1} more)")
+    return out
+
+
+def mark_failed(summary: dict, why: str) -> None:
+    """The summary of a run whose outputs are not all there: completed false, failure."""
+    summary["completed"] = False
+    before = summary.get("failure")
+    summary["failure"] = why if not before or why in before else f"{before}; {why}"
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+# ----------------------------------------------------------------------------- the directory
+class RunDir:
+    """An output directory, created, checked and locked for one run (``release()`` or a
+    ``with`` block frees it; the process's end does too).
+
+    Refused with OutputError: a path that exists and is not a directory, one that cannot be
+    created or written (under a file, read-only, immutable, no permission), an output name
+    that is a symbolic link, a directory in use by another run (the lock's holder is
+    named), one that holds a run already unless ``force``."""
+
+    def __init__(self, out: str | os.PathLike, force: bool = False,
+                 flag: str = "--out") -> None:
+        self.path = out = Path(out)
+        self._fd: int | None = None
+        where = f"{flag} {out}"
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"{where}: exists and is not a directory")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise OutputError(f"{where}: exists and is not a directory") from None
+        except NotADirectoryError:
+            raise OutputError(f"{where}: cannot be created: a part of the path is a file, "
+                              "not a directory") from None
+        except OSError as err:
+            raise OutputError(f"{where}: cannot be created: {_why(err)}") from None
+        self._lock(where)
+        try:
+            self._check(where, force)
+        except BaseException:
+            self.release()
+            raise
+
+    def _lock(self, where: str) -> None:
+        lock = self.path / LOCK_NAME
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as err:
+            if err.errno == errno.ELOOP:
+                raise OutputError(f"{where}: {LOCK_NAME} is a symbolic link: refused") from None
+            raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "unknown"
+            os.close(fd)
+            raise OutputError(f"{where}: in use by another run ({holder}); wait for it or "
+                              "choose another --out") from None
+        except OSError as err:
+            os.close(fd)
+            raise OutputError(f"{where}: cannot be locked: {_why(err)}") from None
+        self._fd = fd
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} since {stamp}\n".encode(), 0)
+        except OSError as err:
+            raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
+
+    def _check(self, where: str, force: bool) -> None:
+        out = self.path
+        for name in (*OUTPUT_FILES, RECORDING_PART, "figures"):
+            if (out / name).is_symlink():
+                raise OutputError(f"{where}: {name} is a symbolic link: refused (remove it)")
+        probe = out / f".testbed.probe{os.getpid()}"
+        try:
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW))
+            probe.unlink()
+        except OSError as err:
+            raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
+        held = [f for f in ("summary.json", "run.rrd") if (out / f).exists()]
+        if held and not force:
+            raise OutputError(f"{where}: already holds a run ({' / '.join(held)}); use "
+                              "--force to overwrite or choose another --out")
+        if force:  # the summary first: the directory no longer claims a run
+            for f in (*OUTPUT_FILES, RECORDING_PART):
+                try:
+                    (out / f).unlink(missing_ok=True)
+                except IsADirectoryError:
+                    raise OutputError(f"{where}: {f} is a directory: refused") from None
+                except OSError as err:
+                    raise OutputError(f"{where}: cannot remove {f}: {_why(err)}") from None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+    def __enter__(self) -> RunDir:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+# ----------------------------------------------------------------------------- the recorder
+def within(seconds: float, fn, what: str):
+    """``fn()`` in a helper thread, waited for ``seconds`` at most: its value, or its
+    exception; RecorderHung when it has not returned by then (it is left behind: a daemon
+    thread)."""
+    box: dict = {}
+
+    def call():
+        try:
+            box["value"] = fn()
+        except BaseException as err:  # handed to the caller
+            box["error"] = err
+
+    t = threading.Thread(target=call, name=f"testbed-{what}", daemon=True)
+    t.start()
+    deadline = time.monotonic() + seconds
+    while t.is_alive() and time.monotonic() < deadline:
+        t.join(min(0.05, max(0.0, deadline - time.monotonic())))
+    if t.is_alive():
+        raise RecorderHung(f"the recorder's {what} did not return within {seconds:g} s")
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
+
+
+class GuardedRecorder:
+    """A recorder whose ``begin`` and ``close`` run under :func:`within`; a hang or an
+    error there (``problem``) abandons the recorder: the run goes on without it. Logging
+    calls go to the recorder as they are (they only buffer and send in this thread)."""
+
+    def __init__(self, recorder, timeout: float = RECORDER_TIMEOUT) -> None:
+        self.inner, self.timeout = recorder, timeout
+        self.problem: str | None = None
+        self.hung = False
+        self.path = getattr(recorder, "path", None)
+
+    def _guard(self, what: str, fn) -> None:
+        if self.inner is None:
+            return
+        try:
+            within(self.timeout, fn, what)
+        except RecorderHung as err:
+            self.problem, self.hung, self.inner = str(err), True, None
+        except (OSError, RuntimeError, ValueError) as err:
+            self.problem, self.inner = f"the recorder's {what} failed: {err}", None
+
+    def begin(self, scenario) -> None:
+        self._guard("start", lambda: self.inner.begin(scenario))
+
+    def close(self) -> None:
+        self._guard("close", self.inner.close if self.inner is not None else None)
+
+    def log_step(self, frame) -> None:
+        if self.inner is not None:
+            self.inner.log_step(frame)
+
+    def log_steps(self, steps) -> None:
+        if self.inner is not None:
+            self.inner.log_steps(steps)
+
+    def log_warning(self, text, k=None, t=None) -> None:
+        if self.inner is not None:
+            self.inner.log_warning(text, k, t)
+
+    def flush(self) -> None:
+        if self.inner is not None:
+            self.inner.flush()
+
+
+def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -> str | None:
+    """After the recorder's close: the recording ``part`` read back; with ``steps + 1``
+    frames it is renamed to ``final`` and None returned, else it is removed and the
+    reason returned (a recording cut by a full disk is not kept as if whole)."""
+    if problem is None:
+        from .record import read_recording  # the rerun owner reads it
+
+        try:
+            frames = read_recording(part).get("world/uavs", 0) if part.is_file() else None
+        except Exception as err:  # a cut or unreadable file: rerun's reader raises anything
+            frames, problem = None, f"unreadable ({str(err).splitlines()[0][:120]})"
+        if frames is None and problem is None:
+            problem = "not written"
+        elif frames is not None and frames != steps + 1:
+            problem = f"holds {frames} frames, not {steps + 1} (cut: disk full or a size limit?)"
+    if problem is None:
+        try:
+            os.replace(part, final)
+            _fsync_dir(final.parent)
+            return None
+        except OSError as err:
+            problem = f"could not be renamed: {_why(err)}"
+    try:
+        part.unlink(missing_ok=True)
+    except OSError:
+        pass
+    return f"{final}: recording {problem}; removed"
+
+
+# ----------------------------------------------------------------------------- reading
+def _regular(path: Path) -> os.stat_result:
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise RunDirError(f"{path}: not found") from None
+    except OSError as err:
+        raise RunDirError(f"{path}: cannot be read: {_why(err)}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise RunDirError(f"{path}: not a regular file")
+    return st
+
+
+def read_json(path: Path, max_bytes: int = MAX_JSON_BYTES):
+    """The JSON value in ``path`` (at most ``max_bytes``); RunDirError naming the file."""
+    st = _regular(path)
+    if st.st_size > max_bytes:
+        raise RunDirError(f"{path}: {st.st_size} bytes exceed the limit of {max_bytes} bytes")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(max_bytes + 1)
+        return json.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
+        msg = str(err).splitlines()[0][:160] if str(err) else type(err).__name__
+        raise RunDirError(f"{path}: not valid JSON: {msg}") from None
+
+
+_NUMERIC = "biuf"  # bool, signed, unsigned, float dtypes
+
+
+def read_series(path: Path, max_bytes: int = MAX_READ_BYTES) -> dict[str, np.ndarray]:
+    """The arrays of a run's ``series.npz``, each checked before it is read: a member's
+    declared size, its ``.npy`` header (shape, dtype: numeric only, no pickles) against
+    that size, the total against ``max_bytes``. RunDirError naming the file and array."""
+    _regular(path)
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError) as err:
+        raise RunDirError(f"{path}: not a readable .npz (zip) file: {err}") from None
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > 10_000:
+            raise RunDirError(f"{path}: {len(infos)} members: not a run's series.npz")
+        total = sum(i.file_size for i in infos)
+        if total > max_bytes:
+            raise RunDirError(f"{path}: its arrays would take {total} bytes, over the limit of "
+                              f"{max_bytes} bytes (raise it with --max-read-bytes N)")
+        out = {}
+        for info in infos:
+            name = info.filename.removesuffix(".npy")
+            where = f"{path}: array {name!r}"
+            try:
+                with zf.open(info) as f:
+                    fmt = np.lib.format
+                    version = fmt.read_magic(f)
+                    header = {(1, 0): fmt.read_array_header_1_0,
+                              (2, 0): fmt.read_array_header_2_0}.get(version)
+                    if header is None:
+                        raise ValueError(f"unsupported .npy version {version}")
+                    shape, fortran, dtype = header(f, max_header_size=10_000)
+                    if dtype.kind not in _NUMERIC or dtype.hasobject:
+                        raise ValueError(f"dtype {dtype} is not numeric")
+                    nbytes = math.prod(shape) * dtype.itemsize
+                    if nbytes + f.tell() != info.file_size:
+                        raise ValueError(f"its header claims {nbytes} bytes of data, the "
+                                         f"member holds {info.file_size - f.tell()}")
+                    data = f.read(nbytes)
+                if len(data) != nbytes:
+                    raise ValueError("cut short")
+                a = np.frombuffer(data, dtype=dtype)
+                out[name] = a.reshape(shape, order="F" if fortran else "C")
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, SyntaxError,
+                    OverflowError, TypeError, MemoryError) as err:
+                msg = str(err).splitlines()[0][:160] if str(err) else type(err).__name__
+                raise RunDirError(f"{where}: damaged: {msg}") from None
+    return out
