@@ -13,6 +13,7 @@ The limits are :class:`testbed.scenario.Limits` fields, each with a command-line
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import stat
@@ -166,36 +167,60 @@ _COORDINATE_PATHS = (
 
 def check_values(data, limits, max_problems: int = 20) -> list[tuple[str, str]]:
     """(dotted path, message) for parsed values out of bounds: integers outside TOML's
-    64-bit range, keys longer than ``max_key_length``, coordinates and lengths beyond
-    ``max_coordinate`` (every value out of bounds here would overflow or be refused
-    later with a traceback: distances of coordinates near 1e300 overflow)."""
+    64-bit range, keys longer than ``max_key_length``, nesting deeper than
+    ``max_nesting``, coordinates and lengths beyond ``max_coordinate`` (every value out of
+    bounds here would overflow or be refused later with a traceback: distances of
+    coordinates near 1e300 overflow). One fast pass; paths are made only for a finding."""
     found: list[tuple[str, str]] = []
-    stack = [("", data, 0)]
-    while stack and len(found) < max_problems:
-        path, v, depth = stack.pop()
-        if depth > limits.max_nesting:
-            found.append((path, f"nested deeper than the limit of {limits.max_nesting} "
-                                "(raise it with --max-nesting N)"))
-            continue
-        if isinstance(v, dict):
-            for key, item in reversed(list(v.items())):
-                key = str(key)
-                sub = f"{path}.{key}" if path else key
-                if len(key) > limits.max_key_length:
-                    found.append((f"{path or '(file)'}", f"a key of {len(key)} characters "
-                                  f"exceeds the limit of {limits.max_key_length} "
-                                  "(raise it with --max-key-length N)"))
-                    continue
-                stack.append((sub, item, depth + 1))
-        elif isinstance(v, (list, tuple)):
-            stack.extend((f"{path}.{i}", item, depth + 1) for i, item in
-                         reversed(list(enumerate(v))))
-        elif isinstance(v, int) and not isinstance(v, bool):
-            if not INT64_MIN <= v <= INT64_MAX:
-                found.append((path, "integer out of the 64-bit range of TOML "
-                                    f"({'-' if v < 0 else ''}about 10^{_digits(v) - 1})"))
+    if not _clean(data, limits, 0):
+        _find(data, "", limits, 0, found, max_problems)
     found += _check_coordinates(data, limits, max_problems - len(found))
     return found
+
+
+def _clean(v, limits, depth: int) -> bool:
+    """True if nothing under v is out of bounds (no paths built)."""
+    if depth > limits.max_nesting:
+        return False
+    t = type(v)
+    if t is float or t is bool or t is str:
+        return True
+    if t is int:
+        return INT64_MIN <= v <= INT64_MAX
+    if t is dict:
+        cap = limits.max_key_length
+        return all(len(str(k)) <= cap and _clean(x, limits, depth + 1) for k, x in v.items())
+    if t is list or t is tuple:
+        if all(type(x) is float for x in v):
+            return True
+        return all(_clean(x, limits, depth + 1) for x in v)
+    if isinstance(v, int) and not isinstance(v, bool):
+        return INT64_MIN <= int(v) <= INT64_MAX
+    return True
+
+
+def _find(v, path: str, limits, depth: int, found: list, room: int) -> None:
+    if len(found) >= room:
+        return
+    if depth > limits.max_nesting:
+        found.append((path or "(file)", f"nested deeper than the limit of "
+                      f"{limits.max_nesting} (raise it with --max-nesting N)"))
+    elif isinstance(v, dict):
+        for key, item in v.items():
+            key = str(key)
+            if len(key) > limits.max_key_length:
+                found.append((path or "(file)", f"a key of {len(key)} characters exceeds the "
+                              f"limit of {limits.max_key_length} "
+                              "(raise it with --max-key-length N)"))
+            else:
+                _find(item, f"{path}.{key}" if path else key, limits, depth + 1, found, room)
+    elif isinstance(v, (list, tuple)):
+        for i, item in enumerate(v):
+            if not _clean(item, limits, depth + 1):
+                _find(item, f"{path}.{i}", limits, depth + 1, found, room)
+    elif isinstance(v, int) and not isinstance(v, bool) and not INT64_MIN <= v <= INT64_MAX:
+        found.append((path, "integer too large: out of the 64-bit range of TOML "
+                            f"({'-' if v < 0 else ''}about 10^{_digits(v) - 1})"))
 
 
 def _digits(v: int) -> int:
@@ -214,8 +239,8 @@ def _check_coordinates(data, limits, room: int) -> list[tuple[str, str]]:
             values = v if isinstance(v, (list, tuple)) else [v]
             for x in values:
                 if isinstance(x, (int, float)) and not isinstance(x, bool):
-                    try:
-                        big = abs(float(x)) > bound
+                    try:  # non-finite values are the schema's to refuse ("must be finite")
+                        big = math.isfinite(float(x)) and abs(float(x)) > bound
                     except OverflowError:
                         big = True
                     if big:
@@ -230,10 +255,29 @@ def _check_coordinates(data, limits, room: int) -> list[tuple[str, str]]:
         if head == "*":
             if isinstance(v, (list, tuple)):
                 for i, item in enumerate(v):
-                    visit(item, rest, f"{path}.{i}")
+                    if not _small(item, rest, bound):
+                        visit(item, rest, f"{path}.{i}")
         elif isinstance(v, dict) and head in v:
             visit(v[head], rest, f"{path}.{head}" if path else head)
 
     for pattern in _COORDINATE_PATHS:
         visit(data, pattern, "")
     return out
+
+
+def _small(v, pattern: tuple, bound: float) -> bool:
+    """True if every number at ``pattern`` under v is within bound (or not finite)."""
+    for key in pattern:
+        if key == "*":
+            return not isinstance(v, (list, tuple)) or all(_small(x, (), bound) for x in v)
+        if not isinstance(v, dict) or key not in v:
+            return True
+        v = v[key]
+    values = v if isinstance(v, (list, tuple)) else (v,)
+    for x in values:
+        if type(x) is float:
+            if abs(x) > bound and math.isfinite(x):
+                return False
+        elif isinstance(x, int) and not isinstance(x, bool) and abs(x) > bound:
+            return False
+    return True

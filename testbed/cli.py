@@ -472,7 +472,7 @@ def _add_limits(p):
     g.add_argument("--max-agent-steps", type=float, metavar="N")
     g = p.add_argument_group("input limits, checked before parsing (docs/limits.md)")
     g.add_argument("--max-file-bytes", type=int, metavar="N",
-                   help="a scenario file's size (default 4 MiB)")
+                   help="a scenario file's size (default 2 MiB)")
     g.add_argument("--max-nesting", type=int, metavar="N",
                    help="arrays / tables open at once (default 32)")
     g.add_argument("--max-key-segments", type=int, metavar="N",

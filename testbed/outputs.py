@@ -33,6 +33,7 @@ import os
 import stat
 import threading
 import time
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -346,7 +347,9 @@ def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -
         from .record import read_recording  # the rerun owner reads it
 
         try:
-            frames = read_recording(part).get("world/uavs", 0) if part.is_file() else None
+            with warnings.catch_warnings():  # a cut file: "no footer" (we say what it is)
+                warnings.simplefilter("ignore")
+                frames = read_recording(part).get("world/uavs", 0) if part.is_file() else None
         except Exception as err:  # a cut or unreadable file: rerun's reader raises anything
             frames, problem = None, f"unreadable ({str(err).splitlines()[0][:120]})"
         if frames is None and problem is None:

@@ -270,7 +270,7 @@ class Limits:
     max_obstacles: int = 100_000
     max_agent_steps: float = 5e10  # N * n_steps * substeps
     # the input itself, checked before it is parsed (testbed.bounds; docs/limits.md)
-    max_file_bytes: int = 4 << 20  # a scenario file's size [bytes]
+    max_file_bytes: int = 2 << 20  # a scenario file's size [bytes]
     max_nesting: int = 32  # arrays / tables open at once
     max_key_segments: int = 32  # parts of one dotted key
     max_key_length: int = 256  # characters of one key (segment)
@@ -318,7 +318,7 @@ def load_scenario(
         ) from None
     refused = bounds.scan_toml(text, limits)
     if refused:
-        raise ScenarioError(name, [Problem(*refused)])
+        raise fail(f"{refused[0]}: {refused[1]}")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -355,8 +355,11 @@ def parse_scenario(
     problems: list[Problem] = []
     data, applied = _apply_overrides(data, overrides, problems, limits)
     scenario = None
-    problems += [Problem(path, message) for path, message in bounds.check_values(data, limits)]
-    if not problems and not _check_sizes(data, limits, problems):
+    stop = _check_sizes(data, limits, problems)
+    # values the checks below could not take (huge integers, coordinates that overflow)
+    out_of_bounds = [] if stop else [Problem(*p) for p in bounds.check_values(data, limits)]
+    problems += out_of_bounds
+    if not stop and not out_of_bounds:
         clean = _TOP(data, "", problems)
         scenario = _assemble(clean, source, limits, problems)
     for k, p in enumerate(problems):
