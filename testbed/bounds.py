@@ -106,9 +106,11 @@ def _scan(bare: str, limits, at) -> str | None:
                     f"{limits.max_nesting} (raise it with --max-nesting N)")
     # dotted keys: a chain of more than max_key_segments parts (a float has one dot)
     joined = _AROUND_DOTS.sub(".", bare)
-    m = re.search(r"%s*(?:\.%s*){%d}" % (_BARE, _BARE, limits.max_key_segments), joined)
+    # (anchored at a run's start, possessive: linear however long the run)
+    m = re.search(r"(?<![A-Za-z0-9_+.-])%s*+(?:\.%s*+){%d}" % (_BARE, _BARE,
+                                                              limits.max_key_segments), joined)
     if m:
-        chain = re.match(r"%s*(?:\.%s*)*" % (_BARE, _BARE), joined[m.start():])[0]
+        chain = re.match(r"%s*+(?:\.%s*+)*+" % (_BARE, _BARE), joined[m.start():])[0]
         parts = chain.count(".") + 1
         return (f"{at(_char_pos(joined, bare, m.start()))}a dotted key of {parts} segments "
                 f"({chain[:24]}...) exceeds the limit of {limits.max_key_segments} "

@@ -203,7 +203,9 @@ def cmd_validate(args) -> int:
         if warnings is None:
             status = EXIT_INVALID
             continue
-        for w in warnings:
+        from .sim import substep_warnings
+
+        for w in warnings + substep_warnings(sc):  # what run would print
             print(f"{path}: warning: {w}", file=sys.stderr)
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
@@ -275,10 +277,10 @@ def _run(args, stop) -> int:
     except OutputError as err:
         raise UsageError(str(err))
     with rundir:
-        return _fly(args, sc, out, stop, expects)
+        return _fly(args, sc, out, stop, expects, warnings)
 
 
-def _fly(args, sc, out: Path, stop, expects) -> int:
+def _fly(args, sc, out: Path, stop, expects, checked: list[str]) -> int:
     from . import outputs
 
     live = bool(args.spawn or args.connect)
@@ -315,6 +317,8 @@ def _fly(args, sc, out: Path, stop, expects) -> int:
         gc.unfreeze()
         progress.done()
     s = result.summary
+    if checked:  # the warnings of the checks before step 0
+        s["warnings"] = checked + list(s.get("warnings", ()))
     problem = getattr(recorder, "problem", None)
     if part is not None:
         problem = outputs.finish_recording(part, out / "run.rrd", s["steps"], problem)
@@ -332,7 +336,7 @@ def _fly(args, sc, out: Path, stop, expects) -> int:
             write_figures(result, out / "figures")
         except OSError as err:
             write_error = f"{out / 'figures'}: could not write: {err.strerror or err}"
-    for w in result.warnings:
+    for w in (*checked, *result.warnings):
         print(f"warning: {w}", file=sys.stderr)
     if not args.quiet:
         print(result_table(s))

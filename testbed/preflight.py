@@ -34,8 +34,9 @@ def name_max(where: str = ".") -> int:
 
 
 def preflight(scenario, limits=None, out_parent: str = ".") -> tuple[list[Problem], list[str]]:
-    """(problems, warnings) of ``scenario`` before its step 0, as ``run`` meets them."""
-    from .sim import initial_positions, substep_warnings
+    """(problems, warnings) of ``scenario`` before its step 0, as ``run`` meets them (the
+    run's own warnings, ``sim.substep_warnings``, are not repeated here)."""
+    from .sim import initial_positions
 
     limits = limits or _sc.Limits()
     problems: list[Problem] = []
@@ -73,7 +74,6 @@ def preflight(scenario, limits=None, out_parent: str = ".") -> tuple[list[Proble
                                          scenario.obstacle_radii, names, found)
             problems += [Problem(p.path, f"after jitter = {scenario.jitter:g} m (seed "
                                  f"{scenario.seed}): {p.message}") for p in found]
-    warnings += substep_warnings(scenario)
     return problems, warnings
 
 
