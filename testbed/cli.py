@@ -357,6 +357,10 @@ def _fly(args, sc, out: Path, stop, expects, checked: list[str]) -> int:
     if s.get("failure"):
         print(f"{args.file}: run failed: {s['failure']}", file=sys.stderr)
         return _exit(EXIT_FAILED, hung)
+    if stop.signum:  # came during the final writes: honoured once they were done
+        print(f"{args.file}: signal {stop.signum} after the last step; outputs written",
+              file=sys.stderr)
+        return _exit(128 + stop.signum, hung)
     return status
 
 
@@ -573,6 +577,10 @@ def main(argv=None) -> int:
     except MemoryError:
         print(f"testbed {args.command}: out of memory", file=sys.stderr)
         return EXIT_FAILED
+    except OSError as err:  # a path given on the command line that cannot be used
+        where = f" {err.filename}" if err.filename else ""
+        print(f"testbed {args.command}:{where}: {err.strerror or err}", file=sys.stderr)
+        return EXIT_INVALID
 
 
 if __name__ == "__main__":

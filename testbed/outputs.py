@@ -187,7 +187,11 @@ class RunDir:
         self.path = out = Path(out)
         self._fd: int | None = None
         where = f"{flag} {out}"
-        if out.exists() and not out.is_dir():
+        try:
+            odd = out.exists() and not out.is_dir()
+        except OSError as err:  # a name too long, a loop of links
+            raise OutputError(f"{where}: cannot be used: {_why(err)}") from None
+        if odd:
             raise OutputError(f"{where}: exists and is not a directory")
         try:
             out.mkdir(parents=True, exist_ok=True)
