@@ -250,7 +250,11 @@ class _Signals:
 
 
 def cmd_run(args) -> int:
-    # first, before anything slow: a signal from here on is recorded
+    # first, before anything slow (main installs them even before parsing): a signal from
+    # here on is recorded
+    stop = getattr(args, "signals", None)
+    if stop is not None:
+        return _run(args, stop)
     stop = _Signals().install()
     try:
         return _run(args, stop)
@@ -559,11 +563,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # a run's signal handlers go in first, before the parser and every import
+    early = _Signals().install() if argv[:1] == ["run"] else None
+    try:
+        return _main(argv, early)
+    finally:
+        if early is not None:
+            early.restore()
+
+
+def _main(argv, early) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
+    args.signals = early
     try:
         return args.func(args)
     except UsageError as err:

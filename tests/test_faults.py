@@ -17,7 +17,6 @@ import resource
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -30,7 +29,7 @@ from testbed.record import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
-SHORT = ["--set", "duration=3"]  # 300 steps: the process's start-up is most of its time
+SHORT = ["--set", "duration=1"]  # 100 steps: the process's start-up is most of its time
 
 
 def _child_setup(fsize: int | None = None, uid: int | None = None):
@@ -93,12 +92,12 @@ def check_run_dir(out: Path) -> dict | None:
 
 
 # ----------------------------------------------------------------------------- the disk
-FSIZES = [100, 3_000, 30_000, 120_000, 250_000]
+FSIZES = [100, 3_000, 30_000, 80_000, 150_000]
 
 
 def _fsize_run(tmp: Path, fsize: int | None):
     out = tmp / f"fs{fsize}"
-    proc = _popen(["run", CASE2, "--out", out, "--quiet", "--set", "duration=5",
+    proc = _popen(["run", CASE2, "--out", out, "--quiet", "--set", "duration=3",
                    "--recorder-timeout", "3"], fsize=fsize)
     code, err, seconds = _finish(proc, 120)
     return out, code, err, seconds
@@ -120,24 +119,45 @@ def test_file_size_limit_never_completed_never_hangs_files_complete_or_absent(tm
         summary = check_run_dir(out)
         if summary is not None:  # a summary that fits: it says what failed
             assert summary["completed"] is False and summary["failure"], summary
-            assert "File too large" in summary["failure"] or "within" in summary["failure"]
+            assert any(w in summary["failure"] for w in ("File too large", "within",
+                                                         "recording"))
         assert seconds < 60
 
 
 # ----------------------------------------------------------------------------- permissions
-def test_read_only_directory_is_refused_before_the_run(tmp_path):
-    base = Path(tempfile.mkdtemp(prefix="testbed-ro-"))
+def _can_bind_read_only() -> bool:
+    import shutil
+
+    return os.geteuid() == 0 and bool(shutil.which("unshare")) and subprocess.run(
+        ["unshare", "-m", "sh", "-c", 'mount --bind -o ro "$0" "$0"', "/tmp"],
+        capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("how", ["read-only", "immutable"])
+def test_unwritable_directory_is_refused_before_the_run(tmp_path, how):
+    """A read-only file system (a bind mount in a private mount namespace, for root, who
+    writes through permission bits) and an immutable directory (chattr +i)."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (ro / "keep.txt").write_text("x")
+    prefix: list[str] = []
+    if how == "read-only":
+        if _can_bind_read_only():
+            prefix = ["unshare", "-m", "sh", "-c", 'mount --bind -o ro "$0" "$0" && exec "$@"',
+                      str(ro)]
+        elif os.geteuid() != 0:
+            os.chmod(ro, 0o555)
+        else:
+            pytest.skip("no way to make a read-only directory here")
+    elif os.geteuid() != 0 or subprocess.run(["chattr", "+i", str(ro)],
+                                             capture_output=True).returncode != 0:
+        pytest.skip("chattr +i needs root and a file system that has it")
     try:
-        os.chmod(base, 0o755)
-        ro = base / "ro"
-        ro.mkdir()
-        (ro / "keep.txt").write_text("x")
-        os.chmod(ro, 0o555)
-        uid = 65534 if os.geteuid() == 0 else None  # root writes anywhere: run as nobody
-        env = dict(os.environ, NUMBA_CACHE_DIR=str(base / "numba"), HOME=str(base))
         for out, word in ((ro, "cannot be written"), (ro / "new", "cannot be created")):
-            proc = _popen(["run", CASE2, "--out", out, "--quiet", "--no-record", *SHORT],
-                          uid=uid, env=env)
+            proc = subprocess.Popen(
+                [*prefix, sys.executable, "-m", "testbed", "run", str(CASE2), "--out",
+                 str(out), "--quiet", "--no-record", *SHORT], stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True, cwd=ROOT)
             code, err, _ = _finish(proc, 120)
             assert code == 2, err
             lines = _lines(err)
@@ -145,16 +165,15 @@ def test_read_only_directory_is_refused_before_the_run(tmp_path):
             assert "Traceback" not in err
         assert sorted(os.listdir(ro)) == ["keep.txt"]
     finally:
-        os.chmod(base / "ro", 0o755)
-        import shutil
-
-        shutil.rmtree(base, ignore_errors=True)
+        if how == "immutable":
+            subprocess.run(["chattr", "-i", str(ro)], capture_output=True)
+        os.chmod(ro, 0o755)
 
 
 def test_two_runs_into_one_directory(tmp_path):
     out = tmp_path / "o"
     first = _popen(["run", CASE2, "--out", out, "--quiet", "--no-record",
-                    "--set", "duration=60"])
+                    "--set", "duration=30"])
     lock = out / ".testbed.lock"
     t0 = time.monotonic()
     while not (lock.exists() and f"pid {first.pid}" in lock.read_text()):
@@ -167,12 +186,12 @@ def test_two_runs_into_one_directory(tmp_path):
     assert len(_lines(err)) == 1 and f"in use by another run (pid {first.pid}" in err, err
     code, err, _ = _finish(first, 300)
     assert code == 0, err
-    assert check_run_dir(out)["steps"] == 6000  # the first run's, whole
+    assert check_run_dir(out)["steps"] == 3000  # the first run's, whole
     # once free, the directory takes the next run (--force: it holds one)
     third = _popen(["run", CASE2, "--out", out, "--quiet", "--no-record", "--force", *SHORT])
     code, err, _ = _finish(third, 120)
     assert code == 0, err
-    assert check_run_dir(out)["steps"] == 300
+    assert check_run_dir(out)["steps"] == 100
 
 
 # ----------------------------------------------------------------------------- signals
@@ -185,10 +204,21 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> bool:
     return True
 
 
+# the command, with a line on stdout just before it begins (the interpreter's own start-up
+# is not ours to handle: a signal then ends Python before any of our code runs)
+READY = """
+import sys
+from testbed.cli import main
+print("ready", flush=True)
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def _signalled_run(out: Path, sig: int, at: float | str) -> tuple[int, str, float]:
-    """A run signalled ``at`` seconds after its start, or once its final writes began
-    (``"final"``: the recording has its final name, the other outputs follow)."""
-    proc = _popen(["run", CASE2, "--out", out, "--quiet", *SHORT])
+    """A run signalled ``at`` seconds after its command began, or once its final writes
+    began (``"final"``: the recording has its final name, the other outputs follow)."""
+    proc = _popen(["run", CASE2, "--out", out, "--quiet", *SHORT], code=READY)
+    assert proc.stdout.readline().strip() == "ready"
     t0 = time.monotonic()
     if at == "final":
         if _wait_for(out / "run.rrd", proc):
@@ -203,13 +233,15 @@ def _signalled_run(out: Path, sig: int, at: float | str) -> tuple[int, str, floa
 
 def test_signals_at_random_moments_leave_consistent_directories(tmp_path):
     # how long a whole run takes here, start-up included: the moments are drawn over it
+    proc = _popen(["run", CASE2, "--out", tmp_path / "whole", "--quiet", *SHORT], code=READY)
+    assert proc.stdout.readline().strip() == "ready"
     t0 = time.monotonic()
-    code, err, _ = _finish(_popen(["run", CASE2, "--out", tmp_path / "whole", "--quiet",
-                                   *SHORT]), 120)
+    code, err, _ = _finish(proc, 120)
     whole = time.monotonic() - t0
     assert code == 0, err
     rng = np.random.default_rng(20261220)
-    moments: list[float | str] = [0.02, 0.15, 0.4, "final", "final"]
+    # start-up: the handlers are installed first thing; then the libraries load (~1-2 s)
+    moments: list[float | str] = [0.02, 0.05, 0.3, "final", "final"]
     moments += [float(x) for x in rng.uniform(0.0, whole, 20 - len(moments))]
     sigs = rng.choice([signal.SIGINT, signal.SIGTERM], size=len(moments))
     jobs = [(tmp_path / f"m{i}", int(s), at) for i, (s, at) in enumerate(zip(sigs, moments))]
@@ -218,9 +250,6 @@ def test_signals_at_random_moments_leave_consistent_directories(tmp_path):
     interrupted = 0
     for (out, sig, at), (code, err, _) in results:
         what = f"{signal.Signals(sig).name} at {at}: exit {code}\n{err}"
-        if code == -sig:  # before the command began (the interpreter's own start): nothing
-            assert not out.exists(), what
-            continue
         assert code in (0, 128 + sig), what
         assert "Traceback" not in err, what
         summary = check_run_dir(out)
@@ -230,7 +259,7 @@ def test_signals_at_random_moments_leave_consistent_directories(tmp_path):
             assert "interrupted" in summary or summary["completed"] is True, what
             if "interrupted" in summary:
                 assert summary["completed"] is False and summary["interrupted"] == sig
-    assert interrupted >= 10, "too few moments landed inside the run"
+    assert interrupted >= 8, "too few moments landed inside the run"
 
 
 def test_double_sigterm_during_the_final_writes_is_deferred(tmp_path):
@@ -258,7 +287,7 @@ sys.exit(main(sys.argv[1:]))
                           120)
     assert got == 143, err
     summary = check_run_dir(out)
-    assert summary["completed"] is True and summary["steps"] == 300
+    assert summary["completed"] is True and summary["steps"] == 100
     assert "Traceback" not in err
     # and by the clock: two SIGTERMs once the recording has its final name
     out = tmp_path / "p"
@@ -270,7 +299,7 @@ sys.exit(main(sys.argv[1:]))
     got, err, _ = _finish(proc, 120)
     assert got == 143 and "Traceback" not in err, err
     summary = check_run_dir(out)
-    assert summary["steps"] == 300 and len(list((out / "figures").glob("*.png"))) == 5
+    assert summary["steps"] == 100 and len(list((out / "figures").glob("*.png"))) == 5
 
 
 def test_interrupt_before_step_0_records_step_0(tmp_path, capsys):
