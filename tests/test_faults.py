@@ -231,35 +231,89 @@ def _signalled_run(out: Path, sig: int, at: float | str) -> tuple[int, str, floa
     return code, err, time.monotonic() - t0
 
 
+# many runs in one process, one after another (the libraries load once): each run is the
+# command's main(), whose handlers come first; between runs the child notes a signal
+SEQUENCE = """
+import json, signal, sys
+from testbed.cli import main
+late = []
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda s, f: late.append(s))
+for line in sys.stdin:
+    print("begin", flush=True)
+    code = main(["run", sys.argv[1], "--out", line.strip(), "--quiet", *sys.argv[2:]])
+    print(json.dumps({"code": code, "late": late[:]}), flush=True)
+    late.clear()
+"""
+
+
+def _check_signalled(out: Path, sig: int, at, code: int, err: str) -> bool:
+    """The directory a signalled run left is consistent; True if the run was stopped."""
+    what = f"{signal.Signals(sig).name} at {at}: exit {code}\n{err}"
+    assert code in (0, 128 + sig), what
+    assert "Traceback" not in err, what
+    summary = check_run_dir(out)
+    assert summary is not None, what
+    if code == 128 + sig and "interrupted" in summary:
+        assert summary["completed"] is False and summary["interrupted"] == sig, what
+        return True
+    return code == 128 + sig
+
+
 def test_signals_at_random_moments_leave_consistent_directories(tmp_path):
-    # how long a whole run takes here, start-up included: the moments are drawn over it
-    proc = _popen(["run", CASE2, "--out", tmp_path / "whole", "--quiet", *SHORT], code=READY)
-    assert proc.stdout.readline().strip() == "ready"
-    t0 = time.monotonic()
-    code, err, _ = _finish(proc, 120)
-    whole = time.monotonic() - t0
-    assert code == 0, err
+    """20 moments, SIGINT or SIGTERM drawn by a seeded generator: 3 in fresh processes
+    (the command's own start-up: its handlers, then the libraries' loading), 17 in runs
+    one after another in one process, drawn over a run's length, 2 of them once the final
+    writes began."""
     rng = np.random.default_rng(20261220)
-    # start-up: the handlers are installed first thing; then the libraries load (~1-2 s)
-    moments: list[float | str] = [0.02, 0.05, 0.3, "final", "final"]
-    moments += [float(x) for x in rng.uniform(0.0, whole, 20 - len(moments))]
-    sigs = rng.choice([signal.SIGINT, signal.SIGTERM], size=len(moments))
-    jobs = [(tmp_path / f"m{i}", int(s), at) for i, (s, at) in enumerate(zip(sigs, moments))]
-    with ThreadPoolExecutor(2) as pool:
-        results = list(pool.map(lambda j: (j, _signalled_run(*j)), jobs))
-    interrupted = 0
-    for (out, sig, at), (code, err, _) in results:
-        what = f"{signal.Signals(sig).name} at {at}: exit {code}\n{err}"
-        assert code in (0, 128 + sig), what
-        assert "Traceback" not in err, what
-        summary = check_run_dir(out)
-        assert summary is not None, what
-        if code == 128 + sig:
-            interrupted += 1
-            assert "interrupted" in summary or summary["completed"] is True, what
-            if "interrupted" in summary:
-                assert summary["completed"] is False and summary["interrupted"] == sig
-    assert interrupted >= 8, "too few moments landed inside the run"
+    sigs = [int(s) for s in rng.choice([signal.SIGINT, signal.SIGTERM], size=20)]
+    fresh = [(tmp_path / f"f{i}", sigs[i], at) for i, at in enumerate([0.02, 0.3, "final"])]
+    stopped = 0
+    with ThreadPoolExecutor(1) as pool:
+        fresh_results = pool.map(lambda j: (j, _signalled_run(*j)), fresh)
+        # the sequence, meanwhile: two runs unsignalled measure a run's length
+        child = subprocess.Popen([sys.executable, "-c", SEQUENCE, str(CASE2), *SHORT],
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                 preexec_fn=_child_setup())
+        try:
+            def one(out: Path, sig: int | None, at) -> tuple[dict, float]:
+                child.stdin.write(f"{out}\n")
+                child.stdin.flush()
+                assert child.stdout.readline().strip() == "begin"
+                t0 = time.monotonic()
+                if sig is not None:
+                    if at == "final":
+                        deadline = t0 + 120
+                        while not (out / "run.rrd").exists() and time.monotonic() < deadline:
+                            time.sleep(0.001)
+                    else:
+                        time.sleep(at)
+                    child.send_signal(sig)
+                line = child.stdout.readline()
+                assert line, child.stderr.read()
+                return json.loads(line), time.monotonic() - t0
+
+            for warm in ("a", "b"):  # the second, warm, run's length is a run's length
+                first, length = one(tmp_path / f"s-whole-{warm}", None, None)
+                assert first["code"] == 0
+            moments = ["final", "final"] + [float(x) for x in rng.uniform(0, length, 15)]
+            for i, at in enumerate(moments):
+                out, sig = tmp_path / f"s{i}", sigs[3 + i]
+                got, _ = one(out, sig, at)
+                stopped += _check_signalled(out, sig, at, got["code"], "")
+        finally:
+            child.stdin.close()
+            try:
+                child.wait(timeout=120)
+            finally:
+                if child.poll() is None:
+                    child.kill()
+            err = child.stderr.read()
+        assert child.returncode == 0 and "Traceback" not in err, err
+        for (out, sig, at), (code, err, _) in fresh_results:
+            stopped += _check_signalled(out, sig, at, code, err)
+    assert stopped >= 8, f"only {stopped} of 20 moments landed inside a run"
 
 
 def test_double_sigterm_during_the_final_writes_is_deferred(tmp_path):
