@@ -431,12 +431,12 @@ def _check_json_target(path: Path) -> None:
     parent = path.parent
     if not parent.is_dir():
         raise UsageError(f"--json {path}: its directory {parent} does not exist")
-    probe = parent / f".{path.name}.probe{os.getpid()}"
+    from .outputs import OutputError, probe_writable
+
     try:
-        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW))
-        probe.unlink()
-    except OSError as err:
-        raise UsageError(f"--json {path}: cannot be written: {err.strerror or err}")
+        probe_writable(parent, f"--json {path}")
+    except OutputError as err:
+        raise UsageError(str(err))
 
 
 def cmd_plot(args) -> int:

@@ -173,6 +173,18 @@ def _jsonable(x):
 
 
 # ----------------------------------------------------------------------------- the directory
+def probe_writable(directory: Path, where: str) -> None:
+    """OutputError ``where: cannot be written: why`` unless a file can be created in
+    ``directory`` (permission bits alone do not tell: root ignores them, a read-only
+    mount or an immutable directory does not)."""
+    probe = Path(directory) / f".testbed.probe{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW))
+        probe.unlink()
+    except OSError as err:
+        raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
+
+
 class RunDir:
     """An output directory, created, checked and locked for one run (``release()`` or a
     ``with`` block frees it; the process's end does too).
@@ -240,12 +252,7 @@ class RunDir:
         for name in (*OUTPUT_FILES, RECORDING_PART, "figures"):
             if (out / name).is_symlink():
                 raise OutputError(f"{where}: {name} is a symbolic link: refused (remove it)")
-        probe = out / f".testbed.probe{os.getpid()}"
-        try:
-            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW))
-            probe.unlink()
-        except OSError as err:
-            raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
+        probe_writable(out, where)
         held = [f for f in ("summary.json", "run.rrd") if (out / f).exists()]
         if held and not force:
             raise OutputError(f"{where}: already holds a run ({' / '.join(held)}); use "

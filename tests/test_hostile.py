@@ -24,32 +24,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_cli import BASE  # the tiny scenario (tests/ is on the path under pytest)
 
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = Path(__file__).resolve().parent / "_hostile_driver.py"
 MEMORY_CAP = 1 << 30
 TIME_LIMIT = 10.0
-
-BASE = """name = "tiny"
-duration = 0.5
-dt = 0.01
-substeps = 2
-[[uavs]]
-position = [0.0, 0.0]
-[[uavs]]
-position = [20.0, 0.0]
-[[uavs]]
-position = [0.0, 20.0]
-[formation]
-offsets = [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0]]
-[topology]
-edges = [[0, 1], [1, 2]]
-[target]
-position = [100.0, 100.0]
-[[obstacles]]
-center = [50.0, 50.0]
-radius = 5.0
-"""
 
 
 def _cap_memory() -> None:  # pragma: no cover - runs in the child
