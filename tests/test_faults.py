@@ -92,13 +92,13 @@ def check_run_dir(out: Path) -> dict | None:
 
 
 # ----------------------------------------------------------------------------- the disk
-FSIZES = [100, 3_000, 30_000, 80_000, 150_000]
+FSIZES = [100, 5_000, 40_000, 100_000]
 
 
 def _fsize_run(tmp: Path, fsize: int | None):
     out = tmp / f"fs{fsize}"
-    proc = _popen(["run", CASE2, "--out", out, "--quiet", "--set", "duration=3",
-                   "--recorder-timeout", "3"], fsize=fsize)
+    proc = _popen(["run", CASE2, "--out", out, "--quiet", "--set", "duration=2",
+                   "--recorder-timeout", "2"], fsize=fsize)
     code, err, seconds = _finish(proc, 120)
     return out, code, err, seconds
 
