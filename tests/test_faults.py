@@ -179,9 +179,13 @@ def test_two_runs_into_one_directory(tmp_path):
     while not (lock.exists() and f"pid {first.pid}" in lock.read_text()):
         assert first.poll() is None and time.monotonic() - t0 < 60, "the first run never began"
         time.sleep(0.02)
-    second = _popen(["run", CASE2, "--out", out, "--quiet", "--no-record", "--force",
-                     *SHORT])
-    code, err, _ = _finish(second, 120)
+    first.send_signal(signal.SIGSTOP)  # it holds the directory while the second starts
+    try:
+        second = _popen(["run", CASE2, "--out", out, "--quiet", "--no-record", "--force",
+                         *SHORT])
+        code, err, _ = _finish(second, 120)
+    finally:
+        first.send_signal(signal.SIGCONT)
     assert code == 2, err
     assert len(_lines(err)) == 1 and f"in use by another run (pid {first.pid}" in err, err
     code, err, _ = _finish(first, 300)
