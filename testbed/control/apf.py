@@ -1,0 +1,146 @@
+"""The classic artificial potential field of Khatib, the method the paper improves on.
+
+O. Khatib, "Real-time obstacle avoidance for manipulators and mobile robots", The
+International Journal of Robotics Research 5(1), 1986, pp. 90-98: a goal attracts, each
+obstacle repels within a constant influence distance d0 with the potential
+
+    U_rep = 0.5 eta (1/rho - 1/d0)^2   for rho < d0, else 0       (rho: surface clearance)
+    F_rep = -grad U_rep = eta (1/rho - 1/d0) / rho^2 n_ov          (n_ov: outward normal)
+
+and no goal factor: near an obstacle that stands close to the goal, the repulsion does not
+vanish at the goal, so the UAV settles where attraction and repulsion balance, short of
+its slot (the "goal non-reachable with obstacles nearby" problem that the paper's d_G^n
+factor, eq. (6), removes). The rest is the paper's law, eqs. (15)-(17), unchanged, so the
+comparison isolates the obstacle field:
+
+u_i = k1 sum_j a_ij [(xi_j - r_j) - (xi_i - r_i)]            consensus (the paper's)
+    + k2 sum_k F_rep,ik                                       Khatib repulsion, constant d0
+    + k3 (-epsilon (xi_i - g_i))                              attraction to the slot goal
+    + k4 sum_{j: d_ij < d_safe} F_ij                          the paper's inter-UAV term
+    - kv (zeta_i - v0(t))                                     damping toward v0
+
+The weight k2 is constant (Remark 2's switched weight changes nothing here: the field is
+zero outside d0). The terms are the functions of :mod:`potentials` and :mod:`consensus`
+the paper's law uses; only the repulsion is called without a goal. Pure numpy.
+
+Summary keys: every key of a paper run applies except ``energy``-based ones (V of eq. (20)
+is the paper's Lyapunov function; this law reports none) and the variable-weight counts
+(no switched weight).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..spatial import ObstacleIndex, uav_pairs
+from . import potentials as pot
+from .base import ControlOutput
+from .consensus import LaplacianOperator, edge_array
+from .paper import slot_goals
+
+TERMS = ("consensus", "repulsion", "attraction", "collision", "damping")
+
+
+class FieldLaw:
+    """A potential-field law of the paper's family: consensus + attraction + damping, with
+    Khatib's obstacle repulsion (weight k2) and the paper's inter-UAV term (weight k4);
+    k2 = k4 = 0 gives the nominal law of the safety-filter baselines.
+
+    ``law(state, t) -> ControlOutput`` with terms consensus, repulsion, attraction,
+    collision, damping (u is their sum). Gains as in :class:`ProtocolParams`; ``d0``
+    [m] is the constant influence distance.
+    """
+
+    def __init__(self, scenario, *, k1: float, k2: float, k3: float, k4: float, kv: float,
+                 epsilon: float, eta: float, d0: float, k_collision: float, d_safe: float):
+        self.k1, self.k2, self.k3, self.k4, self.kv = k1, k2, k3, k4, kv
+        self.epsilon, self.eta, self.d0 = epsilon, eta, d0
+        self.k_collision, self.d_safe = k_collision, d_safe
+        self.n = scenario.n_uavs
+        self.offsets = scenario.offsets
+        p = scenario.protocol
+        target = None if scenario.target is None else scenario.target.position
+        self.goals = slot_goals(target, self.offsets, p.attraction)
+        self.att_mask = np.ones(self.n, dtype=bool)
+        if p.attraction == "leader":
+            self.att_mask[:] = False
+            if scenario.formation.leader is not None:
+                self.att_mask[scenario.formation.leader] = True
+        self.v0 = p.v0
+        self.obstacles = ObstacleIndex(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.topology = scenario.topology
+        self._laplacians: dict[tuple, tuple[np.ndarray, LaplacianOperator]] = {}
+
+    def edges_at(self, t: float) -> tuple[np.ndarray, LaplacianOperator]:
+        """The links in force at t and their Laplacian (made once per edge set)."""
+        key = self.topology.edges_at(t) if self.topology is not None else ()
+        found = self._laplacians.get(key)
+        if found is None:
+            edges = edge_array(key)
+            found = self._laplacians[key] = (edges, LaplacianOperator(self.n, edges))
+        return found
+
+    def __call__(self, state, t: float) -> ControlOutput:
+        x, v, n = state.positions, state.velocities, self.n
+        edges, lap = self.edges_at(t)
+        cons = -self.k1 * lap.product(x - self.offsets)
+        zero = np.zeros((n, 2))
+        att = zero
+        if self.goals is not None and self.k3 != 0.0:
+            att = self.k3 * pot.attraction_force(x, self.goals, self.epsilon)
+            att[~self.att_mask] = 0.0
+        rep = zero
+        if self.k2 != 0.0 and len(self.obstacles):
+            oi, ok = self.obstacles.near(x, self.d0)
+            if len(oi):
+                f, _ = pot.repulsion(x[oi], None, self.obstacles.centers[ok],
+                                     self.obstacles.radii[ok], np.full(len(oi), self.d0),
+                                     self.eta, 1.0)
+                rep = self.k2 * pot.scatter_sum(oi, f, n)
+        coll = zero
+        if self.k4 != 0.0 and n > 1:
+            pi, pj = uav_pairs(x, self.d_safe)
+            if len(pi):
+                d, n_ij = pot.pair_geometry(x, pi, pj)
+                mag = pot.pair_force_magnitude(d, self.k_collision, self.d_safe)
+                coll = self.k4 * pot.scatter_difference(pi, pj, n_ij * mag[:, None], n)
+        damp = -self.kv * (v - self.v0.at(t))
+        terms = {"consensus": cons, "repulsion": rep, "attraction": att, "collision": coll,
+                 "damping": damp}
+        u = cons + rep + att + coll + damp
+        return ControlOutput(u=u, terms=terms, edges=edges, d0=np.full(n, self.d0))
+
+
+def gains(scenario, **given) -> dict:
+    """The law's keyword arguments: ``given`` where not None, else [protocol]'s values
+    (``d0`` defaults to ``d0_min``)."""
+    p = scenario.protocol
+    out = {name: getattr(p, name) for name in
+           ("k1", "k2", "k3", "k4", "kv", "epsilon", "eta", "k_collision", "d_safe")}
+    out["d0"] = p.d0_min
+    for key, value in given.items():
+        if value is not None:
+            out[key] = float(value)
+    for key, value in out.items():
+        if not math.isfinite(value):
+            raise ValueError(f"controller.params.{key}: must be a finite number, got {value}")
+    if out["d0"] <= 0.0 or out["d_safe"] <= 0.0:
+        raise ValueError("controller.params: d0 and d_safe must be > 0")
+    return out
+
+
+def make(scenario, *, k1: float | None = None, k2: float | None = None,
+         k3: float | None = None, k4: float | None = None, kv: float | None = None,
+         epsilon: float | None = None, eta: float | None = None, d0: float | None = None,
+         k_collision: float | None = None, d_safe: float | None = None) -> FieldLaw:
+    """The ``apf`` controller. Parameters ([controller.params]; each defaults to the
+    scenario's [protocol] value): k1 consensus gain [1/s^2]; k2 repulsion weight; k3
+    attraction weight; k4 inter-UAV weight; kv damping [1/s]; epsilon attraction gain
+    [1/s^2]; eta repulsion gain [m^3/s^2]; d0 the constant influence distance [m]
+    (default d0_min); k_collision, d_safe the inter-UAV term's gain [m^4/s^2] and range [m].
+    """
+    return FieldLaw(scenario, **gains(scenario, k1=k1, k2=k2, k3=k3, k4=k4, kv=kv,
+                                      epsilon=epsilon, eta=eta, d0=d0,
+                                      k_collision=k_collision, d_safe=d_safe))
