@@ -41,7 +41,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
-__all__ = ["FIGURES", "write_figures"]
+__all__ = ["FIGURES", "compare_figures", "write_figures"]
 
 FIGURES = ("trajectories.png", "velocities.png", "errors.png", "separation.png", "energy.png")
 
@@ -581,3 +581,110 @@ def write_figures(run_dir, out_dir: str | os.PathLike | None = None) -> list[Pat
     out.mkdir(parents=True, exist_ok=True)
     drawers = (_trajectories, _velocities, _errors, _separation, _energy)
     return [draw(run, out / name) for draw, name in zip(drawers, FIGURES)]
+
+
+# ============================================================================ compare
+# the box plots of ``testbed compare``: (record key, axis label)
+COMPARE_METRICS = (
+    ("min_separation", "min separation [m]"),
+    ("min_clearance", "min clearance [m]"),
+    ("arrival_time", "arrival time [s]"),
+    ("formation_error_final", "final formation error [m]"),
+    ("control_effort", "control effort, mean |a| [m/s^2]"),
+    ("contact_episodes", "contact episodes per run"),
+)
+
+
+def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
+                    out_dir: str | os.PathLike) -> list[Path]:
+    """The figures of ``testbed compare`` into out_dir: ``box_<metric>.png`` (one panel per
+    scenario, one box per controller, every seed's value as a dot), ``success.png``
+    (success rate with its Wilson 95 % interval per scenario and controller) and
+    ``trajectories_<scenario>.png`` (each controller's first-seed paths overlaid).
+
+    records: scenario -> controller -> list of per-run records (``compare.record``);
+    per: ``compare.statistics``' first result; first: scenario -> controller ->
+    positions (K+1, N, 2) of the first seed; scenarios: name -> Scenario."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(records)
+    ctrls = list(next(iter(records.values()))) if names else []
+    cols = matplotlib.colormaps["tab10"]
+    colour = {c: cols(i % 10) for i, c in enumerate(ctrls)}
+    paths = []
+    for key, label in COMPARE_METRICS:
+        fig, _ = _new_figure((3.2 * max(len(names), 1) + 0.8, 3.6))
+        axes = fig.subplots(1, max(len(names), 1), squeeze=False)[0]
+        for ax, scen in zip(axes, names):
+            data = [[float(r[key]) for r in records[scen][c]
+                     if r[key] is not None and math.isfinite(float(r[key]))] for c in ctrls]
+            pos = np.arange(1, len(ctrls) + 1)
+            shown = [d if d else [math.nan] for d in data]
+            ax.boxplot(shown, positions=pos, widths=0.6, showfliers=False)
+            for x, d, c in zip(pos, data, ctrls):
+                if d:
+                    jit = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else np.zeros(1)
+                    ax.plot(x + jit, d, "o", ms=3, color=colour[c], alpha=0.7)
+                else:
+                    ax.annotate("none", (x, 0.5), xycoords=("data", "axes fraction"),
+                                ha="center", fontsize=8, color="0.4")
+            ax.set_xticks(pos, ctrls, rotation=30, fontsize=8)
+            ax.set_title(scen, fontsize=10)
+            ax.grid(True, axis="y", alpha=0.3)
+        axes[0].set_ylabel(label)
+        paths.append(_save(fig, out / f"box_{key}.png"))
+
+    fig, _ = _new_figure((max(4.0, 1.2 * len(names) * max(len(ctrls), 1) * 0.5 + 2.0), 3.8))
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(ctrls), 1)
+    for j, c in enumerate(ctrls):
+        x = np.arange(len(names)) + (j - (len(ctrls) - 1) / 2) * width
+        rate = [per[s][c]["success"]["rate"] or 0.0 for s in names]
+        lo = [per[s][c]["success"]["wilson95"][0] for s in names]
+        hi = [per[s][c]["success"]["wilson95"][1] for s in names]
+        err = np.array([[r - a for r, a in zip(rate, lo)], [b - r for r, b in zip(rate, hi)]])
+        ax.bar(x, rate, width, color=colour[c], label=c, yerr=err, capsize=3)
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (0 contacts, goal reached)")
+    ax.set_title("success with Wilson 95 % intervals")
+    _outside_legend(ax)
+    paths.append(_save(fig, out / "success.png"))
+
+    for scen in names:
+        sc = scenarios[scen]
+        runs = first.get(scen, {})
+        if not runs:
+            continue
+        pts = [p.reshape(-1, 2) for p in runs.values()]
+        lo = np.nanmin(np.concatenate(pts), axis=0)
+        hi = np.nanmax(np.concatenate(pts), axis=0)
+        if len(sc.obstacle_radii):
+            c0, r0 = sc.obstacle_centers, sc.obstacle_radii[:, None]
+            lo, hi = np.minimum(lo, (c0 - r0).min(0)), np.maximum(hi, (c0 + r0).max(0))
+        ext = np.maximum(hi - lo, 1e-6)
+        fig, _ = _new_figure((8.5, float(np.clip(6.0 * ext[1] / ext[0] + 1.0, 4.0, 9.0))))
+        ax = fig.add_subplot()
+        for c, r in zip(sc.obstacle_centers, sc.obstacle_radii):
+            ax.add_patch(Circle(c, r, facecolor="0.6", edgecolor="0.2", alpha=0.8, zorder=1))
+        if sc.target is not None:
+            tp = np.asarray(sc.target.position, float)
+            ax.plot(*tp, marker="*", ms=16, color="gold", mec="darkgoldenrod", ls="", zorder=9)
+        handles = []
+        for c, pos in runs.items():
+            stride = _stride(len(pos))
+            for i in range(pos.shape[1]):
+                ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.0,
+                        alpha=0.8, zorder=3)
+            ax.plot(pos[-1, :, 0], pos[-1, :, 1], "o", color=colour[c], ms=4, zorder=5)
+            handles.append(Line2D([], [], color=colour[c], label=c))
+        ax.plot(pos[0, :, 0], pos[0, :, 1], "o", mfc="none", mec="k", ms=6, zorder=6)
+        handles.append(Line2D([], [], marker="o", mfc="none", mec="k", ls="", label="start"))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{scen}: first seed of each controller (dots: the end)")
+        ax.grid(True, alpha=0.3)
+        _outside_legend(ax, handles)
+        paths.append(_save(fig, out / f"trajectories_{scen}.png"))
+    return paths

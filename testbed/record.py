@@ -1035,3 +1035,71 @@ def read_positions(
     k_all = np.concatenate(steps)
     order = np.argsort(k_all, kind="stable")
     return k_all[order], [rows[i] for i in order]
+
+
+# ------------------------------------------------------------------ comparisons
+_COMPARE_COLOURS = ((31, 119, 180, 255), (255, 127, 14, 255), (44, 160, 44, 255),
+                    (214, 39, 40, 255), (148, 103, 189, 255), (140, 86, 75, 255),
+                    (227, 119, 194, 255), (23, 190, 207, 255))
+COMPARE_METRICS = ("min_separation", "min_clearance", "formation_error", "goal_distance")
+
+
+def write_comparison(path: str | os.PathLike, scenario: Any, runs: dict[str, dict]) -> Path:
+    """One ``.rrd`` with several controllers' runs of one scenario side by side.
+
+    runs: controller name -> {"trajectory": positions (K+1, N, 2), "series": the metrics'
+    series (name -> (K+1,)), "ledger" (optional)}. Each run is under its own entity prefix:
+    ``<name>/world/uavs`` (Points2D, one row per step), ``<name>/world/obstacles`` and
+    ``<name>/world/target`` (static), ``<name>/metrics/<metric>`` (Scalars); the blueprint
+    shows one 2-D view per controller side by side above one time-series view per metric
+    of COMPARE_METRICS with every controller's line overlaid (a recording cannot be split
+    across views of two recordings)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("testbed")
+    rec.save(path)
+    rec.send_recording_name(f"{scenario.name}: compare")
+    dt = float(scenario.dt)
+    names = list(runs)
+    for j, name in enumerate(names):
+        colour = _COMPARE_COLOURS[j % len(_COMPARE_COLOURS)]
+        pos = np.asarray(runs[name]["trajectory"], dtype=np.float32)
+        k1, n = pos.shape[0], pos.shape[1]
+        rec.log(f"{name}/world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        rec.log(f"{name}/world/uavs", rr.Points2D.from_fields(
+            radii=scenario.radii.astype(np.float32), colors=[colour],
+            labels=[f"UAV{i + 1}" for i in range(n)], draw_order=_Z_UAV), static=True)
+        if scenario.obstacles:
+            c = scenario.obstacle_centers.astype(np.float32)
+            r = scenario.obstacle_radii.astype(np.float32)
+            rec.log(f"{name}/world/obstacles",
+                    rr.Points2D(c, radii=r, colors=[_GREY], draw_order=_Z_OBST), static=True)
+        if scenario.target is not None:
+            p = np.array([scenario.target.position], dtype=np.float32)
+            rec.log(f"{name}/world/target", rr.Points2D(
+                p, radii=rr.components.Radius.ui_points(6.0), colors=[_GREEN],
+                labels=["target"], draw_order=_Z_TARGET), static=True)
+        steps = np.arange(k1, dtype=np.int64)
+        index = [rr.TimeColumn("step", sequence=steps),
+                 rr.TimeColumn("sim_time", duration=_nanos(steps * dt))]
+        rec.send_columns(f"{name}/world/uavs", indexes=index,
+                         columns=rr.Points2D.columns(positions=pos.reshape(-1, 2)).partition(
+                             np.full(k1, n)))
+        series = runs[name].get("series") or {}
+        for metric in COMPARE_METRICS:
+            y = series.get(metric)
+            if y is None or len(y) != k1:
+                continue
+            rec.log(f"{name}/metrics/{metric}", rr.SeriesLines(colors=[colour], names=[name]),
+                    static=True)
+            rec.send_columns(f"{name}/metrics/{metric}", indexes=index,
+                             columns=rr.Scalars.columns(scalars=np.asarray(y, dtype=float)))
+    views = [rrb.Spatial2DView(name=name, origin=f"/{name}/world",
+                               contents=f"/{name}/world/**") for name in names]
+    plots = [rrb.TimeSeriesView(name=m, contents=[f"/{name}/metrics/{m}" for name in names])
+             for m in COMPARE_METRICS]
+    rec.send_blueprint(rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*views), rrb.Horizontal(*plots),
+                                                  row_shares=[3, 2]), collapse_panels=False))
+    rec.flush()
+    rec.disconnect()
+    return path
