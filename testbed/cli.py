@@ -8,6 +8,7 @@ SIGTERM (outputs up to the last finished step are written).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import math
@@ -298,6 +299,103 @@ def cmd_repeat(args) -> int:
     return EXIT_OK
 
 
+def cmd_compare(args) -> int:
+    from .compare import compare, record, table, with_controller
+    from .scenario import ScenarioError, parse_scenario
+    from .sweep import parse_seeds
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if not controllers or len(set(controllers)) != len(controllers):
+        raise UsageError(f"--controllers {args.controllers}: expected distinct names, "
+                         "e.g. paper,apf,cbf,orca")
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds {args.seeds}: {err} (use e.g. 0-19 or 1,4,7)")
+    expects = []
+    for text in args.expect or []:
+        ctrl, sep, rest = text.partition(":")
+        if not sep or ctrl not in controllers:
+            raise UsageError(f"--expect {text}: expected CONTROLLER:KEY<=VALUE with a "
+                             f"controller of --controllers ({', '.join(controllers)})")
+        parse_expect(rest)
+        expects.append((text, ctrl, rest))
+    scenarios = {}
+    try:
+        for path in args.files:
+            sc = _load(args, path)
+            if sc.jitter == 0.0 and len(seeds) > 1:
+                sc = dataclasses.replace(sc, jitter=args.jitter)
+            scenarios.setdefault(sc.name, sc)
+        for sc in scenarios.values():  # every controller's name and params resolve
+            for c in controllers:
+                parse_scenario(with_controller(sc, c).to_dict(), source=sc.source or sc.name)
+    except ScenarioError as err:
+        print(err, file=sys.stderr)
+        return EXIT_INVALID
+    out = Path(args.out) if args.out else Path("runs") / "compare"
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    res = compare(scenarios, controllers, seeds, jobs=args.jobs)
+    doc = {
+        "scenarios": list(scenarios), "controllers": controllers, "seeds": seeds,
+        "set": list(args.set or []),
+        "jitter": {name: sc.jitter for name, sc in scenarios.items()},
+        "success": "0 contacts (uav_uav and uav_obstacle), completed and goal_reached",
+        "stats": res["stats"], "paired": res["paired"], "runs": res["runs"],
+        "wall_time": res["wall_time"],
+    }
+    (out / "compare.json").write_text(json.dumps(_finite_json(doc), indent=1) + "\n")
+    if not args.no_figures:
+        from .plots import compare_figures
+
+        recs = {s: {c: [record(r) for r in rs] for c, rs in by.items()}
+                for s, by in res["runs"].items()}
+        first = {s: {c: r["trajectory"] for c, r in by.items()} for s, by in res["first"].items()}
+        compare_figures(recs, res["stats"], first, scenarios, out / "figures")
+    if not args.no_record:
+        from .record import write_comparison
+
+        for name, sc in scenarios.items():
+            write_comparison(out / f"{name}.rrd", sc, res["first"][name])
+    print(f"{len(scenarios)} scenario(s) x {len(controllers)} controllers x {len(seeds)} "
+          f"seeds in {res['wall_time']:.1f} s")
+    print(table(res["stats"]))
+    print(f"  outputs: {out}/")
+    status = EXIT_OK
+    for text, ctrl, rest in expects:
+        fails = total = 0
+        for name, by in res["runs"].items():
+            for summary in by[ctrl]:
+                total += 1
+                (_, ok, detail), = check_expectations(summary, [rest])
+                fails += not ok
+        print(f"  expect {text}: {'PASS' if not fails else 'FAIL'} "
+              f"({total - fails}/{total} runs hold)")
+        if fails:
+            status = EXIT_FAILED
+    failed = [(s, c, r.get("failure")) for s, by in res["runs"].items() for c, rs in by.items()
+              for r in rs if r.get("failure")]
+    for s, c, why in failed[:10]:
+        print(f"{s} / {c}: run failed: {why}", file=sys.stderr)
+    if failed:
+        status = EXIT_FAILED
+    return status
+
+
+def _finite_json(x):
+    if isinstance(x, dict):
+        return {k: _finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_json(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
+        return x.item()
+    return x
+
+
 def cmd_plot(args) -> int:
     from .plots import write_figures
 
@@ -370,6 +468,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
+
+    p = sub.add_parser("compare", help="controllers side by side over scenarios and seeds")
+    p.add_argument("files", nargs="+", metavar="SCENARIO", help="scenario files or bundled names")
+    p.add_argument("--controllers", default="paper,apf,cbf,orca",
+                   help="comma-separated: bundled controllers, or CONTROLLER+FILTER such as "
+                        "paper+cbf (default paper,apf,cbf,orca)")
+    p.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 1,4,7 (default 0-19)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a key of every scenario (repeatable)")
+    p.add_argument("--jitter", type=float, default=0.5, metavar="M",
+                   help="start jitter [m] where a scenario sets none (default 0.5; the seeds "
+                        "draw it)")
+    p.add_argument("--jobs", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/compare)")
+    p.add_argument("--expect", action="append", metavar="CTRL:KEY<=VALUE",
+                   help="a summary check every run of one controller must pass (repeatable)")
+    p.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    p.add_argument("--no-record", action="store_true", help="no .rrd replays")
+    _add_limits(p)
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("plot", help="figures (PNG) of an existing run directory")
     p.add_argument("dir", help="a run's --out directory (summary.json, series.npz, scenario.json)")

@@ -186,32 +186,31 @@ class CBFFilter:
         m, dt = len(idx), self.dt
         vi = v[idx]
         s = np.sqrt((vi * vi).sum(axis=1))
-        rows, rhs = [], []
         moving = s > 0.0
         e = np.zeros((m, 2))
         e[moving] = vi[moving] / s[moving, None]
         perp = np.stack([-e[:, 1], e[:, 0]], axis=1)
         tan = self.turn_tan[idx]
-        cone = moving & np.isfinite(tan) & (s >= self.hover[idx])
-        for sign in (1.0, -1.0):  # sign e_perp . u dt - tan e . u dt <= tan |v|
-            for r in np.flatnonzero(cone):
-                row = np.zeros(2 * m)
-                row[2 * r: 2 * r + 2] = (sign * perp[r] - tan[r] * e[r]) * dt
-                rows.append(row)
-                rhs.append(tan[r] * s[r])
-        for r in np.flatnonzero(moving):
-            hi = max(self.max_speed[idx[r]] - s[r], 0.0) / dt  # e . u <= hi
-            row = np.zeros(2 * m)
-            row[2 * r: 2 * r + 2] = e[r]
-            rows.append(row)
-            rhs.append(hi)
-            if self.min_speed[idx[r]] > 0.0:
-                lo = min(self.min_speed[idx[r]] - s[r], 0.0) / dt  # e . u >= lo
-                rows.append(-row)
-                rhs.append(-lo)
-        if not rows:
-            return np.zeros((0, 2 * m)), np.zeros(0)
-        return np.array(rows), np.array(rhs)
+        cone = np.flatnonzero(moving & np.isfinite(tan) & (s >= self.hover[idx]))
+        fixed = np.flatnonzero(moving & (self.min_speed[idx] > 0.0))
+        mov = np.flatnonzero(moving)
+        # per row: (UAV r, its 2 coefficients, right side)
+        who = np.concatenate([cone, cone, mov, fixed])
+        coef = np.concatenate([
+            (perp[cone] - tan[cone, None] * e[cone]) * dt,  # e_perp.u dt - tan e.u dt <= tan|v|
+            (-perp[cone] - tan[cone, None] * e[cone]) * dt,
+            e[mov],  # e . u <= (max_speed - |v|)+ / dt
+            -e[fixed],  # -e . u <= (|v| - min_speed)+ / dt
+        ])
+        rhs = np.concatenate([
+            tan[cone] * s[cone], tan[cone] * s[cone],
+            np.maximum(self.max_speed[idx[mov]] - s[mov], 0.0) / dt,
+            np.maximum(s[fixed] - self.min_speed[idx[fixed]], 0.0) / dt,
+        ])
+        rows = np.zeros((len(who), 2 * m))
+        r = np.arange(len(who))
+        rows[r, 2 * who], rows[r, 2 * who + 1] = coef[:, 0], coef[:, 1]
+        return rows, rhs
 
     # ------------------------------------------------------------------ the step
     def __call__(self, state, t: float, u_nominal) -> ControlOutput:
