@@ -1,0 +1,48 @@
+"""testbed compare: its statistics, and the command on real runs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from testbed.compare import paired, record, wilson
+
+
+def test_wilson_interval_known_values():
+    # Wilson 1927 score interval, z = 1.96: 0/20 -> [0, 0.1611]; 10/20 -> [0.2993, 0.7007]
+    lo, hi = wilson(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.16113, abs=1e-4)
+    lo, hi = wilson(10, 20)
+    assert (lo, hi) == (pytest.approx(0.29929, abs=1e-4), pytest.approx(0.70071, abs=1e-4))
+    lo, hi = wilson(20, 20)
+    assert lo == pytest.approx(0.83887, abs=1e-4) and hi == 1.0
+    assert all(math.isnan(v) for v in wilson(0, 0))
+
+
+def _summary(sep, arrived, contacts=0, t=None):
+    return {"completed": True, "contacts": {"uav_uav": contacts, "uav_obstacle": 0},
+            "goal_reached": arrived, "goal_time": t, "min_separation": sep,
+            "min_clearance": None, "control_effort": 1.0}
+
+
+def test_paired_wins_losses_and_tests():
+    a = [record(_summary(2.0 + k, True, t=10.0)) for k in range(8)]
+    b = [record(_summary(1.0, k % 4 != 0, t=12.0)) for k in range(8)]
+    p = paired(a, b)
+    assert p["min_separation"]["wins"] == 8 and p["min_separation"]["losses"] == 0
+    assert p["min_separation"]["sign_test_p"] == pytest.approx(2 * 0.5 ** 8)
+    assert p["min_separation"]["wilcoxon_p"] == pytest.approx(0.0078125)  # exact, n = 8
+    # success: a always, b fails seeds 0 and 4 -> 2 wins, 6 ties
+    assert (p["success"]["wins"], p["success"]["losses"], p["success"]["ties"]) == (2, 0, 6)
+    # arrival: smaller is better; b's failed runs have none and lose
+    assert p["arrival_time"]["wins"] == 8
+    # identical effort: all ties, no test
+    assert p["control_effort"]["ties"] == 8 and p["control_effort"]["sign_test_p"] is None
+    assert p["control_effort"]["wilcoxon_p"] is None
+
+
+def test_success_needs_zero_contacts_and_the_goal():
+    assert record(_summary(1.0, True))["success"]
+    assert not record(_summary(1.0, True, contacts=1))["success"]
+    assert not record(_summary(1.0, False))["success"]
