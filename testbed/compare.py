@@ -196,17 +196,20 @@ def with_controller(scenario, name: str, seed: int | None = None):
 
 
 def run_one(scenario, seed: int, keep_trajectory: bool = False) -> dict:
-    """Fly one (scenario with its controller, seed): the summary with the compare keys
-    ``control_effort`` (mean over samples and UAVs of |zeta_{k+1} - zeta_k| / dt, the
-    acceleration the physics applied), ``controller_time_per_step`` and
-    ``filter_time_per_step`` [s] (measured around their calls). keep_trajectory: also
-    "trajectory" (positions (K+1, N, 2)) and "series" (the metrics' series)."""
+    """Fly one (scenario with its controller, seed): the summary with ``control_effort``
+    (mean over samples and UAVs of |zeta_{k+1} - zeta_k| / dt, the acceleration the
+    physics applied). The controller is built here and handed to the loop, so that even
+    the paper's law takes the plain step, whose calls are timed (its fused step gives the
+    same values): ``controller_time_per_step`` and ``filter_time_per_step`` [s] are the
+    loop's (a ``cbf`` or ``orca`` controller's time holds its own filter's, which it
+    reports as ``filter_time_per_step``). keep_trajectory: the result is {"summary",
+    "trajectory" (positions (K+1, N, 2)), "series" (the metrics' series)}."""
+    from .control import make_controller
     from .sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))
-    times: dict[str, float] = {}
-    result = simulate(sc, keep_trajectory=True, keep_series=keep_trajectory,
-                      call_times=times)
+    result = simulate(sc, controller=make_controller(sc), keep_trajectory=True,
+                      keep_series=keep_trajectory)
     s = dict(result.summary)
     vel = result.velocities
     if vel is not None and len(vel) > 1:
@@ -214,9 +217,6 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False) -> dict:
         s["control_effort"] = float(acc.mean())
     else:
         s["control_effort"] = None
-    steps = max(int(s.get("steps", 0)), 1)
-    s["controller_time_per_step"] = times.get("controller", 0.0) / steps
-    s["filter_time_per_step"] = (times["filter"] / steps) if "filter" in times else None
     if keep_trajectory:
         s = {"summary": s, "trajectory": result.positions, "series": result.series}
     return s

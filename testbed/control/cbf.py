@@ -60,6 +60,7 @@ and switched weight when the nominal law is not the paper's. Pure numpy + daqp (
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -281,17 +282,25 @@ def make_filter(scenario, *, lam: float = 2.0, margin: float = 0.2, a_max: float
 
 class FilteredLaw:
     """A nominal law followed by a safety filter, as one controller: terms are the
-    nominal's plus the filter's ``filter`` term."""
+    nominal's plus the filter's ``filter`` term. Its summary keys: the filter's, and
+    ``filter_time_per_step`` [s], the part of each call spent in the filter."""
 
     def __init__(self, nominal, safety_filter):
         self.nominal, self.filter = nominal, safety_filter
+        self._filter_time = 0.0
+        self._calls = 0
 
     def summary(self) -> dict:
-        return self.filter.summary()
+        out = dict(self.filter.summary())
+        out["filter_time_per_step"] = self._filter_time / self._calls if self._calls else None
+        return out
 
     def __call__(self, state, t: float) -> ControlOutput:
         nom = self.nominal(state, t)
-        out = self.filter(state, t, nom)
+        t0 = time.perf_counter()
+        out = self.filter(state, t, nom.u)
+        self._filter_time += time.perf_counter() - t0
+        self._calls += 1
         terms = dict(nom.terms)
         terms.update(out.terms)
         return ControlOutput(u=out.u, terms=terms, edges=nom.edges)
