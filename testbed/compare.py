@@ -5,7 +5,8 @@ and the same contact audit, with statistics that say how sure each difference is
 task on the parallel executor of :mod:`testbed.sweep` (through :func:`run_tasks`, the one
 place that knows the executor), and :func:`statistics` turns the summaries into:
 
-- per scenario and controller: success rate (success = 0 contacts and goal reached) with
+- per scenario and controller: success rate (success = 0 contacts and every UAV at its
+  slot, target plus offset, within the target's tolerance at the end) with
   its Wilson 95 % score interval; contact episodes per run; min separation and min
   clearance (min / median over seeds); arrival time (median, IQR, over the runs that
   arrived); final formation error; control effort (mean |a| of the applied acceleration
@@ -53,20 +54,27 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def reached(summary: dict) -> bool | None:
+    """Every UAV at its slot at the end (``slots_reached``, which compare adds), else the
+    summary's ``goal_reached``."""
+    v = summary.get("slots_reached")
+    return summary.get("goal_reached") if v is None else v
+
+
 def succeeded(summary: dict) -> bool:
-    """0 contacts of either kind, the run completed and the goal reached."""
+    """0 contacts of either kind, the run completed and every UAV at its slot (a scenario
+    without a target: no goal to miss)."""
     c = summary.get("contacts", {})
     return bool(summary.get("completed") and c.get("uav_uav", 1) == 0
-                and c.get("uav_obstacle", 1) == 0 and summary.get("goal_reached") is True)
+                and c.get("uav_obstacle", 1) == 0 and reached(summary) is not False)
 
 
 def arrival_time(summary: dict) -> float | None:
-    """When every UAV was at its slot (``all_arrived_time``), else when the formation's
-    centre reached the target (``goal_time``); None if never. Only for runs that ended
-    with the goal reached."""
-    if summary.get("goal_reached") is not True:
+    """From when every UAV stayed at its slot (``slots_time``), else the summary's
+    ``all_arrived_time`` or ``goal_time``; None for runs that did not end there."""
+    if reached(summary) is not True:
         return None
-    for key in ("all_arrived_time", "goal_time"):
+    for key in ("slots_time", "all_arrived_time", "goal_time"):
         v = summary.get(key)
         if v is not None:
             return float(v)
@@ -211,6 +219,7 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False) -> dict:
     result = simulate(sc, controller=make_controller(sc), keep_trajectory=True,
                       keep_series=keep_trajectory)
     s = dict(result.summary)
+    s.update(slot_arrival(sc, result.positions))
     vel = result.velocities
     if vel is not None and len(vel) > 1:
         acc = np.sqrt(((np.diff(vel, axis=0) / sc.dt) ** 2).sum(axis=2))
@@ -220,6 +229,27 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False) -> dict:
     if keep_trajectory:
         s = {"summary": s, "trajectory": result.positions, "series": result.series}
     return s
+
+
+def slot_arrival(scenario, positions) -> dict:
+    """``slots_reached``: every UAV within the target's tolerance of its goal (the target
+    plus its slot offset; the target itself for attraction = "common") at the end;
+    ``slots_time`` [s]: the first sample from which that holds to the end (None if never).
+    Both None without a target. (The summary's ``goal_reached`` may be the formation
+    centre's: a swarm deadlocked around the target can have its centre on it.)"""
+    from .control.paper import slot_goals
+
+    if scenario.target is None or positions is None or not len(positions):
+        return {"slots_reached": None, "slots_time": None}
+    goals = slot_goals(scenario.target.position, scenario.offsets,
+                       scenario.protocol.attraction)
+    within = (np.sqrt(((positions - goals[None]) ** 2).sum(axis=2))
+              <= scenario.target.tolerance).all(axis=1)
+    if not within[-1]:
+        return {"slots_reached": False, "slots_time": None}
+    out = np.flatnonzero(~within)
+    k = int(out[-1]) + 1 if len(out) else 0
+    return {"slots_reached": True, "slots_time": k * scenario.dt}
 
 
 def _task(args):
