@@ -232,6 +232,15 @@ def test_orca_velocity_meets_every_half_plane_on_random_states():
         f = orca.make_filter(sc, tau=float(rng.uniform(0.5, 5)))
         out = f(st(x, v), 0.0, u_nom)
         new = v + out.u * sc.dt
+        # every neighbour's plane within the filter's range, none left out (the filter
+        # drops those that hold the whole speed disc): met to 1e-9 where the LP was feasible
+        reach = f.tau * 2.0 * max(15.0, float(np.linalg.norm(v, axis=1).max())) + 1.0 + f.margin
+        full = []
+        for i in range(n):
+            js = [j for j in range(n) if j != i and np.linalg.norm(x[j] - x[i]) <= reach]
+            q1, n1 = orca.orca_planes(x[js] - x[i], v[i] - v[js], np.tile(v[i], (len(js), 1)),
+                                      np.full(len(js), 1.0 + f.margin), f.tau, sc.dt, 0.5)
+            full.append((q1, n1))
         for i, (q, nrm, hard) in enumerate(f.last_planes):
             viol = ((q - new[i]) * nrm).sum(axis=1)  # > 0: outside
             pref = v[i] + u_nom[i] * sc.dt
@@ -242,6 +251,9 @@ def test_orca_velocity_meets_every_half_plane_on_random_states():
             if ok:
                 feasible += 1
                 assert viol.max() <= 1e-9, (trial, i, viol.max())
+                q1, n1 = full[i]
+                if len(q1):
+                    assert ((q1 - new[i]) * n1).sum(axis=1).max() <= 1e-9
             else:
                 infeasible += 1
                 # the 3-D program: the smallest largest violation, as scipy's LP finds it
@@ -257,3 +269,28 @@ def test_orca_is_preferred_velocity_when_it_is_allowed():
     u_nom = np.array([[1.0, 2.0], [-3.0, 0.5]])
     out = f(st([[0, 0], [50, 0]], [[1, 0], [0, 1]]), 0.0, u_nom)
     np.testing.assert_allclose(out.u, u_nom, rtol=1e-9, atol=1e-9)
+
+
+def test_cbf_and_orca_controllers_are_the_nominal_law_when_nothing_is_near():
+    # one UAV at (0, 0) moving (1, 0), target (10, 10), no obstacle, no neighbour: the
+    # nominal law k3 (-eps (x - g)) - kv v = (0.6 - 1, 0.6); the filters leave it (ORCA:
+    # the preferred velocity, within the speed disc, is the new one)
+    sc = scenario([(0, 0)], target=(10.0, 10.0))
+    expect = np.array([[2 * 0.03 * 10 - 1.0, 2 * 0.03 * 10]])
+    for make in (cbf.make, orca.make):
+        out = make(sc)(st([0, 0], [1, 0]), 0.0)
+        np.testing.assert_allclose(out.u, expect, rtol=1e-12)
+        assert set(out.terms) >= {"consensus", "attraction", "damping", "filter"}
+        assert "repulsion" not in out.terms and "collision" not in out.terms
+
+
+def test_cbf_controller_brakes_a_head_on_pair_by_hand():
+    # the pair of test_cbf_step_by_hand, each with the nominal law's damping only (no
+    # target, no links): u_nom = -kv v = (-2, 0), (2, 0); the row binds at
+    # 6 (u0x - u1x) <= -33.76: u0x - u1x = -5.627 vs the nominal's -4: the minimum-norm
+    # correction adds (-1.627/2, +1.627/2)
+    sc = scenario([(0, 0), (3, 0)])
+    out = cbf.make(sc, lam=2.0, margin=0.2)(st([[0, 0], [3, 0]], [[2, 0], [-2, 0]]), 0.0)
+    rhs = 2 * 16 + 4 * 2 * (-3.0) * 4.0 + 4 * (9 - 1.2 ** 2)
+    corr = (rhs / 6 - (-4.0)) / 2
+    np.testing.assert_allclose(out.u, [[-2 + corr, 0.0], [2 - corr, 0.0]], atol=1e-9)

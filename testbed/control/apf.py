@@ -107,9 +107,12 @@ class FieldLaw:
                 mag = pot.pair_force_magnitude(d, self.k_collision, self.d_safe)
                 coll = self.k4 * pot.scatter_difference(pi, pj, n_ij * mag[:, None], n)
         damp = -self.kv * (v - self.v0.at(t))
-        terms = {"consensus": cons, "repulsion": rep, "attraction": att, "collision": coll,
-                 "damping": damp}
         u = cons + rep + att + coll + damp
+        terms = {"consensus": cons, "attraction": att, "damping": damp}
+        if self.k2 != 0.0:  # (the nominal law of the filters has neither)
+            terms["repulsion"] = rep
+        if self.k4 != 0.0:
+            terms["collision"] = coll
         return ControlOutput(u=u, terms=terms, edges=edges, d0=np.full(n, self.d0))
 
 

@@ -181,7 +181,7 @@ class CBFFilter:
              + lam * lam * (d2 - big_d * big_d)) / (2.0 * d)
         return b, dp / d[:, None]
 
-    def bound_rows(self, idx, v, u_nom):
+    def bound_rows(self, idx, v):
         """The heading-cone and speed rows (row . u_sub <= b) of the UAVs idx, over the
         QP's variables (2 per UAV of idx, in idx order)."""
         m, dt = len(idx), self.dt
@@ -235,7 +235,7 @@ class CBFFilter:
         m = len(idx)
         cols = np.stack([2 * idx, 2 * idx + 1], axis=1).ravel()
         a_bar = a_all[:, cols]
-        a_bnd, b_bnd = self.bound_rows(idx, v, u_nom[idx])
+        a_bnd, b_bnd = self.bound_rows(idx, v)
         f = -u_nom[idx].ravel()
         hi = np.repeat(box[idx], 2)
         a = np.vstack([a_bar, a_bnd])

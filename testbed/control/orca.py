@@ -246,8 +246,15 @@ class ORCAFilter:
             e = np.zeros((0, 2))
             return [(e, e, 0)] * n
         own = np.concatenate(owners)
+        q, nrm = np.concatenate(qs), np.concatenate(ns)
+        # a half-plane that holds the whole disc |v| <= max_speed (q . n <= -max_speed)
+        # cannot change the answer: left out
+        keep = (q * nrm).sum(axis=1) > -self.max_speed[own]
+        obstacle_rows = np.arange(len(own)) < int(hard.sum())  # the obstacles' come first
+        hard = np.bincount(own[keep & obstacle_rows], minlength=n)
+        own, q, nrm = own[keep], q[keep], nrm[keep]
         order = np.argsort(own, kind="stable")  # per UAV: obstacles first, then by neighbour
-        q, nrm = np.concatenate(qs)[order], np.concatenate(ns)[order]
+        q, nrm = q[order], nrm[order]
         cuts = np.searchsorted(own[order], np.arange(1, n))
         return [(qq, nn, int(h)) for qq, nn, h in
                 zip(np.split(q, cuts), np.split(nrm, cuts), hard)]
