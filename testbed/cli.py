@@ -59,6 +59,23 @@ def _load(args, path):
     return load_scenario(resolve_scenario(path), overrides=args.set or (), limits=_limits(args))
 
 
+def _refused_controller(sc, file) -> str | None:
+    """The one-line error of a controller or filter whose factory refuses its params
+    (``FILE: controller.params.KEY: why``), built once before anything is written; None
+    when they build (the paper's own law is not built here: its params are [protocol]'s,
+    already checked)."""
+    from .control import ChoiceError, make_controller, make_filter
+
+    if sc.controller.is_paper:
+        return None
+    try:
+        make_controller(sc)
+        make_filter(sc)
+    except ChoiceError as err:
+        return f"{file}: {err.field}: {err.message}"
+    return None
+
+
 _OPS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq}
 
 
@@ -221,6 +238,10 @@ def cmd_run(args) -> int:
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID
+    refused = _refused_controller(sc, sc.source or args.file)
+    if refused:
+        print(refused, file=sys.stderr)
+        return EXIT_INVALID
     out = Path(args.out) if args.out else Path("runs") / sc.name
     _prepare_out(out, args.force)
 
@@ -329,7 +350,12 @@ def cmd_compare(args) -> int:
             scenarios.setdefault(sc.name, sc)
         for sc in scenarios.values():  # every controller's name and params resolve
             for c in controllers:
-                parse_scenario(with_controller(sc, c).to_dict(), source=sc.source or sc.name)
+                one = with_controller(sc, c)
+                parse_scenario(one.to_dict(), source=sc.source or sc.name)
+                refused = _refused_controller(one, sc.source or sc.name)
+                if refused:
+                    print(refused, file=sys.stderr)
+                    return EXIT_INVALID
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID

@@ -33,8 +33,10 @@ paper.__signature__ = inspect.Signature(
     + [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=None)
        for f in dataclasses.fields(ProtocolParams)])
 
-CONTROLLERS = {"paper": paper}
-FILTERS = {"none": None}
+from . import apf, cbf, orca  # noqa: E402  (the baselines; they import paper's helpers)
+
+CONTROLLERS = {"paper": paper, "apf": apf.make, "cbf": cbf.make, "orca": orca.make}
+FILTERS = {"none": None, "cbf": cbf.make_filter, "orca": orca.make_filter}
 
 
 def make_controller(scenario, compiled: bool | None = None):

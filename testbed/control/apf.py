@@ -36,7 +36,7 @@ import numpy as np
 
 from ..spatial import ObstacleIndex, uav_pairs
 from . import potentials as pot
-from .base import ControlOutput
+from .base import ChoiceError, ControlOutput
 from .consensus import LaplacianOperator, edge_array
 from .paper import slot_goals
 
@@ -116,22 +116,29 @@ class FieldLaw:
         return ControlOutput(u=u, terms=terms, edges=edges, d0=np.full(n, self.d0))
 
 
-def gains(scenario, **given) -> dict:
+def checked(field: str, value, low: float = -math.inf, strict: bool = False) -> float:
+    """``value`` as a float, finite and >= low (> low when strict), else a
+    :class:`ChoiceError` naming ``field`` (an input error: exit 2, one line)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
+        and math.isfinite(value) and (value > low if strict else value >= low)
+    if not ok:
+        bound = "" if low == -math.inf else f" {'>' if strict else '>='} {low:g}"
+        raise ChoiceError(field, f"must be a finite number{bound}, got {value!r}")
+    return float(value)
+
+
+def gains(scenario, field: str = "controller.params", **given) -> dict:
     """The law's keyword arguments: ``given`` where not None, else [protocol]'s values
-    (``d0`` defaults to ``d0_min``)."""
+    (``d0`` defaults to ``d0_min``); refused (:class:`ChoiceError`) unless finite, and
+    d0 and d_safe > 0."""
     p = scenario.protocol
     out = {name: getattr(p, name) for name in
            ("k1", "k2", "k3", "k4", "kv", "epsilon", "eta", "k_collision", "d_safe")}
     out["d0"] = p.d0_min
-    for key, value in given.items():
-        if value is not None:
-            out[key] = float(value)
-    for key, value in out.items():
-        if not math.isfinite(value):
-            raise ValueError(f"controller.params.{key}: must be a finite number, got {value}")
-    if out["d0"] <= 0.0 or out["d_safe"] <= 0.0:
-        raise ValueError("controller.params: d0 and d_safe must be > 0")
-    return out
+    out.update({k: v for k, v in given.items() if v is not None})
+    return {k: checked(f"{field}.{k}", v, 0.0 if k in ("d0", "d_safe") else -math.inf,
+                       strict=k in ("d0", "d_safe"))
+            for k, v in out.items()}
 
 
 def make(scenario, *, k1: float | None = None, k2: float | None = None,

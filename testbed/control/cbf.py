@@ -65,7 +65,7 @@ import time
 import numpy as np
 
 from ..spatial import ObstacleIndex, uav_pairs
-from .base import ControlOutput, as_output
+from .base import ChoiceError, ControlOutput, as_output
 
 try:
     import daqp as _daqp
@@ -270,14 +270,21 @@ def make_filter(scenario, *, lam: float = 2.0, margin: float = 0.2, a_max: float
     [m/s^2] the acceleration bound the filter may use per component, where the UAV sets no
     max_accel; slack_weight, the cost of a unit slack in the infeasible fallback;
     obstacles: barriers against the obstacles too (false: UAV-UAV only)."""
-    for name, value in (("lam", lam), ("margin", margin), ("a_max", a_max),
-                        ("slack_weight", slack_weight)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0) \
-                or (name in ("lam", "a_max", "slack_weight") and value == 0.0):
-            raise ValueError(f"controller.filter_params.{name}: must be a finite number "
-                             f"{'> 0' if name != 'margin' else '>= 0'}, got {value!r}")
-    return CBFFilter(scenario, lam=float(lam), margin=float(margin), a_max=float(a_max),
-                     slack_weight=float(slack_weight), obstacles=bool(obstacles))
+    return _make_filter(scenario, "controller.filter_params", lam, margin, a_max,
+                        slack_weight, obstacles)
+
+
+def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles) -> CBFFilter:
+    """:func:`make_filter`, its refusals naming ``field``."""
+    from .apf import checked
+
+    if not isinstance(obstacles, bool):
+        raise ChoiceError(f"{field}.obstacles", f"must be true or false, got {obstacles!r}")
+    return CBFFilter(scenario, lam=checked(f"{field}.lam", lam, 0.0, True),
+                     margin=checked(f"{field}.margin", margin, 0.0),
+                     a_max=checked(f"{field}.a_max", a_max, 0.0, True),
+                     slack_weight=checked(f"{field}.slack_weight", slack_weight, 0.0, True),
+                     obstacles=obstacles)
 
 
 class FilteredLaw:
@@ -316,5 +323,5 @@ def make(scenario, *, k1: float | None = None, k3: float | None = None,
 
     nominal = FieldLaw(scenario, **gains(scenario, k1=k1, k3=k3, kv=kv, epsilon=epsilon,
                                          k2=0.0, k4=0.0))
-    return FilteredLaw(nominal, make_filter(scenario, lam=lam, margin=margin, a_max=a_max,
-                                            slack_weight=slack_weight))
+    return FilteredLaw(nominal, _make_filter(scenario, "controller.params", lam, margin, a_max,
+                                             slack_weight, True))

@@ -286,13 +286,16 @@ def make_filter(scenario, *, tau: float = 2.0, tau_obstacle: float = 2.0,
     """The ``orca`` filter. Parameters ([controller.filter_params]): tau [s], the time
     horizon of the UAV-UAV velocity obstacles; tau_obstacle [s], the obstacles'; margin
     [m] added to every combined radius."""
-    for name, value in (("tau", tau), ("tau_obstacle", tau_obstacle), ("margin", margin)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0) \
-                or (name != "margin" and value == 0.0):
-            raise ValueError(f"controller.filter_params.{name}: must be a finite number "
-                             f"{'>= 0' if name == 'margin' else '> 0'}, got {value!r}")
-    return ORCAFilter(scenario, tau=float(tau), tau_obstacle=float(tau_obstacle),
-                      margin=float(margin))
+    return _make_filter(scenario, "controller.filter_params", tau, tau_obstacle, margin)
+
+
+def _make_filter(scenario, field, tau, tau_obstacle, margin) -> ORCAFilter:
+    """:func:`make_filter`, its refusals naming ``field``."""
+    from .apf import checked
+
+    return ORCAFilter(scenario, tau=checked(f"{field}.tau", tau, 0.0, True),
+                      tau_obstacle=checked(f"{field}.tau_obstacle", tau_obstacle, 0.0, True),
+                      margin=checked(f"{field}.margin", margin, 0.0))
 
 
 def make(scenario, *, k1: float | None = None, k3: float | None = None,
@@ -306,5 +309,5 @@ def make(scenario, *, k1: float | None = None, k3: float | None = None,
 
     nominal = FieldLaw(scenario, **gains(scenario, k1=k1, k3=k3, kv=kv, epsilon=epsilon,
                                          k2=0.0, k4=0.0))
-    return FilteredLaw(nominal, make_filter(scenario, tau=tau, tau_obstacle=tau_obstacle,
-                                            margin=margin))
+    return FilteredLaw(nominal, _make_filter(scenario, "controller.params", tau, tau_obstacle,
+                                             margin))
