@@ -278,6 +278,11 @@ def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles) -
     """:func:`make_filter`, its refusals naming ``field``."""
     from .apf import checked
 
+    if _daqp is None:
+        raise ChoiceError("controller.filter" if "filter" in field else "controller.name",
+                          "the cbf filter needs the QP solver daqp: "
+                          "pip install -e \".[baselines]\" (or pip install daqp)")
+
     if not isinstance(obstacles, bool):
         raise ChoiceError(f"{field}.obstacles", f"must be true or false, got {obstacles!r}")
     return CBFFilter(scenario, lam=checked(f"{field}.lam", lam, 0.0, True),
