@@ -372,7 +372,9 @@ def cmd_compare(args) -> int:
         "stats": res["stats"], "paired": res["paired"], "runs": res["runs"],
         "wall_time": res["wall_time"],
     }
-    (out / "compare.json").write_text(json.dumps(_finite_json(doc), indent=1) + "\n")
+    from .sim import _jsonable
+
+    (out / "compare.json").write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
     if not args.no_figures:
         from .plots import compare_figures
 
@@ -408,18 +410,6 @@ def cmd_compare(args) -> int:
     if failed:
         status = EXIT_FAILED
     return status
-
-
-def _finite_json(x):
-    if isinstance(x, dict):
-        return {k: _finite_json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite_json(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
-        return x.item()
-    return x
 
 
 def cmd_plot(args) -> int:

@@ -67,6 +67,15 @@ def test_apf_pair_and_consensus_by_hand():
 
 
 # ----------------------------------------------------------------------------- cbf
+def random_layout(rng, n_max, half):
+    """2 .. n_max - 1 UAV positions and 0-2 obstacle discs (radius 0.5-2 m) in a square
+    of half-side ``half`` [m]: (n, positions, centres, radii)."""
+    n = int(rng.integers(2, n_max))
+    x = rng.uniform(-half, half, size=(n, 2))
+    m = int(rng.integers(0, 3))
+    return n, x, rng.uniform(-half, half, size=(m, 2)), rng.uniform(0.5, 2.0, size=m)
+
+
 def cbf_rows_by_loop(x, v, radii, centers, oradii, lam, margin):
     """Every barrier condition, one pair at a time: (i, j or None, k or None, a_i, rhs) with
     the row a_i . u_i - a_i . u_j <= rhs (j None: obstacle k)."""
@@ -107,11 +116,8 @@ def test_cbf_meets_every_barrier_on_random_states(with_limits):
     lam, margin = 2.0, 0.2
     checked = active = 0
     for trial in range(500):
-        n = int(rng.integers(2, 9))
-        x = rng.uniform(-8, 8, size=(n, 2))
-        m = int(rng.integers(0, 3))
-        centers = rng.uniform(-8, 8, size=(m, 2))
-        oradii = rng.uniform(0.5, 2.0, size=m)
+        n, x, centers, oradii = random_layout(rng, 9, 8.0)
+        m = len(oradii)
         # keep the start outside contact (a barrier with h < 0 is a different problem)
         ok = all(np.linalg.norm(x[i] - x[j]) > 1.3 for i in range(n) for j in range(i))
         ok &= all(np.linalg.norm(x[i] - centers[k]) > oradii[k] + 0.8
@@ -218,11 +224,7 @@ def test_orca_velocity_meets_every_half_plane_on_random_states():
     rng = np.random.default_rng(11)
     feasible = infeasible = 0
     for trial in range(400):
-        n = int(rng.integers(2, 10))
-        x = rng.uniform(-10, 10, size=(n, 2))
-        m = int(rng.integers(0, 3))
-        centers = rng.uniform(-10, 10, size=(m, 2))
-        oradii = rng.uniform(0.5, 2.0, size=m)
+        n, x, centers, oradii = random_layout(rng, 10, 10.0)
         # the scenario gives radii, speeds and obstacles; the state is drawn freely
         # (overlaps included: ORCA's one-step horizon handles them)
         sc = scenario([(100.0 * k, 100.0) for k in range(n)],
