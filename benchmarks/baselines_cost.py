@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         cells = []
         for n in sizes:
             s = run_one(with_controller(ring_swap(n, args.duration), c), 0)
-            ct, ft = s["controller_time_per_step"], s["filter_time_per_step"]
+            ct, ft = s["controller_time_per_step"], s.get("filter_time_per_step")
             rows.append({"controller": c, "n": n, "controller_ms": 1e3 * ct,
                          "filter_ms": None if ft is None else 1e3 * ft,
                          "contacts": s["contacts"], "steps": s["steps"],

@@ -308,8 +308,8 @@ def _num(v, fmt="{:.3g}") -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
 
 
-def table(per: dict) -> str:
-    """A plain-text table: one row per scenario and controller."""
+def table(per: dict, markdown: bool = False) -> str:
+    """A table, one row per scenario and controller: aligned plain text, or markdown."""
     head = ("scenario", "controller", "success [95% CI]", "contacts/run", "min sep",
             "min clear", "arrival [IQR] s", "effort", "ctrl ms", "filter ms", "infeas")
     rows = [head]
@@ -333,5 +333,9 @@ def table(per: dict) -> str:
                      else 1e3 * g["filter_time_per_step"]["median"]),
                 _num(g["filter_infeasible_steps"]["max"], "{:.0f}"),
             ))
+    if markdown:
+        lines = ["| " + " | ".join(r) + " |" for r in rows]
+        lines.insert(1, "|" + " --- |" * len(head))
+        return "\n".join(lines)
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(f"{v:<{w}}" for v, w in zip(r, widths)).rstrip() for r in rows)
