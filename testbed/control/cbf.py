@@ -29,8 +29,9 @@ closing too fast for psi(0) >= 0 is still pushed back at the rate lam; the condi
 in continuous time, the loop holds u for one control step dt: ``margin`` covers the
 O(dt^2) gap.) Each row is divided by 2 |dp| (the same half-plane, better scaled).
 
-The QP, for the UAVs that appear in at least one barrier row that can bind (the others
-keep u_nom: their part of the problem is decoupled and its optimum is u_nom):
+When u_nom meets every row, the filter returns u_nom itself. Otherwise it solves the QP
+over the UAVs that appear in a row (the others keep u_nom: their part of the problem is
+decoupled from the rows and its optimum is u_nom, whose bounds the limits enforce after):
 
     min |u - u_nom|^2
     s.t. the barrier rows; the acceleration box |u_i,x|, |u_i,y| <= A_i;
@@ -40,7 +41,7 @@ keep u_nom: their part of the problem is decoupled and its optimum is u_nom):
          current heading e: e . (v + u dt) <= max_speed and >= min_speed, relaxed to hold
          at u = 0 (a UAV already beyond a bound is asked only not to go farther).
 
-A_i = max(a_max, |u_nom,i| per component), a_max = the UAV's max_accel or the ``a_max``
+A_i = max(a_max, the larger component of |u_nom,i|), a_max = the UAV's max_accel or the ``a_max``
 parameter: the box bounds what the filter adds, never the nominal law itself. With the box,
 a pair whose row cannot bind for any u in it (its right side/(2|dp|) >= sqrt(2)(A_i + A_j))
 is left out exactly; the pair search uses the reach beyond which that holds for every
