@@ -671,13 +671,14 @@ def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
             tp = np.asarray(sc.target.position, float)
             ax.plot(*tp, marker="*", ms=16, color="gold", mec="darkgoldenrod", ls="", zorder=9)
         handles = []
-        for c, pos in runs.items():
-            stride = _stride(len(pos))
+        styles = ("-", "--", "-.", ":")  # paths that coincide stay visible
+        for j, (c, pos) in enumerate(runs.items()):
+            stride, ls = _stride(len(pos)), styles[j % len(styles)]
             for i in range(pos.shape[1]):
-                ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.0,
+                ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.2, ls=ls,
                         alpha=0.8, zorder=3)
             ax.plot(pos[-1, :, 0], pos[-1, :, 1], "o", color=colour[c], ms=4, zorder=5)
-            handles.append(Line2D([], [], color=colour[c], label=c))
+            handles.append(Line2D([], [], color=colour[c], ls=ls, label=c))
         ax.plot(pos[0, :, 0], pos[0, :, 1], "o", mfc="none", mec="k", ms=6, zorder=6)
         handles.append(Line2D([], [], marker="o", mfc="none", mec="k", ls="", label="start"))
         ax.set_aspect("equal", adjustable="datalim")
