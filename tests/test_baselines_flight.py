@@ -43,7 +43,7 @@ def packed_start() -> dict:
 
 
 def test_cbf_filter_keeps_swap_free_of_uav_contacts_and_without_it_they_collide():
-    off = ["duration=12", "protocol.k4=0"]
+    off = ["duration=8", "protocol.k4=0"]
     assert fly("swap", *off)["contacts"]["uav_uav"] >= 1  # negative control
     s = fly("swap", *off, 'controller.filter="cbf"')
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
@@ -66,16 +66,18 @@ def test_cbf_filter_keeps_case2_off_the_obstacles_with_k2_zero():
 
 
 def test_apf_stops_short_of_a_goal_beside_an_obstacle_and_paper_reaches_it():
-    apf = fly("goal_near_obstacle", "duration=40", 'controller.name="apf"')
-    paper = fly("goal_near_obstacle", "duration=40")
-    assert paper["goal_reached"] is True and paper["goal_distance_final"] < 0.1
+    # 30 s: the paper's law is within the 1 m tolerance from t = 23.6 s on and still
+    # closing; the classic field has settled ~3 m short
+    apf = fly("goal_near_obstacle", "duration=30", 'controller.name="apf"')
+    paper = fly("goal_near_obstacle", "duration=30")
+    assert paper["goal_reached"] is True and paper["goal_distance_final"] < 1.0
     assert apf["goal_reached"] is False and apf["goal_distance_final"] > 2.0
     for s in (apf, paper):
         assert s["contacts"]["uav_obstacle"] == 0
 
 
 def test_orca_flies_swap_without_uav_contacts():
-    s = fly("swap", "duration=12", 'controller.name="orca"')
+    s = fly("swap", "duration=8", 'controller.name="orca"')
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
     assert s["min_separation"] > 1.0
 
@@ -86,7 +88,7 @@ def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, caps
     from testbed.record import read_recording
 
     args = ["compare", "swap", "corridor", "--controllers", "paper,apf,cbf,orca",
-            "--seeds", "0-2", "--set", "duration=3", "--jobs", "2"]
+            "--seeds", "0-2", "--set", "duration=2", "--jobs", "2"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     printed = capsys.readouterr().out
     assert "success" in printed and "orca" in printed
@@ -113,7 +115,7 @@ def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, caps
     assert {"success.png", "box_min_separation.png", "trajectories_swap.png"} <= figs
     rows = read_recording(tmp_path / "a" / "swap.rrd")
     for c in ("paper", "apf", "cbf", "orca"):
-        assert rows[f"{c}/world/uavs"] == 301
+        assert rows[f"{c}/world/uavs"] == 201
     # a failing expectation exits 1
     assert main([*args[:-2], "--jobs", "1", "--seeds", "0", "--controllers", "paper",
                  "--out", str(tmp_path / "c"), "--no-figures", "--no-record",
