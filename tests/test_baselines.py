@@ -231,7 +231,7 @@ def test_orca_velocity_meets_every_half_plane_on_random_states():
                       obstacles=[(tuple(c), float(r)) for c, r in zip(centers, oradii)])
         v = rng.normal(0, 5, size=(n, 2))
         u_nom = rng.normal(0, 200, size=(n, 2))
-        f = orca.make_filter(sc, tau=float(rng.uniform(0.5, 5)))
+        f = orca.make_filter(sc, tau=float(rng.uniform(0.5, 5)), max_neighbours=0)
         out = f(st(x, v), 0.0, u_nom)
         new = v + out.u * sc.dt
         # every neighbour's plane within the filter's range, none left out (the filter
@@ -296,3 +296,18 @@ def test_cbf_controller_brakes_a_head_on_pair_by_hand():
     rhs = 2 * 16 + 4 * 2 * (-3.0) * 4.0 + 4 * (9 - 1.2 ** 2)
     corr = (rhs / 6 - (-4.0)) / 2
     np.testing.assert_allclose(out.u, [[-2 + corr, 0.0], [2 - corr, 0.0]], atol=1e-9)
+
+
+def test_orca_takes_the_nearest_max_neighbours():
+    # UAV 0 at the origin, others at 2, 3, 4, 5 m along x: with max_neighbours = 2 its
+    # planes come from the UAVs at 2 and 3 m only
+    sc = scenario([(0, 0), (2, 0), (3, 0), (4, 0), (5, 0)])
+    x = np.array([[0.0, 0], [2, 0], [3, 0], [4, 0], [5, 0]])
+    v = np.array([[5.0, 0], [0, 0], [0, 0], [0, 0], [0, 0]])
+    f = orca.make_filter(sc, tau=2.0, max_neighbours=2)
+    f(st(x, v), 0.0, np.zeros((5, 2)))
+    q, nrm, _ = f.last_planes[0]
+    q2, n2 = orca.orca_planes(x[[1, 2]] - x[0], v[0] - v[[1, 2]], np.tile(v[0], (2, 1)),
+                              np.full(2, 1.1), 2.0, sc.dt, 0.5)
+    np.testing.assert_allclose(q, q2)
+    np.testing.assert_allclose(nrm, n2)

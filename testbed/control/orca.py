@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from ..spatial import ObstacleIndex, uav_pairs
-from .base import ControlOutput, as_output
+from .base import ChoiceError, ControlOutput, as_output
 
 EPS = 1e-12  # parallel lines, degenerate discs
 
@@ -197,8 +197,10 @@ class ORCAFilter:
     ``infeasible_steps``: steps where some UAV needed the 3-D program; ``last_planes``:
     per UAV, the (q, n, hard count) of the last step (for tests)."""
 
-    def __init__(self, scenario, *, tau: float, tau_obstacle: float, margin: float):
+    def __init__(self, scenario, *, tau: float, tau_obstacle: float, margin: float,
+                 max_neighbours: int = 10):
         self.tau, self.tau_obstacle, self.margin = tau, tau_obstacle, margin
+        self.max_neighbours = max_neighbours
         self.dt = scenario.dt
         self.n = scenario.n_uavs
         self.radii = scenario.radii
@@ -236,6 +238,13 @@ class ORCAFilter:
             if len(pi):
                 a = np.concatenate([pi, pj])
                 b = np.concatenate([pj, pi])
+                if self.max_neighbours:  # each UAV's nearest max_neighbours only
+                    d2 = ((x[b] - x[a]) ** 2).sum(axis=1)
+                    order = np.lexsort((b, d2, a))  # by owner, then distance
+                    a, b = a[order], b[order]
+                    first = np.searchsorted(a, a)  # the owner's first row
+                    near = np.arange(len(a)) - first < self.max_neighbours
+                    a, b = a[near], b[near]
                 p = x[b] - x[a]
                 r = self.radii[a] + self.radii[b] + self.margin
                 q, nrm = orca_planes(p, v[a] - v[b], v[a], r, self.tau, self.dt, 0.5)
@@ -282,32 +291,41 @@ class ORCAFilter:
 
 
 def make_filter(scenario, *, tau: float = 2.0, tau_obstacle: float = 2.0,
-                margin: float = 0.1) -> ORCAFilter:
+                margin: float = 0.1, max_neighbours: int = 10) -> ORCAFilter:
     """The ``orca`` filter. Parameters ([controller.filter_params]): tau [s], the time
     horizon of the UAV-UAV velocity obstacles; tau_obstacle [s], the obstacles'; margin
-    [m] added to every combined radius."""
-    return _make_filter(scenario, "controller.filter_params", tau, tau_obstacle, margin)
+    [m] added to every combined radius; max_neighbours, the nearest UAVs each UAV takes
+    half-planes from (0: every UAV within reach; obstacles always count)."""
+    return _make_filter(scenario, "controller.filter_params", tau, tau_obstacle, margin,
+                        max_neighbours)
 
 
-def _make_filter(scenario, field, tau, tau_obstacle, margin) -> ORCAFilter:
+def _make_filter(scenario, field, tau, tau_obstacle, margin, max_neighbours) -> ORCAFilter:
     """:func:`make_filter`, its refusals naming ``field``."""
     from .apf import checked
 
+    if not isinstance(max_neighbours, int) or isinstance(max_neighbours, bool) \
+            or max_neighbours < 0:
+        raise ChoiceError(f"{field}.max_neighbours",
+                          f"must be an integer >= 0, got {max_neighbours!r}")
+
     return ORCAFilter(scenario, tau=checked(f"{field}.tau", tau, 0.0, True),
                       tau_obstacle=checked(f"{field}.tau_obstacle", tau_obstacle, 0.0, True),
-                      margin=checked(f"{field}.margin", margin, 0.0))
+                      margin=checked(f"{field}.margin", margin, 0.0),
+                      max_neighbours=max_neighbours)
 
 
 def make(scenario, *, k1: float | None = None, k3: float | None = None,
          kv: float | None = None, epsilon: float | None = None, tau: float = 2.0,
-         tau_obstacle: float = 2.0, margin: float = 0.1):
+         tau_obstacle: float = 2.0, margin: float = 0.1, max_neighbours: int = 10):
     """The ``orca`` controller: the nominal consensus + attraction + damping law (the
     paper's terms with k2 = k4 = 0; k1, k3, kv, epsilon default to [protocol]'s) whose
-    preferred velocity ORCA filters (tau, tau_obstacle, margin as in :func:`make_filter`)."""
+    preferred velocity ORCA filters (tau, tau_obstacle, margin, max_neighbours as in
+    :func:`make_filter`)."""
     from .apf import FieldLaw, gains
     from .cbf import FilteredLaw
 
     nominal = FieldLaw(scenario, **gains(scenario, k1=k1, k3=k3, kv=kv, epsilon=epsilon,
                                          k2=0.0, k4=0.0))
     return FilteredLaw(nominal, _make_filter(scenario, "controller.params", tau, tau_obstacle,
-                                             margin))
+                                             margin, max_neighbours))
