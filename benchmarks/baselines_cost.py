@@ -6,7 +6,8 @@ controller flies ``--duration`` seconds of it; the time is measured around the
 controller's and the filter's calls only (``testbed.compare.run_one``), so the loop's
 shared cost (physics, metrics) does not blur the comparison. Not run in CI.
 
-    .venv/bin/python benchmarks/baselines_cost.py [--n 5,20,100] [--duration 5] [--json FILE]
+    .venv/bin/python benchmarks/baselines_cost.py [--n 5,20,100] [--duration 5]
+        [--controllers paper,apf,...] [--json FILE]
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", default="5,20,100")
     ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sizes = [int(v) for v in args.n.split(",")]
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     print(f"CPython {platform.python_version()} on {platform.machine()}; "
           f"{args.duration:g} s of a ring swap per run (ms per control step)")
     print(f"{'controller':<12}" + "".join(f"{'N=' + str(n):>22}" for n in sizes))
-    for c in CONTROLLERS:
+    for c in args.controllers.split(","):
         cells = []
         for n in sizes:
             s = run_one(with_controller(ring_swap(n, args.duration), c), 0)
