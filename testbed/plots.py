@@ -629,6 +629,8 @@ def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
                     ax.annotate("none", (x, 0.5), xycoords=("data", "axes fraction"),
                                 ha="center", fontsize=8, color="0.4")
             ax.set_xticks(pos, ctrls, rotation=30, fontsize=8)
+            if not any(data):  # no run has a value here (e.g. none arrived)
+                ax.set_yticks([])
             ax.set_title(scen, fontsize=10)
             ax.grid(True, axis="y", alpha=0.3)
         axes[0].set_ylabel(label)
