@@ -363,7 +363,7 @@ def cmd_compare(args) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    res = compare(scenarios, controllers, seeds, jobs=args.jobs)
+    res = compare(scenarios, controllers, seeds, jobs=args.jobs, timed=not args.fused)
     doc = {
         "scenarios": list(scenarios), "controllers": controllers, "seeds": seeds,
         "set": list(args.set or []),
@@ -500,6 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/compare)")
     p.add_argument("--expect", action="append", metavar="CTRL:KEY<=VALUE",
                    help="a summary check every run of one controller must pass (repeatable)")
+    p.add_argument("--fused", action="store_true",
+                   help="the paper's law on its fused compiled step (faster, the same values; "
+                        "its compute time per step is then not measured)")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--no-record", action="store_true", help="no .rrd replays")
     _add_limits(p)

@@ -203,21 +203,23 @@ def with_controller(scenario, name: str, seed: int | None = None):
     return sc if seed is None else dataclasses.replace(sc, seed=int(seed))
 
 
-def run_one(scenario, seed: int, keep_trajectory: bool = False) -> dict:
+def run_one(scenario, seed: int, keep_trajectory: bool = False, timed: bool = True) -> dict:
     """Fly one (scenario with its controller, seed): the summary with ``control_effort``
     (mean over samples and UAVs of |zeta_{k+1} - zeta_k| / dt, the acceleration the
-    physics applied). The controller is built here and handed to the loop, so that even
-    the paper's law takes the plain step, whose calls are timed (its fused step gives the
-    same values): ``controller_time_per_step`` and ``filter_time_per_step`` [s] are the
-    loop's (a ``cbf`` or ``orca`` controller's time holds its own filter's, which it
-    reports as ``filter_time_per_step``). keep_trajectory: the result is {"summary",
-    "trajectory" (positions (K+1, N, 2)), "series" (the metrics' series)}."""
+    physics applied). timed: the controller is built here and handed to the loop, so that
+    even the paper's law takes the plain step, whose calls are timed (its fused step gives
+    the same values); else the paper's law takes its fused step, untimed.
+    ``controller_time_per_step`` and ``filter_time_per_step`` [s] are the loop's (a
+    ``cbf`` or ``orca`` controller's time holds its own filter's, which it reports as
+    ``filter_time_per_step``). keep_trajectory: the result is {"summary", "trajectory"
+    (positions (K+1, N, 2)), "series" (the metrics' series)}."""
     from .control import make_controller
     from .sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))
-    result = simulate(sc, controller=make_controller(sc), keep_trajectory=True,
-                      keep_series=keep_trajectory)
+    own = timed or not sc.controller.is_paper
+    result = simulate(sc, controller=make_controller(sc) if own else None,
+                      keep_trajectory=True, keep_series=keep_trajectory)
     s = dict(result.summary)
     s.update(slot_arrival(sc, result.positions))
     vel = result.velocities
@@ -253,12 +255,12 @@ def slot_arrival(scenario, positions) -> dict:
 
 
 def _task(args):
-    scenario, seed, keep = args
-    return run_one(scenario, seed, keep)
+    scenario, seed, keep, timed = args
+    return run_one(scenario, seed, keep, timed)
 
 
 def run_tasks(tasks: list[tuple], jobs: int | None = None) -> list:
-    """Each task (scenario, seed, keep_trajectory) flown by :func:`run_one`, in order, on
+    """Each task (scenario, seed, keep_trajectory, timed) flown by :func:`run_one`, in order, on
     a process pool of ``jobs`` workers (None: one per core; 1: in this process)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
@@ -271,18 +273,18 @@ def run_tasks(tasks: list[tuple], jobs: int | None = None) -> list:
 
 
 def compare(scenarios: dict, controllers: list[str], seeds: list[int],
-            jobs: int | None = None, first_runs: bool = True) -> dict:
+            jobs: int | None = None, first_runs: bool = True, timed: bool = True) -> dict:
     """Every controller on every scenario (name -> Scenario) and seed. Returns {"runs":
     scenario -> controller -> summaries in seed order, "stats", "paired", "first":
     scenario -> controller -> the first seed's {"summary", "trajectory", "series"} (when
-    first_runs), "wall_time"}."""
+    first_runs), "wall_time"}. timed: see :func:`run_one`."""
     t0 = time.perf_counter()
     tasks, keys = [], []
     for sname, sc in scenarios.items():
         for c in controllers:
             base = with_controller(sc, c)
             for j, seed in enumerate(seeds):
-                tasks.append((base, seed, first_runs and j == 0))
+                tasks.append((base, seed, first_runs and j == 0, timed))
                 keys.append((sname, c, j))
     results = run_tasks(tasks, jobs)
     runs = {s: {c: [None] * len(seeds) for c in controllers} for s in scenarios}
