@@ -221,6 +221,8 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False, timed: bool = Tr
     result = simulate(sc, controller=make_controller(sc) if own else None,
                       keep_trajectory=True, keep_series=keep_trajectory)
     s = dict(result.summary)
+    if not own:  # the fused step: the loop timed only the steps it ran plainly
+        s["controller_time_per_step"] = None
     s.update(slot_arrival(sc, result.positions))
     vel = result.velocities
     if vel is not None and len(vel) > 1:
