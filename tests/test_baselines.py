@@ -110,12 +110,17 @@ def test_cbf_step_by_hand():
     assert f.infeasible_steps == 0
 
 
-@pytest.mark.parametrize("with_limits", [False, True])
-def test_cbf_meets_every_barrier_on_random_states(with_limits):
+def test_cbf_meets_every_barrier_on_1000_random_states():
+    """1,000 random states (outside contact) whose QP was feasible, every other one with the
+    heading-rate limit and hover speed of the bundled scenarios."""
     rng = np.random.default_rng(16)
     lam, margin = 2.0, 0.2
     checked = active = 0
-    for trial in range(500):
+    trial = 0
+    while checked < 1000:
+        trial += 1
+        assert trial < 5000
+        with_limits = bool(trial % 2)
         n, x, centers, oradii = random_layout(rng, 9, 8.0)
         m = len(oradii)
         # keep the start outside contact (a barrier with h < 0 is a different problem)
@@ -143,7 +148,7 @@ def test_cbf_meets_every_barrier_on_random_states(with_limits):
             active += 1
         box = np.maximum(20.0, np.abs(u_nom).max(axis=1))
         assert np.all(np.abs(u) <= box[:, None] + 1e-9)
-    assert checked >= 300 and active >= 50, (checked, active)
+    assert active >= 300, active  # states where u_nom broke a barrier: the QP ran
 
 
 def test_cbf_is_u_nominal_when_no_barrier_binds():
