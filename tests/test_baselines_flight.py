@@ -58,7 +58,7 @@ def test_cbf_filter_on_a_packed_start():
 
 
 def test_cbf_filter_keeps_case2_off_the_obstacles_with_k2_zero():
-    off = ["duration=40", "protocol.k2=0"]
+    off = ["duration=30", "protocol.k2=0"]  # the unfiltered law hits by ~25 s
     assert fly("case2", *off)["contacts"]["uav_obstacle"] >= 1  # negative control
     s = fly("case2", *off, 'controller.filter="cbf"')
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
