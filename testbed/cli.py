@@ -8,6 +8,7 @@ SIGTERM (outputs up to the last finished step are written).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import math
@@ -61,6 +62,23 @@ def _load(args, path):
     from .scenario import load_scenario
 
     return load_scenario(resolve_scenario(path), overrides=args.set or (), limits=_limits(args))
+
+
+def _refused_controller(sc, file) -> str | None:
+    """The one-line error of a controller or filter whose factory refuses its params
+    (``FILE: controller.params.KEY: why``), built once before anything is written; None
+    when they build (the paper's own law is not built here: its params are [protocol]'s,
+    already checked)."""
+    from .control import ChoiceError, make_controller, make_filter
+
+    if sc.controller.is_paper:
+        return None
+    try:
+        make_controller(sc)
+        make_filter(sc)
+    except ChoiceError as err:
+        return f"{file}: {err.field}: {err.message}"
+    return None
 
 
 _OPS = {"<=": operator.le, ">=": operator.ge, "==": operator.eq}
@@ -199,6 +217,11 @@ def cmd_validate(args) -> int:
             print(err, file=sys.stderr)
             status = EXIT_INVALID
             continue
+        refused = _refused_controller(sc, sc.source or path)
+        if refused:
+            print(refused, file=sys.stderr)
+            status = EXIT_INVALID
+            continue
         warnings = _preflight(args, path, sc, first_step=True)
         if warnings is None:
             status = EXIT_INVALID
@@ -271,6 +294,10 @@ def _run(args, stop) -> int:
         expects = [parse_expect(e) and e for e in (args.expect or [])]
     except ScenarioError as err:
         print(err, file=sys.stderr)
+        return EXIT_INVALID
+    refused = _refused_controller(sc, sc.source or args.file)
+    if refused:
+        print(refused, file=sys.stderr)
         return EXIT_INVALID
     warnings = _preflight(args, args.file, sc)
     if warnings is None:
@@ -439,6 +466,98 @@ def _check_json_target(path: Path) -> None:
         raise UsageError(str(err))
 
 
+def cmd_compare(args) -> int:
+    from .compare import compare, record, table, with_controller
+    from .scenario import ScenarioError, parse_scenario
+    from .sweep import parse_seeds
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if not controllers or len(set(controllers)) != len(controllers):
+        raise UsageError(f"--controllers {args.controllers}: expected distinct names, "
+                         "e.g. paper,apf,cbf,orca")
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds {args.seeds}: {err} (use e.g. 0-19 or 1,4,7)")
+    expects = []
+    for text in args.expect or []:
+        ctrl, sep, rest = text.partition(":")
+        if not sep or ctrl not in controllers:
+            raise UsageError(f"--expect {text}: expected CONTROLLER:KEY<=VALUE with a "
+                             f"controller of --controllers ({', '.join(controllers)})")
+        parse_expect(rest)
+        expects.append((text, ctrl, rest))
+    scenarios = {}
+    try:
+        for path in args.files:
+            sc = _load(args, path)
+            if sc.jitter == 0.0 and len(seeds) > 1:
+                sc = dataclasses.replace(sc, jitter=args.jitter)
+            scenarios.setdefault(sc.name, sc)
+        for sc in scenarios.values():  # every controller's name and params resolve
+            for c in controllers:
+                one = with_controller(sc, c)
+                parse_scenario(one.to_dict(), source=sc.source or sc.name)
+                refused = _refused_controller(one, sc.source or sc.name)
+                if refused:
+                    print(refused, file=sys.stderr)
+                    return EXIT_INVALID
+    except ScenarioError as err:
+        print(err, file=sys.stderr)
+        return EXIT_INVALID
+    out = Path(args.out) if args.out else Path("runs") / "compare"
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    res = compare(scenarios, controllers, seeds, jobs=args.jobs, timed=not args.fused)
+    doc = {
+        "scenarios": list(scenarios), "controllers": controllers, "seeds": seeds,
+        "set": list(args.set or []),
+        "jitter": {name: sc.jitter for name, sc in scenarios.items()},
+        "success": "0 contacts (uav_uav and uav_obstacle), completed and goal_reached",
+        "stats": res["stats"], "paired": res["paired"], "runs": res["runs"],
+        "wall_time": res["wall_time"],
+    }
+    from .sim import _jsonable
+
+    (out / "compare.json").write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
+    if not args.no_figures:
+        from .plots import compare_figures
+
+        recs = {s: {c: [record(r) for r in rs] for c, rs in by.items()}
+                for s, by in res["runs"].items()}
+        first = {s: {c: r["trajectory"] for c, r in by.items()} for s, by in res["first"].items()}
+        compare_figures(recs, res["stats"], first, scenarios, out / "figures")
+    if not args.no_record:
+        from .record import write_comparison
+
+        for name, sc in scenarios.items():
+            write_comparison(out / f"{name}.rrd", sc, res["first"][name])
+    print(f"{len(scenarios)} scenario(s) x {len(controllers)} controllers x {len(seeds)} "
+          f"seeds in {res['wall_time']:.1f} s")
+    print(table(res["stats"]))
+    print(f"  outputs: {out}/")
+    status = EXIT_OK
+    for text, ctrl, rest in expects:
+        fails = total = 0
+        for name, by in res["runs"].items():
+            for summary in by[ctrl]:
+                total += 1
+                (_, ok, detail), = check_expectations(summary, [rest])
+                fails += not ok
+        print(f"  expect {text}: {'PASS' if not fails else 'FAIL'} "
+              f"({total - fails}/{total} runs hold)")
+        if fails:
+            status = EXIT_FAILED
+    failed = [(s, c, r.get("failure")) for s, by in res["runs"].items() for c, rs in by.items()
+              for r in rs if r.get("failure")]
+    for s, c, why in failed[:10]:
+        print(f"{s} / {c}: run failed: {why}", file=sys.stderr)
+    if failed:
+        status = EXIT_FAILED
+    return status
+
+
 def cmd_plot(args) -> int:
     from .outputs import RunDirError
     from .plots import write_figures
@@ -536,6 +655,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds in one call at most (default 10,000)")
     _add_limits(p)
     p.set_defaults(func=cmd_repeat)
+
+    p = sub.add_parser("compare", help="controllers side by side over scenarios and seeds")
+    p.add_argument("files", nargs="+", metavar="SCENARIO", help="scenario files or bundled names")
+    p.add_argument("--controllers", default="paper,apf,cbf,orca",
+                   help="comma-separated: bundled controllers, or CONTROLLER+FILTER such as "
+                        "paper+cbf (default paper,apf,cbf,orca)")
+    p.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 1,4,7 (default 0-19)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a key of every scenario (repeatable)")
+    p.add_argument("--jitter", type=float, default=0.5, metavar="M",
+                   help="start jitter [m] where a scenario sets none (default 0.5; the seeds "
+                        "draw it)")
+    p.add_argument("--jobs", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/compare)")
+    p.add_argument("--expect", action="append", metavar="CTRL:KEY<=VALUE",
+                   help="a summary check every run of one controller must pass (repeatable)")
+    p.add_argument("--fused", action="store_true",
+                   help="the paper's law on its fused compiled step (faster, the same values; "
+                        "its compute time per step is then not measured)")
+    p.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    p.add_argument("--no-record", action="store_true", help="no .rrd replays")
+    _add_limits(p)
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("plot", help="figures (PNG) of an existing run directory")
     p.add_argument("dir", help="a run's --out directory (summary.json, series.npz, scenario.json)")
