@@ -330,7 +330,7 @@ def load_study(path: str | Path, resolve=None, limits: Limits = Limits(),
     resolve: maps the ``scenario`` string to a path (the CLI's bundled-name lookup); a
     relative path is taken from the study file's folder first.
     """
-    data = _sc.read_toml(path, "study")
+    data = _sc.read_toml(path, "study", limits)
     return parse_study(data, source=str(path), resolve=resolve, limits=limits, max_runs=max_runs,
                        folder=Path(path).parent)
 
