@@ -1510,3 +1510,19 @@ def substeps_kernel():
     sig = t.int64(t.Array(t.int64, 1, "A", readonly=True), t.Array(t.int32, 1, "C"),
                   t.float64, t.int64, t.int64, t.Array(t.int64, 1, "C"), t.boolean)
     return nb.njit(sig, cache=True)(_substeps_step)
+
+
+def cache_cold() -> bool:
+    """Whether numba's on-disk cache lacks one of the kernels (or holds them for another
+    source or numba version): the next first use compiles them, ~20 s, instead of loading
+    them in ~0.2 s. False without numba. Reads numba's cache index; compiles nothing."""
+    nb = _numba()
+    if nb is None:
+        return False
+    from numba.core.caching import FunctionCache
+
+    g = globals()
+    try:
+        return not all(FunctionCache(g[name])._cache_file._load_index() for name in _SIGNATURES)
+    except Exception:  # a cache numba cannot read: it recompiles
+        return True

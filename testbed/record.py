@@ -88,6 +88,8 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from .state import StepColumns, StepFrame
+from .viewer import grpc_url as _grpc_url
+from .viewer import rerun_executable
 
 __all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording"]
 
@@ -149,13 +151,6 @@ def _vec2(xy: np.ndarray) -> pa.Array:
     """(M, 2) -> arrow fixed_size_list<float32, 2> (zero-copy for contiguous float32)."""
     flat = np.ascontiguousarray(xy, dtype=np.float32).reshape(-1)
     return pa.FixedSizeListArray.from_arrays(pa.array(flat), type=_VEC2_TYPE)
-
-
-def _grpc_url(addr: str) -> str:
-    """``host:port`` or a full ``rerun+http://host:port/proxy`` URL -> a gRPC proxy URL."""
-    if "://" in addr:
-        return addr
-    return f"rerun+http://{addr.strip('/')}/proxy"
 
 
 def _strips(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
@@ -368,7 +363,7 @@ class RerunRecorder:
 
         urls: list[str] = []
         if spawn:
-            rr.spawn(connect=False)
+            rr.spawn(connect=False, recording=self._rec, executable_path=rerun_executable())
             urls.append(DEFAULT_GRPC_URL)
         if connect:
             url = _grpc_url(connect)

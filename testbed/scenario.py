@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from testbed import graph
+from testbed.bundled import bundled_scenarios, is_scenario_name, resolve_scenario
 
 # ----------------------------------------------------------------------------- types
 Vec2 = tuple[float, float]
@@ -276,21 +277,22 @@ def load_scenario(
 ) -> Scenario:
     """Read, validate and build a scenario file; :class:`ScenarioError` lists every problem.
 
-    ``overrides`` are ``--set`` strings ``"dotted.key=VALUE"`` (VALUE in TOML syntax, else a
+    ``path`` is a file, or the name of a bundled scenario (``"case2"``: see
+    ``testbed list``), as the command line takes it. ``overrides`` are ``--set`` strings ``"dotted.key=VALUE"`` (VALUE in TOML syntax, else a
     plain string), applied before validation.
     """
-    name = str(path)
+    p = resolve_scenario(path)
+    name = str(p)
 
     def fail(message: str) -> ScenarioError:
         return ScenarioError(name, [Problem(FILE, message)])
 
-    p = Path(path)
     try:
         if p.is_dir():
             raise fail("is a directory, not a scenario file")
         raw = p.read_bytes()
     except FileNotFoundError:
-        raise fail("no such file") from None
+        raise fail(_not_found(path)) from None
     except (OSError, ValueError) as e:
         raise fail(f"cannot read: {getattr(e, 'strerror', None) or e}") from None
     if not raw.strip():
@@ -312,6 +314,16 @@ def load_scenario(
     except RecursionError:
         raise fail("TOML syntax error: nesting too deep") from None
     return parse_scenario(data, source=name, overrides=overrides, limits=limits)
+
+
+def _not_found(path) -> str:
+    """'no such file', and for what could be a bundled name, the names there are."""
+    if not is_scenario_name(path):
+        return "no such file"
+    names = [f.stem for f in bundled_scenarios()]
+    close = difflib.get_close_matches(str(path), names, n=1)
+    hint = f"did you mean {close[0]}? " if close else ""
+    return f"no such file or bundled scenario ({hint}bundled: {', '.join(names) or 'none'})"
 
 
 def _syntax_message(message: str, text: str) -> str:

@@ -30,6 +30,7 @@ import numpy as np
 from . import compiled as _compiled
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
+from .plausibility import plausibility_warnings
 from .protocol import make_controller
 from .protocol.paper import TERMS
 from .state import ContactEvent, StepColumns, StepFrame, SwarmState, built
@@ -37,7 +38,7 @@ from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
-TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor")
+TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor", "realtime_factor_wall")
 
 
 class RunInterrupted(Exception):
@@ -93,6 +94,12 @@ def initial_positions(scenario, rng: np.random.Generator) -> np.ndarray:
     if scenario.jitter > 0.0:
         x0 = x0 + rng.normal(0.0, scenario.jitter, size=x0.shape)
     return x0
+
+
+def scenario_warnings(scenario) -> list[str]:
+    """What a run of ``scenario`` warns about before its first step (``testbed validate``
+    prints the same): substeps too few for the speeds, values far outside their range."""
+    return substep_warnings(scenario) + plausibility_warnings(scenario)
 
 
 def substep_warnings(scenario) -> list[str]:
@@ -195,7 +202,7 @@ def simulate(
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
             stage_times, world, ctrl, tracker, recorder, limit)
-    warnings = substep_warnings(scenario)
+    warnings = scenario_warnings(scenario)
     if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
         keep_trajectory = False
         warnings.append("trajectory not kept in memory: it would exceed 2 GiB")
@@ -342,7 +349,10 @@ def simulate(
         "seed": scenario.seed,
         "wall_time": wall,
         "setup_time": setup,
-        "realtime_factor": (steps * dt / wall) if wall > 0 else None,
+        # simulated time per second of the steps (set-up, e.g. the kernels' compilation or
+        # loading, left out) and per second of the whole wall time
+        "realtime_factor": (steps * dt / (wall - setup)) if wall > setup else None,
+        "realtime_factor_wall": (steps * dt / wall) if wall > 0 else None,
     }
     if failure is not None:
         summary["failure"] = failure

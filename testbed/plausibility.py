@@ -1,0 +1,65 @@
+"""Warnings for valid scenarios whose values lie far outside their usual range.
+
+A value here is allowed (the file is valid) but is more likely a slip than an intent:
+a turn rate of 0.5 deg/s (12 minutes for a full turn), a control period of seconds
+(the UAVs move tens of metres between two control steps), and the like. ``testbed run``
+and ``testbed validate`` print them; the run's summary lists them under ``warnings``.
+The ranges are generous: the bundled scenarios raise none.
+"""
+
+from __future__ import annotations
+
+__all__ = ["RANGES", "plausibility_warnings"]
+
+# (dotted key, low, high, unit, the usual range in words): warn outside [low, high]
+RANGES = (
+    ("dt", 1e-4, None, "s", "a control period of 1-50 ms"),
+    ("duration", None, 1e5, "s", "minutes to hours"),
+    ("uav.max_turn_rate", 1.0, 3600.0, "deg/s", "10-360 deg/s"),
+    ("uav.max_speed", None, 100.0, "m/s", "1-50 m/s"),
+    ("uav.radius", 0.01, 10.0, "m", "0.05-2 m"),
+    ("uav.mass", 0.01, 1000.0, "kg", "0.1-50 kg"),
+    ("uav.max_accel", 0.1, None, "m/s^2", "1-50 m/s^2"),
+    ("protocol.d_safe", None, 1000.0, "m", "a few body radii to tens of metres"),
+    ("protocol.d0_min", None, 1000.0, "m", "metres to tens of metres"),
+)
+
+
+def _values(scenario, key: str) -> list[tuple[str, float]]:
+    """(where, value in file units) of a key: uav.* per UAV (the first differing one named)."""
+    import math
+
+    table, _, leaf = key.partition(".")
+    if table == "uav":
+        out = []
+        for i, u in enumerate(scenario.uavs):
+            v = getattr(u, leaf)
+            if v is None:
+                continue
+            out.append((f"uavs.{i}.{leaf}", math.degrees(v) if leaf == "max_turn_rate" else v))
+        return out
+    if table == "protocol":
+        return [(key, getattr(scenario.protocol, leaf))]
+    return [(key, getattr(scenario, key))]
+
+
+def plausibility_warnings(scenario) -> list[str]:
+    """One line per key with a value outside its usual range (the first UAV for uav.*)."""
+    out = []
+    for key, lo, hi, unit, usual in RANGES:
+        for where, v in _values(scenario, key):
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                out.append(f"{where} = {v:g} {unit} is far outside the usual range "
+                           f"({usual}); intended?")
+                break
+    dt = scenario.dt
+    vmax = max(u.max_speed for u in scenario.uavs)
+    if dt > 0.1:
+        out.append(f"dt = {dt:g} s is far outside the usual range (a control period of 1-50 "
+                   f"ms): the UAVs can move up to {vmax * dt:.3g} m between two control steps "
+                   "(max_speed x dt); intended?")
+    rmax = max(u.radius for u in scenario.uavs)
+    if scenario.n_uavs > 1 and scenario.protocol.d_safe < 2 * rmax:
+        out.append(f"protocol.d_safe = {scenario.protocol.d_safe:g} m is below two body radii "
+                   f"({2 * rmax:g} m): the collision potential acts only after contact")
+    return out
