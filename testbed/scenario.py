@@ -468,8 +468,9 @@ def _num(x: float) -> str:
     return f"{x:.6g}"
 
 
-def _leaf(fn: Callable[[object], object]) -> Check:
-    """Turn a raising converter into a Check that records a Problem instead."""
+def _leaf(fn: Callable[[object], object], kind: str = "", allowed: str = "") -> Check:
+    """Turn a raising converter into a Check that records a Problem instead. ``kind`` and
+    ``allowed`` describe the values it takes (the generated scenario reference)."""
 
     def check(value, path, problems):
         try:
@@ -478,6 +479,12 @@ def _leaf(fn: Callable[[object], object]) -> Check:
             problems.append(Problem(path, str(e)))
             return _INVALID
 
+    return _described(check, kind or getattr(fn, "kind", ""), allowed)
+
+
+def _described(check: Check, kind: str, allowed: str = "", **more) -> Check:
+    """Attach what a check takes to it (``check.info``), for docs/scenario-reference.md."""
+    check.info = {"kind": kind, "allowed": allowed, **more}
     return check
 
 
@@ -508,7 +515,8 @@ def _number(*, gt: float | None = None, ge: float | None = None, then=None) -> C
             raise _Bad(f"must be >= {ge:g}, got {_num(x)}")
         return then(x) if then else x
 
-    return _leaf(fn)
+    allowed = f"> {gt:g}" if gt is not None else f">= {ge:g}" if ge is not None else ""
+    return _leaf(fn, "number", allowed)
 
 
 def _integer(*, ge: int) -> Check:
@@ -518,14 +526,16 @@ def _integer(*, ge: int) -> Check:
             raise _Bad(f"must be an integer >= {ge}, got {i}")
         return i
 
-    return _leaf(fn)
+    return _leaf(fn, "integer", f">= {ge}")
 
 
-@_leaf
-def _boolean(v):
+def _boolean_py(v):
     if not isinstance(v, bool):
         raise _Bad(f"expected true or false, got {_kind(v)}")
     return v
+
+
+_boolean = _leaf(_boolean_py, "boolean")
 
 
 def _string(*, pattern: tuple[str, str] | None = None, choices: tuple[str, ...] = ()) -> Check:
@@ -540,10 +550,11 @@ def _string(*, pattern: tuple[str, str] | None = None, choices: tuple[str, ...] 
             raise _Bad(f"{_show(v)} is not allowed: use {pattern[1]}")
         return v
 
-    return _leaf(fn)
+    allowed = " / ".join(f'"{c}"' for c in choices) if choices else pattern[1] if pattern else ""
+    return _leaf(fn, "string", allowed)
 
 
-def _pair_of(convert, what: str) -> Check:
+def _pair_of(convert, what: str, kind: str) -> Check:
     """An array of exactly two elements, each converted by `convert`."""
 
     def fn(v):
@@ -555,20 +566,22 @@ def _pair_of(convert, what: str) -> Check:
         except _Bad as e:
             raise _Bad(f"expected {what}: {e}") from None
 
-    return _leaf(fn)
+    return _leaf(fn, kind)
 
 
-_vec2 = _pair_of(_real, "[x, y], an array of 2 finite numbers")
-_edge = _pair_of(_int, "an edge [i, j] of 2 integer UAV indices")
+_vec2 = _pair_of(_real, "[x, y], an array of 2 finite numbers", "[x, y]")
+_edge = _pair_of(_int, "an edge [i, j] of 2 integer UAV indices", "[i, j]")
 
 
-@_leaf
-def _substeps(v):
+def _substeps_py(v):
     if v == "auto" and isinstance(v, str):
         return v
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
         raise _Bad(f'expected an integer >= 1 or "auto", got {_kind(v)}')
     return int(v)
+
+
+_substeps = _leaf(_substeps_py, 'integer or "auto"', '>= 1, or "auto"')
 
 
 # ----------------------------------------------------------------------------- tables
@@ -604,7 +617,7 @@ def _table(schema: dict[str, _Key]) -> Check:
                 problems.append(Problem(sub, f"missing required {spec.noun}"))
         return out
 
-    return check
+    return _described(check, "table", schema=schema)
 
 
 def _array(item: Check, what: str, min_len: int = 0) -> Check:
@@ -620,7 +633,7 @@ def _array(item: Check, what: str, min_len: int = 0) -> Check:
             return _INVALID
         return [item(v, f"{path}.{i}", problems) for i, v in enumerate(value)]
 
-    return check
+    return _described(check, "array", f"at least {min_len} entry" if min_len else "", item=item)
 
 
 _V0_TABLE = _table(
@@ -641,6 +654,10 @@ def _v0(value, path, problems):
         Problem(path, f"expected [vx, vy] or {{ speed = ..., period = ... }}, got {_kind(value)}")
     )
     return _INVALID
+
+
+_described(_v0, "[vx, vy] or table", "constant, or { speed, period }: rotating",
+           schema=_V0_TABLE.info["schema"])
 
 
 _GE0, _GT0 = _number(ge=0), _number(gt=0)
