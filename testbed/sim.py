@@ -30,9 +30,9 @@ import numpy as np
 from . import compiled as _compiled
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
+from .control import make_controller
+from .control.paper import TERMS
 from .plausibility import plausibility_warnings
-from .protocol import make_controller
-from .protocol.paper import TERMS
 from .state import ContactEvent, StepColumns, StepFrame, SwarmState, built
 from .world import World, all_finite
 
