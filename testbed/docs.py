@@ -85,6 +85,11 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "metrics": ("", "windows of the summary's checks"),
     "metrics.settle_time": ("s", "start of the window of formation_error_max_after and speed_spread_max_after"),
     "metrics.orbit_after": ("s", "start of the window of centre_orbit_radius"),
+    "controller": ("", "the controller and the safety filter the run flies"),
+    "controller.name": ("", "a bundled controller (BUNDLED_CONTROLLERS) or \"package.module:factory\", a factory on the Python path"),
+    "controller.filter": ("", "\"none\", BUNDLED_FILTERS or \"package.module:factory\"; it runs after the controller, before the heading and speed limits"),
+    "controller.params": ("", "keyword arguments of the controller's factory"),
+    "controller.filter_params": ("", "keyword arguments of the filter's factory"),
 }
 
 # the dataclass a table's keys fill (for their defaults)
@@ -92,6 +97,7 @@ _DATACLASSES = {
     "": _sc.Scenario, "uav": _sc.UAVSpec, "uavs[]": _sc.UAVSpec, "formation": _sc.Formation,
     "topology": _sc.Topology, "topology.switch[]": _sc.TopologySwitch, "target": _sc.Target,
     "obstacles[]": _sc.Obstacle, "protocol": _sc.ProtocolParams, "metrics": _sc.MetricsParams,
+    "controller": _sc.ControllerSpec,
 }
 _FIELD = {"switch": "switches"}  # file key -> field name where they differ
 
@@ -139,13 +145,24 @@ def _default(table: str, leaf: str) -> str:
 
 def scenario_keys() -> list[KeyDoc]:
     """Every key of the scenario format, in the schema's order."""
+    from .control import CONTROLLERS, FILTERS
+
     out: list[KeyDoc] = []
+
+    def names(registry) -> str:
+        return ", ".join(f'"{n}"' for n in registry if n != "none")
+
+    def filters() -> str:
+        bundled = names(FILTERS)
+        return f"a bundled safety filter ({bundled})" if bundled else "(no filter is bundled)"
 
     def walk(schema, prefix: str, table: str) -> None:
         for name, key in schema.items():
             dotted = f"{prefix}{name}"
-            info = key.check.info
+            info = getattr(key.check, "info", {"kind": "", "allowed": ""})
             unit, meaning = MEANINGS.get(dotted, ("", ""))
+            meaning = meaning.replace("BUNDLED_CONTROLLERS", names(CONTROLLERS)).replace(
+                "BUNDLED_FILTERS", filters())
             default = "" if key.required else _default(table, name)
             if table == "uavs[]" and f"uav.{name}" in MEANINGS:  # a [uav] key, per UAV
                 unit, meaning = MEANINGS[f"uav.{name}"][0], f"this UAV's uav.{name}"

@@ -695,6 +695,9 @@ def _params(value, path, problems):
     return dict(value)
 
 
+_described(_params, "table", "keys that are Python identifiers")
+
+
 def _check_controller(spec: dict, problems: list[Problem]) -> None:
     """The controller and filter names resolve, and their factories take the params."""
     from .control import CONTROLLERS, FILTERS
