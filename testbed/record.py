@@ -561,7 +561,11 @@ class RerunRecorder:
             t = np.asarray(scenario.target.position, dtype=float)
             tol = scenario.target.tolerance
             lo, hi = np.minimum(lo, t - tol), np.maximum(hi, t + tol)
-        pad = 0.05 * float(np.max(hi - lo)) + 1.0
+            # the formation's slots there, where the UAVs end with their labels
+            slots = t + scenario.offsets
+            lo, hi = np.minimum(lo, slots.min(axis=0)), np.maximum(hi, slots.max(axis=0))
+        # room for the labels (drawn beside their points) at the edges
+        pad = 0.08 * float(np.max(hi - lo)) + 5.0
         lo, hi = lo - pad, hi + pad
         world = rrb.Spatial2DView(
             name="world",
@@ -579,7 +583,8 @@ class RerunRecorder:
                 )
             )
             grouped += names
-        other = "+ /metrics/**\n" + "\n".join(f"- /metrics/{m}" for m in grouped)
+        # one rule per entry: a single newline-joined string showed nothing
+        other = ["+ /metrics/**", *(f"- /metrics/{m}" for m in grouped)]
         plots.append(rrb.TimeSeriesView(name="other metrics", origin="/metrics", contents=other))
         right = rrb.Vertical(
             *plots, rrb.TextLogView(name="log", origin="/log"), row_shares=[2, 2, 1, 1, 1]
