@@ -298,8 +298,9 @@ def load_scenario(
     """Read, validate and build a scenario file; :class:`ScenarioError` lists every problem.
 
     ``path`` is a file, or the name of a bundled scenario (``"case2"``: see
-    ``testbed list``), as the command line takes it. ``overrides`` are ``--set`` strings ``"dotted.key=VALUE"`` (VALUE in TOML syntax, else a
-    plain string), applied before validation.
+    ``testbed list``), as the command line takes it. ``overrides`` are ``--set`` strings
+    ``"dotted.key=VALUE"`` (VALUE in TOML syntax, else a plain string), applied before
+    validation.
     """
     p = resolve_scenario(path)
     name = str(p)
