@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -50,6 +51,9 @@ DPI = 100
 N_SNAPSHOTS = 5  # formation polygons drawn on the trajectory figure (start and end included)
 MAX_LABELLED_UAVS = 12  # more UAVs than this: one legend entry for all of them
 LOG_FLOOR = 1e-12  # non-positive values are clipped here on log axes
+ENVELOPE_BUCKETS = 200  # a chattering series is drawn as min / mean / max over this many runs
+CHATTER_SWING = 0.25  # a bucket chatters when its speeds swing over this share of the range
+CHATTER_SHARE = 0.05  # ... and the series does when this share of its buckets do
 
 # flag series -> (legend text, colour, the flag at sample k describes step k -> k+1?)
 _EVENT_FLAGS = (
@@ -162,6 +166,38 @@ def _plot_series(ax, t, y, max_points: int = MAX_POINTS, **kw):
     return ax.plot(t[i], y[i], **kw)
 
 
+def _envelope(t: np.ndarray, y: np.ndarray, buckets: int | None = None):
+    """(bucket times, min, mean, max) of y over ``buckets`` equal runs of samples (NaN-safe):
+    a series that chatters faster than a pixel drawn as its envelope and mean."""
+    n = len(y)
+    nb = min(n, buckets or ENVELOPE_BUCKETS)
+    b = math.ceil(n / nb)
+    nb = math.ceil(n / b)
+    pad = nb * b - n
+    yy = np.concatenate([np.asarray(y, float), np.full(pad, np.nan)]).reshape(nb, b)
+    tt = np.concatenate([np.asarray(t, float), np.full(pad, np.nan)]).reshape(nb, b)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN buckets stay NaN
+        return (np.nanmean(tt, axis=1), np.nanmin(yy, axis=1), np.nanmean(yy, axis=1),
+                np.nanmax(yy, axis=1))
+
+
+def _chatters(speed: np.ndarray) -> bool:
+    """Whether speeds (K+1, N) swing over a large part of their range within a bucket of
+    :func:`_envelope` in a good share of the run (drawn as lines they fill a solid block)."""
+    k1 = speed.shape[0]
+    if k1 < 4 * ENVELOPE_BUCKETS:
+        return False
+    span = float(np.nanmax(speed) - np.nanmin(speed)) if np.isfinite(speed).any() else 0.0
+    if span <= 0.0:
+        return False
+    swings = []
+    for i in range(speed.shape[1]):
+        _, lo, _, hi = _envelope(np.arange(k1), speed[:, i])
+        swings.append(np.nan_to_num(hi - lo) > CHATTER_SWING * span)
+    return float(np.mean(swings)) > CHATTER_SHARE
+
+
 def _runs(flag: np.ndarray, merge: int) -> list[tuple[int, int]]:
     """Runs [start, stop) of nonzero samples; runs closer than `merge` samples are joined."""
     on = np.asarray(flag) > 0
@@ -232,6 +268,16 @@ def _outside_legend(ax, handles=None, **kw):
                      fontsize="small", **kw)
 
 
+def _readable_log_ticks(ax) -> None:
+    """Ticks at 1, 2 and 5 times the powers of ten, labelled as plain numbers (a log axis
+    over one or two decades otherwise shows two labels, 10^0 and 10^1)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 # ======================================================================= trajectories
 def _snapshot_indices(pos: np.ndarray, offsets: np.ndarray, time: np.ndarray,
                       count: int = N_SNAPSHOTS) -> np.ndarray:
@@ -275,11 +321,12 @@ def _trajectories(run: _Run, path: Path) -> Path:
     leader = sc.formation.leader
     cols = _colours(n)
     labelled = _legend_uavs(n)
-    # size the figure to the data's aspect (the legend takes ~3 in on the right)
+    # size the figure to the data's aspect; the legend goes below the axes, so a wide
+    # scenario keeps the full width
     lo, hi = _extent(run)
     ext = hi - lo
     aspect = ext[1] / ext[0] if ext[0] > 0 else 1.0
-    fig, _ = _new_figure((9.5, float(np.clip(6.3 * aspect + 1.0, 4.5, 9.0))))
+    fig, _ = _new_figure((9.5, float(np.clip(8.3 * aspect + 2.2, 4.5, 11.0))))
     ax = fig.add_subplot()
 
     # obstacles (true radius) and target
@@ -368,7 +415,9 @@ def _trajectories(run: _Run, path: Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{run.name}: UAV trajectories over {run.time[-1]:.4g} s")
     uav_handles, _ = ax.get_legend_handles_labels()
-    fig.legend(handles=uav_handles + handles, loc="outside right upper", fontsize="small")
+    entries = uav_handles + handles
+    fig.legend(handles=entries, loc="outside lower center", fontsize="small",
+               ncols=min(4, len(entries)), frameon=False)
     return _save(fig, path)
 
 
@@ -384,11 +433,17 @@ def _velocities(run: _Run, path: Path) -> Path:
     data = ((speed, "speed |v| [m/s]"), (v[..., 0], "$v_x$ [m/s]"), (v[..., 1], "$v_y$ [m/s]"))
     labelled = _legend_uavs(n)
     per_line = max(500, min(MAX_POINTS, 2 * MAX_POINTS // max(n, 1)))  # bounded total
+    banded = _chatters(speed)
     for ax, (y, ylabel) in zip(axes, data):
         for i in range(n):
-            _plot_series(ax, t, y[:, i], max_points=per_line, color=cols[i],
-                         lw=1.2 if i == sc.formation.leader else 0.8,
-                         label=_uav_label(run, i) if labelled else None)
+            kw = {"color": cols[i], "lw": 1.2 if i == sc.formation.leader else 0.8,
+                  "label": _uav_label(run, i) if labelled else None}
+            if banded:
+                tb, lo_, mean, hi_ = _envelope(t, y[:, i])
+                ax.fill_between(tb, lo_, hi_, color=cols[i], alpha=0.22, lw=0)
+                ax.plot(tb, mean, **kw)
+            else:
+                _plot_series(ax, t, y[:, i], max_points=per_line, **kw)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
     vmax = {u.max_speed for u in sc.uavs}
@@ -399,7 +454,12 @@ def _velocities(run: _Run, path: Path) -> Path:
         axes[0].axhline(m, color="k", ls=":", lw=1.0, label="min speed")
     if not labelled:
         axes[0].plot([], [], color="0.3", label=f"UAV1..UAV{n}")
-    axes[0].set_title(f"{run.name}: UAV velocities")
+    note = ""
+    if banded:
+        width = (t[-1] - t[0]) / ENVELOPE_BUCKETS
+        note = (f"\nthe speeds chatter: lines are means over {width:.2g} s, "
+                "bands their min-max")
+    axes[0].set_title(f"{run.name}: UAV velocities{note}")
     axes[-1].set_xlabel("time t [s]")
     axes[-1].set_xlim(t[0], t[-1])
     _outside_legend(axes[0])
@@ -481,6 +541,7 @@ def _separation(run: _Run, path: Path) -> Path:
         mark_min(ax, sep, "tab:blue")
         mark_contacts(ax, "uav_uav", sep_log, "UAV-UAV contact")
         ax.set_yscale("log")
+        _readable_log_ticks(ax)
     else:
         ax.text(0.5, 0.5, "fewer than two UAVs: no separation", transform=ax.transAxes,
                 ha="center", va="center")

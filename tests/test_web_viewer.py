@@ -40,45 +40,73 @@ def _free_port() -> int:
 
 
 def _central_area(img: np.ndarray) -> tuple[int, int, int, int]:
-    """(x0, x1, y0, y1) of the viewer's central area: between the side panels and above
-    the time panel, found as the largest block of rows/columns bounded by the panels'
-    1-px separator lines (uniform grey columns and rows spanning most of the page)."""
-    grey = img.mean(axis=2)
+    """(x0, x1, y0, y1) of the viewer's central area, between the side panels and above the
+    time panel: bounded by the panels' 1-px separator lines (a uniform light grey)."""
+    grey = img[..., :3].mean(axis=2)
     h, w = grey.shape
 
-    def lines(a: np.ndarray, axis: int) -> np.ndarray:
-        # a separator: one colour along most of its length, different from its neighbours
-        std = a.std(axis=axis)
-        return np.flatnonzero(std < 1.0)
+    def separators(a: np.ndarray, axis: int) -> np.ndarray:
+        return np.flatnonzero((a.std(axis=axis) < 1.5) & (np.abs(a.mean(axis=axis) - 223) < 8))
 
-    cols = lines(grey[int(0.1 * h):int(0.6 * h)], 0)
+    cols = separators(grey[int(0.1 * h):int(0.6 * h)], 0)
     left = [c for c in cols if 0.05 * w < c < 0.3 * w]
     right = [c for c in cols if 0.7 * w < c < 0.95 * w]
-    x0 = max(left) + 2 if left else int(0.125 * w)
-    x1 = min(right) - 2 if right else int(0.81 * w)
-    rows = lines(grey[:, x0:x1], 1)
+    assert left and right, "the viewer's side panels were not found"
+    x0, x1 = max(left) + 1, min(right)
+    rows = separators(grey[:, x0 + 10:x0 + (x1 - x0) // 2], 1)
     top = [r for r in rows if r < 0.1 * h]
     bottom = [r for r in rows if 0.6 * h < r < 0.9 * h]
-    y0 = max(top) + 2 if top else int(0.04 * h)
-    y1 = min(bottom) - 2 if bottom else int(0.75 * h)
-    return x0, x1, y0, y1
+    assert top and bottom, "the viewer's top bar and time panel were not found"
+    return x0, x1, max(top) + 1, min(bottom)
 
 
-def panel_spreads(img: np.ndarray) -> dict[str, float]:
-    """The standard deviation of the grey level inside each panel (less its title bar and
-    border): about 0 for a panel that drew nothing."""
+def panel_contents(img: np.ndarray) -> dict[str, float]:
+    """What each panel drew, below its title bar: for the world view and the plots the
+    share of coloured pixels (data; axes, grid and labels are grey), for the log the grey
+    level's spread below its header row (text rows). About 0 for a panel with no data."""
     x0, x1, y0, y1 = _central_area(img)
     grey = img[..., :3].mean(axis=2)
+    colour = img[..., :3].max(axis=2) - img[..., :3].min(axis=2)
     out = {}
     for name, (a, b, c, d) in PANELS.items():
-        xa, xb = x0 + a * (x1 - x0), x0 + b * (x1 - x0)
-        ya, yb = y0 + c * (y1 - y0), y0 + d * (y1 - y0)
-        inner = grey[int(ya) + 24:int(yb) - 4, int(xa) + 6:int(xb) - 6]  # below the title
-        out[name] = float(inner.std()) if inner.size else 0.0
+        xa, xb = int(x0 + a * (x1 - x0)) + 6, int(x0 + b * (x1 - x0)) - 6
+        ya, yb = int(y0 + c * (y1 - y0)) + 24, int(y0 + d * (y1 - y0)) - 4
+        if name == "log":  # its table's header row ends ~50 px below; rows come after
+            out[name] = float(grey[ya + 52:yb, xa:xb].std())
+        else:
+            out[name] = float(np.mean(colour[ya:yb, xa:xb] > 60))
     return out
 
 
+def blank_panels(img: np.ndarray) -> list[str]:
+    return [name for name, v in panel_contents(img).items()
+            if v <= (LOG_SPREAD if name == "log" else COLOURED_SHARE)]
+
+
+COLOURED_SHARE = 0.0005
+LOG_SPREAD = 3.0
+
+
 @pytest.mark.slow
+def test_the_panel_check_tells_an_empty_panel_from_a_drawn_one():
+    """The check below on two screenshots of this viewer: the run as served, and the same
+    run under the blueprint's former "other metrics" rule (one newline-joined string,
+    which showed that panel's axes but no data) with no warning in its log."""
+    from PIL import Image
+
+    good = np.asarray(Image.open(ROOT / "docs" / "web-viewer.png").convert("RGB"), float)
+    assert blank_panels(good) == []
+    bad = good.copy()  # the other-metrics panel's data and the log's rows wiped
+    x0, x1, y0, y1 = _central_area(good)
+    for name in ("other metrics", "log"):
+        a, b, c, d = PANELS[name]
+        xa, xb = int(x0 + a * (x1 - x0)) + 6, int(x0 + b * (x1 - x0)) - 6
+        ya, yb = int(y0 + c * (y1 - y0)) + 24, int(y0 + d * (y1 - y0)) - 4
+        top = ya + (52 if name == "log" else 0)
+        bad[top:yb, xa:xb] = 255.0
+    assert blank_panels(bad) == ["other metrics", "log"]
+
+
 def test_a_served_run_draws_every_panel_in_headless_chromium(tmp_path):
     chromium = shutil.which("chromium")
     playwright = pytest.importorskip("playwright.sync_api")
@@ -89,7 +117,9 @@ def test_a_served_run_draws_every_panel_in_headless_chromium(tmp_path):
     web, grpc = _free_port(), _free_port()
     out = tmp_path / "run"
     proc = subprocess.Popen(
+        # a UAV mass far outside its range: a warning, so the log panel has a row too
         [Path(sys.executable).parent / "testbed", "run", "case2", "--set", "duration=20",
+         "--set", "uav.mass=0.005",
          "--serve", "--web-port", str(web), "--grpc-port", str(grpc), "--out", str(out),
          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True, env=dict(os.environ, RERUN_ANALYTICS="0"))
@@ -122,22 +152,20 @@ def test_a_served_run_draws_every_panel_in_headless_chromium(tmp_path):
             page.route("**/*", route)
             page.goto(url)
             shot = tmp_path / "viewer.png"
-            spreads = {}
+            from PIL import Image
+
             deadline = time.monotonic() + 240  # ~30 s on a quiet machine
             while time.monotonic() < deadline:
                 time.sleep(5)
                 page.screenshot(path=shot, timeout=120_000)
-                from PIL import Image
-
-                spreads = panel_spreads(np.asarray(Image.open(shot).convert("RGB"), float))
-                if min(spreads.values()) > 8.0:
+                if not blank_panels(np.asarray(Image.open(shot).convert("RGB"), float)):
                     time.sleep(5)  # the last panels' lines settle
                     page.screenshot(path=shot, timeout=120_000)
                     break
             browser.close()
-        spreads = panel_spreads(np.asarray(Image.open(shot).convert("RGB"), float))
-        blank = [name for name, s in spreads.items() if s <= 8.0]
-        assert not blank, f"panels that drew nothing: {blank} ({spreads}; see {shot})"
+        img = np.asarray(Image.open(shot).convert("RGB"), float)
+        assert not blank_panels(img), f"panels with no data: {blank_panels(img)} " \
+            f"({panel_contents(img)}; see {shot})"
         assert all(not u.startswith("http://127.0.0.1") for u in external)
     finally:
         os.killpg(proc.pid, signal.SIGINT)  # testbed stops its web viewer's process group
