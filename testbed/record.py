@@ -23,6 +23,10 @@ entity                 archetype                   content
                                                    UAV index order. Static: radii = body
                                                    radius, labels ``UAV1..UAVn``, colours
                                                    (leader orange, others blue).
+``world/labels``       Points2D                    the same positions as ``world/uavs``,
+                                                   with the labels shown (``world/uavs``'s
+                                                   are hidden: its 10 s trails would draw
+                                                   one label per trail point).
 ``world/velocity``     Arrows2D                    one row per step: origins = positions,
                                                    vectors = velocity x 1 s.
 ``world/links``        LineStrips2D                one row per step: the communication
@@ -96,6 +100,7 @@ __all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_
 # ----------------------------------------------------------------------------- schema
 ENTITIES = {
     "uavs": "world/uavs",
+    "labels": "world/labels",
     "velocity": "world/velocity",
     "links": "world/links",
     "influence": "world/influence",
@@ -442,13 +447,23 @@ class RerunRecorder:
         colors = np.tile(np.array(_BLUE, dtype=np.uint8), (n, 1))
         if leader is not None and 0 <= leader < n:
             colors[leader] = _ORANGE
-        rec.log(
+        labels = [f"UAV{i + 1}" for i in range(n)]
+        rec.log(  # the trails' points carry no visible label (they would smear into a band)
             ENTITIES["uavs"],
             rr.Points2D.from_fields(
                 radii=scenario.radii.astype(np.float32),
                 colors=colors,
-                labels=[f"UAV{i + 1}" for i in range(n)],
+                labels=labels,
+                show_labels=False,
                 draw_order=_Z_UAV,
+            ),
+            static=True,
+        )
+        rec.log(  # the labels at the current positions only (no trail)
+            ENTITIES["labels"],
+            rr.Points2D.from_fields(
+                radii=rr.components.Radius.ui_points(1.0), colors=colors, labels=labels,
+                show_labels=True, draw_order=_Z_UAV + 1,
             ),
             static=True,
         )
@@ -912,7 +927,14 @@ class RerunRecorder:
                 ],
             )
 
-        jobs: list[Callable[[], _Send]] = [uavs, velocity, links, influence]
+        def labels() -> _Send:  # the same positions, for the labels without trails
+            return (
+                ENTITIES["labels"],
+                index(),
+                [_column(rr.Points2D.descriptor_positions(), pos_arrow, n_pts)],
+            )
+
+        jobs: list[Callable[[], _Send]] = [uavs, labels, velocity, links, influence]
 
         names = self._metric_names or ()
         if names:

@@ -39,9 +39,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _central_area(img: np.ndarray) -> tuple[int, int, int, int]:
+def _central_area(img: np.ndarray) -> tuple[int, int, int, int] | None:
     """(x0, x1, y0, y1) of the viewer's central area, between the side panels and above the
-    time panel: bounded by the panels' 1-px separator lines (a uniform light grey)."""
+    time panel: bounded by the panels' 1-px separator lines (a uniform light grey); None
+    while the viewer has not laid out its panels (still loading)."""
     grey = img[..., :3].mean(axis=2)
     h, w = grey.shape
 
@@ -51,12 +52,14 @@ def _central_area(img: np.ndarray) -> tuple[int, int, int, int]:
     cols = separators(grey[int(0.1 * h):int(0.6 * h)], 0)
     left = [c for c in cols if 0.05 * w < c < 0.3 * w]
     right = [c for c in cols if 0.7 * w < c < 0.95 * w]
-    assert left and right, "the viewer's side panels were not found"
+    if not (left and right):
+        return None
     x0, x1 = max(left) + 1, min(right)
     rows = separators(grey[:, x0 + 10:x0 + (x1 - x0) // 2], 1)
     top = [r for r in rows if r < 0.1 * h]
     bottom = [r for r in rows if 0.6 * h < r < 0.9 * h]
-    assert top and bottom, "the viewer's top bar and time panel were not found"
+    if not (top and bottom):
+        return None
     return x0, x1, max(top) + 1, min(bottom)
 
 
@@ -64,7 +67,10 @@ def panel_contents(img: np.ndarray) -> dict[str, float]:
     """What each panel drew, below its title bar: for the world view and the plots the
     share of coloured pixels (data; axes, grid and labels are grey), for the log the grey
     level's spread below its header row (text rows). About 0 for a panel with no data."""
-    x0, x1, y0, y1 = _central_area(img)
+    area = _central_area(img)
+    if area is None:
+        return {name: 0.0 for name in PANELS}
+    x0, x1, y0, y1 = area
     grey = img[..., :3].mean(axis=2)
     colour = img[..., :3].max(axis=2) - img[..., :3].min(axis=2)
     out = {}
