@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 from matplotlib.collections import PolyCollection
 
-from testbed import load_scenario, simulate
-from testbed import plots
+from testbed import load_scenario, plots, simulate
 
 
 @pytest.fixture

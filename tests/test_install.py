@@ -52,11 +52,12 @@ def test_regular_install_runs_bundled_scenarios_from_anywhere(tmp_path):
 
     def testbed(*argv):
         return subprocess.run([exe, *argv], cwd=work, env=env, capture_output=True, text=True,
-                              timeout=300)
+                              timeout=300, check=False)
 
-    where = subprocess.run([py, "-c", "import testbed, testbed.scenarios as s, importlib.util;"
-                            "assert importlib.util.find_spec('numba') is None;"
-                            "print(testbed.__file__); print(s.__file__)"],
+    code = ("import testbed, testbed.scenarios as s, importlib.util;"
+            "assert importlib.util.find_spec('numba') is None;"
+            "print(testbed.__file__); print(s.__file__)")
+    where = subprocess.run([py, "-c", code],
                            cwd=work, env=env, capture_output=True, text=True, check=True)
     for line in where.stdout.split():
         assert Path(line).is_relative_to(site), where.stdout  # not the checkout

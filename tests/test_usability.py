@@ -164,9 +164,9 @@ def test_cache_cold_reads_numbas_cache_index(tmp_path):
     assert compiled.cache_cold() is False
     # an empty cache directory: every kernel would compile (nothing is compiled here)
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "empty"))
-    r = subprocess.run([sys.executable, "-c", "from testbed import compiled; "
-                        "print(compiled.cache_cold())"], env=env, capture_output=True,
-                       text=True, timeout=120)
+    code = "from testbed import compiled; print(compiled.cache_cold())"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                       text=True, timeout=120, check=False)
     assert r.stdout.strip() == "True", r.stderr
 
 
