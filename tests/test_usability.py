@@ -178,3 +178,20 @@ def test_repeat_table_has_units_and_no_run_facts(capsys):
     assert "seed" not in rows and "wall_time" not in rows
     assert rows["min_separation"][1] == "m" and rows["goal_distance_final"][1] == "m"
     assert rows["sim_time"][1] == "s"
+
+
+def test_the_eta_comes_from_the_steps_own_rate(monkeypatch):
+    """A slow start (the kernels' compilation) before the first report does not enter the
+    estimate: after it, 100 steps take 0.2 s, so 700 more take about 1.4 s."""
+    from testbed.cli import Progress
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    progress = Progress(True)
+    time.sleep(2.0)  # the set-up, before the first step is reported
+    progress(100, 1000)
+    for k in (200, 300):
+        time.sleep(0.2)
+        progress(k, 1000)
+    task = progress._bar.tasks[0]
+    progress.done()
+    assert task.time_remaining == pytest.approx(1.4, rel=0.5)  # not 2.4 s / 300 x 700 = 5.6 s
