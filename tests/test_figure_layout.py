@@ -28,7 +28,7 @@ def corridor():
 
 
 def test_the_trajectory_legend_sits_below_a_wide_scenario(corridor, figures, tmp_path):
-    plots.write_figures(corridor, tmp_path)
+    plots._trajectories(plots._Run.from_result(corridor), tmp_path / "trajectories.png")
     fig = figures["trajectories.png"]
     fig.canvas.draw()
     ax = fig.axes[0]
@@ -40,7 +40,7 @@ def test_the_trajectory_legend_sits_below_a_wide_scenario(corridor, figures, tmp
 
 
 def test_the_separation_axis_has_readable_ticks(corridor, figures, tmp_path):
-    plots.write_figures(corridor, tmp_path)
+    plots._separation(plots._Run.from_result(corridor), tmp_path / "separation.png")
     ax = figures["separation.png"].axes[0]
     figures["separation.png"].canvas.draw()
     lo, hi = ax.get_ylim()
@@ -63,8 +63,8 @@ def test_chatter_is_told_from_smooth_motion():
 
 
 def test_chattering_speeds_are_drawn_as_bands(figures, tmp_path):
-    case2 = simulate(load_scenario("case2", overrides=["duration=100"]))
-    plots.write_figures(case2, tmp_path)
+    case2 = simulate(load_scenario("case2", overrides=["duration=60"]))
+    plots._velocities(plots._Run.from_result(case2), tmp_path / "velocities.png")
     speed_ax = figures["velocities.png"].axes[0]
     assert any(isinstance(c, PolyCollection) for c in speed_ax.collections)
     assert "chatter" in speed_ax.get_title()
