@@ -328,7 +328,7 @@ def _serve_until_stopped(web) -> None:
 
 
 def cmd_run(args) -> int:
-    from .compiled import cache_cold
+    from .fast.kernels import cache_cold
     from .record import NullRecorder, RerunRecorder
     from .scenario import ScenarioError
     from .sim import StopRequest, simulate, write_outputs

@@ -156,7 +156,7 @@ def test_realtime_factor_leaves_the_set_up_out():
 
 
 def test_cache_cold_reads_numbas_cache_index(tmp_path):
-    from testbed import compiled
+    from testbed.fast import kernels as compiled
 
     if not compiled.available():
         pytest.skip("numba not installed")
@@ -164,7 +164,7 @@ def test_cache_cold_reads_numbas_cache_index(tmp_path):
     assert compiled.cache_cold() is False
     # an empty cache directory: every kernel would compile (nothing is compiled here)
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "empty"))
-    code = "from testbed import compiled; print(compiled.cache_cold())"
+    code = "from testbed.fast import kernels; print(kernels.cache_cold())"
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                        text=True, timeout=120, check=False)
     assert r.stdout.strip() == "True", r.stderr
