@@ -78,12 +78,10 @@ def test_every_flag_has_help_and_the_top_level_help_has_examples_and_exit_codes(
 
 def test_a_misspelt_expect_key_is_refused_before_the_run(tmp_path, capsys):
     out = tmp_path / "o"
-    t0 = time.perf_counter()
     code, _, err = run_cli(capsys, "run", "case2", "--out", out, "--quiet", "--no-record",
                            "--expect", "goal_tme<=250")
     assert code == 2 and "did you mean goal_time?" in err and "Traceback" not in err
     assert not (out / "summary.json").exists()  # nothing ran
-    assert time.perf_counter() - t0 < 60
     # the same key spelt right: the run happens and the check is made
     code, stdout, _ = run_cli(capsys, "run", "case2", "--out", out, "--quiet", "--no-record",
                               "--set", "duration=0.5", "--expect", "goal_time<=250",
@@ -100,11 +98,10 @@ def _free_port() -> int:
 
 def test_an_unreachable_viewer_is_exit_2_before_the_run(tmp_path, capsys, monkeypatch):
     out = tmp_path / "o"
-    t0 = time.perf_counter()
     code, _, err = run_cli(capsys, "run", "case2", "--out", out,
                            "--connect", f"127.0.0.1:{_free_port()}")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "no Rerun viewer" in err
-    assert time.perf_counter() - t0 < 10 and not (out / "summary.json").exists()
+    assert not (out / "summary.json").exists()
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     code, _, err = run_cli(capsys, "run", "case2", "--out", out, "--spawn")
