@@ -192,3 +192,14 @@ def test_the_eta_comes_from_the_steps_own_rate(monkeypatch):
     task = progress._bar.tasks[0]
     progress.done()
     assert task.time_remaining == pytest.approx(1.4, rel=0.5)  # not 2.4 s / 300 x 700 = 5.6 s
+
+
+def test_serve_on_a_taken_port_is_exit_2_before_the_run(tmp_path, capsys):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code, _, err = run_cli(capsys, "run", "case2", "--out", tmp_path / "o", "--serve",
+                               "--web-port", str(port), "--grpc-port", str(_free_port()))
+    assert code == 2 and f"port {port}" in err and "--web-port" in err
+    assert not (tmp_path / "o" / "summary.json").exists()
