@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .bundled import bundled_scenarios
+from .bundled import bundled_scenarios, resolve_scenario  # noqa: F401 (used by callers)
 
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
