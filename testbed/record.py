@@ -23,6 +23,10 @@ entity                 archetype                   content
                                                    UAV index order. Static: radii = body
                                                    radius, labels ``UAV1..UAVn``, colours
                                                    (leader orange, others blue).
+``world/labels``       Points2D                    the same positions as ``world/uavs``,
+                                                   with the labels shown (``world/uavs``'s
+                                                   are hidden: its 10 s trails would draw
+                                                   one label per trail point).
 ``world/velocity``     Arrows2D                    one row per step: origins = positions,
                                                    vectors = velocity x 1 s.
 ``world/links``        LineStrips2D                one row per step: the communication
@@ -88,12 +92,15 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from .state import StepColumns, StepFrame
+from .viewer import grpc_url as _grpc_url
+from .viewer import rerun_executable
 
 __all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording"]
 
 # ----------------------------------------------------------------------------- schema
 ENTITIES = {
     "uavs": "world/uavs",
+    "labels": "world/labels",
     "velocity": "world/velocity",
     "links": "world/links",
     "influence": "world/influence",
@@ -150,13 +157,6 @@ def _vec2(xy: np.ndarray) -> pa.Array:
     """(M, 2) -> arrow fixed_size_list<float32, 2> (zero-copy for contiguous float32)."""
     flat = np.ascontiguousarray(xy, dtype=np.float32).reshape(-1)
     return pa.FixedSizeListArray.from_arrays(pa.array(flat), type=_VEC2_TYPE)
-
-
-def _grpc_url(addr: str) -> str:
-    """``host:port`` or a full ``rerun+http://host:port/proxy`` URL -> a gRPC proxy URL."""
-    if "://" in addr:
-        return addr
-    return f"rerun+http://{addr.strip('/')}/proxy"
 
 
 def _strips(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
@@ -369,7 +369,7 @@ class RerunRecorder:
 
         urls: list[str] = []
         if spawn:
-            rr.spawn(connect=False)
+            rr.spawn(connect=False, recording=self._rec, executable_path=rerun_executable())
             urls.append(DEFAULT_GRPC_URL)
         if connect:
             url = _grpc_url(connect)
@@ -447,13 +447,23 @@ class RerunRecorder:
         colors = np.tile(np.array(_BLUE, dtype=np.uint8), (n, 1))
         if leader is not None and 0 <= leader < n:
             colors[leader] = _ORANGE
-        rec.log(
+        labels = [f"UAV{i + 1}" for i in range(n)]
+        rec.log(  # the trails' points carry no visible label (they would smear into a band)
             ENTITIES["uavs"],
             rr.Points2D.from_fields(
                 radii=scenario.radii.astype(np.float32),
                 colors=colors,
-                labels=[f"UAV{i + 1}" for i in range(n)],
+                labels=labels,
+                show_labels=False,
                 draw_order=_Z_UAV,
+            ),
+            static=True,
+        )
+        rec.log(  # the labels at the current positions only (no trail)
+            ENTITIES["labels"],
+            rr.Points2D.from_fields(
+                radii=rr.components.Radius.ui_points(1.0), colors=colors, labels=labels,
+                show_labels=True, draw_order=_Z_UAV + 1,
             ),
             static=True,
         )
@@ -566,7 +576,11 @@ class RerunRecorder:
             t = np.asarray(scenario.target.position, dtype=float)
             tol = scenario.target.tolerance
             lo, hi = np.minimum(lo, t - tol), np.maximum(hi, t + tol)
-        pad = 0.05 * float(np.max(hi - lo)) + 1.0
+            # the formation's slots there, where the UAVs end with their labels
+            slots = t + scenario.offsets
+            lo, hi = np.minimum(lo, slots.min(axis=0)), np.maximum(hi, slots.max(axis=0))
+        # room for the labels (drawn beside their points) at the edges
+        pad = 0.08 * float(np.max(hi - lo)) + 5.0
         lo, hi = lo - pad, hi + pad
         world = rrb.Spatial2DView(
             name="world",
@@ -584,7 +598,8 @@ class RerunRecorder:
                 )
             )
             grouped += names
-        other = "+ /metrics/**\n" + "\n".join(f"- /metrics/{m}" for m in grouped)
+        # one rule per entry: a single newline-joined string showed nothing
+        other = ["+ /metrics/**", *(f"- /metrics/{m}" for m in grouped)]
         plots.append(rrb.TimeSeriesView(name="other metrics", origin="/metrics", contents=other))
         right = rrb.Vertical(
             *plots, rrb.TextLogView(name="log", origin="/log"), row_shares=[2, 2, 1, 1, 1]
@@ -918,7 +933,14 @@ class RerunRecorder:
                 ],
             )
 
-        jobs: list[Callable[[], _Send]] = [uavs, velocity, links, influence]
+        def labels() -> _Send:  # the same positions, for the labels without trails
+            return (
+                ENTITIES["labels"],
+                index(),
+                [_column(rr.Points2D.descriptor_positions(), pos_arrow, n_pts)],
+            )
+
+        jobs: list[Callable[[], _Send]] = [uavs, labels, velocity, links, influence]
 
         names = self._metric_names or ()
         if names:

@@ -374,7 +374,10 @@ def test_the_suite_has_at_least_60_cases():
 def test_hostile_case_exits_with_one_line(results, cid):
     case, got = results[cid]
     err = got["stderr"]
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    # one line of error; plausibility warnings ("warning: ...", "FILE: warning: ...") may
+    # come before it, on lines of their own
+    lines = [ln for ln in err.splitlines() if ln.strip()
+             and not ln.startswith("warning: ") and ": warning: " not in ln]
     assert got["code"] == case["code"], err
     assert "Traceback" not in err, err
     assert len(lines) == 1, err
