@@ -30,13 +30,14 @@ from .metrics import RECORDED_SCALARS, MetricsTracker
 from .control import make_controller, make_filter
 from .control.base import ControlOutput, as_output
 from .control.paper import TERMS
+from .plausibility import plausibility_warnings
 from .state import ContactEvent, StepFrame, built
 from .world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
-TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor", "controller_time_per_step",
-               "filter_time_per_step")
+TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor", "realtime_factor_wall",
+               "controller_time_per_step", "filter_time_per_step")
 
 
 class RunInterrupted(Exception):
@@ -107,6 +108,12 @@ def make_world(scenario, rng: np.random.Generator, *, respond: bool = True,
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
     )
+
+
+def scenario_warnings(scenario) -> list[str]:
+    """What a run of ``scenario`` warns about before its first step (``testbed validate``
+    prints the same): substeps too few for the speeds, values far outside their range."""
+    return substep_warnings(scenario) + plausibility_warnings(scenario)
 
 
 def substep_warnings(scenario) -> list[str]:
@@ -214,7 +221,7 @@ def simulate(
         world, ctrl, tracker, recorder, limit = _timed_stages(
             stage_times, world, ctrl, tracker, recorder, limit)
     control = _PlainControl(ctrl, filt, n, scenario.topology)
-    warnings = substep_warnings(scenario)
+    warnings = scenario_warnings(scenario)
     if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
         keep_trajectory = False
         warnings.append("trajectory not kept in memory: it would exceed 2 GiB")
@@ -365,7 +372,10 @@ def simulate(
         "seed": scenario.seed,
         "wall_time": wall,
         "setup_time": setup,
-        "realtime_factor": (steps * dt / wall) if wall > 0 else None,
+        # simulated time per second of the steps (set-up, e.g. the kernels' compilation or
+        # loading, left out) and per second of the whole wall time
+        "realtime_factor": (steps * dt / (wall - setup)) if wall > setup else None,
+        "realtime_factor_wall": (steps * dt / wall) if wall > 0 else None,
     }
     if failure is not None:
         summary["failure"] = failure
