@@ -32,7 +32,7 @@ import numpy as np
 
 # summary keys that are wall-clock measurements: left out of the paired comparison and of
 # the determinism check
-TIMING = ("wall_time", "setup_time", "realtime_factor", "controller_time_per_step",
+TIMING = ("wall_time", "setup_time", "realtime_factor", "realtime_factor_wall", "controller_time_per_step",
           "filter_time_per_step")
 # paired metrics: (key in the run record, True if larger is better)
 PAIRED = (("success", True), ("min_separation", True), ("min_clearance", True),
