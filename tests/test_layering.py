@@ -22,7 +22,6 @@ OWNERS = {
     "cma": ("falsify.py",),
     "tomli_w": ("falsify.py",),
     "pyarrow": ("record.py", "sweep.py"),  # rerun speaks Arrow; the rows as Parquet
-    "rich": ("sweep.py",),
     "pettingzoo": ("env.py",),
     "gymnasium": ("env.py",),
     "daqp": ("control/cbf.py",),
