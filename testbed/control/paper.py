@@ -91,14 +91,17 @@ def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarr
     return d0_min + k0 * speeds
 
 
-def placement_bound(centers: np.ndarray, radii: np.ndarray, target) -> float:
+def placement_bound(centers: np.ndarray, radii: np.ndarray, target,
+                    uav_diameter: float = 0.0) -> float:
     """min(d1, d2) of the paper's rule d0 <= min(d1, d2) (Section 3.2.2).
 
     d1: half the smallest surface gap between two obstacles; d2: the smallest surface
     distance from the target to an obstacle. inf where undefined (fewer than two
     obstacles, or no target). Gaps <= 0 (discs that touch or overlap: one obstacle built of
     several discs, a wall) are no passage and are left out, or the clamp would switch all
-    avoidance off.
+    avoidance off; so are gaps narrower than ``uav_diameter`` [m] (the smallest UAV's
+    diameter: no UAV fits through, so a wall of discs a little apart is a wall too), and
+    gaps with a third disc across the segment between the two centres (a closed pocket).
     """
     bound = math.inf
     m = len(radii)
@@ -106,14 +109,31 @@ def placement_bound(centers: np.ndarray, radii: np.ndarray, target) -> float:
         rel = centers[:, None, :] - centers[None, :, :]
         gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[:, None] - radii[None, :]
         gap[np.diag_indices(m)] = np.inf
-        gap[gap <= 0.0] = np.inf
-        bound = min(bound, 0.5 * float(gap.min()))
+        gap[(gap <= 0.0) | (gap < uav_diameter)] = np.inf
+        bound = min(bound, 0.5 * _open_gap(centers, radii, gap))
     if target is not None and m:
         d2 = np.sqrt(((centers - np.asarray(target)) ** 2).sum(axis=1)) - radii
         d2 = d2[d2 > 0.0]
         if len(d2):
             bound = min(bound, float(d2.min()))
     return bound
+
+
+def _open_gap(centers: np.ndarray, radii: np.ndarray, gap: np.ndarray) -> float:
+    """The smallest finite entry of the (M, M) surface-gap matrix ``gap`` whose passage is
+    open: no third disc reaches across the segment between the two centres (discs that
+    close the pocket between two others make that gap a dead end, not a passage). inf if
+    none."""
+    i, j = np.nonzero(np.triu(np.isfinite(gap), 1))
+    for p in np.argsort(gap[i, j], kind="stable").tolist():
+        a, b = centers[i[p]], centers[j[p]]
+        d = b - a
+        s = np.clip(((centers - a) @ d) / float(d @ d), 0.0, 1.0)
+        dist = np.sqrt((((a + s[:, None] * d) - centers) ** 2).sum(axis=1))
+        dist[[i[p], j[p]]] = np.inf
+        if not np.any(dist < radii):
+            return float(gap[i[p], j[p]])
+    return math.inf
 
 
 def slot_goals(target, offsets: np.ndarray, attraction: str) -> np.ndarray | None:
@@ -141,6 +161,7 @@ class PaperProtocol:
         leader: int | None = None,
         dt: float = 0.01,
         compiled: bool | None = None,
+        uav_diameter: float = 0.0,
     ):
         self.p = params
         self.offsets = np.asarray(offsets, dtype=float)
@@ -162,7 +183,8 @@ class PaperProtocol:
             if leader is not None:
                 self.att_mask[leader] = True
         self.d0_cap = (
-            placement_bound(self.obstacles.centers, self.obstacles.radii, self.target)
+            placement_bound(self.obstacles.centers, self.obstacles.radii, self.target,
+                            uav_diameter)
             if params.d0_clamp
             else math.inf
         )
@@ -262,6 +284,7 @@ class PaperProtocol:
             leader=scenario.formation.leader,
             dt=scenario.dt,
             compiled=compiled,
+            uav_diameter=2.0 * float(scenario.radii.min()) if scenario.n_uavs else 0.0,
         )
 
     def edges_at(self, t: float) -> np.ndarray:
