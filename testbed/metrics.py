@@ -362,6 +362,7 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
+        self._v0_varies = bool(scenario.protocol.v0.rotating)
         grid = (_compiled.grid_pairs_kernel()  # large swarms: for the exact searches' builds
                 if _compiled.use(compiled) and len(self.radii) > 400 else None)
         self._sep_list = _SeparationList(grid=grid)
@@ -519,7 +520,8 @@ class MetricsTracker:
                 and prev > ENERGY_FLOOR * abs(self.energy_initial):
             # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
             # switch, no d0 change inside an influence region, no contact impulse
-            broken = self._prev_clamped or switched or d0c or contact
+            # (and v0 constant: a rotating v0 breaks the proof's assumption)
+            broken = self._prev_clamped or switched or d0c or contact or self._v0_varies
             rise = (energy - prev) / max(abs(prev), 1e-300)
             if rise > ENERGY_RISE_TOL:
                 if broken:
@@ -626,7 +628,7 @@ class MetricsTracker:
             "velocity_error_final": num(last.get("velocity_error")),
             "time_to_formation": num(self._form_ok_from),
             "goal_distance_final": num(last.get("goal_distance")) if has_target else None,
-            "goal_time": num(self.goal_time) if has_target else None,
+            "centre_goal_time": num(self.goal_time) if has_target else None,
             "goal_reached": (
                 bool(last.get("goal_distance", math.inf) <= self.sc.target.tolerance)
                 if has_target and last else None

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from testbed import events as events_mod
 from testbed import graph
 
 # ----------------------------------------------------------------------------- types
@@ -63,6 +64,8 @@ class Topology:
     edges: tuple[tuple[int, int], ...]
     allow_disconnected: bool = False
     switches: tuple[TopologySwitch, ...] = ()
+    window: float | None = None  # [s] joint-connectivity window (None: the longest gap)
+    disconnected_fraction: float = 0.5  # warn when disconnected longer than this of the run
 
     def edges_at(self, t: float) -> tuple[tuple[int, int], ...]:
         """The edge set in force at time t (the last switch with at <= t)."""
@@ -85,6 +88,8 @@ class Target:
 class Obstacle:
     center: Vec2
     radius: float
+    velocity: Vec2 | None = None  # [m/s]: a moving (kinematic) obstacle (testbed.events)
+    path: tuple[Vec2, ...] = ()  # waypoints flown at |velocity| after the centre
 
 
 @dataclass(frozen=True)
@@ -140,6 +145,12 @@ class MetricsParams:
 
     settle_time: float | None = None  # formation_error_max_after / speed_spread_max_after from here
     orbit_after: float | None = None  # centre_orbit_radius fitted over t >= this
+    # the stall ("trapped") classifier of testbed.verdict: over every window of
+    # trap_window [s], mean speed < trap_speed [m/s] and progress toward the slot
+    # < trap_progress [m], outside the target's tolerance
+    trap_window: float = 10.0
+    trap_speed: float = 0.2
+    trap_progress: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -159,6 +170,7 @@ class Scenario:
     description: str = ""
     metrics: MetricsParams = field(default_factory=MetricsParams)
     source: str = ""  # file it came from ("" when built in code)
+    events: tuple = ()  # testbed.events dataclasses, in order of `at`
 
     def to_dict(self) -> dict:
         """This scenario as a plain dict in file format (degrees, lists);
@@ -659,6 +671,17 @@ _PROTOCOL = {
     "k_escape": _Key(_GE0),
     "kappa": _Key(_GE0),
 }
+# [[events]] (testbed.events): the keys of every kind; which kind takes which is checked
+# across keys (_check_events)
+_EVENT = {
+    "at": _Key(_GE0, True),
+    "kind": _Key(_string(choices=events_mod.KINDS), True),
+    "uav": _Key(_integer(ge=0)),
+    "edge": _Key(_edge),
+    "std": _Key(_GE0),
+    "force": _Key(_vec2),
+    "duration": _Key(_GT0),
+}
 _TOP = _table(
     {
         "name": _Key(_string(pattern=(r"[A-Za-z0-9_-]+", "letters, digits, '_' and '-'")), True),
@@ -687,6 +710,8 @@ _TOP = _table(
                     "edges": _Key(_array(_edge, "an array of edges [i, j]"), True),
                     "allow_disconnected": _Key(_boolean),
                     "switch": _Key(_array(_table(_SWITCH), "an array of [[topology.switch]]")),
+                    "window": _Key(_GT0),
+                    "disconnected_fraction": _Key(_GE0),
                 }
             ),
             True,
@@ -695,12 +720,17 @@ _TOP = _table(
         "target": _Key(_table({"position": _Key(_vec2, True), "tolerance": _Key(_GT0)})),
         "obstacles": _Key(
             _array(
-                _table({"center": _Key(_vec2, True), "radius": _Key(_GT0, True)}),
+                _table({"center": _Key(_vec2, True), "radius": _Key(_GT0, True),
+                        "velocity": _Key(_vec2),
+                        "path": _Key(_array(_vec2, "an array of waypoints [x, y]", 1))}),
                 "an array of [[obstacles]] tables",
             )
         ),
+        "events": _Key(_array(_table(_EVENT), "an array of [[events]] tables")),
         "protocol": _Key(_table(_PROTOCOL)),
-        "metrics": _Key(_table({"settle_time": _Key(_GE0), "orbit_after": _Key(_GE0)})),
+        "metrics": _Key(_table({"settle_time": _Key(_GE0), "orbit_after": _Key(_GE0),
+                                "trap_window": _Key(_GT0), "trap_speed": _Key(_GE0),
+                                "trap_progress": _Key(_GE0)})),
     }
 )
 
@@ -955,6 +985,9 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
                 and all(e is not None for _, e in switches)):
             _check_connected(n, edges, [e for _, e in switches], problems)
 
+    event_list = _check_events(c.get("events"), duration, n, formation, problems)
+    _check_moving(obstacles, problems)
+
     if problems:
         return None
     scenario = Scenario(
@@ -966,12 +999,15 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
             edges=edges,
             allow_disconnected=topology.get("allow_disconnected", False),
             switches=tuple(TopologySwitch(at, e) for at, e in switches),
+            **{k: topology[k] for k in ("window", "disconnected_fraction") if k in topology},
         ),
         protocol=ProtocolParams(**c.get("protocol", {})),
         target=Target(**target) if target is not None else None,
-        obstacles=tuple(Obstacle(**o) for o in obstacles),
+        obstacles=tuple(Obstacle(**(o | ({"path": tuple(o["path"])} if "path" in o else {})))
+                        for o in obstacles),
         metrics=MetricsParams(**c.get("metrics", {})),
         source=source,
+        events=event_list,
     )
     agent_steps = scenario.n_uavs * scenario.n_steps * _substeps_bound(scenario)
     if agent_steps > limits.max_agent_steps:
@@ -981,6 +1017,63 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
                                 "(raise it with --max-agent-steps N)"))
         return None
     return scenario
+
+
+def _check_events(raw, duration, n, formation, problems: list[Problem]) -> tuple:
+    """[[events]]: each kind's keys (required, not applicable), times within the run,
+    UAV indices and edges in range; the events in order of `at` (stable)."""
+    if not isinstance(raw, list):
+        return ()
+    leader = formation.get("leader") if isinstance(formation, dict) else None
+    out = []
+    for k, ev in enumerate(raw):
+        path = f"events.{k}"
+        if ev is _INVALID or not isinstance(ev, dict) or not _valid(*ev.values()):
+            continue
+        kind = ev.get("kind")
+        if kind is None or "at" not in ev:
+            continue
+        need, allowed = events_mod.KIND_KEYS[kind]
+        bad = False
+        for key in sorted(need - ev.keys()):
+            problems.append(Problem(f"{path}.{key}", f"missing required key for kind {kind!r}"))
+            bad = True
+        for key in sorted(ev.keys() - allowed - {"at", "kind"}):
+            problems.append(Problem(f"{path}.{key}", f"does not apply to kind {kind!r} "
+                                    f"(it takes: {', '.join(sorted(allowed)) or 'only at'})"))
+            bad = True
+        if _valid(duration) and not ev["at"] < duration:
+            problems.append(Problem(f"{path}.at", f"must be < duration ({_num(duration)}), "
+                                    f"got {_num(ev['at'])}"))
+            bad = True
+        if "uav" in ev and n is not None and not ev["uav"] < n:
+            problems.append(Problem(f"{path}.uav", f"UAV index {ev['uav']} out of range: "
+                                    f"there are {n} UAVs (0..{n - 1})"))
+            bad = True
+        if "edge" in ev and n is not None:
+            e = ev["edge"]
+            out_of = [v for v in e if not 0 <= v < n]
+            if out_of:
+                problems.append(Problem(f"{path}.edge", f"UAV index {out_of[0]} out of range: "
+                                        f"there are {n} UAVs (0..{n - 1})"))
+                bad = True
+            elif e[0] == e[1]:
+                problems.append(Problem(f"{path}.edge", f"self-loop: UAV {e[0]} linked to itself"))
+                bad = True
+        if kind == "leader_lost" and not isinstance(leader, int):
+            problems.append(Problem(f"{path}.kind", "leader_lost needs formation.leader"))
+            bad = True
+        if not bad:
+            out.append(events_mod.make_event(ev, leader))
+    return tuple(sorted(out, key=lambda e: e.at))
+
+
+def _check_moving(obstacles: list, problems: list[Problem]) -> None:
+    """A path needs a velocity (its speed)."""
+    for k, o in enumerate(obstacles):
+        if o is not _INVALID and isinstance(o, dict) and "path" in o and "velocity" not in o:
+            problems.append(Problem(f"obstacles.{k}.path", "needs obstacles.velocity (the "
+                                    "speed |velocity| it flies the path at)"))
 
 
 def _substeps_bound(s: Scenario) -> float:
@@ -1042,6 +1135,10 @@ def _scenario_to_dict(s: Scenario) -> dict:
     t = s.topology
     d["topology"] = {"edges": [list(e) for e in t.edges],
                      "allow_disconnected": t.allow_disconnected}
+    if t.window is not None:
+        d["topology"]["window"] = t.window
+    if t.disconnected_fraction != Topology.disconnected_fraction:
+        d["topology"]["disconnected_fraction"] = t.disconnected_fraction
     if t.switches:
         d["topology"]["switch"] = [{"at": w.at, "edges": [list(e) for e in w.edges]}
                                    for w in t.switches]
@@ -1049,6 +1146,13 @@ def _scenario_to_dict(s: Scenario) -> dict:
         d["target"] = {"position": vec(s.target.position), "tolerance": s.target.tolerance}
     if s.obstacles:
         d["obstacles"] = [{"center": vec(o.center), "radius": o.radius} for o in s.obstacles]
+        for o, e in zip(s.obstacles, d["obstacles"]):
+            if o.velocity is not None:
+                e["velocity"] = vec(o.velocity)
+            if o.path:
+                e["path"] = [vec(p) for p in o.path]
+    if s.events:
+        d["events"] = [events_mod.event_to_dict(e) for e in s.events]
     protocol = {}
     for fld in fields(ProtocolParams):
         v = getattr(s.protocol, fld.name)
@@ -1057,7 +1161,8 @@ def _scenario_to_dict(s: Scenario) -> dict:
         if v is not None:
             protocol[fld.name] = v
     d["protocol"] = protocol
-    metrics = {fld.name: getattr(s.metrics, fld.name) for fld in fields(MetricsParams)}
-    if any(v is not None for v in metrics.values()):
-        d["metrics"] = {k: v for k, v in metrics.items() if v is not None}
+    metrics = {fld.name: getattr(s.metrics, fld.name) for fld in fields(MetricsParams)
+               if getattr(s.metrics, fld.name) != fld.default}
+    if metrics:
+        d["metrics"] = metrics
     return d

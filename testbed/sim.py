@@ -28,6 +28,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import compiled as _compiled
+from . import events as _events
+from . import verdict as _verdict
 from .limits import Admissible, DynamicLimits, admissible, kernel_constants
 from .metrics import RECORDED_SCALARS, SERIES, MetricsTracker
 from .control import make_controller
@@ -189,8 +191,16 @@ def simulate(
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
     )
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
+    run_events = None  # events and moving obstacles (testbed.events): the plain stepper
+    if _events.needs_plain_stepper(scenario):
+        if controller is not None:
+            raise ValueError("a scenario with events or moving obstacles flies the "
+                             "scenario's own controller (controller=None)")
+        run_events = ctrl = _events.EventRun(
+            scenario, world, lambda sc: make_controller(sc, compiled=compiled), recorder)
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
+    verdict = _verdict.Verdict(scenario)  # arrival and stalls, every sample
     limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
@@ -208,7 +218,8 @@ def simulate(
     # the paper protocol on a small swarm: each control step but the last as one compiled
     # kernel (the same values as the parts below). Not with stage_times, which times the parts.
     fused = None
-    if hasattr(ctrl, "step_kernel_args") and stage_times is None and _compiled.use(compiled):
+    if hasattr(ctrl, "step_kernel_args") and stage_times is None and _compiled.use(compiled) \
+            and run_events is None:
         fused = _FusedStep.make(ctrl, world, lim, dt, S)
 
     count = np.count_nonzero
@@ -248,6 +259,8 @@ def simulate(
                         prev_d0, observed = _take_chunk(ch, tracker, recorder, world.n, pos,
                                                         vel, prev_edges, prev_d0)
                         tracker.take_rows(ch.rows[: ch.done], observed)
+                        verdict.observe_many(ch.k, ch.rows[: ch.done, 0], ch.xvs[: ch.done, 0],
+                                             ch.xvs[: ch.done, 1])
                         reached = ch.k + ch.done - 1  # these samples are in every output
                         world.steps_done(ch.world[: ch.done], S)
                         prev_edges = ch.edges
@@ -274,7 +287,8 @@ def simulate(
                 "d0_changed": (int(count(out.weight_on & (d0 != prev_d0)))
                                if prev_d0 is not None and getattr(out, "weight_count", None) != 0
                                else 0),
-                "contact": int(bool(began) or world.open_contacts > 0),
+                "contact": int(bool(began) or world.open_contacts > 0
+                               or (run_events is not None and run_events.disturbed)),
             }
             if k < K and finite:
                 if step is not None:
@@ -287,9 +301,14 @@ def simulate(
                     flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
                 adm = None
+            if run_events is not None and adm is not None:
+                adm = run_events.hold(adm)
             prev_edges, prev_d0 = edges, d0
-            scalars = tracker.observe(k, t, state, out, flags,
-                                      None if step is None else spread)
+            scalars = tracker.observe(
+                k, t, state if run_events is None else run_events.metrics_state(state), out,
+                flags, None if step is None else spread)
+            verdict.observe(k, t, state.positions, state.velocities,
+                            None if run_events is None else run_events.active)
             if pos is not None:
                 pos[k], vel[k] = state.positions, state.velocities
             if recorder is not None:
@@ -349,6 +368,7 @@ def simulate(
     if signum is not None:
         summary["failure"] = f"interrupted by signal {signum} after step {steps}"
         summary["interrupted"] = signum
+    warnings += _verdict.finish(summary, verdict, world, ledger, scenario, run_events)
     if warnings:
         summary["warnings"] = list(warnings)
     m = reached + 1

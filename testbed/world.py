@@ -633,6 +633,117 @@ class World:
     def open_contacts(self) -> int:
         return len(self._open)
 
+    # ------------------------------------------------------------------ events (testbed.events)
+    # Bodies leave, stop or move during a run: the batch I/O above assumes the UAVs are the
+    # space's first N bodies in a fixed order, so a run with events reads and writes each
+    # body through its own object (:meth:`use_object_io`) and skips the compiled loops.
+    GHOST = 1.0e7  # [m] where the rows of removed UAVs and moving obstacles sit for the audit
+
+    def use_object_io(self) -> None:
+        """Read and write every body through its pymunk object from now on (the plain
+        substep loop; no compiled substeps): bodies may then be removed, frozen, added."""
+        if getattr(self, "_object_io", False):
+            return
+        self._object_io = True
+        self._engine = None
+        self._removed = np.zeros(self.n, dtype=bool)
+        self._gust = np.zeros((self.n, 2))
+        self._kinematic: dict[int, pymunk.Body] = {}
+        bodies, space, force = self.bodies, self.space, self._force_n
+
+        def read_state() -> np.ndarray:
+            arr = np.empty((self.n, 4))
+            for i, b in enumerate(bodies):
+                if self._removed[i]:
+                    arr[i] = (self.GHOST + 100.0 * i, self.GHOST, 0.0, 0.0)
+                else:
+                    p, v = b.position, b.velocity
+                    arr[i] = (p.x, p.y, v.x, v.y)
+            self._last_raw = arr
+            return arr
+
+        def read_positions(out: np.ndarray) -> None:
+            out[:] = read_state()[:, :2]
+
+        def substep(h: float) -> None:
+            f = force + self._gust
+            for i, b in enumerate(bodies):
+                if not self._removed[i] and b.body_type == pymunk.Body.DYNAMIC:
+                    b.force = (float(f[i, 0]), float(f[i, 1]))
+            space.step(h)
+
+        self._read_state, self._read_calls = read_state, None
+        self._read_positions = read_positions
+        self._substep_fn = substep
+
+    def remove_uav(self, i: int) -> None:
+        """UAV i leaves the world: its body and shape out of the space, its open contacts
+        closed, its row at a far ghost point (still and out of the audit's reach)."""
+        self.use_object_io()
+        body = self.bodies[i]
+        self._events.clear()
+        self.space.remove(body, *body.shapes)
+        self._events.clear()  # (separations reported by the removal)
+        for key in [k for k in self._open if k[1] == i or (k[0] == "uav_uav" and k[2] == i)]:
+            self._close(key)
+        self._removed[i] = True
+        self._last = None
+
+    def freeze_uav(self, i: int) -> np.ndarray:
+        """UAV i stops and stays where it is as a static body (a crashed UAV; the engine's
+        contacts with it are UAV-UAV). Returns its position (2,)."""
+        self.use_object_io()
+        body = self.bodies[i]
+        body.velocity = (0.0, 0.0)
+        body.body_type = pymunk.Body.STATIC
+        self.space.reindex_shapes_for_body(body)
+        self._last = None
+        return np.array(body.position, dtype=float)
+
+    def make_obstacle_kinematic(self, k: int) -> None:
+        """Obstacle k becomes a kinematic body (the engine moves it at the velocity of
+        :meth:`set_obstacle_velocity`; contacts with it stay real). The swept audit leaves
+        it out (its discs are static): contacts with moving obstacles are the engine's."""
+        self.use_object_io()
+        shape = next(s for s in self.space.shapes if getattr(s, "obstacle_index", None) == k)
+        c, r = self.obstacles.centers[k].copy(), float(self.obstacles.radii[k])
+        self.space.remove(shape)
+        body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        body.position = (float(c[0]), float(c[1]))
+        new = pymunk.Circle(body, r)
+        new.collision_type, new.filter = OBSTACLE_TYPE, shape.filter
+        new.friction = new.elasticity = 0.0
+        new.obstacle_index = k
+        self.space.add(body, new)
+        self._kinematic[k] = body
+        centres = self.obstacles.centers.copy()
+        centres[k] = (self.GHOST, -self.GHOST - 100.0 * k)  # out of the audit's reach
+        self.obstacles = ObstacleIndex(centres, self.obstacles.radii)
+        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True,
+                                                 compiled=self._kernels is not None)
+
+    def set_obstacle_velocity(self, k: int, velocity) -> None:
+        """A moving obstacle's velocity [m/s] from now on."""
+        self._kinematic[k].velocity = (float(velocity[0]), float(velocity[1]))
+
+    def obstacle_centres(self) -> np.ndarray:
+        """(M, 2) the obstacles' centres now (moving ones where the engine has them)."""
+        kin = getattr(self, "_kinematic", {})
+        c = self.obstacles.centers.copy()
+        for k, b in kin.items():
+            c[k] = (b.position.x, b.position.y)
+        return c
+
+    def apply_gust(self, force) -> None:
+        """An external force [N], (N, 2) or (2,), added to every UAV's control force on each
+        substep from now on (zero to end it)."""
+        self.use_object_io()
+        self._gust = np.broadcast_to(np.asarray(force, dtype=float), (self.n, 2)).copy()
+
+    def uav_in_space(self, i: int) -> bool:
+        """Whether UAV i's body is in the Pymunk space."""
+        return self.bodies[i] in self.space.bodies
+
 
 _NO_PAIRS = np.empty(0, dtype=np.intp)
 _NO_PAIRS.flags.writeable = False

@@ -131,8 +131,8 @@ def test_run_writes_summary_and_recording(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["scenario"] == "tiny" and s["completed"] is True and s["steps"] == 50
     for key in ("contacts", "min_separation", "min_clearance", "formation_error_final",
-                "velocity_error_final", "time_to_formation", "goal_distance_final", "goal_time",
-                "goal_reached"):
+                "velocity_error_final", "time_to_formation", "goal_distance_final",
+                "centre_goal_time", "goal_reached", "trapped_count", "arrived_count"):
         assert key in s
     assert (out / "run.rrd").stat().st_size > 1000
     assert "contacts uav-obstacle" in stdout

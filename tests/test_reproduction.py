@@ -61,7 +61,9 @@ CASE2_CRITERIA = {
     "avoidance_time": (">=", 5.0),
     "formation_error_max_during_avoidance": (">", 1.0),
     "reform_time": ("<=", 45.0),
-    "goal_time": ("<=", 250.0),
+    "centre_goal_time": ("<=", 250.0),
+    "trapped_count": ("==", 0),  # no false alarm of the stall classifier
+    "goal_reached": ("==", True),  # every UAV at its slot
     "goal_distance_final": ("<", 0.01),
     "formation_error_final": ("<", 0.01),
 }
@@ -88,7 +90,7 @@ def test_case2_every_criterion_over_20_jittered_seeds():
     assert not failures, failures
     table = describe(summaries)
     # the distribution is really a distribution (chaos at the first obstacle)
-    assert table["goal_time"]["max"] > table["goal_time"]["min"]
+    assert table["centre_goal_time"]["max"] > table["centre_goal_time"]["min"]
 
 
 def test_case2_four_uav_reading_is_collision_free_with_and_without_heading_limit():

@@ -1,0 +1,277 @@
+"""A verdict on every run: did each UAV arrive, did some stall short of its goal, was the
+graph connected, and the exact closest approaches (pure numpy).
+
+:class:`Verdict` is an online observer: the loop feeds it every sample (``observe``, or
+``observe_many`` for a block of samples) with the UAVs still flying, and it keeps O(N)
+state plus one window of decimated samples. :meth:`Verdict.summary` turns it, the contact
+ledger and the swept audit's minima into summary keys.
+
+Arrival. UAV i's slot is xi_G + r_i (the target plus its formation offset); it has
+arrived at a sample when |xi_i - slot_i| <= target tolerance. ``arrived_count``: UAVs
+within tolerance at the last sample (of those still flying); ``all_arrived_time``: the
+first sample at which every UAV still flying was within tolerance; ``goal_reached``:
+every UAV still flying is within tolerance at the end (a formation whose centre sits on
+the target while its UAVs are elsewhere has not reached its goal). The formation
+centre's own first arrival is ``centre_goal_time`` (metrics).
+
+Stalls ("trapped"). Over a sliding window of ``[metrics] trap_window`` seconds (default
+10 s), sampled every window / 40 (at least dt), UAV i is stalled when over the window it
+stays within ``trap_speed`` x window of where it was at the window's start (its net speed
+is below ``trap_speed``, default 0.2 m/s: a UAV chattering in place, as at the rim of an
+influence region, is stalled however fast it jitters), its distance to its slot fell by
+less than ``trap_progress`` (default 0.5 m), and it is outside the target's tolerance
+now. A stall begins at the start of the first window that
+shows it (``since``) and ends at the first window that does not. ``trapped`` lists the
+UAVs stalled at the end of the run, ``stalls`` every episode. An orbiting formation
+(Case 1) is not stalled (it moves), nor is a slow but steady approach (progress).
+
+Topology. The graph in force (the topology schedule, link and removal events:
+:func:`testbed.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
+UAVs still in the graph) from each change on; with switching, every window of length
+``[topology] window`` (default: the longest time between two changes, the start and the
+end) starting at a change must see a connected union of the graphs in force in it, and
+the graph may be disconnected for at most ``[topology] disconnected_fraction`` of the
+run (default 0.5); warnings otherwise, in the summary and at validation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import graph
+from .events import graph_timeline
+
+
+# ----------------------------------------------------------------------------- topology
+def topology_report(scenario) -> tuple[dict, list[str]]:
+    """(the summary's ``topology`` table, warnings) of the graph over the run."""
+    T = float(scenario.duration)
+    line = graph_timeline(scenario)
+    starts = [t for t, _, _ in line]
+    ends = starts[1:] + [T]
+    lam, disc = [], 0.0
+    for (t, edges, active), end in zip(line, ends):
+        idx = np.flatnonzero(active)
+        new = {int(i): j for j, i in enumerate(idx.tolist())}
+        sub = [(new[a], new[b]) for a, b in edges]
+        l2 = graph.algebraic_connectivity(len(idx), sub) if len(idx) >= 2 else 0.0
+        connected = len(idx) < 2 or graph.is_connected(len(idx), sub)
+        lam.append(l2)
+        if not connected:
+            disc += end - t
+    out = {
+        "lambda2": [[t, l2] for t, l2 in zip(starts, lam)],
+        "lambda2_min": min(lam),
+        "disconnected_time": disc,
+        "disconnected_fraction": disc / T if T > 0 else 0.0,
+        "window": None,
+        "windows_not_jointly_connected": 0,
+    }
+    warnings = []
+    limit = scenario.topology.disconnected_fraction
+    if disc > limit * T:
+        warnings.append(f"topology: the graph is disconnected for {disc:.4g} s of the "
+                        f"{T:.4g} s run ({100 * disc / T:.3g} % > {100 * limit:.3g} %)")
+    if len(line) > 1:
+        w = scenario.topology.window
+        if w is None:
+            w = max(b - a for a, b in zip(starts, ends))
+        out["window"] = w
+        bad = []
+        for s in sorted(set(starts) | {max(0.0, T - w)}):
+            e = s + w
+            if e > T + 1e-9:
+                continue
+            # the graphs in force at some instant of [s, s + w]
+            idx_in = [j for j, (a, b) in enumerate(zip(starts, ends))
+                      if a <= e + 1e-12 and b > s + 1e-12]
+            active = np.logical_or.reduce([line[j][2] for j in idx_in])
+            alive = line[idx_in[-1]][2]  # the UAVs still in the graph at the window's end
+            idx = np.flatnonzero(alive & active)
+            new = {int(i): j for j, i in enumerate(idx.tolist())}
+            union = {(new[a], new[b]) for j in idx_in for a, b in line[j][1]
+                     if a in new and b in new}
+            if len(idx) >= 2 and not graph.is_connected(len(idx), union):
+                bad.append((s, e))
+        out["windows_not_jointly_connected"] = len(bad)
+        if bad:
+            s, e = bad[0]
+            warnings.append(f"topology: not jointly connected over {len(bad)} window(s) of "
+                            f"{w:.4g} s, the first [{s:.4g}, {e:.4g}] s ([topology] window)")
+    return out, warnings
+
+
+# ----------------------------------------------------------------------------- observer
+class Verdict:
+    """Arrival and stall detection, fed every sample (see the module's text)."""
+
+    def __init__(self, scenario):
+        self.sc = scenario
+        self.n, self.dt = scenario.n_uavs, float(scenario.dt)
+        m = scenario.metrics
+        self.window, self.v_thr, self.p_thr = m.trap_window, m.trap_speed, m.trap_progress
+        self.has_target = scenario.target is not None
+        if self.has_target:
+            self.slots = np.asarray(scenario.target.position, dtype=float) + scenario.offsets
+            self.tol = float(scenario.target.tolerance)
+        self.arrival = np.full(self.n, math.nan)  # first time within tolerance
+        self.within = np.zeros(self.n, dtype=bool)  # at the last sample
+        self.all_arrived_time: float | None = None
+        self.active = np.ones(self.n, dtype=bool)
+        # decimated samples for the stall windows: every `period` s, `slots_w` + 1 kept
+        self.period = max(self.dt, self.window / 40.0)
+        self.every = max(1, int(round(self.period / self.dt)))
+        self.keep = int(round(self.window / (self.every * self.dt))) + 1
+        self._dist = np.empty((self.keep, self.n))
+        self._pos = np.empty((self.keep, self.n, 2))
+        self._t = np.empty(self.keep)
+        self._count = 0  # decimated samples taken
+        self._since = np.full(self.n, math.nan)  # start of the stall in progress
+        self.stalls: list[dict] = []
+        self.last_t = 0.0
+
+    def observe(self, k: int, t: float, positions, velocities, active=None) -> None:
+        self.observe_many(k, np.array([t]), np.asarray(positions)[None],
+                          np.asarray(velocities)[None], active)
+
+    def observe_many(self, k0: int, ts, X, V, active=None) -> None:
+        """Samples k0, k0 + 1, ...: times ts (m,), positions X and velocities V (m, N, 2);
+        active: (N,) bool, the UAVs still flying (None: all)."""
+        if active is not None and not np.array_equal(active, self.active):
+            gone = self.active & ~np.asarray(active, dtype=bool)
+            for i in np.flatnonzero(gone).tolist():  # a stall ends with the UAV's removal
+                self._end(i, float(ts[0]))
+            self.active = np.asarray(active, dtype=bool).copy()
+        m = len(ts)
+        if m == 0:
+            return
+        self.last_t = float(ts[-1])
+        if not self.has_target:
+            return
+        d = np.sqrt(((X - self.slots[None]) ** 2).sum(axis=2))  # (m, N)
+        inside = d <= self.tol
+        first = inside & np.isnan(self.arrival)[None]
+        if first.any():
+            j = np.argmax(first, axis=0)
+            hit = first.any(axis=0)
+            self.arrival[hit] = np.asarray(ts)[j[hit]]
+        self.within = inside[-1] & self.active
+        if self.all_arrived_time is None and self.active.any():
+            allin = inside[:, self.active].all(axis=1)
+            if allin.any():
+                self.all_arrived_time = float(ts[int(np.argmax(allin))])
+        # decimated samples: k % every == 0
+        ks = k0 + np.arange(m)
+        take = np.flatnonzero(ks % self.every == 0)
+        if not len(take):
+            return
+        for row in take.tolist():
+            self._sample(float(ts[row]), d[row], X[row])
+
+    def _sample(self, t: float, dist, x) -> None:
+        slot = self._count % self.keep
+        self._dist[slot], self._pos[slot], self._t[slot] = dist, x, t
+        self._count += 1
+        if self._count < self.keep:
+            return
+        oldest = self._count % self.keep  # the window's first sample
+        excursion = np.sqrt(((self._pos - self._pos[oldest][None]) ** 2).sum(axis=2)).max(axis=0)
+        stalled = (self.active & (dist > self.tol)
+                   & (excursion < self.v_thr * self.window)
+                   & (self._dist[oldest] - dist < self.p_thr))
+        begin = stalled & np.isnan(self._since)
+        self._since[begin] = self._t[oldest]
+        for i in np.flatnonzero(begin).tolist():  # overlapping the last episode: continued
+            last = next((e for e in reversed(self.stalls) if e["uav"] == i), None)
+            if last is not None and last["until"] >= self._since[i]:
+                self.stalls.remove(last)
+                self._since[i] = last["since"]
+        for i in np.flatnonzero(~stalled & ~np.isnan(self._since)).tolist():
+            self._end(i, t)
+
+    def _end(self, i: int, t: float) -> None:
+        if not math.isnan(self._since[i]):
+            self.stalls.append({"uav": i, "since": float(self._since[i]), "until": t})
+            self._since[i] = math.nan
+
+    # -- the summary
+    def summary(self) -> dict:
+        """The arrival and stall keys (None where there is no target)."""
+        if not self.has_target:
+            return {"trapped": [], "trapped_count": 0, "stalls": [], "arrived_count": None,
+                    "all_arrived_time": None, "goal_reached": None, "arrival_times": None}
+        trapped = [{"uav": int(i), "since": float(self._since[i])}
+                   for i in np.flatnonzero(~np.isnan(self._since)).tolist()]
+        stalls = sorted(self.stalls + [dict(t, until=None) for t in trapped],
+                        key=lambda s: (s["since"], s["uav"]))
+        act = int(self.active.sum())
+        arrived = int((self.within & self.active).sum())
+        return {
+            "trapped": trapped,
+            "trapped_count": len(trapped),
+            "stalls": stalls,
+            "arrived_count": arrived,
+            "all_arrived_time": self.all_arrived_time,
+            "goal_reached": bool(act > 0 and arrived == act),
+            "arrival_times": [None if math.isnan(a) else float(a) for a in self.arrival],
+        }
+
+
+def exact_minima(sampled_sep, sampled_clear, world, ledger, radii) -> dict:
+    """``min_separation`` / ``min_clearance`` over the whole motion: the smaller of the
+    samples' and the swept audit's (every substep's straight segment; the audit computes
+    it for the pairs within its reach, the others are farther than the samples show),
+    and never positive next to a contact: an engine contact's recorded depth bounds them
+    (a contact of depth 0 is a touch: clearance 0)."""
+    def low(a, b):
+        vals = [v for v in (a, b) if v is not None and math.isfinite(v)]
+        return min(vals) if vals else None
+
+    sep = low(sampled_sep, getattr(world, "min_swept_separation", math.inf))
+    clr = low(sampled_clear, getattr(world, "min_swept_clearance", math.inf))
+    for e in ledger:
+        if e.kind == "uav_obstacle":
+            clr = -e.depth if clr is None else min(clr, -e.depth)
+        else:
+            touch = float(radii[e.a] + radii[e.b]) - e.depth
+            sep = touch if sep is None else min(sep, touch)
+    return {"min_separation": sep, "min_clearance": clr}
+
+
+def trapped_warning(summary: dict) -> str | None:
+    """The warning line of a run that ends with stalled UAVs, or None."""
+    tr = summary.get("trapped") or []
+    if not tr:
+        return None
+    who = ", ".join(f"UAV{t['uav'] + 1} (since {t['since']:.4g} s)" for t in tr)
+    return (f"{len(tr)} UAV(s) trapped at the end: {who}; stalled short of their slots "
+            "(see [metrics] trap_window, trap_speed, trap_progress)")
+
+
+def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=None
+           ) -> list[str]:
+    """Put the verdict into ``summary`` (the loop's, with the metrics' keys): the exact
+    minima (the sampled ones kept as ``*_sampled``), arrival and stalls, the topology
+    table, events; returns the warnings to add."""
+    warnings = []
+    sep_s, clr_s = summary.get("min_separation"), summary.get("min_clearance")
+    if run_events is not None and run_events.min_clearance_sampled is not None:
+        clr_s = run_events.min_clearance_sampled  # (moving obstacles where they were)
+    summary["min_separation_sampled"], summary["min_clearance_sampled"] = sep_s, clr_s
+    summary.update(exact_minima(sep_s, clr_s, world, ledger, scenario.radii))
+    centre_reached = summary.pop("goal_reached", None)
+    summary["centre_goal_reached"] = centre_reached
+    summary.update(verdict.summary())
+    topo, tw = topology_report(scenario)
+    summary["topology"] = topo
+    warnings += tw
+    if run_events is not None:
+        summary.update(run_events.summary())
+    else:
+        summary.update({"events": [], "uavs_lost": 0, "uavs_frozen": 0})
+    w = trapped_warning(summary)
+    if w is not None:
+        warnings.append(w)
+    return warnings
