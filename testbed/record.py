@@ -103,6 +103,8 @@ ENTITIES = {
     "contact_log": "log/contacts",
     "warnings": "log/warnings",
     "metrics": "metrics",
+    "events": "log/events",
+    "moving_obstacles": "world/moving_obstacles",
 }
 TRAIL_SECONDS = 10.0
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
@@ -442,19 +444,14 @@ class RerunRecorder:
 
         rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
 
-        colors = np.tile(np.array(_BLUE, dtype=np.uint8), (n, 1))
-        if leader is not None and 0 <= leader < n:
-            colors[leader] = _ORANGE
-        rec.log(
-            ENTITIES["uavs"],
-            rr.Points2D.from_fields(
-                radii=scenario.radii.astype(np.float32),
-                colors=colors,
-                labels=[f"UAV{i + 1}" for i in range(n)],
-                draw_order=_Z_UAV,
-            ),
-            static=True,
-        )
+        self._scenario = scenario
+        self._active = None  # UAVs drawn (set_active); None: all
+        leaving = any(e.kind in ("uav_lost", "leader_lost")
+                      for e in getattr(scenario, "events", ()))
+        if leaving:  # labels that can change (set_active): temporal, from step 0
+            self._log_uav_style(np.ones(n, dtype=bool), 0, 0.0)
+        else:
+            rec.log(ENTITIES["uavs"], self._uav_style(np.ones(n, dtype=bool)), static=True)
         rec.log(
             ENTITIES["velocity"],
             rr.Arrows2D.from_fields(
@@ -486,10 +483,12 @@ class RerunRecorder:
             static=True,
         )
 
-        if scenario.obstacles:
-            c = scenario.obstacle_centers.astype(np.float32)
-            r = scenario.obstacle_radii.astype(np.float32)
-            labels = [f"obstacle{j + 1}" for j in range(len(r))]
+        still = [j for j, o in enumerate(scenario.obstacles)
+                 if getattr(o, "velocity", None) is None]  # (moving ones: log_obstacles)
+        if still:
+            c = scenario.obstacle_centers[still].astype(np.float32)
+            r = scenario.obstacle_radii[still].astype(np.float32)
+            labels = [f"obstacle{j + 1}" for j in still]
             rec.log(
                 ENTITIES["obstacles"],
                 rr.Points2D(c, radii=r, colors=[_GREY], labels=labels, draw_order=_Z_OBST),
@@ -591,11 +590,95 @@ class RerunRecorder:
             rrb.Horizontal(world, right, column_shares=[3, 2]), collapse_panels=False
         )
 
+    # ------------------------------------------------------------------ events
+    def _uav_style(self, active: np.ndarray):
+        sc = self._scenario
+        idx = np.flatnonzero(active)
+        colors = np.tile(np.array(_BLUE, dtype=np.uint8), (len(idx), 1))
+        leader = sc.formation.leader
+        if leader is not None and leader in idx:
+            colors[int(np.flatnonzero(idx == leader)[0])] = _ORANGE
+        return rr.Points2D.from_fields(radii=sc.radii[idx].astype(np.float32), colors=colors,
+                                       labels=[f"UAV{i + 1}" for i in idx.tolist()],
+                                       draw_order=_Z_UAV)
+
+    def _at(self, k: int, t: float) -> None:
+        rec = self._rec
+        rec.reset_time()
+        rec.set_time("step", sequence=int(k))
+        rec.set_time("sim_time", duration=_nanos(np.array([float(t)]))[0])
+
+    def _log_uav_style(self, active: np.ndarray, k: int, t: float) -> None:
+        self._at(k, t)
+        self._rec.log(ENTITIES["uavs"], self._uav_style(active))
+        self._rec.reset_time()
+
+    def log_event(self, k: int, t: float, text: str) -> None:
+        """A line at ``log/events`` at step k (an event applied: testbed.events)."""
+        if self._closed:
+            return
+        self._at(k, t)
+        self._rec.log(ENTITIES["events"], rr.TextLog(str(text), level=rr.TextLogLevel.INFO))
+        self._rec.reset_time()
+
+    def set_active(self, active: np.ndarray, k: int, t: float) -> None:
+        """From step k on only the UAVs ``active`` (N,) bool are drawn (a lost UAV's body
+        is gone): ``world/uavs`` and the per-UAV entities drop the others' rows; the links
+        are re-indexed to the rows drawn."""
+        if self._closed:
+            return
+        self.flush()  # the steps before keep every row
+        self._active = np.asarray(active, dtype=bool).copy()
+        self._remap = np.cumsum(self._active) - 1
+        self._edges_in = self._edges_out = None
+        self._log_uav_style(self._active, k, t)
+
+    def log_obstacles(self, k: int, t: float, centres: np.ndarray, radii: np.ndarray) -> None:
+        """Moving obstacles where they are at step k (``world/moving_obstacles``)."""
+        if self._closed:
+            return
+        c, r = np.asarray(centres, np.float32), np.asarray(radii, np.float32)
+        self._at(k, t)
+        self._rec.log(ENTITIES["moving_obstacles"],
+                      rr.Points2D(c, radii=r, colors=[_GREY], draw_order=_Z_OBST),
+                      rr.Ellipses2D(centers=c, half_sizes=np.stack([r, r], axis=1),
+                                    colors=[_DARK], draw_order=_Z_OBST + 1,
+                                    line_radii=rr.components.Radius.ui_points(1.5)))
+        self._rec.reset_time()
+
+    def log_scalar(self, name: str, k: int, t: float, value: float) -> None:
+        """One value of ``metrics/<name>`` at step k (sent at once)."""
+        if self._closed:
+            return
+        self._at(k, t)
+        self._rec.log(f"{ENTITIES['metrics']}/{name}", rr.Scalars(float(value)))
+        self._rec.reset_time()
+
+    def _drawn(self, frame: StepFrame) -> StepFrame:
+        """``frame`` with only the rows of the UAVs drawn (set_active)."""
+        a = self._active
+        e = frame.edges
+        if e is not self._edges_in:
+            ea = np.asarray(e, dtype=np.int64).reshape(-1, 2)
+            keep = a[ea].all(axis=1) if len(ea) else np.zeros(0, dtype=bool)
+            self._edges_in, self._edges_out = e, self._remap[ea[keep]]
+
+        def rows(x):
+            return None if x is None else np.asarray(x)[a]
+
+        return StepFrame(k=frame.k, t=frame.t, positions=rows(frame.positions),
+                         velocities=rows(frame.velocities), u=rows(frame.u),
+                         weight_on=rows(frame.weight_on), d0=rows(frame.d0),
+                         edges=self._edges_out, scalars=frame.scalars,
+                         contacts=frame.contacts, owned=False)
+
     # ------------------------------------------------------------------ per step
     def log_step(self, frame: StepFrame) -> None:
         """Buffer one step; every ``flush_every`` steps (or ``flush_bytes``) the buffer is sent."""
         if self._closed:
             return
+        if getattr(self, "_active", None) is not None:
+            frame = self._drawn(frame)
         owned = frame.owned
         n = len(frame.positions)
         scal = frame.scalars or {}
@@ -973,6 +1056,18 @@ class NullRecorder:
         pass
 
     def log_warning(self, text: str, k: int | None = None, t: float | None = None) -> None:
+        pass
+
+    def log_event(self, k: int, t: float, text: str) -> None:
+        pass
+
+    def set_active(self, active, k: int, t: float) -> None:
+        pass
+
+    def log_obstacles(self, k: int, t: float, centres, radii) -> None:
+        pass
+
+    def log_scalar(self, name: str, k: int, t: float, value: float) -> None:
         pass
 
     def flush(self) -> None:

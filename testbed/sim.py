@@ -215,6 +215,7 @@ def simulate(
         recorder.begin(scenario)
         for w in warnings:
             recorder.log_warning(w, 0, 0.0)
+        _verdict.log_topology(scenario, recorder)
     # the paper protocol on a small swarm: each control step but the last as one compiled
     # kernel (the same values as the parts below). Not with stage_times, which times the parts.
     fused = None

@@ -103,6 +103,18 @@ def topology_report(scenario) -> tuple[dict, list[str]]:
     return out, warnings
 
 
+def log_topology(scenario, recorder) -> None:
+    """lambda_2 of the graph in force as ``metrics/lambda2`` at each change and at the end
+    (a recorder with ``log_scalar``)."""
+    if not hasattr(recorder, "log_scalar"):
+        return
+    report, _ = topology_report(scenario)
+    dt = float(scenario.dt)
+    points = report["lambda2"] + [[float(scenario.duration), report["lambda2"][-1][1]]]
+    for t, l2 in points:
+        recorder.log_scalar("lambda2", int(round(t / dt)), t, l2)
+
+
 # ----------------------------------------------------------------------------- observer
 class Verdict:
     """Arrival and stall detection, fed every sample (see the module's text)."""
@@ -117,6 +129,7 @@ class Verdict:
             self.slots = np.asarray(scenario.target.position, dtype=float) + scenario.offsets
             self.tol = float(scenario.target.tolerance)
         self.arrival = np.full(self.n, math.nan)  # first time within tolerance
+        self._unarrived = np.ones(self.n, dtype=bool)
         self.within = np.zeros(self.n, dtype=bool)  # at the last sample
         self.all_arrived_time: float | None = None
         self.active = np.ones(self.n, dtype=bool)
@@ -133,8 +146,7 @@ class Verdict:
         self.last_t = 0.0
 
     def observe(self, k: int, t: float, positions, velocities, active=None) -> None:
-        self.observe_many(k, np.array([t]), np.asarray(positions)[None],
-                          np.asarray(velocities)[None], active)
+        self.observe_many(k, (t,), positions[None], velocities[None], active)
 
     def observe_many(self, k0: int, ts, X, V, active=None) -> None:
         """Samples k0, k0 + 1, ...: times ts (m,), positions X and velocities V (m, N, 2);
@@ -150,24 +162,25 @@ class Verdict:
         self.last_t = float(ts[-1])
         if not self.has_target:
             return
-        d = np.sqrt(((X - self.slots[None]) ** 2).sum(axis=2))  # (m, N)
+        rel = X - self.slots[None]
+        d = np.sqrt(np.einsum("mij,mij->mi", rel, rel))  # (m, N)
         inside = d <= self.tol
-        first = inside & np.isnan(self.arrival)[None]
+        first = inside & self._unarrived[None]
         if first.any():
+            self._unarrived &= ~inside.any(axis=0)
             j = np.argmax(first, axis=0)
             hit = first.any(axis=0)
             self.arrival[hit] = np.asarray(ts)[j[hit]]
         self.within = inside[-1] & self.active
-        if self.all_arrived_time is None and self.active.any():
+        if self.all_arrived_time is None and inside.any():
             allin = inside[:, self.active].all(axis=1)
             if allin.any():
                 self.all_arrived_time = float(ts[int(np.argmax(allin))])
         # decimated samples: k % every == 0
-        ks = k0 + np.arange(m)
-        take = np.flatnonzero(ks % self.every == 0)
-        if not len(take):
+        first = (-k0) % self.every
+        if first >= m:
             return
-        for row in take.tolist():
+        for row in range(first, m, self.every):
             self._sample(float(ts[row]), d[row], X[row])
 
     def _sample(self, t: float, dist, x) -> None:

@@ -665,12 +665,16 @@ class World:
         def read_positions(out: np.ndarray) -> None:
             out[:] = read_state()[:, :2]
 
-        def substep(h: float) -> None:
-            f = force + self._gust
-            for i, b in enumerate(bodies):
-                if not self._removed[i] and b.body_type == pymunk.Body.DYNAMIC:
-                    b.force = (float(f[i, 0]), float(f[i, 1]))
-            space.step(h)
+        from pymunk._chipmunk import lib as _cp
+        set_force, step = _cp.cpBodySetForce, _space_stepper(space)
+
+        def substep(h: float) -> None:  # (bodies change between control steps only)
+            f = (force + self._gust).tolist()
+            for i, b in self._driven:
+                set_force(b, f[i])
+            step(h)
+
+        self._driven = [(i, b._body) for i, b in enumerate(bodies)]  # (row, cpBody*)
 
         self._read_state, self._read_calls = read_state, None
         self._read_positions = read_positions
@@ -687,6 +691,7 @@ class World:
         for key in [k for k in self._open if k[1] == i or (k[0] == "uav_uav" and k[2] == i)]:
             self._close(key)
         self._removed[i] = True
+        self._driven = [(j, b) for j, b in self._driven if j != i]
         self._last = None
 
     def freeze_uav(self, i: int) -> np.ndarray:
@@ -697,6 +702,7 @@ class World:
         body.velocity = (0.0, 0.0)
         body.body_type = pymunk.Body.STATIC
         self.space.reindex_shapes_for_body(body)
+        self._driven = [(j, b) for j, b in self._driven if j != i]
         self._last = None
         return np.array(body.position, dtype=float)
 
