@@ -566,6 +566,9 @@ class MetricsTracker:
                 ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
         st = np.array([math.nan if v is None else float(v)
                        for v in map(self.__dict__.__getitem__, _compiled.OBSERVED)])
+        if self._v0_varies:  # a rotating v0 breaks V's assumptions on every step (observe)
+            rows = rows.copy()
+            rows[:, SERIES.index("contact")] = 1.0  # (a copy for the kernel only)
         self._observe_rows(rows, st, self._observe_cfg)
         back = dict(zip(_compiled.OBSERVED, st.tolist()))
         for name in ("_form_ok_from", "goal_time", "t_leave"):
@@ -629,7 +632,7 @@ class MetricsTracker:
             "time_to_formation": num(self._form_ok_from),
             "goal_distance_final": num(last.get("goal_distance")) if has_target else None,
             "centre_goal_time": num(self.goal_time) if has_target else None,
-            "goal_reached": (
+            "centre_goal_reached": (
                 bool(last.get("goal_distance", math.inf) <= self.sc.target.tolerance)
                 if has_target and last else None
             ),

@@ -274,8 +274,6 @@ def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=
         clr_s = run_events.min_clearance_sampled  # (moving obstacles where they were)
     summary["min_separation_sampled"], summary["min_clearance_sampled"] = sep_s, clr_s
     summary.update(exact_minima(sep_s, clr_s, world, ledger, scenario.radii))
-    centre_reached = summary.pop("goal_reached", None)
-    summary["centre_goal_reached"] = centre_reached
     summary.update(verdict.summary())
     topo, tw = topology_report(scenario)
     summary["topology"] = topo

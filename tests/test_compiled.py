@@ -678,7 +678,9 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
     whole = MetricsTracker(sc)
     whole.observe_rows(rows)
     got = whole.summary()
-    assert got == {k: run.summary[k] for k in got}
+    # (the run reports the exact minima over the swept motion, the samples' as *_sampled)
+    sampled = {"min_separation": "min_separation_sampled", "min_clearance": "min_clearance_sampled"}
+    assert got == {k: run.summary[sampled.get(k, k)] for k in got}
     np.testing.assert_array_equal(whole.series_arrays()["energy"], run.series["energy"])
     np.testing.assert_array_equal(np.array(whole._rows), rows)
     assert whole.samples == len(rows)
