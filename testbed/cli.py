@@ -185,6 +185,9 @@ def cmd_validate(args) -> int:
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
                   f"{sc.n_steps} steps x {sc.resolved_substeps} substeps)")
+        from .verdict import topology_report
+        for w in topology_report(sc)[1]:  # valid, but the graph may not carry consensus
+            print(f"{path}: warning: {w}", file=sys.stderr)
     return status
 
 

@@ -29,9 +29,13 @@ Topology. The graph in force (the topology schedule, link and removal events:
 :func:`testbed.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
 UAVs still in the graph) from each change on; with switching, every window of length
 ``[topology] window`` (default: the longest time between two changes, the start and the
-end) starting at a change must see a connected union of the graphs in force in it, and
-the graph may be disconnected for at most ``[topology] disconnected_fraction`` of the
-run (default 0.5); warnings otherwise, in the summary and at validation.
+end) opening just after a change (and the run's last window) must see a connected union
+of the graphs in force in it; windows that would reach the end of the run from a change
+are not checked (no later graph could be in them), so with the default window a last
+graph that lasts longest is caught only by the second check: the graph may be
+disconnected for at most ``[topology] disconnected_fraction`` of the run (default 0.5).
+Warnings otherwise, in the summary and at validation; set ``window`` to ask for a switch
+within every window of that length.
 """
 
 from __future__ import annotations
@@ -80,13 +84,16 @@ def topology_report(scenario) -> tuple[dict, list[str]]:
             w = max(b - a for a, b in zip(starts, ends))
         out["window"] = w
         bad = []
-        for s in sorted(set(starts) | {max(0.0, T - w)}):
+        # windows opening just after each change (a window that would reach the end of the
+        # run only if it does not open at a change: it could hold no later graph), and the
+        # last window of the run; each holds the graphs in force at some instant of it
+        opens = [c for c in starts if c + w < T - 1e-9]
+        if not any(abs(T - w - c) <= 1e-9 for c in starts) and T - w > 0:
+            opens.append(T - w)
+        for s in sorted(opens):
             e = s + w
-            if e > T + 1e-9:
-                continue
-            # the graphs in force at some instant of [s, s + w]
             idx_in = [j for j, (a, b) in enumerate(zip(starts, ends))
-                      if a <= e + 1e-12 and b > s + 1e-12]
+                      if b > s + 1e-12 and a <= e + 1e-12]
             active = np.logical_or.reduce([line[j][2] for j in idx_in])
             alive = line[idx_in[-1]][2]  # the UAVs still in the graph at the window's end
             idx = np.flatnonzero(alive & active)
