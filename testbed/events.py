@@ -277,6 +277,7 @@ class EventRun:
             world.make_obstacle_kinematic(int(k))
         self.disturbed = False  # a gust acted or an event applied over the last step
         self.min_clearance_sampled = None  # with moving obstacles: at their positions
+        self._timeline = None
         self._build()
 
     # -- what events do
@@ -356,7 +357,18 @@ class EventRun:
         if self.noise_std > 0.0:
             x = x + self.noise.normal(0.0, self.noise_std, size=x.shape)
         out = self.ctrl(SwarmState(x, state.velocities[self.idx]), t)
-        return scatter_output(out, self.idx, self.n)
+        return scatter_output(out, self.idx, self.n, self._edges_at(t))
+
+    def _edges_at(self, t: float) -> np.ndarray:
+        """The links in force at t (:func:`graph_timeline`), original indices."""
+        if self._timeline is None:
+            self._timeline = [(at, np.array(e, dtype=np.intp).reshape(-1, 2))
+                              for at, e, _ in graph_timeline(self.sc)]
+        cur = self._timeline[0][1]
+        for at, e in self._timeline:
+            if at <= t + 1e-9:
+                cur = e
+        return cur
 
     def _note_clearance(self, x: np.ndarray, centres: np.ndarray) -> None:
         """The smallest clearance of the UAVs in the world to every obstacle where it is."""
@@ -427,43 +439,46 @@ def sub_scenario(sc, idx: np.ndarray, frozen_at: dict, centres: np.ndarray):
                    obstacles=tuple(obstacles), events=())
 
 
-def scatter_output(out, idx: np.ndarray, n: int):
-    """A controller's output for the UAVs ``idx`` as the output of all n (zero rows, no
-    weight, the links and pairs in the original indices)."""
-    from .control.paper import ControlOutput
+def scatter_output(out, idx: np.ndarray, n: int, edges=None):
+    """A controller's output for the UAVs ``idx`` as the output of all n: zero rows (no
+    weight) for the others, links and pairs in the original indices; ``edges`` (original
+    indices) when the controller reports none."""
+    from .control.base import ControlOutput, MetricHints, as_output
 
-    if len(idx) == n:
-        return out
-    if not isinstance(out, ControlOutput):  # a bare (m, 2) array
-        u = np.zeros((n, 2))
-        u[idx] = np.asarray(out, dtype=float)
-        return u
+    out = as_output(out, len(idx), "the controller")
+    full = len(idx) == n
 
-    def rows(a, fill=0.0, dtype=float):
-        if a is None:
-            return None
+    def rows(a, fill=0.0):
+        if a is None or full:
+            return a
         a = np.asarray(a)
-        full = np.full((n,) + a.shape[1:], fill, dtype=a.dtype if a.dtype != object else dtype)
-        full[idx] = a
-        return full
+        r = np.full((n,) + a.shape[1:], fill, dtype=a.dtype)
+        r[idx] = a
+        return r
 
     def ix(a):
-        return None if a is None else idx[np.asarray(a, dtype=np.intp)]
+        return a if a is None or full else idx[np.asarray(a, dtype=np.intp)]
 
-    edges = np.asarray(out.edges, dtype=np.intp).reshape(-1, 2)
+    e = out.edges
+    if e is None:
+        e = edges
+    elif not full:
+        e = idx[np.asarray(e, dtype=np.intp).reshape(-1, 2)]
+    h = out.hints
+    if h is not None and not full:
+        h = MetricHints(
+            pair_i=ix(h.pair_i), pair_j=ix(h.pair_j), pair_d=h.pair_d,
+            obstacle_i=ix(h.obstacle_i), obstacle_surf=h.obstacle_surf,
+            obstacle_horizon=h.obstacle_horizon, pair_horizon=h.pair_horizon,
+            speeds=rows(h.speeds), weight_count=h.weight_count, speed_min=h.speed_min,
+            speed_max=h.speed_max, min_pair_distance=h.min_pair_distance,
+            all_obstacle_i=ix(h.all_obstacle_i), all_obstacle_surf=h.all_obstacle_surf,
+            obstacle_room=h.obstacle_room, obstacle_clearance=h.obstacle_clearance,
+            all_obstacle_clearance=h.all_obstacle_clearance)
     return ControlOutput(
         u=rows(out.u), terms={k: rows(v) for k, v in out.terms.items()},
-        weight_on=rows(out.weight_on, False), d0=rows(out.d0), edges=idx[edges],
-        pair_i=ix(out.pair_i), pair_j=ix(out.pair_j), pair_d=out.pair_d, energy=out.energy,
-        escaping=rows(out.escaping, False) if len(out.escaping) else out.escaping,
-        obstacle_i=ix(out.obstacle_i), obstacle_surf=out.obstacle_surf,
-        obstacle_horizon=out.obstacle_horizon, pair_horizon=out.pair_horizon,
-        speeds=rows(out.speeds), weight_count=out.weight_count, speed_min=out.speed_min,
-        speed_max=out.speed_max, min_pair_distance=out.min_pair_distance,
-        all_obstacle_i=ix(out.all_obstacle_i), all_obstacle_surf=out.all_obstacle_surf,
-        obstacle_room=out.obstacle_room, obstacle_clearance=out.obstacle_clearance,
-        all_obstacle_clearance=out.all_obstacle_clearance,
-    )
+        weight_on=rows(out.weight_on, False), d0=rows(out.d0), edges=e, energy=out.energy,
+        escaping=rows(out.escaping, False), hints=h)
 
 
 def set_controller_obstacles(ctrl, obstacles: tuple[np.ndarray, np.ndarray]) -> None:

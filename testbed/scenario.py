@@ -154,6 +154,25 @@ class MetricsParams:
 
 
 @dataclass(frozen=True)
+class ControllerSpec:
+    """Optional `[controller]` table: the controller and safety filter a run flies.
+
+    name: a bundled controller (``testbed.control.CONTROLLERS``) or "package.module:factory";
+    filter: "none", a bundled filter (``testbed.control.FILTERS``) or "package.module:factory";
+    params, filter_params: keyword arguments of their factories."""
+
+    name: str = "paper"
+    filter: str = "none"
+    params: dict = field(default_factory=dict)
+    filter_params: dict = field(default_factory=dict)
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's own law, unfiltered, with its parameters from [protocol] only."""
+        return self.name == "paper" and self.filter == "none" and not self.params
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     duration: float  # [s]
@@ -169,6 +188,7 @@ class Scenario:
     jitter: float = 0.0  # [m]
     description: str = ""
     metrics: MetricsParams = field(default_factory=MetricsParams)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
     source: str = ""  # file it came from ("" when built in code)
     events: tuple = ()  # testbed.events dataclasses, in order of `at`
 
@@ -645,6 +665,40 @@ def _v0(value, path, problems):
 
 _GE0, _GT0 = _number(ge=0), _number(gt=0)
 
+
+def _params(value, path, problems):
+    """A factory's keyword arguments: a table of keys that are Python identifiers."""
+    if not isinstance(value, dict):
+        problems.append(Problem(path, f"expected a table, got {_kind(value)}"))
+        return _INVALID
+    for key in value:
+        if not str(key).isidentifier():
+            problems.append(Problem(f"{path}.{key}", "not a keyword argument name"))
+            return _INVALID
+    return dict(value)
+
+
+def _check_controller(spec: dict, problems: list[Problem]) -> None:
+    """The controller and filter names resolve, and their factories take the params."""
+    from .control import CONTROLLERS, FILTERS
+    from .control.base import ChoiceError, check_params, resolve
+
+    for key, params_key, bundled in (("name", "params", CONTROLLERS),
+                                     ("filter", "filter_params", FILTERS)):
+        name = spec.get(key, "paper" if key == "name" else "none")
+        params = spec.get(params_key, {})
+        if not isinstance(name, str) or params is _INVALID:
+            continue
+        try:
+            factory = resolve(name, bundled, f"controller.{key}")
+            if factory is not None:
+                check_params(factory, params, f"controller.{params_key}")
+            elif params:
+                raise ChoiceError(f"controller.{params_key}", f"filter {name!r} takes no "
+                                  "parameters")
+        except ChoiceError as exc:
+            problems.append(Problem(exc.field, exc.message))
+
 # keys of [uav] and of every [[uavs]] entry; names are UAVSpec fields
 _UAV_KEYS = {
     "radius": _Key(_GT0),
@@ -731,6 +785,12 @@ _TOP = _table(
         "metrics": _Key(_table({"settle_time": _Key(_GE0), "orbit_after": _Key(_GE0),
                                 "trap_window": _Key(_GT0), "trap_speed": _Key(_GE0),
                                 "trap_progress": _Key(_GE0)})),
+        "controller": _Key(_table({
+            "name": _Key(_string()),
+            "filter": _Key(_string()),
+            "params": _Key(_params),
+            "filter_params": _Key(_params),
+        })),
     }
 )
 
@@ -987,6 +1047,9 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
 
     event_list = _check_events(c.get("events"), duration, n, formation, problems)
     _check_moving(obstacles, problems)
+    controller = c.get("controller")
+    if isinstance(controller, dict):
+        _check_controller(controller, problems)
 
     if problems:
         return None
@@ -1006,6 +1069,7 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
         obstacles=tuple(Obstacle(**(o | ({"path": tuple(o["path"])} if "path" in o else {})))
                         for o in obstacles),
         metrics=MetricsParams(**c.get("metrics", {})),
+        controller=ControllerSpec(**c.get("controller", {})),
         source=source,
         events=event_list,
     )
@@ -1165,4 +1229,8 @@ def _scenario_to_dict(s: Scenario) -> dict:
                if getattr(s.metrics, fld.name) != fld.default}
     if metrics:
         d["metrics"] = metrics
+    if s.controller != ControllerSpec():
+        c = s.controller
+        d["controller"] = {"name": c.name, "filter": c.filter, "params": dict(c.params),
+                           "filter_params": dict(c.filter_params)}
     return d
