@@ -1,6 +1,8 @@
 """The stress library (scenarios/stress_*.toml): each scenario's verdict, and the d0
 clamp in walls of discs."""
 
+import functools
+from dataclasses import replace
 from pathlib import Path
 
 import math
@@ -35,7 +37,7 @@ def test_u_trap_of_discs_keeps_d0():
     # closed by a third disc: d1 is half the U's inside, between discs (27, -9) and (34, -1.8)
     inside = math.hypot(7.0, 7.2) - 3.0
     assert ctrl.d0_cap == pytest.approx(0.5 * inside)
-    good = simulate(sc, keep_trajectory=False, keep_series=False).summary
+    good = verdict("u_trap", "duration=40")
     assert good["contacts"]["uav_obstacle"] == 0
     assert good["min_clearance"] > 0.3
     # negative control: the old rule (only touching discs left out) clamps d0 to 0.25 m
@@ -44,5 +46,94 @@ def test_u_trap_of_discs_keeps_d0():
                         obstacle_centers=sc.obstacle_centers, obstacle_radii=sc.obstacle_radii,
                         topology=sc.topology, dt=sc.dt)
     assert old.d0_cap == pytest.approx(0.25)
-    bad = simulate(sc, controller=old, keep_trajectory=False, keep_series=False).summary
+    bad = simulate(replace(sc, duration=16.0), controller=old, keep_trajectory=False,
+                   keep_series=False).summary  # (measured: touches at t = 13.6 s)
     assert bad["contacts"]["uav_obstacle"] >= 1
+
+
+@functools.cache
+def verdict(name: str, *overrides: str) -> dict:
+    s = simulate(stress(name, *overrides), keep_trajectory=False, keep_series=False).summary
+    # never a contact next to a positive clearance or a gap between bodies
+    if s["contacts"]["uav_obstacle"]:
+        assert s["min_clearance"] <= 0.0, s
+    if s["contacts"]["uav_uav"]:
+        assert s["min_separation"] <= 1.0, s  # bodies of radius 0.5 m
+    return s
+
+
+def test_on_line_without_escape_is_trapped_with_it_reaches():
+    s = verdict("on_line", "duration=30")
+    assert s["trapped_count"] == 1 and s["goal_reached"] is False
+    assert 5.0 <= s["trapped"][0]["since"] <= 15.0  # measured: 9.0 s
+    assert any("trapped" in w for w in s["warnings"])
+    s = verdict("on_line", "protocol.escape=true")
+    assert s["trapped_count"] == 0 and s["goal_reached"] is True
+    assert s["contacts"]["uav_obstacle"] == 0
+
+
+def test_u_trap_is_a_trap():
+    s = verdict("u_trap", "duration=40")
+    assert s["trapped_count"] == 1 and 5.0 <= s["trapped"][0]["since"] <= 20.0  # 11.5 s
+    assert s["contacts"]["uav_obstacle"] == 0
+
+
+def test_gnron_reaches_the_goal_next_to_the_obstacle():
+    s = verdict("gnron", "duration=62")
+    assert s["goal_reached"] is True and s["trapped_count"] == 0 and s["stalls"] == []
+    assert s["contacts"]["uav_obstacle"] == 0 and s["min_clearance"] > 1.0
+
+
+def test_swap_deadlock_is_not_a_goal_reached():
+    s = verdict("swap_deadlock", "duration=30")
+    # the centre sits on the target from t = 0 while no UAV is near its slot
+    assert s["centre_goal_time"] == 0.0 and s["centre_goal_reached"] is True
+    assert s["goal_reached"] is False and s["arrived_count"] == 0
+    assert s["trapped_count"] == 6
+    s = verdict("swap_deadlock", "duration=30", "protocol.right_hand_rule=true")
+    assert s["goal_reached"] is True and s["trapped_count"] == 0
+    assert s["contacts"]["uav_uav"] == 0
+
+
+def test_dense_start_spreads_without_contact():
+    s = verdict("dense_start", "duration=75")
+    assert s["contacts"]["uav_uav"] == 0 and s["goal_reached"] is True
+    assert s["trapped_count"] == 0 and s["stalls"] == []
+
+
+def test_switching_jointly_connected_and_not():
+    s = verdict("switch_joint")
+    assert "warnings" not in s and s["topology"]["windows_not_jointly_connected"] == 0
+    assert s["topology"]["lambda2_min"] == 0.0  # each graph alone is disconnected
+    assert s["goal_reached"] is True and s["trapped_count"] == 0
+    s = verdict("switch_not_joint", "duration=20")
+    assert s["topology"]["windows_not_jointly_connected"] >= 1
+    assert sum("topology:" in w for w in s["warnings"]) == 2
+
+
+def test_validate_warns_on_a_topology_not_jointly_connected(capsys):
+    from testbed.cli import main
+    assert main(["validate", str(SCENARIOS / "stress_switch_not_joint.toml")]) == 0
+    err = capsys.readouterr().err
+    assert "not jointly connected" in err and "disconnected for 59 s" in err
+    assert main(["validate", str(SCENARIOS / "stress_switch_joint.toml")]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_leader_loss_leaves_the_followers_stalled():
+    s = verdict("leader_loss", "duration=54")
+    assert s["uavs_lost"] == 1 and [e["kind"] for e in s["events"]] == ["leader_lost"]
+    assert s["trapped_count"] == 4 and all(40.0 <= t["since"] <= 55.0 for t in s["trapped"])
+    assert s["goal_reached"] is False
+
+
+def test_follower_loss_mid_avoidance():
+    s = verdict("follower_loss", "duration=30")
+    assert s["uavs_lost"] == 1 and s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0,
+                                                      "missed_by_engine": 0}
+    assert s["trapped_count"] == 0
+
+
+def test_moving_obstacle_is_avoided():
+    s = verdict("moving_obstacle")
+    assert s["contacts"]["uav_obstacle"] == 0 and s["min_clearance"] > 0.0
