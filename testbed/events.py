@@ -410,6 +410,14 @@ class EventRun:
             v[out] = v[self.active].mean(axis=0)
         return SwarmState(x, v)
 
+    def trajectory(self, state: SwarmState) -> tuple[np.ndarray, np.ndarray]:
+        """``state``'s rows for the kept trajectory: nan for UAVs lost (no body any more)."""
+        if not self.lost.any():
+            return state.positions, state.velocities
+        x, v = state.positions.copy(), state.velocities.copy()
+        x[self.lost] = v[self.lost] = np.nan
+        return x, v
+
     def summary(self) -> dict:
         return {"events": list(self.applied), "uavs_lost": int(self.lost.sum()),
                 "uavs_frozen": int(self.frozen.sum())}

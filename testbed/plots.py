@@ -403,7 +403,22 @@ def _velocities(run: _Run, path: Path) -> Path:
     axes[-1].set_xlabel("time t [s]")
     axes[-1].set_xlim(t[0], t[-1])
     _outside_legend(axes[0])
+    _mark_events(run, fig.axes)
     return _save(fig, path)
+
+
+def _mark_events(run: _Run, axes) -> None:
+    """A vertical line at each event applied (testbed.events), named on the first axes."""
+    evs = run.summary.get("events") or [
+        {"applied_at": e.at, "kind": e.kind} for e in getattr(run.scenario, "events", ())]
+    for j, e in enumerate(evs):
+        t = float(e.get("applied_at", e.get("at", 0.0)))
+        for ax in axes:
+            ax.axvline(t, color="tab:purple", ls="-.", lw=0.9, alpha=0.8)
+        top = axes[0]
+        top.annotate(e["kind"], (t, 1.0), xycoords=("data", "axes fraction"),
+                     xytext=(2, -2 - 9 * (j % 3)), textcoords="offset points", fontsize=7,
+                     color="tab:purple", va="top")
 
 
 # ============================================================================= errors
@@ -438,6 +453,7 @@ def _errors(run: _Run, path: Path) -> Path:
     axes[0].set_title(f"{run.name}: formation and velocity errors (log scale{note})")
     axes[-1].set_xlabel("time t [s]")
     axes[-1].set_xlim(t[0], t[-1])
+    _mark_events(run, fig.axes)
     return _save(fig, path)
 
 
@@ -508,6 +524,7 @@ def _separation(run: _Run, path: Path) -> Path:
         a.grid(True, alpha=0.3)
         if a.get_legend_handles_labels()[0]:
             a.legend(loc="best", fontsize="small")
+    _mark_events(run, fig.axes)
     return _save(fig, path)
 
 
@@ -558,6 +575,7 @@ def _energy(run: _Run, path: Path) -> Path:
     ax.set_title(f"{run.name}: energy V and the steps where its decrease is not guaranteed")
     ax.legend(handles=ax.get_legend_handles_labels()[0] + extra, loc="upper right",
               fontsize="small")
+    _mark_events(run, fig.axes)
     return _save(fig, path)
 
 

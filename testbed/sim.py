@@ -329,7 +329,8 @@ def simulate(
             verdict.observe(k, t, state.positions, state.velocities,
                             None if run_events is None else run_events.active)
             if pos is not None:
-                pos[k], vel[k] = state.positions, state.velocities
+                pos[k], vel[k] = (state.positions, state.velocities) if run_events is None \
+                    else run_events.trajectory(state)  # (nan rows: UAVs lost)
             if recorder is not None:
                 recorder.log_step(built(
                     StepFrame, k=k, t=t, positions=state.positions,
