@@ -299,7 +299,8 @@ class EventRun:
         self._rebuild = True
 
     def graph_changed(self) -> None:
-        self._rebuild = True  # the sub-scenario's schedule carries the change already
+        """Nothing to do: the controller's schedule (:func:`graph_timeline`) has the change
+        from the start."""
 
     # -- the controller of the UAVs left
     def _build(self) -> None:
