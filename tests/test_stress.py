@@ -121,9 +121,10 @@ def test_validate_warns_on_a_topology_not_jointly_connected(capsys):
 
 
 def test_leader_loss_leaves_the_followers_stalled():
-    s = verdict("leader_loss", "duration=54")
+    # (the file loses the leader at 40 s, the followers stall from 42.25 s: here at 5 s)
+    s = verdict("leader_loss", "duration=25", "events.0.at=5.0")
     assert s["uavs_lost"] == 1 and [e["kind"] for e in s["events"]] == ["leader_lost"]
-    assert s["trapped_count"] == 4 and all(40.0 <= t["since"] <= 55.0 for t in s["trapped"])
+    assert s["trapped_count"] == 4 and all(5.0 <= t["since"] <= 15.0 for t in s["trapped"])
     assert s["goal_reached"] is False
 
 
@@ -137,3 +138,16 @@ def test_follower_loss_mid_avoidance():
 def test_moving_obstacle_is_avoided():
     s = verdict("moving_obstacle")
     assert s["contacts"]["uav_obstacle"] == 0 and s["min_clearance"] > 0.0
+
+
+def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
+    from testbed.cli import main
+    code = main(["run", str(SCENARIOS / "stress_on_line.toml"), "--set", "duration=25",
+                 "--out", str(tmp_path / "o"), "--no-record", "--quiet"])
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "warning: 1 UAV(s) trapped at the end: UAV1 (since 9 s)" in err
+    # negative control: a run that reaches its goal has no such line
+    code = main(["run", str(SCENARIOS / "stress_gnron.toml"), "--set", "duration=62",
+                 "--out", str(tmp_path / "g"), "--no-record", "--quiet"])
+    assert code == 0 and "trapped" not in capsys.readouterr().err
