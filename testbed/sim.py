@@ -367,6 +367,7 @@ def simulate(
     finally:
         errstate.__exit__(None, None, None)
         if recorder is not None:
+            _verdict.log_verdict(verdict, recorder, max(reached, 0), max(reached, 0) * dt)
             recorder.close()
 
     wall = time.perf_counter() - wall0

@@ -122,6 +122,20 @@ def log_topology(scenario, recorder) -> None:
         recorder.log_scalar("lambda2", int(round(t / dt)), t, l2)
 
 
+def log_verdict(verdict: "Verdict", recorder, k: int, t: float) -> None:
+    """The verdict at the last sample as lines of the recording: ``log/events`` (a
+    recorder with ``log_event``) and, for UAVs trapped, ``log/warnings``."""
+    s = verdict.summary()
+    if s["goal_reached"] is None:
+        return
+    if hasattr(recorder, "log_event"):
+        recorder.log_event(k, t, f"verdict: goal reached {s['goal_reached']}, "
+                                 f"{s['arrived_count']} arrived, {s['trapped_count']} trapped")
+    w = trapped_warning(s)
+    if w is not None:
+        recorder.log_warning(w, k, t)
+
+
 # ----------------------------------------------------------------------------- observer
 class Verdict:
     """Arrival and stall detection, fed every sample (see the module's text)."""

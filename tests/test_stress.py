@@ -147,6 +147,14 @@ def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
     assert code == 0
     err = capsys.readouterr().err
     assert "warning: 1 UAV(s) trapped at the end: UAV1 (since 9 s)" in err
+    code = main(["run", str(SCENARIOS / "stress_on_line.toml"), "--set", "duration=25",
+                 "--out", str(tmp_path / "r"), "--quiet"])
+    from test_record import texts
+    assert any("trapped at the end" in w for w in texts(tmp_path / "r" / "run.rrd",
+                                                         "log/warnings"))
+    assert texts(tmp_path / "r" / "run.rrd", "log/events") == [
+        "verdict: goal reached False, 0 arrived, 1 trapped"]
+    capsys.readouterr()
     # negative control: a run that reaches its goal has no such line
     code = main(["run", str(SCENARIOS / "stress_gnron.toml"), "--set", "duration=62",
                  "--out", str(tmp_path / "g"), "--no-record", "--quiet"])
