@@ -492,14 +492,11 @@ def scatter_output(out, idx: np.ndarray, n: int, edges=None):
 
 def set_controller_obstacles(ctrl, obstacles: tuple[np.ndarray, np.ndarray]) -> None:
     """HOOK (until the controller contract carries obstacle positions): tell a controller
-    where the obstacles are now. For :class:`testbed.control.paper.PaperProtocol` its
-    obstacle index and candidate list are made again from the current centres (its d0
-    clamp keeps the value of the start); other controllers get ``set_obstacles(centres,
-    radii)`` if they have it."""
+    where the obstacles are now. For :class:`testbed.control.paper.PaperProtocol` (and
+    its compiled form) its obstacle index and candidate list are made again from the
+    current centres (its d0 clamp keeps the value of the start); other controllers keep
+    the obstacles of the scenario they were built from (the start positions)."""
     centres, radii = obstacles
-    if hasattr(ctrl, "set_obstacles"):
-        ctrl.set_obstacles(centres, radii)
-        return
     from .control.paper import COMPLETE_MAX_PAIRS, PaperProtocol
     from .spatial import ObstacleIndex, ObstaclePairList
 
