@@ -252,3 +252,19 @@ def test_cli_exit_2_names_the_event_field(tmp_path, capsys):
     assert main(["validate", str(p)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"{p}: events.0.at: must be < duration (5), got 9"]
+
+
+def test_the_events_path_with_nothing_happening_flies_the_same_bits():
+    """A run with an event that changes nothing (sensor noise of std 0) takes the plain
+    stepper with object I/O; it flies Case 2 bit for bit as the fused step does."""
+    import dataclasses
+
+    from testbed import load_scenario
+    from testbed.events import SensorNoise
+
+    sc = load_scenario("scenarios/case2.toml", ["duration=20"])
+    a = simulate(sc)
+    b = simulate(dataclasses.replace(sc, events=(SensorNoise(0.0, 0.0),)))
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert a.summary["contacts"] == b.summary["contacts"]
+    assert b.summary["events"][0]["kind"] == "sensor_noise"
