@@ -28,7 +28,6 @@ approach survive), so a 30,000-step run plots in a couple of seconds.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -41,7 +40,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
-__all__ = ["FIGURES", "write_figures"]
+__all__ = ["FIGURES", "compare_figures", "write_figures"]
 
 FIGURES = ("trajectories.png", "velocities.png", "errors.png", "separation.png", "energy.png")
 
@@ -65,7 +64,8 @@ _EVENT_FLAGS = (
 class _Run:
     """What the figures need from a run directory."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, max_read_bytes: int | None = None):
+        from .outputs import MAX_READ_BYTES, RunDirError, read_json, read_series
         from .scenario import parse_scenario  # local: keeps `import testbed.plots` light
 
         self.dir: Path | None = run_dir
@@ -79,25 +79,43 @@ class _Run:
         sc_path = run_dir / "scenario.json"
         if not sc_path.is_file():
             raise FileNotFoundError(f"{sc_path}: scenario.json not found")
-        with np.load(npz_path) as z:
-            missing = [k for k in ("positions", "velocities") if k not in z.files]
-            if missing:
-                raise ValueError(
-                    f"{npz_path}: series.npz has no {' / '.join(missing)} array (the "
-                    "trajectory was not kept: keep_trajectory=False or a run too large); "
-                    f"it has: {', '.join(sorted(z.files)) or 'nothing'}")
-            self.positions = np.asarray(z["positions"], dtype=float)
-            self.velocities = np.asarray(z["velocities"], dtype=float)
-            self.series = {k[len("series_"):]: np.asarray(z[k], dtype=float)
-                           for k in z.files if k.startswith("series_")}
+        # every size from a header is checked before anything is read (testbed.outputs)
+        z = read_series(npz_path, MAX_READ_BYTES if max_read_bytes is None else max_read_bytes)
+        missing = [k for k in ("positions", "velocities") if k not in z]
+        if missing:
+            raise ValueError(
+                f"{npz_path}: series.npz has no {' / '.join(missing)} array (the "
+                "trajectory was not kept: keep_trajectory=False or a run too large); "
+                f"it has: {', '.join(sorted(z)) or 'nothing'}")
+        self.positions = np.asarray(z["positions"], dtype=float)
+        self.velocities = np.asarray(z["velocities"], dtype=float)
+        self.series = {k[len("series_"):]: np.asarray(z[k], dtype=float)
+                       for k in z if k.startswith("series_")}
         if self.positions.ndim != 3 or self.positions.shape[-1] != 2:
             raise ValueError(f"{npz_path}: positions has shape {self.positions.shape}, "
                              "expected (K+1, N, 2)")
-        self.scenario = parse_scenario(json.loads(sc_path.read_text()), source=str(sc_path))
+        if self.velocities.shape != self.positions.shape:
+            raise ValueError(f"{npz_path}: velocities has shape {self.velocities.shape}, "
+                             f"positions {self.positions.shape}: not one run")
+        if self.positions.shape[0] == 0 or self.positions.shape[1] == 0:
+            raise RunDirError(f"{npz_path}: positions has shape {self.positions.shape}: no "
+                              "sample to plot")
+        data = read_json(sc_path)
+        if not isinstance(data, dict):
+            raise RunDirError(f"{sc_path}: not a table of the scenario")
+        self.scenario = parse_scenario(data, source=str(sc_path))
+        if self.scenario.n_uavs != self.positions.shape[1]:
+            raise RunDirError(f"{npz_path}: {self.positions.shape[1]} UAVs, the scenario has "
+                              f"{self.scenario.n_uavs}: not one run")
         contacts_path = run_dir / "contacts.json"
-        self.contacts = json.loads(contacts_path.read_text()) if contacts_path.is_file() else []
+        self.contacts = read_json(contacts_path) if contacts_path.is_file() else []
         summary_path = run_dir / "summary.json"
-        self.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        self.summary = read_json(summary_path) if summary_path.is_file() else {}
+        if not isinstance(self.contacts, list) or not all(
+                isinstance(c, dict) for c in self.contacts):
+            raise RunDirError(f"{contacts_path}: not a list of contact records")
+        if not isinstance(self.summary, dict):
+            raise RunDirError(f"{summary_path}: not a table")
         self._finish()
 
     @classmethod
@@ -580,22 +598,134 @@ def _energy(run: _Run, path: Path) -> Path:
 
 
 # ================================================================================ API
-def write_figures(run_dir, out_dir: str | os.PathLike | None = None) -> list[Path]:
+def write_figures(run_dir, out_dir: str | os.PathLike | None = None, *,
+                  max_read_bytes: int | None = None) -> list[Path]:
     """Draw the run in run_dir (a directory as written by ``testbed run --out`` /
     ``write_outputs``) into PNGs in out_dir (default ``run_dir/figures``); returns their
     paths in :data:`FIGURES` order.
 
     run_dir may also be an in-memory ``testbed.RunResult``; out_dir is then required.
     Raises FileNotFoundError (naming the file) when series.npz or scenario.json is
-    missing, ValueError when the positions/velocities were not kept.
+    missing, ValueError when the positions/velocities were not kept,
+    ``testbed.outputs.RunDirError`` for a damaged or crafted directory.
     """
     if hasattr(run_dir, "positions") and hasattr(run_dir, "scenario"):
         if out_dir is None:
             raise ValueError("write_figures(result, out_dir): out_dir is required for a RunResult")
         run = _Run.from_result(run_dir)
     else:
-        run = _Run(Path(run_dir))
+        run = _Run(Path(run_dir), max_read_bytes)
     out = Path(out_dir) if out_dir is not None else run.dir / "figures"
     out.mkdir(parents=True, exist_ok=True)
     drawers = (_trajectories, _velocities, _errors, _separation, _energy)
     return [draw(run, out / name) for draw, name in zip(drawers, FIGURES)]
+
+
+# ============================================================================ compare
+# the box plots of ``testbed compare``: (record key, axis label)
+COMPARE_METRICS = (
+    ("min_separation", "min separation [m]"),
+    ("min_clearance", "min clearance [m]"),
+    ("arrival_time", "arrival time [s]"),
+    ("formation_error_final", "final formation error [m]"),
+    ("control_effort", "control effort, mean |a| [m/s^2]"),
+    ("contact_episodes", "contact episodes per run"),
+)
+
+
+def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
+                    out_dir: str | os.PathLike) -> list[Path]:
+    """The figures of ``testbed compare`` into out_dir: ``box_<metric>.png`` (one panel per
+    scenario, one box per controller, every seed's value as a dot), ``success.png``
+    (success rate with its Wilson 95 % interval per scenario and controller) and
+    ``trajectories_<scenario>.png`` (each controller's first-seed paths overlaid).
+
+    records: scenario -> controller -> list of per-run records (``compare.record``);
+    per: ``compare.statistics``' first result; first: scenario -> controller ->
+    positions (K+1, N, 2) of the first seed; scenarios: name -> Scenario."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(records)
+    ctrls = list(next(iter(records.values()))) if names else []
+    cols = matplotlib.colormaps["tab10"]
+    colour = {c: cols(i % 10) for i, c in enumerate(ctrls)}
+    paths = []
+    for key, label in COMPARE_METRICS:
+        fig, _ = _new_figure((3.2 * max(len(names), 1) + 0.8, 3.6))
+        axes = fig.subplots(1, max(len(names), 1), squeeze=False)[0]
+        for ax, scen in zip(axes, names):
+            data = [[float(r[key]) for r in records[scen][c]
+                     if r[key] is not None and math.isfinite(float(r[key]))] for c in ctrls]
+            pos = np.arange(1, len(ctrls) + 1)
+            shown = [d if d else [math.nan] for d in data]
+            ax.boxplot(shown, positions=pos, widths=0.6, showfliers=False)
+            for x, d, c in zip(pos, data, ctrls):
+                if d:
+                    jit = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else np.zeros(1)
+                    ax.plot(x + jit, d, "o", ms=3, color=colour[c], alpha=0.7)
+                else:
+                    ax.annotate("none", (x, 0.5), xycoords=("data", "axes fraction"),
+                                ha="center", fontsize=8, color="0.4")
+            ax.set_xticks(pos, ctrls, rotation=30, fontsize=8)
+            if not any(data):  # no run has a value here (e.g. none arrived)
+                ax.set_yticks([])
+            ax.set_title(scen, fontsize=10)
+            ax.grid(True, axis="y", alpha=0.3)
+        axes[0].set_ylabel(label)
+        paths.append(_save(fig, out / f"box_{key}.png"))
+
+    fig, _ = _new_figure((max(4.0, 1.2 * len(names) * max(len(ctrls), 1) * 0.5 + 2.0), 3.8))
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(ctrls), 1)
+    for j, c in enumerate(ctrls):
+        x = np.arange(len(names)) + (j - (len(ctrls) - 1) / 2) * width
+        rate = [per[s][c]["success"]["rate"] or 0.0 for s in names]
+        lo = [per[s][c]["success"]["wilson95"][0] for s in names]
+        hi = [per[s][c]["success"]["wilson95"][1] for s in names]
+        err = np.array([[r - a for r, a in zip(rate, lo)], [b - r for r, b in zip(rate, hi)]])
+        ax.bar(x, rate, width, color=colour[c], label=c, yerr=err, capsize=3)
+    ax.set_xticks(np.arange(len(names)), names)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (0 contacts, goal reached)")
+    ax.set_title("success with Wilson 95 % intervals")
+    _outside_legend(ax)
+    paths.append(_save(fig, out / "success.png"))
+
+    for scen in names:
+        sc = scenarios[scen]
+        runs = first.get(scen, {})
+        if not runs:
+            continue
+        pts = [p.reshape(-1, 2) for p in runs.values()]
+        lo = np.nanmin(np.concatenate(pts), axis=0)
+        hi = np.nanmax(np.concatenate(pts), axis=0)
+        if len(sc.obstacle_radii):
+            c0, r0 = sc.obstacle_centers, sc.obstacle_radii[:, None]
+            lo, hi = np.minimum(lo, (c0 - r0).min(0)), np.maximum(hi, (c0 + r0).max(0))
+        ext = np.maximum(hi - lo, 1e-6)
+        fig, _ = _new_figure((8.5, float(np.clip(6.0 * ext[1] / ext[0] + 1.0, 4.0, 9.0))))
+        ax = fig.add_subplot()
+        for c, r in zip(sc.obstacle_centers, sc.obstacle_radii):
+            ax.add_patch(Circle(c, r, facecolor="0.6", edgecolor="0.2", alpha=0.8, zorder=1))
+        if sc.target is not None:
+            tp = np.asarray(sc.target.position, float)
+            ax.plot(*tp, marker="*", ms=16, color="gold", mec="darkgoldenrod", ls="", zorder=9)
+        handles = []
+        styles = ("-", "--", "-.", ":")  # paths that coincide stay visible
+        for j, (c, pos) in enumerate(runs.items()):
+            stride, ls = _stride(len(pos)), styles[j % len(styles)]
+            for i in range(pos.shape[1]):
+                ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.2, ls=ls,
+                        alpha=0.8, zorder=3)
+            ax.plot(pos[-1, :, 0], pos[-1, :, 1], "o", color=colour[c], ms=4, zorder=5)
+            handles.append(Line2D([], [], color=colour[c], ls=ls, label=c))
+        ax.plot(pos[0, :, 0], pos[0, :, 1], "o", mfc="none", mec="k", ms=6, zorder=6)
+        handles.append(Line2D([], [], marker="o", mfc="none", mec="k", ls="", label="start"))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{scen}: first seed of each controller (dots: the end)")
+        ax.grid(True, alpha=0.3)
+        _outside_legend(ax, handles)
+        paths.append(_save(fig, out / f"trajectories_{scen}.png"))
+    return paths
