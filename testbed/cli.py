@@ -28,7 +28,7 @@ examples:
   testbed list                                   the bundled scenarios
   testbed run case2                              fly the paper's Case 2 -> runs/case2/
   testbed run case2 --plots --set duration=60    a minute of it, with figures
-  testbed run case2 --expect contacts.uav_uav==0 --expect goal_time<=250
+  testbed run case2 --expect contacts.uav_uav==0 --expect all_arrived_time<=250
   testbed run case2 --serve                      watch it in a browser (127.0.0.1:9090)
   testbed validate my.toml                       check a file without running it
   testbed repeat case2 --seeds 0-19 --set jitter=1e-6
@@ -203,8 +203,11 @@ def result_table(summary: dict) -> list[tuple[str, str, str]]:
         ("formation error final", summary["formation_error_final"], "m"),
         ("time to formation", summary["time_to_formation"], "s"),
         ("goal distance final", summary["goal_distance_final"], "m"),
-        ("goal time", summary["goal_time"], "s"),
-        ("goal reached", summary["goal_reached"], ""),
+        ("centre goal time", summary.get("centre_goal_time"), "s"),
+        ("UAVs arrived", summary.get("arrived_count"), ""),
+        ("  all arrived at", summary.get("all_arrived_time"), "s"),
+        ("goal reached (every UAV)", summary.get("goal_reached"), ""),
+        ("UAVs trapped", summary.get("trapped_count"), ""),
         ("wall time", summary.get("wall_time"), "s"),
         ("  of which set-up", summary.get("setup_time"), "s"),
         ("realtime factor (steps)", summary.get("realtime_factor"), "x"),
@@ -291,11 +294,17 @@ def cmd_validate(args) -> int:
         if warnings is None:
             status = EXIT_INVALID
             continue
-        for w in warnings + scenario_warnings(sc):  # the warnings `run` prints
+        from .verdict import topology_report
+
+        # the warnings `run` prints, and a graph that may not carry consensus
+        for w in warnings + scenario_warnings(sc) + list(topology_report(sc)[1]):
             print(f"{path}: warning: {w}", file=sys.stderr)
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
                   f"{sc.n_steps} steps x {sc.resolved_substeps} substeps)")
+        from .verdict import topology_report
+        for w in topology_report(sc)[1]:  # valid, but the graph may not carry consensus
+            print(f"{path}: warning: {w}", file=sys.stderr)
     return status
 
 

@@ -374,6 +374,7 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
+        self._v0_varies = bool(scenario.protocol.v0.rotating)
         # whether the controller reports V (energy) and the obstacle weights (weight_on):
         # the summary keys built on them are left out when it does not (None: not yet seen)
         self.reports_energy: bool | None = None
@@ -540,7 +541,8 @@ class MetricsTracker:
                 and prev > ENERGY_FLOOR * abs(self.energy_initial):
             # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
             # switch, no d0 change inside an influence region, no contact impulse
-            broken = self._prev_clamped or switched or d0c or contact
+            # (and v0 constant: a rotating v0 breaks the proof's assumption)
+            broken = self._prev_clamped or switched or d0c or contact or self._v0_varies
             rise = (energy - prev) / max(abs(prev), 1e-300)
             if rise > ENERGY_RISE_TOL:
                 if broken:
@@ -585,6 +587,9 @@ class MetricsTracker:
                 ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
         st = np.array([math.nan if v is None else float(v)
                        for v in map(self.__dict__.__getitem__, RUNNING)])
+        if self._v0_varies:  # a rotating v0 breaks V's assumptions on every step (observe)
+            rows = rows.copy()
+            rows[:, SERIES.index("contact")] = 1.0  # (a copy for the kernel only)
         self._observe_rows(rows, st, self._observe_cfg)
         back = dict(zip(RUNNING, st.tolist()))
         for name in ("_form_ok_from", "goal_time", "t_leave"):
@@ -653,8 +658,8 @@ class MetricsTracker:
             "velocity_error_final": num(last.get("velocity_error")),
             "time_to_formation": num(self._form_ok_from),
             "goal_distance_final": num(last.get("goal_distance")) if has_target else None,
-            "goal_time": num(self.goal_time) if has_target else None,
-            "goal_reached": (
+            "centre_goal_time": num(self.goal_time) if has_target else None,
+            "centre_goal_reached": (
                 bool(last.get("goal_distance", math.inf) <= self.sc.target.tolerance)
                 if has_target and last else None
             ),

@@ -27,6 +27,8 @@ from .fast import make_stepper
 from .fast.stepper import chunk_step_before, take_chunk
 from .limits import DynamicLimits, admissible
 from .metrics import RECORDED_SCALARS, MetricsTracker
+from . import events as _events
+from . import verdict as _verdict
 from .control import make_controller, make_filter
 from .control.base import ControlOutput, as_output
 from .control.paper import TERMS
@@ -210,12 +212,20 @@ def simulate(
     S = scenario.resolved_substeps
     world = make_world(scenario, rng, respond=respond, compiled=compiled)
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
+    run_events = None  # events and moving obstacles (testbed.events): the plain stepper
+    if _events.needs_plain_stepper(scenario):
+        if controller is not None:
+            raise ValueError("a scenario with events or moving obstacles flies the "
+                             "scenario's own controller (controller=None)")
+        run_events = ctrl = _events.EventRun(
+            scenario, world, lambda sc: make_controller(sc, compiled=compiled), recorder)
     filt = safety_filter if safety_filter is not None else make_filter(scenario)
     # the paper's own law, built here from the scenario and unfiltered, may take the fused
     # compiled step; every other controller takes the plain step (and has its terms recorded)
     paper_own = controller is None and filt is None and scenario.controller.is_paper
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
+    verdict = _verdict.Verdict(scenario)  # arrival and stalls, every sample
     limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
@@ -231,6 +241,7 @@ def simulate(
         recorder.begin(scenario)
         for w in warnings:
             recorder.log_warning(w, 0, 0.0)
+        _verdict.log_topology(scenario, recorder)
     # the one choice of how this run is stepped (testbed.fast): the fused compiled step
     # for the paper's own law, else the plain step below
     fused = make_stepper(scenario, ctrl, world, lim, recorder, paper_own=paper_own,
@@ -270,6 +281,8 @@ def simulate(
                         prev_d0, observed = take_chunk(ch, tracker, recorder, world.n, pos,
                                                         vel, prev_edges, prev_d0)
                         tracker.take_rows(ch.rows[: ch.done], observed)
+                        verdict.observe_many(ch.k, ch.rows[: ch.done, 0], ch.xvs[: ch.done, 0],
+                                             ch.xvs[: ch.done, 1])
                         reached = ch.k + ch.done - 1  # these samples are in every output
                         world.steps_done(ch.world[: ch.done], S)
                         prev_edges = ch.edges
@@ -299,7 +312,8 @@ def simulate(
                                if prev_d0 is not None and out.weight_on is not None
                                and (hints is None or hints.weight_count != 0)
                                else 0),
-                "contact": int(bool(began) or world.open_contacts > 0),
+                "contact": int(bool(began) or world.open_contacts > 0
+                               or (run_events is not None and run_events.disturbed)),
             }
             if k < K and finite:
                 if step is not None:
@@ -313,11 +327,17 @@ def simulate(
                     flags["speed_clamped"] = int(count(adm.speed_clamped))
             else:
                 adm = None
+            if run_events is not None and adm is not None:
+                adm = run_events.hold(adm)
             prev_edges, prev_d0 = edges, d0
-            scalars = tracker.observe(k, t, state, out, flags,
-                                      None if step is None else spread)
+            scalars = tracker.observe(
+                k, t, state if run_events is None else run_events.metrics_state(state), out,
+                flags, None if step is None else spread)
+            verdict.observe(k, t, state.positions, state.velocities,
+                            None if run_events is None else run_events.active)
             if pos is not None:
-                pos[k], vel[k] = state.positions, state.velocities
+                pos[k], vel[k] = (state.positions, state.velocities) if run_events is None \
+                    else run_events.trajectory(state)  # (nan rows: UAVs lost)
             if recorder is not None:
                 recorder.log_step(built(
                     StepFrame, k=k, t=t, positions=state.positions,
@@ -351,6 +371,7 @@ def simulate(
     finally:
         errstate.__exit__(None, None, None)
         if recorder is not None:
+            _verdict.log_verdict(verdict, recorder, max(reached, 0), max(reached, 0) * dt)
             recorder.close()
 
     wall = time.perf_counter() - wall0
@@ -382,6 +403,7 @@ def simulate(
     if signum is not None:
         summary["failure"] = f"interrupted by signal {signum} after step {steps}"
         summary["interrupted"] = signum
+    warnings += _verdict.finish(summary, verdict, world, ledger, scenario, run_events)
     if warnings:
         summary["warnings"] = list(warnings)
     m = reached + 1
