@@ -90,6 +90,21 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "controller.filter": ("", "\"none\", BUNDLED_FILTERS or \"package.module:factory\"; it runs after the controller, before the heading and speed limits"),
     "controller.params": ("", "keyword arguments of the controller's factory"),
     "controller.filter_params": ("", "keyword arguments of the filter's factory"),
+    "topology.window": ("s", "length of the windows whose union of graphs must be connected (default: the longest time one graph is in force)"),
+    "topology.disconnected_fraction": ("", "share of the run the graph may be disconnected before a warning"),
+    "obstacles[].velocity": ("m/s", "a moving (kinematic) obstacle's velocity; with path, its speed is the norm"),
+    "obstacles[].path": ("m", "waypoints [[x, y], ...] the moving obstacle follows from its centre, stopping at the last"),
+    "events": ("", "faults and disturbances applied between control steps, in order of at"),
+    "events[].at": ("s", "when the event applies (0 <= at < duration)"),
+    "events[].kind": ("", "uav_lost, uav_frozen, link_down, link_up, leader_lost, sensor_noise or gust"),
+    "events[].uav": ("", "the UAV's index (uav_lost, uav_frozen)"),
+    "events[].edge": ("", "the link [i, j] (link_down, link_up)"),
+    "events[].std": ("m", "standard deviation of the noise on the positions the controller sees (sensor_noise)"),
+    "events[].force": ("N", "the force [fx, fy] on every UAV still flying (gust)"),
+    "events[].duration": ("s", "how long the gust blows"),
+    "metrics.trap_window": ("s", "window of the stall classifier (trapped)"),
+    "metrics.trap_speed": ("m/s", "a UAV that stays within trap_speed x trap_window of where it was over the window stalls"),
+    "metrics.trap_progress": ("m", "... and comes less than this much closer to its slot"),
 }
 
 # the dataclass a table's keys fill (for their defaults)
