@@ -345,6 +345,23 @@ class GuardedRecorder:
         if self.inner is not None:
             self.inner.log_warning(text, k, t)
 
+    # the recording of events and of the verdict (testbed.events, testbed.verdict)
+    def log_event(self, k, t, text) -> None:
+        if self.inner is not None:
+            self.inner.log_event(k, t, text)
+
+    def set_active(self, active, k, t) -> None:
+        if self.inner is not None:
+            self.inner.set_active(active, k, t)
+
+    def log_obstacles(self, k, t, centres, radii) -> None:
+        if self.inner is not None:
+            self.inner.log_obstacles(k, t, centres, radii)
+
+    def log_scalar(self, name, k, t, value) -> None:
+        if self.inner is not None:
+            self.inner.log_scalar(name, k, t, value)
+
     def flush(self) -> None:
         if self.inner is not None:
             self.inner.flush()

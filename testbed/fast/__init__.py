@@ -29,6 +29,10 @@ def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
     """
     if not paper_own or timed or not kernels.use(compiled):
         return None
+    from ..events import needs_plain_stepper
+
+    if needs_plain_stepper(scenario):  # events, moving obstacles: bodies change mid-run
+        return None
     from .stepper import FusedStep
 
     return FusedStep.make(scenario, ctrl, world, lim, recorder, chunk_steps)
