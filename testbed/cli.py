@@ -1068,16 +1068,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("cma", "random"), default="cma",
                    help="CMA-ES (default) or uniform random search of the box")
     p.add_argument("--controller", metavar="NAME", help="the controller to fly")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key by dotted path (repeatable)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/falsify-NAME)")
     p.add_argument("--force", action="store_true", help="overwrite a search in --out")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
     _add_executor(p)
     _add_limits(p)
     p.set_defaults(func=cmd_falsify)
 
     p = sub.add_parser("report", help="the HTML report of a sweep or falsify directory")
-    p.add_argument("dir")
+    p.add_argument("dir", help="a sweep's or falsify's --out directory (with study.json)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("compare", help="controllers side by side over scenarios and seeds",
