@@ -54,7 +54,7 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "topology.switch[].edges": ("", "the edge set in force from `at` on"),
     "target": ("", "the formation centre's goal; absent: no attraction and no goal metrics"),
     "target.position": ("m", "the goal xi_G of the formation centre"),
-    "target.tolerance": ("m", "\"reached\" means a goal distance at most this (goal_time, goal_reached)"),
+    "target.tolerance": ("m", "\"reached\" means a goal distance at most this (centre_goal_time, goal_reached, arrived_count)"),
     "obstacles": ("", "[[obstacles]] tables: static discs"),
     "obstacles[].center": ("m", "the disc's centre"),
     "obstacles[].radius": ("m", "the disc's radius"),

@@ -32,7 +32,7 @@ __all__ = ["write_report", "ReportError", "figures"]
 REPORT_HTML = "report.html"
 _PLOT_CONFIG = {"displaylogo": False, "responsive": True}
 # the keys the plots' menus list first
-_FIRST = ("min_separation", "min_clearance", "goal_time", "goal_distance_final",
+_FIRST = ("min_separation", "min_clearance", "all_arrived_time", "goal_distance_final",
           "formation_error_final", "contacts.uav_uav", "contacts.uav_obstacle")
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
 
@@ -149,7 +149,7 @@ def _rate(rs):
 
 
 def _stats_table(stats: list, grid_keys: list) -> str:
-    show = ("min_separation", "min_clearance", "goal_time", "contacts.uav_uav",
+    show = ("min_separation", "min_clearance", "all_arrived_time", "contacts.uav_uav",
             "contacts.uav_obstacle")
     shown = [k for k in show if any(k in e["keys"] for e in stats)]
     head = "".join(f"<th>{html.escape(h)}</th>" for h in

@@ -443,7 +443,7 @@ class _Bar:
 
 
 def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
-                                              "goal_time", "formation_error_final")) -> str:
+                                              "all_arrived_time", "formation_error_final")) -> str:
     """The statistics as a text table (rich): one line per grid point and controller."""
     import io
 

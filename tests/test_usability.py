@@ -79,14 +79,14 @@ def test_every_flag_has_help_and_the_top_level_help_has_examples_and_exit_codes(
 def test_a_misspelt_expect_key_is_refused_before_the_run(tmp_path, capsys):
     out = tmp_path / "o"
     code, _, err = run_cli(capsys, "run", "case2", "--out", out, "--quiet", "--no-record",
-                           "--expect", "goal_tme<=250")
-    assert code == 2 and "did you mean goal_time?" in err and "Traceback" not in err
+                           "--expect", "centre_goal_tme<=250")
+    assert code == 2 and "did you mean centre_goal_time?" in err and "Traceback" not in err
     assert not (out / "summary.json").exists()  # nothing ran
     # the same key spelt right: the run happens and the check is made
     code, stdout, _ = run_cli(capsys, "run", "case2", "--out", out, "--quiet", "--no-record",
-                              "--set", "duration=0.5", "--expect", "goal_time<=250",
+                              "--set", "duration=0.5", "--expect", "centre_goal_time<=250",
                               "--expect", "contacts.uav_uav==0")
-    assert code == 1 and "goal_time<=250: FAIL" in stdout and "uav_uav==0: PASS" in stdout
+    assert code == 1 and "centre_goal_time<=250: FAIL" in stdout and "uav_uav==0: PASS" in stdout
     assert (out / "summary.json").exists()
 
 
