@@ -87,11 +87,31 @@ def _spectrum(n: int, edges: Edges) -> np.ndarray:
     return np.linalg.eigvalsh(laplacian(n, edges))
 
 
+DENSE_MAX = 600  # up to this many vertices lambda_2 comes from the dense spectrum
+
+
 def algebraic_connectivity(n: int, edges: Edges) -> float:
-    """lambda_2(L), the second-smallest Laplacian eigenvalue (0 for n = 1 or disconnected)."""
+    """lambda_2(L), the second-smallest Laplacian eigenvalue (0 for n = 1 or disconnected).
+
+    Up to DENSE_MAX vertices from the dense spectrum; above, 0 when disconnected (exact),
+    else the two eigenvalues of the sparse L nearest a small negative shift (ARPACK in
+    shift-invert mode: O(E) memory, where the dense form takes O(n^2) and O(n^3) time)."""
     if n < 2:
         return 0.0
-    return float(max(_spectrum(n, edges)[1], 0.0))
+    if n <= DENSE_MAX:
+        return float(max(_spectrum(n, edges)[1], 0.0))
+    if not is_connected(n, edges):
+        return 0.0
+    from scipy.sparse import csc_matrix, identity
+    from scipy.sparse.linalg import eigsh
+
+    e = np.asarray(edges, dtype=np.intp).reshape(-1, 2)
+    a = csc_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                   shape=(n, n))
+    a.data[:] = 1.0  # duplicate links count once
+    lap = (identity(n, format="csc").multiply(np.asarray(a.sum(axis=1)).ravel()) - a).tocsc()
+    vals = eigsh(lap, k=2, sigma=-1e-3, which="LM", return_eigenvectors=False)
+    return float(max(np.sort(vals)[1], 0.0))
 
 
 def lambda_max(n: int, edges: Edges) -> float:

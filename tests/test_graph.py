@@ -106,3 +106,27 @@ def test_bad_edges_raise(edges, word):
         graph.adjacency(3, edges)
     with pytest.raises(ValueError, match=word):
         graph.is_connected(3, edges)
+
+
+def test_lambda2_of_large_graphs_from_the_sparse_laplacian_equals_the_dense(monkeypatch):
+    # above DENSE_MAX vertices lambda_2 comes from ARPACK on the sparse L: the same value as
+    # the dense spectrum, 0 exactly when disconnected, and never the O(n^3) dense solve
+    import numpy as np
+
+    from testbed import graph
+
+    rng = np.random.default_rng(3)
+    n = graph.DENSE_MAX + 100
+    ring = [(i, (i + 1) % n) for i in range(n)]
+    chords = [tuple(sorted(map(int, rng.choice(n, 2, replace=False)))) for _ in range(300)]
+    edges = ring + chords + [ring[0]]  # a duplicate link counts once
+    dense = float(np.linalg.eigvalsh(graph.laplacian(n, edges))[1])
+
+    def no_dense(*args):
+        raise AssertionError("dense spectrum used above DENSE_MAX")
+
+    monkeypatch.setattr(graph, "_spectrum", no_dense)
+    got = graph.algebraic_connectivity(n, edges)
+    assert abs(got - dense) <= 1e-9 * dense
+    assert graph.algebraic_connectivity(n, ring[:-2]) > 0.0  # a path: connected
+    assert graph.algebraic_connectivity(n, ring[: n // 2]) == 0.0  # disconnected
