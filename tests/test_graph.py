@@ -128,5 +128,5 @@ def test_lambda2_of_large_graphs_from_the_sparse_laplacian_equals_the_dense(monk
     monkeypatch.setattr(graph, "_spectrum", no_dense)
     got = graph.algebraic_connectivity(n, edges)
     assert abs(got - dense) <= 1e-9 * dense
-    assert graph.algebraic_connectivity(n, ring[:-2]) > 0.0  # a path: connected
+    assert graph.algebraic_connectivity(n, ring[:-1]) > 0.0  # a path: connected
     assert graph.algebraic_connectivity(n, ring[: n // 2]) == 0.0  # disconnected
