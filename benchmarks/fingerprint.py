@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import sys
 import tempfile
 from pathlib import Path
@@ -26,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from testbed.bench import bench_scenario_dict  # noqa: E402
-from testbed.record import RerunRecorder  # noqa: E402
+from testbed.record import RerunRecorder, read_columns  # noqa: E402
 from testbed.scenario import load_scenario, parse_scenario  # noqa: E402
 from testbed.sim import TIMING_KEYS, simulate  # noqa: E402
 
@@ -47,29 +46,9 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _nan_named(x):
-    if isinstance(x, list):
-        return [_nan_named(v) for v in x]
-    return "nan" if isinstance(x, float) and math.isnan(x) else x
-
-
 def recording_hashes(path: Path) -> dict:
-    import pyarrow as pa
-    from rerun.chunk import RrdReader
-
-    cols: dict = {}
-    for ch in RrdReader(path).stream():
-        if ch.is_static:
-            continue
-        rb = ch.to_record_batch()
-        for name in rb.schema.names:
-            col = rb.column(name)
-            if "RowId" in name or pa.types.is_timestamp(col.type):
-                continue
-            if pa.types.is_duration(col.type):
-                col = col.cast(pa.int64())
-            cols.setdefault(f"{ch.entity_path}|{name}", []).extend(_nan_named(col.to_pylist()))
-    return {k: _digest(v) for k, v in sorted(cols.items())}
+    return {f"{entity}|{name}": _digest(rows) for (entity, name), rows
+            in sorted(read_columns(path).items())}
 
 
 def fingerprint(sc, plain: bool = False) -> dict:

@@ -1138,6 +1138,33 @@ def _norm(entity: str) -> str:
     return entity.strip("/")
 
 
+def read_columns(path: str | os.PathLike) -> dict[tuple[str, str], list]:
+    """(entity path, column name) -> every row of that temporal column of ``path``, in the
+    order recorded: row ids and wall-clock times left out, durations as int64 nanoseconds,
+    every float nan as the string "nan" (so two recordings compare with ==)."""
+    import pyarrow as pa
+
+    out: dict[tuple[str, str], list] = {}
+    for chunk in RrdReader(Path(path)).stream():
+        if chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        for name in rb.schema.names:
+            col = rb.column(name)
+            if "RowId" in name or pa.types.is_timestamp(col.type):
+                continue
+            if pa.types.is_duration(col.type):
+                col = col.cast(pa.int64())
+            out.setdefault((chunk.entity_path, name), []).extend(_nan_named(col.to_pylist()))
+    return out
+
+
+def _nan_named(x):
+    if isinstance(x, list):
+        return [_nan_named(v) for v in x]
+    return "nan" if isinstance(x, float) and x != x else x
+
+
 def read_recording(path: str | os.PathLike) -> dict[str, int]:
     """Entity path (no leading '/') -> number of temporal (non-static) rows in ``path``."""
     counts: dict[str, int] = {}

@@ -20,3 +20,12 @@ def case2_cli_run(tmp_path_factory):
                  "--quiet"])
     assert code == 0
     return out
+
+
+def importable_module(tmp_path, monkeypatch, name: str, source: str):
+    """Write ``source`` as module ``name`` into tmp_path and put it on sys.path (a user's
+    own controller, filter or policy on PYTHONPATH); yields the name, then forgets it."""
+    (tmp_path / f"{name}.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield name
+    sys.modules.pop(name, None)

@@ -495,24 +495,9 @@ FUSED_RUNS = {
 def _recording(path):
     """Every temporal column of every entity of a recording (its rows in order; row ids
     left out), and the entity row counts."""
-    import pyarrow as pa
-    from rerun.chunk import RrdReader
+    from testbed.record import read_columns, read_recording
 
-    from testbed.record import read_recording
-
-    out = {"rows": read_recording(path)}
-    for ch in RrdReader(path).stream():
-        if ch.is_static:
-            continue
-        rb = ch.to_record_batch()
-        for name in rb.schema.names:
-            col = rb.column(name)
-            if "RowId" in name or pa.types.is_timestamp(col.type):  # ids, wall-clock times
-                continue
-            if pa.types.is_duration(col.type):
-                col = col.cast(pa.int64())
-            out.setdefault((ch.entity_path, name), []).extend(_nan_named(col.to_pylist()))
-    return out
+    return {"rows": read_recording(path), **read_columns(path)}
 
 
 def _nan_named(x):

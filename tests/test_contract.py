@@ -4,7 +4,6 @@ from scenario files; their summaries keep the keys that apply and drop the paper
 from __future__ import annotations
 
 import json
-import sys
 import textwrap
 
 import numpy as np
@@ -18,6 +17,8 @@ from testbed.record import RerunRecorder, read_positions, read_recording
 from testbed.scenario import ScenarioError, load_scenario
 from testbed.sim import simulate
 from testbed.state import SwarmState
+
+from conftest import importable_module
 
 USER_MODULE = '''
 import numpy as np
@@ -60,10 +61,7 @@ APPLIES = ("contacts", "min_separation", "min_clearance", "formation_error_final
 
 @pytest.fixture()
 def user_module(tmp_path, monkeypatch):
-    (tmp_path / "user_laws.py").write_text(USER_MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    yield "user_laws"
-    sys.modules.pop("user_laws", None)
+    yield from importable_module(tmp_path, monkeypatch, "user_laws", USER_MODULE)
 
 
 def _scenario_file(tmp_path, extra: str) -> str:

@@ -319,12 +319,9 @@ def capped(scenario, cap=0.5):
 
 @pytest.fixture()
 def policies(tmp_path, monkeypatch):
-    import sys
+    from conftest import importable_module
 
-    (tmp_path / "env_policies.py").write_text(POLICIES)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    yield "env_policies"
-    sys.modules.pop("env_policies", None)
+    yield from importable_module(tmp_path, monkeypatch, "env_policies", POLICIES)
 
 
 def test_a_policy_named_in_a_scenario_flies_what_the_env_flew(policies):
