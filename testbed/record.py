@@ -403,7 +403,7 @@ class RerunRecorder:
         self._staged = 0
         self._jobs: list[_Job] = []
         self._edges_src: Any = _UNSET  # (None is a frame's 'no links')
-        self._terms: dict[str, tuple] = {}  # name -> staged steps, times, origins, vectors
+        self._terms: tuple = ()  # staged terms: (names, steps, times, origins, vectors)
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
 
@@ -725,32 +725,33 @@ class RerunRecorder:
             self.flush()
 
     def _stage_terms(self, frame: StepFrame) -> None:
-        """A step's control terms, kept until the next flush sends them as columns (in
-        plain lists of numbers and arrays: no container object per step for the garbage
-        collector to walk)."""
-        pos = np.array(frame.positions, dtype=np.float32)
-        k, t = int(frame.k), float(frame.t)
-        for name, term in frame.terms.items():
-            rows = self._terms.get(name)
-            if rows is None:
-                rows = self._terms[name] = ([], [], [], [])
-            rows[0].append(k)
-            rows[1].append(t)
-            rows[2].append(pos)
-            rows[3].append(np.array(term, dtype=np.float32))
+        """A step's control terms, kept until the next flush sends them as columns: its
+        steps, times, positions and the terms stacked (T, N, 2) as float32, one list entry
+        each (no container object per term for the garbage collector to walk). Terms of
+        other names than the staged steps' are sent after those are."""
+        names = tuple(frame.terms)
+        if self._terms and self._terms[0] != names:
+            self._send_terms()
+        if not self._terms:
+            self._terms = (names, [], [], [], [])
+        _, ks, ts, origins, vectors = self._terms
+        ks.append(int(frame.k))
+        ts.append(float(frame.t))
+        origins.append(np.array(frame.positions, dtype=np.float32))
+        vectors.append(np.array(list(frame.terms.values()), dtype=np.float32))
 
     def _send_terms(self) -> None:
         """Every staged term as one ``send_columns`` per name (``world/terms/<name>``)."""
-        terms, self._terms = self._terms, {}
-        for name, (ks, ts, origins, vectors) in terms.items():
+        (names, ks, ts, origins, vectors), self._terms = self._terms, ()
+        index = [rr.TimeColumn("step", sequence=np.array(ks, dtype=np.int64)),
+                 rr.TimeColumn("sim_time", duration=_nanos(np.array(ts)))]
+        lengths = [len(o) for o in origins]
+        at = np.concatenate(origins).reshape(-1, 2)
+        stacked = np.concatenate(vectors, axis=1)  # (T, steps x N, 2)
+        for j, name in enumerate(names):
             self._rec.send_columns(
-                f"{ENTITIES['terms']}/{name}",
-                indexes=[rr.TimeColumn("step", sequence=np.array(ks, dtype=np.int64)),
-                         rr.TimeColumn("sim_time", duration=_nanos(np.array(ts)))],
-                columns=rr.Arrows2D.columns(
-                    origins=np.concatenate(origins).reshape(-1, 2),
-                    vectors=np.concatenate(vectors).reshape(-1, 2)).partition(
-                    [len(o) for o in origins]))
+                f"{ENTITIES['terms']}/{name}", indexes=index,
+                columns=rr.Arrows2D.columns(origins=at, vectors=stacked[j]).partition(lengths))
 
     def _step_arrays(self, frame: StepFrame, n: int, owned: bool) -> tuple:
         """A step's (positions, velocities, weights, d0) as it is buffered when not staged:

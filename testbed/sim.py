@@ -244,9 +244,10 @@ def simulate(
         _verdict.log_topology(scenario, recorder)
     # the one choice of how this run is stepped (testbed.fast): the fused compiled step
     # for the paper's own law, else the plain step below
-    fused = make_stepper(scenario, ctrl, world, lim, recorder, paper_own=paper_own,
-                         compiled=compiled, chunk_steps=chunk_steps,
-                         timed=stage_times is not None)
+    stepper = make_stepper(scenario, ctrl, world, lim, recorder, paper_own=paper_own,
+                           compiled=compiled, chunk_steps=chunk_steps,
+                           timed=stage_times is not None)
+    fused = stepper if stepper is not None and stepper.fused else None
 
     count = np.count_nonzero
     recorded = operator.itemgetter(*RECORDED_SCALARS)
@@ -267,8 +268,8 @@ def simulate(
             if stop is not None and stop.signum and k > 0:  # sample 0 is always recorded
                 raise RunInterrupted(stop.signum)
             t = k * dt
-            if fused is not None and fused.pending is not None:  # read by the last step
-                state, fused.pending = fused.pending, None
+            if stepper is not None and stepper.pending is not None:  # read by the last step
+                state, stepper.pending = stepper.pending, None
             else:
                 state = world.read()
             step = None
@@ -298,8 +299,11 @@ def simulate(
                     step = fused(state, k, t)
             if step is None:
                 out = control(state, t)
-                finite = all_finite(out.u) and world.state_finite()
-            else:  # the protocol, eq. (14) and the engine's substeps have run
+                if stepper is not None and k < K:  # eq. (14) and the world's step, compiled
+                    step = stepper.world_step(state, out, k, t)
+                else:
+                    finite = all_finite(out.u) and world.state_finite()
+            if step is not None:  # eq. (14) and the engine's substeps have run
                 out, fused_adm, s0, clamps, spread = step
                 finite = s0 >= 0
             edges, d0, hints = out.edges, out.d0, out.hints

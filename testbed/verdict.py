@@ -165,13 +165,45 @@ class Verdict:
         self._since = np.full(self.n, math.nan)  # start of the stall in progress
         self.stalls: list[dict] = []
         self.last_t = 0.0
+        self._ts: list[float] = []  # samples kept by observe (times; positions in _xs)
+        self._xs: np.ndarray | None = None
+        self._k0 = 0
+
+    BATCH = 256  # samples kept by observe before they are taken together
 
     def observe(self, k: int, t: float, positions, velocities, active=None) -> None:
-        self.observe_many(k, (t,), positions[None], velocities[None], active)
+        """Sample k (time t): as :meth:`observe_many` of that one sample, the same results;
+        the samples are copied and taken together every :attr:`BATCH` samples (and before
+        a change of ``active`` or a summary)."""
+        if active is not None and not np.array_equal(active, self.active):
+            self.flush()
+            self.observe_many(k, (t,), positions[None], velocities[None], active)
+            return
+        j = len(self._ts)
+        if j and k != self._k0 + j:  # not the next sample: the kept ones first
+            self.flush()
+            j = 0
+        if j == 0:
+            if self._xs is None or self._xs.shape[1:] != np.shape(positions):
+                self._xs = np.empty((self.BATCH,) + np.shape(positions))
+            self._k0 = k
+        self._xs[j] = positions
+        self._ts.append(t)
+        if j + 1 == self.BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Take the samples :meth:`observe` kept."""
+        m = len(self._ts)
+        if m:
+            ts, self._ts = self._ts, []
+            self.observe_many(self._k0, ts, self._xs[:m], None)
 
     def observe_many(self, k0: int, ts, X, V, active=None) -> None:
         """Samples k0, k0 + 1, ...: times ts (m,), positions X and velocities V (m, N, 2);
         active: (N,) bool, the UAVs still flying (None: all)."""
+        if self._ts:
+            self.flush()
         if active is not None and not np.array_equal(active, self.active):
             gone = self.active & ~np.asarray(active, dtype=bool)
             for i in np.flatnonzero(gone).tolist():  # a stall ends with the UAV's removal
@@ -233,6 +265,7 @@ class Verdict:
     # -- the summary
     def summary(self) -> dict:
         """The arrival and stall keys (None where there is no target)."""
+        self.flush()
         if not self.has_target:
             return {"trapped": [], "trapped_count": 0, "stalls": [], "arrived_count": None,
                     "all_arrived_time": None, "goal_reached": None, "arrival_times": None}

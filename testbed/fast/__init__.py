@@ -6,11 +6,12 @@
 - :mod:`testbed.fast.paper`: the paper's law with its compiled step, and what the fused
   kernel needs from it (its packed constants, its outputs as a ControlOutput).
 - :mod:`testbed.fast.stepper`: the fused stepper (a control step, or steps in a row, of
-  the paper's law as one compiled call).
+  the paper's law as one compiled call) and the world step (the rest of a control step
+  after any controller as one compiled call).
 
 :func:`make_stepper` is the one place a run's way of stepping is chosen: the fused stepper
-for the paper's own law flown unfiltered where numba is installed, else None (the loop's
-plain step: the controller by the contract, the filter, eq. (14), the world's substeps).
+for the paper's own law flown unfiltered where numba is installed, else the world step
+after the controller by the contract and its filter, else None (the loop's parts).
 """
 
 from __future__ import annotations
@@ -20,22 +21,30 @@ from . import kernels
 
 def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
                  compiled: bool | None, chunk_steps: int, timed: bool):
-    """The fused stepper for this run (:class:`testbed.fast.stepper.FusedStep`), or None.
+    """How this run is stepped: the fused stepper
+    (:class:`testbed.fast.stepper.FusedStep`: the paper's law and the rest of the step in
+    one compiled call) for the paper's own law, else the compiled rest of the step after
+    any controller (:class:`testbed.fast.stepper.WorldStep`), or None (the loop's parts,
+    one after the other: no numba, a run timed part by part, or bodies that change mid-run).
 
     paper_own: the controller is the scenario's paper law built for this run, unfiltered
     (decided from the scenario's ``[controller]``, never by looking at the object).
     timed: the run times its parts one by one (``simulate(stage_times=...)``): no fusion.
     chunk_steps: up to this many steps in a row per compiled call (0 or 1: one per step).
     """
-    if not paper_own or timed or not kernels.use(compiled):
+    if timed or not kernels.use(compiled):
         return None
     from ..events import needs_plain_stepper
 
     if needs_plain_stepper(scenario):  # events, moving obstacles: bodies change mid-run
         return None
-    from .stepper import FusedStep
+    from .stepper import FusedStep, WorldStep
 
-    return FusedStep.make(scenario, ctrl, world, lim, recorder, chunk_steps)
+    if paper_own:
+        fused = FusedStep.make(scenario, ctrl, world, lim, recorder, chunk_steps)
+        if fused is not None:
+            return fused
+    return WorldStep.make(scenario, world, lim)
 
 
 __all__ = ["kernels", "make_stepper"]

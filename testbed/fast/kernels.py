@@ -856,20 +856,15 @@ def _control_step(x, v, v0,
                   rcalls, fnum, inum, raw):
     """One control step of the simulation loop for the paper protocol on a small swarm,
     in one call, as the loop's parts do it one after the other: the protocol
-    (:func:`_paper_complete_step`), the finiteness of the state and of u (when either is
-    not finite, returns -1 here), eq. (14) (:func:`_admissible_step`), the force
-    ``mass2 * acc`` into the engine's force buffer, the substeps (:func:`_substeps_step`,
-    stopping after the first substep with a callback record) and, if no callback ran,
-    World.advance's closed-form path, the audit's travel and, with ``audit`` (else the
-    world audits through its lists after this returns), the brute-force audit
-    (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`), then the next state
-    read from the engine as World.read does (pymunk's batched getter for the record
-    rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
-    xv = [positions, velocities]. cnt = [heading clamps, speed clamps, 1 when xv was
-    read]; clr = [the smallest surface clearance osurf - r_i of the kept UAV-obstacle pairs
+    (:func:`_paper_complete_step`), the metrics' values of the state, then the rest of the
+    step as for any controller (:func:`_world_step`: the finiteness of the state and u,
+    eq. (14), the force write, the substeps, the closed-form path, the audit and the next
+    state's read into xv; cnt = [heading clamps, speed clamps, 1 when xv was read]).
+    clr = [the smallest surface clearance osurf - r_i of the kept UAV-obstacle pairs
     and surf_all - r_i of every candidate (nan-propagating, as numpy's minimum; inf for
-    none), then :func:`_spread_step`'s values for x - offsets and v]. Returns the index of
-    the next substep to run (n_sub when every substep ran)."""
+    none), then :func:`_spread_step`'s values for x - offsets and v]. Returns
+    :func:`_world_step`'s: -1 for a state or u not finite, else the index of the next
+    substep to run (n_sub when every substep ran)."""
     cnt[2] = 0
     _paper_complete_i(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, cons, att, rep,
                       coll, damp, u, weight_on, dprm, oci, ock, occ, ocr, pci, pcj, cut2,
@@ -894,6 +889,32 @@ def _control_step(x, v, v0,
             dv[i, c] = x[i, c] - offsets[i, c]
     clr[2], clr[3], clr[4] = _spread(dv)
     clr[5] = _spread(v)[2]
+    return _world_step_i(x, v, u, vel, acc, hc, sc, xv, cnt,
+                         dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
+                         mass2, force, calls, num, h, n_sub, flag, path, mh, c2, seg, travel,
+                         tmax, radii, centers, oradii, r_max, audit, ci, ck, cj, hits, depth,
+                         res, mins, rcalls, fnum, inum, raw)
+
+
+def _world_step(x, v, u, vel, acc, hc, sc, xv, cnt,
+                dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
+                mass2, force, calls, num, h, n_sub, flag, path, mh, c2, seg, travel, tmax,
+                radii, centers, oradii, r_max, audit, ci, ck, cj, hits, depth, res, mins,
+                rcalls, fnum, inum, raw):
+    """The part of a control step after the controller, for any controller, as the loop's
+    parts do it one after the other: the finiteness of the state (x, v) and of u (when
+    either is not finite, returns -1 here), eq. (14) (:func:`_admissible_step`), the force
+    ``mass2 * acc`` into the engine's force buffer, the substeps (:func:`_substeps_step`,
+    stopping after the first substep with a callback record) and, if no callback ran,
+    World.advance's closed-form path, the audit's travel and, with ``audit`` (else the
+    world audits through its lists after this returns), the brute-force audit
+    (:func:`_path_step`, :func:`_travel_step`, :func:`_audit_step`), then the next state
+    read from the engine as World.read does (pymunk's batched getter for the record
+    rcalls[1] into the buffer ``raw`` views, its counts fnum and inum reset first) into
+    xv = [positions, velocities]. cnt = [heading clamps, speed clamps, 1 when xv was
+    read]. Returns the index of the next substep to run (n_sub when every substep ran)."""
+    cnt[2] = 0
+    n = x.shape[0]
     for i in range(n):
         for c in range(2):
             if not (math.isfinite(u[i, c]) and math.isfinite(x[i, c])
@@ -930,6 +951,25 @@ def _control_step(x, v, v0,
     return n_sub
 
 
+_world_step_i = None
+
+
+def _world_packed(x, v, u, va, flags, xv, cnt, pk, dt, h, n_sub, r_max, audit):
+    """:func:`_world_step` with 13 arguments instead of 47: the outputs in va = [the
+    admissible velocity, acceleration] and flags = [heading_clamped, speed_clamped], the
+    next state's xv and cnt, the 33 constant and work arrays by address (pk,
+    :func:`pack_arrays` with ``WORLD_PACKED``)."""
+    return _world_step_i(
+        x, v, u, va[0], va[1], flags[0], flags[1], xv, cnt,
+        dt, _vf1(pk, 0), _vf1(pk, 1), _vi1(pk, 2), _vf1(pk, 3), _vf1(pk, 4), _vf1(pk, 5),
+        _vf1(pk, 6), _vf1(pk, 7),
+        _vf2(pk, 8), _vf2(pk, 9), _vi1(pk, 10), _vj1(pk, 11), h, n_sub, _vi1(pk, 12),
+        _vf3(pk, 13), _vf1(pk, 14), _vf1(pk, 15), _vf3(pk, 16), _vf1(pk, 17), _vf1(pk, 18),
+        _vf1(pk, 19), _vf2(pk, 20), _vf1(pk, 21), r_max, audit, _vi1(pk, 22), _vi1(pk, 23),
+        _vi1(pk, 24), _vi2(pk, 25), _vf2(pk, 26), _vi1(pk, 27), _vf1(pk, 28), _vi1(pk, 29),
+        _vj1(pk, 30), _vj1(pk, 31), _vf2(pk, 32))
+
+
 def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max, audit):
     """:func:`_control_step` with 14 arguments instead of 94 (each array argument costs
     its conversion on every call): the outputs in three fresh blocks laid out as
@@ -959,6 +999,27 @@ def _control_packed(x, v, v0, fb, ib, bb, xv, pk, cut2, dt, h, n_sub, r_max, aud
 
 
 _control_packed_i = None
+
+
+def _paper_packed(x, v, v0, fb, ib, bb, pk, cut2):
+    """:func:`_paper_complete_step` with 8 arguments instead of 54: the outputs in the
+    three blocks of :func:`step_blocks` (as :func:`_control_packed` lays them out), the 31
+    constant and work arrays by address (pk, :func:`pack_arrays` with ``PAPER_PACKED``:
+    the first 31 of :func:`_control_packed`'s)."""
+    n, po, pp = x.shape[0], pk[4 * 1 + 1], pk[4 * 5 + 1]  # UAVs, oci's and pci's lengths
+    o = 2 * n + 2 * po + pp
+    f2 = fb[o : o + 16 * n].reshape((8, n, 2))
+    b2 = bb.reshape((3, n))
+    _paper_complete_i(
+        x, v, v0, fb[0:n], fb[n : 2 * n], fb[2 * n : 2 * n + po], ib[0:po],
+        fb[2 * n + po : 2 * n + 2 * po], ib[po : po + pp], ib[po + pp : po + 2 * pp],
+        fb[2 * n + 2 * po : o], f2[0], f2[1], f2[2], f2[3], f2[4], f2[5], b2[0],
+        _vf1(pk, 0), _vi1(pk, 1), _vi1(pk, 2), _vf2(pk, 3), _vf1(pk, 4), _vi1(pk, 5),
+        _vi1(pk, 6), cut2, _vf2(pk, 7), _vf2(pk, 8), _vb1(pk, 9), _vi1(pk, 10), _vi1(pk, 11),
+        _vf1(pk, 12), _vf2(pk, 13), _vi1(pk, 14), _vi1(pk, 15), _vf1(pk, 16), _vi1(pk, 17),
+        _vf1(pk, 18), _vf1(pk, 19), _vi1(pk, 20), _vf2(pk, 21), _vf1(pk, 22), _vf1(pk, 23),
+        _vf2(pk, 24), _vf1(pk, 25), _vf1(pk, 26), _vf1(pk, 27), _vf1(pk, 28), _vf1(pk, 29),
+        _vf2(pk, 30))
 
 
 def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit, k0, mprm,
@@ -1157,13 +1218,15 @@ def step_metrics(blocks) -> list[float]:
 _PACKED = None
 
 
-def pack_arrays(arrays, prev: tuple | None = None) -> np.ndarray:
+def pack_arrays(arrays, prev: tuple | None = None, spec: tuple | None = None) -> np.ndarray:
     """[address, dim 0, dim 1, dim 2] (int64) of each array for :func:`_control_packed`,
     flat: every array C-contiguous with the element type and dimensions of its argument
     (a ValueError otherwise). The caller keeps the arrays alive while it uses the pack.
     prev: (arrays, their pack) of an earlier call, whose rows are taken for the same array
-    objects (packed when they were checked; an array's address and shape do not change)."""
-    spec = _PACKED
+    objects (packed when they were checked; an array's address and shape do not change).
+    spec: the arguments' types (default ``_PACKED``, :func:`_control_packed`'s; else e.g.
+    ``WORLD_PACKED``, :func:`_world_packed`'s)."""
+    spec = _PACKED if spec is None else spec
     if len(arrays) != len(spec):
         raise ValueError(f"{len(arrays)} arrays for {len(spec)} arguments")
     dtypes = {"f": np.float64, "i": np.int64, "j": np.int32, "b": np.bool_}
@@ -1290,8 +1353,17 @@ _CONSTANTS = tuple(_p[18:] + _a[2:11] + [
     "ri1", "wj1", "wj1", "rf2"])
 _SIGNATURES["_control_step"] = " ".join(_p[:18] + _a[11:] + ["wf3", "wi1", "wf1"]
                                         + list(_CONSTANTS))
+# _world_step's: the state and u, eq. (14)'s outputs, xv and cnt, then eq. (14)'s constants
+# and the world's (the tail of _CONSTANTS)
+_WORLD_CONSTANTS = _CONSTANTS[len(_p) - 18:]
+_SIGNATURES["_world_step"] = " ".join(["rf2", "rf2", "rf2"] + _a[11:] + ["wf3", "wi1"]
+                                      + list(_WORLD_CONSTANTS))
+WORLD_PACKED = tuple(a for a in _WORLD_CONSTANTS if a not in ("f", "i"))  # _world_packed's
+_SIGNATURES["_world_packed"] = "rf2 rf2 rf2 wf3 wb2 wf3 wi1 ri1 f f i f i"
 _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed's pack
 _SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f i"
+PAPER_PACKED = _PACKED[:31]  # _paper_packed's: the protocol's constant and work arrays
+_SIGNATURES["_paper_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 ri1 f"
 _SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i i rf1 wf2 wf2"
 _SIGNATURES["_observe_rows"] = "rf2 wf1 rf1"
 del _p, _a
@@ -1347,12 +1419,23 @@ def _compile(name: str):
         _pointer_helpers(nb)
         g["_control_step_i"] = _compile("_control_step")
         return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
+    if name == "_paper_packed":
+        _pointer_helpers(nb)
+        g["_paper_complete_i"] = _compile("_paper_complete_step")
+        return nb.njit(_signature(nb, _SIGNATURES[name]), cache=True, nogil=True)(g[name])
+    if name == "_world_packed":
+        _pointer_helpers(nb)
+        g["_world_step_i"] = _compile("_world_step")
+        return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
     if name == "_control_step":
         g["_paper_complete_i"] = _compile("_paper_complete_step")
+        g["_world_step_i"] = _compile("_world_step")
+    if name == "_world_step":
         g["_admissible_i"] = _compile("_admissible_step")
         g["_substeps_i"] = substeps_kernel()
         g["_path_i"], g["_travel_i"], g["_audit_i"] = (
             _compile("_path_step"), _compile("_travel_step"), _compile("_audit_step"))
+    if name in ("_control_step", "_world_step"):
         sig = _signature(nb, _SIGNATURES[name], nb.types.int64)
         return nb.njit(sig, cache=True)(g[name])  # not nogil:
         # the substeps run the world's Python callbacks
@@ -1428,6 +1511,16 @@ def world_kernels():
 def control_step_kernel():
     """The compiled :func:`_control_packed` (compiled on first use, then cached on disk)."""
     return _compile("_control_packed")
+
+
+def paper_packed_kernel():
+    """The compiled :func:`_paper_packed` (compiled on first use, then cached on disk)."""
+    return _compile("_paper_packed")
+
+
+def world_step_kernel():
+    """The compiled :func:`_world_packed` (compiled on first use, then cached on disk)."""
+    return _compile("_world_packed")
 
 
 def control_chunk_kernel():

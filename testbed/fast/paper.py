@@ -40,7 +40,8 @@ class CompiledPaperProtocol(PaperProtocol):
         p = self.p
         self._kernel = (_compiled.paper_kernel()
                         if _compiled.use(compiled) and self._kernel_covers() else None)
-        self._fused = None if self._kernel is None else _compiled.paper_complete_kernel()
+        self._fused = None if self._kernel is None else _compiled.paper_packed_kernel()
+        self._fused_pack = None  # (constants, their pack) of _fused_call's last call
         self._speeds = self._energy = None  # compiled._speeds_step, _energy_step (loaded
         self._around = False  # on the first call that needs them), with the kernel
         if self._kernel is not None:
@@ -147,12 +148,14 @@ class CompiledPaperProtocol(PaperProtocol):
         d0, both lists' evaluation and the law: ``compiled._paper_complete_step``); the
         same values, bit for bit, and the lists left as their own call leaves them."""
         v0, const = self._fused_args(x, t)
-        n, po, pp = self.n, len(const[2]), len(const[3])
-        blocks = _compiled.step_blocks(n, po, pp)
-        speeds, d0, surf_all, oi, osurf, pi, pj, pd, f2, b2 = _compiled.step_outputs(
-            blocks, n, po, pp)
-        self._fused(x, v, v0, speeds, d0, surf_all, oi, osurf, pi, pj, pd, f2[0], f2[1], f2[2],
-                    f2[3], f2[4], f2[5], b2[0], *const[0])
+        blocks = _compiled.step_blocks(self.n, len(const[2]), len(const[3]))
+        last = self._fused_pack
+        if last is None or last[0] is not const:  # packed again when the constants change
+            arrays = [a for a in const[0] if isinstance(a, np.ndarray)]
+            prev = None if last is None else (last[2], last[1])
+            self._fused_pack = last = (const, _compiled.pack_arrays(
+                arrays, prev, spec=_compiled.PAPER_PACKED), arrays)
+        self._fused(x, v, v0, *blocks, last[1], self._cut2)
         return self.step_output(const, blocks)
 
     def step_kernel_args(self, state: SwarmState, t: float, lists: bool = False):

@@ -83,6 +83,52 @@ def chunk_step_before(fused, ch):
     return SimpleNamespace(terms=fused.ctrl.step_terms(f2)), accel
 
 
+class WorldStep:
+    """The part of a control step after the controller, for any controller, as one
+    compiled call (``kernels._world_packed``): eq. (14), the force write, the engine's
+    substeps up to the first callback record, the closed-form path, the audit and the next
+    state's read, the same values as ``limits.admissible`` and ``World.advance``.
+    ``world_step(state, out, k, t)`` runs control step k from ``state`` (the world's last
+    read) with the controller's output ``out`` and returns what :meth:`FusedStep.__call__`
+    returns (the spreads None: the metrics take them from the state). When every substep
+    ran in the kernel it also read the next state: ``pending`` (the world has adopted it)."""
+
+    fused = False
+
+    def __init__(self, world, lim, dt: float, world_args: tuple):
+        values = kernel_constants(lim, dt) + world_args
+        spec = _compiled._WORLD_CONSTANTS
+        self._arrays = [a for a, sp in zip(values, spec) if sp not in ("f", "i")]  # alive
+        self.pk = _compiled.pack_arrays(self._arrays, spec=_compiled.WORLD_PACKED)
+        dt_f, h, n_sub, r_max, audit = (a for a, sp in zip(values, spec) if sp in ("f", "i"))
+        self.scalars = (float(dt_f), float(h), int(n_sub), float(r_max), int(audit))
+        self.world, self.n, self.kernel = world, world.n, _compiled.world_step_kernel()
+        self.pending: SwarmState | None = None
+
+    @classmethod
+    def make(cls, scenario, world, lim) -> WorldStep | None:
+        """The step for this run, or None when the world has no compiled substeps."""
+        w = world.step_kernel_args(scenario.dt, scenario.resolved_substeps)
+        return None if w is None else cls(world, lim, scenario.dt, w)
+
+    def world_step(self, state, out, k: int, t: float):
+        n = self.n
+        va, flags = np.empty((2, n, 2)), np.empty((2, n), dtype=bool)
+        xv, cnt = np.empty((2, n, 2)), np.zeros(3, dtype=np.int64)
+        u = out.u if out.u.dtype == np.float64 else out.u.astype(np.float64)
+        self.world.begin_step(k, t)
+        s0 = self.kernel(state.positions, state.velocities, u, va, flags, xv, cnt, self.pk,
+                         *self.scalars)
+        if s0 < 0:
+            return out, None, s0, (0, 0), None
+        hc_n, sc_n, read = cnt.tolist()
+        if read:
+            self.pending = built(SwarmState, positions=xv[0], velocities=xv[1])
+            self.world.adopt(self.pending)
+        return out, built(Admissible, velocity=va[0], accel=va[1], heading_clamped=flags[0],
+                          speed_clamped=flags[1]), s0, (hc_n, sc_n), None
+
+
 class FusedStep:
     """A control step of the paper protocol on a small swarm as one compiled kernel
     (``compiled._control_packed``: the protocol, eq. (14), the force write, the engine's
@@ -91,8 +137,11 @@ class FusedStep:
     ``state`` (the world's last read) and returns (ControlOutput, Admissible or None when
     the state or u is not finite, the next substep for ``World.end_step``, the counts of
     heading and speed clamps, the metrics' spreads of the state), or None when the protocol
-    cannot take this step in the kernel (then the parts run it). When every substep ran in the kernel, it also read the
-    next state: ``pending`` (the world has adopted it), else None."""
+    cannot take this step in the kernel (then the parts run it). When every substep ran in
+    the kernel, it also read the next state: ``pending`` (the world has adopted it), else
+    None."""
+
+    fused = True
 
     def __init__(self, ctrl, world, lim, dt: float, world_args: tuple, chunk_steps: int,
                  chunked: bool, mprm: np.ndarray):
@@ -102,6 +151,7 @@ class FusedStep:
         self.n, self.const, self.pack, self.sizes = world.n, None, None, None
         self.pending: SwarmState | None = None
         self.chunk_steps, self.chunked, self.mprm = chunk_steps, chunked, mprm
+        self._world = WorldStep(world, lim, dt, world_args)  # the steps the kernel cannot take
 
     @classmethod
     def make(cls, scenario, ctrl, world, lim, recorder, chunk_steps: int) -> FusedStep | None:
@@ -115,6 +165,12 @@ class FusedStep:
         chunked = (chunk_steps > 1 and world.audits_in_kernel
                    and (recorder is None or takes_columns(recorder)))
         return cls(ctrl, world, lim, dt, w, chunk_steps, chunked, chunk_target(scenario))
+
+    def world_step(self, state, out, k: int, t: float):
+        """:meth:`WorldStep.world_step`, for a step whose protocol ran outside the kernel."""
+        step = self._world.world_step(state, out, k, t)
+        self.pending, self._world.pending = self._world.pending, None
+        return step
 
     def steady_steps(self, k: int, limit: int) -> int:
         """How many control steps from step k on (at most ``limit`` and ``chunk_steps``)
