@@ -712,7 +712,7 @@ class RerunRecorder:
             self._warn_new_metrics(scal, frame.k, frame.t)
         contacts = tuple(frame.contacts) if frame.contacts else ()
         if frame.terms:
-            self._stage_terms(frame)
+            self._stage_terms(frame, pos if pos.dtype == np.float32 else None)
         # one atomic append: an interrupt leaves either the whole step or none of it (a
         # staged step not counted as staged is sent as the others are)
         self._buf.append(
@@ -724,11 +724,12 @@ class RerunRecorder:
         if len(self._buf) >= self._flush_at:
             self.flush()
 
-    def _stage_terms(self, frame: StepFrame) -> None:
+    def _stage_terms(self, frame: StepFrame, origins32: np.ndarray | None = None) -> None:
         """A step's control terms, kept until the next flush sends them as columns: its
-        steps, times, positions and the terms stacked (T, N, 2) as float32, one list entry
-        each (no container object per term for the garbage collector to walk). Terms of
-        other names than the staged steps' are sent after those are."""
+        steps, times, positions (``origins32``: those already as float32) and the terms
+        stacked (T, N, 2) as float32, one list entry each (no container object per term
+        for the garbage collector to walk). Terms of other names than the staged steps'
+        are sent after those are."""
         names = tuple(frame.terms)
         if self._terms and self._terms[0] != names:
             self._send_terms()
@@ -737,7 +738,8 @@ class RerunRecorder:
         _, ks, ts, origins, vectors = self._terms
         ks.append(int(frame.k))
         ts.append(float(frame.t))
-        origins.append(np.array(frame.positions, dtype=np.float32))
+        origins.append(np.array(frame.positions, dtype=np.float32) if origins32 is None
+                       else origins32)
         vectors.append(np.array(list(frame.terms.values()), dtype=np.float32))
 
     def _send_terms(self) -> None:
