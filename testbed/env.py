@@ -36,7 +36,8 @@ from pettingzoo import ParallelEnv
 
 from .control import make_filter
 from .control.base import as_output
-from .limits import DynamicLimits, admissible
+from .fast.limits import admissible_for
+from .limits import DynamicLimits
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from .state import StepFrame, SwarmState, built
 from .world import all_finite
@@ -219,6 +220,7 @@ class SwarmEnv(ParallelEnv):
         self.terminate_on_contact = bool(terminate_on_contact)
         self.clip_actions = bool(clip_actions)
         self.respond, self.compiled = respond, compiled
+        self._admissible = admissible_for(compiled)  # eq. (14), compiled where it can be
         self.record = None if record is None else Path(record)
         self.render_mode = None
         self.possible_agents = agent_names(self.n)
@@ -278,7 +280,7 @@ class SwarmEnv(ParallelEnv):
         if self._filter is not None:  # the scenario's safety filter, as in `testbed run`
             f = as_output(self._filter(state, t, u), self.n, "the safety filter")
             terms, u = {**f.terms, "filter": f.u - u}, f.u
-        adm = admissible(state.velocities, u, dt, self.limits, compiled=self.compiled)
+        adm = self._admissible(state.velocities, u, dt, self.limits)
         if self._recorder is not None:
             self._log(k, t, state, u, adm, terms)
         began = self.world.advance(adm.accel, dt, self.substeps, k, t)

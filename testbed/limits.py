@@ -20,16 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fast import kernels as _compiled
 from .arrays import COLUMNWISE_MIN, amin, div_rows, mul_rows, row_norms2
-from .state import built
 
 _MINUS_PLUS = np.array([-1.0, 1.0])
 
-try:  # the ufunc np.clip calls, without its Python wrapper
-    from numpy._core.umath import clip as _clip
-except ImportError:  # pragma: no cover - other numpy versions
-    _clip = np.clip
 
 
 @dataclass(frozen=True)
@@ -128,7 +122,7 @@ def _turn_clamped(cross: np.ndarray, dot: np.ndarray, turns: _Turns) -> np.ndarr
                      [acute, obtuse, always], False)
 
 
-def _step_constants(lim: DynamicLimits, dt: float):
+def step_constants(lim: DynamicLimits, dt: float):
     """(the turn constants, turns never clamped, hover irrelevant, accel limited, the
     common theta's (cos, sin) or None, dt as a 0-d array) of one (limits, dt), computed
     once."""
@@ -148,26 +142,8 @@ def _step_constants(lim: DynamicLimits, dt: float):
     return c
 
 
-def kernel_constants(lim: DynamicLimits, dt: float) -> tuple:
-    """eq. (14)'s constant arguments of its compiled form (``compiled._admissible_step``'s
-    after v and u, before the outputs) for one (limits, dt), once."""
-    return _kernel_args(lim, dt)[1:]
-
-
-def _kernel_args(lim: DynamicLimits, dt: float) -> tuple:
-    """(the compiled eq. (14), then its constant arguments) of one (limits, dt), once."""
-    c = lim._cache.get(("kernel", dt))
-    if c is None:
-        turns = _step_constants(lim, dt)[0]
-        c = lim._cache[("kernel", dt)] = (
-            _compiled.admissible_kernel(), float(dt), lim.min_speed, lim.max_speed, turns.kind,
-            turns.tan, turns.cos, turns.sin, lim.hover_speed, lim.max_accel)
-    return c
-
-
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
-               speed: np.ndarray | None = None, speed_min: float | None = None,
-               compiled: bool | None = None) -> Admissible:
+               speed: np.ndarray | None = None, speed_min: float | None = None) -> Admissible:
     """Desired acceleration u (N, 2) -> admissible velocity and acceleration for one step.
 
     The heading change is atan2(e x zc, e . zc) from the current heading e (wrap-free),
@@ -179,18 +155,9 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
     The operations are those of the component-wise form (ex = vx / s, ...), on (N, 2)
     arrays where each element is the same product, quotient or sum; the ``where`` guards
     are skipped when no row needs them (their result is then the unguarded value).
-
-    ``compiled``: the compiled form (``testbed.fast.kernels``, the same bits) when numba is
-    installed (None), always (True) or never (False).
+    ``testbed.fast.limits.admissible`` is its compiled form (the same bits).
     """
-    if (compiled is None and _compiled.available()) or (compiled and _compiled.use(True)):
-        kernel, dt_f, lo, hi, kind, tan, cos, sin, hover, max_acc = _kernel_args(lim, dt)
-        n = len(velocities)
-        va, flags = np.empty((2, n, 2)), np.empty((2, n), dtype=bool)  # [vel, acc], [hc, sc]
-        vel, acc, hc, sc = va[0], va[1], flags[0], flags[1]
-        kernel(velocities, u, dt_f, lo, hi, kind, tan, cos, sin, hover, max_acc, vel, acc, hc, sc)
-        return built(Admissible, velocity=vel, accel=acc, heading_clamped=hc, speed_clamped=sc)
-    turns, turn_free, hover_free, accel_limited, rot0, dt0 = _step_constants(lim, dt)
+    turns, turn_free, hover_free, accel_limited, rot0, dt0 = step_constants(lim, dt)
     zc = velocities + u * dt0
     if speed is None:
         speed = np.sqrt(row_norms2(velocities))
@@ -247,9 +214,9 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
         h[idx] = turned
     q = zc * h
     proj = q[:, 0] + q[:, 1]
-    s_new = _clip(proj, lim.min_speed, lim.max_speed)
+    s_new = np.clip(proj, lim.min_speed, lim.max_speed)
     if accel_limited:
-        s_new = _clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
+        s_new = np.clip(s_new, speed - lim.max_accel * dt, speed + lim.max_accel * dt)
     speed_clamped = s_new != proj
     vel = mul_rows(h, s_new)
     return Admissible(vel, (vel - velocities) / dt0, heading_clamped, speed_clamped)

@@ -15,7 +15,6 @@ the scenario's seed; no global state.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import operator
 import time
@@ -25,7 +24,8 @@ import numpy as np
 
 from .fast import make_stepper
 from .fast.stepper import chunk_step_before, take_chunk
-from .limits import DynamicLimits, admissible
+from .fast.limits import admissible_for
+from .limits import DynamicLimits
 from .metrics import RECORDED_SCALARS, MetricsTracker
 from . import events as _events
 from . import verdict as _verdict
@@ -226,7 +226,7 @@ def simulate(
     lim = DynamicLimits.from_uavs(scenario.uavs)
     tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
     verdict = _verdict.Verdict(scenario)  # arrival and stalls, every sample
-    limit = admissible if compiled is None else functools.partial(admissible, compiled=compiled)
+    limit = admissible_for(compiled)  # eq. (14), for the steps the stepper does not take
     if stage_times is not None:
         world, ctrl, tracker, recorder, limit = _timed_stages(
             stage_times, world, ctrl, tracker, recorder, limit)

@@ -15,6 +15,7 @@ import pytest
 
 from testbed.fast import kernels as compiled
 from testbed.bench import bench_scenario_dict
+from testbed.fast.limits import admissible as fast_admissible, admissible_for
 from testbed.limits import DynamicLimits, admissible
 from testbed.control.paper import PaperProtocol
 from testbed.metrics import RUNNING
@@ -49,8 +50,8 @@ def test_admissible_kernel_matches_numpy(n):
     clamped_turns = clamped_speeds = 0
     for seed in range(10):
         v, u, lim = limits_inputs(n, seed)
-        ref = admissible(v, u, 0.01, lim, compiled=False)
-        got = admissible(v, u, 0.01, lim, compiled=True)
+        ref = admissible(v, u, 0.01, lim)
+        got = fast_admissible(v, u, 0.01, lim)
         for f in FIELDS:
             np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
         clamped_turns += int(ref.heading_clamped.sum())
@@ -84,8 +85,8 @@ def twin_run(scenario) -> dict:
                 and np.array_equal(a.weight_on, b.weight_on) and a.hints.weight_count == b.hints.weight_count
                 and list(a.terms) == list(b.terms)
                 and all(np.array_equal(a.terms[k], b.terms[k]) for k in a.terms))
-        x = admissible(state.velocities, a.u, scenario.dt, lim, compiled=False)
-        y = admissible(state.velocities, a.u, scenario.dt, lim, compiled=True)
+        x = admissible(state.velocities, a.u, scenario.dt, lim)
+        y = fast_admissible(state.velocities, a.u, scenario.dt, lim)
         same = same and all(np.array_equal(getattr(x, f), getattr(y, f)) for f in FIELDS)
         if not same:
             seen["mismatch"].append(t)
@@ -159,10 +160,9 @@ def test_without_numba_the_numpy_forms_run(monkeypatch):
     assert type(make_paper(sc)) is PaperProtocol
     with pytest.raises(RuntimeError, match="numba"):
         CompiledPaperProtocol.from_scenario(sc, compiled=True)
-    v, u, lim = limits_inputs(9, 0)
-    ref = admissible(v, u, 0.01, lim, compiled=False)
-    got = admissible(v, u, 0.01, lim)  # None: numpy here
-    np.testing.assert_array_equal(got.velocity, ref.velocity)
+    assert admissible_for(None) is admissible  # numpy here
+    with pytest.raises(RuntimeError, match="numba"):
+        admissible_for(True)
     assert simulate(sc).summary["steps"] == 10
 
 
@@ -362,8 +362,8 @@ def test_admissible_kernel_at_the_turn_limit(theta):
     u = (zc - v) / dt
     lim = DynamicLimits(np.zeros(n), np.full(n, 20.0), np.full(n, theta / dt), np.zeros(n),
                         np.full(n, np.inf))
-    ref = admissible(v, u, dt, lim, compiled=False)
-    got = admissible(v, u, dt, lim, compiled=True)
+    ref = admissible(v, u, dt, lim)
+    got = fast_admissible(v, u, dt, lim)
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
     if 0.0 < theta < math.pi:  # turns on both sides of the limit
@@ -372,8 +372,8 @@ def test_admissible_kernel_at_the_turn_limit(theta):
     u2 = -2.0 * v
     u2[::2] = -4.0 * v[::2]
     lim2 = replace(lim, max_turn_rate=np.full(n, theta / 0.5))
-    ref = admissible(v, u2, 0.5, lim2, compiled=False)
-    got = admissible(v, u2, 0.5, lim2, compiled=True)
+    ref = admissible(v, u2, 0.5, lim2)
+    got = fast_admissible(v, u2, 0.5, lim2)
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
 

@@ -11,11 +11,6 @@ from scipy import sparse
 
 from .potentials import scatter_sum
 
-try:
-    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
-except ImportError:  # pragma: no cover - other scipy versions
-    _csr_matvecs = None
-
 
 
 def edge_array(edges) -> np.ndarray:
@@ -93,15 +88,5 @@ class LaplacianOperator:
         return -(self.matrix @ values)
 
     def product(self, values: np.ndarray) -> np.ndarray:
-        """L values: (N, 2) -> (N, 2) (so c (-(L v)) = (L v) (-c), bit for bit): the
-        routine ``matrix @ values`` ends in (scipy's csr_matvecs into zeros), called
-        directly, without scipy's dispatch layers."""
-        m = self.matrix
-        if _csr_matvecs is None or values.ndim != 2 or values.dtype != np.float64 \
-                or m.dtype != np.float64:
-            return m @ values
-        n, k = values.shape
-        out = np.zeros((m.shape[0], k))
-        _csr_matvecs(m.shape[0], m.shape[1], k, m.indptr, m.indices, m.data, values.ravel(),
-                     out.ravel())
-        return out
+        """L values: (N, 2) -> (N, 2) (so c (-(L v)) = (L v) (-c), bit for bit)."""
+        return self.matrix @ values

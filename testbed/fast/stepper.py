@@ -15,10 +15,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ..limits import Admissible, kernel_constants
+from ..limits import Admissible
 from ..metrics import RECORDED_SCALARS, SERIES
 from ..state import StepColumns, SwarmState, built
 from . import kernels as _compiled
+from .limits import kernel_constants
 
 
 def takes_columns(recorder) -> bool:
