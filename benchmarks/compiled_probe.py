@@ -1,7 +1,7 @@
 """What the compiled form of eq. (14) buys, per call (testbed.fast.kernels, numba).
 
-It times ``testbed.limits.admissible`` in its numpy form and the compiled kernel that
-replaces it when numba is installed, per call and in one process:
+It times ``testbed.limits.admissible`` (numpy) and its compiled form
+(``testbed.fast.limits``), per call and in one process:
 
 - the time of the numpy function and of the compiled loop, for N = 5 ... 10000;
 - whether the two agree bit for bit (velocity, acceleration and both flags) over random
@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from testbed.fast import kernels as compiled
-from testbed.limits import DynamicLimits, _tan_inside, admissible
+from testbed.fast.limits import kernel_constants
+from testbed.limits import DynamicLimits, admissible
 
 if not compiled.available():  # pragma: no cover - the probe's one requirement
     sys.exit("compiled_probe.py: needs numba (pip install -e '.[fast]')")
@@ -37,9 +38,7 @@ def _inputs(n: int, seed: int):
 
 
 def _compiled(v, u, dt, lim, out):
-    theta = lim.max_turn_rate * dt
-    compiled.admissible_kernel()(v, u, dt, lim.min_speed, lim.max_speed, theta,
-                                 _tan_inside(theta), lim.hover_speed, lim.max_accel, *out)
+    compiled.admissible_kernel()(v, u, *kernel_constants(lim, dt), *out)
 
 
 def main() -> int:
@@ -56,7 +55,7 @@ def main() -> int:
         same = turns = speeds = 0
         for seed in range(20):
             v, u, lim = _inputs(n, seed)
-            ref = admissible(v, u, dt, lim, compiled=False)
+            ref = admissible(v, u, dt, lim)
             _compiled(v, u, dt, lim, out)
             same += all(np.array_equal(a, b) for a, b in zip(
                 out, (ref.velocity, ref.accel, ref.heading_clamped, ref.speed_clamped)))
@@ -64,7 +63,7 @@ def main() -> int:
             speeds += int(ref.speed_clamped.sum())
         t1 = time.perf_counter()
         for _ in range(reps):
-            admissible(v, u, dt, lim, compiled=False)
+            admissible(v, u, dt, lim)
         t2 = time.perf_counter()
         for _ in range(reps):
             _compiled(v, u, dt, lim, out)

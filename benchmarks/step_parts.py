@@ -1,4 +1,4 @@
-"""Where a control step's time goes on the compiled step's path (``sim._FusedStep``).
+"""Where a control step's time goes on the compiled step's path (``fast.stepper.FusedStep``).
 
 ``simulate(stage_times=...)`` (and so ``testbed bench --profile``) times the loop's parts
 one by one, so it runs them one by one: the protocol, eq. (14) and the world's step are
@@ -6,14 +6,14 @@ then separate calls. On a small swarm with obstacles a run takes them as one com
 kernel instead. This script runs that loop as ``sim.simulate`` does (recording to a
 temporary file) and reads the clock around each of its parts:
 
-- ``compiled step``: ``_FusedStep`` (the protocol's arguments, the kernel with the
+- ``compiled step``: ``FusedStep`` (the protocol's arguments, the kernel with the
   protocol, eq. (14), the substeps, the audit and the next state's read, the outputs);
 - ``metrics``: the flags and ``MetricsTracker.observe``;
 - ``recording``: the frame and ``RerunRecorder.log_step``, its flushes and its close;
-- ``world``: ``World.end_step`` (the ledger; the rest of the substeps after a contact).
+- ``world``: ``CompiledWorld.end_step`` (the ledger; the rest of the substeps after a contact).
 
 Times per control step, the middle of ``--repeats`` runs; each part costs two clock
-reads more. A run takes most steps in chunks instead (``_FusedStep.chunk``: steps in a
+reads more. A run takes most steps in chunks instead (``FusedStep.chunk``: steps in a
 row as one compiled call, their samples and recording taken at once), so the script
 also times ``simulate`` itself over the same steps, with chunks and with one call per
 step (``chunk_steps=0``), from the loop's start to the recording's close. Not run in CI.
@@ -36,18 +36,20 @@ from testbed.limits import DynamicLimits
 from testbed.metrics import RECORDED_SCALARS, MetricsTracker
 from testbed.control import make_controller
 from testbed.record import RerunRecorder
-from testbed.sim import _FusedStep, initial_positions, simulate
+from testbed.fast import world_type
+from testbed.fast.stepper import FusedStep
+from testbed.sim import initial_positions, simulate
 from testbed.state import StepFrame, built
-from testbed.world import World
 
 
 def run(scenario, steps: int, out: Path) -> dict[str, float]:
     """Seconds per control step of each part, over ``steps`` steps of ``scenario``."""
     sc = scenario
-    world = World(initial_positions(sc, np.random.default_rng(sc.seed)), sc.velocities0,
-                  sc.radii, sc.masses, sc.obstacle_centers, sc.obstacle_radii)
+    world = world_type(None)(initial_positions(sc, np.random.default_rng(sc.seed)),
+                             sc.velocities0, sc.radii, sc.masses, sc.obstacle_centers,
+                             sc.obstacle_radii)
     ctrl, dt, substeps = make_controller(sc), sc.dt, sc.resolved_substeps
-    fused = _FusedStep.make(ctrl, world, DynamicLimits.from_uavs(sc.uavs), dt, substeps)
+    fused = FusedStep.make(sc, ctrl, world, DynamicLimits.from_uavs(sc.uavs), None, 0)
     if fused is None:
         raise SystemExit("step_parts.py: this scenario does not take the compiled step")
     ctrl(world.read(), 0.0)  # the neighbour lists built (a run's first step does it)

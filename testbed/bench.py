@@ -116,10 +116,10 @@ def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
 
 
 def _time_floor(scenario, steps: int, warmup: int) -> float:
-    from .world import World
+    from .fast import world_type
 
-    w = World(scenario.positions0, scenario.velocities0, scenario.radii, scenario.masses,
-              scenario.obstacle_centers, scenario.obstacle_radii)
+    w = world_type(None)(scenario.positions0, scenario.velocities0, scenario.radii,
+                         scenario.masses, scenario.obstacle_centers, scenario.obstacle_radii)
     accel = np.zeros((scenario.n_uavs, 2))
     s = scenario.resolved_substeps
     for _ in range(warmup):

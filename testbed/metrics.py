@@ -347,7 +347,6 @@ class MetricsTracker:
         # the formation centre and errors in one compiled pass (testbed.fast.kernels)
         self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
         self._spread_out = np.empty(4)
-        self._observe_rows = self._observe_cfg = None  # observe_rows' kernel, its constants
         self._rows: list[tuple] = []  # the series: one tuple per sample (keep_series)
         self.samples = 0
         self.min_sep = math.nan
@@ -374,7 +373,7 @@ class MetricsTracker:
         self.energy_increases = 0
         self.energy_rise_max = 0.0  # largest relative rise among steps with no broken assumption
         self.energy_rises_broken = 0
-        self._v0_varies = bool(scenario.protocol.v0.rotating)
+        self.v0_varies = bool(scenario.protocol.v0.rotating)
         # whether the controller reports V (energy) and the obstacle weights (weight_on):
         # the summary keys built on them are left out when it does not (None: not yet seen)
         self.reports_energy: bool | None = None
@@ -542,7 +541,7 @@ class MetricsTracker:
             # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
             # switch, no d0 change inside an influence region, no contact impulse
             # (and v0 constant: a rotating v0 breaks the proof's assumption)
-            broken = self._prev_clamped or switched or d0c or contact or self._v0_varies
+            broken = self._prev_clamped or switched or d0c or contact or self.v0_varies
             rise = (energy - prev) / max(abs(prev), 1e-300)
             if rise > ENERGY_RISE_TOL:
                 if broken:
@@ -561,52 +560,17 @@ class MetricsTracker:
         self.samples += 1
         return sample
 
-    def observe_rows(self, rows: np.ndarray) -> None:
-        """Record samples whose values were computed elsewhere (``sim``'s compiled chunk of
-        control steps): ``rows`` (m, len(SERIES)), one sample per row in SERIES order, the
-        values :meth:`observe` would take for them. The running values go through the
-        compiled :func:`testbed.fast.kernels._observe_rows`, the same operations as
-        :meth:`observe` (numba needed). :meth:`rows_state` then :meth:`take_rows`."""
-        if len(rows):
-            self.take_rows(rows, self.rows_state(rows))
-
-    def rows_state(self, rows: np.ndarray) -> dict:
-        """The tracker's running values after the samples ``rows`` (see
-        :meth:`observe_rows`), computed without changing the tracker."""
-        if self._observe_rows is None:
-            self._observe_rows = _compiled.observe_rows_kernel()
-            sc, inf = self.sc, math.inf
-            self._observe_cfg = np.array([
-                sc.formation.tolerance, self.target is not None,
-                sc.target.tolerance if self.target is not None else inf,
-                self.settle_time is not None,
-                self.settle_time - 1e-9 if self.settle_time is not None else inf,
-                self.orbit_after is not None,
-                self.orbit_after - 1e-9 if self.orbit_after is not None else inf,
-                *(self._target_xy if self.target is not None else (0.0, 0.0)),
-                ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
-        st = np.array([math.nan if v is None else float(v)
-                       for v in map(self.__dict__.__getitem__, RUNNING)])
-        if self._v0_varies:  # a rotating v0 breaks V's assumptions on every step (observe)
-            rows = rows.copy()
-            rows[:, SERIES.index("contact")] = 1.0  # (a copy for the kernel only)
-        self._observe_rows(rows, st, self._observe_cfg)
-        back = dict(zip(RUNNING, st.tolist()))
-        for name in ("_form_ok_from", "goal_time", "t_leave"):
-            if math.isnan(back[name]):
-                back[name] = None
-        for name in ("avoid_samples", "_orbit_n", "energy_increases", "energy_rises_broken",
-                     "samples"):
-            back[name] = int(back[name])
-        back["_prev_weight"], back["_prev_clamped"] = (bool(back["_prev_weight"]),
-                                                       bool(back["_prev_clamped"]))
-        back["last"] = dict(zip(SERIES, rows[-1].tolist()))
-        return back
+    def running(self) -> dict:
+        """The running values (``RUNNING``'s names) as they are now."""
+        return {name: getattr(self, name) for name in RUNNING}
 
     def take_rows(self, rows: np.ndarray, state: dict) -> None:
-        """Record the samples ``rows`` with :meth:`rows_state`'s running values after them:
-        the series (keep_series), then the values at once (an interrupt between the two
-        leaves series rows that :meth:`truncate` drops)."""
+        """Record samples whose values were computed elsewhere: ``rows`` (m, len(SERIES)),
+        one sample per row in SERIES order, the values :meth:`observe` would take for
+        them, and ``state``, the running values after them (``RUNNING``'s names, and
+        ``last``: the last sample as a dict; ``testbed.fast.metrics`` computes both for a
+        compiled chunk of steps). The series first (keep_series), then the values at once
+        (an interrupt between the two leaves series rows that :meth:`truncate` drops)."""
         if self.keep_series:
             self._rows.extend(rows.tolist())
         self.__dict__.update(state)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fast import make_stepper
+from .fast import make_stepper, world_type
 from .fast.stepper import chunk_step_before, take_chunk
 from .fast.limits import admissible_for
 from .limits import DynamicLimits
@@ -106,7 +106,7 @@ def make_world(scenario, rng: np.random.Generator, *, respond: bool = True,
                compiled: bool | None = None) -> World:
     """The world of one run of ``scenario``: its UAVs at :func:`initial_positions` (the
     jitter drawn from rng) and its obstacles (``testbed run`` and ``testbed.env``)."""
-    return World(
+    return world_type(compiled)(
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
     )

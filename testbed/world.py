@@ -12,9 +12,10 @@ step a **swept audit** re-checks each substep's motion exactly (segment-circle f
 obstacles, closest approach of two linearly moving points for UAV pairs): a touch the
 engine's discrete step did not report becomes a ledger entry with ``source = "swept"``.
 
-The substeps are the same C calls (the batch force write, cpSpaceStep) from a compiled loop
-when numba is there (``testbed.fast.kernels.substeps_kernel``), else from Python; the loop
-hands over to Python at the first substep with a callback record.
+This is the world in Python and numpy. ``testbed.fast.world.CompiledWorld`` is the same
+world with its array passes and substep loop compiled (the same C calls, the same values),
+reaching Pymunk only through the addresses :meth:`World.engine_addresses` and
+:meth:`World.reader_addresses` hand out.
 
 Chipmunk moves bodies with their old velocity first and then applies forces, so within a
 substep every body moves on a straight segment: the audit's linear-motion model is exact.
@@ -29,7 +30,6 @@ import numpy as np
 import pymunk
 import pymunk.batch as pb
 
-from .fast import kernels as _compiled
 from .arrays import row_norms2
 from .spatial import ObstacleIndex, ObstaclePairList, PairList
 from .state import ContactEvent, SwarmState, built
@@ -38,8 +38,6 @@ UAV_TYPE = 1
 OBSTACLE_TYPE = 2
 UAV_CATEGORY = 0b01
 OBSTACLE_CATEGORY = 0b10
-AUDIT_BRUTE_MAX = 256  # up to this many UAV-obstacle and UAV-UAV pairs each: the compiled
-# audit checks every pair (no lists)
 
 
 @dataclass
@@ -71,9 +69,7 @@ class World:
         compiled: bool | None = None,
     ):
         self.n = len(positions)
-        # compiled array passes (testbed.fast.kernels; the same bits): the closed-form path,
-        # the audit's travel, the split of the read buffer
-        self._kernels = _compiled.world_kernels() if _compiled.use(compiled) else None
+        self._compiled = compiled  # the neighbour lists' compiled searches (spatial)
         self.radii = np.asarray(radii, dtype=float)
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
@@ -132,26 +128,10 @@ class World:
             step(h)
 
         self._substep_fn = substep
-        self._work: dict[int, tuple] = {}  # substeps -> work arrays reused (_step_arrays)
-        # small swarms: the audit by the compiled brute force over every pair (its work
-        # arrays: candidates, hits, counts, minima), else through the lists above
-        m, pairs = len(self.obstacles), self.n * (self.n - 1) // 2
-        self._audit_work = None
-        if self._kernels is not None and self.n >= 2 and self.n * m <= AUDIT_BRUTE_MAX \
-                and pairs <= AUDIT_BRUTE_MAX:
-            self._audit_work = (np.empty(self.n * m + pairs, dtype=np.int64),
-                                np.empty(self.n * m, dtype=np.int64),
-                                np.empty(pairs, dtype=np.int64), np.empty((0, 3), np.int64),
-                                np.empty((0, 3)), np.empty(4, dtype=np.int64), np.empty(2))
+        self._work: dict = {}  # substeps -> work arrays reused (_step_arrays)
         # [substep running, a callback ran]: written by the substep loop and the callbacks
         self._flag = np.zeros(2, dtype=np.int64)
-        # the substep loop compiled (testbed.fast.kernels): the same C calls without the
-        # interpreter between them (None: the Python loop)
-        self._engine = None
-        if self._kernels is not None:
-            calls = _engine_calls(self.space, self._force_buf)
-            if calls is not None:  # (the third item keeps the addressed record alive)
-                self._engine = (_compiled.substeps_kernel(),) + calls
+        self._object_io = False  # bodies read and written one by one (use_object_io)
         self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
         self._r_max = float(self.radii.max()) if self.n else 0.0
         self._closed_form: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
@@ -227,15 +207,13 @@ class World:
     def read(self) -> SwarmState:
         """Current positions and velocities, (N, 2) each (copies)."""
         arr = self._read_state()
-        if self._kernels is not None:
-            xv = np.empty((2, self.n, 2))
-            x, v = xv[0], xv[1]
-            self._kernels[2](arr, x, v)
-            self._last = built(SwarmState, positions=x, velocities=v)
-        else:
-            self._last = SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
+        self._last = self._split(arr)
         self._last_raw = arr
         return self._last
+
+    def _split(self, arr: np.ndarray) -> SwarmState:
+        """The (N, 4) read buffer [x, y, vx, vy] as a state (copies)."""
+        return SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
 
     def _read_state_public(self) -> np.ndarray:
         self._read_buf.clear()
@@ -272,11 +250,13 @@ class World:
         path[0] = start.positions
         self._events.clear()
         self._flag[1] = 0
-        s0 = 0
-        if self._engine is not None:  # compiled: up to the first substep with a record
-            kernel, calls, num, _ = self._engine
-            s0 = kernel(calls, num, h, 0, substeps, self._flag, True)
+        s0 = self._first_substeps(h, substeps)
         return self._complete(start.positions, start.velocities, accel, path, s0, substeps, h)
+
+    def _first_substeps(self, h: float, substeps: int) -> int:
+        """The substeps run before :meth:`_complete` runs the others, up to the first with
+        a callback record (compiled: ``testbed.fast.world``); returns the next one's index."""
+        return 0
 
     def _complete(self, x0, v0, accel, path, s0: int, substeps: int, h: float):
         """The rest of a control step whose substeps before s0 ran (the compiled loop's
@@ -297,95 +277,18 @@ class World:
                 self._read_positions(path[s + 1])
         if first_event > 0:
             # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
-            mh, c2, mh_flat, c2_flat = self._closed_form_coefficients(first_event, h)
-            if self._kernels is not None:
-                self._kernels[0](x0, v0, accel, mh_flat, c2_flat, path, first_event)
-            else:
-                out = path[1 : first_event + 1]
-                np.multiply(mh, v0, out=out)
-                np.add(x0, out, out=out)
-                out += c2 * accel
+            self._closed_form_path(x0, v0, accel, path, first_event, h)
         self._last = None
         return self._settle(path, h)
 
-    # ------------------------------------------------------------------ one fused step
-    def step_kernel_args(self, dt: float, substeps: int) -> tuple | None:
-        """The world's arguments of ``compiled._control_step`` (its part of a control step:
-        the force write, the substeps, the closed-form path, the travel, the audit by brute
-        force when the swarm is small (:attr:`audits_in_kernel`; else :meth:`end_step`
-        audits through the lists) and the next state's read) for this (dt, substeps), once;
-        None when the world has no compiled substep loop and array passes."""
-        if self._engine is None or self._read_calls is None or self._kernels is None \
-                or self.n < 2:
-            return None
-        key = ("step", dt, substeps)
-        args = self._work.get(key)
-        if args is None:
-            if self.audits_in_kernel:
-                ci, ck, cj, hits, depth, res, mins = self._audit_arrays(substeps)
-            else:  # unused by the kernel
-                ci = ck = cj = res = np.empty(0, dtype=np.int64)
-                hits, depth, mins = np.empty((0, 3), np.int64), np.empty((0, 3)), np.empty(0)
-            _, calls, num, _ = self._engine
-            path, seg, travel, tmax = self._step_arrays(substeps)
-            _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
-            reader = self._read_calls()
-            if reader is None:  # pragma: no cover - other pymunk builds
-                return None
-            args = self._work[key] = (
-                self._mass2, self._force_n, calls, num, dt / substeps, substeps, self._flag,
-                path, mh, c2, seg, travel, tmax, self.radii, self.obstacles.centers,
-                self.obstacles.radii, self._r_max, int(self.audits_in_kernel), ci, ck, cj, hits,
-                depth, res, mins) + reader
-        return args
-
-    @property
-    def audits_in_kernel(self) -> bool:
-        """Whether ``compiled._control_step`` runs the swept audit (by brute force over
-        every pair: small swarms); else :meth:`end_step` runs it through the lists."""
-        return self._audit_work is not None
-
-    def adopt(self, state: SwarmState) -> None:
-        """``state``, read by ``compiled._control_step`` at the end of a control step, is
-        the world's current state (as :meth:`read` would return it)."""
-        self._last = state
-
-    def begin_step(self, step: int, time: float) -> None:
-        """Before ``compiled._control_step`` runs control step ``step`` (start ``time``)."""
-        self._step, self._time = step, time
-        self._events.clear()
-
-    def at_step(self, step: int, time: float) -> None:
-        """``compiled._control_chunk`` ran control steps from :meth:`begin_step`'s on, and
-        its last one, which :meth:`end_step` finishes, is ``step`` (start ``time``): no
-        record came before it."""
-        self._step, self._time = step, time
-
-    def steps_done(self, rows: np.ndarray, substeps: int) -> None:
-        """What :meth:`end_step` notes for control steps the compiled chunk ran to their
-        end without a record, one row per step: [the audit's largest travel, its smallest
-        clearance, separation (inf for none), the next substep]."""
-        for travel_max in rows[:, 0].tolist():
-            self._moved(travel_max, substeps)
-        # the smallest of the steps' minima, a nan skipped as min(current, nan) skips it
-        c, s = (float(np.fmin.reduce(rows[:, j])) for j in (1, 2))
-        self.min_swept_clearance = min(self.min_swept_clearance, c)
-        self.min_swept_separation = min(self.min_swept_separation, s)
-
-    def end_step(self, s0: int, x0, v0, accel, dt: float, substeps: int) -> list[ContactEvent]:
-        """After ``compiled._control_step`` ran control step :meth:`begin_step` from the
-        state (x0, v0) with ``accel`` up to substep s0: what :meth:`advance` does after its
-        compiled loop (the rest of the substeps when a callback ran, else the audit's
-        results). Returns the contact episodes that began."""
-        path, seg, travel, tmax = self._step_arrays(substeps)
-        if self._flag[1]:
-            return self._complete(x0, v0, accel, path, s0, substeps, dt / substeps)
-        self._last = None
-        if not self.audits_in_kernel:  # the kernel left the audit to the lists
-            return self._merge(self._audit_lists(path, seg, travel, float(tmax[0])),
-                               dt / substeps)
-        self._moved(float(tmax[0]), substeps)
-        return self._merge(self._audit_records(), dt / substeps)
+    def _closed_form_path(self, x0, v0, accel, path, first_event: int, h: float) -> None:
+        """path[1 .. first_event]: x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event,
+        evaluated in that order."""
+        mh, c2, _, _ = self._closed_form_coefficients(first_event, h)
+        out = path[1 : first_event + 1]
+        np.multiply(mh, v0, out=out)
+        np.add(x0, out, out=out)
+        out += c2 * accel
 
     def _step_arrays(self, substeps: int) -> tuple:
         """A control step's work arrays, reused by the next: the substep path (S + 1, N, 2),
@@ -414,17 +317,16 @@ class World:
         loop); no audit, no ledger update."""
         state = self.read()
         np.multiply(self._mass2, accel, out=self._force_n)
-        h = dt / substeps
-        if self._engine is not None:
-            kernel, calls, num, _ = self._engine
-            kernel(calls, num, h, 0, substeps, self._flag, False)
-        else:
-            substep = self._substep_fn
-            for _ in range(substeps):
-                substep(h)
+        self._floor_substeps(dt / substeps, substeps)
         self._events.clear()
         self._motion = None  # not audited: the audit's lists check explicitly next time
         return state
+
+    def _floor_substeps(self, h: float, substeps: int) -> None:
+        """:meth:`floor_step`'s substeps (compiled: ``testbed.fast.world``)."""
+        substep = self._substep_fn
+        for _ in range(substeps):
+            substep(h)
 
     # ------------------------------------------------------------------ ledger + audit
     def _settle(self, path: np.ndarray, h: float) -> list[ContactEvent]:
@@ -514,18 +416,9 @@ class World:
         ("swept", kind, a, b, substep, (point, depth)). Also tracks the smallest swept
         clearance and separation among the candidates it checks."""
         S = len(path) - 1
-        if self._kernels is not None and self.n >= 2:  # (one UAV: numpy's 1-D summation)
-            _, seg, travel, tmax = self._step_arrays(S)
-            self._kernels[1](path, seg, travel, tmax)
-            travel_max = float(tmax[0])
-        else:
-            seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
-            travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
-            travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
-        if self._audit_work is not None:  # small swarm: every pair, compiled
-            self._moved(travel_max, S)
-            self._audit_compiled(path, seg, travel, travel_max)
-            return self._audit_records()
+        seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
+        travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
+        travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
         return self._audit_lists(path, seg, travel, travel_max)
 
     def _audit_lists(self, path, seg, travel, travel_max: float) -> list[tuple]:
@@ -543,8 +436,12 @@ class World:
             ip, jp, _ = self._audit_pairs(p0, reach, motion=motion)
         if not (len(io) or len(ip)):
             return out
-        if self._kernels is not None:  # the narrow phase compiled: the same values
-            return self._audit_narrow(path, seg, io, ko, ip, jp)
+        return self._narrow_phase(path, seg, io, ko, ip, jp)
+
+    def _narrow_phase(self, path, seg, io, ko, ip, jp) -> list[tuple]:
+        """:meth:`_audit_lists`' exact distances on the lists' UAV-obstacle pairs (io, ko)
+        and UAV pairs (ip, jp): the minima noted, the records of the touches."""
+        out: list[tuple] = []
         # UAV-obstacle: segment against disc of radius R + r
         if len(io):
             c = self.obstacles.centers[ko]
@@ -577,61 +474,25 @@ class World:
         self._motion = travel_max + 1e-6 + 1e-12 * substeps * self._scale
         return motion
 
-    def _audit_compiled(self, path, seg, travel, travel_max) -> None:
-        """:meth:`_audit`'s pairs and segment distances by the compiled brute force
-        (``compiled._audit_step``): the pairs the lists give (their criteria, their order),
-        the same distances, minima and records (:meth:`_audit_records`)."""
-        ci, ck, cj, hits, depth, res, mins = self._audit_arrays(len(seg))
-        reach = 2.0 * self._r_max + 2.0 * travel_max
-        self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
-                         self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
-
-    def _audit_narrow(self, path, seg, io, ko, ip, jp) -> list[tuple]:
-        """:meth:`_audit_lists`' narrow phase by ``compiled._audit_narrow_step`` on the
-        lists' UAV-obstacle pairs (io, ko) and UAV pairs (ip, jp): the same distances,
-        minima and records."""
-        po, pp = len(io), len(ip)
-        ci = np.concatenate((io, ip)).astype(np.int64, copy=False)
-        cap = len(seg) * (po + pp)
-        hits, depth = np.empty((cap, 3), dtype=np.int64), np.empty((cap, 3))
-        res, mins = np.empty(4, dtype=np.int64), np.empty(2)
-        self._kernels[4](path, seg, self.radii, self.obstacles.centers, self.obstacles.radii,
-                         ci, ko.astype(np.int64, copy=False), jp.astype(np.int64, copy=False),
-                         po, pp, hits, depth, res, mins)
-        return self._narrow_records(hits, depth, res, mins)
-
-    def _audit_arrays(self, substeps: int) -> tuple:
-        """The compiled audit's work arrays, with room for the hits of ``substeps``
-        substeps (made larger when needed, then kept)."""
-        ci, ck, cj, hits, depth, res, mins = self._audit_work
-        if len(hits) < substeps * len(ci):
-            hits = np.empty((substeps * len(ci), 3), dtype=np.int64)
-            depth = np.empty((substeps * len(ci), 3))
-            self._audit_work = (ci, ck, cj, hits, depth, res, mins)
-        return self._audit_work
-
-    def _audit_records(self) -> list[tuple]:
-        """The compiled audit's results (its work arrays): the minima noted, the records."""
-        return self._narrow_records(*self._audit_work[3:])
-
-    def _narrow_records(self, hits, depth, res, mins) -> list[tuple]:
-        """A compiled narrow phase's results: the minima noted, the records."""
-        po, pp, ho, hp = res.tolist()
-        if po:
-            self.min_swept_clearance = min(self.min_swept_clearance, float(mins[0]))
-        if pp:
-            self.min_swept_separation = min(self.min_swept_separation, float(mins[1]))
-        if not ho + hp:
-            return []
-        out = []
-        for h, (sub, a, b) in enumerate(hits[: ho + hp].tolist()):
-            x, y, d = depth[h].tolist()
-            out.append(("swept", "uav_obstacle" if h < ho else "uav_uav", a, b, sub, ((x, y), d)))
-        return out
-
     @property
     def open_contacts(self) -> int:
         return len(self._open)
+
+    # ------------------------------------------------------------------ the engine's addresses
+    # For testbed.fast.world (the compiled substeps and reads): the C functions and records
+    # of Pymunk's batch API that the Python calls above use, as addresses. Only this module
+    # touches Pymunk; the compiled loops call the same functions in the same order.
+    def engine_addresses(self):
+        """(addresses, the force count's view, the record they point to) of the substep's
+        C calls (:func:`_engine_calls`), or None (bodies one by one, other Pymunk builds)."""
+        if self._object_io:
+            return None
+        return _engine_calls(self.space, self._force_buf)
+
+    def reader_addresses(self):
+        """(addresses, the float and int counts' views, the buffer's (N, 4) view) of the
+        batched state read (``calls`` of :func:`_state_reader`), or None."""
+        return None if self._read_calls is None else self._read_calls()
 
     # ------------------------------------------------------------------ events (testbed.events)
     # Bodies leave, stop or move during a run: the batch I/O above assumes the UAVs are the
@@ -645,7 +506,6 @@ class World:
         if getattr(self, "_object_io", False):
             return
         self._object_io = True
-        self._engine = None
         self._removed = np.zeros(self.n, dtype=bool)
         self._gust = np.zeros((self.n, 2))
         self._kinematic: dict[int, pymunk.Body] = {}
@@ -726,7 +586,7 @@ class World:
         centres[k] = (self.GHOST, -self.GHOST - 100.0 * k)  # out of the audit's reach
         self.obstacles = ObstacleIndex(centres, self.obstacles.radii)
         self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True,
-                                                 compiled=self._kernels is not None)
+                                                 compiled=self._compiled)
 
     def set_obstacle_velocity(self, k: int, velocity) -> None:
         """A moving obstacle's velocity [m/s] from now on."""

@@ -255,13 +255,13 @@ def test_engine_substeps_match_pymunks_public_step(respond):
     # two UAVs flown into each other and into an obstacle: the compiled substep loop stops
     # at the substep with the first callback record, the Python loop takes over; bodies,
     # records (tagged with their substep) and ledger must equal the public API's
-    from testbed.world import World
+    from testbed.fast.world import CompiledWorld
 
     x0 = np.array([[0.0, 0.0], [3.0, 0.2], [0.0, 6.0]])
     v0 = np.array([[4.0, 0.0], [-4.0, 0.0], [0.0, 0.0]])
     args = (x0, v0, np.full(3, 0.5), np.ones(3), np.array([[0.0, 9.0]]), np.array([1.5]))
-    fast = World(*args, respond=respond, compiled=True)
-    ref = _public_substeps(World(*args, respond=respond, compiled=True))
+    fast = CompiledWorld(*args, respond=respond)
+    ref = _public_substeps(CompiledWorld(*args, respond=respond))
     assert fast._engine is not None
     accel = np.array([[2.0, 0.0], [-2.0, 0.0], [0.0, 5.0]])
     subs = 7
@@ -287,13 +287,15 @@ def test_engine_substeps_match_pymunks_public_step(respond):
 @pytest.mark.parametrize("kernels", [True, False])
 def test_engine_floor_step_matches_pymunks_public_step(kernels):
     # the compiled loop, and without it cpSpaceStep called directly from Python
+    from testbed.fast.world import CompiledWorld
     from testbed.world import World
 
     rng = np.random.default_rng(3)
     x0 = rng.uniform(0.0, 40.0, (30, 2))
     args = (x0, rng.normal(0.0, 3.0, (30, 2)), np.full(30, 0.5), np.ones(30))
-    fast, ref = World(*args, compiled=kernels), _public_substeps(World(*args, compiled=True))
-    assert (fast._engine is not None) == kernels
+    fast = CompiledWorld(*args) if kernels else World(*args, compiled=False)
+    ref = _public_substeps(CompiledWorld(*args))
+    assert (getattr(fast, "_engine", None) is not None) == kernels
     for _ in range(50):
         accel = rng.normal(0.0, 5.0, (30, 2))
         fast.floor_step(accel, 0.01, 20)
@@ -404,14 +406,14 @@ def test_compiled_audit_matches_the_lists(n, m, subs, seed):
     the lists' audit exactly: the same records (kind, pair, substep, point, depth) in the
     same order and the same swept minima, along a trajectory of crossing, grazing and
     penetrating paths (the lists reused across steps, rebuilt as they move)."""
-    from testbed.world import World
+    from testbed.fast.world import CompiledWorld
 
     rng = np.random.default_rng(seed)
     centers = rng.uniform(0.0, 12.0, (m, 2))
     x0 = rng.uniform(0.0, 12.0 if m else 3.0, (n, 2))
     radii = rng.uniform(0.2, 0.6, n)
     args = (x0, np.zeros((n, 2)), radii, np.ones(n), centers, rng.uniform(0.5, 2.0, m))
-    fast, ref = World(*args, compiled=True), World(*args, compiled=True)
+    fast, ref = CompiledWorld(*args), CompiledWorld(*args)
     assert fast._audit_work is not None
     ref._audit_work = None  # the lists' path
     x, v = x0.copy(), rng.normal(0.0, 2.0, (n, 2))
@@ -535,14 +537,18 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
 
     worlds = []
 
-    class World(sim_mod.World):
+    from testbed.fast.world import CompiledWorld
+
+    class World(CompiledWorld):
         def __init__(self, *args, **kw):
             super().__init__(*args, **kw)
             worlds.append(self)
 
     monkeypatch.setattr(stepper_mod.FusedStep, "__call__", counted)
     monkeypatch.setattr(stepper_mod.FusedStep, "chunk", counted_chunk)
-    monkeypatch.setattr(sim_mod, "World", World)
+    plain_world = sim_mod.world_type(False)
+    monkeypatch.setattr(sim_mod, "world_type",
+                        lambda compiled: plain_world if compiled is False else World)
     fused = simulate(sc, RerunRecorder(tmp_path / "fused.rrd"), **opts)
     steps = fused.summary["steps"]
     assert sum(ran) + sum(chunked) >= steps - 1 and sum(ran) >= len(ran) - 1, \
@@ -662,8 +668,9 @@ def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
 @pytest.mark.parametrize("name", ["case1", "case2"])
 def test_observe_rows_carries_the_running_values_as_observe(name):
     # the samples of a run (its series, observed one by one by MetricsTracker.observe)
-    # given to MetricsTracker.observe_rows in two parts, split at every sample: the same
+    # given to fast.metrics.observe_rows in two parts, split at every sample: the same
     # summary as the run's, and the same running values whatever the split
+    from testbed.fast.metrics import observe_rows
     from testbed.metrics import SERIES, MetricsTracker
 
     sc = load_scenario(f"scenarios/{name}.toml",
@@ -671,7 +678,7 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
     run = simulate(sc, compiled=False, keep_trajectory=False)
     rows = np.column_stack([run.series[k] for k in SERIES])
     whole = MetricsTracker(sc)
-    whole.observe_rows(rows)
+    observe_rows(whole, rows)
     got = whole.summary()
     # (the run reports the exact minima over the swept motion, the samples' as *_sampled)
     sampled = {"min_separation": "min_separation_sampled", "min_clearance": "min_clearance_sampled"}
@@ -689,8 +696,8 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
     assert name == "case1" or len(off), "the weight must go off somewhere"
     for j in splits:
         parts = MetricsTracker(sc, keep_series=False)
-        parts.observe_rows(rows[:j])
-        parts.observe_rows(rows[j:])
+        observe_rows(parts, rows[:j])
+        observe_rows(parts, rows[j:])
         assert [_nan_named(getattr(parts, k)) for k in RUNNING] == want, j
 
 

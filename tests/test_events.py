@@ -43,13 +43,16 @@ def run(d, tmp_path, name="run", world_box=None):
 def worlds(monkeypatch):
     """The World objects the runs build (to look into their Pymunk space)."""
     made = []
+    world_type = sim.world_type
 
-    class Keep(sim.World):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            made.append(self)
+    def kept(compiled):
+        class Keep(world_type(compiled)):
+            def __init__(self, *a, **kw):
+                super().__init__(*a, **kw)
+                made.append(self)
+        return Keep
 
-    monkeypatch.setattr(sim, "World", Keep)
+    monkeypatch.setattr(sim, "world_type", kept)
     return made
 
 

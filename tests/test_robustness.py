@@ -190,7 +190,7 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
     the positions a signal handler's exception can take in the loop of sim.simulate. With
     chunk_steps > 1 the steps in a row the compiled step runs as one call
     (``_FusedStep.chunk``) are taken by the loop at once: then it is raised at the same
-    position for the steps that hold k (observe_rows, log_steps, World.steps_done), and
+    position for the steps that hold k (running_after, log_steps, steps_done), and
     returns which step's work it interrupted (None: no chunk held k)."""
     import testbed.sim as sim_mod
 
@@ -214,7 +214,9 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
                 raise RunInterrupted(signal.SIGTERM)
             super().log_steps(steps)
 
-    class World(sim_mod.World):
+    from testbed.fast.world import CompiledWorld
+
+    class World(CompiledWorld):
         def advance(self, accel, dt, substeps, step, time):
             if where == "advance" and step == k:
                 raise RunInterrupted(signal.SIGTERM)
@@ -239,15 +241,20 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
                 raise RunInterrupted(signal.SIGTERM)  # after the sample is stored
             return out
 
-        def rows_state(self, rows):  # a chunk's samples, before they are recorded
-            if where == "observe_start" and holds(self.samples, len(rows)):
-                raise RunInterrupted(signal.SIGTERM)
-            state = super().rows_state(rows)
-            if where == "observe_end" and holds(self.samples, len(rows)):
-                raise RunInterrupted(signal.SIGTERM)  # computed, not yet taken
-            return state
+    import testbed.fast.metrics as fast_metrics
 
-    monkeypatch.setattr(sim_mod, "World", World)
+    running_after = fast_metrics.running_after
+
+    def interrupted_running_after(tracker, rows):  # a chunk's samples, not yet recorded
+        if where == "observe_start" and holds(tracker.samples, len(rows)):
+            raise RunInterrupted(signal.SIGTERM)
+        state = running_after(tracker, rows)
+        if where == "observe_end" and holds(tracker.samples, len(rows)):
+            raise RunInterrupted(signal.SIGTERM)  # computed, not yet taken
+        return state
+
+    monkeypatch.setattr(fast_metrics, "running_after", interrupted_running_after)
+    monkeypatch.setattr(sim_mod, "world_type", lambda compiled: World)
     monkeypatch.setattr(sim_mod, "MetricsTracker", Tracker)
 
     def progress(kk, total):  # the first report of a step >= k (a chunk reports its last)

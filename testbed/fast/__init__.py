@@ -5,6 +5,9 @@
   ``tests/test_compiled.py`` / ``tests/test_perf_equivalence.py`` check them equal bit for bit.
 - :mod:`testbed.fast.paper`: the paper's law with its compiled step, and what the fused
   kernel needs from it (its packed constants, its outputs as a ControlOutput).
+- :mod:`testbed.fast.world`: the world with its compiled parts (:func:`world_type`), and
+  the phases of a step the kernels ran.
+- :mod:`testbed.fast.limits`: eq. (14) compiled.
 - :mod:`testbed.fast.stepper`: the fused stepper (a control step, or steps in a row, of
   the paper's law as one compiled call) and the world step (the rest of a control step
   after any controller as one compiled call).
@@ -17,6 +20,19 @@ after the controller by the contract and its filter, else None (the loop's parts
 from __future__ import annotations
 
 from . import kernels
+
+
+def world_type(compiled: bool | None) -> type:
+    """The world of a run: :class:`testbed.fast.world.CompiledWorld` where the kernels run
+    (``compiled`` None: when numba is installed), else :class:`testbed.world.World`; the
+    same values either way."""
+    if kernels.use(compiled):
+        from .world import CompiledWorld
+
+        return CompiledWorld
+    from ..world import World
+
+    return World
 
 
 def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
@@ -47,4 +63,4 @@ def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
     return WorldStep.make(scenario, world, lim)
 
 
-__all__ = ["kernels", "make_stepper"]
+__all__ = ["kernels", "make_stepper", "world_type"]
