@@ -87,3 +87,46 @@ def test_the_fused_step_is_chosen_in_one_place():
         assert "FusedStep(" not in text and "FusedStep.make" not in text, rel
         for probe in ("hasattr(ctrl", "inspect.signature(ctrl", "type(self).__call__"):
             assert probe not in text, f"{rel}: {probe}"
+
+
+# readable modules that carry no speed code: they import nothing from testbed.fast, and
+# the world has none of the phases of a step that a kernel runs
+NO_FAST = ("world.py", "limits.py", "record.py", "state.py", "graph.py", "control/base.py",
+           "control/paper.py", "control/potentials.py", "control/consensus.py")
+KERNEL_FACING = tuple(f"def {name}(" for name in (
+    "step_kernel_args", "begin_step", "at_step", "steps_done", "end_step", "adopt",
+    "audits_in_kernel", "rows_state", "step_output"))
+
+
+def _imports_fast(path: Path) -> bool:
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if (node.level and (mod == "fast" or mod.startswith("fast."))) or \
+                    mod.startswith("testbed.fast") or \
+                    (node.level and not mod and any(a.name == "fast" for a in node.names)):
+                return True
+        elif isinstance(node, ast.Import) and any(a.name.startswith("testbed.fast")
+                                                  for a in node.names):
+            return True
+    return False
+
+
+@pytest.mark.parametrize("rel", NO_FAST)
+def test_the_readable_modules_carry_no_speed_code(rel):
+    path = PACKAGE / rel
+    assert not _imports_fast(path), f"testbed/{rel} imports testbed.fast"
+    text = path.read_text()
+    for name in KERNEL_FACING:
+        assert name not in text, f"testbed/{rel}: {name}"
+
+
+def test_the_speed_code_check_sees_a_violation(tmp_path):
+    for line in ("from .fast import kernels", "from .fast.world import CompiledWorld",
+                 "from . import fast", "import testbed.fast.kernels"):
+        bad = tmp_path / "bad.py"
+        bad.write_text(f"def f():\n    {line}\n")
+        assert _imports_fast(bad), line
+    ok = tmp_path / "ok.py"
+    ok.write_text("from .state import built\nfrom .fastpath import x\n")
+    assert not _imports_fast(ok)
