@@ -730,17 +730,21 @@ class RerunRecorder:
         stacked (T, N, 2) as float32, one list entry each (no container object per term
         for the garbage collector to walk). Terms of other names than the staged steps'
         are sent after those are."""
-        names = tuple(frame.terms)
-        if self._terms and self._terms[0] != names:
-            self._send_terms()
-        if not self._terms:
-            self._terms = (names, [], [], [], [])
-        _, ks, ts, origins, vectors = self._terms
+        ks, ts, origins, vectors = self._terms_staged(tuple(frame.terms))
         ks.append(int(frame.k))
         ts.append(float(frame.t))
         origins.append(np.array(frame.positions, dtype=np.float32) if origins32 is None
                        else origins32)
         vectors.append(np.array(list(frame.terms.values()), dtype=np.float32))
+
+    def _terms_staged(self, names: tuple) -> tuple:
+        """The staged terms' lists (steps, times, origins, vectors) for terms ``names``;
+        those staged under other names are sent first."""
+        if self._terms and self._terms[0] != names:
+            self._send_terms()
+        if not self._terms:
+            self._terms = (names, [], [], [], [])
+        return self._terms[1:]
 
     def _send_terms(self) -> None:
         """Every staged term as one ``send_columns`` per name (``world/terms/<name>``)."""
@@ -860,8 +864,23 @@ class RerunRecorder:
         rows = [(k, t, p, v, links, wj, dj, vj, ())
                 for k, t, p, v, wj, dj, vj in zip(
                     range(steps.k, steps.k + m), steps.t.tolist(), pos, vel, w, d0, vals)]
+        if steps.terms:
+            self._stage_terms_columns(steps, np.array(pos, dtype=np.float32))
         self._buf.extend(rows)  # one atomic append: an interrupt leaves all or none
         self.steps_logged += m
+
+    def _stage_terms_columns(self, steps: StepColumns, origins32: np.ndarray) -> None:
+        """:meth:`_stage_terms` for the m steps of ``steps`` at once (the same staged
+        values: per step its positions as float32 and its terms stacked (T, N, 2))."""
+        names = tuple(steps.terms)
+        ks, ts, origins, vectors = self._terms_staged(names)
+        stacked = np.stack([np.asarray(steps.terms[n], dtype=np.float32) for n in names],
+                           axis=1)  # (m, T, N, 2)
+        m = len(steps.t)
+        ks.extend(range(int(steps.k), int(steps.k) + m))
+        ts.extend(np.asarray(steps.t, dtype=float).tolist())
+        origins.extend(origins32)
+        vectors.extend(stacked)
 
     def _set_flush_at(self, n: int) -> None:
         """Steps per flush: flush_every, or fewer when that many steps of data would pass

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .fast import make_stepper, world_type
-from .fast.stepper import chunk_step_before, take_chunk
+from .fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
 from .fast.limits import admissible_for
 from .limits import DynamicLimits
 from .metrics import RECORDED_SCALARS, MetricsTracker
@@ -248,6 +248,10 @@ def simulate(
                            compiled=compiled, chunk_steps=chunk_steps,
                            timed=stage_times is not None)
     fused = stepper if stepper is not None and stepper.fused else None
+    # the world step's samples go to a recorder that takes columns in steps in a row
+    pending = (PendingSteps(n) if stepper is not None and not stepper.fused
+               and recorder is not None and takes_columns(recorder) and run_events is None
+               else None)
 
     count = np.count_nonzero
     recorded = operator.itemgetter(*RECORDED_SCALARS)
@@ -342,7 +346,13 @@ def simulate(
             if pos is not None:
                 pos[k], vel[k] = (state.positions, state.velocities) if run_events is None \
                     else run_events.trajectory(state)  # (nan rows: UAVs lost)
-            if recorder is not None:
+            if pending is not None and not began and step is not None \
+                    and pending.add(k, t, state, out, d0, edges, recorded(scalars)):
+                if pending.full:
+                    pending.send(recorder)
+            elif recorder is not None:
+                if pending is not None:  # the steps kept before this one, first
+                    pending.send(recorder)
                 recorder.log_step(built(
                     StepFrame, k=k, t=t, positions=state.positions,
                     velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
@@ -374,6 +384,8 @@ def simulate(
         tracker.truncate(reached + 1)
     finally:
         errstate.__exit__(None, None, None)
+        if pending is not None:  # the samples every output holds
+            pending.send(recorder, upto=reached)
         if recorder is not None:
             _verdict.log_verdict(verdict, recorder, max(reached, 0), max(reached, 0) * dt)
             recorder.close()

@@ -98,7 +98,8 @@ class StepColumns:
     k: the first step's index; t: (m,) sim times [s]; positions, velocities: (m, N, 2);
     weight_on: (m, N) bool; d0: (m, N) [m]; edges: (E, 2) int, the links in force for all
     m steps; scalars: metric name -> (m,) values. No contact began in any of these steps.
-    owned: as :attr:`StepFrame.owned`, for every array here.
+    owned: as :attr:`StepFrame.owned`, for every array here. terms: control term name ->
+    (m, N, 2), as :attr:`StepFrame.terms`, or None.
     """
 
     k: int
@@ -110,3 +111,4 @@ class StepColumns:
     edges: np.ndarray
     scalars: dict[str, np.ndarray] = field(default_factory=dict)
     owned: bool = False
+    terms: dict[str, np.ndarray] | None = None

@@ -34,6 +34,7 @@ import numpy as np
 import pytest
 
 from testbed.cli import main
+from testbed.control import make_controller
 from testbed.control.paper import TERMS
 from testbed.record import RerunRecorder, read_positions, read_recording
 from testbed.scenario import load_scenario
@@ -185,13 +186,16 @@ class _Stop(Exception):
     pass
 
 
-def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int = 0):
+def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int = 0,
+                     plain: bool = False):
     """Run case2 in process with RunInterrupted raised at sample/step ``k`` at ``where``:
     the positions a signal handler's exception can take in the loop of sim.simulate. With
     chunk_steps > 1 the steps in a row the compiled step runs as one call
     (``_FusedStep.chunk``) are taken by the loop at once: then it is raised at the same
     position for the steps that hold k (running_after, log_steps, steps_done), and
-    returns which step's work it interrupted (None: no chunk held k)."""
+    returns which step's work it interrupted (None: no chunk held k). plain: the paper's law
+    through the controller contract (the world step; samples recorded as columns in
+    batches)."""
     import testbed.sim as sim_mod
 
     path = tmp_path / "run.rrd"
@@ -262,8 +266,12 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
             hit.append(kk)
             raise RunInterrupted(signal.SIGTERM)
 
-    result = simulate(_short_case2(), Recorder(path), progress=progress,
-                      chunk_steps=chunk_steps)
+    sc = _short_case2()
+    kw = {}
+    if plain:
+        law = make_controller(sc)
+        kw["controller"] = lambda state, t: law(state, t)
+    result = simulate(sc, Recorder(path), progress=progress, chunk_steps=chunk_steps, **kw)
     return result, read_recording(path), (hit[0] if hit else None)
 
 
@@ -284,6 +292,19 @@ def test_interrupt_between_samples_keeps_every_output_consistent(tmp_path, monke
     k = 200
     result, counts, _ = _interrupted_run(tmp_path, monkeypatch, where, k)
     assert _consistent(result, counts) == (k - 1 if where == "observe_start" else k)
+
+
+@pytest.mark.parametrize("where", ["observe_start", "observe_end", "log_step", "advance",
+                                   "progress"])
+def test_interrupt_in_a_plain_run_keeps_every_output_consistent(tmp_path, monkeypatch, where):
+    # the world step after a controller by the contract, its samples recorded in batches
+    # (log_steps): an interrupt anywhere leaves every output at the same sample
+    k = 200
+    result, counts, k0 = _interrupted_run(tmp_path, monkeypatch, where, k, plain=True)
+    steps = _consistent(result, counts)
+    assert steps >= k - 1
+    if where == "log_step":
+        assert k0 is not None and k0 <= k, "no batch of samples held step k"
 
 
 @pytest.mark.parametrize("where", ["observe_start", "observe_end", "log_step", "advance",

@@ -85,6 +85,70 @@ def chunk_step_before(fused, ch):
     return SimpleNamespace(terms=fused.ctrl.step_terms(f2)), accel
 
 
+class PendingSteps:
+    """The samples of plain steps (the world step's) kept for the recorder and given to it
+    as columns (``log_steps``, the same recording as ``log_step`` frame by frame): up to
+    ``cap`` steps in a row with the same edges and term names, no contact begun, the
+    weights, d0 and terms the controller gave. ``add`` returns False for a step it does not
+    keep (then :meth:`send` the kept ones, and log that one as a frame)."""
+
+    def __init__(self, n: int, cap: int = 256):
+        self.n, self.cap, self.m, self.k0 = n, cap, 0, 0
+        self.edges = self.names = None
+        self._arrays = None
+
+    def add(self, k: int, t: float, state, out, d0, edges, scalars: tuple) -> bool:
+        n, m = self.n, self.m
+        w, terms = out.weight_on, out.terms
+        names = tuple(terms) if terms else ()
+        if m and (edges is not self.edges or names != self.names or k != self.k0 + m):
+            return False
+        if self._arrays is None or self._arrays[-1] != (len(scalars), names):
+            if m:
+                return False
+            cap = self.cap
+            self._arrays = (np.empty(cap), np.empty((cap, n, 2)), np.empty((cap, n, 2)),
+                            np.empty((cap, n), dtype=bool), np.empty((cap, n)),
+                            np.empty((cap, len(scalars))),
+                            np.empty((cap, len(names), n, 2)) if names else None,
+                            (len(scalars), names))
+        ts, xs, vs, ws, d0s, ss, tm, _ = self._arrays
+        if m == 0:
+            self.k0, self.edges, self.names = k, edges, names
+        ts[m] = t
+        xs[m], vs[m] = state.positions, state.velocities
+        ws[m] = False if w is None else w
+        d0s[m] = 0.0 if d0 is None else d0
+        ss[m] = scalars
+        if names:
+            for j, term in enumerate(terms.values()):
+                tm[m, j] = term
+        self.m = m + 1
+        return True
+
+    @property
+    def full(self) -> bool:
+        return self.m >= self.cap
+
+    def send(self, recorder, upto: int | None = None) -> None:
+        """The kept steps (those up to step ``upto`` only, when given) to ``recorder``; kept
+        until it has taken them (``log_steps`` takes all or none: an interrupt there leaves
+        them here, for the run's end to send)."""
+        m = self.m if upto is None else max(0, min(self.m, upto - self.k0 + 1))
+        if not m:
+            self.m = 0
+            return
+        ts, xs, vs, ws, d0s, ss, tm, (_, names) = self._arrays
+        recorder.log_steps(built(
+            StepColumns, k=self.k0, t=ts[:m].copy(), positions=xs[:m].copy(),
+            velocities=vs[:m].copy(), weight_on=ws[:m].copy(),
+            d0=d0s[:m].astype(np.float32), edges=self.edges,
+            scalars={name: ss[:m, j].copy() for j, name in enumerate(RECORDED_SCALARS)},
+            owned=True,
+            terms={name: tm[:m, j].copy() for j, name in enumerate(names)} if names else None))
+        self.m = 0
+
+
 class WorldStep:
     """The part of a control step after the controller, for any controller, as one
     compiled call (``kernels._world_packed``): eq. (14), the force write, the engine's
