@@ -37,8 +37,9 @@ from pettingzoo import ParallelEnv
 from .control import make_filter
 from .control.base import as_output
 from .fast.limits import admissible_for
+from .fast.metrics import make_tracker
 from .limits import DynamicLimits
-from .metrics import RECORDED_SCALARS, MetricsTracker
+from .metrics import RECORDED_SCALARS
 from .state import StepFrame, SwarmState, built
 from .world import all_finite
 
@@ -391,8 +392,8 @@ class SwarmEnv(ParallelEnv):
         path = self.record if e == 0 else self.record.with_stem(f"{self.record.stem}-{e}")
         self._recorder = RerunRecorder(path)
         self._recorder.begin(self.scenario)
-        self._tracker = MetricsTracker(self.scenario, keep_series=False,
-                                       compiled=self.compiled)
+        self._tracker = make_tracker(self.scenario, keep_series=False,
+                                     compiled=self.compiled)
 
     def _edges_at(self, t: float) -> np.ndarray:
         j = 0

@@ -20,7 +20,6 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .fast import kernels as _compiled
 from .arrays import amax, amin, row_norms2, rows, sub_row
 from .spatial import ObstacleIndex, _triu, uav_pairs
 
@@ -333,7 +332,13 @@ class MetricsTracker:
     series (one tuple of floats per sample) for figures.
     """
 
-    def __init__(self, scenario, keep_series: bool = True, compiled: bool | None = None):
+    def __init__(self, scenario, keep_series: bool = True, *, spread=None, pair_grid=None,
+                 near_grid=None):
+        """spread, pair_grid, near_grid: faster forms of the same computations, or None (the
+        numpy ones): the spreads of p = xi - r and zeta (``spread(p, zeta, out)``, out = [the
+        centre's x, y, max |p_i - centre|^2, max |zeta_i - mean|^2]) and the grid searches of
+        large swarms' separation and clearance (``testbed.fast.metrics.make_tracker`` passes
+        the compiled ones)."""
         self.sc = scenario
         self.offsets = scenario.offsets
         self.radii = scenario.radii
@@ -344,8 +349,7 @@ class MetricsTracker:
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self._target_xy = None if self.target is None else tuple(map(float, self.target))
         self.keep_series = keep_series
-        # the formation centre and errors in one compiled pass (testbed.fast.kernels)
-        self._spread = _compiled.spread_kernel() if _compiled.use(compiled) else None
+        self._spread = spread  # (None: numpy's)
         self._spread_out = np.empty(4)
         self._rows: list[tuple] = []  # the series: one tuple per sample (keep_series)
         self.samples = 0
@@ -378,14 +382,11 @@ class MetricsTracker:
         # the summary keys built on them are left out when it does not (None: not yet seen)
         self.reports_energy: bool | None = None
         self.reports_weight: bool | None = None
-        grid = (_compiled.grid_pairs_kernel()  # large swarms: for the exact searches' builds
-                if _compiled.use(compiled) and len(self.radii) > 400 else None)
-        self._sep_list = _SeparationList(grid=grid)
+        self._sep_list = _SeparationList(grid=pair_grid)  # (large swarms: the builds' searches)
         self._all_i = self._all_r = None
         self._clear_list = _ClearanceList(
             ObstacleIndex(self.centers, self.obstacle_radii), self.radii, self._tree,
-            grid=(_compiled.grid_near_kernel() if grid is not None and len(self.obstacle_radii)
-                  else None))
+            grid=near_grid)
 
     FALLBACK_STRIDE = 10  # large swarms: exact fallback searches every this many samples
     SEPARATION_LIST_MIN = 32  # from this N on the exact search keeps a candidate list
@@ -453,7 +454,7 @@ class MetricsTracker:
         if spread is not None:
             cx, cy, ef2, ev2 = spread
             ef, ev = math.sqrt(ef2), math.sqrt(ev2)
-        elif self._spread is not None and len(x):  # compiled, the same bits as below
+        elif self._spread is not None and len(x):  # the same bits as below
             pf = x - self.offsets
             sp = self._spread_out
             self._spread(pf, v, sp)

@@ -25,8 +25,9 @@ import numpy as np
 from .fast import make_stepper, world_type
 from .fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
 from .fast.limits import admissible_for
+from .fast.metrics import make_tracker
 from .limits import DynamicLimits
-from .metrics import RECORDED_SCALARS, MetricsTracker
+from .metrics import RECORDED_SCALARS
 from . import events as _events
 from . import verdict as _verdict
 from .control import make_controller, make_filter
@@ -224,7 +225,7 @@ def simulate(
     # compiled step; every other controller takes the plain step (and has its terms recorded)
     paper_own = controller is None and filt is None and scenario.controller.is_paper
     lim = DynamicLimits.from_uavs(scenario.uavs)
-    tracker = MetricsTracker(scenario, keep_series=keep_series, compiled=compiled)
+    tracker = make_tracker(scenario, keep_series=keep_series, compiled=compiled)
     verdict = _verdict.Verdict(scenario)  # arrival and stalls, every sample
     limit = admissible_for(compiled)  # eq. (14), for the steps the stepper does not take
     if stage_times is not None:

@@ -168,12 +168,12 @@ def test_without_numba_the_numpy_forms_run(monkeypatch):
 
 @pytest.mark.parametrize("n", [1, 5, 63, 64, 127, 128, 1000])
 def test_metrics_spreads_match_numpy(n):
-    from testbed.metrics import MetricsTracker
+    from testbed.fast.metrics import make_tracker
     from testbed.state import SwarmState
 
     sc = parse_scenario(bench_scenario_dict(n, 10))
     rng = np.random.default_rng(n)
-    fast, ref = (MetricsTracker(sc, keep_series=False, compiled=c) for c in (True, False))
+    fast, ref = (make_tracker(sc, keep_series=False, compiled=c) for c in (True, False))
     assert fast._spread is not None and ref._spread is None
     for k in range(12):
         x = sc.positions0 + rng.normal(0.0, 3.0, (n, 2)) * (k + 1)

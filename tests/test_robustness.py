@@ -36,6 +36,7 @@ import pytest
 from testbed.cli import main
 from testbed.control import make_controller
 from testbed.control.paper import TERMS
+from testbed.metrics import MetricsTracker
 from testbed.record import RerunRecorder, read_positions, read_recording
 from testbed.scenario import load_scenario
 from testbed.sim import TIMING_KEYS, RunInterrupted, simulate
@@ -236,7 +237,7 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
                 raise RunInterrupted(signal.SIGTERM)
             return super().steps_done(rows, substeps)
 
-    class Tracker(sim_mod.MetricsTracker):
+    class Tracker(MetricsTracker):
         def observe(self, kk, *args, **kw):
             if where == "observe_start" and kk == k:
                 raise RunInterrupted(signal.SIGTERM)
@@ -259,7 +260,8 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
 
     monkeypatch.setattr(fast_metrics, "running_after", interrupted_running_after)
     monkeypatch.setattr(sim_mod, "world_type", lambda compiled: World)
-    monkeypatch.setattr(sim_mod, "MetricsTracker", Tracker)
+    monkeypatch.setattr(sim_mod, "make_tracker",
+                        lambda scenario, keep_series, compiled: Tracker(scenario, keep_series))
 
     def progress(kk, total):  # the first report of a step >= k (a chunk reports its last)
         if where == "progress" and kk >= k and not hit:

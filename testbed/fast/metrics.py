@@ -1,4 +1,8 @@
-"""The metrics' running values carried over a compiled chunk's samples.
+"""The metrics with their compiled parts, and their running values carried over a
+compiled chunk's samples.
+
+:func:`make_tracker` gives a :class:`testbed.metrics.MetricsTracker` given the compiled spreads
+and, for large swarms, the compiled grid searches (the same values as its numpy forms).
 
 ``kernels._observe_rows`` runs :meth:`testbed.metrics.MetricsTracker.observe`'s updates of
 the running values (``metrics.RUNNING``) over rows of samples that a compiled chunk of
@@ -12,12 +16,24 @@ import math
 
 import numpy as np
 
-from ..metrics import ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES
+from ..metrics import ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES, MetricsTracker
 from . import kernels as _compiled
 
 _CONTACT = SERIES.index("contact")
 _NONE_AS_NAN = ("_form_ok_from", "goal_time", "t_leave")
 _INTEGERS = ("avoid_samples", "_orbit_n", "energy_increases", "energy_rises_broken", "samples")
+
+
+def make_tracker(scenario, keep_series: bool = True, compiled: bool | None = None) -> MetricsTracker:
+    """The metrics of one run: with the compiled spreads where the kernels run (``compiled``
+    None: when numba is installed) and, above 400 UAVs, the compiled grid searches."""
+    if not _compiled.use(compiled):
+        return MetricsTracker(scenario, keep_series=keep_series)
+    pair_grid = _compiled.grid_pairs_kernel() if scenario.n_uavs > 400 else None
+    near_grid = (_compiled.grid_near_kernel()
+                 if pair_grid is not None and len(scenario.obstacle_radii) else None)
+    return MetricsTracker(scenario, keep_series=keep_series, spread=_compiled.spread_kernel(),
+                          pair_grid=pair_grid, near_grid=near_grid)
 
 
 def _config(tracker) -> np.ndarray:
