@@ -54,3 +54,39 @@ def test_the_plain_contract_and_the_fused_stepper_fly_the_same_run(name, tmp_pat
                 == a["rows"]
         else:
             assert a[key] == b[key], key
+
+
+@pytest.mark.parametrize("name", ["case2", "bench100"])
+def test_a_plain_controller_takes_the_world_step_with_the_parts_values(name, tmp_path,
+                                                                     monkeypatch):
+    # a controller by the contract flies on the world step every control step (eq. (14),
+    # the substeps, the audit and the next read as one compiled call; its samples recorded
+    # in batches); the same run through the loop's parts one by one (a run timed part by
+    # part takes no stepper) gives the same trajectory, series, ledger and recording
+    from testbed.fast import stepper as stepper_mod
+
+    calls = []
+    world_step = stepper_mod.WorldStep.world_step
+
+    def counted(self, *args):
+        calls.append(args[2])
+        return world_step(self, *args)
+
+    monkeypatch.setattr(stepper_mod.WorldStep, "world_step", counted)
+    sc = RUNS[name]()
+    runs = []
+    for rec, timed in (("world.rrd", None), ("parts.rrd", {})):
+        ctrl = make_controller(sc)
+        runs.append(simulate(sc, RerunRecorder(tmp_path / rec), stage_times=timed,
+                             controller=lambda state, t, ctrl=ctrl: ctrl(state, t)))
+    fast, parts = runs
+    assert calls == list(range(fast.summary["steps"]))  # every step, none in the parts' run
+    np.testing.assert_array_equal(fast.positions, parts.positions)
+    np.testing.assert_array_equal(fast.velocities, parts.velocities)
+    for key, series in parts.series.items():
+        np.testing.assert_array_equal(fast.series[key], series, err_msg=key)
+    assert fast.ledger == parts.ledger
+    strip = set(TIMING_KEYS)
+    assert ({k: v for k, v in fast.summary.items() if k not in strip}
+            == {k: v for k, v in parts.summary.items() if k not in strip})
+    assert _recording(tmp_path / "world.rrd") == _recording(tmp_path / "parts.rrd")
