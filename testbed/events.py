@@ -498,11 +498,10 @@ def set_controller_obstacles(ctrl, obstacles: tuple[np.ndarray, np.ndarray]) -> 
     the obstacles of the scenario they were built from (the start positions)."""
     centres, radii = obstacles
     from .control.paper import COMPLETE_MAX_PAIRS, PaperProtocol
-    from .spatial import ObstacleIndex, ObstaclePairList
+    from .spatial import ObstacleIndex
 
     if isinstance(ctrl, PaperProtocol):
         old = ctrl._obstacle_pairs
         ctrl.obstacles = ObstacleIndex(centres, radii)
-        ctrl._obstacle_pairs = ObstaclePairList(ctrl.obstacles, skin=old.skin,
-                                                complete_max=COMPLETE_MAX_PAIRS,
-                                                compiled=old._eval is not None)
+        ctrl._obstacle_pairs = type(old)(ctrl.obstacles, skin=old.skin,
+                                         complete_max=COMPLETE_MAX_PAIRS)  # (its form kept)

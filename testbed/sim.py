@@ -109,7 +109,7 @@ def make_world(scenario, rng: np.random.Generator, *, respond: bool = True,
     jitter drawn from rng) and its obstacles (``testbed run`` and ``testbed.env``)."""
     return world_type(compiled)(
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
-        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond, compiled=compiled,
+        scenario.obstacle_centers, scenario.obstacle_radii, respond=respond,
     )
 
 

@@ -1,7 +1,7 @@
 """Neighbour search: which UAV pairs and UAV-obstacle pairs are within a reach.
 
-Numpy/scipy, shared by the protocol, the world's audit and the metrics; the lists use the
-compiled forms of ``testbed.fast.kernels`` when numba is installed.
+Numpy/scipy, shared by the protocol, the world's audit and the metrics;
+``testbed.fast.spatial`` has the lists with their evaluation and grid searches compiled.
 
 Brute force for small problems (vectorised numpy), scipy's cKDTree above a size where
 it wins, or there a compiled uniform grid (the lists' rebuilds, with numba). All return
@@ -17,7 +17,6 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .fast import kernels as _compiled
 from .arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I, amax, amin, row_norms2, rows, sub_row  # noqa: F401
 
 BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 below this: brute force
@@ -199,10 +198,8 @@ class PairList:
     MARGIN = 1e-9  # [m] safety margin of the non-original (relative, bound) criteria
 
     def __init__(self, cutoff: float | None = None, skin: float = 2.0, complete_max: int = 0,
-                 gap_bound: bool = False, compiled: bool | None = None):
+                 gap_bound: bool = False):
         self.cutoff = cutoff
-        # the candidates' evaluation compiled (testbed.fast.kernels; the same values)
-        self._eval = _compiled.pair_eval_kernel() if _compiled.use(compiled) else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf  # lower bound of every candidate's distance now (gap_bound)
@@ -257,40 +254,33 @@ class PairList:
         self.min_d2 = None
         if len(self._ci) and not self.complete and self._gap > cutoff + self.MARGIN:
             self.skipped += 1  # every candidate still farther than the cutoff
-        elif len(self._ci) and self._eval is not None:
-            return self._evaluate_compiled(positions, cutoff, motion, geometry)
         elif len(self._ci):
-            rel = rows(positions, self._ci) - rows(positions, self._cj)
-            d2 = row_norms2(rel)
-            if self.gap_bound and motion is not None:
-                self._gap = math.sqrt(float(amin(d2)))
-            if self.complete:
-                self.min_d2 = float(amin(d2))
-                if self.min_d2 > cutoff * cutoff:  # no pair within the cutoff
-                    return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry \
-                        else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
-            keep = d2 <= cutoff * cutoff
-            kept = np.count_nonzero(keep)
-            if kept == len(keep):
-                d = np.sqrt(d2)
-                return (self._ci, self._cj, d, rel) if geometry else (self._ci, self._cj, d)
-            if kept:
-                idx = keep.nonzero()[0]
-                i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
-                return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
-            self._note_min(float(amin(d2)), 0)  # none within the cutoff (not complete)
+            return self._evaluate(positions, cutoff, motion, geometry)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
-
-    def prepare(self, positions: np.ndarray, cutoff: float | None = None, *,
-                motion: float | None = None) -> None:
-        """What a call does before it evaluates the candidates: the displacement check and,
-        when the list no longer holds every pair within ``cutoff``, the rebuild. For a
-        caller that evaluates them itself (a fused kernel), then tells
-        :meth:`evaluated_elsewhere`; not with the gap bound."""
-        if self.gap_bound:
-            raise ValueError("prepare: a list with the gap bound is evaluated by its call")
-        self._refresh(positions, float(self.cutoff if cutoff is None else cutoff), motion)
+    def _evaluate(self, positions, cutoff: float, motion, geometry: bool):
+        """:meth:`__call__`'s evaluation of the candidates (``testbed.fast.spatial``: the
+        same, compiled)."""
+        rel = rows(positions, self._ci) - rows(positions, self._cj)
+        d2 = row_norms2(rel)
+        if self.gap_bound and motion is not None:
+            self._gap = math.sqrt(float(amin(d2)))
+        if self.complete:
+            self.min_d2 = float(amin(d2))
+            if self.min_d2 > cutoff * cutoff:  # no pair within the cutoff
+                return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry \
+                    else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        keep = d2 <= cutoff * cutoff
+        kept = np.count_nonzero(keep)
+        if kept == len(keep):
+            d = np.sqrt(d2)
+            return (self._ci, self._cj, d, rel) if geometry else (self._ci, self._cj, d)
+        if kept:
+            idx = keep.nonzero()[0]
+            i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
+            return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
+        self._note_min(float(amin(d2)), 0)  # none within the cutoff (not complete)
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
     def _refresh(self, positions: np.ndarray, cutoff: float, motion) -> None:
         if self._valid(positions, cutoff, motion):
@@ -302,35 +292,17 @@ class PairList:
             self._ci, self._cj = _triu(n)
         else:
             self._radius = cutoff + self.skin
-            # the compiled grid above the brute-force sizes (compiled when first used)
-            grid = (_compiled.grid_pairs_kernel()
-                    if self._eval is not None and n * (n - 1) // 2 > BRUTE_MAX_PAIRS else None)
-            self._ci, self._cj = uav_pairs(positions, self._radius, grid)
+            self._ci, self._cj = uav_pairs(positions, self._radius, self._grid(n))
             self._ci.flags.writeable = self._cj.flags.writeable = False
         self._ref = positions.copy()
         self._bound_abs = self._bound_rel = 0.0
         self._gap = -math.inf
         self.builds += 1
 
-    def complete_for(self, positions: np.ndarray) -> bool:
-        """Whether the list holds every pair of ``positions`` (built complete, for this
-        many points, without the gap bound): a call would evaluate all its candidates."""
-        return (self.complete and not self.gap_bound and self._ref is not None
-                and self._ref.shape == positions.shape)
-
-    @property
-    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
-        """The candidate pairs (i, j), i < j (read-only)."""
-        return self._ci, self._cj
-
-    def evaluated_elsewhere(self, best_d2: float, kept: int = 0) -> None:
-        """The candidates were evaluated by the caller (a fused kernel, as
-        :meth:`__call__` does, after :meth:`prepare` or with a complete list): their
-        smallest squared distance ``best_d2`` and how many pairs were within the cutoff
-        set ``min_d2`` as the call sets it."""
-        self.min_d2 = None
-        if len(self._ci):
-            self._note_min(best_d2, kept)
+    def _grid(self, n: int):
+        """The grid search of a rebuild for n points (``uav_pairs``' ``grid``): None, the
+        brute force or the tree (``testbed.fast.spatial``: a compiled grid for large ones)."""
+        return None
 
     def _note_min(self, best_d2: float, kept: int) -> None:
         """min_d2 after an evaluation of the candidates (their smallest squared distance,
@@ -343,22 +315,6 @@ class PairList:
             exact = self._radius - 2.0 * min(self._bound_abs, self._bound_rel) - self.MARGIN
             if math.sqrt(best_d2) <= exact:
                 self.min_d2 = best_d2
-
-    def _evaluate_compiled(self, positions, cutoff, motion, geometry):
-        """The evaluation branch of :meth:`__call__` with the compiled kernel."""
-        p = len(self._ci)
-        i, j, d, rel, res = (np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp),
-                             np.empty(p), np.empty((p, 2)), np.empty(2))
-        cut2 = cutoff * cutoff
-        self._eval(positions, self._ci, self._cj, cut2, i, j, d, rel, res)
-        best, kept = float(res[0]), int(res[1])
-        if self.gap_bound and motion is not None:
-            self._gap = math.sqrt(best)
-        self._note_min(best, kept)
-        if kept:
-            return (i[:kept], j[:kept], d[:kept], rel[:kept]) if geometry \
-                else (i[:kept], j[:kept], d[:kept])
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
 
 class ObstaclePairList:
@@ -388,9 +344,8 @@ class ObstaclePairList:
     MARGIN = 1e-9
 
     def __init__(self, index: ObstacleIndex, skin: float = 2.0, complete_max: int = 0,
-                 gap_bound: bool = False, compiled: bool | None = None):
+                 gap_bound: bool = False):
         self.index = index
-        self._eval = _compiled.obstacle_eval_kernel() if _compiled.use(compiled) else None
         self.skin = float(skin)
         self.gap_bound = gap_bound
         self._gap = -math.inf
@@ -441,36 +396,37 @@ class ObstaclePairList:
         if len(self._ci) and not self.complete and self._gap > -math.inf \
                 and self._gap > reach_max + self.MARGIN:
             self.skipped += 1  # every candidate still beyond every reach
-        elif len(self._ci) and self._eval is not None:
-            return self._evaluate_compiled(positions, reach, motion, reach_max, geometry)
         elif len(self._ci):
-            rel = rows(positions, self._ci) - self._cc
-            dist = np.sqrt(row_norms2(rel))
-            surf = dist - self._cr
-            if self.gap_bound and motion is not None and reach_max is not None:
-                self._gap = float(amin(surf))
-            self.all_i, self.all_surf = self._ci, surf
-            self.room = math.inf if self.complete else self._room
-            keep = surf <= reach[self._ci]
-            kept = np.count_nonzero(keep)
-            if kept == len(surf):
-                return (self._ci, self._ck, surf, rel, dist) if geometry else (self._ci, self._ck, surf)
-            if kept:
-                idx = keep.nonzero()[0]
-                i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
-                return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
+            return self._evaluate(positions, reach, motion, reach_max, geometry)
         return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
             else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
 
-    def prepare(self, positions: np.ndarray, reach: np.ndarray, *, motion: float | None = None,
-                reach_max: float | None = None) -> None:
-        """What a call does before it evaluates the candidates (``reach``: (N,) float64,
-        at least one UAV and obstacle): the displacement check and, when the list no longer
-        holds every pair within reach, the rebuild. For a caller that evaluates them itself
-        (a fused kernel), then tells :meth:`evaluated_elsewhere`; not with the gap bound."""
-        if self.gap_bound:
-            raise ValueError("prepare: a list with the gap bound is evaluated by its call")
-        self._refresh(positions, reach, motion, reach_max)
+    def _evaluate(self, positions, reach, motion, reach_max, geometry: bool):
+        """:meth:`__call__`'s evaluation of the candidates (``testbed.fast.spatial``: the
+        same, compiled)."""
+        rel = rows(positions, self._ci) - self._cc
+        dist = np.sqrt(row_norms2(rel))
+        surf = dist - self._cr
+        if self.gap_bound and motion is not None and reach_max is not None:
+            self._gap = float(amin(surf))
+        self.all_i, self.all_surf = self._ci, surf
+        self.room = math.inf if self.complete else self._room
+        keep = surf <= reach[self._ci]
+        kept = np.count_nonzero(keep)
+        if kept == len(surf):
+            return (self._ci, self._ck, surf, rel, dist) if geometry else (self._ci, self._ck, surf)
+        if kept:
+            idx = keep.nonzero()[0]
+            i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
+            return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
+        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
+            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+
+    def _grid(self, n: int, m: int):
+        """The grid search of a rebuild for n UAVs and m obstacles (``ObstacleIndex.near``'s
+        ``grid``): None, the brute force or the tree (``testbed.fast.spatial``: a compiled
+        grid where the tree would be)."""
+        return None
 
     def _refresh(self, positions, reach, motion, reach_max) -> None:
         if self._valid(positions, reach, motion, reach_max):
@@ -483,10 +439,7 @@ class ObstaclePairList:
             self._ck = np.tile(np.arange(m, dtype=np.intp), n)
         else:
             self._built = reach + self.skin
-            grid = (_compiled.grid_near_kernel()  # where the tree would be (compiled then)
-                    if self._eval is not None and self.index._tree is not None
-                    and n * m > BRUTE_MAX_OBSTACLE_PAIRS else None)
-            self._ci, self._ck = self.index.near(positions, self._built, grid)
+            self._ci, self._ck = self.index.near(positions, self._built, self._grid(n, m))
         self._ci.flags.writeable = self._ck.flags.writeable = False
         self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
         self._cr = self.index.radii[self._ck]
@@ -494,43 +447,3 @@ class ObstaclePairList:
         self._room = float(self._built.min()) if motion is not None else -math.inf
         self._gap = -math.inf
         self.builds += 1
-
-    def complete_for(self, positions: np.ndarray) -> bool:
-        """Whether the list holds every UAV-obstacle pair of ``positions`` (built complete,
-        for this many UAVs and at least one obstacle, without the gap bound)."""
-        return (self.complete and not self.gap_bound and len(self.index) > 0
-                and self._ref is not None and self._ref.shape == positions.shape)
-
-    @property
-    def candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The candidate pairs' UAVs, obstacles, obstacle centres and radii (read-only)."""
-        return self._ci, self._ck, self._cc, self._cr
-
-    def evaluated_elsewhere(self, surf_all: np.ndarray) -> None:
-        """The candidates were evaluated by the caller (a fused kernel, as :meth:`__call__`
-        does, after :meth:`prepare` or with a complete list): record every candidate's
-        surface distance and the room they cover."""
-        if len(self._ci):
-            self.all_i, self.all_surf = self._ci, surf_all
-            self.room = math.inf if self.complete else self._room
-        else:
-            self.all_i = self.all_surf = None
-            self.room = -math.inf
-
-    def _evaluate_compiled(self, positions, reach, motion, reach_max, geometry):
-        """The evaluation branch of :meth:`__call__` with the compiled kernel."""
-        p = len(self._ci)
-        surf_all, i, k = np.empty(p), np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp)
-        surf, rel, dist, res = np.empty(p), np.empty((p, 2)), np.empty(p), np.empty(2)
-        self._eval(positions, self._ci, self._ck, self._cc, self._cr, reach, surf_all, i, k,
-                   surf, rel, dist, res)
-        kept = int(res[1])
-        if self.gap_bound and motion is not None and reach_max is not None:
-            self._gap = float(res[0])
-        self.all_i, self.all_surf = self._ci, surf_all
-        self.room = math.inf if self.complete else self._room
-        if kept:
-            return (i[:kept], k[:kept], surf[:kept], rel[:kept], dist[:kept]) if geometry \
-                else (i[:kept], k[:kept], surf[:kept])
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
-            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)

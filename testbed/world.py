@@ -66,19 +66,15 @@ class World:
         obstacle_radii: np.ndarray = np.empty(0),
         *,
         respond: bool = True,
-        compiled: bool | None = None,
     ):
         self.n = len(positions)
-        self._compiled = compiled  # the neighbour lists' compiled searches (spatial)
         self.radii = np.asarray(radii, dtype=float)
         self.masses = np.asarray(masses, dtype=float)
         self.obstacles = ObstacleIndex(obstacle_centers, obstacle_radii)
         self.respond = respond
-        # broad phase of the audit, reused across steps (several metres of skin: its reach
-        # is a UAV's size plus one step's travel, so the candidates stay few)
-        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True,
-                                                 compiled=compiled)
-        self._audit_pairs = PairList(skin=8.0, gap_bound=True, compiled=compiled)
+        # broad phase of the audit, reused across steps
+        self._audit_obstacles = self._obstacle_list(self.obstacles)
+        self._audit_pairs = self._pair_list()
         self.space = pymunk.Space()  # single-threaded: bitwise deterministic
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
@@ -150,6 +146,15 @@ class World:
         self._time = 0.0
         self.min_swept_clearance = np.inf  # smallest surface clearance seen by the audit [m]
         self.min_swept_separation = np.inf  # smallest centre distance seen by the audit [m]
+
+    def _obstacle_list(self, index: ObstacleIndex) -> ObstaclePairList:
+        """The audit's UAV-obstacle list (several metres of skin: its reach is a UAV's size
+        plus one step's travel, so the candidates stay few)."""
+        return ObstaclePairList(index, skin=8.0, gap_bound=True)
+
+    def _pair_list(self) -> PairList:
+        """The audit's UAV pair list."""
+        return PairList(skin=8.0, gap_bound=True)
 
     # ------------------------------------------------------------------ callbacks
     # They only append raw records; the ledger is updated after the step.
@@ -585,8 +590,7 @@ class World:
         centres = self.obstacles.centers.copy()
         centres[k] = (self.GHOST, -self.GHOST - 100.0 * k)  # out of the audit's reach
         self.obstacles = ObstacleIndex(centres, self.obstacles.radii)
-        self._audit_obstacles = ObstaclePairList(self.obstacles, skin=8.0, gap_bound=True,
-                                                 compiled=self._compiled)
+        self._audit_obstacles = self._obstacle_list(self.obstacles)
 
     def set_obstacle_velocity(self, k: int, velocity) -> None:
         """A moving obstacle's velocity [m/s] from now on."""

@@ -62,7 +62,7 @@ def test_admissible_kernel_matches_numpy(n):
 def twin_run(scenario) -> dict:
     """Fly ``scenario`` with the numpy protocol and limits, evaluating the compiled forms on
     every step's same state; returns counts of what the steps exercised and any mismatch."""
-    ref = PaperProtocol.from_scenario(scenario, compiled=False)
+    ref = PaperProtocol.from_scenario(scenario)
     fast = CompiledPaperProtocol.from_scenario(scenario, compiled=True)
     assert fast._kernel is not None and not isinstance(ref, CompiledPaperProtocol)
     lim = DynamicLimits.from_uavs(scenario.uavs)
@@ -293,7 +293,7 @@ def test_engine_floor_step_matches_pymunks_public_step(kernels):
     rng = np.random.default_rng(3)
     x0 = rng.uniform(0.0, 40.0, (30, 2))
     args = (x0, rng.normal(0.0, 3.0, (30, 2)), np.full(30, 0.5), np.ones(30))
-    fast = CompiledWorld(*args) if kernels else World(*args, compiled=False)
+    fast = CompiledWorld(*args) if kernels else World(*args)
     ref = _public_substeps(CompiledWorld(*args))
     assert (getattr(fast, "_engine", None) is not None) == kernels
     for _ in range(50):
@@ -326,7 +326,7 @@ def test_small_swarm_fused_step_with_non_finite_states(bad, where):
     # non-finite state must give numpy's values too (nan-propagating extremes and reach)
     sc = load_scenario("scenarios/case2.toml")
     fast = CompiledPaperProtocol.from_scenario(sc, compiled=True)
-    ref = PaperProtocol.from_scenario(sc, compiled=False)
+    ref = PaperProtocol.from_scenario(sc)
     calls = []
     fused = fast._fused
     fast._fused = lambda *a: (calls.append(1), fused(*a))[1]

@@ -91,12 +91,13 @@ def test_the_fused_step_is_chosen_in_one_place():
 
 # readable modules that carry no speed code: they import nothing from testbed.fast, and
 # the world has none of the phases of a step that a kernel runs
-NO_FAST = ("world.py", "limits.py", "metrics.py", "record.py", "state.py", "graph.py",
-           "control/base.py", "control/paper.py", "control/potentials.py",
-           "control/consensus.py")
+NO_FAST = ("world.py", "limits.py", "metrics.py", "spatial.py", "record.py", "state.py",
+           "graph.py", "control/base.py", "control/paper.py", "control/potentials.py",
+           "control/consensus.py", "control/apf.py", "control/cbf.py", "control/orca.py")
 KERNEL_FACING = tuple(f"def {name}(" for name in (
     "step_kernel_args", "begin_step", "at_step", "steps_done", "end_step", "adopt",
-    "audits_in_kernel", "rows_state", "step_output"))
+    "audits_in_kernel", "rows_state", "step_output", "evaluated_elsewhere", "prepare",
+    "complete_for"))
 
 
 def _imports_fast(path: Path) -> bool:

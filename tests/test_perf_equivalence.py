@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 
+from testbed.fast.spatial import list_types
 from testbed import arrays
 from testbed.fast import kernels as compiled
 from testbed.limits import DynamicLimits, admissible
@@ -351,7 +352,7 @@ def test_admissible_equals_the_plain_form(seed):
 def test_pair_list_criteria_equal_fresh_search(n, motion, compiled):
     rng = np.random.default_rng(n + motion)
     x = rng.uniform(0, 15.0 * math.sqrt(n), (n, 2))
-    plist = PairList(skin=3.0, compiled=compiled)
+    plist = list_types(compiled)[0](skin=3.0)
     common = np.array([4.0, -3.0])
     prev = x.copy()
     for step in range(80):
@@ -378,7 +379,7 @@ def test_obstacle_pair_list_with_motion_bound_equals_fresh_search(motion, compil
     x = rng.uniform(0, 200, (500, 2))
     v = rng.normal(0, 0.3, (500, 2))
     index = ObstacleIndex(rng.uniform(0, 200, (40, 2)), rng.uniform(0.5, 5.0, 40))
-    olist = ObstaclePairList(index, skin=2.0, compiled=compiled)
+    olist = list_types(compiled)[1](index, skin=2.0)
     prev = x
     for step in range(60):
         reach = 3.0 + 0.5 * np.sin(step / 5.0 + np.arange(500))
@@ -403,8 +404,8 @@ def test_complete_lists_equal_fresh_search_and_give_the_minima(compiled):
     x = rng.uniform(0, 40, (12, 2))
     radii_uav = np.full(12, 0.5)
     index = ObstacleIndex(rng.uniform(0, 40, (5, 2)), rng.uniform(0.5, 3.0, 5))
-    plist = PairList(10.0, complete_max=256, compiled=compiled)
-    olist = ObstaclePairList(index, complete_max=256, compiled=compiled)
+    plist = list_types(compiled)[0](10.0, complete_max=256)
+    olist = list_types(compiled)[1](index, complete_max=256)
     for _ in range(20):
         i, j, d = plist(x)
         fi, fj = ref_uav_pairs(x, 10.0)
@@ -700,8 +701,8 @@ def test_gap_bounds_of_the_audit_lists_equal_fresh_search(seed, compiled):
     centers = rng.uniform(0, 190, (30, 2))
     centers[:, 1] = np.floor(centers[:, 1] / 10.0) * 10.0 + 5.0
     index = ObstacleIndex(centers, rng.uniform(0.5, 2.0, 30))
-    plist = PairList(skin=8.0, gap_bound=True, compiled=compiled)
-    olist = ObstaclePairList(index, skin=8.0, gap_bound=True, compiled=compiled)
+    plist = list_types(compiled)[0](skin=8.0, gap_bound=True)
+    olist = list_types(compiled)[1](index, skin=8.0, gap_bound=True)
     v = rng.normal(0, 0.05, (n, 2)) + (0.3, 0.0)
     prev = x
     for step in range(120):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import naive_protocol as ref  # benchmarks/naive_protocol.py (see conftest.py)
+from testbed.fast.spatial import list_types
 from testbed.control import PaperProtocol, influence_distance, placement_bound
 from testbed import spatial as neighbours
 from testbed.control import potentials as pot
@@ -89,7 +90,7 @@ def make_protocol(offsets, params, *, target=None, centers=None, radii=None, edg
         topology=Topology(edges=tuple(tuple(map(int, e)) for e in edges)),
         leader=leader,
         dt=0.01,
-        compiled=compiled,
+        list_types=list_types(compiled),
     )
 
 

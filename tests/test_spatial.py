@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from testbed.fast.spatial import CompiledObstaclePairList, CompiledPairList, list_types
 from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList, uav_pairs
 
 
@@ -11,7 +12,7 @@ def test_pair_list_equals_fresh_search_while_points_move(compiled):
     rng = np.random.default_rng(7)
     x = rng.uniform(0, 200, (600, 2))
     v = rng.normal(0, 1.0, (600, 2))
-    plist = PairList(skin=2.0, compiled=compiled)
+    plist = list_types(compiled)[0](skin=2.0)
     for step in range(60):
         cutoff = 10.0 + 2.0 * np.sin(step / 7.0)  # the cutoff may change between calls
         i, j, d = plist(x, cutoff)
@@ -29,7 +30,7 @@ def test_obstacle_pair_list_equals_fresh_search_while_points_move(compiled):
     x = rng.uniform(0, 200, (500, 2))
     v = rng.normal(0, 1.0, (500, 2))
     index = ObstacleIndex(rng.uniform(0, 200, (40, 2)), rng.uniform(0.5, 5.0, 40))
-    olist = ObstaclePairList(index, skin=2.0, compiled=compiled)
+    olist = list_types(compiled)[1](index, skin=2.0)
     phase = rng.uniform(0, 6.3, 500)
     for step in range(60):
         reach = 8.0 + 0.5 * np.sin(step / 5.0 + phase)  # per-UAV reach, changing every call
@@ -49,13 +50,13 @@ def _max_motion(a, b):
 
 def test_lists_prepared_and_evaluated_elsewhere_end_as_their_calls_leave_them():
     # a fused kernel evaluates the candidates itself: prepare() + evaluated_elsewhere()
-    # must leave a list as its own call does (candidates, min_d2, all_i, all_surf, room)
+    # (the compiled lists') must leave a list as its own call does (candidates, min_d2, all_i, all_surf, room)
     rng = np.random.default_rng(11)
     x = rng.uniform(0, 300, (300, 2))
     v = rng.normal(0, 1.0, (300, 2))
     index = ObstacleIndex(rng.uniform(0, 300, (30, 2)), rng.uniform(0.5, 3.0, 30))
-    pa, pb = PairList(6.0, skin=2.0), PairList(6.0, skin=2.0)
-    oa, ob = ObstaclePairList(index, skin=2.0), ObstaclePairList(index, skin=2.0)
+    pa, pb = CompiledPairList(6.0, skin=2.0), CompiledPairList(6.0, skin=2.0)
+    oa, ob = CompiledObstaclePairList(index, skin=2.0), CompiledObstaclePairList(index, skin=2.0)
     x_prev, seen_min, seen_none = None, 0, 0
     for step in range(80):
         motion = None if x_prev is None else _max_motion(x, x_prev)
@@ -89,7 +90,7 @@ def test_lists_prepared_and_evaluated_elsewhere_end_as_their_calls_leave_them():
     a = np.array([[30.0 * i, 0.0] for i in range(40)])
     x = np.concatenate([a, a + [7.0, 0.0]])
     step_v = np.array([[-0.15, 0.0]] * 40 + [[0.15, 0.0]] * 40)
-    pa, pb = PairList(6.0, skin=2.0), PairList(6.0, skin=2.0)
+    pa, pb = CompiledPairList(6.0, skin=2.0), CompiledPairList(6.0, skin=2.0)
     proven = []
     for step in range(12):
         cutoff = 6.0 if step == 0 else 0.5
@@ -105,7 +106,7 @@ def test_lists_prepared_and_evaluated_elsewhere_end_as_their_calls_leave_them():
         x = x + step_v
     assert proven[1] and not all(proven[2:])
     with pytest.raises(ValueError, match="gap bound"):
-        PairList(6.0, gap_bound=True).prepare(x)
+        CompiledPairList(6.0, gap_bound=True).prepare(x)
 
 
 @pytest.mark.parametrize("compiled", [False, True])
@@ -116,7 +117,7 @@ def test_pair_list_gap_bound_skips_only_while_no_pair_can_be_within_the_cutoff(c
     a = np.array([(5.0 * c, 5.0 * r) for c in range(4) for r in range(5)])  # spaced 5 m
     x = np.concatenate((a, a + [40.0, 1.0]))
     v = np.concatenate((np.tile([0.5, 0.0], (20, 1)), np.tile([-0.5, 0.0], (20, 1))))
-    plist = PairList(skin=30.0, gap_bound=True, compiled=compiled)
+    plist = list_types(compiled)[0](skin=30.0, gap_bound=True)
     x_prev, found = None, 0
     for step in range(80):
         motion = None if x_prev is None else _max_motion(x, x_prev)
@@ -134,7 +135,7 @@ def test_obstacle_pair_list_gap_bound_skips_only_while_every_obstacle_is_beyond_
     rng = np.random.default_rng(10)
     x = rng.uniform(0, 10, (30, 2))
     index = ObstacleIndex(np.array([[40.0, 5.0], [45.0, 2.0]]), np.array([2.0, 1.0]))
-    olist = ObstaclePairList(index, skin=40.0, gap_bound=True, compiled=compiled)
+    olist = list_types(compiled)[1](index, skin=40.0, gap_bound=True)
     x_prev, found = None, 0
     for step in range(80):
         motion = None if x_prev is None else _max_motion(x, x_prev)

@@ -110,8 +110,8 @@ class PaperProtocol:
         topology=None,
         leader: int | None = None,
         dt: float = 0.01,
-        compiled: bool | None = None,
         uav_diameter: float = 0.0,
+        list_types: tuple[type, type] = (PairList, ObstaclePairList),
     ):
         self.p = params
         self.offsets = np.asarray(offsets, dtype=float)
@@ -121,10 +121,10 @@ class PaperProtocol:
         skin = max(2.0, 0.4 * params.d_safe)  # Verlet skin of the neighbour lists [m]
         # small problems: every pair is a candidate (no displacement checks), and the
         # metrics get the exact minima from them
-        self._obstacle_pairs = ObstaclePairList(self.obstacles, skin=skin,
-                                                complete_max=COMPLETE_MAX_PAIRS, compiled=compiled)
-        self._uav_pairs = PairList(params.d_safe, skin=skin, complete_max=COMPLETE_MAX_PAIRS,
-                                   compiled=compiled)
+        pairs_type, obstacle_pairs_type = list_types  # (testbed.fast.spatial: compiled)
+        self._obstacle_pairs = obstacle_pairs_type(self.obstacles, skin=skin,
+                                                   complete_max=COMPLETE_MAX_PAIRS)
+        self._uav_pairs = pairs_type(params.d_safe, skin=skin, complete_max=COMPLETE_MAX_PAIRS)
         self._x_prev: np.ndarray | None = None  # positions of the previous call
         self.goals = slot_goals(self.target, self.offsets, params.attraction)
         self.att_mask = np.ones(self.n, dtype=bool)
@@ -188,7 +188,8 @@ class PaperProtocol:
         return r if self._d0_uncapped or not self.d0_cap < r else self.d0_cap
 
     @classmethod
-    def from_scenario(cls, scenario, compiled: bool | None = None) -> "PaperProtocol":
+    def from_scenario(cls, scenario, **kwargs) -> "PaperProtocol":
+        """The law for ``scenario`` (``kwargs``: more of the class's own arguments)."""
         return cls(
             offsets=scenario.offsets,
             params=scenario.protocol,
@@ -198,8 +199,8 @@ class PaperProtocol:
             topology=scenario.topology,
             leader=scenario.formation.leader,
             dt=scenario.dt,
-            compiled=compiled,
             uav_diameter=2.0 * float(scenario.radii.min()) if scenario.n_uavs else 0.0,
+            **kwargs,
         )
 
     def edges_at(self, t: float) -> np.ndarray:

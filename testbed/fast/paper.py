@@ -20,6 +20,7 @@ from ..control.base import ControlOutput, MetricHints
 from ..control.paper import PaperProtocol
 from ..state import SwarmState, built
 from . import kernels as _compiled
+from .spatial import list_types
 
 _NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precomputed product
 
@@ -27,8 +28,9 @@ _NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precompute
 def make_paper(scenario, compiled: bool | None = None) -> PaperProtocol:
     """The paper's law for one run of ``scenario``: compiled where numba is installed
     (compiled=None) or asked for (True), else the numpy law; the same values either way."""
-    cls = CompiledPaperProtocol if _compiled.use(compiled) else PaperProtocol
-    return cls.from_scenario(scenario, compiled=compiled)
+    if _compiled.use(compiled):
+        return CompiledPaperProtocol.from_scenario(scenario, compiled=compiled)
+    return PaperProtocol.from_scenario(scenario)
 
 
 class CompiledPaperProtocol(PaperProtocol):
@@ -36,7 +38,7 @@ class CompiledPaperProtocol(PaperProtocol):
     options (no detection range, escape or right-hand rule; n of 1 or 2), bit for bit."""
 
     def __init__(self, *, compiled: bool | None = None, **kwargs):
-        super().__init__(compiled=compiled, **kwargs)
+        super().__init__(list_types=list_types(compiled), **kwargs)
         p = self.p
         self._kernel = (_compiled.paper_kernel()
                         if _compiled.use(compiled) and self._kernel_covers() else None)

@@ -18,6 +18,7 @@ import numpy as np
 from ..state import ContactEvent, SwarmState, built
 from ..world import World
 from . import kernels as _compiled
+from .spatial import CompiledObstaclePairList, CompiledPairList
 
 AUDIT_BRUTE_MAX = 256  # up to this many UAV-obstacle and UAV-UAV pairs each: the compiled
 # audit checks every pair (no lists)
@@ -46,6 +47,12 @@ class CompiledWorld(World):
         calls = self.engine_addresses()
         if calls is not None:  # (the third item keeps the addressed record alive)
             self._engine = (_compiled.substeps_kernel(),) + calls
+
+    def _obstacle_list(self, index):
+        return CompiledObstaclePairList(index, skin=8.0, gap_bound=True)
+
+    def _pair_list(self):
+        return CompiledPairList(skin=8.0, gap_bound=True)
 
     def use_object_io(self) -> None:
         super().use_object_io()
