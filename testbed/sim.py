@@ -244,7 +244,7 @@ def simulate(
             recorder.log_warning(w, 0, 0.0)
         _verdict.log_topology(scenario, recorder)
     # the one choice of how this run is stepped (testbed.fast): the fused compiled step
-    # for the paper's own law, else the plain step below
+    # for the paper's own law, else the world step after the controller, else the parts
     stepper = make_stepper(scenario, ctrl, world, lim, recorder, paper_own=paper_own,
                            compiled=compiled, chunk_steps=chunk_steps,
                            timed=stage_times is not None)

@@ -27,6 +27,20 @@ RUNS = {
 }
 
 
+def _same_run(a, b) -> None:
+    """Two runs equal bit for bit: trajectory, every series, the ledger, the summary (its
+    wall-clock keys left out)."""
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.velocities, b.velocities)
+    assert set(a.series) == set(b.series)
+    for key, series in b.series.items():
+        np.testing.assert_array_equal(a.series[key], series, err_msg=key)
+    assert a.ledger == b.ledger
+    strip = set(TIMING_KEYS)
+    assert ({k: v for k, v in a.summary.items() if k not in strip}
+            == {k: v for k, v in b.summary.items() if k not in strip})
+
+
 @pytest.mark.parametrize("name", list(RUNS))
 def test_the_plain_contract_and_the_fused_stepper_fly_the_same_run(name, tmp_path):
     sc = RUNS[name]()
@@ -35,15 +49,7 @@ def test_the_plain_contract_and_the_fused_stepper_fly_the_same_run(name, tmp_pat
     plain = simulate(sc, RerunRecorder(tmp_path / "plain.rrd"),
                      controller=lambda state, t: ctrl(state, t))
     assert fused.summary["completed"] and plain.summary["completed"]
-    np.testing.assert_array_equal(plain.positions, fused.positions)
-    np.testing.assert_array_equal(plain.velocities, fused.velocities)
-    assert set(plain.series) == set(fused.series)
-    for key, series in fused.series.items():
-        np.testing.assert_array_equal(plain.series[key], series, err_msg=key)
-    assert plain.ledger == fused.ledger
-    strip = set(TIMING_KEYS)
-    assert ({k: v for k, v in plain.summary.items() if k not in strip}
-            == {k: v for k, v in fused.summary.items() if k not in strip})
+    _same_run(plain, fused)
     a, b = _recording(tmp_path / "fused.rrd"), _recording(tmp_path / "plain.rrd")
     terms = {k for k in b if k != "rows" and k[0].strip("/").startswith("world/terms/")}
     assert terms  # the plain step records the law's terms besides
@@ -81,12 +87,5 @@ def test_a_plain_controller_takes_the_world_step_with_the_parts_values(name, tmp
                              controller=lambda state, t, ctrl=ctrl: ctrl(state, t)))
     fast, parts = runs
     assert calls == list(range(fast.summary["steps"]))  # every step, none in the parts' run
-    np.testing.assert_array_equal(fast.positions, parts.positions)
-    np.testing.assert_array_equal(fast.velocities, parts.velocities)
-    for key, series in parts.series.items():
-        np.testing.assert_array_equal(fast.series[key], series, err_msg=key)
-    assert fast.ledger == parts.ledger
-    strip = set(TIMING_KEYS)
-    assert ({k: v for k, v in fast.summary.items() if k not in strip}
-            == {k: v for k, v in parts.summary.items() if k not in strip})
+    _same_run(fast, parts)
     assert _recording(tmp_path / "world.rrd") == _recording(tmp_path / "parts.rrd")
