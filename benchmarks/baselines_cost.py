@@ -3,7 +3,7 @@
 A ring of N UAVs (neighbours ~6 m apart) whose slots are the antipodal points, so every
 UAV flies through the centre: the filters' hardest case, with many pairs in range. Each
 controller flies ``--duration`` seconds of it; the time is measured around the
-controller's and the filter's calls only (``testbed.compare.run_one``), so the loop's
+controller's and the filter's calls only (``testbed.experiments.compare.run_one``), so the loop's
 shared cost (physics, metrics) does not blur the comparison. Not run in CI.
 
     .venv/bin/python benchmarks/baselines_cost.py [--n 5,20,100] [--duration 5]
@@ -18,8 +18,8 @@ import math
 import platform
 import sys
 
-from testbed.compare import run_one, with_controller
-from testbed.scenario import parse_scenario
+from testbed.experiments.compare import run_one, with_controller
+from testbed.spec.scenario import parse_scenario
 
 CONTROLLERS = ("paper", "apf", "cbf", "orca", "paper+cbf", "paper+orca")
 

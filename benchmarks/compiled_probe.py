@@ -1,6 +1,6 @@
 """What the compiled form of eq. (14) buys, per call (testbed.fast.kernels, numba).
 
-It times ``testbed.limits.admissible`` (numpy) and its compiled form
+It times ``testbed.core.limits.admissible`` (numpy) and its compiled form
 (``testbed.fast.limits``), per call and in one process:
 
 - the time of the numpy function and of the compiled loop, for N = 5 ... 10000;
@@ -21,7 +21,7 @@ import numpy as np
 
 from testbed.fast import kernels as compiled
 from testbed.fast.limits import kernel_constants
-from testbed.limits import DynamicLimits, admissible
+from testbed.core.limits import DynamicLimits, admissible
 
 if not compiled.available():  # pragma: no cover - the probe's one requirement
     sys.exit("compiled_probe.py: needs numba (pip install -e '.[fast]')")

@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from testbed import load_scenario  # noqa: E402
-from testbed.executors import LocalPool  # noqa: E402
-from testbed.falsify import build_search, falsify  # noqa: E402
+from testbed.experiments.executors import LocalPool  # noqa: E402
+from testbed.experiments.falsify import build_search, falsify  # noqa: E402
 
 
 def main(argv=None) -> int:

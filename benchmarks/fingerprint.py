@@ -24,10 +24,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from testbed.bench import bench_scenario_dict  # noqa: E402
-from testbed.record import RerunRecorder, read_columns  # noqa: E402
-from testbed.scenario import load_scenario, parse_scenario  # noqa: E402
-from testbed.sim import TIMING_KEYS, simulate  # noqa: E402
+from testbed.experiments.bench import bench_scenario_dict  # noqa: E402
+from testbed.io.record import RerunRecorder, read_columns  # noqa: E402
+from testbed.spec.scenario import load_scenario, parse_scenario  # noqa: E402
+from testbed.loop.sim import TIMING_KEYS, simulate  # noqa: E402
 
 
 def scenarios() -> dict:

@@ -5,7 +5,7 @@ resident memory within 10 % of its value at step 10,000.
 
 The scenario: 3 UAVs in a triangle formation flying past one obstacle to a target and
 holding there, dt = 0.01 s, 1 substep; ``--steps`` sets the duration (steps * dt).
-``testbed.sim.simulate(keep_trajectory=False, keep_series=False)`` runs it; its progress
+``testbed.loop.sim.simulate(keep_trajectory=False, keep_series=False)`` runs it; its progress
 callback (every 200 steps) samples RSS from /proc/self/statm. The baseline is the first
 sample at k >= ``--baseline`` (default 10,000); the check is max(RSS after it) / baseline.
 
@@ -81,7 +81,7 @@ def rss_mb() -> float:
 
 
 def build_scenario(steps: int):
-    from testbed.scenario import Limits, parse_scenario
+    from testbed.spec.scenario import Limits, parse_scenario
 
     data = tomllib.loads(SCENARIO_TOML)
     data["duration"] = steps * DT
@@ -97,19 +97,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tolerance", type=float, default=0.10,
                     help="allowed relative growth over the baseline (default 0.10)")
     ap.add_argument("--record", action="store_true",
-                    help="record to a temporary .rrd (testbed.record.RerunRecorder)")
+                    help="record to a temporary .rrd (testbed.io.record.RerunRecorder)")
     args = ap.parse_args(argv)
     if args.baseline < 0 or args.steps <= args.baseline + 200:
         print(f"longrun: --steps ({args.steps}) must exceed --baseline ({args.baseline}) "
               f"by more than 200", file=sys.stderr)
         return 2
 
-    from testbed.sim import simulate
+    from testbed.loop.sim import simulate
 
     sc = build_scenario(args.steps)
     recorder, tmp = None, None
     if args.record:
-        from testbed.record import RerunRecorder
+        from testbed.io.record import RerunRecorder
 
         tmp = Path(tempfile.mkdtemp(prefix="longrun-"))
         recorder = RerunRecorder(tmp / "run.rrd")

@@ -32,14 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from testbed import load_scenario
-from testbed.limits import DynamicLimits
-from testbed.metrics import RECORDED_SCALARS, MetricsTracker
+from testbed.core.limits import DynamicLimits
+from testbed.core.metrics import RECORDED_SCALARS, MetricsTracker
 from testbed.control import make_controller
-from testbed.record import RerunRecorder
+from testbed.io.record import RerunRecorder
 from testbed.fast import world_type
 from testbed.fast.stepper import FusedStep
-from testbed.sim import initial_positions, simulate
-from testbed.state import StepFrame, built
+from testbed.loop.sim import initial_positions, simulate
+from testbed.core.state import StepFrame, built
 
 
 def run(scenario, steps: int, out: Path) -> dict[str, float]:

@@ -28,9 +28,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from testbed.executors import make_executor, run_many  # noqa: E402
-from testbed.study import load_study  # noqa: E402
-from testbed.sweep import run_sweep, run_task  # noqa: E402
+from testbed.experiments.executors import make_executor, run_many  # noqa: E402
+from testbed.spec.study import load_study  # noqa: E402
+from testbed.experiments.sweep import run_sweep, run_task  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -12,9 +12,9 @@ import importlib
 
 # loaded on first use, so that `testbed` on the command line starts (and installs its
 # signal handlers) before the engine, the recorder and the compiled kernels are imported
-_LAZY = {"Scenario": "scenario", "ScenarioError": "scenario", "load_scenario": "scenario",
-         "parse_scenario": "scenario", "RunResult": "sim", "simulate": "sim",
-         "write_outputs": "outputs"}
+_LAZY = {"Scenario": "spec.scenario", "ScenarioError": "spec.scenario",
+         "load_scenario": "spec.scenario", "parse_scenario": "spec.scenario",
+         "RunResult": "loop.sim", "simulate": "loop.sim", "write_outputs": "io.rundir"}
 
 
 def __getattr__(name: str):

@@ -6,8 +6,8 @@ The only module that imports pettingzoo and gymnasium (the ``[env]`` extra).
 One agent per UAV, ``"uav_0"`` ... ``"uav_{N-1}"``, in the scenario's order. A step of the
 environment is one control step of ``testbed run``: the agents' actions are the desired
 accelerations u_i [m/s^2]; the scenario's safety filter (``[controller] filter``, when it
-names one), then eq. (14) and the speed bounds (:func:`testbed.limits.admissible`) make
-them admissible, and the world (:class:`testbed.world.World`: Pymunk's substeps, the
+names one), then eq. (14) and the speed bounds (:func:`testbed.core.limits.admissible`) make
+them admissible, and the world (:class:`testbed.core.world.World`: Pymunk's substeps, the
 contact ledger and the swept audit) flies them over dt. Nothing here integrates motion or
 detects contacts of its own.
 
@@ -21,7 +21,7 @@ flies it).
 Observations: ``Box(-inf, inf, (4 + 8 k_uavs + 6 k_obstacles,), float64)`` per UAV i, see
 :class:`Observer`. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
 step just run), ``time`` (its end [s]) and ``contacts``, the contact episodes (ledger
-entries, :class:`testbed.state.ContactEvent`) that began in that step and involve the UAV.
+entries, :class:`testbed.core.state.ContactEvent`) that began in that step and involve the UAV.
 """
 
 from __future__ import annotations
@@ -38,10 +38,10 @@ from .control import make_filter
 from .control.base import as_output
 from .fast.limits import admissible_for
 from .fast.metrics import make_tracker
-from .limits import DynamicLimits
-from .metrics import RECORDED_SCALARS
-from .state import StepFrame, SwarmState, built
-from .world import all_finite
+from .core.limits import DynamicLimits
+from .core.metrics import RECORDED_SCALARS
+from .core.state import StepFrame, SwarmState, built
+from .core.world import all_finite
 
 __all__ = [
     "Observer", "Reward", "SwarmEnv", "agent_names", "action_bounds", "parallel_env",
@@ -58,14 +58,14 @@ _SORT_ALL = 64  # up to this many candidates per row a full sort, beyond a parti
 def resolve(scenario, overrides=()):
     """A Scenario from a Scenario, a path or the name of a bundled scenario, with
     ``overrides`` (``--set`` strings, ``"protocol.k2=0"``) applied."""
-    from .scenario import Scenario, load_scenario, parse_scenario
+    from .spec.scenario import Scenario, load_scenario, parse_scenario
 
     if isinstance(scenario, Scenario):
         if not overrides:
             return scenario
         return parse_scenario(scenario.to_dict(), source=scenario.source or scenario.name,
                               overrides=overrides)
-    from .cli import resolve_scenario
+    from .cli.app import resolve_scenario
 
     return load_scenario(resolve_scenario(str(scenario)), overrides=overrides)
 
@@ -252,7 +252,7 @@ class SwarmEnv(ParallelEnv):
         """A new episode: the world of ``testbed run`` with the scenario's jitter drawn from
         ``seed`` (the first reset without a seed: the scenario's own seed, as ``testbed
         run``; later ones go on with the generator of the last seeded reset)."""
-        from .sim import make_world
+        from .loop.sim import make_world
 
         self.close()
         sc = self.scenario
@@ -386,7 +386,7 @@ class SwarmEnv(ParallelEnv):
         return [tuple(p) for p in per]
 
     def _start_recording(self) -> None:
-        from .record import RerunRecorder
+        from .io.record import RerunRecorder
 
         e = self.episodes
         path = self.record if e == 0 else self.record.with_stem(f"{self.record.stem}-{e}")

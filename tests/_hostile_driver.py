@@ -1,4 +1,4 @@
-"""Runs hostile-input cases through ``testbed.cli.main`` in one process (started by
+"""Runs hostile-input cases through ``testbed.cli.app`` in one process (started by
 tests/test_hostile.py under a memory cap), one case after another.
 
 stdin: a JSON list of {"id", "argv", "hold_lock"?}. For each case the process's file
@@ -38,10 +38,10 @@ def main() -> None:
     import matplotlib.backends.backend_agg  # noqa: F401
     import PIL.Image  # noqa: F401
 
-    import testbed.plots  # noqa: F401
-    import testbed.preflight  # noqa: F401
-    import testbed.record  # noqa: F401
-    import testbed.sim  # noqa: F401
+    import testbed.io.plots  # noqa: F401
+    import testbed.loop.preflight  # noqa: F401
+    import testbed.io.record  # noqa: F401
+    import testbed.loop.sim  # noqa: F401
     from testbed.cli import main as cli
 
     cap = int(sys.argv[1]) if len(sys.argv) > 1 else 1 << 30

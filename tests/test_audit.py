@@ -24,7 +24,7 @@ import time
 import numpy as np
 import pytest
 
-from testbed.world import World
+from testbed.core.world import World
 
 CASES = 3000  # per kind, after skipping boundary cases
 GRAZE = 0.2  # fraction of lines drawn within a relative 1e-6 of the contact distance

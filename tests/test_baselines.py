@@ -8,9 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from testbed.control import apf, cbf, orca
-from testbed.scenario import parse_scenario
-from testbed.state import SwarmState
+from testbed.control import apf
+from testbed.control import cbf
+from testbed.control import orca
+from testbed.spec.scenario import parse_scenario
+from testbed.core.state import SwarmState
 
 
 def scenario(positions, *, obstacles=(), target=None, offsets=None, edges=(), protocol=None,

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from testbed import load_scenario, simulate
-from testbed.scenario import parse_scenario
+from testbed.spec.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -83,9 +83,9 @@ def test_orca_flies_swap_without_uav_contacts():
 
 
 def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, capsys):
-    from testbed.cli import main
-    from testbed.compare import deterministic
-    from testbed.record import read_recording
+    from testbed.cli.app import main
+    from testbed.experiments.compare import deterministic
+    from testbed.io.record import read_recording
 
     args = ["compare", "swap", "corridor", "--controllers", "paper,apf,cbf,orca",
             "--seeds", "0-2", "--set", "duration=2", "--jobs", "2"]
@@ -123,7 +123,7 @@ def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, caps
 
 
 def test_compare_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
-    from testbed.cli import main
+    from testbed.cli.app import main
 
     assert main(["compare", "swap", "--controllers", "paper,nope", "--out",
                  str(tmp_path)]) == 2

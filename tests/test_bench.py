@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 
-from testbed.bench import bench_scenario_dict, load_naive
-from testbed.cli import main
-from testbed.scenario import parse_scenario
-from testbed.sim import simulate
+from testbed.experiments.bench import bench_scenario_dict, load_naive
+from testbed.cli.app import main
+from testbed.spec.scenario import parse_scenario
+from testbed.loop.sim import simulate
 
 FIELDS = {"n", "floor_us", "full_us", "norecord_us", "naive_us", "full_over_floor",
           "naive_over_full", "agent_steps_per_s", "peak_rss_mb", "scaling_exponent"}
@@ -39,7 +39,7 @@ def test_bench_quick_writes_every_field(tmp_path, capsys):
 def test_bench_ratios_are_medians_of_rounds():
     from statistics import median
 
-    from testbed.bench import run_bench
+    from testbed.experiments.bench import run_bench
 
     (r,) = run_bench([5], steps=10, repeats=3, warmup=2, out=lambda *a: None)["results"]
     rounds = r["rounds"]
@@ -85,8 +85,8 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
 
 
 def test_stage_times_cover_every_part_and_change_nothing(tmp_path):
-    from testbed.record import RerunRecorder
-    from testbed.sim import STAGES
+    from testbed.io.record import RerunRecorder
+    from testbed.loop.sim import STAGES
 
     sc = parse_scenario(bench_scenario_dict(9, 40))
     plain = simulate(sc, RerunRecorder(tmp_path / "a.rrd"))

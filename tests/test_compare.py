@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from testbed.compare import paired, record, wilson
+from testbed.experiments.compare import paired, record, wilson
 
 
 def test_wilson_interval_known_values():

@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 
 from testbed.fast import kernels as compiled
-from testbed.bench import bench_scenario_dict
+from testbed.experiments.bench import bench_scenario_dict
 from testbed.fast.limits import admissible as fast_admissible, admissible_for
-from testbed.limits import DynamicLimits, admissible
+from testbed.core.limits import DynamicLimits, admissible
 from testbed.control.paper import PaperProtocol
-from testbed.metrics import RUNNING
+from testbed.core.metrics import RUNNING
 from testbed.fast.paper import CompiledPaperProtocol, make_paper
-from testbed.record import RerunRecorder
-from testbed.scenario import load_scenario, parse_scenario
-from testbed.sim import simulate
-from testbed.state import SwarmState
+from testbed.io.record import RerunRecorder
+from testbed.spec.scenario import load_scenario, parse_scenario
+from testbed.loop.sim import simulate
+from testbed.core.state import SwarmState
 
 FIELDS = ("velocity", "accel", "heading_clamped", "speed_clamped")
 
@@ -169,7 +169,7 @@ def test_without_numba_the_numpy_forms_run(monkeypatch):
 @pytest.mark.parametrize("n", [1, 5, 63, 64, 127, 128, 1000])
 def test_metrics_spreads_match_numpy(n):
     from testbed.fast.metrics import make_tracker
-    from testbed.state import SwarmState
+    from testbed.core.state import SwarmState
 
     sc = parse_scenario(bench_scenario_dict(n, 10))
     rng = np.random.default_rng(n)
@@ -288,7 +288,7 @@ def test_engine_substeps_match_pymunks_public_step(respond):
 def test_engine_floor_step_matches_pymunks_public_step(kernels):
     # the compiled loop, and without it cpSpaceStep called directly from Python
     from testbed.fast.world import CompiledWorld
-    from testbed.world import World
+    from testbed.core.world import World
 
     rng = np.random.default_rng(3)
     x0 = rng.uniform(0.0, 40.0, (30, 2))
@@ -451,7 +451,7 @@ def _lists_scenario(contacts: bool = False, radius: float = 2.0, speed: float | 
     protocol's lists and the audit's check and rebuild). contacts: the obstacles (of this
     radius) moved onto the UAVs' rows and no repulsion (the negative control's touches);
     speed: every UAV's initial speed along x."""
-    from testbed.bench import bench_scenario_dict
+    from testbed.experiments.bench import bench_scenario_dict
 
     d = bench_scenario_dict(100, 300)
     if speed is not None:
@@ -497,7 +497,7 @@ FUSED_RUNS = {
 def _recording(path):
     """Every temporal column of every entity of a recording (its rows in order; row ids
     left out), and the entity row counts."""
-    from testbed.record import read_columns, read_recording
+    from testbed.io.record import read_columns, read_recording
 
     return {"rows": read_recording(path), **read_columns(path)}
 
@@ -515,7 +515,7 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
     # the same run through the loop's parts, compiled (stage_times turns the fusion off)
     # and numpy: every sample, series value, contact and summary value the same
     import testbed.fast.stepper as stepper_mod
-    import testbed.sim as sim_mod
+    import testbed.loop.sim as sim_mod
 
     name, sets, extra, opts = FUSED_RUNS[case]
     sc = name(**extra) if callable(name) else _scenario_with(name, sets, **extra)
@@ -671,7 +671,7 @@ def test_observe_rows_carries_the_running_values_as_observe(name):
     # given to fast.metrics.observe_rows in two parts, split at every sample: the same
     # summary as the run's, and the same running values whatever the split
     from testbed.fast.metrics import observe_rows
-    from testbed.metrics import SERIES, MetricsTracker
+    from testbed.core.metrics import SERIES, MetricsTracker
 
     sc = load_scenario(f"scenarios/{name}.toml",
                        ["duration=160" if name == "case1" else "duration=80"])

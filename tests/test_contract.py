@@ -9,14 +9,14 @@ import textwrap
 import numpy as np
 import pytest
 
-from testbed.cli import main
+from testbed.cli.app import main
 from testbed.control import ControlOutput, make_controller
 from testbed.control.base import as_output
-from testbed.metrics import ENERGY_KEYS, WEIGHT_KEYS
-from testbed.record import RerunRecorder, read_positions, read_recording
-from testbed.scenario import ScenarioError, load_scenario
-from testbed.sim import simulate
-from testbed.state import SwarmState
+from testbed.core.metrics import ENERGY_KEYS, WEIGHT_KEYS
+from testbed.io.record import RerunRecorder, read_positions, read_recording
+from testbed.spec.scenario import ScenarioError, load_scenario
+from testbed.loop.sim import simulate
+from testbed.core.state import SwarmState
 
 from conftest import importable_module
 

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from testbed import docs
+from testbed.spec import reference as docs
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -11,9 +11,9 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from testbed.control import make_controller
 from testbed.env import Observer, Reward, parallel_env, policy_controller, resolve
-from testbed.record import RerunRecorder, read_positions
-from testbed.scenario import parse_scenario
-from testbed.sim import initial_positions, simulate
+from testbed.io.record import RerunRecorder, read_positions
+from testbed.spec.scenario import parse_scenario
+from testbed.loop.sim import initial_positions, simulate
 
 AVOIDANCE_OFF = ["protocol.k2=0", "protocol.k4=0"]
 

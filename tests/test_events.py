@@ -1,4 +1,4 @@
-"""Events and moving obstacles (testbed.events): each kind's effect in the recorded
+"""Events and moving obstacles (testbed.core.events): each kind's effect in the recorded
 geometry and in the world, each with a negative control (the same run without it)."""
 
 import copy
@@ -7,10 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from testbed import sim
-from testbed.record import RerunRecorder, read_positions
-from testbed.scenario import ScenarioError, parse_scenario
-from testbed.sim import simulate
+from testbed.loop import sim
+from testbed.io.record import RerunRecorder, read_positions
+from testbed.spec.scenario import ScenarioError, parse_scenario
+from testbed.loop.sim import simulate
 
 from test_record import column
 
@@ -247,7 +247,7 @@ def test_events_are_validated_strictly():
 
 
 def test_cli_exit_2_names_the_event_field(tmp_path, capsys):
-    from testbed.cli import main
+    from testbed.cli.app import main
     p = tmp_path / "bad.toml"
     p.write_text('name = "x"\nduration = 5.0\ndt = 0.01\n[[uavs]]\nposition = [0.0, 0.0]\n'
                  '[formation]\noffsets = [[0.0, 0.0]]\n[topology]\nedges = []\n'
@@ -263,7 +263,7 @@ def test_the_events_path_with_nothing_happening_flies_the_same_bits():
     import dataclasses
 
     from testbed import load_scenario
-    from testbed.events import SensorNoise
+    from testbed.core.events import SensorNoise
 
     sc = load_scenario("scenarios/case2.toml", ["duration=20"])
     a = simulate(sc)

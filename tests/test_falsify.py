@@ -7,9 +7,9 @@ import json
 import pytest
 
 from testbed import load_scenario, simulate
-from testbed.cli import main
-from testbed.executors import LocalPool
-from testbed.falsify import build_search, falsify, parse_vary
+from testbed.cli.app import main
+from testbed.experiments.executors import LocalPool
+from testbed.experiments.falsify import build_search, falsify, parse_vary
 
 # Two UAVs flying side by side 4 m apart at v0, with the inter-UAV collision term off
 # (k4 = 0) and a weak formation gain: a sideways start velocity toward the other UAV (within

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.outputs import read_json, read_series
-from testbed.record import read_recording
+from testbed.io.rundir import read_json, read_series
+from testbed.io.record import read_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
@@ -212,7 +212,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> bool:
 # is not ours to handle: a signal then ends Python before any of our code runs)
 READY = """
 import sys
-from testbed.cli import main
+from testbed.cli.app import main
 print("ready", flush=True)
 sys.exit(main(sys.argv[1:]))
 """
@@ -239,7 +239,7 @@ def _signalled_run(out: Path, sig: int, at: float | str) -> tuple[int, str, floa
 # command's main(), whose handlers come first; between runs the child notes a signal
 SEQUENCE = """
 import json, signal, sys
-from testbed.cli import main
+from testbed.cli.app import main
 late = []
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda s, f: late.append(s))
@@ -324,7 +324,7 @@ def test_double_sigterm_during_the_final_writes_is_deferred(tmp_path):
     # deterministic: the child signals itself twice in the middle of writing series.npz
     code = """
 import os, signal, sys
-import testbed.outputs as o
+import testbed.io.rundir as o
 write = o.atomic_write
 def twice(path, fn):
     def cut(f):
@@ -337,7 +337,7 @@ def twice(path, fn):
         fn(f)
     return write(path, cut)
 o.atomic_write = twice
-from testbed.cli import main
+from testbed.cli.app import main
 sys.exit(main(sys.argv[1:]))
 """
     out = tmp_path / "o"
@@ -363,7 +363,7 @@ sys.exit(main(sys.argv[1:]))
 def test_interrupt_before_step_0_records_step_0(tmp_path, capsys):
     """A signal that came before the run began (during loading): the run records step 0,
     then stops; frames = steps + 1 = 1."""
-    from testbed import cli
+    from testbed.cli import app as cli
 
     real = cli._load
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from matplotlib.collections import PolyCollection
 
-from testbed import load_scenario, plots, simulate
+from testbed import load_scenario, simulate
+from testbed.io import plots
 
 
 @pytest.fixture

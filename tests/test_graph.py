@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from testbed import graph
+from testbed.core import graph
 
 
 def path_edges(n):
@@ -113,7 +113,7 @@ def test_lambda2_of_large_graphs_from_the_sparse_laplacian_equals_the_dense(monk
     # the dense spectrum, 0 exactly when disconnected, and never the O(n^3) dense solve
     import numpy as np
 
-    from testbed import graph
+    from testbed.core import graph
 
     rng = np.random.default_rng(3)
     n = graph.DENSE_MAX + 100

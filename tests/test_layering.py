@@ -13,22 +13,22 @@ PACKAGE = Path(__file__).resolve().parent.parent / "testbed"
 # library -> the modules (paths under testbed/) allowed to import it
 OWNERS = {
     "numba": ("fast/",),
-    "pymunk": ("world.py",),
-    "rerun": ("record.py",),
-    "matplotlib": ("plots.py",),
-    "dask": ("executors.py",),
-    "distributed": ("executors.py",),
-    "plotly": ("report.py",),
-    "cma": ("falsify.py",),
-    "tomli_w": ("falsify.py",),
-    "pyarrow": ("record.py", "sweep.py"),  # rerun speaks Arrow; the rows as Parquet
+    "pymunk": ("core/world.py",),
+    "rerun": ("io/record.py",),
+    "matplotlib": ("io/plots.py",),
+    "dask": ("experiments/executors.py",),
+    "distributed": ("experiments/executors.py",),
+    "plotly": ("io/report.py",),
+    "cma": ("experiments/falsify.py",),
+    "tomli_w": ("experiments/falsify.py",),
+    "pyarrow": ("io/record.py", "experiments/sweep.py"),  # rerun speaks Arrow; the rows as Parquet
     "pettingzoo": ("env.py",),
     "gymnasium": ("env.py",),
     "daqp": ("control/cbf.py",),
 }
 # the pure laws: numpy (and scipy) only, never an engine, a recorder or a plotter
-PURE = ("control/", "limits.py", "graph.py", "state.py", "arrays.py", "metrics.py",
-        "spatial.py")
+PURE = ("control/", "core/limits.py", "core/graph.py", "core/state.py", "core/arrays.py",
+        "core/metrics.py", "core/spatial.py")
 HEAVY = ("pymunk", "rerun", "matplotlib", "numba")
 
 
@@ -91,8 +91,8 @@ def test_the_fused_step_is_chosen_in_one_place():
 
 # readable modules that carry no speed code: they import nothing from testbed.fast, and
 # the world has none of the phases of a step that a kernel runs
-NO_FAST = ("world.py", "limits.py", "metrics.py", "spatial.py", "record.py", "state.py",
-           "graph.py", "control/base.py", "control/paper.py", "control/potentials.py",
+NO_FAST = ("core/world.py", "core/limits.py", "core/metrics.py", "core/spatial.py",
+           "io/record.py", "core/state.py", "core/graph.py", "control/base.py", "control/paper.py", "control/potentials.py",
            "control/consensus.py", "control/apf.py", "control/cbf.py", "control/orca.py")
 KERNEL_FACING = tuple(f"def {name}(" for name in (
     "step_kernel_args", "begin_step", "at_step", "steps_done", "end_step", "adopt",

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from testbed.limits import Admissible, DynamicLimits, admissible, wrap_angle
+from testbed.core.limits import Admissible, DynamicLimits, admissible, wrap_angle
 
 ROWS = 5000
 DT = 0.01
@@ -275,7 +275,7 @@ def test_turn_test_is_atan2s_decision(theta):
     # the heading test without atan2 (limits._turn_clamped) against |atan2(cross, dot)| >
     # theta itself, for unit headings and candidates in every direction, zero, backwards
     # and nan; they may differ only where atan2 lies within rounding of theta
-    from testbed.limits import _Turns, _turn_clamped
+    from testbed.core.limits import _Turns, _turn_clamped
 
     rng = np.random.default_rng(11)
     n = 20000

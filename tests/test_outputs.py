@@ -1,4 +1,4 @@
-"""testbed.outputs in process: atomic files, failures in the summary, the lock, the
+"""testbed.io.rundir in process: atomic files, failures in the summary, the lock, the
 recording's check, the bounded readers."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed import outputs
-from testbed.outputs import OutputError, RunDir, RunDirError, atomic_write, read_series
+from testbed.io import rundir as outputs
+from testbed.io.rundir import OutputError, RunDir, RunDirError, atomic_write, read_series
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
@@ -69,7 +69,7 @@ def test_the_lock_refuses_a_second_holder_and_frees_on_release(tmp_path):
 
 
 def test_finish_recording_keeps_only_a_whole_recording(tmp_path):
-    from testbed.cli import main
+    from testbed.cli.app import main
 
     out = tmp_path / "run"
     assert main(["run", str(CASE2), "--out", str(out), "--quiet", "--set", "duration=0.5"]) == 0

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from testbed.fast.spatial import list_types
-from testbed import arrays
+from testbed.core import arrays
 from testbed.fast import kernels as compiled
-from testbed.limits import DynamicLimits, admissible
-from testbed.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
+from testbed.core.limits import DynamicLimits, admissible
+from testbed.core.metrics import (_ClearanceList, _SeparationList, _mean0, formation_centre,
                              formation_error, goal_distance, min_clearance, min_separation,
                              velocity_error)
 from testbed.control import PaperProtocol, influence_distance
@@ -27,11 +27,11 @@ from testbed.fast.paper import CompiledPaperProtocol
 from testbed.control import potentials as pot
 from testbed.control.consensus import LaplacianOperator
 from testbed.control.paper import TERMS
-from testbed.scenario import V0, ProtocolParams, Topology
-from testbed.sim import TIMING_KEYS
-from testbed.spatial import ObstacleIndex, ObstaclePairList, PairList
-from testbed.state import SwarmState
-from testbed.world import all_finite
+from testbed.spec.scenario import V0, ProtocolParams, Topology
+from testbed.loop.sim import TIMING_KEYS
+from testbed.core.spatial import ObstacleIndex, ObstaclePairList, PairList
+from testbed.core.state import SwarmState
+from testbed.core.world import all_finite
 
 
 # ============================================================================ plain forms
@@ -475,7 +475,7 @@ def test_min_separation_by_the_grid_searches_few_pairs_and_takes_extreme_inputs(
     # the search radius is a sampled point's nearest neighbour, however the swarm is
     # spread (a lattice with one UAV 100 km away); coordinates whose extent or sum
     # overflows give the tree's number
-    import testbed.metrics as metrics_mod
+    import testbed.core.metrics as metrics_mod
 
     pytest.importorskip("numba")
     grid = compiled.grid_pairs_kernel()
@@ -501,7 +501,7 @@ def test_min_separation_by_the_grid_searches_few_pairs_and_takes_extreme_inputs(
 def test_finite_rows_of_finite_coordinates_whose_sum_overflows():
     # the finiteness check sums the coordinates: an overflowing sum of finite ones is not
     # a blown-up state (uav_pairs recursed on the same array before)
-    from testbed.spatial import _finite_rows
+    from testbed.core.spatial import _finite_rows
 
     x = np.array([[1.7e308, 0.0], [1.7e308, 5.0], [1.0, 2.0]])
     with np.errstate(over="ignore", invalid="ignore"):
@@ -599,14 +599,14 @@ def test_array_helpers_equal_numpy_forms(n):
 
 def test_metrics_sample_equals_the_plain_functions():
     from testbed import load_scenario
-    from testbed.metrics import MetricsTracker
+    from testbed.core.metrics import MetricsTracker
     from testbed.control import make_controller
 
     for n_keep in (5, 80):
         sc = load_scenario("scenarios/case2.toml") if n_keep == 5 else None
         if sc is None:
-            from testbed.bench import bench_scenario_dict
-            from testbed.scenario import parse_scenario
+            from testbed.experiments.bench import bench_scenario_dict
+            from testbed.spec.scenario import parse_scenario
             sc = parse_scenario(bench_scenario_dict(n_keep, 10))
         ctrl = make_controller(sc)
         tr = MetricsTracker(sc, keep_series=False)
@@ -632,9 +632,9 @@ def test_metrics_sample_equals_the_plain_functions():
 
 
 def test_simulation_is_deterministic_and_the_floor_matches_the_step():
-    from testbed.bench import bench_scenario_dict
-    from testbed.scenario import parse_scenario
-    from testbed.sim import simulate
+    from testbed.experiments.bench import bench_scenario_dict
+    from testbed.spec.scenario import parse_scenario
+    from testbed.loop.sim import simulate
 
     sc = parse_scenario(bench_scenario_dict(150, 60))
     a, b = simulate(sc), simulate(sc)
@@ -726,10 +726,10 @@ def test_large_swarm_metrics_from_the_controllers_candidates_are_exact():
     """Above 400 UAVs the metrics search on their own only every FALLBACK_STRIDE-th sample;
     on the others they take the smallest separation and clearance from the controller's
     candidate lists when those prove it: every value given equals the brute force."""
-    from testbed.bench import bench_scenario_dict
-    from testbed.metrics import MetricsTracker
-    from testbed.scenario import parse_scenario
-    from testbed.sim import simulate
+    from testbed.experiments.bench import bench_scenario_dict
+    from testbed.core.metrics import MetricsTracker
+    from testbed.spec.scenario import parse_scenario
+    from testbed.loop.sim import simulate
 
     sc = parse_scenario(bench_scenario_dict(450, 120))
     r = simulate(sc)

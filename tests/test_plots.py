@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from testbed import parse_scenario, simulate, write_outputs
-from testbed.plots import FIGURES, _minmax, write_figures
-from testbed.state import ContactEvent
+from testbed.io.plots import FIGURES, _minmax, write_figures
+from testbed.core.state import ContactEvent
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -16,10 +16,10 @@ import pytest
 import naive_protocol as ref  # benchmarks/naive_protocol.py (see conftest.py)
 from testbed.fast.spatial import list_types
 from testbed.control import PaperProtocol, influence_distance, placement_bound
-from testbed import spatial as neighbours
+from testbed.core import spatial as neighbours
 from testbed.control import potentials as pot
-from testbed.scenario import V0, ProtocolParams, Topology
-from testbed.state import SwarmState
+from testbed.spec.scenario import V0, ProtocolParams, Topology
+from testbed.core.state import SwarmState
 
 FD_REL = 1e-6  # relative error allowed between a force and -grad U by central differences
 

@@ -17,15 +17,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rerun.chunk import RrdReader
 
-from testbed.record import (
+from testbed.io.record import (
     NullRecorder,
     RerunRecorder,
     edge_trails,
     read_positions,
     read_recording,
 )
-from testbed.scenario import Formation, Obstacle, Scenario, Target, Topology, UAVSpec
-from testbed.state import ContactEvent, StepFrame
+from testbed.spec.scenario import Formation, Obstacle, Scenario, Target, Topology, UAVSpec
+from testbed.core.state import ContactEvent, StepFrame
 
 N = 3
 K = 1234  # with flush_every=500: flushes of 500, 500 and 234 steps
@@ -473,7 +473,7 @@ def test_real_signals_at_random_moments(tmp_path, close_in_handler):
 
 
 def test_grpc_addresses():
-    from testbed.record import _grpc_url
+    from testbed.io.record import _grpc_url
 
     assert _grpc_url("127.0.0.1:9876") == "rerun+http://127.0.0.1:9876/proxy"
     assert _grpc_url("rerun+http://host:1/proxy") == "rerun+http://host:1/proxy"

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from testbed import load_scenario, simulate
-from testbed.sweep import describe, repeat
+from testbed.experiments.sweep import describe, repeat
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 

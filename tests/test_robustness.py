@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.cli import main
+from testbed.cli.app import main
 from testbed.control import make_controller
 from testbed.control.paper import TERMS
-from testbed.metrics import MetricsTracker
-from testbed.record import RerunRecorder, read_positions, read_recording
-from testbed.scenario import load_scenario
-from testbed.sim import TIMING_KEYS, RunInterrupted, simulate
+from testbed.core.metrics import MetricsTracker
+from testbed.io.record import RerunRecorder, read_positions, read_recording
+from testbed.spec.scenario import load_scenario
+from testbed.loop.sim import TIMING_KEYS, RunInterrupted, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"
@@ -197,7 +197,7 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
     returns which step's work it interrupted (None: no chunk held k). plain: the paper's law
     through the controller contract (the world step; samples recorded as columns in
     batches)."""
-    import testbed.sim as sim_mod
+    import testbed.loop.sim as sim_mod
 
     path = tmp_path / "run.rrd"
     hit = []
@@ -348,7 +348,7 @@ def test_interrupt_after_observe_keeps_series_and_positions_consistent(tmp_path,
                          ids=["SIGTERM", "SIGINT"])
 def test_signal_during_a_collision_callback_still_stops_the_run(tmp_path, monkeypatch, capsys,
                                                                 sig, code):
-    import testbed.world as world_mod
+    import testbed.core.world as world_mod
 
     original = world_mod.World._begin_obs
     sent = []
@@ -497,9 +497,9 @@ def test_longrun_memory_with_recording_stays_within_the_logging_buffer(tmp_path)
 def test_large_swarm_state_blow_up_ends_the_run_cleanly():
     # above the brute-force sizes the neighbour searches use cKDTree, which refuses nan:
     # the run must still stop at the first bad sample with its message
-    from testbed.bench import bench_scenario_dict
-    from testbed.scenario import parse_scenario
-    from testbed.sim import simulate
+    from testbed.experiments.bench import bench_scenario_dict
+    from testbed.spec.scenario import parse_scenario
+    from testbed.loop.sim import simulate
 
     d = bench_scenario_dict(450, 300)
     d["uav"]["mass"] = 1.5e306  # force = mass * acceleration overflows

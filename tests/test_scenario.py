@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from testbed import scenario as scenario_module
-from testbed.scenario import (
+from testbed.spec import scenario as scenario_module
+from testbed.spec.scenario import (
     V0,
     Limits,
     Problem,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from testbed import load_scenario, simulate
-from testbed.scenario import parse_scenario
-from testbed.sim import TIMING_KEYS
+from testbed.spec.scenario import parse_scenario
+from testbed.loop.sim import TIMING_KEYS
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 SCENARIOS = sorted(SCENARIO_DIR.glob("*.toml"))
@@ -31,7 +31,7 @@ def test_case2_flies_without_contacts_and_reaches_the_goal(case2_cli_run):
 
 
 def test_case2_recording_has_one_uav_row_per_step(case2_cli_run):
-    from testbed.record import read_positions, read_recording
+    from testbed.io.record import read_positions, read_recording
 
     rows = read_recording(case2_cli_run / "run.rrd")
     assert rows["world/uavs"] == 30001  # samples k = 0..30000

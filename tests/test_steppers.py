@@ -7,11 +7,11 @@ import pytest
 
 import numpy as np
 
-from testbed.bench import bench_scenario_dict
+from testbed.experiments.bench import bench_scenario_dict
 from testbed.control import make_controller
-from testbed.record import RerunRecorder
-from testbed.scenario import load_scenario, parse_scenario
-from testbed.sim import TIMING_KEYS, simulate
+from testbed.io.record import RerunRecorder
+from testbed.spec.scenario import load_scenario, parse_scenario
+from testbed.loop.sim import TIMING_KEYS, simulate
 
 from test_compiled import _recording
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from testbed.cli import main, resolve_scenario
-from testbed.study import load_study
-from testbed.sweep import RESULTS_JSONL, TIMING_KEYS, mean_ci, read_rows, wilson
+from testbed.cli.app import main, resolve_scenario
+from testbed.spec.study import load_study
+from testbed.experiments.sweep import RESULTS_JSONL, TIMING_KEYS, mean_ci, read_rows, wilson
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 
 from testbed import load_scenario
-from testbed.bundled import bundled_scenarios
-from testbed.cli import build_parser, main
-from testbed.plausibility import plausibility_warnings
-from testbed.scenario import ScenarioError
-from testbed.sim import scenario_warnings, simulate
+from testbed.spec.bundled import bundled_scenarios
+from testbed.cli.app import build_parser, main
+from testbed.spec.plausibility import plausibility_warnings
+from testbed.spec.scenario import ScenarioError
+from testbed.loop.sim import scenario_warnings, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -114,7 +114,7 @@ def test_a_reachable_viewer_gets_the_run(tmp_path, capsys):
         srv.bind(("127.0.0.1", 0))
         srv.listen()
         port = srv.getsockname()[1]
-        from testbed.viewer import check_connect
+        from testbed.io.viewer import check_connect
 
         assert check_connect(f"127.0.0.1:{port}") == f"rerun+http://127.0.0.1:{port}/proxy"
 
@@ -180,7 +180,7 @@ def test_repeat_table_has_units_and_no_run_facts(capsys):
 def test_the_eta_comes_from_the_steps_own_rate(monkeypatch):
     """A slow start (the kernels' compilation) before the first report does not enter the
     estimate: after it, 100 steps take 0.2 s, so 700 more take about 1.4 s."""
-    from testbed.cli import Progress
+    from testbed.cli.app import Progress
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     progress = Progress(True)

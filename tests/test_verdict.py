@@ -1,13 +1,13 @@
-"""The verdict of a run (testbed.verdict): stalls, arrival, the exact minima, topology."""
+"""The verdict of a run (testbed.core.verdict): stalls, arrival, the exact minima, topology."""
 
 import math
 
 import numpy as np
 import pytest
 
-from testbed.scenario import parse_scenario
-from testbed.sim import simulate
-from testbed.verdict import Verdict, topology_report
+from testbed.spec.scenario import parse_scenario
+from testbed.loop.sim import simulate
+from testbed.core.verdict import Verdict, topology_report
 
 
 def one_uav(**extra):

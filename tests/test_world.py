@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from testbed.world import World
+from testbed.core.world import World
 
 
 def one_uav(pos, vel, r=0.5, obstacles=((), ()), respond=True):

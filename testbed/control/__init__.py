@@ -13,7 +13,7 @@ import dataclasses
 import inspect
 
 from .base import ChoiceError, ControlOutput, MetricHints, as_output, check_params, resolve
-from ..scenario import ProtocolParams
+from ..spec.scenario import ProtocolParams
 from .paper import PaperProtocol, influence_distance, placement_bound
 
 

@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from ..spatial import ObstacleIndex, uav_pairs
+from ..core.spatial import ObstacleIndex, uav_pairs
 from . import potentials as pot
 from .base import ChoiceError, ControlOutput
 from .consensus import LaplacianOperator, edge_array

@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..state import built
+from ..core.state import built
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,7 @@ import time
 
 import numpy as np
 
-from ..spatial import ObstacleIndex, uav_pairs
+from ..core.spatial import ObstacleIndex, uav_pairs
 from .base import ChoiceError, ControlOutput, as_output
 
 try:

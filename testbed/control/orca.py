@@ -46,7 +46,7 @@ import math
 
 import numpy as np
 
-from ..spatial import ObstacleIndex, uav_pairs
+from ..core.spatial import ObstacleIndex, uav_pairs
 from .base import ChoiceError, ControlOutput, as_output
 
 EPS = 1e-12  # parallel lines, degenerate discs

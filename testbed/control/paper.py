@@ -22,12 +22,12 @@ import math
 
 import numpy as np
 
-from ..state import SwarmState, built
+from ..core.state import SwarmState, built
 from .base import ControlOutput, MetricHints
 from . import potentials as pot
 from .consensus import LaplacianOperator, edge_array
-from ..arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
-from ..spatial import ObstacleIndex, ObstaclePairList, PairList
+from ..core.arrays import amax, amin, asum, mul_rows, row_norms2, rows, sub_row
+from ..core.spatial import ObstacleIndex, ObstaclePairList, PairList
 
 _NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precomputed product
 COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all of them

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..arrays import div_rows, mul_rows
+from ..core.arrays import div_rows, mul_rows
 
 RHO_MIN = 1e-3  # [m] floor on surface clearance and pair distance inside formulas
 COINCIDENT = 1e-6  # [m] below this two UAVs are coincident: fixed direction +-x

@@ -24,13 +24,13 @@ from . import kernels
 
 def world_type(compiled: bool | None) -> type:
     """The world of a run: :class:`testbed.fast.world.CompiledWorld` where the kernels run
-    (``compiled`` None: when numba is installed), else :class:`testbed.world.World`; the
+    (``compiled`` None: when numba is installed), else :class:`testbed.core.world.World`; the
     same values either way."""
     if kernels.use(compiled):
         from .world import CompiledWorld
 
         return CompiledWorld
-    from ..world import World
+    from ..core.world import World
 
     return World
 
@@ -50,7 +50,7 @@ def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
     """
     if timed or not kernels.use(compiled):
         return None
-    from ..events import needs_plain_stepper
+    from ..core.events import needs_plain_stepper
 
     if needs_plain_stepper(scenario):  # events, moving obstacles: bodies change mid-run
         return None

@@ -1,13 +1,13 @@
 """eq. (14)'s compiled form (``kernels._admissible_step``): the same bits as
-:func:`testbed.limits.admissible`, and its constant arguments for the kernels that run it
+:func:`testbed.core.limits.admissible`, and its constant arguments for the kernels that run it
 inside a control step (:mod:`testbed.fast.stepper`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..limits import Admissible, DynamicLimits, step_constants
-from ..state import built
+from ..core.limits import Admissible, DynamicLimits, step_constants
+from ..core.state import built
 from . import kernels as _compiled
 
 
@@ -26,7 +26,7 @@ def kernel_constants(lim: DynamicLimits, dt: float) -> tuple:
 
 def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLimits,
                speed=None, speed_min=None) -> Admissible:
-    """:func:`testbed.limits.admissible` compiled (``speed`` and ``speed_min`` are taken
+    """:func:`testbed.core.limits.admissible` compiled (``speed`` and ``speed_min`` are taken
     for the same call and not needed)."""
     kernel = _compiled.admissible_kernel()
     n = len(velocities)
@@ -40,6 +40,6 @@ def admissible(velocities: np.ndarray, u: np.ndarray, dt: float, lim: DynamicLim
 def admissible_for(compiled: bool | None):
     """eq. (14) as a run takes it: the compiled form where numba is installed (None) or
     asked for (True), else the numpy form."""
-    from ..limits import admissible as numpy_admissible
+    from ..core.limits import admissible as numpy_admissible
 
     return admissible if _compiled.use(compiled) else numpy_admissible

@@ -1,10 +1,10 @@
 """The metrics with their compiled parts, and their running values carried over a
 compiled chunk's samples.
 
-:func:`make_tracker` gives a :class:`testbed.metrics.MetricsTracker` given the compiled spreads
+:func:`make_tracker` gives a :class:`testbed.core.metrics.MetricsTracker` given the compiled spreads
 and, for large swarms, the compiled grid searches (the same values as its numpy forms).
 
-``kernels._observe_rows`` runs :meth:`testbed.metrics.MetricsTracker.observe`'s updates of
+``kernels._observe_rows`` runs :meth:`testbed.core.metrics.MetricsTracker.observe`'s updates of
 the running values (``metrics.RUNNING``) over rows of samples that a compiled chunk of
 control steps computed (``metrics.SERIES`` order), by the same operations. The tracker
 then takes the rows and the values (``MetricsTracker.take_rows``).
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from ..metrics import ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES, MetricsTracker
+from ..core.metrics import ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES, MetricsTracker
 from . import kernels as _compiled
 
 _CONTACT = SERIES.index("contact")

@@ -15,10 +15,10 @@ import math
 
 import numpy as np
 
-from ..arrays import asum, row_norms2
+from ..core.arrays import asum, row_norms2
 from ..control.base import ControlOutput, MetricHints
 from ..control.paper import PaperProtocol
-from ..state import SwarmState, built
+from ..core.state import SwarmState, built
 from . import kernels as _compiled
 from .spatial import list_types
 

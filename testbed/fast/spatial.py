@@ -2,7 +2,7 @@
 kernel needs from them.
 
 :class:`CompiledPairList` and :class:`CompiledObstaclePairList` are
-:class:`testbed.spatial.PairList` and :class:`testbed.spatial.ObstaclePairList` whose
+:class:`testbed.core.spatial.PairList` and :class:`testbed.core.spatial.ObstaclePairList` whose
 candidates are evaluated by ``kernels._pair_eval`` / ``_obstacle_eval`` and whose large
 rebuilds use the compiled grid searches, the same values bit for bit; and which a caller
 that evaluates the candidates itself (the fused kernel of the paper's law) can bring up to
@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
-from ..arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I
-from ..spatial import BRUTE_MAX_OBSTACLE_PAIRS, BRUTE_MAX_PAIRS, ObstaclePairList, PairList
+from ..core.arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I
+from ..core.spatial import BRUTE_MAX_OBSTACLE_PAIRS, BRUTE_MAX_PAIRS, ObstaclePairList, PairList
 from . import kernels as _compiled
 
 

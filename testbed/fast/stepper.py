@@ -15,9 +15,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ..limits import Admissible
-from ..metrics import RECORDED_SCALARS, SERIES
-from ..state import StepColumns, SwarmState, built
+from ..core.limits import Admissible
+from ..core.metrics import RECORDED_SCALARS, SERIES
+from ..core.state import StepColumns, SwarmState, built
 from . import kernels as _compiled
 from . import metrics as _metrics
 from .limits import kernel_constants

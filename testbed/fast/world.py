@@ -1,6 +1,6 @@
 """The world's compiled parts, and the API the compiled control steps use.
 
-:class:`CompiledWorld` is :class:`testbed.world.World` with its array passes (the split of
+:class:`CompiledWorld` is :class:`testbed.core.world.World` with its array passes (the split of
 the read buffer, the closed-form substep path, the audit's travel and narrow phase, the
 brute-force audit of small swarms) and its substep loop compiled
 (:mod:`testbed.fast.kernels`), the same values bit for bit, plus what the compiled steps
@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..state import ContactEvent, SwarmState, built
-from ..world import World
+from ..core.state import ContactEvent, SwarmState, built
+from ..core.world import World
 from . import kernels as _compiled
 from .spatial import CompiledObstaclePairList, CompiledPairList
 

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from testbed import bounds, graph
-from testbed import events as events_mod
-from testbed.bundled import bundled_scenarios, is_scenario_name, resolve_scenario
+from . import bounds
+from ..core import graph
+from ..core import events as events_mod
+from .bundled import bundled_scenarios, is_scenario_name, resolve_scenario
 
 # ----------------------------------------------------------------------------- types
 Vec2 = tuple[float, float]
@@ -89,7 +90,7 @@ class Target:
 class Obstacle:
     center: Vec2
     radius: float
-    velocity: Vec2 | None = None  # [m/s]: a moving (kinematic) obstacle (testbed.events)
+    velocity: Vec2 | None = None  # [m/s]: a moving (kinematic) obstacle (testbed.core.events)
     path: tuple[Vec2, ...] = ()  # waypoints flown at |velocity| after the centre
 
 
@@ -146,7 +147,7 @@ class MetricsParams:
 
     settle_time: float | None = None  # formation_error_max_after / speed_spread_max_after from here
     orbit_after: float | None = None  # centre_orbit_radius fitted over t >= this
-    # the stall ("trapped") classifier of testbed.verdict: over every window of
+    # the stall ("trapped") classifier of testbed.core.verdict: over every window of
     # trap_window [s], mean speed < trap_speed [m/s] and progress toward the slot
     # < trap_progress [m], outside the target's tolerance
     trap_window: float = 10.0
@@ -191,7 +192,7 @@ class Scenario:
     metrics: MetricsParams = field(default_factory=MetricsParams)
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     source: str = ""  # file it came from ("" when built in code)
-    events: tuple = ()  # testbed.events dataclasses, in order of `at`
+    events: tuple = ()  # testbed.core.events dataclasses, in order of `at`
 
     def to_dict(self) -> dict:
         """This scenario as a plain dict in file format (degrees, lists);
@@ -302,7 +303,7 @@ class Limits:
     max_steps: int = 20_000_000  # control steps, duration / dt
     max_obstacles: int = 100_000
     max_agent_steps: float = 5e10  # N * n_steps * substeps
-    # the input itself, checked before it is parsed (testbed.bounds; docs/limits.md)
+    # the input itself, checked before it is parsed (testbed.spec.bounds; docs/limits.md)
     max_file_bytes: int = 2 << 20  # a scenario file's size [bytes]
     max_nesting: int = 32  # arrays / tables open at once
     max_key_segments: int = 32  # parts of one dotted key
@@ -744,8 +745,8 @@ _described(_params, "table", "keys that are Python identifiers")
 
 def _check_controller(spec: dict, problems: list[Problem]) -> None:
     """The controller and filter names resolve, and their factories take the params."""
-    from .control import CONTROLLERS, FILTERS
-    from .control.base import ChoiceError, check_params, resolve
+    from ..control import CONTROLLERS, FILTERS
+    from ..control.base import ChoiceError, check_params, resolve
 
     for key, params_key, bundled in (("name", "params", CONTROLLERS),
                                      ("filter", "filter_params", FILTERS)):
@@ -789,7 +790,7 @@ _PROTOCOL = {
     "k_escape": _Key(_GE0),
     "kappa": _Key(_GE0),
 }
-# [[events]] (testbed.events): the keys of every kind; which kind takes which is checked
+# [[events]] (testbed.core.events): the keys of every kind; which kind takes which is checked
 # across keys (_check_events)
 _EVENT = {
     "at": _Key(_GE0, True),

@@ -1,6 +1,6 @@
 """Sweeps: the runs of a study on an executor, their rows, their statistics.
 
-A run is a pure function of its :class:`~testbed.study.RunSpec` (``run_task``), so the
+A run is a pure function of its :class:`~testbed.spec.study.RunSpec` (``run_task``), so the
 rows do not depend on the executor or the number of workers. ``run_sweep`` appends one
 JSON line per finished run to ``DIR/results.jsonl`` (flushed and synced: a killed sweep
 loses at most the runs in flight), writes ``DIR/results.parquet`` and ``DIR/stats.json``
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .executors import Executor, LocalPool, TaskFailed, run_many
-from .sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
-from .study import RunSpec, Study
+from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
+from ..spec.study import RunSpec, Study
 
 RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, STUDY_JSON = (
     "results.jsonl", "results.parquet", "stats.json", "study.json")
@@ -40,7 +40,7 @@ Z95 = 1.959963984540054  # the normal 97.5 % quantile
 # ============================================================================= one run
 def run_seed(scenario, seed: int) -> dict:
     """Fly ``scenario`` with ``seed`` (no recording, no trajectory kept); its summary."""
-    from .sim import simulate
+    from ..loop.sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))
     return simulate(sc, keep_trajectory=False, keep_series=False).summary
@@ -80,12 +80,12 @@ def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None =
     summary.json, ...) go to ``record_dir/RUN_ID/``; with run_log, a JSON line
     ``{"run", "host", "pid", "start", "end", "cpu"}`` (cpu: the process's CPU seconds
     in the run) is appended to that file when it finishes."""
-    from .sim import simulate, write_outputs
+    from ..loop.sim import simulate, write_outputs
 
     start, cpu = time.time(), time.process_time()
     recorder = None
     if record_dir is not None:
-        from .record import RerunRecorder
+        from ..io.record import RerunRecorder
 
         out = Path(record_dir) / spec.run_id
         out.mkdir(parents=True, exist_ok=True)
@@ -489,7 +489,7 @@ def repeat(scenario, seeds, executor=None, workers: int | None = None) -> list[d
     """Summaries of ``scenario`` for each seed, in seed order.
 
     executor: any object with ``map`` (concurrent.futures), or an
-    :class:`~testbed.executors.Executor`. Default: the local pool with one worker per core
+    :class:`~testbed.experiments.executors.Executor`. Default: the local pool with one worker per core
     (none when there is one seed or one core).
     """
     seeds = list(seeds)

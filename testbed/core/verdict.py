@@ -26,7 +26,7 @@ UAVs stalled at the end of the run, ``stalls`` every episode. An orbiting format
 (Case 1) is not stalled (it moves), nor is a slow but steady approach (progress).
 
 Topology. The graph in force (the topology schedule, link and removal events:
-:func:`testbed.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
+:func:`testbed.core.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
 UAVs still in the graph) from each change on; with switching, every window of length
 ``[topology] window`` (default: the longest time between two changes, the start and the
 end) opening just after a change (and the run's last window) must see a connected union

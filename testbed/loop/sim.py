@@ -22,20 +22,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fast import make_stepper, world_type
-from .fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
-from .fast.limits import admissible_for
-from .fast.metrics import make_tracker
-from .limits import DynamicLimits
-from .metrics import RECORDED_SCALARS
-from . import events as _events
-from . import verdict as _verdict
-from .control import make_controller, make_filter
-from .control.base import ControlOutput, as_output
-from .control.paper import TERMS
-from .plausibility import plausibility_warnings
-from .state import ContactEvent, StepFrame, built
-from .world import World, all_finite
+from ..fast import make_stepper, world_type
+from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
+from ..fast.limits import admissible_for
+from ..fast.metrics import make_tracker
+from ..core.limits import DynamicLimits
+from ..core.metrics import RECORDED_SCALARS
+from ..core import events as _events
+from ..core import verdict as _verdict
+from ..control import make_controller, make_filter
+from ..control.base import ControlOutput, as_output
+from ..control.paper import TERMS
+from ..spec.plausibility import plausibility_warnings
+from ..core.state import ContactEvent, StepFrame, built
+from ..core.world import World, all_finite
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
@@ -213,7 +213,7 @@ def simulate(
     S = scenario.resolved_substeps
     world = make_world(scenario, rng, respond=respond, compiled=compiled)
     ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
-    run_events = None  # events and moving obstacles (testbed.events): the plain stepper
+    run_events = None  # events and moving obstacles (testbed.core.events): the plain stepper
     if _events.needs_plain_stepper(scenario):
         if controller is not None:
             raise ValueError("a scenario with events or moving obstacles flies the "
@@ -534,5 +534,5 @@ def _timed_stages(times, world, ctrl, tracker, recorder, limit):
     return world, _timed(ctrl, times, "protocol"), tracker, recorder, _timed(limit, times, "limits")
 
 
-# the run directory's writing lives in testbed.outputs (atomic files, summary last)
-from .outputs import _jsonable, write_outputs  # noqa: E402,F401
+# the run directory's writing lives in testbed.io.rundir (atomic files, summary last)
+from ..io.rundir import _jsonable, write_outputs  # noqa: E402,F401

@@ -105,7 +105,7 @@ class LocalPool(Executor):
     def __init__(self, jobs: int | None = None):
         self.workers = max(1, int(jobs or os.cpu_count() or 1))
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["testbed.sweep"])
+        ctx.set_forkserver_preload(["testbed.experiments.sweep"])
         self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=ctx,
                                             initializer=_worker_init)
 

@@ -19,8 +19,8 @@ import os
 
 import numpy as np
 
-from . import scenario as _sc
-from .scenario import Problem
+from ..spec import scenario as _sc
+from ..spec.scenario import Problem
 
 __all__ = ["preflight", "first_step", "name_max"]
 

@@ -1,7 +1,7 @@
 """Rerun recording of a run: entity layout, blueprint, buffered columnar logging.
 
 This is the only module of the package that imports ``rerun`` (rerun-sdk 0.41). The
-simulator hands it plain arrays (:class:`testbed.state.StepFrame`); it never sees pymunk
+simulator hands it plain arrays (:class:`testbed.core.state.StepFrame`); it never sees pymunk
 or the control law.
 
 Entity schema (stable; users script against it)
@@ -91,7 +91,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
-from .state import StepColumns, StepFrame
+from ..core.state import StepColumns, StepFrame
 from .viewer import grpc_url as _grpc_url
 from .viewer import rerun_executable
 
@@ -631,7 +631,7 @@ class RerunRecorder:
         self._rec.reset_time()
 
     def log_event(self, k: int, t: float, text: str) -> None:
-        """A line at ``log/events`` at step k (an event applied: testbed.events)."""
+        """A line at ``log/events`` at step k (an event applied: testbed.core.events)."""
         if self._closed:
             return
         self._at(k, t)

@@ -5,7 +5,7 @@ by name from any working directory, with an editable or a regular install.
 
 Python use::
 
-    from testbed.bundled import bundled_scenarios, resolve_scenario
+    from testbed.spec.bundled import bundled_scenarios, resolve_scenario
     [p.stem for p in bundled_scenarios()]     # ['case1', 'case1_energy', 'case2', ...]
     resolve_scenario("case2")                 # .../testbed/scenarios/case2.toml
 """

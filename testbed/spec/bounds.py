@@ -6,7 +6,7 @@ without bound (a dotted key of tens of thousands of segments costs the parser me
 quadratic in its length; an integer of thousands of digits fails inside the parser).
 Every check is linear in the input and runs in C (regular expressions, numpy).
 
-The limits are :class:`testbed.scenario.Limits` fields, each with a command-line flag;
+The limits are :class:`testbed.spec.scenario.Limits` fields, each with a command-line flag;
 ``docs/limits.md`` lists them. The functions return messages; the caller turns them into
 ``FILE: where: what`` problems.
 """

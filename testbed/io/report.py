@@ -6,11 +6,11 @@ it; each file is optional but ``study.json``):
 
 - ``study.json``: ``{"kind": "sweep" | "falsify" | "compare" | ..., "name": ...}``, shown
   as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
-- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.sweep`;
+- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.experiments.sweep`;
   each varied key is plotted, with the mean per value for ``grid.`` keys):
   ``run``, ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
   ``random.KEY``, ``vary.KEY``) and the numeric summary keys.
-- ``stats.json``: ``{"groups": [...]}`` of :func:`testbed.sweep.group_stats`, as a table.
+- ``stats.json``: ``{"groups": [...]}`` of :func:`testbed.experiments.sweep.group_stats`, as a table.
 - ``history.json``: a search's ``{"generations": [{"generation", "evaluations", "best",
   "best_so_far"}, ...], "objective": KEY, "sense": "min" | "max"}``, plotted.
 - ``worst.toml`` / ``worst/``: the worst scenario found and its run (shown and linked).
@@ -61,7 +61,7 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
     """The report's plotly figures: (title, figure, number of traces) per plot."""
     import plotly.graph_objects as go
 
-    from .sweep import numeric_keys
+    from ..experiments.sweep import numeric_keys
 
     out = []
     keys = numeric_keys(rows)
@@ -211,7 +211,7 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
     """Write ``folder/report.html`` (see the module for what it reads); its path."""
     import plotly.offline
 
-    from .sweep import STATS_JSON, STUDY_JSON, read_rows
+    from ..experiments.sweep import STATS_JSON, STUDY_JSON, read_rows
 
     folder = Path(folder)
     if not (folder / STUDY_JSON).exists():

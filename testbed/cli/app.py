@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from .bundled import bundled_scenarios, resolve_scenario  # noqa: F401 (used by callers)
+from ..spec.bundled import bundled_scenarios, resolve_scenario  # noqa: F401 (used by callers)
 
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
@@ -61,7 +61,7 @@ LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max
 
 # ----------------------------------------------------------------------------- helpers
 def _limits(args):
-    from .scenario import Limits
+    from ..spec.scenario import Limits
 
     kw = {}
     for name in LIMIT_FLAGS:
@@ -72,7 +72,7 @@ def _limits(args):
 
 
 def _load(args, path):
-    from .scenario import load_scenario
+    from ..spec.scenario import load_scenario
 
     return load_scenario(resolve_scenario(path), overrides=args.set or (), limits=_limits(args))
 
@@ -82,7 +82,7 @@ def _refused_controller(sc, file) -> str | None:
     (``FILE: controller.params.KEY: why``), built once before anything is written; None
     when they build (the paper's own law is not built here: its params are [protocol]'s,
     already checked)."""
-    from .control import ChoiceError, make_controller, make_filter
+    from ..control import ChoiceError, make_controller, make_filter
 
     if sc.controller.is_paper:
         return None
@@ -259,10 +259,10 @@ class Progress:
 
 # ----------------------------------------------------------------------------- commands
 def _preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
-    """The checks run makes before step 0 (testbed.preflight): the warnings, or None
+    """The checks run makes before step 0 (testbed.loop.preflight): the warnings, or None
     after printing the problems (one line each)."""
-    from .preflight import first_step as fly_first_step, preflight
-    from .scenario import ScenarioError
+    from ..loop.preflight import first_step as fly_first_step, preflight
+    from ..spec.scenario import ScenarioError
 
     problems, warnings = preflight(sc, _limits(args))
     if not problems and first_step:
@@ -274,8 +274,8 @@ def _preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
 
 
 def cmd_validate(args) -> int:
-    from .scenario import ScenarioError
-    from .sim import scenario_warnings
+    from ..spec.scenario import ScenarioError
+    from ..loop.sim import scenario_warnings
 
     status = EXIT_OK
     for path in args.files:
@@ -294,7 +294,7 @@ def cmd_validate(args) -> int:
         if warnings is None:
             status = EXIT_INVALID
             continue
-        from .verdict import topology_report
+        from ..core.verdict import topology_report
 
         # the warnings `run` prints, and a graph that may not carry consensus
         for w in warnings + scenario_warnings(sc) + list(topology_report(sc)[1]):
@@ -302,7 +302,7 @@ def cmd_validate(args) -> int:
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
                   f"{sc.n_steps} steps x {sc.resolved_substeps} substeps)")
-        from .verdict import topology_report
+        from ..core.verdict import topology_report
         for w in topology_report(sc)[1]:  # valid, but the graph may not carry consensus
             print(f"{path}: warning: {w}", file=sys.stderr)
     return status
@@ -325,8 +325,8 @@ def summary_keys(scenario) -> set[str]:
     nothing recorded), and those only some runs add."""
     from dataclasses import replace
 
-    from .sim import simulate
-    from .sweep import flatten
+    from ..loop.sim import simulate
+    from ..experiments.sweep import flatten
 
     s = simulate(replace(scenario, duration=scenario.dt), None, keep_trajectory=False,
                  keep_series=False).summary
@@ -348,7 +348,7 @@ def _check_expect_keys(expects, keys: set[str]) -> None:
 
 def _check_viewers(args) -> str | None:
     """--connect's URL and --spawn's display, checked before anything runs (exit 2)."""
-    from .viewer import check_connect, check_spawn
+    from ..io.viewer import check_connect, check_spawn
 
     connect = check_connect(args.connect) if args.connect else None
     if args.spawn:
@@ -411,10 +411,10 @@ def cmd_run(args) -> int:
 
 
 def _run(args, stop) -> int:
-    from .outputs import OutputError, RunDir
-    from .scenario import ScenarioError
+    from ..io.rundir import OutputError, RunDir
+    from ..spec.scenario import ScenarioError
 
-    from .viewer import ViewerError
+    from ..io.viewer import ViewerError
 
     try:
         sc = _load(args, args.file)
@@ -445,9 +445,9 @@ def _run(args, stop) -> int:
 
 
 def _fly(args, sc, out: Path, stop, expects, checked: list[str]) -> int:
-    from . import outputs
-    from .fast.kernels import cache_cold
-    from .viewer import ViewerError, WebViewer, wait_for_spawned
+    from ..io import rundir as outputs
+    from ..fast.kernels import cache_cold
+    from ..io.viewer import ViewerError, WebViewer, wait_for_spawned
 
     web = None
     if args.serve:
@@ -460,8 +460,8 @@ def _fly(args, sc, out: Path, stop, expects, checked: list[str]) -> int:
     live = bool(args.spawn or args.connect)
     if not live:  # Rerun's own log lines (a full disk...) would repeat what we report
         os.environ.setdefault("RUST_LOG", "off")
-    from .record import NullRecorder, RerunRecorder
-    from .sim import simulate
+    from ..io.record import NullRecorder, RerunRecorder
+    from ..loop.sim import simulate
 
     if cache_cold() and not args.quiet:
         print(COMPILING, file=sys.stderr, flush=True)
@@ -512,7 +512,7 @@ def _fly(args, sc, out: Path, stop, expects, checked: list[str]) -> int:
     except outputs.OutputError as err:
         write_error = str(err)
     if args.plots and result.positions is not None and write_error is None:
-        from .plots import write_figures
+        from ..io.plots import write_figures
 
         try:
             write_figures(result, out / "figures")
@@ -561,8 +561,8 @@ def _exit(code: int, hard: bool) -> int:
 
 
 def cmd_repeat(args) -> int:
-    from .scenario import ScenarioError
-    from .sweep import describe, parse_seeds, repeat
+    from ..spec.scenario import ScenarioError
+    from ..experiments.sweep import describe, parse_seeds, repeat
 
     try:
         sc = _load(args, args.file)
@@ -587,7 +587,7 @@ def cmd_repeat(args) -> int:
            [(k, unit_of(k), _fmt(r["min"]), _fmt(r["median"]), _fmt(r["max"]), str(r["n"]))
             for k, r in table.items() if k not in RUN_FACTS])
     if args.json:
-        from .outputs import OutputError, _jsonable, atomic_write
+        from ..io.rundir import OutputError, _jsonable, atomic_write
 
         doc = {"scenario": sc.name, "seeds": seeds, "summaries": summaries, "table": table}
         try:
@@ -610,10 +610,10 @@ def _signals(handler):
 
 
 def cmd_sweep(args) -> int:
-    from .executors import make_executor
-    from .scenario import ScenarioError
-    from .study import MAX_RUNS, load_study
-    from .sweep import Stop, SweepError, prepare_dir, run_sweep, stats_table
+    from ..experiments.executors import make_executor
+    from ..spec.scenario import ScenarioError
+    from ..spec.study import MAX_RUNS, load_study
+    from ..experiments.sweep import Stop, SweepError, prepare_dir, run_sweep, stats_table
 
     try:
         study = load_study(args.study, resolve=resolve_scenario, limits=_limits(args),
@@ -662,7 +662,7 @@ def cmd_sweep(args) -> int:
 
 def _write_report(out: Path, quiet: bool) -> None:
     try:
-        from .report import write_report
+        from ..io.report import write_report
     except ImportError:  # plotly is in the [sweep] extra
         return
     path = write_report(out)
@@ -671,9 +671,9 @@ def _write_report(out: Path, quiet: bool) -> None:
 
 
 def cmd_falsify(args) -> int:
-    from .executors import make_executor
-    from .falsify import build_search, falsify, parse_vary, summary_keys
-    from .scenario import ScenarioError
+    from ..experiments.executors import make_executor
+    from ..experiments.falsify import build_search, falsify, parse_vary, summary_keys
+    from ..spec.scenario import ScenarioError
 
     if bool(args.minimize) == bool(args.maximize):
         raise UsageError("give one of --minimize KEY or --maximize KEY")
@@ -685,7 +685,7 @@ def cmd_falsify(args) -> int:
         raise UsageError(f"--budget {args.budget}: must be >= 1")
     sets = list(args.set or [])
     if args.controller:
-        from .study import controller_names
+        from ..spec.study import controller_names
 
         if controller_names() is None and args.controller != "paper":
             raise UsageError(f"--controller {args.controller}: scenarios of this version fly "
@@ -735,7 +735,7 @@ def cmd_falsify(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import ReportError, write_report
+    from ..io.report import ReportError, write_report
 
     try:
         print(write_report(Path(args.dir)))
@@ -745,7 +745,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plots import write_figures
+    from ..io.plots import write_figures
 
 def _short(text: str, n: int = 40) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
@@ -761,7 +761,7 @@ def _check_json_target(path: Path) -> None:
     parent = path.parent
     if not parent.is_dir():
         raise UsageError(f"--json {path}: its directory {parent} does not exist")
-    from .outputs import OutputError, probe_writable
+    from ..io.rundir import OutputError, probe_writable
 
     try:
         probe_writable(parent, f"--json {path}")
@@ -770,9 +770,9 @@ def _check_json_target(path: Path) -> None:
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare, record, table, with_controller
-    from .scenario import ScenarioError, parse_scenario
-    from .sweep import parse_seeds
+    from ..experiments.compare import compare, record, table, with_controller
+    from ..spec.scenario import ScenarioError, parse_scenario
+    from ..experiments.sweep import parse_seeds
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not controllers or len(set(controllers)) != len(controllers):
@@ -821,18 +821,18 @@ def cmd_compare(args) -> int:
         "stats": res["stats"], "paired": res["paired"], "runs": res["runs"],
         "wall_time": res["wall_time"],
     }
-    from .sim import _jsonable
+    from ..loop.sim import _jsonable
 
     (out / "compare.json").write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
     if not args.no_figures:
-        from .plots import compare_figures
+        from ..io.plots import compare_figures
 
         recs = {s: {c: [record(r) for r in rs] for c, rs in by.items()}
                 for s, by in res["runs"].items()}
         first = {s: {c: r["trajectory"] for c, r in by.items()} for s, by in res["first"].items()}
         compare_figures(recs, res["stats"], first, scenarios, out / "figures")
     if not args.no_record:
-        from .record import write_comparison
+        from ..io.record import write_comparison
 
         for name, sc in scenarios.items():
             write_comparison(out / f"{name}.rrd", sc, res["first"][name])
@@ -862,9 +862,9 @@ def cmd_compare(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .outputs import RunDirError
-    from .plots import write_figures
-    from .scenario import ScenarioError
+    from ..io.rundir import RunDirError
+    from ..io.plots import write_figures
+    from ..spec.scenario import ScenarioError
 
     try:
         paths = write_figures(Path(args.dir), Path(args.out) if args.out else None,
@@ -882,7 +882,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import main_bench
+    from ..experiments.bench import main_bench
 
     return main_bench(args)
 
@@ -907,7 +907,7 @@ def _formatter(raw: bool = False):
 
 
 def _add_limits(p):
-    from .scenario import Limits
+    from ..spec.scenario import Limits
 
     d = Limits()
     g = p.add_argument_group("size limits", "files beyond them are refused before anything "
@@ -963,8 +963,8 @@ def _add_executor(p):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-    from .viewer import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
+    from .. import __version__
+    from ..io.viewer import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
 
     ap = argparse.ArgumentParser(prog="testbed", description=__doc__, epilog=EPILOG,
                                  formatter_class=_formatter(raw=True))

@@ -345,7 +345,7 @@ class GuardedRecorder:
         if self.inner is not None:
             self.inner.log_warning(text, k, t)
 
-    # the recording of events and of the verdict (testbed.events, testbed.verdict)
+    # the recording of events and of the verdict (testbed.core.events, testbed.core.verdict)
     def log_event(self, k, t, text) -> None:
         if self.inner is not None:
             self.inner.log_event(k, t, text)

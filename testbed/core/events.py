@@ -1,5 +1,5 @@
 """Faults and disturbances during a run: the ``[[events]]`` of a scenario, and moving
-obstacles (pure numpy; the world's bodies change through :class:`testbed.world.World`'s
+obstacles (pure numpy; the world's bodies change through :class:`testbed.core.world.World`'s
 methods, the recording through the recorder's).
 
 Each event kind is a small frozen dataclass with ``at`` [s] and an ``apply(run)`` that
@@ -144,7 +144,7 @@ Event = UavLost | UavFrozen | LinkDown | LinkUp | LeaderLost | SensorNoise | Gus
 
 
 def make_event(d: dict, leader: int | None) -> Event:
-    """An event from its validated file table (``testbed.scenario`` checks the keys)."""
+    """An event from its validated file table (``testbed.spec.scenario`` checks the keys)."""
     kind, at = d["kind"], float(d["at"])
     if kind == "uav_lost":
         return UavLost(at, int(d["uav"]))
@@ -252,7 +252,7 @@ class EventRun:
 
     factory: ``factory(scenario) -> controller`` (the loop's controller factory); the
     controller is built again for the UAVs left after a loss or freeze.
-    world: the :class:`testbed.world.World` (bodies removed, frozen, moved, gusts).
+    world: the :class:`testbed.core.world.World` (bodies removed, frozen, moved, gusts).
     recorder: the run's recorder or None (``log_event``, ``set_active``,
     ``log_obstacles`` when it has them).
     """
@@ -428,7 +428,7 @@ def sub_scenario(sc, idx: np.ndarray, frozen_at: dict, centres: np.ndarray):
     """``sc`` for the UAVs ``idx`` only (re-indexed 0..len-1): their specs, offsets, the
     leader (None when it is not among them), the graph of :func:`graph_timeline`
     restricted to them, the obstacles at ``centres`` plus a disc per frozen UAV."""
-    from .scenario import Obstacle, Topology, TopologySwitch
+    from ..spec.scenario import Obstacle, Topology, TopologySwitch
 
     new = {int(i): j for j, i in enumerate(idx.tolist())}
     sched = []
@@ -452,7 +452,7 @@ def scatter_output(out, idx: np.ndarray, n: int, edges=None):
     """A controller's output for the UAVs ``idx`` as the output of all n: zero rows (no
     weight) for the others, links and pairs in the original indices; ``edges`` (original
     indices) when the controller reports none."""
-    from .control.base import ControlOutput, MetricHints, as_output
+    from ..control.base import ControlOutput, MetricHints, as_output
 
     out = as_output(out, len(idx), "the controller")
     full = len(idx) == n
@@ -497,7 +497,7 @@ def set_controller_obstacles(ctrl, obstacles: tuple[np.ndarray, np.ndarray]) -> 
     current centres (its d0 clamp keeps the value of the start); other controllers keep
     the obstacles of the scenario they were built from (the start positions)."""
     centres, radii = obstacles
-    from .control.paper import COMPLETE_MAX_PAIRS, PaperProtocol
+    from ..control.paper import COMPLETE_MAX_PAIRS, PaperProtocol
     from .spatial import ObstacleIndex
 
     if isinstance(ctrl, PaperProtocol):

@@ -5,7 +5,7 @@ of an array, a vector is one dimension per component) by at most DELTA from the 
 value. In the unit box x in [-1, 1]^d a scenario is ``nominal + DELTA * x``. CMA-ES (the
 maintained ``cma`` package, the only importer) minimises the objective, a summary key
 (``--minimize min_separation``, or ``--maximize KEY``: its negative), one generation at a
-time, each generation's runs batched on an executor (:func:`testbed.executors.run_many`);
+time, each generation's runs batched on an executor (:func:`testbed.experiments.executors.run_many`);
 ``method="random"`` draws the same number of points uniformly from the box instead (the
 baseline). A point whose scenario is invalid (a UAV moved into another at t = 0) or whose
 run failed or has no value for the key is given a penalty (the worst value seen so far
@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import scenario as _sc
+from ..spec import scenario as _sc
 from .executors import Executor, TaskFailed, run_many
-from .scenario import Problem, Scenario, ScenarioError
-from .study import RunSpec, _expand, scenario_controller
+from ..spec.scenario import Problem, Scenario, ScenarioError
+from ..spec.study import RunSpec, _expand, scenario_controller
 from .sweep import (RESULTS_PARQUET, STUDY_JSON, ResultStore, error_row, make_row, run_task,
                     write_parquet)
 
@@ -237,8 +237,8 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
         path.write_text(scenario_toml(worst))
         result["worst_toml"] = path
         if record_worst:
-            from .record import RerunRecorder
-            from .sim import simulate, write_outputs
+            from ..io.record import RerunRecorder
+            from ..loop.sim import simulate, write_outputs
 
             (out / "worst").mkdir(exist_ok=True)
             run = simulate(worst, RerunRecorder(out / "worst" / "run.rrd"),
@@ -251,7 +251,7 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
 def summary_keys(sc: Scenario) -> list[str]:
     """The dotted summary keys a run of this scenario has (numbers, booleans or null): from
     a run of one control step."""
-    from .sim import simulate
+    from ..loop.sim import simulate
 
     one = dataclasses.replace(sc, duration=sc.dt)
     summary = simulate(one, keep_trajectory=False, keep_series=False).summary

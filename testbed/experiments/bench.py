@@ -37,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import parse_scenario
+from ..spec.scenario import parse_scenario
 
-NAIVE_PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "naive_protocol.py"
+NAIVE_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "naive_protocol.py"
 SPACING = 14.0  # [m] grid spacing, above d_safe = 10 m
 
 
@@ -98,7 +98,7 @@ def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
     starts. The clock starts at the first progress report of a step >= warmup: steps run
     in a chunk (one compiled call) are reported once, for the chunk's last, so the timed
     steps are counted from the step reported."""
-    from .sim import simulate
+    from ..loop.sim import simulate
 
     stamps: list[tuple[int, float]] = []
 
@@ -116,7 +116,7 @@ def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
 
 
 def _time_floor(scenario, steps: int, warmup: int) -> float:
-    from .fast import world_type
+    from ..fast import world_type
 
     w = world_type(None)(scenario.positions0, scenario.velocities0, scenario.radii,
                          scenario.masses, scenario.obstacle_centers, scenario.obstacle_radii)
@@ -135,7 +135,7 @@ def machine() -> str:
     installed distributions, so this module imports neither pymunk nor rerun."""
     from importlib.metadata import version
 
-    from .fast import kernels as compiled
+    from ..fast import kernels as compiled
 
     kernels = (f"numba {compiled.version()} (compiled step)" if compiled.available()
                else "no numba (numpy step)")
@@ -146,7 +146,7 @@ def machine() -> str:
 
 def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=print) -> dict:
     """Time every size; returns the JSON document (see module docstring)."""
-    from .record import RerunRecorder
+    from ..io.record import RerunRecorder
 
     naive_cls = load_naive()
     results = []
@@ -203,7 +203,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
     for f in Path(tmp).glob("*.rrd"):
         f.unlink()
     os.rmdir(tmp)
-    from .fast import kernels as compiled
+    from ..fast import kernels as compiled
 
     return {"machine": machine(), "compiled": compiled.available(), "results": results}
 
@@ -213,14 +213,14 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
 PROFILE_GROUPS = (
     ("compiled kernels", ("testbed/fast/",)),
     ("protocol", ("testbed/control/",)),
-    ("neighbour lists", ("testbed/spatial.py",)),
-    ("limits", ("testbed/limits.py",)),
-    ("world + audit", ("testbed/world.py",)),
+    ("neighbour lists", ("testbed/core/spatial.py",)),
+    ("limits", ("testbed/core/limits.py",)),
+    ("world + audit", ("testbed/core/world.py",)),
     ("engine (pymunk)", ("pymunk",)),
-    ("metrics", ("testbed/metrics.py",)),
-    ("recording", ("testbed/record.py", "rerun")),
-    ("loop (sim)", ("testbed/sim.py",)),
-    ("array helpers", ("testbed/arrays.py",)),
+    ("metrics", ("testbed/core/metrics.py",)),
+    ("recording", ("testbed/io/record.py", "rerun")),
+    ("loop (sim)", ("testbed/loop/",)),
+    ("array helpers", ("testbed/core/arrays.py",)),
 )
 
 
@@ -245,8 +245,8 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     import cProfile
     import pstats
 
-    from .record import RerunRecorder
-    from .sim import STAGES, simulate
+    from ..io.record import RerunRecorder
+    from ..loop.sim import STAGES, simulate
 
     # a chunk's steps (sim._FusedStep.chunk) are reported together, at its end: room for
     # one past the warm-up, so that at least ``steps`` steps are profiled
@@ -311,7 +311,7 @@ def _profile_text(p: dict) -> str:
 
 
 def _big_limits():
-    from .scenario import Limits
+    from ..spec.scenario import Limits
 
     return Limits(max_uavs=1_000_000)
 

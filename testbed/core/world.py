@@ -6,7 +6,7 @@ obstacle a static circle with its own collision category. The world applies
 step), so the engine integrates and its contacts stay physical.
 
 Contacts: one collision handler per specific pair of types (UAV-obstacle, UAV-UAV) keeps
-a **ledger**, one :class:`~testbed.state.ContactEvent` per episode (begin to separate).
+a **ledger**, one :class:`~testbed.core.state.ContactEvent` per episode (begin to separate).
 Callbacks only append (Pymunk swallows exceptions raised inside them). After every control
 step a **swept audit** re-checks each substep's motion exactly (segment-circle for
 obstacles, closest approach of two linearly moving points for UAV pairs): a touch the
@@ -499,7 +499,7 @@ class World:
         batched state read (``calls`` of :func:`_state_reader`), or None."""
         return None if self._read_calls is None else self._read_calls()
 
-    # ------------------------------------------------------------------ events (testbed.events)
+    # ------------------------------------------------------------------ events (testbed.core.events)
     # Bodies leave, stop or move during a run: the batch I/O above assumes the UAVs are the
     # space's first N bodies in a fixed order, so a run with events reads and writes each
     # body through its own object (:meth:`use_object_io`) and skips the compiled loops.

@@ -2,7 +2,7 @@
 and the same contact audit, with statistics that say how sure each difference is.
 
 ``compare(scenarios, controllers, seeds)`` flies each (scenario, controller, seed) as a
-task on the parallel executor of :mod:`testbed.sweep` (through :func:`run_tasks`, the one
+task on the parallel executor of :mod:`testbed.experiments.sweep` (through :func:`run_tasks`, the one
 place that knows the executor), and :func:`statistics` turns the summaries into:
 
 - per scenario and controller: success rate (success = 0 contacts and every UAV at its
@@ -18,7 +18,7 @@ place that knows the executor), and :func:`statistics` turns the summaries into:
 
 A controller name is one of the bundled controllers, or ``CONTROLLER+FILTER`` (e.g.
 ``paper+cbf``) for a controller followed by a safety filter. Pure Python + numpy + scipy;
-the figures are :mod:`testbed.plots`'s, the replay :mod:`testbed.record`'s.
+the figures are :mod:`testbed.io.plots`'s, the replay :mod:`testbed.io.record`'s.
 """
 
 from __future__ import annotations
@@ -213,8 +213,8 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False, timed: bool = Tr
     ``cbf`` or ``orca`` controller's time holds its own filter's, which it reports as
     ``filter_time_per_step``). keep_trajectory: the result is {"summary", "trajectory"
     (positions (K+1, N, 2)), "series" (the metrics' series)}."""
-    from .control import make_controller
-    from .sim import simulate
+    from ..control import make_controller
+    from ..loop.sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))
     own = timed or not sc.controller.is_paper
@@ -241,7 +241,7 @@ def slot_arrival(scenario, positions) -> dict:
     ``slots_time`` [s]: the first sample from which that holds to the end (None if never).
     Both None without a target. (The summary's ``goal_reached`` may be the formation
     centre's: a swarm deadlocked around the target can have its centre on it.)"""
-    from .control.paper import slot_goals
+    from ..control.paper import slot_goals
 
     if scenario.target is None or positions is None or not len(positions):
         return {"slots_reached": None, "slots_time": None}

@@ -6,7 +6,7 @@ touches no global state and needs no display.
 
 Python use::
 
-    from testbed.plots import write_figures
+    from testbed.io.plots import write_figures
     paths = write_figures("runs/case2")          # -> runs/case2/figures/*.png
 
 It reads what ``testbed run --out DIR`` writes (``scenario.json``, ``series.npz`` with
@@ -69,8 +69,8 @@ class _Run:
     """What the figures need from a run directory."""
 
     def __init__(self, run_dir: Path, max_read_bytes: int | None = None):
-        from .outputs import MAX_READ_BYTES, RunDirError, read_json, read_series
-        from .scenario import parse_scenario  # local: keeps `import testbed.plots` light
+        from .rundir import MAX_READ_BYTES, RunDirError, read_json, read_series
+        from ..spec.scenario import parse_scenario  # local: keeps `import testbed.io.plots` light
 
         self.dir: Path | None = run_dir
         if not run_dir.is_dir():
@@ -83,7 +83,7 @@ class _Run:
         sc_path = run_dir / "scenario.json"
         if not sc_path.is_file():
             raise FileNotFoundError(f"{sc_path}: scenario.json not found")
-        # every size from a header is checked before anything is read (testbed.outputs)
+        # every size from a header is checked before anything is read (testbed.io.rundir)
         z = read_series(npz_path, MAX_READ_BYTES if max_read_bytes is None else max_read_bytes)
         missing = [k for k in ("positions", "velocities") if k not in z]
         if missing:
@@ -486,7 +486,7 @@ def _velocities(run: _Run, path: Path) -> Path:
 
 
 def _mark_events(run: _Run, axes) -> None:
-    """A vertical line at each event applied (testbed.events), named on the first axes."""
+    """A vertical line at each event applied (testbed.core.events), named on the first axes."""
     evs = run.summary.get("events") or [
         {"applied_at": e.at, "kind": e.kind} for e in getattr(run.scenario, "events", ())]
     for j, e in enumerate(evs):
@@ -506,7 +506,7 @@ def _errors(run: _Run, path: Path) -> Path:
     axes = fig.subplots(2, 1, sharex=True)
     ef = run.get("formation_error")
     ev = run.get("velocity_error")
-    if ef is None:  # recompute from the states (same definition as testbed.metrics)
+    if ef is None:  # recompute from the states (same definition as testbed.core.metrics)
         p = run.positions - run.scenario.offsets[None]
         d = p - p.mean(axis=1, keepdims=True)
         ef = np.hypot(d[..., 0], d[..., 1]).max(axis=1)
@@ -668,7 +668,7 @@ def write_figures(run_dir, out_dir: str | os.PathLike | None = None, *,
     run_dir may also be an in-memory ``testbed.RunResult``; out_dir is then required.
     Raises FileNotFoundError (naming the file) when series.npz or scenario.json is
     missing, ValueError when the positions/velocities were not kept,
-    ``testbed.outputs.RunDirError`` for a damaged or crafted directory.
+    ``testbed.io.rundir.RunDirError`` for a damaged or crafted directory.
     """
     if hasattr(run_dir, "positions") and hasattr(run_dir, "scenario"):
         if out_dir is None:

@@ -3,7 +3,7 @@
 A study names a scenario, seeds, optional controllers, fixed overrides (``[set]``), a
 cartesian grid of dotted keys (``[grid]``) and seeded per-run draws (``[random]``, with
 ``*`` matching every entry of an array). Validation is as strict as a scenario's: every
-problem is a :class:`~testbed.scenario.Problem` ``FILE: field: what is wrong``, unknown
+problem is a :class:`~testbed.spec.scenario.Problem` ``FILE: field: what is wrong``, unknown
 keys get a "did you mean", and every run's scenario is built (and so validated) before
 the first run starts.
 
@@ -85,7 +85,7 @@ def controller_names() -> tuple[str, ...] | None:
     if "controller" not in {f.name for f in dataclasses.fields(Scenario)}:
         return None
     try:
-        from .control import CONTROLLERS  # type: ignore[attr-defined]
+        from ..control import CONTROLLERS  # type: ignore[attr-defined]
     except ImportError:
         return None
     return tuple(CONTROLLERS)
