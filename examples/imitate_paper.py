@@ -113,7 +113,7 @@ def fit(X: np.ndarray, Y: np.ndarray, k: tuple) -> tuple[np.ndarray, float]:
 def fly(scenario: str, out: Path, *extra: str) -> dict:
     """``testbed run`` of a scenario (and ``extra`` arguments), with this directory on the
     module path (so that ``imitate_paper:factory`` imports); its summary."""
-    from testbed.cli.app import main as testbed
+    from testbed.cli import main as testbed
 
     here = str(Path(__file__).resolve().parent)
     if here not in sys.path:

@@ -65,7 +65,7 @@ def resolve(scenario, overrides=()):
             return scenario
         return parse_scenario(scenario.to_dict(), source=scenario.source or scenario.name,
                               overrides=overrides)
-    from .cli.app import resolve_scenario
+    from .spec.bundled import resolve_scenario
 
     return load_scenario(resolve_scenario(str(scenario)), overrides=overrides)
 

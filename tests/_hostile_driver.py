@@ -1,4 +1,4 @@
-"""Runs hostile-input cases through ``testbed.cli.app`` in one process (started by
+"""Runs hostile-input cases through ``testbed.cli`` in one process (started by
 tests/test_hostile.py under a memory cap), one case after another.
 
 stdin: a JSON list of {"id", "argv", "hold_lock"?}. For each case the process's file

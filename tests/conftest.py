@@ -12,7 +12,7 @@ import pytest  # noqa: E402
 def case2_cli_run(tmp_path_factory):
     """The README's main command, once per session: `testbed run scenarios/case2.toml`
     (with --plots), into a temporary --out. Returns the output directory."""
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     root = Path(__file__).resolve().parent.parent
     out = tmp_path_factory.mktemp("case2") / "run"

@@ -83,7 +83,7 @@ def test_orca_flies_swap_without_uav_contacts():
 
 
 def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
     from testbed.experiments.compare import deterministic
     from testbed.io.record import read_recording
 
@@ -123,7 +123,7 @@ def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, caps
 
 
 def test_compare_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     assert main(["compare", "swap", "--controllers", "paper,nope", "--out",
                  str(tmp_path)]) == 2

@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from testbed.experiments.bench import bench_scenario_dict, load_naive
-from testbed.cli.app import main
+from testbed.cli import main
 from testbed.spec.scenario import parse_scenario
 from testbed.loop.sim import simulate
 

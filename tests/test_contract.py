@@ -9,7 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from testbed.cli.app import main
+from testbed.cli import main
 from testbed.control import ControlOutput, make_controller
 from testbed.control.base import as_output
 from testbed.core.metrics import ENERGY_KEYS, WEIGHT_KEYS

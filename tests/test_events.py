@@ -247,7 +247,7 @@ def test_events_are_validated_strictly():
 
 
 def test_cli_exit_2_names_the_event_field(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
     p = tmp_path / "bad.toml"
     p.write_text('name = "x"\nduration = 5.0\ndt = 0.01\n[[uavs]]\nposition = [0.0, 0.0]\n'
                  '[formation]\noffsets = [[0.0, 0.0]]\n[topology]\nedges = []\n'

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from testbed import load_scenario, simulate
-from testbed.cli.app import main
+from testbed.cli import main
 from testbed.experiments.executors import LocalPool
 from testbed.experiments.falsify import build_search, falsify, parse_vary
 

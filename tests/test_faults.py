@@ -212,7 +212,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> bool:
 # is not ours to handle: a signal then ends Python before any of our code runs)
 READY = """
 import sys
-from testbed.cli.app import main
+from testbed.cli import main
 print("ready", flush=True)
 sys.exit(main(sys.argv[1:]))
 """
@@ -239,7 +239,7 @@ def _signalled_run(out: Path, sig: int, at: float | str) -> tuple[int, str, floa
 # command's main(), whose handlers come first; between runs the child notes a signal
 SEQUENCE = """
 import json, signal, sys
-from testbed.cli.app import main
+from testbed.cli import main
 late = []
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda s, f: late.append(s))
@@ -337,7 +337,7 @@ def twice(path, fn):
         fn(f)
     return write(path, cut)
 o.atomic_write = twice
-from testbed.cli.app import main
+from testbed.cli import main
 sys.exit(main(sys.argv[1:]))
 """
     out = tmp_path / "o"
@@ -363,9 +363,9 @@ sys.exit(main(sys.argv[1:]))
 def test_interrupt_before_step_0_records_step_0(tmp_path, capsys):
     """A signal that came before the run began (during loading): the run records step 0,
     then stops; frames = steps + 1 = 1."""
-    from testbed.cli import app as cli
+    from testbed.cli import main, run as cli_run
 
-    real = cli._load
+    real = cli_run.load
 
     def load(args, path):
         os.kill(os.getpid(), signal.SIGTERM)  # our handler is already installed
@@ -373,8 +373,8 @@ def test_interrupt_before_step_0_records_step_0(tmp_path, capsys):
 
     out = tmp_path / "o"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cli, "_load", load)
-        code = cli.main(["run", str(CASE2), "--out", str(out), "--quiet", *SHORT])
+        mp.setattr(cli_run, "load", load)
+        code = main(["run", str(CASE2), "--out", str(out), "--quiet", *SHORT])
     err = capsys.readouterr().err
     assert code == 143, err
     summary = check_run_dir(out)

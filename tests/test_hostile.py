@@ -1,7 +1,7 @@
 """Hostile input: every case exits 2 (bad input) or 1 (a run that fails) with one line on
 stderr naming the file and the field, no traceback, within 10 s, under a 1 GiB memory cap.
 
-The cases (generated into a temporary directory) run through ``testbed.cli.app`` in two
+The cases (generated into a temporary directory) run through ``testbed.cli`` in two
 driver processes at once (tests/_hostile_driver.py): each imports the libraries first,
 then caps its address space (``RLIMIT_AS``) at what it has mapped plus 1 GiB, so no case
 can allocate more than 1 GiB; file descriptor 2 is captured per case, so a line printed
@@ -303,7 +303,7 @@ def build_cases(d: Path) -> list[dict]:
     add("out-in-use", [*run, d / "out-busy"], 2, "pid 424242", hold_lock=str(d / "out-busy"))
     # plot of damaged run directories (from one real run)
     good = d / "good-run"
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     assert main(["run", str(base), "--out", str(good), "--quiet"]) == 0
     for cid, argv, code, fragment in _plot_cases(d, good):
@@ -409,7 +409,7 @@ def test_negative_control_the_key_scan_is_what_keeps_the_parse_bounded(tmp_path)
 
 
 def test_negative_control_the_size_limit_is_a_limit(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     p = tmp_path / "big.toml"
     p.write_text(BASE + "# padding\n" * 250_000)
@@ -421,7 +421,7 @@ def test_negative_control_the_size_limit_is_a_limit(tmp_path, capsys):
 @pytest.mark.parametrize("cid", ["jitter-into-obstacle", "jitter-into-uav"])
 def test_control_the_same_start_without_jitter_is_valid(tmp_path, capsys, cid):
     """The jittered starts above are refused for the jitter alone."""
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     text = dict((c[0], c[1]) for c in FILES)[cid]
     p = tmp_path / "s.toml"
@@ -431,7 +431,7 @@ def test_control_the_same_start_without_jitter_is_valid(tmp_path, capsys, cid):
 
 
 def test_duration_not_a_multiple_of_dt_is_a_warning(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     p = tmp_path / "s.toml"
     p.write_text(sub("duration = 0.5", "duration = 0.555"))

@@ -69,7 +69,7 @@ def test_the_lock_refuses_a_second_holder_and_frees_on_release(tmp_path):
 
 
 def test_finish_recording_keeps_only_a_whole_recording(tmp_path):
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     out = tmp_path / "run"
     assert main(["run", str(CASE2), "--out", str(out), "--quiet", "--set", "duration=0.5"]) == 0

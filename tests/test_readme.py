@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from testbed import load_scenario
-from testbed.cli.app import build_parser, parse_expect, summary_keys
+from testbed.cli.app import build_parser
+from testbed.loop.expectations import parse_expect, summary_keys
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -137,7 +138,7 @@ def test_the_custom_controller_example_validates_and_flies(tmp_path, monkeypatch
     sys.modules.pop("my_controller", None)
     sc = load_scenario("mine.toml")
     assert sc.controller.name == "my_controller:make" and sc.controller.params == {"gain": 0.5}
-    from testbed.cli.app import main
+    from testbed.cli import main
 
     assert main(["validate", "mine.toml"]) == 0
     assert main(["run", "mine.toml", "--set", "duration=1", "--no-record", "--quiet"]) == 0

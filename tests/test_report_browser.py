@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from testbed.cli.app import main
+from testbed.cli import main
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # Chromium's own connections (component updates, sync, ...) stay off: the machine has no

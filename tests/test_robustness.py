@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.cli.app import main
+from testbed.cli import main
 from testbed.control import make_controller
 from testbed.control.paper import TERMS
 from testbed.core.metrics import MetricsTracker

@@ -112,7 +112,7 @@ def test_switching_jointly_connected_and_not():
 
 
 def test_validate_warns_on_a_topology_not_jointly_connected(capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
     assert main(["validate", str(SCENARIOS / "stress_switch_not_joint.toml")]) == 0
     err = capsys.readouterr().err
     assert "not jointly connected" in err and "disconnected for 59 s" in err
@@ -141,7 +141,7 @@ def test_moving_obstacle_is_avoided():
 
 
 def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
-    from testbed.cli.app import main
+    from testbed.cli import main
     code = main(["run", str(SCENARIOS / "stress_on_line.toml"), "--set", "duration=25",
                  "--out", str(tmp_path / "o"), "--no-record", "--quiet"])
     assert code == 0

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from testbed.cli.app import main, resolve_scenario
+from testbed.cli import main
+from testbed.spec.bundled import resolve_scenario
 from testbed.spec.study import load_study
 from testbed.experiments.sweep import RESULTS_JSONL, TIMING_KEYS, mean_ci, read_rows, wilson
 

@@ -13,7 +13,8 @@ import pytest
 
 from testbed import load_scenario
 from testbed.spec.bundled import bundled_scenarios
-from testbed.cli.app import build_parser, main
+from testbed.cli import main
+from testbed.cli.app import build_parser
 from testbed.spec.plausibility import plausibility_warnings
 from testbed.spec.scenario import ScenarioError
 from testbed.loop.sim import scenario_warnings, simulate
@@ -180,7 +181,7 @@ def test_repeat_table_has_units_and_no_run_facts(capsys):
 def test_the_eta_comes_from_the_steps_own_rate(monkeypatch):
     """A slow start (the kernels' compilation) before the first report does not enter the
     estimate: after it, 100 steps take 0.2 s, so 700 more take about 1.4 s."""
-    from testbed.cli.app import Progress
+    from testbed.cli.display import Progress
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     progress = Progress(True)

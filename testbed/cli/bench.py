@@ -1,0 +1,42 @@
+"""``testbed bench``: the cost of a control step on generated swarms against the bare
+engine (testbed.experiments.bench)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub, fmt) -> None:
+    p = sub.add_parser("bench", help="cost per control step against the engine's floor",
+                       description="Time the control step on generated swarms against the "
+                       "bare engine (see docs/performance.md).", formatter_class=fmt)
+    p.add_argument("--n", type=int_list, default=[5, 100, 1000, 10000], metavar="N[,N...]",
+                   help="swarm sizes, comma-separated (default 5,100,1000,10000)")
+    p.add_argument("--steps", type=int, metavar="K",
+                   help="timed control steps per run (default 1000; 100 above N = 1000)")
+    p.add_argument("--repeats", type=int, default=5, metavar="R",
+                   help="rounds per size: floor, full, norecord, naive back to back; times are "
+                        "the rounds' medians (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    p.add_argument("--profile", type=int_list, metavar="N[,N...]",
+                   help="also profile the full step at these sizes (cProfile: own time by "
+                        "part of the step, top functions)")
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    from ..experiments.bench import main_bench
+
+    return main_bench(args)
+
+
+def int_list(text: str) -> list[int]:
+    """An argparse type: comma-separated integers >= 1."""
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers")
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: sizes must be >= 1")
+    return vals

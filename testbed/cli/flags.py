@@ -1,0 +1,85 @@
+"""The flags several commands share: --set, the size and input limits, where the runs go
+(--jobs / --dask-local / --scheduler); and what they give the commands."""
+
+from __future__ import annotations
+
+import argparse
+
+LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max_file_bytes",
+               "max_nesting", "max_key_segments", "max_key_length", "max_number_digits",
+               "max_coordinate")
+
+
+def positive(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    return v
+
+
+def add_set(p) -> None:
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key by its dotted path, VALUE in TOML syntax, "
+                        "e.g. protocol.k2=0 or duration=60 (repeatable)")
+
+
+def add_limits(p) -> None:
+    """--max-uavs ... --max-coordinate (``LIMIT_FLAGS``), default None: the Limits' own."""
+    from ..spec.scenario import Limits
+
+    d = Limits()
+    g = p.add_argument_group("size limits", "files beyond them are refused before anything "
+                             "is built; raise them deliberately")
+    g.add_argument("--max-uavs", type=int, metavar="N",
+                   help=f"most UAVs a file may hold (default {d.max_uavs:,})")
+    g.add_argument("--max-steps", type=int, metavar="N",
+                   help=f"most control steps, duration / dt (default {d.max_steps:,})")
+    g.add_argument("--max-obstacles", type=int, metavar="N",
+                   help=f"most obstacles (default {d.max_obstacles:,})")
+    g.add_argument("--max-agent-steps", type=float, metavar="N",
+                   help=f"most UAVs x steps x substeps (default {d.max_agent_steps:.3g})")
+    g = p.add_argument_group("input limits", "checked before a file is parsed "
+                             "(docs/limits.md)")
+    g.add_argument("--max-file-bytes", type=int, metavar="N",
+                   help=f"a scenario file's size [bytes] (default {d.max_file_bytes:,})")
+    g.add_argument("--max-nesting", type=int, metavar="N",
+                   help=f"arrays / tables open at once (default {d.max_nesting})")
+    g.add_argument("--max-key-segments", type=int, metavar="N",
+                   help=f"parts of a dotted key (default {d.max_key_segments})")
+    g.add_argument("--max-key-length", type=int, metavar="N",
+                   help=f"characters of a key (default {d.max_key_length})")
+    g.add_argument("--max-number-digits", type=int, metavar="N",
+                   help=f"digits of a number (default {d.max_number_digits})")
+    g.add_argument("--max-coordinate", type=float, metavar="X",
+                   help=f"|coordinate| and lengths [m] (default {d.max_coordinate:g})")
+
+
+def limits(args):
+    """The Limits of a command with ``add_limits``'s flags: those given, the rest default."""
+    from ..spec.scenario import Limits
+
+    kw = {}
+    for name in LIMIT_FLAGS:
+        v = getattr(args, name)
+        if v is not None:
+            kw[name] = v
+    return Limits(**kw)
+
+
+def add_executor(p) -> None:
+    g = p.add_argument_group("where the runs go (one of)").add_mutually_exclusive_group()
+    g.add_argument("--jobs", type=positive, metavar="N",
+                   help="local worker processes (default: one per core)")
+    g.add_argument("--dask-local", type=positive, metavar="N",
+                   help="a Dask LocalCluster of N worker processes on 127.0.0.1")
+    g.add_argument("--scheduler", metavar="ADDR",
+                   help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+
+
+def executor_args(args) -> dict:
+    """``make_executor``'s keywords from ``add_executor``'s flags."""
+    return {"jobs": args.jobs, "dask_local": args.dask_local, "scheduler": args.scheduler}

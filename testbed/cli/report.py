@@ -1,0 +1,23 @@
+"""``testbed report``: the HTML report of a sweep or falsify directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .exits import EXIT_OK, UsageError
+
+
+def add_parser(sub, fmt) -> None:
+    p = sub.add_parser("report", help="the HTML report of a sweep or falsify directory")
+    p.add_argument("dir", help="a sweep's or falsify's --out directory (with study.json)")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    from ..io.report import ReportError, write_report
+
+    try:
+        print(write_report(Path(args.dir)))
+    except ReportError as err:
+        raise UsageError(str(err))
+    return EXIT_OK
