@@ -425,7 +425,7 @@ def test_compiled_audit_matches_the_lists(n, m, subs, seed):
             path[s + 1] = path[s] + v * (0.05 / subs) + rng.normal(0.0, 1e-3, (n, 2))
         if k % 37 == 5:  # a UAV at rest: segments of length 0
             path[1:, 0] = path[0, 0]
-        a, b = fast._audit(path), ref._audit(path)
+        a, b = fast.audit(path), ref.audit(path)
         assert a == b, f"step {k}"
         assert fast.min_swept_clearance == ref.min_swept_clearance
         assert fast.min_swept_separation == ref.min_swept_separation

@@ -32,7 +32,7 @@ import pymunk.batch as pb
 
 from .arrays import row_norms2
 from .spatial import ObstacleIndex, ObstaclePairList, PairList
-from .state import ContactEvent, SwarmState, built
+from .state import ContactEvent, SwarmState
 
 UAV_TYPE = 1
 OBSTACLE_TYPE = 2
@@ -54,7 +54,25 @@ class World:
     positions, velocities: (N, 2) initial state [m, m/s]; radii, masses: (N,);
     obstacle_centers (M, 2), obstacle_radii (M,). ``respond=False`` counts contacts
     without letting the engine push bodies apart (``process_collision = False``).
+
+    The interface of a compiled world (``testbed.fast.world.CompiledWorld``), which
+    computes the same values with some parts compiled:
+
+    - hooks it may override: :attr:`list_types` (the audit's neighbour list classes),
+      :meth:`split`, :meth:`first_substeps`, :meth:`floor_substeps`,
+      :meth:`closed_form_path`, :meth:`audit`, :meth:`narrow_phase`, :meth:`use_object_io`;
+    - parts of a control step it may call: :meth:`step_arrays`,
+      :meth:`closed_form_coefficients`, :meth:`finish_step`, :meth:`audit_lists`,
+      :meth:`merge_records`, :meth:`note_motion`, :meth:`set_step`,
+      :meth:`clear_records`, :meth:`adopt`;
+    - state it may read (read-only properties): :attr:`flag`, :attr:`force_rows`,
+      :attr:`mass2`, :attr:`r_max`, :attr:`reads_batched`; and the engine's addresses,
+      :meth:`engine_addresses` and :meth:`reader_addresses`.
     """
+
+    AUDIT_SKIN = 8.0  # [m] skin of the audit's neighbour lists: its reach is a UAV's size
+    # plus one step's travel, so several metres keep the candidates few
+    list_types: tuple[type, type] = (PairList, ObstaclePairList)  # (UAV pairs, UAV-obstacle)
 
     def __init__(
         self,
@@ -79,55 +97,24 @@ class World:
         self.space.gravity = (0.0, 0.0)
         self.space.damping = 1.0
         self.bodies: list[pymunk.Body] = []
-        uav_filter = pymunk.ShapeFilter(categories=UAV_CATEGORY)
-        for i in range(self.n):
-            body = pymunk.Body(float(self.masses[i]), float("inf"))
-            body.position = (float(positions[i, 0]), float(positions[i, 1]))
-            body.velocity = (float(velocities[i, 0]), float(velocities[i, 1]))
-            shape = pymunk.Circle(body, float(self.radii[i]))
-            shape.collision_type = UAV_TYPE
-            shape.filter = uav_filter
-            shape.friction = 0.0
-            shape.elasticity = 0.0
-            shape.uav_index = i
-            self.space.add(body, shape)
-            self.bodies.append(body)
-        obstacle_filter = pymunk.ShapeFilter(categories=OBSTACLE_CATEGORY)
-        for k, (c, r) in enumerate(zip(self.obstacles.centers, self.obstacles.radii)):
-            shape = pymunk.Circle(self.space.static_body, float(r), offset=(float(c[0]), float(c[1])))
-            shape.collision_type = OBSTACLE_TYPE
-            shape.filter = obstacle_filter
-            shape.friction = 0.0
-            shape.elasticity = 0.0
-            shape.obstacle_index = k
-            self.space.add(shape)
+        self._uav_of: dict[pymunk.Shape, int] = {}  # the world's shapes -> UAV, obstacle
+        self._obstacle_of: dict[pymunk.Shape, int] = {}
+        self._add_uavs(positions, velocities)
+        self._add_obstacles()
         self.space.on_collision(UAV_TYPE, OBSTACLE_TYPE, begin=self._begin_obs,
                                 pre_solve=self._presolve_obs, separate=self._separate_obs)
         self.space.on_collision(UAV_TYPE, UAV_TYPE, begin=self._begin_uav,
                                 pre_solve=self._presolve_uav, separate=self._separate_uav)
-        # batch I/O buffers
-        self._read_fields = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
-        self._read_buf = pb.Buffer()
-        self._read_state, self._read_calls = _state_reader(
-            self.space, self._read_fields, self._read_buf, self.n, self._read_state_public)
-        self._pos_fields = pb.BodyFields.POSITION
-        self._pos_buf = pb.Buffer()
-        self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
-        self._force_buf = pb.Buffer()
-        self._force_buf.set_float_buf(self._force.reshape(-1))
-        self._force_n = self._force[: self.n]  # the UAVs' rows
-        self._write_forces = _force_writer(self.space, self._force_buf)
-        write, step = self._write_forces, _space_stepper(self.space)
-
-        def substep(h: float) -> None:  # forces are cleared by every step: write them first
-            write()
-            step(h)
-
-        self._substep_fn = substep
-        self._work: dict = {}  # substeps -> work arrays reused (_step_arrays)
+        self._batch_io()
+        self._work: dict = {}  # substeps -> work arrays reused (step_arrays)
         # [substep running, a callback ran]: written by the substep loop and the callbacks
         self._flag = np.zeros(2, dtype=np.int64)
-        self._object_io = False  # bodies read and written one by one (use_object_io)
+        # bodies read and written one by one (use_object_io), and what that needs
+        self._object_io = False
+        self._removed = np.zeros(self.n, dtype=bool)  # UAVs out of the space
+        self._gust = np.zeros((self.n, 2))  # external force on every substep [N]
+        self._kinematic: dict[int, pymunk.Body] = {}  # moving obstacles' bodies
+        self._driven: list[tuple[int, object]] = []  # (row, cpBody*) of the driven UAVs
         self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
         self._r_max = float(self.radii.max()) if self.n else 0.0
         self._closed_form: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
@@ -147,14 +134,103 @@ class World:
         self.min_swept_clearance = np.inf  # smallest surface clearance seen by the audit [m]
         self.min_swept_separation = np.inf  # smallest centre distance seen by the audit [m]
 
+    def _add_uavs(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """A dynamic circle body (no spin) for each UAV, in row order."""
+        uav_filter = pymunk.ShapeFilter(categories=UAV_CATEGORY)
+        for i in range(self.n):
+            body = pymunk.Body(float(self.masses[i]), float("inf"))
+            body.position = (float(positions[i, 0]), float(positions[i, 1]))
+            body.velocity = (float(velocities[i, 0]), float(velocities[i, 1]))
+            shape = pymunk.Circle(body, float(self.radii[i]))
+            shape.collision_type = UAV_TYPE
+            shape.filter = uav_filter
+            shape.friction = 0.0
+            shape.elasticity = 0.0
+            self._uav_of[shape] = i
+            self.space.add(body, shape)
+            self.bodies.append(body)
+
+    def _add_obstacles(self) -> None:
+        """A static circle for each obstacle, on the space's static body."""
+        obstacle_filter = pymunk.ShapeFilter(categories=OBSTACLE_CATEGORY)
+        for k, (c, r) in enumerate(zip(self.obstacles.centers, self.obstacles.radii)):
+            shape = pymunk.Circle(self.space.static_body, float(r), offset=(float(c[0]), float(c[1])))
+            shape.collision_type = OBSTACLE_TYPE
+            shape.filter = obstacle_filter
+            shape.friction = 0.0
+            shape.elasticity = 0.0
+            self._obstacle_of[shape] = k
+            self.space.add(shape)
+
+    def _batch_io(self) -> None:
+        """The batch I/O: the state reader, the force buffer and writer, the substep."""
+        self._read_fields = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
+        self._read_buf = pb.Buffer()
+        self._read_state, self._read_calls = _state_reader(
+            self.space, self._read_fields, self._read_buf, self.n, self._read_state_public)
+        self._pos_fields = pb.BodyFields.POSITION
+        self._pos_buf = pb.Buffer()
+        self._force = np.zeros((self.n + (1 if len(self.obstacles) else 0), 2))
+        self._force_buf = pb.Buffer()
+        self._force_buf.set_float_buf(self._force.reshape(-1))
+        self._force_n = self._force[: self.n]  # the UAVs' rows
+        self._write_forces = _force_writer(self.space, self._force_buf)
+        write, step = self._write_forces, _space_stepper(self.space)
+
+        def substep(h: float) -> None:  # forces are cleared by every step: write them first
+            write()
+            step(h)
+
+        self._substep_fn = substep
+
     def _obstacle_list(self, index: ObstacleIndex) -> ObstaclePairList:
-        """The audit's UAV-obstacle list (several metres of skin: its reach is a UAV's size
-        plus one step's travel, so the candidates stay few)."""
-        return ObstaclePairList(index, skin=8.0, gap_bound=True)
+        """The audit's UAV-obstacle list (:attr:`list_types`)."""
+        return self.list_types[1](index, skin=self.AUDIT_SKIN, gap_bound=True)
 
     def _pair_list(self) -> PairList:
-        """The audit's UAV pair list."""
-        return PairList(skin=8.0, gap_bound=True)
+        """The audit's UAV pair list (:attr:`list_types`)."""
+        return self.list_types[0](skin=self.AUDIT_SKIN, gap_bound=True)
+
+    # ------------------------------------------------------------------ for a compiled world
+    @property
+    def flag(self) -> np.ndarray:
+        """(2,) int64 [the substep running, whether a callback ran in this control step]:
+        written by the substep loops (a compiled one too) and the callbacks."""
+        return self._flag
+
+    @property
+    def force_rows(self) -> np.ndarray:
+        """(N, 2) the UAVs' rows of the force buffer the substeps write [N] (a view)."""
+        return self._force_n
+
+    @property
+    def mass2(self) -> np.ndarray:
+        """(N, 2) each UAV's mass per force component [kg]."""
+        return self._mass2
+
+    @property
+    def r_max(self) -> float:
+        """The largest UAV radius [m] (0 without UAVs)."""
+        return self._r_max
+
+    @property
+    def reads_batched(self) -> bool:
+        """Whether the state is read by the batched reader (:meth:`reader_addresses`)."""
+        return self._read_calls is not None
+
+    def set_step(self, step: int, time: float) -> None:
+        """The control step running (its index and start time [s]), for the ledger."""
+        self._step, self._time = step, time
+
+    def clear_records(self) -> None:
+        """Drop the engine's raw records (a new control step begins)."""
+        self._events.clear()
+
+    def adopt(self, state: SwarmState | None) -> None:
+        """``state``, read elsewhere (a compiled control step) from the engine as it is
+        now, is the world's current state, as :meth:`read` would return it; None: unknown
+        (the next step reads it)."""
+        self._last = state
 
     # ------------------------------------------------------------------ callbacks
     # They only append raw records; the ledger is updated after the step.
@@ -169,24 +245,26 @@ class World:
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
-        self._record("begin", "uav_obstacle", a.uav_index, b.obstacle_index, _point_depth(arb))
+        self._record("begin", "uav_obstacle", self._uav_of[a], self._obstacle_of[b],
+                     _point_depth(arb))
 
     def _presolve_obs(self, arb, space, data):
         if not self.respond:
             arb.process_collision = False
         a, b = arb.shapes
-        self._record("depth", "uav_obstacle", a.uav_index, b.obstacle_index, _point_depth(arb))
+        self._record("depth", "uav_obstacle", self._uav_of[a], self._obstacle_of[b],
+                     _point_depth(arb))
 
     def _separate_obs(self, arb, space, data):
         a, b = arb.shapes
-        i, k = getattr(a, "uav_index", None), getattr(b, "obstacle_index", None)
+        i, k = self._uav_of.get(a), self._obstacle_of.get(b)
         if i is None or k is None:
-            return  # the space is being freed: Pymunk hands over bare shapes
+            return  # the space is being freed: Pymunk hands over shapes of its own
         self._record("separate", "uav_obstacle", i, k, None)
 
     def _uav_pair(self, arb):
         a, b = arb.shapes
-        i, j = a.uav_index, b.uav_index
+        i, j = self._uav_of[a], self._uav_of[b]
         return (i, j) if i < j else (j, i)
 
     def _begin_uav(self, arb, space, data):
@@ -203,7 +281,7 @@ class World:
 
     def _separate_uav(self, arb, space, data):
         a, b = arb.shapes
-        if getattr(a, "uav_index", None) is None or getattr(b, "uav_index", None) is None:
+        if a not in self._uav_of or b not in self._uav_of:
             return  # the space is being freed
         i, j = self._uav_pair(arb)
         self._record("separate", "uav_uav", i, j, None)
@@ -212,11 +290,11 @@ class World:
     def read(self) -> SwarmState:
         """Current positions and velocities, (N, 2) each (copies)."""
         arr = self._read_state()
-        self._last = self._split(arr)
+        self._last = self.split(arr)
         self._last_raw = arr
         return self._last
 
-    def _split(self, arr: np.ndarray) -> SwarmState:
+    def split(self, arr: np.ndarray) -> SwarmState:
         """The (N, 4) read buffer [x, y, vx, vy] as a state (copies)."""
         return SwarmState(arr[:, 0:2].copy(), arr[:, 2:4].copy())
 
@@ -251,19 +329,19 @@ class World:
         self._step, self._time = step, time
         np.multiply(self._mass2, accel, out=self._force_n)
         start = self._last if self._last is not None else self.read()
-        path = self._step_arrays(substeps)[0]  # read by the audit only
+        path = self.step_arrays(substeps)[0]  # read by the audit only
         path[0] = start.positions
         self._events.clear()
         self._flag[1] = 0
-        s0 = self._first_substeps(h, substeps)
-        return self._complete(start.positions, start.velocities, accel, path, s0, substeps, h)
+        s0 = self.first_substeps(h, substeps)
+        return self.finish_step(start.positions, start.velocities, accel, path, s0, substeps, h)
 
-    def _first_substeps(self, h: float, substeps: int) -> int:
-        """The substeps run before :meth:`_complete` runs the others, up to the first with
+    def first_substeps(self, h: float, substeps: int) -> int:
+        """The substeps run before :meth:`finish_step` runs the others, up to the first with
         a callback record (compiled: ``testbed.fast.world``); returns the next one's index."""
         return 0
 
-    def _complete(self, x0, v0, accel, path, s0: int, substeps: int, h: float):
+    def finish_step(self, x0, v0, accel, path, s0: int, substeps: int, h: float):
         """The rest of a control step whose substeps before s0 ran (the compiled loop's
         hand-over): the substeps from s0 on, the closed-form path up to the first substep
         with a record, the ledger and the audit (:meth:`_settle`)."""
@@ -282,20 +360,20 @@ class World:
                 self._read_positions(path[s + 1])
         if first_event > 0:
             # x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event, evaluated in that order
-            self._closed_form_path(x0, v0, accel, path, first_event, h)
+            self.closed_form_path(x0, v0, accel, path, first_event, h)
         self._last = None
         return self._settle(path, h)
 
-    def _closed_form_path(self, x0, v0, accel, path, first_event: int, h: float) -> None:
+    def closed_form_path(self, x0, v0, accel, path, first_event: int, h: float) -> None:
         """path[1 .. first_event]: x0 + (m h) v0 + (h^2/2) m (m - 1) a, m = 1..first_event,
         evaluated in that order."""
-        mh, c2, _, _ = self._closed_form_coefficients(first_event, h)
+        mh, c2, _, _ = self.closed_form_coefficients(first_event, h)
         out = path[1 : first_event + 1]
         np.multiply(mh, v0, out=out)
         np.add(x0, out, out=out)
         out += c2 * accel
 
-    def _step_arrays(self, substeps: int) -> tuple:
+    def step_arrays(self, substeps: int) -> tuple:
         """A control step's work arrays, reused by the next: the substep path (S + 1, N, 2),
         the audit's segments (S, N, 2), travel (N,) and its maximum (1,)."""
         w = self._work.get(substeps)
@@ -305,7 +383,7 @@ class World:
                                         np.empty((substeps, n, 2)), np.empty(n), np.empty(1))
         return w
 
-    def _closed_form_coefficients(self, m_max: int, h: float):
+    def closed_form_coefficients(self, m_max: int, h: float):
         """(m h, (h^2/2) m (m - 1)) for m = 1..m_max as (m_max, 1, 1) arrays, then both
         flattened (cached)."""
         key = (m_max, h)
@@ -322,12 +400,12 @@ class World:
         loop); no audit, no ledger update."""
         state = self.read()
         np.multiply(self._mass2, accel, out=self._force_n)
-        self._floor_substeps(dt / substeps, substeps)
+        self.floor_substeps(dt / substeps, substeps)
         self._events.clear()
         self._motion = None  # not audited: the audit's lists check explicitly next time
         return state
 
-    def _floor_substeps(self, h: float, substeps: int) -> None:
+    def floor_substeps(self, h: float, substeps: int) -> None:
         """:meth:`floor_step`'s substeps (compiled: ``testbed.fast.world``)."""
         substep = self._substep_fn
         for _ in range(substeps):
@@ -342,9 +420,9 @@ class World:
         contact under the engine's position correction, and that is one contact. Returns
         the episodes that began in this control step.
         """
-        return self._merge(self._audit(path), h)
+        return self.merge_records(self.audit(path), h)
 
-    def _merge(self, swept: list[tuple], h: float) -> list[ContactEvent]:
+    def merge_records(self, swept: list[tuple], h: float) -> list[ContactEvent]:
         """:meth:`_settle`'s merge of the engine's records and the audit's."""
         if not self._events and not swept:
             return []
@@ -416,7 +494,7 @@ class World:
         self.ledger[op.index] = _replace(old, end_step=self._step)
         self._ended[key] = op.index
 
-    def _audit(self, path: np.ndarray) -> list[tuple]:
+    def audit(self, path: np.ndarray) -> list[tuple]:
         """Exact touches along each substep's straight-line motion, as raw records
         ("swept", kind, a, b, substep, (point, depth)). Also tracks the smallest swept
         clearance and separation among the candidates it checks."""
@@ -424,14 +502,14 @@ class World:
         seg = path[1:] - path[:-1]  # (S, N, 2), np.diff
         travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
         travel_max = float(np.maximum.reduce(travel)) if self.n else 0.0
-        return self._audit_lists(path, seg, travel, travel_max)
+        return self.audit_lists(path, seg, travel, travel_max)
 
-    def _audit_lists(self, path, seg, travel, travel_max: float) -> list[tuple]:
-        """:meth:`_audit` through the neighbour lists, from the substeps' segments ``seg``,
+    def audit_lists(self, path, seg, travel, travel_max: float) -> list[tuple]:
+        """:meth:`audit` through the neighbour lists, from the substeps' segments ``seg``,
         each UAV's ``travel`` and its maximum."""
         out: list[tuple] = []
         p0 = path[0]
-        motion = self._moved(travel_max, len(seg))  # bound on the motion since the last audit
+        motion = self.note_motion(travel_max, len(seg))  # bound on the motion since the last audit
         io = ko = ip = jp = _NO_PAIRS
         if len(self.obstacles):
             io, ko, _ = self._audit_obstacles(p0, travel + self.radii, motion=motion,
@@ -441,10 +519,10 @@ class World:
             ip, jp, _ = self._audit_pairs(p0, reach, motion=motion)
         if not (len(io) or len(ip)):
             return out
-        return self._narrow_phase(path, seg, io, ko, ip, jp)
+        return self.narrow_phase(path, seg, io, ko, ip, jp)
 
-    def _narrow_phase(self, path, seg, io, ko, ip, jp) -> list[tuple]:
-        """:meth:`_audit_lists`' exact distances on the lists' UAV-obstacle pairs (io, ko)
+    def narrow_phase(self, path, seg, io, ko, ip, jp) -> list[tuple]:
+        """:meth:`audit_lists`' exact distances on the lists' UAV-obstacle pairs (io, ko)
         and UAV pairs (ip, jp): the minima noted, the records of the touches."""
         out: list[tuple] = []
         # UAV-obstacle: segment against disc of radius R + r
@@ -470,7 +548,7 @@ class World:
                             (tuple(map(float, mid)), float(-gap[s, p]))))
         return out
 
-    def _moved(self, travel_max: float, substeps: int) -> float | None:
+    def note_motion(self, travel_max: float, substeps: int) -> float | None:
         """Note a control step's largest travel for the next audit's lists: its path plus
         the round-off between the closed form and the engine's own integration (ulps of the
         coordinates per substep). Returns the bound noted for this audit."""
@@ -508,12 +586,9 @@ class World:
     def use_object_io(self) -> None:
         """Read and write every body through its pymunk object from now on (the plain
         substep loop; no compiled substeps): bodies may then be removed, frozen, added."""
-        if getattr(self, "_object_io", False):
+        if self._object_io:
             return
         self._object_io = True
-        self._removed = np.zeros(self.n, dtype=bool)
-        self._gust = np.zeros((self.n, 2))
-        self._kinematic: dict[int, pymunk.Body] = {}
         bodies, space, force = self.bodies, self.space, self._force_n
 
         def read_state() -> np.ndarray:
@@ -576,7 +651,8 @@ class World:
         :meth:`set_obstacle_velocity`; contacts with it stay real). The swept audit leaves
         it out (its discs are static): contacts with moving obstacles are the engine's."""
         self.use_object_io()
-        shape = next(s for s in self.space.shapes if getattr(s, "obstacle_index", None) == k)
+        shape = next(s for s, index in self._obstacle_of.items() if index == k
+                     and s in self.space.shapes)
         c, r = self.obstacles.centers[k].copy(), float(self.obstacles.radii[k])
         self.space.remove(shape)
         body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
@@ -584,7 +660,7 @@ class World:
         new = pymunk.Circle(body, r)
         new.collision_type, new.filter = OBSTACLE_TYPE, shape.filter
         new.friction = new.elasticity = 0.0
-        new.obstacle_index = k
+        self._obstacle_of[new] = k
         self.space.add(body, new)
         self._kinematic[k] = body
         centres = self.obstacles.centers.copy()
@@ -598,9 +674,8 @@ class World:
 
     def obstacle_centres(self) -> np.ndarray:
         """(M, 2) the obstacles' centres now (moving ones where the engine has them)."""
-        kin = getattr(self, "_kinematic", {})
         c = self.obstacles.centers.copy()
-        for k, b in kin.items():
+        for k, b in self._kinematic.items():
             c[k] = (b.position.x, b.position.y)
         return c
 

@@ -698,7 +698,7 @@ _segment_distance = _segment_distance_py  # compiled (inlined) by _compile befor
 
 def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, hits, depth,
                 res, mins):
-    """World._audit's broad and narrow phases by brute force over every pair (small
+    """World.audit's broad and narrow phases by brute force over every pair (small
     swarms), with the lists' criteria (UAV-obstacle: |x_i - c_k| - R_k <= travel_i + r_i;
     UAV-UAV: |x_i - x_j|^2 <= reach_p^2, at the step's start), then
     :func:`_audit_narrow_step` on the candidates. Candidates in the lists' order (by i,
@@ -730,7 +730,7 @@ def _audit_step(path, seg, travel, radii, centers, oradii, reach_p, ci, ck, cj, 
 
 def _audit_narrow_step(path, seg, radii, centers, oradii, ci, ck, cj, po, pp, hits, depth,
                        res, mins):
-    """World._audit's narrow phase, its numpy form's segment distances, on the candidates:
+    """World.audit's narrow phase, its numpy form's segment distances, on the candidates:
     UAV ci[p] and obstacle ck[p] for p < po, UAVs ci[po + p] and cj[p] for p < pp. Hits
     (clearance or gap < 0) by substep, then candidate: hits[h] = [substep, a, b], depth[h]
     = [x, y, depth], the UAV-obstacle hits first. res = [UAV-obstacle candidates, UAV

@@ -8,7 +8,8 @@ of :mod:`testbed.fast.stepper` need from a world: its arguments of the kernels
 (:meth:`CompiledWorld.step_kernel_args`) and the phases of a step that a kernel ran
 (:meth:`~CompiledWorld.begin_step`, :meth:`~CompiledWorld.end_step`, ...). It reaches
 Pymunk only through the addresses the world hands out (``World.engine_addresses``,
-``World.reader_addresses``): ``testbed/world.py`` stays the only module that touches it.
+``World.reader_addresses``): ``testbed/core/world.py`` stays the only module that touches
+it. It uses only the interface :class:`World` documents for a compiled world.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ AUDIT_BRUTE_MAX = 256  # up to this many UAV-obstacle and UAV-UAV pairs each: th
 
 class CompiledWorld(World):
     """:class:`World` with its compiled parts (see the module's text): the same values."""
+
+    list_types = (CompiledPairList, CompiledObstaclePairList)
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -47,64 +50,59 @@ class CompiledWorld(World):
         calls = self.engine_addresses()
         if calls is not None:  # (the third item keeps the addressed record alive)
             self._engine = (_compiled.substeps_kernel(),) + calls
-
-    def _obstacle_list(self, index):
-        return CompiledObstaclePairList(index, skin=8.0, gap_bound=True)
-
-    def _pair_list(self):
-        return CompiledPairList(skin=8.0, gap_bound=True)
+        self._kernel_args: dict = {}  # (dt, substeps) -> step_kernel_args
 
     def use_object_io(self) -> None:
         super().use_object_io()
         self._engine = None  # bodies one by one: the Python substep loop
 
     # ------------------------------------------------------------------ World's parts, compiled
-    def _split(self, arr: np.ndarray) -> SwarmState:
+    def split(self, arr: np.ndarray) -> SwarmState:
         xv = np.empty((2, self.n, 2))
         x, v = xv[0], xv[1]
         self._kernels[2](arr, x, v)
         return built(SwarmState, positions=x, velocities=v)
 
-    def _first_substeps(self, h: float, substeps: int) -> int:
+    def first_substeps(self, h: float, substeps: int) -> int:
         if self._engine is None:
             return 0
         kernel, calls, num, _ = self._engine
-        return kernel(calls, num, h, 0, substeps, self._flag, True)
+        return kernel(calls, num, h, 0, substeps, self.flag, True)
 
-    def _floor_substeps(self, h: float, substeps: int) -> None:
+    def floor_substeps(self, h: float, substeps: int) -> None:
         if self._engine is None:
-            return super()._floor_substeps(h, substeps)
+            return super().floor_substeps(h, substeps)
         kernel, calls, num, _ = self._engine
-        kernel(calls, num, h, 0, substeps, self._flag, False)
+        kernel(calls, num, h, 0, substeps, self.flag, False)
 
-    def _closed_form_path(self, x0, v0, accel, path, first_event: int, h: float) -> None:
-        _, _, mh_flat, c2_flat = self._closed_form_coefficients(first_event, h)
+    def closed_form_path(self, x0, v0, accel, path, first_event: int, h: float) -> None:
+        _, _, mh_flat, c2_flat = self.closed_form_coefficients(first_event, h)
         self._kernels[0](x0, v0, accel, mh_flat, c2_flat, path, first_event)
 
-    def _audit(self, path: np.ndarray) -> list[tuple]:
+    def audit(self, path: np.ndarray) -> list[tuple]:
         if self.n < 2:  # (one UAV: numpy's 1-D summation)
-            return super()._audit(path)
+            return super().audit(path)
         S = len(path) - 1
-        _, seg, travel, tmax = self._step_arrays(S)
+        _, seg, travel, tmax = self.step_arrays(S)
         self._kernels[1](path, seg, travel, tmax)
         travel_max = float(tmax[0])
         if self._audit_work is not None:  # small swarm: every pair, compiled
-            self._moved(travel_max, S)
+            self.note_motion(travel_max, S)
             self._audit_brute(path, seg, travel, travel_max)
             return self._audit_records()
-        return self._audit_lists(path, seg, travel, travel_max)
+        return self.audit_lists(path, seg, travel, travel_max)
 
     def _audit_brute(self, path, seg, travel, travel_max) -> None:
-        """:meth:`_audit`'s pairs and segment distances by the compiled brute force
+        """:meth:`audit`'s pairs and segment distances by the compiled brute force
         (``compiled._audit_step``): the pairs the lists give (their criteria, their order),
         the same distances, minima and records (:meth:`_audit_records`)."""
         ci, ck, cj, hits, depth, res, mins = self._audit_arrays(len(seg))
-        reach = 2.0 * self._r_max + 2.0 * travel_max
+        reach = 2.0 * self.r_max + 2.0 * travel_max
         self._kernels[3](path, seg, travel, self.radii, self.obstacles.centers,
                          self.obstacles.radii, reach, ci, ck, cj, hits, depth, res, mins)
 
-    def _narrow_phase(self, path, seg, io, ko, ip, jp) -> list[tuple]:
-        """:meth:`_audit_lists`' narrow phase by ``compiled._audit_narrow_step`` on the
+    def narrow_phase(self, path, seg, io, ko, ip, jp) -> list[tuple]:
+        """:meth:`audit_lists`' narrow phase by ``compiled._audit_narrow_step`` on the
         lists' UAV-obstacle pairs (io, ko) and UAV pairs (ip, jp): the same distances,
         minima and records."""
         po, pp = len(io), len(ip)
@@ -154,10 +152,10 @@ class CompiledWorld(World):
         force when the swarm is small (:attr:`audits_in_kernel`; else :meth:`end_step`
         audits through the lists) and the next state's read) for this (dt, substeps), once;
         None when the world has no compiled substep loop and array passes."""
-        if self._engine is None or self._read_calls is None or self.n < 2:
+        if self._engine is None or not self.reads_batched or self.n < 2:
             return None
-        key = ("step", dt, substeps)
-        args = self._work.get(key)
+        key = (dt, substeps)
+        args = self._kernel_args.get(key)
         if args is None:
             if self.audits_in_kernel:
                 ci, ck, cj, hits, depth, res, mins = self._audit_arrays(substeps)
@@ -165,15 +163,15 @@ class CompiledWorld(World):
                 ci = ck = cj = res = np.empty(0, dtype=np.int64)
                 hits, depth, mins = np.empty((0, 3), np.int64), np.empty((0, 3)), np.empty(0)
             _, calls, num, _ = self._engine
-            path, seg, travel, tmax = self._step_arrays(substeps)
-            _, _, mh, c2 = self._closed_form_coefficients(substeps, dt / substeps)
+            path, seg, travel, tmax = self.step_arrays(substeps)
+            _, _, mh, c2 = self.closed_form_coefficients(substeps, dt / substeps)
             reader = self.reader_addresses()
             if reader is None:  # pragma: no cover - other pymunk builds
                 return None
-            args = self._work[key] = (
-                self._mass2, self._force_n, calls, num, dt / substeps, substeps, self._flag,
+            args = self._kernel_args[key] = (
+                self.mass2, self.force_rows, calls, num, dt / substeps, substeps, self.flag,
                 path, mh, c2, seg, travel, tmax, self.radii, self.obstacles.centers,
-                self.obstacles.radii, self._r_max, int(self.audits_in_kernel), ci, ck, cj, hits,
+                self.obstacles.radii, self.r_max, int(self.audits_in_kernel), ci, ck, cj, hits,
                 depth, res, mins) + reader
         return args
 
@@ -183,28 +181,23 @@ class CompiledWorld(World):
         every pair: small swarms); else :meth:`end_step` runs it through the lists."""
         return self._audit_work is not None
 
-    def adopt(self, state: SwarmState) -> None:
-        """``state``, read by ``compiled._control_step`` at the end of a control step, is
-        the world's current state (as :meth:`read` would return it)."""
-        self._last = state
-
     def begin_step(self, step: int, time: float) -> None:
         """Before ``compiled._control_step`` runs control step ``step`` (start ``time``)."""
-        self._step, self._time = step, time
-        self._events.clear()
+        self.set_step(step, time)
+        self.clear_records()
 
     def at_step(self, step: int, time: float) -> None:
         """``compiled._control_chunk`` ran control steps from :meth:`begin_step`'s on, and
         its last one, which :meth:`end_step` finishes, is ``step`` (start ``time``): no
         record came before it."""
-        self._step, self._time = step, time
+        self.set_step(step, time)
 
     def steps_done(self, rows: np.ndarray, substeps: int) -> None:
         """What :meth:`end_step` notes for control steps the compiled chunk ran to their
         end without a record, one row per step: [the audit's largest travel, its smallest
         clearance, separation (inf for none), the next substep]."""
         for travel_max in rows[:, 0].tolist():
-            self._moved(travel_max, substeps)
+            self.note_motion(travel_max, substeps)
         # the smallest of the steps' minima, a nan skipped as min(current, nan) skips it
         c, s = (float(np.fmin.reduce(rows[:, j])) for j in (1, 2))
         self.min_swept_clearance = min(self.min_swept_clearance, c)
@@ -215,13 +208,13 @@ class CompiledWorld(World):
         state (x0, v0) with ``accel`` up to substep s0: what :meth:`advance` does after its
         compiled loop (the rest of the substeps when a callback ran, else the audit's
         results). Returns the contact episodes that began."""
-        path, seg, travel, tmax = self._step_arrays(substeps)
-        if self._flag[1]:
-            return self._complete(x0, v0, accel, path, s0, substeps, dt / substeps)
-        self._last = None
+        path, seg, travel, tmax = self.step_arrays(substeps)
+        if self.flag[1]:
+            return self.finish_step(x0, v0, accel, path, s0, substeps, dt / substeps)
+        self.adopt(None)
         if not self.audits_in_kernel:  # the kernel left the audit to the lists
-            return self._merge(self._audit_lists(path, seg, travel, float(tmax[0])),
+            return self.merge_records(self.audit_lists(path, seg, travel, float(tmax[0])),
                                dt / substeps)
-        self._moved(float(tmax[0]), substeps)
-        return self._merge(self._audit_records(), dt / substeps)
+        self.note_motion(float(tmax[0]), substeps)
+        return self.merge_records(self._audit_records(), dt / substeps)
 
