@@ -158,7 +158,7 @@ def repulsion_f1(positions, goals, centers, radii, d0, eta, n) -> np.ndarray:
 def pair_geometry(positions: np.ndarray, i: np.ndarray, j: np.ndarray):
     """For pairs (i, j): distance d (P,) floored at RHO_MIN and unit n_ij (P, 2) from j to i.
 
-    Coincident UAVs (d < 1e-6) get n_ij = +x (protocol.md: +x for i < j, -x otherwise; the
+    Coincident UAVs (d < COINCIDENT) get n_ij = +x (protocol.md: +x for i < j, -x otherwise; the
     pair list has i < j, so the force on j is the opposite).
     """
     rel = positions[i] - positions[j]

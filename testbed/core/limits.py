@@ -29,14 +29,18 @@ _MINUS_PLUS = np.array([-1.0, 1.0])
 @dataclass(frozen=True)
 class DynamicLimits:
     """Per-UAV bounds, each (N,): speeds [m/s], max_turn_rate [rad/s] (inf = none),
-    hover_speed [m/s] (0 = fixed-wing), max_accel [m/s^2] (inf = none)."""
+    hover_speed [m/s] (0 = fixed-wing), max_accel [m/s^2] (inf = none).
+
+    ``memo``: constants derived from these limits, computed once by the function that
+    derives them and kept here under its own key (:func:`step_constants`: dt;
+    ``testbed.fast.limits.kernel_constants``: ("kernel", dt))."""
 
     min_speed: np.ndarray
     max_speed: np.ndarray
     max_turn_rate: np.ndarray
     hover_speed: np.ndarray
     max_accel: np.ndarray
-    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_uavs(cls, uavs) -> "DynamicLimits":
@@ -126,12 +130,12 @@ def step_constants(lim: DynamicLimits, dt: float):
     """(the turn constants, turns never clamped, hover irrelevant, accel limited, the
     common theta's (cos, sin) or None, dt as a 0-d array) of one (limits, dt), computed
     once."""
-    c = lim._cache.get(dt)
+    c = lim.memo.get(dt)
     if c is None:
         turns = _Turns.of(lim.max_turn_rate * dt)
         theta = turns.theta
         same = len(theta) > 0 and bool(np.all(theta == theta[0]))
-        c = lim._cache[dt] = (
+        c = lim.memo[dt] = (
             turns,
             bool(np.all(turns.kind == TURN_NEVER)),  # |dpsi| <= pi: never beyond theta
             bool(np.all(lim.hover_speed <= 0.0)),  # speed >= hover_speed unless speed is nan

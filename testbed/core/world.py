@@ -64,7 +64,7 @@ class World:
     - parts of a control step it may call: :meth:`step_arrays`,
       :meth:`closed_form_coefficients`, :meth:`finish_step`, :meth:`audit_lists`,
       :meth:`merge_records`, :meth:`note_motion`, :meth:`set_step`,
-      :meth:`clear_records`, :meth:`adopt`;
+      :meth:`clear_records`, :meth:`note_state`;
     - state it may read (read-only properties): :attr:`flag`, :attr:`force_rows`,
       :attr:`mass2`, :attr:`r_max`, :attr:`reads_batched`; and the engine's addresses,
       :meth:`engine_addresses` and :meth:`reader_addresses`.
@@ -226,10 +226,9 @@ class World:
         """Drop the engine's raw records (a new control step begins)."""
         self._events.clear()
 
-    def adopt(self, state: SwarmState | None) -> None:
-        """``state``, read elsewhere (a compiled control step) from the engine as it is
-        now, is the world's current state, as :meth:`read` would return it; None: unknown
-        (the next step reads it)."""
+    def note_state(self, state: SwarmState | None) -> None:
+        """``state`` (read from the engine as it is now, elsewhere) is the current state,
+        as :meth:`read` would return it; None: unknown (the next step reads it)."""
         self._last = state
 
     # ------------------------------------------------------------------ callbacks

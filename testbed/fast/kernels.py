@@ -8,8 +8,8 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
 - :func:`paper_kernel`: the paper protocol's step after its neighbour lists
   (``PaperProtocol.__call__``: consensus through the CSR Laplacian, attraction, improved
   repulsion with the variable weight, inter-UAV collision, damping, their sum), for the
-  options it covers (``paper_eligible``); the energy's sums stay in numpy (pairwise
-  summation), from per-item terms the kernel writes;
+  options it covers (``fast.paper.CompiledPaperProtocol._kernel_covers``); the energy's
+  sums stay in numpy (pairwise summation), from per-item terms the kernel writes;
 - :func:`paper_complete_kernel`: for small swarms, whose neighbour lists hold every pair,
   the protocol's whole step in one call: the speeds and d0, both lists' evaluation, the
   law and the energy (numpy's pairwise summation, replicated: :func:`_pairwise_sum`);
@@ -31,9 +31,9 @@ agree bit for bit (tests/test_compiled.py checks it on random inputs and on whol
   constant arrays passed by address (``_control_packed``: a call's cost is mostly the
   conversion of each array argument);
 - :func:`control_chunk_kernel`: control steps in a row, each as ``_control_packed``, with
-  each step's metrics sample and the world's notes (``sim._FusedStep.chunk``), until a
+  each step's metrics sample and the world's notes (``fast.stepper.FusedStep.chunk``), until a
   step the loop must finish itself; :func:`observe_rows_kernel`: the metrics' running
-  values over such samples (``MetricsTracker.rows_state``), ``observe``'s operations.
+  values over such samples (``fast.metrics.running_after``), ``observe``'s operations.
 
 Only operations whose numpy and compiled results are the same IEEE-754 operation are used:
 +, -, *, /, sqrt, min/max, copysign, squares as products, no fused multiply-add (numba
@@ -52,8 +52,8 @@ from functools import cache
 
 import numpy as np
 
-RHO_MIN = 1e-3  # as protocol.potentials
-COINCIDENT = 1e-6
+from ..control.potentials import COINCIDENT, RHO_MIN  # compile-time constants of the kernels
+from ..core.limits import TURN_ACUTE, TURN_ALWAYS, TURN_OBTUSE
 
 
 try:  # optional (the ``fast`` extra), imported with the package as its other libraries are
@@ -111,16 +111,11 @@ P_K2, P_ETA, P_N, P_KC, P_DSAFE, P_K4, P_NEG_KV, P_NEG_K1, P_NEG_EPS, P_K3, P_HA
 F_USE_GOAL, F_ATT_ALL, F_USE_CSR, F_CAPPED, F_EXACT = range(5)
 
 
-def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, d0,
-                oi, surf, orel, odist, pi, pj, pair_d, prel, v0, prm, flg,
-                cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair, dv):
+def _consensus_py(x, offsets, ptr, idx, val, cons_in, e0, e1, use_csr, neg_k1, cons, e_edges):
+    """consensus (L (x - r)) (-k1) into cons: CSR rows accumulated from 0 in index order,
+    as scipy's csr_matvecs (the protocol's Laplacian is CSR at every size); with use_csr = 0
+    the product comes in precomputed, cons_in. e_edges: each edge's |p_a - p_b|^2."""
     n = x.shape[0]
-    use_goal, att_all, use_csr, capped, exact = flg[0], flg[1], flg[2], flg[3], flg[4]
-    k2, eta, npow, kc, dsafe, k4 = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
-    neg_kv, neg_k1, neg_eps, k3, half_eps, cap = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11]
-    # consensus (L (x - r)) (-k1): CSR rows accumulated from 0 in index order, as scipy's
-    # csr_matvecs (the protocol's Laplacian is CSR at every size); with use_csr = 0 the
-    # product comes in precomputed, cons_in
     if use_csr:
         for i in range(n):
             y0 = 0.0
@@ -141,21 +136,29 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
         dx = (x[a_, 0] - offsets[a_, 0]) - (x[b_, 0] - offsets[b_, 0])
         dy = (x[a_, 1] - offsets[a_, 1]) - (x[b_, 1] - offsets[b_, 1])
         e_edges[m] = dx * dx + dy * dy
-    # attraction -eps (x - g), times k3
-    if use_goal:
-        for i in range(n):
-            gx = x[i, 0] - goals[i, 0]
-            gy = x[i, 1] - goals[i, 1]
-            fx = neg_eps * gx
-            fy = neg_eps * gy
-            if not att_all and not att_mask[i]:
-                fx = 0.0
-                fy = 0.0
-            att[i, 0] = k3 * fx
-            att[i, 1] = k3 * fy
-            u_att[i] = half_eps * (gx * gx + gy * gy)
-    # obstacles: every listed pair is within reach = d0 (detected), weight k2
-    for i in range(n):
+
+
+def _attraction_py(x, goals, att_mask, att_all, neg_eps, k3, half_eps, att, u_att):
+    """attraction -eps (x - g), times k3, into att; u_att: (eps/2) |x - g|^2."""
+    for i in range(x.shape[0]):
+        gx = x[i, 0] - goals[i, 0]
+        gy = x[i, 1] - goals[i, 1]
+        fx = neg_eps * gx
+        fy = neg_eps * gy
+        if not att_all and not att_mask[i]:
+            fx = 0.0
+            fy = 0.0
+        att[i, 0] = k3 * fx
+        att[i, 1] = k3 * fy
+        u_att[i] = half_eps * (gx * gx + gy * gy)
+
+
+def _repulsion_py(x, goals, d0, oi, surf, orel, odist, use_goal, capped, exact, prm,
+                  weight_on, rep, u_rep):
+    """The obstacles' improved repulsion, eqs. (8)-(10), into rep: every listed pair is
+    within reach = d0 (detected), weight k2; u_rep: each pair's k2 U_rep."""
+    k2, eta, npow, cap = prm[P_K2], prm[P_ETA], prm[P_N], prm[P_CAP]
+    for i in range(x.shape[0]):
         weight_on[i] = False
         rep[i, 0] = 0.0
         rep[i, 1] = 0.0
@@ -193,12 +196,16 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
         rep[i, 0] += k2 * fx
         rep[i, 1] += k2 * fy
         u_rep[p] = k2 * ur
-    # UAV pairs: sums over i and over j apart (as one bincount does), then their difference
-    for i in range(n):
+
+
+def _collision_py(pi, pj, pair_d, prel, exact, kc, dsafe, coll, jsum, u_pair):
+    """The UAV pairs' forces, eqs. (11)-(13): their sums over i into coll and over j into
+    jsum, apart (as one bincount does); u_pair: each pair's U_ij / k4."""
+    for i in range(coll.shape[0]):
         coll[i, 0] = 0.0
         coll[i, 1] = 0.0
-        damp[i, 0] = 0.0  # here the j sums
-        damp[i, 1] = 0.0
+        jsum[i, 0] = 0.0
+        jsum[i, 1] = 0.0
     for p in range(pi.shape[0]):
         d = pair_d[p]
         nx, ny = _unit(prel[p, 0], prel[p, 1], d)
@@ -213,9 +220,14 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
         fy = ny * mag
         coll[pi[p], 0] += fx
         coll[pi[p], 1] += fy
-        damp[pj[p], 0] += fx
-        damp[pj[p], 1] += fy
-    has_pairs = pi.shape[0] > 0
+        jsum[pj[p], 0] += fx
+        jsum[pj[p], 1] += fy
+
+
+def _law_sum_py(v, v0, use_goal, has_pairs, k4, neg_kv, cons, att, rep, coll, damp, u, dv):
+    """coll = k4 (the i sums - the j sums, held in damp), damping -kv (v - v0) into damp
+    (dv: v - v0), and u = the terms summed in TERMS order from the consensus."""
+    n = v.shape[0]
     for i in range(n):
         coll[i, 0] = k4 * (coll[i, 0] - damp[i, 0])
         coll[i, 1] = k4 * (coll[i, 1] - damp[i, 1])
@@ -236,6 +248,30 @@ def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, 
             uy += coll[i, 1]
         u[i, 0] = ux + damp[i, 0]
         u[i, 1] = uy + damp[i, 1]
+
+
+# the kernels' helpers: compiled (inlined) by _compile before them
+_consensus, _attraction, _repulsion = _consensus_py, _attraction_py, _repulsion_py
+_collision, _law_sum = _collision_py, _law_sum_py
+
+
+def _paper_step(x, v, offsets, goals, att_mask, ptr, idx, val, cons_in, e0, e1, d0,
+                oi, surf, orel, odist, pi, pj, pair_d, prel, v0, prm, flg,
+                cons, att, rep, coll, damp, u, weight_on, e_edges, u_att, u_rep, u_pair, dv):
+    """The paper's law, eq. (15)-(17), after the neighbour lists: consensus, attraction,
+    repulsion, collision, damping and their sum (``PaperProtocol._law``'s operations, in
+    its order); prm, flg: the float parameters (P_*) and int flags (F_*)."""
+    use_goal, exact = flg[F_USE_GOAL], flg[F_EXACT]
+    _consensus(x, offsets, ptr, idx, val, cons_in, e0, e1, flg[F_USE_CSR], prm[P_NEG_K1],
+               cons, e_edges)
+    if use_goal:
+        _attraction(x, goals, att_mask, flg[F_ATT_ALL], prm[P_NEG_EPS], prm[P_K3],
+                    prm[P_HALF_EPS], att, u_att)
+    _repulsion(x, goals, d0, oi, surf, orel, odist, use_goal, flg[F_CAPPED], exact, prm,
+               weight_on, rep, u_rep)
+    _collision(pi, pj, pair_d, prel, exact, prm[P_KC], prm[P_DSAFE], coll, damp, u_pair)
+    _law_sum(v, v0, use_goal, pi.shape[0] > 0, prm[P_K4], prm[P_NEG_KV], cons, att, rep, coll,
+             damp, u, dv)
 
 
 # ---------------------------------------------------------------- neighbour lists
@@ -527,7 +563,6 @@ def _paper_complete_step(x, v, v0,
     numpy form. u_rep and u_pair get the kept pairs' terms first. ext = [min, max, V,
     weight count]: V of eq. (20) summed as PaperProtocol's numpy form does (numpy's
     pairwise sums, :func:`_pairwise_sum`; reach is its work array after the lists)."""
-    n = x.shape[0]
     _speeds_i(x, v, x, dprm, prm[P_CAP] if flg[F_CAPPED] else math.inf, False, speeds, d0,
               reach, ext)
     _obstacle_eval_i(x, oci, ock, occ, ocr, reach, surf_all, oi, ok, osurf, orel, odist, ores)
@@ -789,7 +824,7 @@ def _split_step(buf, x, v):
 def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, max_acc,
                      vel, acc, hc, sc):
     """eq. (14), as limits.admissible's numpy form; the turn test is limits._turn_clamped
-    (kind: TURN_ACUTE 0, TURN_OBTUSE 1, TURN_NEVER 2, TURN_ALWAYS 3), the clamped turn's
+    (kind: limits.TURN_ACUTE, TURN_OBTUSE, TURN_NEVER, TURN_ALWAYS), the clamped turn's
     rotation cos(theta), copysign(sin(theta), e x zc)."""
     for i in range(v.shape[0]):
         vx, vy = v[i, 0], v[i, 1]
@@ -805,15 +840,15 @@ def _admissible_step(v, u, dt, min_s, max_s, kind, tan_t, cos_t, sin_t, hover, m
         dot = ex * zx + ey * zy
         kd = kind[i]
         back = math.copysign(1.0, dot) < 0.0  # signbit
-        if kd == 0:
+        if kd == TURN_ACUTE:
             if dot > 0.0:
                 clamped = abs(cr) > dot * tan_t[i]
             else:
                 clamped = (cr != 0.0 or back) and dot <= 0.0 and cr == cr
-        elif kd == 1:
+        elif kd == TURN_OBTUSE:
             clamped = (dot < 0.0 and abs(cr) < -dot * tan_t[i]) or \
                 (cr == 0.0 and back and dot == dot)
-        elif kd == 3:
+        elif kd == TURN_ALWAYS:
             clamped = cr == cr and dot == dot
         else:
             clamped = False
@@ -1389,6 +1424,9 @@ def _compile_helpers(nb) -> None:
     """The kernels' helpers compiled (inlined into the kernels), once."""
     g = globals()
     for helper, py in (("_unit", _unit_py), ("_spread", _spread_py), ("_nanmax", _nanmax_py),
+                       ("_consensus", _consensus_py), ("_attraction", _attraction_py),
+                       ("_repulsion", _repulsion_py), ("_collision", _collision_py),
+                       ("_law_sum", _law_sum_py),
                        ("_block_sum", _block_sum_py),
                        ("_segment_distance", _segment_distance_py),
                        ("_grid_bins", _grid_bins_py),

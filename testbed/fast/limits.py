@@ -15,10 +15,10 @@ def kernel_constants(lim: DynamicLimits, dt: float) -> tuple:
     """eq. (14)'s constant arguments of its compiled form (``kernels._admissible_step``'s
     after v and u, before the outputs) for one (limits, dt), once: (dt, min_speed,
     max_speed, the turns' kind, tan, cos, sin, hover_speed, max_accel)."""
-    c = lim._cache.get(("kernel", dt))
+    c = lim.memo.get(("kernel", dt))
     if c is None:
         turns = step_constants(lim, dt)[0]
-        c = lim._cache[("kernel", dt)] = (
+        c = lim.memo[("kernel", dt)] = (
             float(dt), lim.min_speed, lim.max_speed, turns.kind, turns.tan, turns.cos,
             turns.sin, lim.hover_speed, lim.max_accel)
     return c

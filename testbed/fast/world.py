@@ -181,6 +181,11 @@ class CompiledWorld(World):
         every pair: small swarms); else :meth:`end_step` runs it through the lists."""
         return self._audit_work is not None
 
+    def adopt(self, state: SwarmState) -> None:
+        """``state``, read by ``compiled._control_step`` at the end of a control step, is
+        the world's current state (as :meth:`read` would return it)."""
+        self.note_state(state)
+
     def begin_step(self, step: int, time: float) -> None:
         """Before ``compiled._control_step`` runs control step ``step`` (start ``time``)."""
         self.set_step(step, time)
@@ -211,7 +216,7 @@ class CompiledWorld(World):
         path, seg, travel, tmax = self.step_arrays(substeps)
         if self.flag[1]:
             return self.finish_step(x0, v0, accel, path, s0, substeps, dt / substeps)
-        self.adopt(None)
+        self.note_state(None)
         if not self.audits_in_kernel:  # the kernel left the audit to the lists
             return self.merge_records(self.audit_lists(path, seg, travel, float(tmax[0])),
                                dt / substeps)
