@@ -139,13 +139,7 @@ class PaperProtocol:
             else math.inf
         )
         self.dt = dt
-        # topology schedule: [(from_time, edges)] in order
-        if topology is None:
-            self.schedule = [(0.0, np.empty((0, 2), dtype=np.intp))]
-        else:
-            self.schedule = [(-math.inf, edge_array(topology.edges))] + [
-                (sw.at, edge_array(sw.edges)) for sw in topology.switches
-            ]
+        self.schedule = _schedule(topology)  # [(from_time, edges)] in order
         self._laplacians: dict[int, LaplacianOperator] = {}  # id(edges) of the schedule -> L
         # escape rule state (per UAV)
         self._slow_since = np.full(self.n, math.inf)
@@ -160,7 +154,10 @@ class PaperProtocol:
         self._zero_term.flags.writeable = False
         self._no_weight = np.zeros(self.n, dtype=bool)
         self._no_weight.flags.writeable = False
-        # constants of the law, computed once
+        self._constants(params)
+
+    def _constants(self, params) -> None:
+        """The law's constants, computed once: v0 when constant, the gains as 0-d arrays."""
         self._d0_uncapped = self.d0_cap == math.inf  # min(d0, inf) is d0
         self._att_all = bool(self.att_mask.all())
         self._v0 = None if params.v0.rotating else params.v0.at(0.0)
@@ -181,6 +178,7 @@ class PaperProtocol:
         self._c_zero = np.array(0.0)
         self._detect = (None if params.detection_range is None
                         else np.full(self.n, float(params.detection_range)))
+
     def _reach_at(self, speed: float) -> float:
         """min(d0_min + k0 speed, cap): the reach of a UAV at this speed (no detection
         range), by the operations of the per-UAV arrays."""
@@ -262,96 +260,34 @@ class PaperProtocol:
         # same order, as the term-by-term form of eq. (15)-(17) (kept in the functions of
         # potentials and consensus); shared intermediate values are computed once, and
         # terms that are exactly zero are not added (u never holds -0.0: it starts as
-        # 0.0 + consensus, as a sum from zeros would).
+        # 0.0 + consensus, as a sum from zeros would). The energy V adds each term's part
+        # in TERMS order, from 0.0.
         p = self.p
         n = self.n
-        terms: dict[str, np.ndarray] = {}
         energy = 0.0
-
-        # consensus k1 sum_j a_ij (p_j - p_i) = k1 (-(L p)) = (L p) (-k1) bit for bit, and its
-        # energy (k1/2) sum_edges |p_i - p_j|^2 (each edge once; from the differences, not
-        # as p^T L p, which cancels catastrophically near the formation)
-        lap, e0, e1 = self._edge_data(edges)
-        pf = x - self.offsets
-        cons = lap.product(pf) * self._c_neg_k1
-        terms["consensus"] = cons
-        if len(e0):
-            diff = rows(pf, e0) - rows(pf, e1)
-            energy += 0.5 * p.k1 * float(asum(row_norms2(diff)))
-
-        # attraction
-        dg = sqg = None
-        if self.goals is not None:
-            dg = x - self.goals
-            f_att = self._c_neg_eps * dg  # -epsilon (xi - g)
-            if not self._att_all:
-                f_att[~self.att_mask] = 0.0
-            att = self._c_k3 * f_att
-            terms["attraction"] = att
-            sqg = row_norms2(dg)
-            u_att = self._c_half_eps * sqg
-            energy += p.k3 * float(asum(u_att if self._att_all else u_att[self.att_mask]))
-        else:
-            att = None
-            terms["attraction"] = self._zero_term
-
-        rep = esc = None
-        if len(oi):
-            weight_on = np.zeros(n, dtype=bool)
-            if p.detection_range is None:
-                weight_on[oi] = True  # every pair within reach = detect is detected
-            else:
-                weight_on[oi[surf <= detect[oi]]] = True
-            weight_count = int(np.count_nonzero(weight_on))
-            d0_pair = d0_eff[oi]
-            if dg is None:
-                to_goal = d_goal = None
-            else:
-                to_goal = -rows(dg, oi)  # g - xi: -(xi - g), the same magnitude and direction
-                d_goal = np.sqrt(sqg[oi])
-            f, u_rep = pot.repulsion_from_geometry(orel, odist, surf, to_goal, d_goal, d0_pair,
-                                                   p.eta, p.n, p.gradients)
-            if p.detection_range is None and not p.escape:
-                # w = k2 on every pair: w f = k2 f, w u = k2 u elementwise
-                rep = pot.scatter_sum(oi, p.k2 * f, n)
-                energy += float(asum(p.k2 * u_rep))
-            else:
-                w = np.where(weight_on[oi], p.k2, 0.0)
-                rep = pot.scatter_sum(oi, w[:, None] * f, n)
-                energy += float(asum(w * u_rep))
-                if p.escape:
-                    c, r = self.obstacles.centers[ok], self.obstacles.radii[ok]
-                    g = None if self.goals is None else self.goals[oi]
-                    esc = self._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
-        else:
-            weight_on, weight_count = self._no_weight, 0
-            if p.escape:
-                self._escape_none(t)
-        terms["repulsion"] = rep if rep is not None else self._zero_term
-        terms["escape"] = esc if esc is not None else self._zero_term
-
-        # other UAVs (sensed within d_safe, not the communication graph)
+        cons, e_cons = self._consensus_term(x, edges)
+        if e_cons is not None:
+            energy += e_cons
+        att, dg, sqg, e_att = self._attraction_term(x)
+        if e_att is not None:
+            energy += e_att
+        rep, esc, weight_on, weight_count, e_rep = self._repulsion_term(
+            x, speeds, t, d0_eff, detect, oi, ok, surf, orel, odist, dg, sqg)
+        if e_rep is not None:
+            energy += e_rep
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
-        coll = None
-        if len(pi):
-            d, n_ij = pot.pair_geometry_from(prel, pair_d, pi, pj)
-            mag, u_pair = pot.pair_terms(d, p.k_collision, p.d_safe, p.gradients)
-            f_ij = mul_rows(n_ij, mag)
-            if p.right_hand_rule:
-                closing = np.einsum("ij,ij->i", v[pi] - v[pj], prel) < 0.0
-                right = np.stack([n_ij[:, 1], -n_ij[:, 0]], axis=1)
-                f_ij = f_ij + np.where(closing, p.kappa * mag, 0.0)[:, None] * right
-                # for j, n_ji = -n_ij and perp_right(n_ji) = -right: both turn right
-            coll = p.k4 * pot.scatter_difference(pi, pj, f_ij, n)
-            energy += p.k4 * float(asum(u_pair))
-        terms["collision"] = coll if coll is not None else self._zero_term
-
+        coll, e_coll = self._collision_term(v, pi, pj, pair_d, prel)
+        if e_coll is not None:
+            energy += e_coll
         # damping toward v0
         dv = v - v0 if self._v0 is not None else sub_row(v, v0)
         damp = self._c_neg_kv * dv
-        terms["damping"] = damp
         energy += 0.5 * float(asum(row_norms2(dv)))  # pairwise over |dv_i|^2, as compiled
-
+        zero = self._zero_term
+        terms = {"consensus": cons, "attraction": zero if att is None else att,
+                 "repulsion": zero if rep is None else rep,
+                 "escape": zero if esc is None else esc,
+                 "collision": zero if coll is None else coll, "damping": damp}
         # u = the terms summed in TERMS order from zeros
         u = cons + rep if rep is not None else cons + self._c_zero  # rep (a bincount) is never -0.0
         if att is not None:
@@ -369,6 +305,90 @@ class PaperProtocol:
             obstacle_horizon=r_lo if n else math.inf,
             speeds=speeds, weight_count=weight_count, speed_min=s_min, speed_max=s_max,
         )
+
+    def _consensus_term(self, x, edges):
+        """(consensus k1 sum_j a_ij (p_j - p_i), its energy or None without edges).
+
+        k1 sum_j a_ij (p_j - p_i) = k1 (-(L p)) = (L p) (-k1) bit for bit; the energy
+        (k1/2) sum_edges |p_i - p_j|^2 (each edge once; from the differences, not as
+        p^T L p, which cancels catastrophically near the formation)."""
+        lap, e0, e1 = self._edge_data(edges)
+        pf = x - self.offsets
+        cons = lap.product(pf) * self._c_neg_k1
+        if not len(e0):
+            return cons, None
+        diff = rows(pf, e0) - rows(pf, e1)
+        return cons, 0.5 * self.p.k1 * float(asum(row_norms2(diff)))
+
+    def _attraction_term(self, x):
+        """(k3 F_att, xi - g, |xi - g|^2, its energy): all None without goals."""
+        if self.goals is None:
+            return None, None, None, None
+        dg = x - self.goals
+        f_att = self._c_neg_eps * dg  # -epsilon (xi - g)
+        if not self._att_all:
+            f_att[~self.att_mask] = 0.0
+        att = self._c_k3 * f_att
+        sqg = row_norms2(dg)
+        u_att = self._c_half_eps * sqg
+        return att, dg, sqg, self.p.k3 * float(asum(u_att if self._att_all
+                                                     else u_att[self.att_mask]))
+
+    def _repulsion_term(self, x, speeds, t, d0_eff, detect, oi, ok, surf, orel, odist, dg, sqg):
+        """(the obstacles' k2_i sum_k F_rep,ik, the escape rule's term, weight_on, its count,
+        the energy): the variable weight and the improved repulsion, eqs. (6)-(10), on the
+        UAV-obstacle pairs within reach; None for a term that is exactly zero."""
+        p = self.p
+        n = self.n
+        if not len(oi):
+            if p.escape:
+                self._escape_none(t)
+            return None, None, self._no_weight, 0, None
+        weight_on = np.zeros(n, dtype=bool)
+        if p.detection_range is None:
+            weight_on[oi] = True  # every pair within reach = detect is detected
+        else:
+            weight_on[oi[surf <= detect[oi]]] = True
+        weight_count = int(np.count_nonzero(weight_on))
+        d0_pair = d0_eff[oi]
+        if dg is None:
+            to_goal = d_goal = None
+        else:
+            to_goal = -rows(dg, oi)  # g - xi: -(xi - g), the same magnitude and direction
+            d_goal = np.sqrt(sqg[oi])
+        f, u_rep = pot.repulsion_from_geometry(orel, odist, surf, to_goal, d_goal, d0_pair,
+                                               p.eta, p.n, p.gradients)
+        esc = None
+        if p.detection_range is None and not p.escape:
+            # w = k2 on every pair: w f = k2 f, w u = k2 u elementwise
+            rep = pot.scatter_sum(oi, p.k2 * f, n)
+            e_rep = float(asum(p.k2 * u_rep))
+        else:
+            w = np.where(weight_on[oi], p.k2, 0.0)
+            rep = pot.scatter_sum(oi, w[:, None] * f, n)
+            e_rep = float(asum(w * u_rep))
+            if p.escape:
+                c, r = self.obstacles.centers[ok], self.obstacles.radii[ok]
+                g = None if self.goals is None else self.goals[oi]
+                esc = self._escape(x, speeds, t, oi, ok, c, r, d0_pair, g, w)
+        return rep, esc, weight_on, weight_count, e_rep
+
+    def _collision_term(self, v, pi, pj, pair_d, prel):
+        """(k4 sum_{j: d_ij <= d_safe} F_ij, its energy) on the UAV pairs sensed within
+        d_safe (not the communication graph), eqs. (11)-(13); (None, None) without pairs."""
+        if not len(pi):
+            return None, None
+        p = self.p
+        d, n_ij = pot.pair_geometry_from(prel, pair_d, pi, pj)
+        mag, u_pair = pot.pair_terms(d, p.k_collision, p.d_safe, p.gradients)
+        f_ij = mul_rows(n_ij, mag)
+        if p.right_hand_rule:
+            closing = np.einsum("ij,ij->i", v[pi] - v[pj], prel) < 0.0
+            right = np.stack([n_ij[:, 1], -n_ij[:, 0]], axis=1)
+            f_ij = f_ij + np.where(closing, p.kappa * mag, 0.0)[:, None] * right
+            # for j, n_ji = -n_ij and perp_right(n_ji) = -right: both turn right
+        coll = p.k4 * pot.scatter_difference(pi, pj, f_ij, self.n)
+        return coll, p.k4 * float(asum(u_pair))
 
     def _speeds_pass(self, x, v):
         """(speeds, d0, min(d0, cap), their smallest and largest speed, how far any UAV
@@ -468,3 +488,11 @@ class PaperProtocol:
             out[idx] = (self.p.k_escape * f1[b] * self._sigma[idx])[:, None] * perp
         return out
 
+
+def _schedule(topology) -> list[tuple[float, np.ndarray]]:
+    """The topology's schedule [(from_time, edges)] in order (no edges without one)."""
+    if topology is None:
+        return [(0.0, np.empty((0, 2), dtype=np.intp))]
+    return [(-math.inf, edge_array(topology.edges))] + [
+        (sw.at, edge_array(sw.edges)) for sw in topology.switches
+    ]
