@@ -18,12 +18,13 @@ def rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
 amax, amin, asum = np.maximum.reduce, np.minimum.reduce, np.add.reduce
 
 
-_EMPTY_I = np.empty(0, dtype=np.intp)
-_EMPTY_I.flags.writeable = False
-_EMPTY_F = np.empty(0)
-_EMPTY_F.flags.writeable = False
-_EMPTY_2 = np.empty((0, 2))
-_EMPTY_2.flags.writeable = False
+# empty results (read-only, shared): indices (0,), floats (0,), rows (0, 2)
+EMPTY_I = np.empty(0, dtype=np.intp)
+EMPTY_I.flags.writeable = False
+EMPTY_F = np.empty(0)
+EMPTY_F.flags.writeable = False
+EMPTY_2 = np.empty((0, 2))
+EMPTY_2.flags.writeable = False
 
 
 def row_norms2(a: np.ndarray) -> np.ndarray:

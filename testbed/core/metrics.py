@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .arrays import amax, amin, row_norms2, rows, sub_row
-from .spatial import ObstacleIndex, _triu, uav_pairs
+from .spatial import ObstacleIndex, triu_pairs, uav_pairs
 
 SERIES = (
     "time", "formation_error", "velocity_error", "goal_distance", "min_separation",
@@ -119,7 +119,7 @@ def min_separation(positions: np.ndarray, grid=None) -> float:
     if n < 2:
         return math.nan
     if n <= 400:
-        i, j = _triu(n)
+        i, j = triu_pairs(n)
         rel = positions[i] - positions[j]
         return float(np.sqrt(np.einsum("ij,ij->i", rel, rel).min()))
     if not np.isfinite(positions).all():  # a blown-up state (its last sample): nan

@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I, amax, amin, row_norms2, rows, sub_row  # noqa: F401
+from .arrays import EMPTY_2, EMPTY_F, EMPTY_I, amax, amin, row_norms2, rows, sub_row
 
 BRUTE_MAX_PAIRS = 40_000  # N*(N-1)/2 below this: brute force
 BRUTE_MAX_OBSTACLE_PAIRS = 4_000  # N*M below this (or under 8 obstacles): brute force
@@ -40,7 +40,7 @@ def _tree(points: np.ndarray) -> cKDTree:
 
 
 @lru_cache(maxsize=16)
-def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+def triu_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     """All pairs i < j of n items (read-only, cached: a pure function of n)."""
     i, j = np.triu_indices(n, k=1)
     i, j = i.astype(np.intp), j.astype(np.intp)
@@ -65,7 +65,7 @@ def uav_pairs(positions: np.ndarray, reach: float, grid=None) -> tuple[np.ndarra
         e = np.empty(0, dtype=np.intp)
         return e, e
     if n * (n - 1) // 2 <= BRUTE_MAX_PAIRS:
-        i, j = _triu(n)
+        i, j = triu_pairs(n)
         rel = rows(positions, i) - rows(positions, j)
         keep = row_norms2(rel) <= reach * reach
         return i[keep], j[keep]
@@ -123,6 +123,11 @@ class ObstacleIndex:
 
     def __len__(self) -> int:
         return len(self.radii)
+
+    @property
+    def has_tree(self) -> bool:
+        """Whether :meth:`near` searches large problems by a k-d tree (8 obstacles or more)."""
+        return self._tree is not None
 
     def near(self, positions: np.ndarray, reach, grid=None) -> tuple[np.ndarray, np.ndarray]:
         """``grid``: the compiled grid search (``compiled.grid_near_kernel()``), used where
@@ -193,6 +198,10 @@ class PairList:
     distance, with ``motion``): the smallest candidate distance at the last evaluation,
     less 2 x the motion since, bounds every candidate's distance from below; while that
     bound exceeds the cutoff the call returns no pair without evaluating them.
+
+    For a compiled list (``testbed.fast.spatial``): the hooks :meth:`evaluate` and
+    :meth:`grid_search` it may override, and what they use: :attr:`candidates`,
+    :attr:`reference_shape`, :meth:`refresh`, :meth:`note_min`, :meth:`note_gap`.
     """
 
     MARGIN = 1e-9  # [m] safety margin of the non-original (relative, bound) criteria
@@ -209,7 +218,7 @@ class PairList:
         self.min_d2: float | None = None
         self._ref: np.ndarray | None = None
         self._radius = -1.0
-        self._ci = self._cj = _EMPTY_I
+        self._ci = self._cj = EMPTY_I
         # upper bounds of D (absolute; relative to point 0), accumulated from ``motion``
         self._bound_abs = self._bound_rel = math.inf
         self.builds = 0
@@ -250,15 +259,15 @@ class PairList:
         cutoff = float(self.cutoff if cutoff is None else cutoff)
         if self.gap_bound:
             self._gap = -math.inf if motion is None else self._gap - 2.0 * motion - self.MARGIN
-        self._refresh(positions, cutoff, motion)
+        self.refresh(positions, cutoff, motion)
         self.min_d2 = None
         if len(self._ci) and not self.complete and self._gap > cutoff + self.MARGIN:
             self.skipped += 1  # every candidate still farther than the cutoff
         elif len(self._ci):
-            return self._evaluate(positions, cutoff, motion, geometry)
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+            return self.evaluate(positions, cutoff, motion, geometry)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2) if geometry else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _evaluate(self, positions, cutoff: float, motion, geometry: bool):
+    def evaluate(self, positions, cutoff: float, motion, geometry: bool):
         """:meth:`__call__`'s evaluation of the candidates (``testbed.fast.spatial``: the
         same, compiled)."""
         rel = rows(positions, self._ci) - rows(positions, self._cj)
@@ -268,8 +277,8 @@ class PairList:
         if self.complete:
             self.min_d2 = float(amin(d2))
             if self.min_d2 > cutoff * cutoff:  # no pair within the cutoff
-                return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry \
-                    else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+                return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2) if geometry \
+                    else (EMPTY_I, EMPTY_I, EMPTY_F)
         keep = d2 <= cutoff * cutoff
         kept = np.count_nonzero(keep)
         if kept == len(keep):
@@ -279,32 +288,46 @@ class PairList:
             idx = keep.nonzero()[0]
             i, j, d = self._ci[idx], self._cj[idx], np.sqrt(d2[idx])
             return (i, j, d, rows(rel, idx)) if geometry else (i, j, d)
-        self._note_min(float(amin(d2)), 0)  # none within the cutoff (not complete)
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        self.note_min(float(amin(d2)), 0)  # none within the cutoff (not complete)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2) if geometry else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _refresh(self, positions: np.ndarray, cutoff: float, motion) -> None:
+    def refresh(self, positions: np.ndarray, cutoff: float, motion) -> None:
         if self._valid(positions, cutoff, motion):
             return
         n = len(positions)
         self.complete = n * (n - 1) // 2 <= self.complete_max
         if self.complete:
             self._radius = math.inf
-            self._ci, self._cj = _triu(n)
+            self._ci, self._cj = triu_pairs(n)
         else:
             self._radius = cutoff + self.skin
-            self._ci, self._cj = uav_pairs(positions, self._radius, self._grid(n))
+            self._ci, self._cj = uav_pairs(positions, self._radius, self.grid_search(n))
             self._ci.flags.writeable = self._cj.flags.writeable = False
         self._ref = positions.copy()
         self._bound_abs = self._bound_rel = 0.0
         self._gap = -math.inf
         self.builds += 1
 
-    def _grid(self, n: int):
+    def grid_search(self, n: int):
         """The grid search of a rebuild for n points (``uav_pairs``' ``grid``): None, the
         brute force or the tree (``testbed.fast.spatial``: a compiled grid for large ones)."""
         return None
 
-    def _note_min(self, best_d2: float, kept: int) -> None:
+    @property
+    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate pairs (i, j), i < j (read-only)."""
+        return self._ci, self._cj
+
+    @property
+    def reference_shape(self) -> tuple | None:
+        """The shape of the positions the list was built for (None before the first build)."""
+        return None if self._ref is None else self._ref.shape
+
+    def note_gap(self, gap: float) -> None:
+        """The candidates' smallest distance at this evaluation [m] (the gap bound's start)."""
+        self._gap = gap
+
+    def note_min(self, best_d2: float, kept: int) -> None:
         """min_d2 after an evaluation of the candidates (their smallest squared distance,
         the count within the cutoff): all of a complete list's; with none within the
         cutoff, the smallest of all pairs when the list is proven to hold it (every pair
@@ -339,6 +362,10 @@ class ObstaclePairList:
     ``gap_bound=True`` (with ``motion`` and ``reach_max``): the smallest candidate surface
     distance at the last evaluation, less the motion since, bounds every candidate's from
     below; while that bound exceeds reach_max the call returns no pair without evaluating.
+
+    For a compiled list (``testbed.fast.spatial``): the hooks :meth:`evaluate` and
+    :meth:`grid_search` it may override, and what they use: :attr:`candidates`,
+    :attr:`reference_shape`, :meth:`refresh`, :meth:`note_surfaces`, :meth:`note_gap`.
     """
 
     MARGIN = 1e-9
@@ -357,7 +384,7 @@ class ObstaclePairList:
         self.room = -math.inf
         self._ref: np.ndarray | None = None
         self._built: np.ndarray | None = None
-        self._ci = self._ck = _EMPTY_I
+        self._ci = self._ck = EMPTY_I
         self._room = -math.inf  # min_i (built_i - D_i) at the last check, minus motion since
         self.builds = 0
         self.checks = 0
@@ -385,23 +412,23 @@ class ObstaclePairList:
         if not (type(reach) is np.ndarray and reach.shape == (n,) and reach.dtype == np.float64):
             reach = np.broadcast_to(np.asarray(reach, dtype=float), (n,))
         if len(self.index) == 0 or n == 0:
-            return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
-                else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+            return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2, EMPTY_F) if geometry \
+                else (EMPTY_I, EMPTY_I, EMPTY_F)
         if self.gap_bound:
             self._gap = -math.inf if motion is None or reach_max is None \
                 else self._gap - motion - self.MARGIN
-        self._refresh(positions, reach, motion, reach_max)
+        self.refresh(positions, reach, motion, reach_max)
         self.all_i = self.all_surf = None
         self.room = -math.inf
         if len(self._ci) and not self.complete and self._gap > -math.inf \
                 and self._gap > reach_max + self.MARGIN:
             self.skipped += 1  # every candidate still beyond every reach
         elif len(self._ci):
-            return self._evaluate(positions, reach, motion, reach_max, geometry)
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
-            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+            return self.evaluate(positions, reach, motion, reach_max, geometry)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2, EMPTY_F) if geometry \
+            else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _evaluate(self, positions, reach, motion, reach_max, geometry: bool):
+    def evaluate(self, positions, reach, motion, reach_max, geometry: bool):
         """:meth:`__call__`'s evaluation of the candidates (``testbed.fast.spatial``: the
         same, compiled)."""
         rel = rows(positions, self._ci) - self._cc
@@ -409,8 +436,7 @@ class ObstaclePairList:
         surf = dist - self._cr
         if self.gap_bound and motion is not None and reach_max is not None:
             self._gap = float(amin(surf))
-        self.all_i, self.all_surf = self._ci, surf
-        self.room = math.inf if self.complete else self._room
+        self.note_surfaces(surf)
         keep = surf <= reach[self._ci]
         kept = np.count_nonzero(keep)
         if kept == len(surf):
@@ -419,16 +445,37 @@ class ObstaclePairList:
             idx = keep.nonzero()[0]
             i, k, surf = self._ci[idx], self._ck[idx], surf[idx]
             return (i, k, surf, rows(rel, idx), dist[idx]) if geometry else (i, k, surf)
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
-            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2, EMPTY_F) if geometry \
+            else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _grid(self, n: int, m: int):
+    @property
+    def candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The candidate pairs' UAVs, obstacles, obstacle centres and radii (read-only)."""
+        return self._ci, self._ck, self._cc, self._cr
+
+    @property
+    def reference_shape(self) -> tuple | None:
+        """The shape of the positions the list was built for (None before the first build)."""
+        return None if self._ref is None else self._ref.shape
+
+    def note_gap(self, gap: float) -> None:
+        """The candidates' smallest surface distance at this evaluation [m] (the gap
+        bound's start)."""
+        self._gap = gap
+
+    def note_surfaces(self, surf_all: np.ndarray) -> None:
+        """An evaluation's every candidate surface distance: ``all_i``, ``all_surf`` and
+        ``room`` as the call sets them (at least one candidate)."""
+        self.all_i, self.all_surf = self._ci, surf_all
+        self.room = math.inf if self.complete else self._room
+
+    def grid_search(self, n: int, m: int):
         """The grid search of a rebuild for n UAVs and m obstacles (``ObstacleIndex.near``'s
         ``grid``): None, the brute force or the tree (``testbed.fast.spatial``: a compiled
         grid where the tree would be)."""
         return None
 
-    def _refresh(self, positions, reach, motion, reach_max) -> None:
+    def refresh(self, positions, reach, motion, reach_max) -> None:
         if self._valid(positions, reach, motion, reach_max):
             return
         n, m = len(positions), len(self.index)
@@ -439,7 +486,7 @@ class ObstaclePairList:
             self._ck = np.tile(np.arange(m, dtype=np.intp), n)
         else:
             self._built = reach + self.skin
-            self._ci, self._ck = self.index.near(positions, self._built, self._grid(n, m))
+            self._ci, self._ck = self.index.near(positions, self._built, self.grid_search(n, m))
         self._ci.flags.writeable = self._ck.flags.writeable = False
         self._cc = rows(self.index.centers, self._ck)  # the candidates' centres, radii
         self._cr = self.index.radii[self._ck]

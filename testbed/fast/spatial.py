@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from ..core.arrays import _EMPTY_2, _EMPTY_F, _EMPTY_I
+from ..core.arrays import EMPTY_2, EMPTY_F, EMPTY_I
 from ..core.spatial import BRUTE_MAX_OBSTACLE_PAIRS, BRUTE_MAX_PAIRS, ObstaclePairList, PairList
 from . import kernels as _compiled
 
@@ -28,23 +28,24 @@ class CompiledPairList(PairList):
         super().__init__(*args, **kwargs)
         self._eval = _compiled.pair_eval_kernel()
 
-    def _evaluate(self, positions, cutoff, motion, geometry):
+    def evaluate(self, positions, cutoff, motion, geometry):
         """The evaluation branch of :meth:`PairList.__call__` with the compiled kernel."""
-        p = len(self._ci)
+        ci, cj = self.candidates
+        p = len(ci)
         i, j, d, rel, res = (np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp),
                              np.empty(p), np.empty((p, 2)), np.empty(2))
         cut2 = cutoff * cutoff
-        self._eval(positions, self._ci, self._cj, cut2, i, j, d, rel, res)
+        self._eval(positions, ci, cj, cut2, i, j, d, rel, res)
         best, kept = float(res[0]), int(res[1])
         if self.gap_bound and motion is not None:
-            self._gap = math.sqrt(best)
-        self._note_min(best, kept)
+            self.note_gap(math.sqrt(best))
+        self.note_min(best, kept)
         if kept:
             return (i[:kept], j[:kept], d[:kept], rel[:kept]) if geometry \
                 else (i[:kept], j[:kept], d[:kept])
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2) if geometry else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2) if geometry else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _grid(self, n: int):
+    def grid_search(self, n: int):
         return _compiled.grid_pairs_kernel() if n * (n - 1) // 2 > BRUTE_MAX_PAIRS else None
 
     # ------------------------------------------------------------ for the fused kernel
@@ -56,18 +57,13 @@ class CompiledPairList(PairList):
         :meth:`evaluated_elsewhere`; not with the gap bound."""
         if self.gap_bound:
             raise ValueError("prepare: a list with the gap bound is evaluated by its call")
-        self._refresh(positions, float(self.cutoff if cutoff is None else cutoff), motion)
+        self.refresh(positions, float(self.cutoff if cutoff is None else cutoff), motion)
 
     def complete_for(self, positions: np.ndarray) -> bool:
         """Whether the list holds every pair of ``positions`` (built complete, for this
         many points, without the gap bound): a call would evaluate all its candidates."""
-        return (self.complete and not self.gap_bound and self._ref is not None
-                and self._ref.shape == positions.shape)
-
-    @property
-    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
-        """The candidate pairs (i, j), i < j (read-only)."""
-        return self._ci, self._cj
+        return (self.complete and not self.gap_bound
+                and self.reference_shape == positions.shape)
 
     def evaluated_elsewhere(self, best_d2: float, kept: int = 0) -> None:
         """The candidates were evaluated by the caller (a fused kernel, as
@@ -75,8 +71,8 @@ class CompiledPairList(PairList):
         smallest squared distance ``best_d2`` and how many pairs were within the cutoff
         set ``min_d2`` as the call sets it."""
         self.min_d2 = None
-        if len(self._ci):
-            self._note_min(best_d2, kept)
+        if len(self.candidates[0]):
+            self.note_min(best_d2, kept)
 
 
 class CompiledObstaclePairList(ObstaclePairList):
@@ -86,26 +82,25 @@ class CompiledObstaclePairList(ObstaclePairList):
         super().__init__(*args, **kwargs)
         self._eval = _compiled.obstacle_eval_kernel()
 
-    def _evaluate(self, positions, reach, motion, reach_max, geometry):
+    def evaluate(self, positions, reach, motion, reach_max, geometry):
         """The evaluation branch of :meth:`__call__` with the compiled kernel."""
-        p = len(self._ci)
+        ci, ck, cc, cr = self.candidates
+        p = len(ci)
         surf_all, i, k = np.empty(p), np.empty(p, dtype=np.intp), np.empty(p, dtype=np.intp)
         surf, rel, dist, res = np.empty(p), np.empty((p, 2)), np.empty(p), np.empty(2)
-        self._eval(positions, self._ci, self._ck, self._cc, self._cr, reach, surf_all, i, k,
-                   surf, rel, dist, res)
+        self._eval(positions, ci, ck, cc, cr, reach, surf_all, i, k, surf, rel, dist, res)
         kept = int(res[1])
         if self.gap_bound and motion is not None and reach_max is not None:
-            self._gap = float(res[0])
-        self.all_i, self.all_surf = self._ci, surf_all
-        self.room = math.inf if self.complete else self._room
+            self.note_gap(float(res[0]))
+        self.note_surfaces(surf_all)
         if kept:
             return (i[:kept], k[:kept], surf[:kept], rel[:kept], dist[:kept]) if geometry \
                 else (i[:kept], k[:kept], surf[:kept])
-        return (_EMPTY_I, _EMPTY_I, _EMPTY_F, _EMPTY_2, _EMPTY_F) if geometry \
-            else (_EMPTY_I, _EMPTY_I, _EMPTY_F)
+        return (EMPTY_I, EMPTY_I, EMPTY_F, EMPTY_2, EMPTY_F) if geometry \
+            else (EMPTY_I, EMPTY_I, EMPTY_F)
 
-    def _grid(self, n: int, m: int):
-        if self.index._tree is not None and n * m > BRUTE_MAX_OBSTACLE_PAIRS:
+    def grid_search(self, n: int, m: int):
+        if self.index.has_tree and n * m > BRUTE_MAX_OBSTACLE_PAIRS:
             return _compiled.grid_near_kernel()  # where the tree would be
         return None
 
@@ -118,26 +113,20 @@ class CompiledObstaclePairList(ObstaclePairList):
         (a fused kernel), then tells :meth:`evaluated_elsewhere`; not with the gap bound."""
         if self.gap_bound:
             raise ValueError("prepare: a list with the gap bound is evaluated by its call")
-        self._refresh(positions, reach, motion, reach_max)
+        self.refresh(positions, reach, motion, reach_max)
 
     def complete_for(self, positions: np.ndarray) -> bool:
         """Whether the list holds every UAV-obstacle pair of ``positions`` (built complete,
         for this many UAVs and at least one obstacle, without the gap bound)."""
         return (self.complete and not self.gap_bound and len(self.index) > 0
-                and self._ref is not None and self._ref.shape == positions.shape)
-
-    @property
-    def candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The candidate pairs' UAVs, obstacles, obstacle centres and radii (read-only)."""
-        return self._ci, self._ck, self._cc, self._cr
+                and self.reference_shape == positions.shape)
 
     def evaluated_elsewhere(self, surf_all: np.ndarray) -> None:
         """The candidates were evaluated by the caller (a fused kernel, as :meth:`__call__`
         does, after :meth:`prepare` or with a complete list): record every candidate's
         surface distance and the room they cover."""
-        if len(self._ci):
-            self.all_i, self.all_surf = self._ci, surf_all
-            self.room = math.inf if self.complete else self._room
+        if len(self.candidates[0]):
+            self.note_surfaces(surf_all)
         else:
             self.all_i = self.all_surf = None
             self.room = -math.inf
