@@ -30,9 +30,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from testbed.experiments.bench import bench_scenario_dict, machine  # noqa: E402
-from testbed.control import make_controller  # noqa: E402
+from testbed.fast import make_controller  # noqa: E402
 from testbed.env import parallel_env, resolve  # noqa: E402
-from testbed.spec.scenario import Limits, parse_scenario  # noqa: E402
+from testbed.spec.model import Limits  # noqa: E402
+from testbed.spec.scenario import parse_scenario  # noqa: E402
 from testbed.loop.sim import simulate  # noqa: E402
 
 WARMUP = 50

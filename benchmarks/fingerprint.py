@@ -56,7 +56,7 @@ def fingerprint(sc, plain: bool = False) -> dict:
         rrd = Path(tmp) / "run.rrd"
         kw = {}
         if plain:
-            from testbed.control import make_controller
+            from testbed.fast import make_controller
             ctrl = make_controller(sc)
             kw["controller"] = lambda state, t: ctrl(state, t)  # a plain callable
         res = simulate(sc, RerunRecorder(rrd), **kw)

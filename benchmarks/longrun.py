@@ -81,7 +81,8 @@ def rss_mb() -> float:
 
 
 def build_scenario(steps: int):
-    from testbed.spec.scenario import Limits, parse_scenario
+    from testbed.spec.model import Limits
+    from testbed.spec.scenario import parse_scenario
 
     data = tomllib.loads(SCENARIO_TOML)
     data["duration"] = steps * DT

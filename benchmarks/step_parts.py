@@ -34,7 +34,7 @@ import numpy as np
 from testbed import load_scenario
 from testbed.core.limits import DynamicLimits
 from testbed.core.metrics import RECORDED_SCALARS, MetricsTracker
-from testbed.control import make_controller
+from testbed.fast import make_controller
 from testbed.io.record import RerunRecorder
 from testbed.fast import world_type
 from testbed.fast.stepper import FusedStep

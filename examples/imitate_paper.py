@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.control import make_controller
+from testbed.fast import make_controller
 from testbed.env import OBSTACLE_FEATURES, UAV_FEATURES, parallel_env, policy_controller, resolve
 
 SCALES = (2.0, 8.0)  # [m] of the proximity features

@@ -58,7 +58,8 @@ _SORT_ALL = 64  # up to this many candidates per row a full sort, beyond a parti
 def resolve(scenario, overrides=()):
     """A Scenario from a Scenario, a path or the name of a bundled scenario, with
     ``overrides`` (``--set`` strings, ``"protocol.k2=0"``) applied."""
-    from .spec.scenario import Scenario, load_scenario, parse_scenario
+    from .spec.model import Scenario
+    from .spec.scenario import load_scenario, parse_scenario
 
     if isinstance(scenario, Scenario):
         if not overrides:

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from testbed.cli.app import main
-from testbed.control import ControlOutput, make_controller
+from testbed.control import ControlOutput
 from testbed.control.base import as_output
 from testbed.core.metrics import ENERGY_KEYS, WEIGHT_KEYS
+from testbed.fast import make_controller
 from testbed.io.record import RerunRecorder, read_positions, read_recording
 from testbed.spec.scenario import ScenarioError, load_scenario
 from testbed.loop.sim import simulate

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from testbed.control import make_controller
+from testbed.fast import make_controller
 from testbed.env import Observer, Reward, parallel_env, policy_controller, resolve
 from testbed.io.record import RerunRecorder, read_positions
 from testbed.spec.scenario import parse_scenario

@@ -27,7 +27,8 @@ from testbed.fast.paper import CompiledPaperProtocol
 from testbed.control import potentials as pot
 from testbed.control.consensus import LaplacianOperator
 from testbed.control.paper import TERMS
-from testbed.spec.scenario import V0, ProtocolParams, Topology
+from testbed.control.paper import V0, ProtocolParams
+from testbed.spec.model import Topology
 from testbed.loop.sim import TIMING_KEYS
 from testbed.core.spatial import ObstacleIndex, ObstaclePairList, PairList
 from testbed.core.state import SwarmState
@@ -600,7 +601,7 @@ def test_array_helpers_equal_numpy_forms(n):
 def test_metrics_sample_equals_the_plain_functions():
     from testbed import load_scenario
     from testbed.core.metrics import MetricsTracker
-    from testbed.control import make_controller
+    from testbed.fast import make_controller
 
     for n_keep in (5, 80):
         sc = load_scenario("scenarios/case2.toml") if n_keep == 5 else None

@@ -18,7 +18,8 @@ from testbed.fast.spatial import list_types
 from testbed.control import PaperProtocol, influence_distance, placement_bound
 from testbed.core import spatial as neighbours
 from testbed.control import potentials as pot
-from testbed.spec.scenario import V0, ProtocolParams, Topology
+from testbed.control.paper import V0, ProtocolParams
+from testbed.spec.model import Topology
 from testbed.core.state import SwarmState
 
 FD_REL = 1e-6  # relative error allowed between a force and -grad U by central differences

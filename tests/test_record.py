@@ -24,7 +24,7 @@ from testbed.io.record import (
     read_positions,
     read_recording,
 )
-from testbed.spec.scenario import Formation, Obstacle, Scenario, Target, Topology, UAVSpec
+from testbed.spec.model import Formation, Obstacle, Scenario, Target, Topology, UAVSpec
 from testbed.core.state import ContactEvent, StepFrame
 
 N = 3

@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from testbed.cli.app import main
-from testbed.control import make_controller
+from testbed.fast import make_controller
 from testbed.control.paper import TERMS
 from testbed.core.metrics import MetricsTracker
 from testbed.io.record import RerunRecorder, read_positions, read_recording

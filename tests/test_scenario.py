@@ -9,16 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from testbed.spec import scenario as scenario_module
-from testbed.spec.scenario import (
-    V0,
-    Limits,
-    Problem,
-    Scenario,
-    ScenarioError,
-    load_scenario,
-    parse_scenario,
-)
+from testbed.control.paper import V0
+from testbed.spec import validate
+from testbed.spec.checks import Problem
+from testbed.spec.model import Limits, Scenario
+from testbed.spec.scenario import ScenarioError, load_scenario, parse_scenario
 
 DELETE = object()
 
@@ -320,7 +315,7 @@ def test_top_level_not_a_table():
 
 
 def test_overlap_check_equals_brute_force(monkeypatch):
-    monkeypatch.setattr(scenario_module, "_MAX_LISTED", 10**6)
+    monkeypatch.setattr(validate, "_MAX_LISTED", 10**6)
     rng = np.random.default_rng(1)
     n = 300
     pos = rng.uniform(0, 60, (n, 2))

@@ -8,7 +8,7 @@ import pytest
 import numpy as np
 
 from testbed.experiments.bench import bench_scenario_dict
-from testbed.control import make_controller
+from testbed.fast import make_controller
 from testbed.io.record import RerunRecorder
 from testbed.spec.scenario import load_scenario, parse_scenario
 from testbed.loop.sim import TIMING_KEYS, simulate

@@ -61,7 +61,7 @@ LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max
 
 # ----------------------------------------------------------------------------- helpers
 def _limits(args):
-    from ..spec.scenario import Limits
+    from ..spec.model import Limits
 
     kw = {}
     for name in LIMIT_FLAGS:
@@ -82,7 +82,8 @@ def _refused_controller(sc, file) -> str | None:
     (``FILE: controller.params.KEY: why``), built once before anything is written; None
     when they build (the paper's own law is not built here: its params are [protocol]'s,
     already checked)."""
-    from ..control import ChoiceError, make_controller, make_filter
+    from ..control import ChoiceError, make_filter
+    from ..fast import make_controller
 
     if sc.controller.is_paper:
         return None
@@ -907,7 +908,7 @@ def _formatter(raw: bool = False):
 
 
 def _add_limits(p):
-    from ..spec.scenario import Limits
+    from ..spec.model import Limits
 
     d = Limits()
     g = p.add_argument_group("size limits", "files beyond them are refused before anything "

@@ -19,6 +19,7 @@ rule's timers, so one instance belongs to one run.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,6 +35,54 @@ COMPLETE_MAX_PAIRS = 256  # up to this many pairs the neighbour lists hold all o
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping", "escape")
 # the ControlOutput's own fields (the rest of a step's values are MetricHints)
 _MEANING = ("u", "terms", "weight_on", "d0", "edges", "energy", "escaping")
+
+
+@dataclass(frozen=True)
+class V0:
+    """Reference velocity v0(t): constant, or rotating V0 [-sin wt, cos wt], w = 2 pi / period."""
+
+    constant: tuple[float, float] = (0.0, 0.0)
+    speed: float | None = None  # rotating when set
+    period: float | None = None
+
+    @property
+    def rotating(self) -> bool:
+        return self.speed is not None
+
+    def at(self, t: float) -> np.ndarray:
+        if self.speed is None:
+            return np.array(self.constant, dtype=float)
+        w = 2.0 * math.pi / self.period
+        return self.speed * np.array([-math.sin(w * t), math.cos(w * t)])
+
+
+@dataclass(frozen=True)
+class ProtocolParams:
+    """Gains of the combined protocol eq. (15)-(17) (a scenario's ``[protocol]`` table);
+    names as in scenario-format.md."""
+
+    k1: float = 7.6
+    k2: float = 18.0
+    k3: float = 2.0
+    k4: float = 1.0
+    kv: float = 1.0
+    epsilon: float = 0.03
+    eta: float = 10.2
+    n: float = 2.0
+    k_collision: float = 3000.0
+    d_safe: float = 10.0
+    d0_min: float = 10.0
+    k0: float = 1.0
+    d0_clamp: bool = True
+    detection_range: float | None = None  # None: each UAV's own d0
+    attraction: str = "slots"  # "slots" | "common" | "leader"
+    gradients: str = "exact"  # "exact" | "printed"
+    escape: bool = False
+    right_hand_rule: bool = False
+    v0: V0 = field(default_factory=V0)
+    # local-rule gains (project additions, documented in README)
+    k_escape: float = 1.0
+    kappa: float = 1.0
 
 
 def influence_distance(speeds: np.ndarray, d0_min: float, k0: float) -> np.ndarray:

@@ -428,7 +428,7 @@ def sub_scenario(sc, idx: np.ndarray, frozen_at: dict, centres: np.ndarray):
     """``sc`` for the UAVs ``idx`` only (re-indexed 0..len-1): their specs, offsets, the
     leader (None when it is not among them), the graph of :func:`graph_timeline`
     restricted to them, the obstacles at ``centres`` plus a disc per frozen UAV."""
-    from ..spec.scenario import Obstacle, Topology, TopologySwitch
+    from ..spec.model import Obstacle, Topology, TopologySwitch
 
     new = {int(i): j for j, i in enumerate(idx.tolist())}
     sched = []

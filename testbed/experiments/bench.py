@@ -311,7 +311,7 @@ def _profile_text(p: dict) -> str:
 
 
 def _big_limits():
-    from ..spec.scenario import Limits
+    from ..spec.model import Limits
 
     return Limits(max_uavs=1_000_000)
 

@@ -33,7 +33,9 @@ import numpy as np
 
 from ..spec import scenario as _sc
 from .executors import Executor, TaskFailed, run_many
-from ..spec.scenario import Problem, Scenario, ScenarioError
+from ..spec.checks import Problem, _Bad
+from ..spec.model import Scenario
+from ..spec.scenario import ScenarioError
 from ..spec.study import RunSpec, _expand, scenario_controller
 from .sweep import (RESULTS_PARQUET, STUDY_JSON, ResultStore, error_row, make_row, run_task,
                     write_parquet)
@@ -100,7 +102,7 @@ def build_search(scenario: Scenario, vary: list[tuple[str, float]], objective: s
     for key, delta in vary:
         try:
             matches = _expand(base, key.split("."), [])
-        except _sc._Bad as e:
+        except _Bad as e:
             problems.append(Problem(f"--vary {key}", str(e)))
             continue
         found = False
@@ -181,7 +183,7 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
             varied = {f"vary.{k}": v for k, v in search.values(x).items()}
             try:
                 sc = search.scenario(x)
-            except (ScenarioError, _sc._Bad) as err:
+            except (ScenarioError, _Bad) as err:
                 invalid[j] = (varied, str(err).splitlines()[0])
                 continue
             specs[j] = RunSpec(index, generation, int(sc.seed), search.controller, varied, sc)

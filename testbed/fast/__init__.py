@@ -15,10 +15,14 @@
 :func:`make_stepper` is the one place a run's way of stepping is chosen: the fused stepper
 for the paper's own law flown unfiltered where numba is installed, else the world step
 after the controller by the contract and its filter, else None (the loop's parts).
+:func:`make_controller` is the one place a run's controller is built: the compiled form
+of a law that has one (:data:`COMPILED`: the paper's), else the factory of
+:mod:`testbed.control.registry`.
 """
 
 from __future__ import annotations
 
+from ..control import registry
 from . import kernels
 
 
@@ -33,6 +37,31 @@ def world_type(compiled: bool | None) -> type:
     from ..core.world import World
 
     return World
+
+
+def compiled_paper(scenario, compiled: bool | None = None, **protocol):
+    """The paper's law (:func:`testbed.control.registry.paper`, the same keyword arguments)
+    in its compiled form where numba is installed (compiled None) or asked for (True), else
+    the numpy law; the same values either way."""
+    from .paper import make_paper
+
+    return make_paper(registry.with_protocol(scenario, protocol), compiled)
+
+
+# controller name -> its builder with compiled forms, ``build(scenario, compiled, **params)``
+COMPILED = {"paper": compiled_paper}
+
+
+def make_controller(scenario, compiled: bool | None = None):
+    """A fresh controller for one run of ``scenario`` (controllers may hold per-run state),
+    as its ``[controller]`` table names it: a law of :data:`COMPILED` in its compiled forms
+    (compiled None: if numba is installed; the results are the same bit for bit), any other
+    by its factory (:func:`testbed.control.registry.make_controller`)."""
+    spec = scenario.controller
+    build = COMPILED.get(spec.name)
+    if build is None:
+        return registry.make_controller(scenario)
+    return build(scenario, compiled, **spec.params)
 
 
 def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
@@ -63,4 +92,5 @@ def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
     return WorldStep.make(scenario, world, lim)
 
 
-__all__ = ["kernels", "make_stepper", "world_type"]
+__all__ = ["COMPILED", "compiled_paper", "kernels", "make_controller", "make_stepper",
+           "world_type"]

@@ -19,8 +19,9 @@ import os
 
 import numpy as np
 
-from ..spec import scenario as _sc
-from ..spec.scenario import Problem
+from ..spec.checks import Problem
+from ..spec.model import Limits
+from ..spec.validate import _check_obstacle_overlaps, _check_uav_overlaps
 
 __all__ = ["preflight", "first_step", "name_max"]
 
@@ -38,7 +39,7 @@ def preflight(scenario, limits=None, out_parent: str = ".") -> tuple[list[Proble
     run's own warnings, ``sim.substep_warnings``, are not repeated here)."""
     from .sim import initial_positions
 
-    limits = limits or _sc.Limits()
+    limits = limits or Limits()
     problems: list[Problem] = []
     warnings: list[str] = []
     # the run directory runs/NAME (and NAME.rrd-like names) must fit the file system
@@ -68,9 +69,9 @@ def preflight(scenario, limits=None, out_parent: str = ".") -> tuple[list[Proble
                                     f"{limits.max_coordinate:g} m for coordinates"))
         else:
             found: list[Problem] = []
-            _sc._check_uav_overlaps(x0, scenario.radii, found)
+            _check_uav_overlaps(x0, scenario.radii, found)
             names = list(range(len(scenario.obstacles)))
-            _sc._check_obstacle_overlaps(x0, scenario.radii, scenario.obstacle_centers,
+            _check_obstacle_overlaps(x0, scenario.radii, scenario.obstacle_centers,
                                          scenario.obstacle_radii, names, found)
             problems += [Problem(p.path, f"after jitter = {scenario.jitter:g} m (seed "
                                  f"{scenario.seed}): {p.message}") for p in found]

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..fast import make_stepper, world_type
+from ..fast import make_controller, make_stepper, world_type
 from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
 from ..fast.limits import admissible_for
 from ..fast.metrics import make_tracker
@@ -30,7 +30,7 @@ from ..core.limits import DynamicLimits
 from ..core.metrics import RECORDED_SCALARS
 from ..core import events as _events
 from ..core import verdict as _verdict
-from ..control import make_controller, make_filter
+from ..control import make_filter
 from ..control.base import ControlOutput, as_output
 from ..control.paper import TERMS
 from ..spec.plausibility import plausibility_warnings

@@ -1,6 +1,6 @@
 """The generated documentation: ``docs/scenario-reference.md`` from the scenario schema.
 
-Every key, its type and allowed values come from the checks in ``testbed/scenario.py``
+Every key, its type and allowed values come from the checks of ``testbed/spec/schema.py``
 (the same ones that validate files), its default from the dataclass field it fills, and
 its unit and meaning from :data:`MEANINGS` below. Regenerate after changing the schema::
 
@@ -16,7 +16,10 @@ import math
 import sys
 from pathlib import Path
 
-from . import scenario as _sc
+from ..control.paper import V0, ProtocolParams
+from ..control.registry import CONTROLLERS, FILTERS
+from . import model as _m
+from .schema import _TOP
 
 __all__ = ["MEANINGS", "scenario_keys", "scenario_reference"]
 
@@ -109,10 +112,10 @@ MEANINGS: dict[str, tuple[str, str]] = {
 
 # the dataclass a table's keys fill (for their defaults)
 _DATACLASSES = {
-    "": _sc.Scenario, "uav": _sc.UAVSpec, "uavs[]": _sc.UAVSpec, "formation": _sc.Formation,
-    "topology": _sc.Topology, "topology.switch[]": _sc.TopologySwitch, "target": _sc.Target,
-    "obstacles[]": _sc.Obstacle, "protocol": _sc.ProtocolParams, "metrics": _sc.MetricsParams,
-    "controller": _sc.ControllerSpec,
+    "": _m.Scenario, "uav": _m.UAVSpec, "uavs[]": _m.UAVSpec, "formation": _m.Formation,
+    "topology": _m.Topology, "topology.switch[]": _m.TopologySwitch, "target": _m.Target,
+    "obstacles[]": _m.Obstacle, "protocol": ProtocolParams, "metrics": _m.MetricsParams,
+    "controller": _m.ControllerSpec,
 }
 _FIELD = {"switch": "switches"}  # file key -> field name where they differ
 
@@ -139,7 +142,7 @@ def _default(table: str, leaf: str) -> str:
         v = fld.default
     elif fld.default_factory is not dataclasses.MISSING:
         v = fld.default_factory()
-        if isinstance(v, _sc.V0):
+        if isinstance(v, V0):
             return "[0, 0]"
         if dataclasses.is_dataclass(v):
             return ""
@@ -160,8 +163,6 @@ def _default(table: str, leaf: str) -> str:
 
 def scenario_keys() -> list[KeyDoc]:
     """Every key of the scenario format, in the schema's order."""
-    from ..control import CONTROLLERS, FILTERS
-
     out: list[KeyDoc] = []
 
     def names(registry) -> str:
@@ -174,7 +175,7 @@ def scenario_keys() -> list[KeyDoc]:
     def walk(schema, prefix: str, table: str) -> None:
         for name, key in schema.items():
             dotted = f"{prefix}{name}"
-            info = getattr(key.check, "info", {"kind": "", "allowed": ""})
+            check = key.check
             unit, meaning = MEANINGS.get(dotted, ("", ""))
             meaning = meaning.replace("BUNDLED_CONTROLLERS", names(CONTROLLERS)).replace(
                 "BUNDLED_FILTERS", filters())
@@ -182,18 +183,18 @@ def scenario_keys() -> list[KeyDoc]:
             if table == "uavs[]" and f"uav.{name}" in MEANINGS:  # a [uav] key, per UAV
                 unit, meaning = MEANINGS[f"uav.{name}"][0], f"this UAV's uav.{name}"
                 default = f"uav.{name}"
-            kind = info["kind"]
-            item = info.get("item")
+            kind = check.kind
+            item = check.item
             if item is not None:
-                kind = f"array of {'tables' if item.info.get('schema') else item.info['kind']}"
-            out.append(KeyDoc(dotted, kind, info["allowed"], key.required, default, unit,
+                kind = f"array of {'tables' if item.schema else item.kind}"
+            out.append(KeyDoc(dotted, kind, check.allowed, key.required, default, unit,
                               meaning))
-            if info.get("schema"):
-                walk(info["schema"], dotted + ".", dotted)
-            if item is not None and item.info.get("schema"):
-                walk(item.info["schema"], dotted + "[].", dotted + "[]")
+            if check.schema:
+                walk(check.schema, dotted + ".", dotted)
+            if item is not None and item.schema:
+                walk(item.schema, dotted + "[].", dotted + "[]")
 
-    walk(_sc._TOP.info["schema"], "", "")
+    walk(_TOP.schema, "", "")
     return out
 
 

@@ -15,7 +15,6 @@ the same family member for one seed (common random numbers), whatever the execut
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import functools
 import hashlib
@@ -29,8 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..control.registry import CONTROLLERS
 from . import scenario as _sc
-from .scenario import FILE, Limits, Problem, Scenario, ScenarioError
+from .checks import FILE, Problem, _Bad, _kind, _real, _show
+from .model import Limits, Scenario
+from .scenario import ScenarioError
 
 __all__ = ["Study", "RunSpec", "load_study", "parse_study", "parse_seeds", "controller_names",
            "MAX_RUNS"]
@@ -69,7 +71,7 @@ def parse_seeds(text) -> list[int]:
                 raise ValueError(f"seed range {part!r} has more than {MAX_RUNS} seeds")
             seeds.extend(range(a, b + 1))
     else:
-        raise ValueError(f"expected seeds such as \"0-19\", got {_sc._kind(text)}")
+        raise ValueError(f"expected seeds such as \"0-19\", got {_kind(text)}")
     if not seeds:
         raise ValueError("no seeds")
     if min(seeds) < 0:
@@ -79,22 +81,14 @@ def parse_seeds(text) -> list[int]:
     return seeds
 
 
-def controller_names() -> tuple[str, ...] | None:
-    """The bundled controller names, or None where scenarios have no ``[controller]`` table
-    yet (then only the built-in paper protocol exists)."""
-    if "controller" not in {f.name for f in dataclasses.fields(Scenario)}:
-        return None
-    try:
-        from ..control import CONTROLLERS  # type: ignore[attr-defined]
-    except ImportError:
-        return None
+def controller_names() -> tuple[str, ...]:
+    """The bundled controller names (:data:`testbed.control.registry.CONTROLLERS`)."""
     return tuple(CONTROLLERS)
 
 
 def scenario_controller(sc: Scenario) -> str:
-    """The name of the controller a scenario flies (``"paper"`` before the controller seam)."""
-    ctrl = getattr(sc, "controller", None)
-    return str(getattr(ctrl, "name", ctrl) or "paper")
+    """The name of the controller a scenario flies (its ``controller.name``)."""
+    return sc.controller.name
 
 
 @dataclass(frozen=True)
@@ -191,14 +185,13 @@ class Study:
         where = f"run {index} (seed {seed}"
         for key, value in point.items():
             varied[f"grid.{key}"] = value
-            where += f", {key} = {_sc._show(value)}"
+            where += f", {key} = {_show(value)}"
             data = _set(data, key, value, f"grid.{key}", problems)
         controller = None
         if self.controllers:
             controller = self.controllers[c]
             where += f", controller {controller}"
-            if controller_names() is not None:
-                data = _set(data, "controller.name", controller, f"controllers.{c}", problems)
+            data = _set(data, "controller.name", controller, f"controllers.{c}", problems)
         data = _set(data, "seed", seed, "seeds", problems)
         for pattern, kind in self.random.items():
             for key, value in _draw(data, pattern, kind, seed, problems).items():
@@ -248,7 +241,7 @@ def _set(data, key: str, value, field: str, problems: list[Problem]):
         return None
     try:
         return _sc._set_in(data, key.split("."), value, [])
-    except _sc._Bad as e:
+    except _Bad as e:
         problems.append(Problem(field, f"{e.path}: {e}"))
         return None
 
@@ -260,8 +253,8 @@ def _expand(data, segs: list[str], done: list[str]) -> list[tuple[str, object]]:
     seg, rest = segs[0], segs[1:]
     if seg == "*":
         if not isinstance(data, (list, tuple)):
-            raise _sc._Bad(f"'*' needs an array at {'.'.join(done) or 'the file'}, found "
-                           f"{_sc._kind(data)}")
+            raise _Bad(f"'*' needs an array at {'.'.join(done) or 'the file'}, found "
+                           f"{_kind(data)}")
         return [m for i, v in enumerate(data) for m in _expand(v, rest, [*done, str(i)])]
     if isinstance(data, dict):
         if seg not in data:
@@ -271,12 +264,12 @@ def _expand(data, segs: list[str], done: list[str]) -> list[tuple[str, object]]:
         try:
             i = int(seg)
         except ValueError:
-            raise _sc._Bad(f"{'.'.join(done)} is an array: index it with a number or '*'") \
+            raise _Bad(f"{'.'.join(done)} is an array: index it with a number or '*'") \
                 from None
         if not 0 <= i < len(data):
-            raise _sc._Bad(f"index {i} out of range: {'.'.join(done)} has {len(data)} entries")
+            raise _Bad(f"index {i} out of range: {'.'.join(done)} has {len(data)} entries")
         return _expand(data[i], rest, [*done, seg])
-    raise _sc._Bad(f"{'.'.join(done)} is {_sc._kind(data)}, not a table")
+    raise _Bad(f"{'.'.join(done)} is {_kind(data)}, not a table")
 
 
 def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) -> dict:
@@ -286,7 +279,7 @@ def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) ->
     field = f"random.{pattern}"
     try:
         matches = _expand(data, pattern.split("."), [])
-    except _sc._Bad as e:
+    except _Bad as e:
         problems.append(Problem(field, str(e)))
         return {}
     if not matches:
@@ -303,7 +296,7 @@ def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) ->
             arr = np.asarray(base, dtype=float) if _numeric(base) else None
             if arr is None:
                 problems.append(Problem(field, f"jitter needs numbers at {key}, found "
-                                        f"{_sc._kind(base)}"))
+                                        f"{_kind(base)}"))
                 return {}
             value = arr + rng.normal(0.0, kind["jitter"], size=arr.shape)
         else:
@@ -351,85 +344,125 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
                 max_runs: int = MAX_RUNS, folder: Path | None = None) -> Study:
     """Validate a study given as a dict; the base scenario is loaded and [set] applied."""
     problems: list[Problem] = []
+    _unknown_keys(data, problems)
+    scen = _string_key(data, "scenario", problems, required=True)
+    name = _string_key(data, "name", problems)
+    if name is not None and not all(ch.isalnum() or ch in "_-" for ch in name):
+        problems.append(Problem("name", f"{_show(name)} is not allowed: use letters, "
+                                "digits, '_' and '-'"))
+    description = _string_key(data, "description", problems) or ""
+    seeds = _seeds(data, problems)
+    controllers = _controllers(data, problems)
+    fixed = _fixed(_table_key(data, "set", problems), problems)
+    grid = _grid(_table_key(data, "grid", problems), fixed, problems)
+    random = _random(_table_key(data, "random", problems), grid, fixed, problems)
+    if problems or scen is None:
+        raise ScenarioError(source, problems)
+    n_runs = math.prod(len(v) for v in grid.values()) * len(controllers or (None,)) * len(seeds)
+    if n_runs > max_runs:
+        raise ScenarioError(source, [Problem(FILE, f"{n_runs} runs exceed the limit of "
+                                             f"{max_runs} (raise it with --max-runs N)")])
+    path = _resolve(scen, resolve, folder)
+    base = _base(path, fixed, source, limits, problems)
+    if problems:
+        raise ScenarioError(source, problems)
+    return Study(source=source, name=name or Path(source).stem, description=description,
+                 scenario_path=str(path), base=base, seeds=seeds, controllers=controllers,
+                 fixed=fixed, grid=grid, random=random, raw=data)
+
+
+def _unknown_keys(data: dict, problems: list[Problem]) -> None:
     for key in data:
         if key not in _KEYS:
             close = difflib.get_close_matches(str(key), _KEYS, n=1)
             hint = f"did you mean {close[0]}?" if close else "known: " + ", ".join(_KEYS)
             problems.append(Problem(str(key), f"unknown key ({hint})"))
 
-    def string(key, required=False):
-        v = data.get(key)
-        if v is None:
-            if required:
-                problems.append(Problem(key, "missing required key"))
-            return None
-        if not isinstance(v, str) or (required and not v.strip()):
-            problems.append(Problem(key, f"expected a string, got {_sc._kind(v)}"))
-            return None
-        return v
 
-    scen = string("scenario", required=True)
-    name = string("name")
-    if name is not None and not all(ch.isalnum() or ch in "_-" for ch in name):
-        problems.append(Problem("name", f"{_sc._show(name)} is not allowed: use letters, "
-                                "digits, '_' and '-'"))
-    description = string("description") or ""
+def _string_key(data: dict, key: str, problems: list[Problem], required: bool = False):
+    """The string at ``key`` (None if absent or not a string; required: not blank either)."""
+    v = data.get(key)
+    if v is None:
+        if required:
+            problems.append(Problem(key, "missing required key"))
+        return None
+    if not isinstance(v, str) or (required and not v.strip()):
+        problems.append(Problem(key, f"expected a string, got {_kind(v)}"))
+        return None
+    return v
 
-    seeds = (0,)
-    if "seeds" in data:
-        try:
-            seeds = tuple(parse_seeds(data["seeds"]))
-        except ValueError as e:
-            problems.append(Problem("seeds", f"{e} (use e.g. \"0-19\" or [1, 4, 7])"))
 
-    controllers = None
-    if "controllers" in data:
-        v = data["controllers"]
-        if not isinstance(v, list) or not v or not all(isinstance(c, str) and c for c in v):
-            problems.append(Problem("controllers", "expected a non-empty array of controller "
-                                    f"names, got {_sc._kind(v)}"))
-        elif len(set(v)) != len(v):
-            problems.append(Problem("controllers", "a controller is listed twice"))
-        else:
-            controllers = tuple(v)
-            known = controller_names()
-            for i, c in enumerate(controllers):
-                if known is None and c != "paper":
-                    problems.append(Problem(f"controllers.{i}", f"{c!r} is not available: "
-                                            "scenarios of this version fly only 'paper'"))
-                elif known is not None and c not in known and ":" not in c:
-                    close = difflib.get_close_matches(c, known, n=1)
-                    hint = f" (did you mean {close[0]!r}?)" if close else \
-                        f" (known: {', '.join(known)})"
-                    problems.append(Problem(f"controllers.{i}", f"unknown controller {c!r}"
-                                            + hint))
+def _table_key(data: dict, key: str, problems: list[Problem]) -> dict:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        problems.append(Problem(key, f"expected a table [{key}], got {_kind(v)}"))
+        return {}
+    return v
 
-    def table(key) -> dict:
-        v = data.get(key, {})
-        if not isinstance(v, dict):
-            problems.append(Problem(key, f"expected a table [{key}], got {_sc._kind(v)}"))
-            return {}
-        return v
 
-    fixed = _flat(table("set"), leaf=lambda v: False)
+def _seeds(data: dict, problems: list[Problem]) -> tuple[int, ...]:
+    """``seeds`` (default: seed 0 alone)."""
+    if "seeds" not in data:
+        return (0,)
+    try:
+        return tuple(parse_seeds(data["seeds"]))
+    except ValueError as e:
+        problems.append(Problem("seeds", f"{e} (use e.g. \"0-19\" or [1, 4, 7])"))
+        return (0,)
+
+
+def _controllers(data: dict, problems: list[Problem]) -> tuple[str, ...] | None:
+    """``controllers``: distinct names, each bundled or ``"package.module:factory"`` (None:
+    the scenario's own)."""
+    if "controllers" not in data:
+        return None
+    v = data["controllers"]
+    if not isinstance(v, list) or not v or not all(isinstance(c, str) and c for c in v):
+        problems.append(Problem("controllers", "expected a non-empty array of controller "
+                                f"names, got {_kind(v)}"))
+        return None
+    if len(set(v)) != len(v):
+        problems.append(Problem("controllers", "a controller is listed twice"))
+        return None
+    known = controller_names()
+    for i, c in enumerate(v):
+        if c not in known and ":" not in c:
+            close = difflib.get_close_matches(c, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(known)})"
+            problems.append(Problem(f"controllers.{i}", f"unknown controller {c!r}" + hint))
+    return tuple(v)
+
+
+def _fixed(table: dict, problems: list[Problem]) -> dict:
+    """[set] as dotted key -> value (the seed is set by ``seeds`` only)."""
+    fixed = _flat(table, leaf=lambda v: False)
     for key in fixed:
         if key == "seed":
             problems.append(Problem("set.seed", "the seed is set by `seeds`"))
+    return fixed
+
+
+def _grid(table: dict, fixed: dict, problems: list[Problem]) -> dict:
+    """[grid] as dotted key -> tuple of values."""
     grid = {}
-    for key, values in _flat(table("grid"), leaf=lambda v: False).items():
+    for key, values in _flat(table, leaf=lambda v: False).items():
         if key == "seed":
             problems.append(Problem("grid.seed", "vary the seed with `seeds`"))
         elif not isinstance(values, list) or not values:
             problems.append(Problem(f"grid.{key}", "expected a non-empty array of values, got "
-                                    f"{_sc._kind(values)}"))
+                                    f"{_kind(values)}"))
         elif key in fixed:
             problems.append(Problem(f"grid.{key}", "is also in [set]: give it in one place"))
         else:
             grid[key] = tuple(values)
+    return grid
+
+
+def _random(table: dict, grid: dict, fixed: dict, problems: list[Problem]) -> dict:
+    """[random] as dotted key (with ``*``) -> {"jitter": std} | {"uniform": [lo, hi]}."""
     random = {}
-    raw_random = _flat(table("random"), leaf=lambda v: not any(isinstance(x, dict)
-                                                               for x in v.values()))
-    for key, spec in raw_random.items():
+    raw = _flat(table, leaf=lambda v: not any(isinstance(x, dict) for x in v.values()))
+    for key, spec in raw.items():
         field = f"random.{key}"
         if key == "seed" or key in grid or key in fixed:
             problems.append(Problem(field, "is also in [set], [grid] or seeds: give it in "
@@ -437,7 +470,7 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
             continue
         if not isinstance(spec, dict):
             problems.append(Problem(field, "expected a table such as { jitter = 2.0 } or "
-                                    f"{{ uniform = [lo, hi] }}, got {_sc._kind(spec)}"))
+                                    f"{{ uniform = [lo, hi] }}, got {_kind(spec)}"))
             continue
         bad = [k for k in spec if k not in _RANDOM_KINDS]
         if bad or len(spec) != 1:
@@ -449,37 +482,43 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
                                     "expected exactly one of jitter = STD, uniform = [lo, hi]"))
             continue
         kind, v = next(iter(spec.items()))
-        if kind == "jitter":
-            try:
-                std = _sc._real(v)
-            except _sc._Bad as e:
-                problems.append(Problem(f"{field}.jitter", str(e)))
-                continue
-            if std < 0:
-                problems.append(Problem(f"{field}.jitter", f"must be >= 0, got {std:g}"))
-                continue
-            random[key] = {"jitter": std}
-        else:
-            try:
-                lo, hi = (_sc._real(x) for x in v) if isinstance(v, list) and len(v) == 2 \
-                    else (None, None)
-            except _sc._Bad as e:
-                problems.append(Problem(f"{field}.uniform", str(e)))
-                continue
-            if lo is None or not hi >= lo:
-                problems.append(Problem(f"{field}.uniform", "expected [lo, hi] with hi >= lo, "
-                                        f"got {_sc._show(v)}"))
-                continue
-            random[key] = {"uniform": [lo, hi]}
+        draw = _jitter(field, v, problems) if kind == "jitter" else _uniform(field, v, problems)
+        if draw is not None:
+            random[key] = draw
+    return random
 
-    if problems or scen is None:
-        raise ScenarioError(source, problems)
-    n_runs = math.prod(len(v) for v in grid.values()) * len(controllers or (None,)) * len(seeds)
-    if n_runs > max_runs:
-        raise ScenarioError(source, [Problem(FILE, f"{n_runs} runs exceed the limit of "
-                                             f"{max_runs} (raise it with --max-runs N)")])
 
-    path = _resolve(scen, resolve, folder)
+def _jitter(field: str, v, problems: list[Problem]) -> dict | None:
+    """``{ jitter = STD }``: Gaussian noise of standard deviation STD >= 0."""
+    try:
+        std = _real(v)
+    except _Bad as e:
+        problems.append(Problem(f"{field}.jitter", str(e)))
+        return None
+    if std < 0:
+        problems.append(Problem(f"{field}.jitter", f"must be >= 0, got {std:g}"))
+        return None
+    return {"jitter": std}
+
+
+def _uniform(field: str, v, problems: list[Problem]) -> dict | None:
+    """``{ uniform = [lo, hi] }``: a uniform draw from [lo, hi], hi >= lo."""
+    try:
+        lo, hi = (_real(x) for x in v) if isinstance(v, list) and len(v) == 2 \
+            else (None, None)
+    except _Bad as e:
+        problems.append(Problem(f"{field}.uniform", str(e)))
+        return None
+    if lo is None or not hi >= lo:
+        problems.append(Problem(f"{field}.uniform", "expected [lo, hi] with hi >= lo, "
+                                f"got {_show(v)}"))
+        return None
+    return {"uniform": [lo, hi]}
+
+
+def _base(path: Path, fixed: dict, source: str, limits: Limits, problems: list[Problem]):
+    """The base scenario at ``path`` in file form with [set] applied (which alone must give
+    a valid scenario); a scenario file that does not load is the study's error."""
     try:
         base = _sc.load_scenario(path, limits=limits).to_dict()
     except ScenarioError as err:
@@ -494,11 +533,7 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
             for p in err.problems[:_MAX_LISTED]:
                 field = next((f"set.{k}" for k in fixed if _sc._related(p.path, k)), "set")
                 problems.append(Problem(field, f"scenario {p.path}: {p.message}"))
-    if problems:
-        raise ScenarioError(source, problems)
-    return Study(source=source, name=name or Path(source).stem, description=description,
-                 scenario_path=str(path), base=base, seeds=seeds, controllers=controllers,
-                 fixed=fixed, grid=grid, random=random, raw=data)
+    return base
 
 
 def _resolve(scen: str, resolve, folder: Path | None) -> Path:

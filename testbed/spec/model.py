@@ -1,0 +1,301 @@
+"""A scenario as frozen dataclasses: the swarm, its formation, graph, target, obstacles,
+events, the law's gains (:class:`testbed.control.paper.ProtocolParams`) and the controller.
+
+Files use degrees for angles; these dataclasses hold radians (``max_turn_rate`` is rad/s).
+Everything here is plain data (tuples of floats), so a scenario pickles and serialises
+(:meth:`Scenario.to_dict`, the file format back); arrays are derived on demand by
+properties. Scenarios are built from files by :mod:`testbed.spec.scenario`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ..control.paper import V0, ProtocolParams
+from ..core import events as events_mod
+
+__all__ = ["ControllerSpec", "Formation", "Limits", "MetricsParams", "Obstacle", "Scenario",
+           "Target", "Topology", "TopologySwitch", "UAVSpec", "UAV_KEYS"]
+
+Vec2 = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class UAVSpec:
+    """One UAV. Units: m, m/s, kg, rad/s, m/s^2."""
+
+    position: Vec2
+    velocity: Vec2 = (0.0, 0.0)
+    radius: float = 0.5
+    mass: float = 1.0
+    min_speed: float = 0.0
+    max_speed: float = 15.0
+    max_turn_rate: float | None = None  # rad/s; None = no heading limit
+    hover_speed: float = 0.5
+    max_accel: float | None = None
+
+
+@dataclass(frozen=True)
+class Formation:
+    offsets: tuple[Vec2, ...]  # r_i [m], one per UAV
+    leader: int | None = None
+    tolerance: float = 0.5  # [m]
+
+
+@dataclass(frozen=True)
+class TopologySwitch:
+    at: float  # [s]: this edge set is in force from `at` on
+    edges: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class Topology:
+    edges: tuple[tuple[int, int], ...]
+    allow_disconnected: bool = False
+    switches: tuple[TopologySwitch, ...] = ()
+    window: float | None = None  # [s] joint-connectivity window (None: the longest gap)
+    disconnected_fraction: float = 0.5  # warn when disconnected longer than this of the run
+
+    def edges_at(self, t: float) -> tuple[tuple[int, int], ...]:
+        """The edge set in force at time t (the last switch with at <= t)."""
+        current = self.edges
+        for sw in self.switches:
+            if sw.at <= t:
+                current = sw.edges
+            else:
+                break
+        return current
+
+
+@dataclass(frozen=True)
+class Target:
+    position: Vec2
+    tolerance: float = 2.0
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    center: Vec2
+    radius: float
+    velocity: Vec2 | None = None  # [m/s]: a moving (kinematic) obstacle (testbed.core.events)
+    path: tuple[Vec2, ...] = ()  # waypoints flown at |velocity| after the centre
+
+
+
+@dataclass(frozen=True)
+class MetricsParams:
+    """Optional `[metrics]` table (project addition): windows for summary checks."""
+
+    settle_time: float | None = None  # formation_error_max_after / speed_spread_max_after from here
+    orbit_after: float | None = None  # centre_orbit_radius fitted over t >= this
+    # the stall ("trapped") classifier of testbed.core.verdict: over every window of
+    # trap_window [s], mean speed < trap_speed [m/s] and progress toward the slot
+    # < trap_progress [m], outside the target's tolerance
+    trap_window: float = 10.0
+    trap_speed: float = 0.2
+    trap_progress: float = 0.5
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Optional `[controller]` table: the controller and safety filter a run flies.
+
+    name: a bundled controller (``testbed.control.registry.CONTROLLERS``) or "package.module:factory";
+    filter: "none", a bundled filter (``testbed.control.registry.FILTERS``) or "package.module:factory";
+    params, filter_params: keyword arguments of their factories."""
+
+    name: str = "paper"
+    filter: str = "none"
+    params: dict = field(default_factory=dict)
+    filter_params: dict = field(default_factory=dict)
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's own law, unfiltered."""
+        return self.name == "paper" and self.filter == "none"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration: float  # [s]
+    dt: float  # control period [s]
+    uavs: tuple[UAVSpec, ...]
+    formation: Formation
+    topology: Topology
+    protocol: ProtocolParams = field(default_factory=ProtocolParams)
+    target: Target | None = None
+    obstacles: tuple[Obstacle, ...] = ()
+    substeps: int | str = 1  # integer >= 1 or "auto"
+    seed: int = 0
+    jitter: float = 0.0  # [m]
+    description: str = ""
+    metrics: MetricsParams = field(default_factory=MetricsParams)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
+    source: str = ""  # file it came from ("" when built in code)
+    events: tuple = ()  # testbed.core.events dataclasses, in order of `at`
+
+    def to_dict(self) -> dict:
+        """This scenario as a plain dict in file format (degrees, lists);
+        ``parse_scenario(s.to_dict(), source=s.source) == s``."""
+        return _scenario_to_dict(self)
+
+    # ---- derived values (never stored)
+    @property
+    def n_uavs(self) -> int:
+        return len(self.uavs)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps K = round(duration / dt)."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def positions0(self) -> np.ndarray:
+        """(N, 2) initial positions [m], before jitter."""
+        return np.array([u.position for u in self.uavs], dtype=float).reshape(-1, 2)
+
+    @property
+    def velocities0(self) -> np.ndarray:
+        return np.array([u.velocity for u in self.uavs], dtype=float).reshape(-1, 2)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.array(self.formation.offsets, dtype=float).reshape(-1, 2)
+
+    @property
+    def radii(self) -> np.ndarray:
+        return np.array([u.radius for u in self.uavs], dtype=float)
+
+    @property
+    def masses(self) -> np.ndarray:
+        return np.array([u.mass for u in self.uavs], dtype=float)
+
+    @property
+    def obstacle_centers(self) -> np.ndarray:
+        return np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
+
+    @property
+    def obstacle_radii(self) -> np.ndarray:
+        return np.array([o.radius for o in self.obstacles], dtype=float)
+
+    @property
+    def resolved_substeps(self) -> int:
+        """Substeps per control step; "auto" = smallest S with max_speed*dt/S <= r_min/4."""
+        if self.substeps != "auto":
+            return int(self.substeps)
+        vmax = max(u.max_speed for u in self.uavs)
+        rmin = min(u.radius for u in self.uavs)
+        return max(1, math.ceil(vmax * self.dt / (0.25 * rmin) - 1e-12))
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Sizes refused before anything large is built; the CLI flags named in messages raise them."""
+
+    max_uavs: int = 20_000
+    max_steps: int = 20_000_000  # control steps, duration / dt
+    max_obstacles: int = 100_000
+    max_agent_steps: float = 5e10  # N * n_steps * substeps
+    # the input itself, checked before it is parsed (testbed.spec.bounds; docs/limits.md)
+    max_file_bytes: int = 2 << 20  # a scenario file's size [bytes]
+    max_nesting: int = 32  # arrays / tables open at once
+    max_key_segments: int = 32  # parts of one dotted key
+    max_key_length: int = 256  # characters of one key (segment)
+    max_number_digits: int = 100  # digits of one number
+    max_coordinate: float = 1e9  # |coordinate| and lengths [m]: positions, centres, radii
+
+
+# keys of [uav] and of every [[uavs]] entry besides position and velocity: UAVSpec fields
+UAV_KEYS = tuple(f.name for f in fields(UAVSpec) if f.name not in ("position", "velocity"))
+
+
+# ----------------------------------------------------------------------------- to_dict
+def _degrees_exact(rad: float) -> float:
+    """Degrees d with math.radians(d) == rad where one exists (so file round-trips are exact)."""
+    d = math.degrees(rad)
+    for toward in (math.inf, -math.inf):
+        x = d
+        for _ in range(4):
+            if math.radians(x) == rad:
+                return x
+            x = math.nextafter(x, toward)
+    return d
+
+
+def _scenario_to_dict(s: Scenario) -> dict:
+    """Scenario -> plain dict in file format (see Scenario.to_dict)."""
+
+    def vec(v) -> list[float]:
+        return [float(v[0]), float(v[1])]
+
+    def file_value(key: str, v):
+        return _degrees_exact(v) if key == "max_turn_rate" else v
+
+    d = {"name": s.name}
+    if s.description:
+        d["description"] = s.description
+    d |= {"duration": s.duration, "dt": s.dt, "substeps": s.substeps, "seed": s.seed,
+          "jitter": s.jitter}
+    common: dict = {}
+    entries = [{"position": vec(u.position)} for u in s.uavs]
+    for e, u in zip(entries, s.uavs, strict=True):
+        if tuple(u.velocity) != (0.0, 0.0):
+            e["velocity"] = vec(u.velocity)
+    for key in UAV_KEYS:  # shared values go to [uav], differing ones to each entry
+        values = [getattr(u, key) for u in s.uavs]
+        if all(v == values[0] for v in values):
+            if values and values[0] is not None:
+                common[key] = file_value(key, values[0])
+        else:
+            for e, v in zip(entries, values, strict=True):
+                if v is not None:
+                    e[key] = file_value(key, v)
+    d["uav"], d["uavs"] = common, entries
+
+    f = s.formation
+    d["formation"] = {"offsets": [vec(o) for o in f.offsets], "tolerance": f.tolerance}
+    if f.leader is not None:
+        d["formation"]["leader"] = f.leader
+    t = s.topology
+    d["topology"] = {"edges": [list(e) for e in t.edges],
+                     "allow_disconnected": t.allow_disconnected}
+    if t.window is not None:
+        d["topology"]["window"] = t.window
+    if t.disconnected_fraction != Topology.disconnected_fraction:
+        d["topology"]["disconnected_fraction"] = t.disconnected_fraction
+    if t.switches:
+        d["topology"]["switch"] = [{"at": w.at, "edges": [list(e) for e in w.edges]}
+                                   for w in t.switches]
+    if s.target is not None:
+        d["target"] = {"position": vec(s.target.position), "tolerance": s.target.tolerance}
+    if s.obstacles:
+        d["obstacles"] = [{"center": vec(o.center), "radius": o.radius} for o in s.obstacles]
+        for o, e in zip(s.obstacles, d["obstacles"]):
+            if o.velocity is not None:
+                e["velocity"] = vec(o.velocity)
+            if o.path:
+                e["path"] = [vec(p) for p in o.path]
+    if s.events:
+        d["events"] = [events_mod.event_to_dict(e) for e in s.events]
+    protocol = {}
+    for fld in fields(ProtocolParams):
+        v = getattr(s.protocol, fld.name)
+        if isinstance(v, V0):
+            v = {"speed": v.speed, "period": v.period} if v.rotating else vec(v.constant)
+        if v is not None:
+            protocol[fld.name] = v
+    d["protocol"] = protocol
+    metrics = {fld.name: getattr(s.metrics, fld.name) for fld in fields(MetricsParams)
+               if getattr(s.metrics, fld.name) != fld.default}
+    if metrics:
+        d["metrics"] = metrics
+    if s.controller != ControllerSpec():
+        c = s.controller
+        d["controller"] = {"name": c.name, "filter": c.filter, "params": dict(c.params),
+                           "filter_params": dict(c.filter_params)}
+    return d
+
