@@ -16,7 +16,8 @@ from testbed.spec.bundled import bundled_scenarios
 from testbed.cli.app import build_parser, main
 from testbed.spec.plausibility import plausibility_warnings
 from testbed.spec.scenario import ScenarioError
-from testbed.loop.sim import scenario_warnings, simulate
+from testbed.loop.sim import simulate
+from testbed.spec.plausibility import scenario_warnings
 
 ROOT = Path(__file__).resolve().parent.parent
 

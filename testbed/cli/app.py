@@ -276,7 +276,7 @@ def _preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
 
 def cmd_validate(args) -> int:
     from ..spec.scenario import ScenarioError
-    from ..loop.sim import scenario_warnings
+    from ..spec.plausibility import scenario_warnings
 
     status = EXIT_OK
     for path in args.files:

@@ -33,7 +33,7 @@ from ..core import verdict as _verdict
 from ..control import make_filter
 from ..control.base import ControlOutput, as_output
 from ..control.paper import TERMS
-from ..spec.plausibility import plausibility_warnings
+from ..spec.plausibility import scenario_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
 
@@ -111,32 +111,6 @@ def make_world(scenario, rng: np.random.Generator, *, respond: bool = True,
         initial_positions(scenario, rng), scenario.velocities0, scenario.radii, scenario.masses,
         scenario.obstacle_centers, scenario.obstacle_radii, respond=respond,
     )
-
-
-def scenario_warnings(scenario) -> list[str]:
-    """What a run of ``scenario`` warns about before its first step (``testbed validate``
-    prints the same): substeps too few for the speeds, values far outside their range."""
-    return substep_warnings(scenario) + plausibility_warnings(scenario)
-
-
-def substep_warnings(scenario) -> list[str]:
-    """Warn when a fixed substep count lets a UAV move more than its radius per substep."""
-    if scenario.substeps == "auto":
-        return []
-    s = scenario.resolved_substeps
-    out = []
-    for i, u in enumerate(scenario.uavs):
-        move = u.max_speed * scenario.dt / s
-        if move > u.radius:
-            need = u.max_speed * scenario.dt / u.radius
-            fix = f'substeps = "auto" or >= {math.ceil(need)}' if need < 1e6 else "a smaller dt"
-            out.append(
-                f"substeps = {s}: UAV{i + 1} may move {move:.3g} m per substep at max_speed, "
-                f"more than its radius {u.radius:g} m; contacts rely on the swept audit "
-                f"(use {fix})"
-            )
-            break
-    return out
 
 
 def _blowup_message(k: int, t: float, out, state, prev=None, masses=None) -> str:

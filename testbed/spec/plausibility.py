@@ -9,7 +9,9 @@ The ranges are generous: the bundled scenarios raise none.
 
 from __future__ import annotations
 
-__all__ = ["RANGES", "plausibility_warnings"]
+import math
+
+__all__ = ["RANGES", "plausibility_warnings", "scenario_warnings", "substep_warnings"]
 
 # (dotted key, low, high, unit, the usual range in words): warn outside [low, high]
 RANGES = (
@@ -27,8 +29,6 @@ RANGES = (
 
 def _values(scenario, key: str) -> list[tuple[str, float]]:
     """(where, value in file units) of a key: uav.* per UAV (the first differing one named)."""
-    import math
-
     table, _, leaf = key.partition(".")
     if table == "uav":
         out = []
@@ -62,4 +62,30 @@ def plausibility_warnings(scenario) -> list[str]:
     if scenario.n_uavs > 1 and scenario.protocol.d_safe < 2 * rmax:
         out.append(f"protocol.d_safe = {scenario.protocol.d_safe:g} m is below two body radii "
                    f"({2 * rmax:g} m): the collision potential acts only after contact")
+    return out
+
+
+def scenario_warnings(scenario) -> list[str]:
+    """What a run of ``scenario`` warns about before its first step (``testbed validate``
+    prints the same): substeps too few for the speeds, values far outside their range."""
+    return substep_warnings(scenario) + plausibility_warnings(scenario)
+
+
+def substep_warnings(scenario) -> list[str]:
+    """Warn when a fixed substep count lets a UAV move more than its radius per substep."""
+    if scenario.substeps == "auto":
+        return []
+    s = scenario.resolved_substeps
+    out = []
+    for i, u in enumerate(scenario.uavs):
+        move = u.max_speed * scenario.dt / s
+        if move > u.radius:
+            need = u.max_speed * scenario.dt / u.radius
+            fix = f'substeps = "auto" or >= {math.ceil(need)}' if need < 1e6 else "a smaller dt"
+            out.append(
+                f"substeps = {s}: UAV{i + 1} may move {move:.3g} m per substep at max_speed, "
+                f"more than its radius {u.radius:g} m; contacts rely on the swept audit "
+                f"(use {fix})"
+            )
+            break
     return out

@@ -74,8 +74,10 @@ def read_toml(path: str | Path, what: str = "scenario", limits: Limits = Limits(
         raise fail(f"is a directory, not a {what} file") from None
     except bounds.InputTooLarge as e:
         raise fail(str(e)) from None
-    except (OSError, ValueError) as e:
-        raise fail(f"cannot read: {getattr(e, 'strerror', None) or e}") from None
+    except OSError as e:
+        raise fail(f"cannot read: {e.strerror or e}") from None
+    except ValueError as e:
+        raise fail(f"cannot read: {e}") from None
     if not raw.strip():
         raise fail("file is empty")
     nul = raw.find(b"\0")
