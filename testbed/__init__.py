@@ -12,7 +12,7 @@ import importlib
 
 # loaded on first use, so that `testbed` on the command line starts (and installs its
 # signal handlers) before the engine, the recorder and the compiled kernels are imported
-_LAZY = {"Scenario": "spec.scenario", "ScenarioError": "spec.scenario",
+_LAZY = {"Scenario": "spec.model", "ScenarioError": "spec.scenario",
          "load_scenario": "spec.scenario", "parse_scenario": "spec.scenario",
          "RunResult": "loop.sim", "simulate": "loop.sim", "write_outputs": "io.rundir"}
 

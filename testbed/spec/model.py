@@ -103,9 +103,10 @@ class MetricsParams:
 class ControllerSpec:
     """Optional `[controller]` table: the controller and safety filter a run flies.
 
-    name: a bundled controller (``testbed.control.registry.CONTROLLERS``) or "package.module:factory";
-    filter: "none", a bundled filter (``testbed.control.registry.FILTERS``) or "package.module:factory";
-    params, filter_params: keyword arguments of their factories."""
+    name: a bundled controller (``testbed.control.registry.CONTROLLERS``) or
+    "package.module:factory"; filter: "none", a bundled filter
+    (``testbed.control.registry.FILTERS``) or "package.module:factory"; params,
+    filter_params: keyword arguments of their factories."""
 
     name: str = "paper"
     filter: str = "none"
