@@ -49,7 +49,8 @@ def compiled_paper(scenario, compiled: bool | None = None, **protocol):
 
 
 # controller name -> its builder with compiled forms, ``build(scenario, compiled, **params)``
-COMPILED = {"paper": compiled_paper}
+# (the paper's law by its bundled name and by its factory path)
+COMPILED = {"paper": compiled_paper, "testbed.control:paper": compiled_paper}
 
 
 def make_controller(scenario, compiled: bool | None = None):
