@@ -25,7 +25,8 @@ def refused_controller(sc, file) -> str | None:
     (``FILE: controller.params.KEY: why``), built once before anything is written; None
     when they build (the paper's own law is not built here: its params are [protocol]'s,
     already checked)."""
-    from ..control import ChoiceError, make_controller, make_filter
+    from ..control import ChoiceError, make_filter
+    from ..fast import make_controller
 
     if sc.controller.is_paper:
         return None

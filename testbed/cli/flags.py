@@ -29,7 +29,7 @@ def add_set(p) -> None:
 
 def add_limits(p) -> None:
     """--max-uavs ... --max-coordinate (``LIMIT_FLAGS``), default None: the Limits' own."""
-    from ..spec.scenario import Limits
+    from ..spec.model import Limits
 
     d = Limits()
     g = p.add_argument_group("size limits", "files beyond them are refused before anything "
@@ -60,7 +60,7 @@ def add_limits(p) -> None:
 
 def limits(args):
     """The Limits of a command with ``add_limits``'s flags: those given, the rest default."""
-    from ..spec.scenario import Limits
+    from ..spec.model import Limits
 
     kw = {}
     for name in LIMIT_FLAGS:

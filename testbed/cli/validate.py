@@ -24,7 +24,7 @@ def add_parser(sub, fmt) -> None:
 
 def cmd_validate(args) -> int:
     from ..core.verdict import topology_report
-    from ..loop.sim import scenario_warnings
+    from ..spec.plausibility import scenario_warnings
     from ..spec.scenario import ScenarioError
 
     status = EXIT_OK
