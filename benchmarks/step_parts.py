@@ -1,6 +1,6 @@
 """Where a control step's time goes on the compiled step's path (``fast.stepper.FusedStep``).
 
-``simulate(stage_times=...)`` (and so ``testbed bench --profile``) times the loop's parts
+``sim.simulate_timed`` (and so ``testbed bench --profile``) times the loop's parts
 one by one, so it runs them one by one: the protocol, eq. (14) and the world's step are
 then separate calls. On a small swarm with obstacles a run takes them as one compiled
 kernel instead. This script runs that loop as ``sim.simulate`` does (recording to a

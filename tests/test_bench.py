@@ -86,12 +86,12 @@ def test_bench_profile_says_where_the_time_goes(tmp_path, capsys):
 
 def test_stage_times_cover_every_part_and_change_nothing(tmp_path):
     from testbed.io.record import RerunRecorder
-    from testbed.loop.sim import STAGES
+    from testbed.loop.sim import STAGES, simulate_timed
 
     sc = parse_scenario(bench_scenario_dict(9, 40))
     plain = simulate(sc, RerunRecorder(tmp_path / "a.rrd"))
     times: dict = {}
-    timed = simulate(sc, RerunRecorder(tmp_path / "b.rrd"), stage_times=times)
+    timed = simulate_timed(sc, times, RerunRecorder(tmp_path / "b.rrd"))
     assert set(times) == set(STAGES)
     assert all(v > 0.0 for v in times.values()), times
     assert sum(times.values()) <= timed.summary["wall_time"]

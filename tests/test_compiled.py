@@ -22,7 +22,7 @@ from testbed.core.metrics import RUNNING
 from testbed.fast.paper import CompiledPaperProtocol, make_paper
 from testbed.io.record import RerunRecorder
 from testbed.spec.scenario import load_scenario, parse_scenario
-from testbed.loop.sim import simulate
+from testbed.loop.sim import simulate, simulate_timed
 from testbed.core.state import SwarmState
 
 FIELDS = ("velocity", "accel", "heading_clamped", "speed_clamped")
@@ -512,7 +512,7 @@ def _nan_named(x):
 @pytest.mark.parametrize("case", list(FUSED_RUNS))
 def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_path):
     # fast.stepper.FusedStep (protocol, eq. (14), substeps, path and audit in one kernel) against
-    # the same run through the loop's parts, compiled (stage_times turns the fusion off)
+    # the same run through the loop's parts, compiled (simulate_timed turns the fusion off)
     # and numpy: every sample, series value, contact and summary value the same
     import testbed.fast.stepper as stepper_mod
     import testbed.loop.sim as sim_mod
@@ -560,7 +560,7 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
     else:  # steps in a row as one call (_FusedStep.chunk) where nothing stops them
         assert sum(chunked) >= steps // 2 and max(chunked) > 1, chunked[:10]
     ran.clear()
-    runs = [simulate(sc, RerunRecorder(tmp_path / "parts.rrd"), stage_times={}, **opts),
+    runs = [simulate_timed(sc, {}, RerunRecorder(tmp_path / "parts.rrd"), **opts),
             simulate(sc, compiled=False, **opts)]
     assert not ran
     one_by_one = simulate(sc, RerunRecorder(tmp_path / "steps.rrd"), chunk_steps=0, **opts)
@@ -661,7 +661,7 @@ def test_a_protocol_subclass_with_its_own_call_runs_it(monkeypatch):
     assert not ran  # a controller handed in is flown by the contract's plain step
     np.testing.assert_array_equal(given.positions, plain.positions)
     assert not np.array_equal(pushed.positions, plain.positions)
-    ref = simulate(sc, controller=Pushed.from_scenario(sc), stage_times={})  # the parts
+    ref = simulate_timed(sc, {}, controller=Pushed.from_scenario(sc))  # the parts
     np.testing.assert_array_equal(ref.positions, pushed.positions)
 
 
@@ -731,7 +731,6 @@ def test_a_recorder_without_log_steps_gets_every_frame():
 def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path):
     # a recorder subclass that overrides only log_step gets every frame through it, and a
     # protocol subclass with its own edges_at has it asked on every step
-    import testbed.fast.stepper as stepper_mod
     from testbed.control.paper import PaperProtocol
 
     class Frames(RerunRecorder):
@@ -743,8 +742,7 @@ def test_subclasses_with_their_own_step_methods_get_them_on_every_step(tmp_path)
     rec = Frames(tmp_path / "a.rrd")
     simulate(sc, rec)
     assert rec.ks == list(range(sc.n_steps + 1))
-    assert not stepper_mod.takes_columns(rec) and stepper_mod.takes_columns(
-        RerunRecorder(tmp_path / "b.rrd"))
+    assert not rec.takes_columns and RerunRecorder(tmp_path / "b.rrd").takes_columns
 
     asked = []
 

@@ -11,7 +11,7 @@ from testbed.experiments.bench import bench_scenario_dict
 from testbed.control import make_controller
 from testbed.io.record import RerunRecorder
 from testbed.spec.scenario import load_scenario, parse_scenario
-from testbed.loop.sim import TIMING_KEYS, simulate
+from testbed.loop.sim import TIMING_KEYS, simulate, simulate_timed
 
 from test_compiled import _recording
 
@@ -83,8 +83,9 @@ def test_a_plain_controller_takes_the_world_step_with_the_parts_values(name, tmp
     runs = []
     for rec, timed in (("world.rrd", None), ("parts.rrd", {})):
         ctrl = make_controller(sc)
-        runs.append(simulate(sc, RerunRecorder(tmp_path / rec), stage_times=timed,
-                             controller=lambda state, t, ctrl=ctrl: ctrl(state, t)))
+        rec, law = RerunRecorder(tmp_path / rec), lambda state, t, ctrl=ctrl: ctrl(state, t)
+        runs.append(simulate(sc, rec, controller=law) if timed is None
+                    else simulate_timed(sc, timed, rec, controller=law))
     fast, parts = runs
     assert calls == list(range(fast.summary["steps"]))  # every step, none in the parts' run
     _same_run(fast, parts)

@@ -13,6 +13,11 @@ and called after the controller, before the heading-rate and speed limits of eq.
 
     u = safety_filter(state, t, u_nominal)          # the same return rule
 
+Both are declared as :class:`Controller` and :class:`Filter` (``typing.Protocol``: any
+callable of that form is one, a plain function included; nothing to derive from). Either
+may also report summary keys of its own at the end of a run: a ``summary() -> dict``
+method (:class:`Summarizes`), merged into the run's ``summary.json``.
+
 Bundled controllers and filters have short names (:data:`testbed.control.CONTROLLERS`,
 :data:`testbed.control.FILTERS`); any other factory is named ``"package.module:factory"``
 and imported from ``sys.path``. A scenario file chooses them in ``[controller]``.
@@ -27,11 +32,11 @@ import importlib
 import inspect
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..core.state import built
+from ..core.state import SwarmState, built
 
 
 @dataclass(frozen=True)
@@ -93,6 +98,31 @@ class ControlOutput:
     hints: MetricHints | None = None
 
 
+class Controller(Protocol):
+    """A controller: the desired acceleration [m/s^2] at the state, time t [s], as an
+    (N, 2) array or a :class:`ControlOutput`."""
+
+    def __call__(self, state: SwarmState, t: float) -> np.ndarray | ControlOutput: ...
+
+
+class Filter(Protocol):
+    """A safety filter: the acceleration [m/s^2] that replaces ``u_nominal`` (N, 2), the
+    controller's, at the state and time t [s], as an (N, 2) array or a :class:`ControlOutput`."""
+
+    def __call__(self, state: SwarmState, t: float,
+                 u_nominal: np.ndarray) -> np.ndarray | ControlOutput: ...
+
+
+@runtime_checkable
+class Summarizes(Protocol):
+    """A controller or filter with summary keys of its own: ``summary()`` at the end of the
+    run, a dict merged into the run's summary. Structural (``isinstance`` tells): a
+    controller is any callable by the contract, so the optional method is declared here
+    rather than by a base class the controller would have to derive from."""
+
+    def summary(self) -> dict: ...
+
+
 def as_output(value, n: int, what: str) -> ControlOutput:
     """A controller's or filter's return value as a :class:`ControlOutput` (an (N, 2) array
     becomes ``ControlOutput(u=array)``); a wrong shape is a ``ValueError`` naming ``what``."""
@@ -103,8 +133,8 @@ def as_output(value, n: int, what: str) -> ControlOutput:
         u = value
         out = None
     if not isinstance(u, np.ndarray) or u.shape != (n, 2) or u.dtype.kind != "f":
-        shape = getattr(u, "shape", None)
-        kind = type(u).__name__ if shape is None else f"array of shape {shape}"
+        kind = (f"array of shape {u.shape}" if isinstance(u, np.ndarray)
+                else type(u).__name__)
         raise ValueError(f"{what} returned {kind}; expected a float ({n}, 2) array of "
                          f"accelerations or a ControlOutput")
     return out if out is not None else built(
@@ -137,7 +167,10 @@ def resolve(name: str, bundled: dict[str, Callable], field: str) -> Callable:
     except Exception as exc:  # noqa: BLE001 - any import failure is the user's input error
         raise ChoiceError(field, f"cannot import module {module_name!r} of {name!r}: "
                          f"{type(exc).__name__}: {exc}") from None
-    factory = getattr(module, attr, None)
+    try:
+        factory = getattr(module, attr)
+    except AttributeError:
+        factory = None
     if not callable(factory):
         raise ChoiceError(field, f"module {module_name!r} has no callable {attr!r}")
     return factory

@@ -46,6 +46,7 @@ import numpy as np
 
 from . import graph
 from .events import graph_timeline
+from .recorder import Recorder
 
 
 # ----------------------------------------------------------------------------- topology
@@ -110,11 +111,9 @@ def topology_report(scenario) -> tuple[dict, list[str]]:
     return out, warnings
 
 
-def log_topology(scenario, recorder) -> None:
+def log_topology(scenario, recorder: Recorder) -> None:
     """lambda_2 of the graph in force as ``metrics/lambda2`` at each change and at the end
-    (a recorder with ``log_scalar``)."""
-    if not hasattr(recorder, "log_scalar"):
-        return
+    (``recorder.log_scalar``)."""
     report, _ = topology_report(scenario)
     dt = float(scenario.dt)
     points = report["lambda2"] + [[float(scenario.duration), report["lambda2"][-1][1]]]
@@ -122,15 +121,14 @@ def log_topology(scenario, recorder) -> None:
         recorder.log_scalar("lambda2", int(round(t / dt)), t, l2)
 
 
-def log_verdict(verdict: "Verdict", recorder, k: int, t: float) -> None:
-    """The verdict at the last sample as lines of the recording: ``log/events`` (a
-    recorder with ``log_event``) and, for UAVs trapped, ``log/warnings``."""
+def log_verdict(verdict: "Verdict", recorder: Recorder, k: int, t: float) -> None:
+    """The verdict at the last sample as lines of the recording: ``log/events``
+    (``recorder.log_event``) and, for UAVs trapped, ``log/warnings``."""
     s = verdict.summary()
     if s["goal_reached"] is None:
         return
-    if hasattr(recorder, "log_event"):
-        recorder.log_event(k, t, f"verdict: goal reached {s['goal_reached']}, "
-                                 f"{s['arrived_count']} arrived, {s['trapped_count']} trapped")
+    recorder.log_event(k, t, f"verdict: goal reached {s['goal_reached']}, "
+                             f"{s['arrived_count']} arrived, {s['trapped_count']} trapped")
     w = trapped_warning(s)
     if w is not None:
         recorder.log_warning(w, k, t)
@@ -296,8 +294,8 @@ def exact_minima(sampled_sep, sampled_clear, world, ledger, radii) -> dict:
         vals = [v for v in (a, b) if v is not None and math.isfinite(v)]
         return min(vals) if vals else None
 
-    sep = low(sampled_sep, getattr(world, "min_swept_separation", math.inf))
-    clr = low(sampled_clear, getattr(world, "min_swept_clearance", math.inf))
+    sep = low(sampled_sep, world.min_swept_separation)
+    clr = low(sampled_clear, world.min_swept_clearance)
     for e in ledger:
         if e.kind == "uav_obstacle":
             clr = -e.depth if clr is None else min(clr, -e.depth)

@@ -246,9 +246,9 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     import pstats
 
     from ..io.record import RerunRecorder
-    from ..loop.sim import STAGES, simulate
+    from ..loop.sim import STAGES, simulate, simulate_timed
 
-    # a chunk's steps (sim._FusedStep.chunk) are reported together, at its end: room for
+    # a chunk's steps (fast.stepper.FusedStep.chunk) are reported together, at its end: room for
     # one past the warm-up, so that at least ``steps`` steps are profiled
     sc = parse_scenario(bench_scenario_dict(n, steps + warmup + 256), source=f"<bench {n}>",
                         limits=_big_limits())
@@ -256,8 +256,8 @@ def profile_size(n: int, steps: int = 300, top: int = 12, warmup: int = 20) -> d
     rrd = Path(tmp) / "profile.rrd"
     # unprofiled: wall time per part of the step, over the whole run (set-up excluded)
     times: dict[str, float] = {}
-    res = simulate(sc, keep_trajectory=False, keep_series=False, recorder=RerunRecorder(rrd),
-                   stage_times=times)
+    res = simulate_timed(sc, times, RerunRecorder(rrd), keep_trajectory=False,
+                         keep_series=False)
     k = res.summary["steps"] + 1  # samples observed
     stages = {stage: times.get(stage, 0.0) / k * 1e6 for stage in STAGES}
     floor = _time_floor(sc, min(steps, 200), warmup) * 1e6
@@ -338,7 +338,7 @@ def main_bench(args) -> int:
     print(HEADER)
     doc = run_bench(sizes, steps=steps, repeats=repeats, warmup=warmup)
     print(f"machine: {doc['machine']}")
-    if getattr(args, "profile", None):
+    if args.profile:
         doc["profiles"] = []
         for n in args.profile:
             prof = profile_size(n, steps=40 if args.quick else 300)

@@ -45,7 +45,7 @@ def make_stepper(scenario, ctrl, world, lim, recorder, *, paper_own: bool,
 
     paper_own: the controller is the scenario's paper law built for this run, unfiltered
     (decided from the scenario's ``[controller]``, never by looking at the object).
-    timed: the run times its parts one by one (``simulate(stage_times=...)``): no fusion.
+    timed: the run times its parts one by one (``loop.sim.simulate_timed``): no fusion.
     chunk_steps: up to this many steps in a row per compiled call (0 or 1: one per step).
     """
     if timed or not kernels.use(compiled):

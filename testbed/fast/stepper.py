@@ -23,16 +23,6 @@ from . import metrics as _metrics
 from .limits import kernel_constants
 
 
-def takes_columns(recorder) -> bool:
-    """Whether ``recorder`` has ``log_steps`` defined where its ``log_step`` is or below (a
-    subclass that overrides only ``log_step`` gets every step through it)."""
-    def owner(name):
-        return next((c for c in type(recorder).__mro__ if name in c.__dict__), None)
-
-    columns, frames = owner("log_steps"), owner("log_step")
-    return columns is not None and (frames is None or issubclass(columns, frames))
-
-
 def chunk_target(scenario) -> np.ndarray:
     """``compiled._control_chunk``'s mprm: [has a target, its x, its y]."""
     if scenario.target is None:
@@ -223,13 +213,14 @@ class FusedStep:
     def make(cls, scenario, ctrl, world, lim, recorder, chunk_steps: int) -> FusedStep | None:
         """The step for this run, or None when the world cannot take it. Steps in a row
         (:meth:`chunk`) while nothing needs the loop between them, for small swarms (the
-        world audits in the kernel) and a recorder that takes columns."""
+        world audits in the kernel) and a recorder that takes columns
+        (:attr:`testbed.core.recorder.Recorder.takes_columns`)."""
         dt = scenario.dt
         w = world.step_kernel_args(dt, scenario.resolved_substeps)
         if w is None:
             return None
         chunked = (chunk_steps > 1 and world.audits_in_kernel
-                   and (recorder is None or takes_columns(recorder)))
+                   and (recorder is None or recorder.takes_columns))
         return cls(ctrl, world, lim, dt, w, chunk_steps, chunked, chunk_target(scenario))
 
     def world_step(self, state, out, k: int, t: float):

@@ -91,6 +91,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
+from ..core.recorder import Recorder
 from ..core.state import StepColumns, StepFrame
 from .viewer import grpc_url as _grpc_url
 from .viewer import rerun_executable
@@ -320,7 +321,7 @@ def _contact_label(kind: str, a: int, b: int) -> str:
 
 
 # ----------------------------------------------------------------------------- recorder
-class RerunRecorder:
+class RerunRecorder(Recorder):
     """Writes a run to an ``.rrd`` file and/or a live viewer, in the schema above.
 
     path: ``.rrd`` file to write (parent directories are created), or None.
@@ -1109,7 +1110,7 @@ class RerunRecorder:
                 self._rec.disconnect()
 
 
-class NullRecorder:
+class NullRecorder(Recorder):
     """Same interface as :class:`RerunRecorder`; records nothing (``--no-record``)."""
 
     path = None

@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.recorder import Recorder, as_recorder
+
 __all__ = ["OUTPUT_FILES", "LOCK_NAME", "OutputError", "RunDirError", "RecorderHung",
            "atomic_write", "write_outputs", "RunDir", "GuardedRecorder", "within",
            "finish_recording", "read_json", "read_series"]
@@ -306,16 +308,23 @@ def within(seconds: float, fn, what: str):
     return box.get("value")
 
 
-class GuardedRecorder:
-    """A recorder whose ``begin`` and ``close`` run under :func:`within`; a hang or an
-    error there (``problem``) abandons the recorder: the run goes on without it. Logging
-    calls go to the recorder as they are (they only buffer and send in this thread)."""
+class GuardedRecorder(Recorder):
+    """A recorder (``recorder``, a :class:`testbed.core.recorder.Recorder` or None) whose
+    ``begin`` and ``close`` run under :func:`within`; a hang or an error there abandons
+    the recorder: the run goes on without it. Logging calls go to the recorder as they are
+    (they only buffer and send in this thread).
 
-    def __init__(self, recorder, timeout: float = RECORDER_TIMEOUT) -> None:
-        self.inner, self.timeout = recorder, timeout
+    Always has: ``path``, the recorder's file (None without one); ``problem``, None or the
+    line saying why the recorder was abandoned; ``hung``, whether it was abandoned in a
+    call that did not return (its threads may block the interpreter's exit).
+    """
+
+    def __init__(self, recorder: Recorder | None, timeout: float = RECORDER_TIMEOUT) -> None:
+        self.inner, self.timeout = as_recorder(recorder), timeout
         self.problem: str | None = None
         self.hung = False
-        self.path = getattr(recorder, "path", None)
+        self.path = None if self.inner is None else self.inner.path
+        self.takes_columns = self.inner is None or self.inner.takes_columns
 
     def _guard(self, what: str, fn) -> None:
         if self.inner is None:

@@ -1,9 +1,13 @@
-"""The control loop of DESIGN.md: scenario -> world -> controller -> limits -> physics.
+"""The control loop: scenario -> world -> controller -> limits -> physics.
 
+:func:`simulate` is a short run of named phases (:class:`_Run`): the run's parts built,
+its samples flown, the recording flushed and closed, its result collected.
 For the paper protocol on a small swarm with obstacles the controller, the limits and the
-world's step run as one compiled kernel (:class:`_FusedStep`), with the same values; while
-nothing needs the loop between steps, up to ``chunk_steps`` of them run in one call
-(:meth:`_FusedStep.chunk`) and the loop takes their samples at once.
+world's step run as one compiled kernel (:class:`testbed.fast.stepper.FusedStep`), with
+the same values; while nothing needs the loop between steps, up to ``chunk_steps`` of
+them run in one call (:meth:`testbed.fast.stepper.FusedStep.chunk`) and the loop takes
+their samples at once. :func:`simulate_timed` is the same run with each part of the step
+timed (for benchmarks).
 
 Sample k is the state at t = k dt (k = 0..K, K = duration / dt); after sample k < K the
 control step k acts over [t_k, t_{k+1}] in ``substeps`` Pymunk steps. Every sample is
@@ -15,6 +19,7 @@ the scenario's seed; no global state.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import operator
 import time
@@ -23,19 +28,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..fast import make_stepper, world_type
-from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk, takes_columns
+from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk
 from ..fast.limits import admissible_for
 from ..fast.metrics import make_tracker
+from ..core.events import needs_plain_stepper
 from ..core.limits import DynamicLimits
 from ..core.metrics import RECORDED_SCALARS
-from ..core import events as _events
-from ..core import verdict as _verdict
+from ..core.recorder import Recorder, as_recorder
+from ..core.verdict import Verdict, finish, log_topology, log_verdict
 from ..control import make_controller, make_filter
-from ..control.base import ControlOutput, as_output
+from ..control.base import ControlOutput, Summarizes, as_output
 from ..control.paper import TERMS
 from ..spec.plausibility import plausibility_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
+from .events import EventRun
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
@@ -184,89 +191,200 @@ def simulate(
     progress=None,
     progress_every: int = 200,
     stop: StopRequest | None = None,
-    stage_times: dict[str, float] | None = None,
     compiled: bool | None = None,
     chunk_steps: int = 256,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
-    recorder: an object with begin/log_step/log_warning/close (``record.RerunRecorder``),
-    or None. controller: a controller by the contract of :mod:`testbed.control.base`,
+    recorder: a :class:`testbed.core.recorder.Recorder` (``testbed.io.record.RerunRecorder``),
+    any other object with begin/log_step/log_warning/close (only those four are called), or
+    None. controller: a controller by the contract of :mod:`testbed.control.base`,
     ``(state, t) -> (N, 2) array | ControlOutput`` (default: the one the scenario's
     ``[controller]`` names). safety_filter: ``(state, t, u_nominal) -> u`` after it (default:
-    the scenario's ``[controller] filter``). respond=False counts contacts without the engine pushing bodies apart.
+    the scenario's ``[controller] filter``). respond=False counts contacts without the
+    engine pushing bodies apart.
     progress: optional callable ``(k, K)`` called every ``progress_every`` steps.
     stop: a :class:`StopRequest` (set by a signal handler) checked between control steps.
-    stage_times: a dict that receives the wall time [s] spent in each part of the step over
-    the run (``STAGES``; for benchmarks: each part is timed with two clock reads).
     compiled: the compiled forms of the protocol, the limits, the metrics' spreads and the
     world's array passes (``testbed.fast.kernels``; the same results bit for bit) when numba
     is installed (None), always (True) or never (False).
     chunk_steps: with the compiled control step, up to this many control steps in a row run
-    as one compiled call while nothing needs the loop between them (``_FusedStep.chunk``;
-    the same results); 0 or 1: one call per step.
+    as one compiled call while nothing needs the loop between them
+    (``testbed.fast.stepper.FusedStep.chunk``; the same results); 0 or 1: one call per step.
     Raises nothing for a failing run: failure and interruption are in the summary.
     """
-    wall0 = time.perf_counter()
-    rng = np.random.default_rng(scenario.seed)
-    n, K, dt = scenario.n_uavs, scenario.n_steps, scenario.dt
-    S = scenario.resolved_substeps
-    world = make_world(scenario, rng, respond=respond, compiled=compiled)
-    ctrl = controller if controller is not None else make_controller(scenario, compiled=compiled)
-    run_events = None  # events and moving obstacles (testbed.core.events): the plain stepper
-    if _events.needs_plain_stepper(scenario):
-        if controller is not None:
+    return _simulate(_Options(scenario, recorder, controller, safety_filter, keep_trajectory,
+                              keep_series, respond, progress, progress_every, stop, compiled,
+                              chunk_steps), None)
+
+
+def simulate_timed(scenario, times: dict[str, float], recorder=None, **options) -> RunResult:
+    """:func:`simulate` (the same ``recorder`` and keyword options, the same run) with the
+    wall time [s] spent in each part of the control step over the run added into
+    ``times[stage]`` (:data:`STAGES`; for benchmarks: each part is timed with two clock
+    reads, so the parts run one by one, never as a compiled stepper)."""
+    bound = inspect.signature(simulate).bind(scenario, recorder, **options)
+    bound.apply_defaults()
+    return _simulate(_Options(**bound.arguments), Timing(times))
+
+
+@dataclass(frozen=True)
+class _Options:
+    """:func:`simulate`'s arguments, as it names them."""
+
+    scenario: object
+    recorder: object
+    controller: object
+    safety_filter: object
+    keep_trajectory: bool
+    keep_series: bool
+    respond: bool
+    progress: object
+    progress_every: int
+    stop: StopRequest | None
+    compiled: bool | None
+    chunk_steps: int
+
+
+def _simulate(o: _Options, timing: Timing | None) -> RunResult:
+    """A run's phases: its parts built (the recording begun), its samples flown (the
+    recording flushed and closed), its result collected."""
+    run = _Run(o, timing)
+    run.fly()
+    return run.result()
+
+
+count = np.count_nonzero
+_recorded = operator.itemgetter(*RECORDED_SCALARS)  # the recorded scalars, in that order
+
+
+class _Run:
+    """One run of :func:`simulate`: its parts, built here (the world, the control step and
+    its stepper, the metrics, the verdict, the recording begun), the loop's state between
+    samples, and its phases :meth:`fly` and :meth:`result`.
+
+    The loop calls the world's ``read`` and ``advance``, the metrics' ``observe`` and the
+    limits by these names (``self.read``, ...): :func:`simulate_timed` times them there.
+    """
+
+    def __init__(self, o: _Options, timing: Timing | None):
+        self.wall0 = time.perf_counter()
+        self.o = o
+        sc = self.sc = o.scenario
+        self.n, self.K, self.dt, self.S = sc.n_uavs, sc.n_steps, sc.dt, sc.resolved_substeps
+        rng = np.random.default_rng(sc.seed)
+        world = self.world = make_world(sc, rng, respond=o.respond, compiled=o.compiled)
+        recorder = as_recorder(o.recorder)
+        ctrl, self.events = self._controller(recorder)
+        filt = o.safety_filter if o.safety_filter is not None else make_filter(sc)
+        # the paper's own law, built here from the scenario and unfiltered, may take the fused
+        # compiled step; every other controller takes the plain step (and has its terms recorded)
+        self.paper_own = o.controller is None and filt is None and sc.controller.is_paper
+        self.lim = DynamicLimits.from_uavs(sc.uavs)
+        self.tracker = make_tracker(sc, keep_series=o.keep_series, compiled=o.compiled)
+        self.verdict = Verdict(sc)  # arrival and stalls, every sample
+        self.read, self.advance, self.observe = world.read, world.advance, self.tracker.observe
+        self.limit = admissible_for(o.compiled)  # eq. (14), for the steps the stepper does not take
+        call = ctrl
+        if timing is not None:
+            self.read, self.advance = timing.wrap(world.read, "read"), timing.wrap(
+                world.advance, "world")
+            self.observe = timing.wrap(self.tracker.observe, "metrics")
+            if recorder is not None:
+                recorder = _TimedRecorder(recorder, timing)
+            call, self.limit = timing.wrap(ctrl, "protocol"), timing.wrap(self.limit, "limits")
+        self.control = _PlainControl(ctrl, filt, self.n, sc.topology, call)
+        self.recorder = recorder
+        self._begin(o.keep_trajectory)
+        self._stepper(ctrl, timed=timing is not None)
+        # the loop's state between samples
+        self.completed, self.failure, self.signum = False, None, None
+        self.reached = -1  # last sample index observed
+        self.prev_edges = self.prev_d0 = None
+        self.began: list[ContactEvent] = []  # the contacts begun by the last control step
+        self.prev = None  # (ControlOutput, accel) of the last control step, for blow-up messages
+
+    def _controller(self, recorder: Recorder | None):
+        """(the controller the loop calls, the run of the events or None): with events or
+        moving obstacles (:mod:`testbed.loop.events`) the loop calls the :class:`EventRun`,
+        which flies the scenario's own controller on the UAVs left, by the plain stepper."""
+        o, sc = self.o, self.sc
+        ctrl = o.controller if o.controller is not None else make_controller(
+            sc, compiled=o.compiled)
+        if not needs_plain_stepper(sc):
+            return ctrl, None
+        if o.controller is not None:
             raise ValueError("a scenario with events or moving obstacles flies the "
                              "scenario's own controller (controller=None)")
-        run_events = ctrl = _events.EventRun(
-            scenario, world, lambda sc: make_controller(sc, compiled=compiled), recorder)
-    filt = safety_filter if safety_filter is not None else make_filter(scenario)
-    # the paper's own law, built here from the scenario and unfiltered, may take the fused
-    # compiled step; every other controller takes the plain step (and has its terms recorded)
-    paper_own = controller is None and filt is None and scenario.controller.is_paper
-    lim = DynamicLimits.from_uavs(scenario.uavs)
-    tracker = make_tracker(scenario, keep_series=keep_series, compiled=compiled)
-    verdict = _verdict.Verdict(scenario)  # arrival and stalls, every sample
-    limit = admissible_for(compiled)  # eq. (14), for the steps the stepper does not take
-    if stage_times is not None:
-        world, ctrl, tracker, recorder, limit = _timed_stages(
-            stage_times, world, ctrl, tracker, recorder, limit)
-    control = _PlainControl(ctrl, filt, n, scenario.topology)
-    warnings = scenario_warnings(scenario)
-    if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
-        keep_trajectory = False
-        warnings.append("trajectory not kept in memory: it would exceed 2 GiB")
-    pos = np.empty((K + 1, n, 2)) if keep_trajectory else None
-    vel = np.empty((K + 1, n, 2)) if keep_trajectory else None
-    if recorder is not None:
-        recorder.begin(scenario)
-        for w in warnings:
-            recorder.log_warning(w, 0, 0.0)
-        _verdict.log_topology(scenario, recorder)
-    # the one choice of how this run is stepped (testbed.fast): the fused compiled step
-    # for the paper's own law, else the world step after the controller, else the parts
-    stepper = make_stepper(scenario, ctrl, world, lim, recorder, paper_own=paper_own,
-                           compiled=compiled, chunk_steps=chunk_steps,
-                           timed=stage_times is not None)
-    fused = stepper if stepper is not None and stepper.fused else None
-    # the world step's samples go to a recorder that takes columns in steps in a row
-    pending = (PendingSteps(n) if stepper is not None and not stepper.fused
-               and recorder is not None and takes_columns(recorder) and run_events is None
-               else None)
+        events = EventRun(sc, self.world, lambda s: make_controller(s, compiled=o.compiled),
+                          recorder)
+        return events, events
 
-    count = np.count_nonzero
-    recorded = operator.itemgetter(*RECORDED_SCALARS)
-    completed, failure, signum = False, None, None
-    reached = -1  # last sample index observed
-    prev_edges, prev_d0 = None, None
-    began: list[ContactEvent] = []
-    prev = None  # (ControlOutput, accel) of the last control step, for blow-up messages
-    # overflow is reported by the run itself (the first non-finite step), not as warnings
-    errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
-    errstate.__enter__()
-    setup = time.perf_counter() - wall0  # world, controller, kernels loaded, recorder begun
-    chunked = fused is not None and fused.chunked
-    try:
+    def _begin(self, keep_trajectory: bool) -> None:
+        """The run's warnings, the trajectory's arrays (when kept), the recording begun."""
+        sc, n, K = self.sc, self.n, self.K
+        self.warnings = scenario_warnings(sc)
+        if keep_trajectory and (K + 1) * n * 2 * 8 * 2 > TRAJECTORY_BYTES_MAX:
+            keep_trajectory = False
+            self.warnings.append("trajectory not kept in memory: it would exceed 2 GiB")
+        self.pos = np.empty((K + 1, n, 2)) if keep_trajectory else None
+        self.vel = np.empty((K + 1, n, 2)) if keep_trajectory else None
+        rec = self.recorder
+        if rec is not None:
+            rec.begin(sc)
+            for w in self.warnings:
+                rec.log_warning(w, 0, 0.0)
+            log_topology(sc, rec)
+
+    def _stepper(self, ctrl, timed: bool) -> None:
+        """The one choice of how this run is stepped (testbed.fast): the fused compiled step
+        for the paper's own law, else the world step after the controller, else the parts
+        (``stepper`` None); and the samples kept for a recorder that takes columns."""
+        rec = self.recorder
+        st = self.stepper = make_stepper(
+            self.sc, ctrl, self.world, self.lim, rec, paper_own=self.paper_own,
+            compiled=self.o.compiled, chunk_steps=self.o.chunk_steps, timed=timed)
+        self.fused = st if st is not None and st.fused else None
+        # the world step's samples go to a recorder that takes columns in steps in a row
+        self.pending = (PendingSteps(self.n) if st is not None and not st.fused
+                        and rec is not None and rec.takes_columns and self.events is None
+                        else None)
+
+    # -- the phases
+    def fly(self) -> None:
+        """Samples 0..K (:meth:`_steps`), until the end, a failure or a stop; then the
+        samples kept for the recorder sent, the verdict logged and the recording closed."""
+        # overflow is reported by the run itself (the first non-finite step), not as warnings
+        errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
+        errstate.__enter__()
+        self.setup = time.perf_counter() - self.wall0  # world, controller, kernels, recorder
+        try:
+            self._steps()
+        except ControlError as exc:
+            r = self.reached + 1
+            self.failure = f"step {r} (t = {r * self.dt:.6g} s): {exc}"
+        except (KeyboardInterrupt, RunInterrupted) as exc:
+            # RunInterrupted comes between steps; a bare KeyboardInterrupt (library use with
+            # Python's default SIGINT handler) can land mid-sample: keep samples 0..reached
+            self.signum = exc.signum if isinstance(exc, RunInterrupted) else 2
+            self.tracker.truncate(self.reached + 1)
+        finally:
+            errstate.__exit__(None, None, None)
+            self._close()
+
+    def _close(self) -> None:
+        rec, r = self.recorder, self.reached
+        if self.pending is not None:  # the samples every output holds
+            self.pending.send(rec, upto=r)
+        if rec is not None:
+            log_verdict(self.verdict, rec, max(r, 0), max(r, 0) * self.dt)
+            rec.close()
+
+    def _steps(self) -> None:
+        """Sample k = 0..K: the state read (or kept by the last step), the controller (and
+        eq. (14) and the world's step when a stepper takes them), then :meth:`_sample`."""
+        K, dt, stop = self.K, self.dt, self.o.stop
+        stepper, fused, world, control = self.stepper, self.fused, self.world, self.control
         k = -1
         while k < K:
             k += 1
@@ -276,32 +394,10 @@ def simulate(
             if stepper is not None and stepper.pending is not None:  # read by the last step
                 state, stepper.pending = stepper.pending, None
             else:
-                state = world.read()
+                state = self.read()
             step = None
             if fused is not None and k < K:
-                span = (fused.steady_steps(k, K - k)
-                        if chunked and not began and world.open_contacts == 0 else 0)
-                ch = fused.chunk(state, k, t, span) if span > 1 else None
-                if ch is not None:
-                    if ch.done:  # as the loop below does for each of these steps
-                        prev_d0, observed = take_chunk(ch, tracker, recorder, world.n, pos,
-                                                        vel, prev_edges, prev_d0)
-                        tracker.take_rows(ch.rows[: ch.done], observed)
-                        verdict.observe_many(ch.k, ch.rows[: ch.done, 0], ch.xvs[: ch.done, 0],
-                                             ch.xvs[: ch.done, 1])
-                        reached = ch.k + ch.done - 1  # these samples are in every output
-                        world.steps_done(ch.world[: ch.done], S)
-                        prev_edges = ch.edges
-                        if progress is not None:  # once, for the last step due
-                            j = reached - reached % progress_every
-                            if j >= ch.k:
-                                progress(j, K)
-                        if ch.result[1] is None:  # for the blow-up message
-                            prev = chunk_step_before(fused, ch)
-                    k, state, step = ch.k + ch.done, ch.last, ch.result
-                    t = k * dt
-                else:
-                    step = fused(state, k, t)
+                k, t, state, step = self._fused(state, k, t)
             if step is None:
                 out = control(state, t)
                 if stepper is not None and k < K:  # eq. (14) and the world's step, compiled
@@ -309,136 +405,191 @@ def simulate(
                 else:
                     finite = all_finite(out.u) and world.state_finite()
             if step is not None:  # eq. (14) and the engine's substeps have run
-                out, fused_adm, s0, clamps, spread = step
-                finite = s0 >= 0
-            edges, d0, hints = out.edges, out.d0, out.hints
-            if edges is None:  # a controller that does not say: the scenario's graph
-                edges = control.edges_at(t)
-            # what broke V's assumptions over the transition (k-1 -> k): see metrics
-            flags = {
-                "topology_switched": int(prev_edges is not None and edges is not prev_edges),
-                "d0_changed": (int(count(out.weight_on & (d0 != prev_d0)))
-                               if prev_d0 is not None and out.weight_on is not None
-                               and (hints is None or hints.weight_count != 0)
-                               else 0),
-                "contact": int(bool(began) or world.open_contacts > 0
-                               or (run_events is not None and run_events.disturbed)),
-            }
-            if k < K and finite:
-                if step is not None:
-                    adm = fused_adm
-                    flags["heading_clamped"], flags["speed_clamped"] = clamps
-                else:
-                    adm = limit(state.velocities, out.u, dt, lim,
-                                None if hints is None else hints.speeds,
-                                None if hints is None else hints.speed_min)
-                    flags["heading_clamped"] = int(count(adm.heading_clamped))
-                    flags["speed_clamped"] = int(count(adm.speed_clamped))
-            else:
-                adm = None
-            if run_events is not None and adm is not None:
-                adm = run_events.hold(adm)
-            prev_edges, prev_d0 = edges, d0
-            scalars = tracker.observe(
-                k, t, state if run_events is None else run_events.metrics_state(state), out,
-                flags, None if step is None else spread)
-            verdict.observe(k, t, state.positions, state.velocities,
-                            None if run_events is None else run_events.active)
-            if pos is not None:
-                pos[k], vel[k] = (state.positions, state.velocities) if run_events is None \
-                    else run_events.trajectory(state)  # (nan rows: UAVs lost)
-            if pending is not None and not began and step is not None \
-                    and pending.add(k, t, state, out, d0, edges, recorded(scalars)):
-                if pending.full:
-                    pending.send(recorder)
-            elif recorder is not None:
-                if pending is not None:  # the steps kept before this one, first
-                    pending.send(recorder)
-                recorder.log_step(built(
-                    StepFrame, k=k, t=t, positions=state.positions,
-                    velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
-                    edges=edges, scalars=dict(zip(RECORDED_SCALARS, recorded(scalars))),
-                    contacts=tuple(began), owned=step is not None,
-                    terms=None if paper_own else out.terms,
-                ))
-            reached = k  # sample k is in every output
-            if not finite:
-                failure = "non-finite state: " + _blowup_message(
-                    k, t, out, state, prev, scenario.masses)
-                break
-            if k == K:
-                completed = True
-                break
-            if step is None:
-                began = world.advance(adm.accel, dt, S, k, t)
-            else:  # the rest of the step (from a callback's substep on) and the ledger
-                began = world.end_step(s0, state.positions, state.velocities, adm.accel, dt, S)
-            prev = (out, adm.accel)
-            if progress is not None and k % progress_every == 0:
-                progress(k, K)
-    except ControlError as exc:
-        failure = f"step {reached + 1} (t = {(reached + 1) * dt:.6g} s): {exc}"
-    except (KeyboardInterrupt, RunInterrupted) as exc:
-        # RunInterrupted comes between steps; a bare KeyboardInterrupt (library use with
-        # Python's default SIGINT handler) can land mid-sample: keep samples 0..reached
-        signum = getattr(exc, "signum", 2)
-        tracker.truncate(reached + 1)
-    finally:
-        errstate.__exit__(None, None, None)
-        if pending is not None:  # the samples every output holds
-            pending.send(recorder, upto=reached)
-        if recorder is not None:
-            _verdict.log_verdict(verdict, recorder, max(reached, 0), max(reached, 0) * dt)
-            recorder.close()
+                out, finite = step[0], step[2] >= 0
+            if self._sample(k, t, state, out, step, finite):
+                return
 
-    wall = time.perf_counter() - wall0
-    ledger = tuple(world.ledger)
-    steps = max(reached, 0)
-    summary = {
-        "scenario": scenario.name,
-        "completed": completed,
-        "steps": steps,
-        "sim_time": steps * dt,
-        "contacts": {
-            "uav_obstacle": sum(1 for e in ledger if e.kind == "uav_obstacle"),
-            "uav_uav": sum(1 for e in ledger if e.kind == "uav_uav"),
-            "missed_by_engine": sum(1 for e in ledger if e.source == "swept"),
-        },
-        **tracker.summary(),
-        **control.summary(),
-        "substeps": S,
-        "seed": scenario.seed,
-        "wall_time": wall,
-        "setup_time": setup,
-        # simulated time per second of the steps (set-up, e.g. the kernels' compilation or
-        # loading, left out) and per second of the whole wall time
-        "realtime_factor": (steps * dt / (wall - setup)) if wall > setup else None,
-        "realtime_factor_wall": (steps * dt / wall) if wall > 0 else None,
-    }
-    if failure is not None:
-        summary["failure"] = failure
-    if signum is not None:
-        summary["failure"] = f"interrupted by signal {signum} after step {steps}"
-        summary["interrupted"] = signum
-    warnings += _verdict.finish(summary, verdict, world, ledger, scenario, run_events)
-    if warnings:
-        summary["warnings"] = list(warnings)
-    m = reached + 1
-    return RunResult(
-        scenario=scenario, summary=summary, ledger=ledger,
-        positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
-        series=tracker.series_arrays() if keep_series else {}, warnings=tuple(warnings),
-    )
+    def _fused(self, state, k: int, t: float):
+        """Control step k by the fused stepper, or steps k, k + 1, ... as one call while
+        nothing needs the loop between them (their samples taken by :meth:`_take`):
+        (k, t, state, the stepper's result) of the step the loop finishes."""
+        fused = self.fused
+        span = (fused.steady_steps(k, self.K - k)
+                if fused.chunked and not self.began and self.world.open_contacts == 0 else 0)
+        ch = fused.chunk(state, k, t, span) if span > 1 else None
+        if ch is None:
+            return k, t, state, fused(state, k, t)
+        if ch.done:
+            self._take(ch)
+        k = ch.k + ch.done
+        return k, k * self.dt, ch.last, ch.result
+
+    def _take(self, ch) -> None:
+        """The samples of a chunk's steps ch.k .. ch.k + ch.done - 1, as :meth:`_sample`
+        takes each."""
+        m, world, tracker = ch.done, self.world, self.tracker
+        self.prev_d0, observed = take_chunk(ch, tracker, self.recorder, world.n, self.pos,
+                                            self.vel, self.prev_edges, self.prev_d0)
+        tracker.take_rows(ch.rows[:m], observed)
+        self.verdict.observe_many(ch.k, ch.rows[:m, 0], ch.xvs[:m, 0], ch.xvs[:m, 1])
+        self.reached = ch.k + m - 1  # these samples are in every output
+        world.steps_done(ch.world[:m], self.S)
+        self.prev_edges = ch.edges
+        progress = self.o.progress
+        if progress is not None:  # once, for the last step due
+            j = self.reached - self.reached % self.o.progress_every
+            if j >= ch.k:
+                progress(j, self.K)
+        if ch.result[1] is None:  # for the blow-up message
+            self.prev = chunk_step_before(self.fused, ch)
+
+    def _sample(self, k: int, t: float, state, out: ControlOutput, step, finite) -> bool:
+        """Sample k (time t): observed, kept and recorded; then, before K and while finite,
+        the rest of control step k (eq. (14) and the world's substeps, or the end of the
+        stepper's). ``step``: the stepper's result, or None. True when the run ends here."""
+        edges, d0 = out.edges, out.d0
+        if edges is None:  # a controller that does not say: the scenario's graph
+            edges = self.control.edges_at(t)
+        flags = self._flags(out, edges, d0)
+        adm = self._admissible(k, state, out, step, finite, flags)
+        self.prev_edges, self.prev_d0 = edges, d0
+        ev = self.events
+        scalars = self.observe(k, t, state if ev is None else ev.metrics_state(state), out,
+                               flags, None if step is None else step[4])
+        self.verdict.observe(k, t, state.positions, state.velocities,
+                             None if ev is None else ev.active)
+        if self.pos is not None:
+            self.pos[k], self.vel[k] = (state.positions, state.velocities) if ev is None \
+                else ev.trajectory(state)  # (nan rows: UAVs lost)
+        self._record(k, t, state, out, d0, edges, scalars, step)
+        self.reached = k  # sample k is in every output
+        if not finite:
+            self.failure = "non-finite state: " + _blowup_message(
+                k, t, out, state, self.prev, self.sc.masses)
+            return True
+        if k == self.K:
+            self.completed = True
+            return True
+        if step is None:
+            self.began = self.advance(adm.accel, self.dt, self.S, k, t)
+        else:  # the rest of the step (from a callback's substep on) and the ledger
+            self.began = self.world.end_step(step[2], state.positions, state.velocities,
+                                             adm.accel, self.dt, self.S)
+        self.prev = (out, adm.accel)
+        progress = self.o.progress
+        if progress is not None and k % self.o.progress_every == 0:
+            progress(k, self.K)
+        return False
+
+    def _flags(self, out: ControlOutput, edges, d0) -> dict:
+        """What broke V's assumptions over the transition (k-1 -> k): see metrics."""
+        prev_edges, prev_d0, hints, ev = self.prev_edges, self.prev_d0, out.hints, self.events
+        return {
+            "topology_switched": int(prev_edges is not None and edges is not prev_edges),
+            "d0_changed": (int(count(out.weight_on & (d0 != prev_d0)))
+                           if prev_d0 is not None and out.weight_on is not None
+                           and (hints is None or hints.weight_count != 0)
+                           else 0),
+            "contact": int(bool(self.began) or self.world.open_contacts > 0
+                           or (ev is not None and ev.disturbed)),
+        }
+
+    def _admissible(self, k: int, state, out: ControlOutput, step, finite, flags: dict):
+        """The admissible acceleration of eq. (14) for control step k (the stepper's, or
+        the limits' here), its clamp counts put into ``flags``; None at K or not finite."""
+        if not (k < self.K and finite):
+            return None
+        if step is not None:
+            adm = step[1]
+            flags["heading_clamped"], flags["speed_clamped"] = step[3]
+        else:
+            hints = out.hints
+            adm = self.limit(state.velocities, out.u, self.dt, self.lim,
+                             None if hints is None else hints.speeds,
+                             None if hints is None else hints.speed_min)
+            flags["heading_clamped"] = int(count(adm.heading_clamped))
+            flags["speed_clamped"] = int(count(adm.speed_clamped))
+        if self.events is not None and adm is not None:
+            adm = self.events.hold(adm)
+        return adm
+
+    def _record(self, k: int, t: float, state, out: ControlOutput, d0, edges, scalars,
+                step) -> None:
+        """Sample k to the recorder: kept for ``log_steps`` with the world step's samples in a
+        row before it (no contact begun), else as one :class:`StepFrame`."""
+        rec, pending = self.recorder, self.pending
+        if pending is not None and not self.began and step is not None \
+                and pending.add(k, t, state, out, d0, edges, _recorded(scalars)):
+            if pending.full:
+                pending.send(rec)
+        elif rec is not None:
+            if pending is not None:  # the steps kept before this one, first
+                pending.send(rec)
+            rec.log_step(built(
+                StepFrame, k=k, t=t, positions=state.positions,
+                velocities=state.velocities, u=out.u, weight_on=out.weight_on, d0=d0,
+                edges=edges, scalars=dict(zip(RECORDED_SCALARS, _recorded(scalars))),
+                contacts=tuple(self.began), owned=step is not None,
+                terms=None if self.paper_own else out.terms,
+            ))
+
+    def result(self) -> RunResult:
+        """The run's summary and what it kept, over samples 0..reached."""
+        wall = time.perf_counter() - self.wall0
+        ledger = tuple(self.world.ledger)
+        steps, dt, setup = max(self.reached, 0), self.dt, self.setup
+        summary = {
+            "scenario": self.sc.name,
+            "completed": self.completed,
+            "steps": steps,
+            "sim_time": steps * dt,
+            "contacts": {
+                "uav_obstacle": sum(1 for e in ledger if e.kind == "uav_obstacle"),
+                "uav_uav": sum(1 for e in ledger if e.kind == "uav_uav"),
+                "missed_by_engine": sum(1 for e in ledger if e.source == "swept"),
+            },
+            **self.tracker.summary(),
+            **self.control.summary(),
+            "substeps": self.S,
+            "seed": self.sc.seed,
+            "wall_time": wall,
+            "setup_time": setup,
+            # simulated time per second of the steps (set-up, e.g. the kernels' compilation or
+            # loading, left out) and per second of the whole wall time
+            "realtime_factor": (steps * dt / (wall - setup)) if wall > setup else None,
+            "realtime_factor_wall": (steps * dt / wall) if wall > 0 else None,
+        }
+        if self.failure is not None:
+            summary["failure"] = self.failure
+        if self.signum is not None:
+            summary["failure"] = f"interrupted by signal {self.signum} after step {steps}"
+            summary["interrupted"] = self.signum
+        warnings = self.warnings
+        warnings += finish(summary, self.verdict, self.world, ledger, self.sc, self.events)
+        if warnings:
+            summary["warnings"] = list(warnings)
+        m = self.reached + 1
+        pos, vel = self.pos, self.vel
+        return RunResult(
+            scenario=self.sc, summary=summary, ledger=ledger,
+            positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
+            series=self.tracker.series_arrays() if self.o.keep_series else {},
+            warnings=tuple(warnings),
+        )
 
 
 class _PlainControl:
     """A control step by the contract (:mod:`testbed.control.base`): the controller, then
     the safety filter when there is one, as one :class:`ControlOutput` whose ``u`` is the
     filter's and whose terms gain ``filter`` = u - u_nominal. Times both calls, and gives
-    the edges in force of the scenario's graph to controllers that report none."""
+    the edges in force of the scenario's graph to controllers that report none.
 
-    def __init__(self, ctrl, filt, n: int, topology):
+    call: what is called for the controller (default ``ctrl``; a timed ``ctrl`` for
+    :func:`simulate_timed`)."""
+
+    def __init__(self, ctrl, filt, n: int, topology, call=None):
         self.ctrl, self.filt, self.n = ctrl, filt, n
+        self.call = ctrl if call is None else call
         self.ctrl_time = self.filt_time = 0.0
         self.calls = 0
         self._at = [-math.inf] + [w.at for w in topology.switches]
@@ -448,7 +599,7 @@ class _PlainControl:
     def __call__(self, state, t: float) -> ControlOutput:
         clock = time.perf_counter
         t0 = clock()
-        out = _called(self.ctrl, "the controller", self.n, state, t)
+        out = _called(self.call, "the controller", self.n, state, t)
         t1 = clock()
         self.ctrl_time += t1 - t0
         self.calls += 1
@@ -467,13 +618,13 @@ class _PlainControl:
         return self._edges[j]
 
     def summary(self) -> dict:
-        """The controller's and filter's own summary keys (their optional ``summary()``) and
-        their mean compute time per control step [s] (None when the fused step ran them)."""
+        """The controller's and filter's own summary keys (their optional ``summary()``,
+        :class:`testbed.control.base.Summarizes`) and their mean compute time per control
+        step [s] (None when the fused step ran them)."""
         out = {}
         for part in (self.ctrl, self.filt):
-            report = getattr(part, "summary", None)
-            if callable(report):
-                out.update(report())
+            if isinstance(part, Summarizes):
+                out.update(part.summary())
         out["controller_time_per_step"] = self.ctrl_time / self.calls if self.calls else None
         if self.filt is not None:
             out["filter_time_per_step"] = self.filt_time / self.calls if self.calls else None
@@ -488,7 +639,7 @@ def _called(fn, what: str, n: int, *args) -> ControlOutput:
         raise ControlError(f"{what} raised {type(exc).__name__}: {exc}") from exc
 
 
-# the parts of a control step that ``simulate(stage_times=...)`` times, and what each is
+# the parts of a control step that :func:`simulate_timed` times, and what each is
 STAGES = {
     "read": "World.read: batch read of the state",
     "protocol": "the controller: ctrl(state, t)",
@@ -499,39 +650,65 @@ STAGES = {
 }
 
 
-class _Timed:
-    """``target`` with the named methods timed into ``times[stage]``; everything else is
-    the target's own attribute."""
+class Timing:
+    """Wall time [s] per part of the control step (:data:`STAGES`), added into ``times``:
+    :meth:`wrap` gives a function timed into ``times[stage]`` (two clock reads a call)."""
 
-    def __init__(self, target, times: dict[str, float], methods: dict[str, str]):
-        self._target = target
-        for name, stage in methods.items():
-            setattr(self, name, _timed(getattr(target, name), times, stage))
+    def __init__(self, times: dict[str, float]):
+        self.times = times
 
-    def __getattr__(self, name):
-        return getattr(self._target, name)
+    def wrap(self, fn, stage: str):
+        times, clock = self.times, time.perf_counter
+        times.setdefault(stage, 0.0)
 
+        def call(*args, **kwargs):
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                times[stage] += clock() - t0
 
-def _timed(fn, times: dict[str, float], stage: str):
-    clock = time.perf_counter
-    times.setdefault(stage, 0.0)
-
-    def call(*args, **kwargs):
-        t0 = clock()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            times[stage] += clock() - t0
-
-    return call
+        return call
 
 
-def _timed_stages(times, world, ctrl, tracker, recorder, limit):
-    world = _Timed(world, times, {"read": "read", "advance": "world"})
-    tracker = _Timed(tracker, times, {"observe": "metrics"})
-    if recorder is not None:
-        recorder = _Timed(recorder, times, {"log_step": "recording", "close": "recording"})
-    return world, _timed(ctrl, times, "protocol"), tracker, recorder, _timed(limit, times, "limits")
+class _TimedRecorder(Recorder):
+    """``inner`` with its ``log_step`` and ``close`` timed as ``"recording"``; every other
+    call goes to it as it is."""
+
+    def __init__(self, inner: Recorder, timing: Timing):
+        self.inner, self.path, self.takes_columns = inner, inner.path, inner.takes_columns
+        self._log_step = timing.wrap(inner.log_step, "recording")
+        self._close = timing.wrap(inner.close, "recording")
+
+    def begin(self, scenario) -> None:
+        self.inner.begin(scenario)
+
+    def log_step(self, frame) -> None:
+        self._log_step(frame)
+
+    def log_steps(self, steps) -> None:
+        self.inner.log_steps(steps)
+
+    def log_warning(self, text, k=None, t=None) -> None:
+        self.inner.log_warning(text, k, t)
+
+    def log_event(self, k, t, text) -> None:
+        self.inner.log_event(k, t, text)
+
+    def set_active(self, active, k, t) -> None:
+        self.inner.set_active(active, k, t)
+
+    def log_obstacles(self, k, t, centres, radii) -> None:
+        self.inner.log_obstacles(k, t, centres, radii)
+
+    def log_scalar(self, name, k, t, value) -> None:
+        self.inner.log_scalar(name, k, t, value)
+
+    def flush(self) -> None:
+        self.inner.flush()
+
+    def close(self) -> None:
+        self._close()
 
 
 # the run directory's writing lives in testbed.io.rundir (atomic files, summary last)
