@@ -354,7 +354,7 @@ class GuardedRecorder(Recorder):
         if self.inner is not None:
             self.inner.log_warning(text, k, t)
 
-    # the recording of events and of the verdict (testbed.core.events, testbed.core.verdict)
+    # the recording of events and of the verdict (testbed.loop.events, testbed.core.verdict)
     def log_event(self, k, t, text) -> None:
         if self.inner is not None:
             self.inner.log_event(k, t, text)
