@@ -252,17 +252,19 @@ class _Job:
         self.done = False
 
 
+# the signals of this platform among these (SIGHUP, SIGQUIT, ... are POSIX only)
 _DEFERRED_SIGNALS = frozenset(
-    getattr(signal, name)
-    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGALRM", "SIGUSR1", "SIGUSR2")
-    if hasattr(signal, name)
+    sig for sig in (getattr(signal, name, None) for name in (
+        "SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGALRM", "SIGUSR1", "SIGUSR2"))
+    if sig is not None
 )
 
 
 # signal.signal and signal.getsignal without their enum conversions of every number (the
-# same C functions; a flush swaps handlers around each of its sends)
-_setsignal = getattr(_signal, "signal", signal.signal)
-_getsignal = getattr(_signal, "getsignal", signal.getsignal)
+# same C functions, of the C module signal wraps; a flush swaps handlers around each of
+# its sends)
+_setsignal = _signal.signal
+_getsignal = _signal.getsignal
 
 
 class _DeferSignals:
@@ -317,6 +319,179 @@ def _contact_label(kind: str, a: int, b: int) -> str:
     if kind == "uav_uav":
         return f"UAV{a + 1}-UAV{b + 1}"
     return f"{kind} {a + 1}-{b + 1}"
+
+
+class _FlushColumns:
+    """The columns of one flush of buffered steps ``buf`` (tuples as ``log_step`` buffers
+    them: k, t, positions, velocities, links' trails, weights, d0, metric values, contacts),
+    one method per ``send_columns`` job; stage: (the staging arrays, the row of buf's first
+    step) when every step of buf is staged there.
+
+    The positions (shared by uavs, labels, velocity, links and influence) are gathered
+    once, here; every other column is built by its job when it is sent.
+    """
+
+    def __init__(self, buf: list[tuple], stage: tuple | None) -> None:
+        m = len(buf)
+        self.buf, self.m = buf, m
+        self.ks = np.fromiter((b[0] for b in buf), dtype=np.int64, count=m)
+        self.ts = _nanos(np.fromiter((b[1] for b in buf), dtype=np.float64, count=m))
+        self.n_pts = np.fromiter((len(b[2]) for b in buf), dtype=np.int64, count=m)
+        self.first = np.zeros(m, dtype=np.int64)
+        np.cumsum(self.n_pts[:-1], out=self.first[1:])
+        self.rows = (None if stage is None
+                     else tuple(a[stage[1] : stage[1] + m] for a in stage[0]))
+        if self.rows is not None:  # the steps' rows as they are: (sum n, 2) float32 views
+            self.pos = self.rows[0].reshape(-1, 2)
+        else:
+            self.pos = _float32(np.concatenate([b[2] for b in buf]))  # (sum n, 2)
+        self.pos_arrow = _vec2(self.pos)
+
+    def index(self) -> list[rr.TimeColumn]:
+        """The step and sim_time columns of every step of the flush."""
+        return _index(self.ks, self.ts)
+
+    def uavs(self) -> _Send:
+        return (ENTITIES["uavs"], self.index(),
+                [_column(rr.Points2D.descriptor_positions(), self.pos_arrow, self.n_pts)])
+
+    def labels(self) -> _Send:  # the same positions, for the labels without trails
+        return (ENTITIES["labels"], self.index(),
+                [_column(rr.Points2D.descriptor_positions(), self.pos_arrow, self.n_pts)])
+
+    def velocity(self) -> _Send:
+        rows, buf = self.rows, self.buf
+        vel = _vec2(rows[1].reshape(-1, 2) if rows is not None
+                    else _float32(np.concatenate([b[3] for b in buf])))
+        return (
+            ENTITIES["velocity"],
+            self.index(),
+            [
+                _column(rr.Arrows2D.descriptor_origins(), self.pos_arrow, self.n_pts),
+                _column(rr.Arrows2D.descriptor_vectors(), vel, self.n_pts),
+            ],
+        )
+
+    def links(self) -> _Send:
+        """Each step's strips: the trail's UAV positions, an (x, y) pair moved as one
+        8-byte item: (sum P,) int64 -> (sum P, 2) float32."""
+        buf, m, n_pts = self.buf, self.m, self.n_pts
+        xy = self.pos.view(np.int64).reshape(-1)
+        l0 = buf[0][4]
+        n_strips = np.fromiter((len(b[4][1]) for b in buf), dtype=np.int64, count=m)
+        if all(b[4] is l0 for b in buf) and bool(np.all(n_pts == n_pts[0])):
+            # one topology and swarm size throughout: one gather for all the steps
+            ends = np.take(xy.reshape(m, int(n_pts[0])), l0[0], axis=1).reshape(-1)
+            lengths = np.tile(l0[1], m)
+        else:
+            ends = self._trail_ends(xy)
+            lengths = np.concatenate([b[4][1] for b in buf])
+        points = ends.view(np.float32).reshape(-1, 2)
+        return (
+            ENTITIES["links"],
+            self.index(),
+            [_column(rr.LineStrips2D.descriptor_strips(), _strips(points, lengths), n_strips)],
+        )
+
+    def _trail_ends(self, xy: np.ndarray) -> np.ndarray:
+        """The trails' points step by step (topologies or swarm sizes that differ within
+        the flush), as (sum P,) int64 (x, y) pairs."""
+        buf, first, n_pts = self.buf, self.first, self.n_pts
+        total = sum(len(b[4][0]) for b in buf)
+        ends = np.empty(total, dtype=np.int64)
+        row = 0
+        for i, b in enumerate(buf):
+            order = b[4][0]
+            if len(order):
+                start = first[i]
+                np.take(xy[start : start + n_pts[i]], order, out=ends[row : row + len(order)])
+                row += len(order)
+        return ends
+
+    def influence(self) -> _Send:
+        rows, buf, m = self.rows, self.buf, self.m
+        if rows is not None:
+            mask = rows[2].reshape(-1)
+            d0 = rows[3].reshape(-1)[mask]
+        else:
+            mask = np.concatenate([b[5] for b in buf])
+            d0 = np.concatenate([b[6] for b in buf])[mask]
+        counts = np.add.reduceat(mask, self.first) if len(mask) else np.zeros(m, dtype=np.int64)
+        counts[self.n_pts == 0] = 0
+        return (
+            ENTITIES["influence"],
+            self.index(),
+            [
+                _column(rr.Ellipses2D.descriptor_centers(), _vec2(self.pos[mask]), counts),
+                _column(
+                    rr.Ellipses2D.descriptor_half_sizes(),
+                    _vec2(np.stack([d0, d0], axis=1)),
+                    counts,
+                ),
+            ],
+        )
+
+    def metrics(self, names: tuple[str, ...]) -> list[Callable[[], _Send]]:
+        """One job per metric name: ``metrics/<name>``, one scalar a step (None: nan)."""
+        if not names:
+            return []
+        m = self.m
+        vals = np.array([b[7] for b in self.buf], dtype=np.float64).reshape(m, len(names))
+        ones = np.ones(m, dtype=np.int64)  # one scalar a step (rr.Scalars.columns' rows)
+        jobs: list[Callable[[], _Send]] = []
+        for j, name in enumerate(names):
+
+            def metric(j: int = j, name: str = name) -> _Send:
+                return (
+                    f"{ENTITIES['metrics']}/{name}",
+                    self.index(),
+                    [_column(_SCALARS, pa.array(np.ascontiguousarray(vals[:, j])), ones)],
+                )
+
+            jobs.append(metric)
+        return jobs
+
+    def contacts(self) -> list[Callable[[], _Send]]:
+        """The jobs of ``world/contacts`` and ``log/contacts`` (none when no contact
+        episode began in the flush's steps)."""
+        with_contacts = [b for b in self.buf if b[8]]
+        if not with_contacts:
+            return []
+
+        def contacts() -> _Send:
+            ck = np.array([b[0] for b in with_contacts], dtype=np.int64)
+            ct = _nanos(np.array([b[1] for b in with_contacts], dtype=np.float64))
+            counts = np.array([len(b[8]) for b in with_contacts], dtype=np.int64)
+            evs = [c for b in with_contacts for c in b[8]]
+            pts = np.array([c.point for c in evs], dtype=np.float32).reshape(-1, 2)
+            labels = [_contact_label(c.kind, c.a, c.b) for c in evs]
+            return (
+                ENTITIES["contacts"],
+                _index(ck, ct),
+                rr.Points2D.columns(positions=pts, labels=labels).partition(counts),
+            )
+
+        def contact_log() -> _Send:
+            ck = np.array([b[0] for b in with_contacts for _ in b[8]], dtype=np.int64)
+            ct = _nanos(np.array([b[1] for b in with_contacts for _ in b[8]], dtype=np.float64))
+            texts = [
+                f"step {c.step} t={c.time:.2f} s {c.kind} {_contact_label(c.kind, c.a, c.b)} "
+                f"depth {c.depth:.3f} m ({c.source})"
+                for b in with_contacts
+                for c in b[8]
+            ]
+            return (
+                ENTITIES["contact_log"],
+                _index(ck, ct),
+                rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
+            )
+
+        return [contacts, contact_log]
+
+
+def _index(k: np.ndarray, t: np.ndarray) -> list[rr.TimeColumn]:
+    """The two timelines' columns: steps k and sim times t (timedelta64[ns])."""
+    return [rr.TimeColumn("step", sequence=k), rr.TimeColumn("sim_time", duration=t)]
 
 
 # ----------------------------------------------------------------------------- recorder
@@ -406,6 +581,8 @@ class RerunRecorder:
         self._terms: tuple = ()  # staged terms: (names, steps, times, origins, vectors)
         self._links: tuple[np.ndarray, np.ndarray] = edge_trails(np.zeros((0, 2)))
         self.steps_logged = 0
+        self._scenario: Any = None  # (begin)
+        self._active: np.ndarray | None = None  # the UAVs drawn (set_active); None: all
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self) -> Self:
@@ -419,16 +596,24 @@ class RerunRecorder:
         """Static entities, blueprint and recording properties for ``scenario``."""
         if self._closed:
             return
-        rec = self._rec
-        n = scenario.n_uavs
-        self._n = n
+        self._n = scenario.n_uavs
         self._dt = float(scenario.dt)
-        leader = scenario.formation.leader
+        self._send_properties(scenario)
+        self._rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        self._scenario = scenario
+        self._active = None  # UAVs drawn (set_active); None: all
+        self._log_uav_styles(scenario)
+        self._log_step_styles()
+        self._log_still_obstacles(scenario)
+        self._log_target(scenario)
+        self._rec.send_blueprint(self._blueprint(scenario))
 
-        rec.send_recording_name(scenario.name)
+    def _send_properties(self, scenario: Any) -> None:
+        """The recording's name and its ``scenario`` property (n_uavs, dt, duration, ...)."""
+        self._rec.send_recording_name(scenario.name)
         props: dict[str, Any] = {
             "name": scenario.name,
-            "n_uavs": n,
+            "n_uavs": scenario.n_uavs,
             "n_obstacles": len(scenario.obstacles),
             "dt": float(scenario.dt),
             "duration": float(scenario.duration),
@@ -436,26 +621,31 @@ class RerunRecorder:
             "substeps": str(scenario.substeps),
             "seed": int(scenario.seed),
         }
+        leader = scenario.formation.leader
         if leader is not None:
             props["leader"] = int(leader)
         if scenario.description:
             props["description"] = scenario.description
         if scenario.source:
             props["source"] = str(scenario.source)
-        rec.send_property("scenario", rr.AnyValues(**props))
+        self._rec.send_property("scenario", rr.AnyValues(**props))
 
-        rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-
-        self._scenario = scenario
-        self._active = None  # UAVs drawn (set_active); None: all
-        leaving = any(e.kind in ("uav_lost", "leader_lost")
-                      for e in getattr(scenario, "events", ()))
-        if leaving:  # labels that can change (set_active): temporal, from step 0
+    def _log_uav_styles(self, scenario: Any) -> None:
+        """``world/uavs`` and ``world/labels``' styles: static, or temporal from step 0 when
+        an event can change the UAVs drawn (set_active)."""
+        n = scenario.n_uavs
+        leaving = any(e.kind in ("uav_lost", "leader_lost") for e in scenario.events)
+        if leaving:
             self._log_uav_style(np.ones(n, dtype=bool), 0, 0.0)
         else:
             uavs, labels = self._uav_style(np.ones(n, dtype=bool))
-            rec.log(ENTITIES["uavs"], uavs, static=True)
-            rec.log(ENTITIES["labels"], labels, static=True)
+            self._rec.log(ENTITIES["uavs"], uavs, static=True)
+            self._rec.log(ENTITIES["labels"], labels, static=True)
+
+    def _log_step_styles(self) -> None:
+        """The static styles of the entities with a row per step (velocity, links,
+        influence) and of the contacts."""
+        rec = self._rec
         rec.log(
             ENTITIES["velocity"],
             rr.Arrows2D.from_fields(
@@ -487,47 +677,52 @@ class RerunRecorder:
             static=True,
         )
 
-        still = [j for j, o in enumerate(scenario.obstacles)
-                 if getattr(o, "velocity", None) is None]  # (moving ones: log_obstacles)
-        if still:
-            c = scenario.obstacle_centers[still].astype(np.float32)
-            r = scenario.obstacle_radii[still].astype(np.float32)
-            labels = [f"obstacle{j + 1}" for j in still]
-            rec.log(
-                ENTITIES["obstacles"],
-                rr.Points2D(c, radii=r, colors=[_GREY], labels=labels, draw_order=_Z_OBST),
-                rr.Ellipses2D(
-                    centers=c,
-                    half_sizes=np.stack([r, r], axis=1),
-                    colors=[_DARK],
-                    line_radii=rr.components.Radius.ui_points(1.5),
-                    draw_order=_Z_OBST + 1,
-                ),
-                static=True,
-            )
-        if scenario.target is not None:
-            p = np.array([scenario.target.position], dtype=np.float32)
-            tol = float(scenario.target.tolerance)
-            rec.log(
-                ENTITIES["target"],
-                rr.Points2D(
-                    p,
-                    radii=rr.components.Radius.ui_points(6.0),
-                    colors=[_GREEN],
-                    labels=["target"],
-                    draw_order=_Z_TARGET + 1,
-                ),
-                rr.Ellipses2D(
-                    centers=p,
-                    half_sizes=[[tol, tol]],
-                    colors=[_GREEN],
-                    line_radii=rr.components.Radius.ui_points(1.0),
-                    draw_order=_Z_TARGET,
-                ),
-                static=True,
-            )
+    def _log_still_obstacles(self, scenario: Any) -> None:
+        """``world/obstacles``: the obstacles that do not move, static (the moving ones are
+        logged per step: log_obstacles)."""
+        still = [j for j, o in enumerate(scenario.obstacles) if o.velocity is None]
+        if not still:
+            return
+        c = scenario.obstacle_centers[still].astype(np.float32)
+        r = scenario.obstacle_radii[still].astype(np.float32)
+        labels = [f"obstacle{j + 1}" for j in still]
+        self._rec.log(
+            ENTITIES["obstacles"],
+            rr.Points2D(c, radii=r, colors=[_GREY], labels=labels, draw_order=_Z_OBST),
+            rr.Ellipses2D(
+                centers=c,
+                half_sizes=np.stack([r, r], axis=1),
+                colors=[_DARK],
+                line_radii=rr.components.Radius.ui_points(1.5),
+                draw_order=_Z_OBST + 1,
+            ),
+            static=True,
+        )
 
-        rec.send_blueprint(self._blueprint(scenario))
+    def _log_target(self, scenario: Any) -> None:
+        """``world/target``: the target's point and tolerance circle, static (if any)."""
+        if scenario.target is None:
+            return
+        p = np.array([scenario.target.position], dtype=np.float32)
+        tol = float(scenario.target.tolerance)
+        self._rec.log(
+            ENTITIES["target"],
+            rr.Points2D(
+                p,
+                radii=rr.components.Radius.ui_points(6.0),
+                colors=[_GREEN],
+                labels=["target"],
+                draw_order=_Z_TARGET + 1,
+            ),
+            rr.Ellipses2D(
+                centers=p,
+                half_sizes=[[tol, tol]],
+                colors=[_GREEN],
+                line_radii=rr.components.Radius.ui_points(1.0),
+                draw_order=_Z_TARGET,
+            ),
+            static=True,
+        )
 
     def _blueprint(self, scenario: Any) -> rrb.Blueprint:
         dt = self._dt or 0.01
@@ -694,7 +889,7 @@ class RerunRecorder:
         """Buffer one step; every ``flush_every`` steps (or ``flush_bytes``) the buffer is sent."""
         if self._closed:
             return
-        if getattr(self, "_active", None) is not None:
+        if self._active is not None:
             frame = self._drawn(frame)
         owned = frame.owned
         n = len(frame.positions)
@@ -953,147 +1148,11 @@ class RerunRecorder:
                     ) -> list[Callable[[], _Send]]:
         """The send jobs of the buffered steps ``buf``; stage: (the staging arrays, the row
         of buf's first step) when every step of buf is staged there."""
-        m = len(buf)
-        ks = np.fromiter((b[0] for b in buf), dtype=np.int64, count=m)
-        ts = _nanos(np.fromiter((b[1] for b in buf), dtype=np.float64, count=m))
-        n_pts = np.fromiter((len(b[2]) for b in buf), dtype=np.int64, count=m)
-        first = np.zeros(m, dtype=np.int64)
-        np.cumsum(n_pts[:-1], out=first[1:])
-        rows = None if stage is None else tuple(a[stage[1] : stage[1] + m] for a in stage[0])
-        if rows is not None:  # the steps' rows as they are: (sum n, 2) float32 views
-            pos = rows[0].reshape(-1, 2)
-        else:
-            pos = _float32(np.concatenate([b[2] for b in buf]))  # (sum n, 2)
-        pos_arrow = _vec2(pos)
-
-        def index(k: np.ndarray = ks, t: np.ndarray = ts) -> list[rr.TimeColumn]:
-            return [rr.TimeColumn("step", sequence=k), rr.TimeColumn("sim_time", duration=t)]
-
-        def uavs() -> _Send:
-            return (
-                ENTITIES["uavs"],
-                index(),
-                [_column(rr.Points2D.descriptor_positions(), pos_arrow, n_pts)],
-            )
-
-        def velocity() -> _Send:
-            vel = _vec2(rows[1].reshape(-1, 2) if rows is not None
-                        else _float32(np.concatenate([b[3] for b in buf])))
-            return (
-                ENTITIES["velocity"],
-                index(),
-                [
-                    _column(rr.Arrows2D.descriptor_origins(), pos_arrow, n_pts),
-                    _column(rr.Arrows2D.descriptor_vectors(), vel, n_pts),
-                ],
-            )
-
-        def links() -> _Send:
-            # each step's strips: the trail's UAV positions, an (x, y) pair moved as one
-            # 8-byte item: (sum P,) int64 -> (sum P, 2) float32
-            xy = pos.view(np.int64).reshape(-1)
-            l0 = buf[0][4]
-            n_strips = np.fromiter((len(b[4][1]) for b in buf), dtype=np.int64, count=m)
-            if all(b[4] is l0 for b in buf) and bool(np.all(n_pts == n_pts[0])):
-                # one topology and swarm size throughout: one gather for all the steps
-                ends = np.take(xy.reshape(m, int(n_pts[0])), l0[0], axis=1).reshape(-1)
-                lengths = np.tile(l0[1], m)
-            else:
-                total = sum(len(b[4][0]) for b in buf)
-                ends = np.empty(total, dtype=np.int64)
-                row = 0
-                for i, b in enumerate(buf):
-                    order = b[4][0]
-                    if len(order):
-                        start = first[i]
-                        np.take(xy[start : start + n_pts[i]], order, out=ends[row : row + len(order)])
-                        row += len(order)
-                lengths = np.concatenate([b[4][1] for b in buf])
-            points = ends.view(np.float32).reshape(-1, 2)
-            return (
-                ENTITIES["links"],
-                index(),
-                [_column(rr.LineStrips2D.descriptor_strips(), _strips(points, lengths), n_strips)],
-            )
-
-        def influence() -> _Send:
-            if rows is not None:
-                mask = rows[2].reshape(-1)
-                d0 = rows[3].reshape(-1)[mask]
-            else:
-                mask = np.concatenate([b[5] for b in buf])
-                d0 = np.concatenate([b[6] for b in buf])[mask]
-            counts = np.add.reduceat(mask, first) if len(mask) else np.zeros(m, dtype=np.int64)
-            counts[n_pts == 0] = 0
-            return (
-                ENTITIES["influence"],
-                index(),
-                [
-                    _column(rr.Ellipses2D.descriptor_centers(), _vec2(pos[mask]), counts),
-                    _column(
-                        rr.Ellipses2D.descriptor_half_sizes(),
-                        _vec2(np.stack([d0, d0], axis=1)),
-                        counts,
-                    ),
-                ],
-            )
-
-        def labels() -> _Send:  # the same positions, for the labels without trails
-            return (
-                ENTITIES["labels"],
-                index(),
-                [_column(rr.Points2D.descriptor_positions(), pos_arrow, n_pts)],
-            )
-
-        jobs: list[Callable[[], _Send]] = [uavs, labels, velocity, links, influence]
-
-        names = self._metric_names or ()
-        if names:
-            vals = np.array([b[7] for b in buf], dtype=np.float64).reshape(m, len(names))
-            ones = np.ones(m, dtype=np.int64)  # one scalar a step (rr.Scalars.columns' rows)
-            for j, name in enumerate(names):
-
-                def metric(j: int = j, name: str = name) -> _Send:
-                    return (
-                        f"{ENTITIES['metrics']}/{name}",
-                        index(),
-                        [_column(_SCALARS, pa.array(np.ascontiguousarray(vals[:, j])), ones)],
-                    )
-
-                jobs.append(metric)
-
-        with_contacts = [b for b in buf if b[8]]
-        if with_contacts:
-
-            def contacts() -> _Send:
-                ck = np.array([b[0] for b in with_contacts], dtype=np.int64)
-                ct = _nanos(np.array([b[1] for b in with_contacts], dtype=np.float64))
-                counts = np.array([len(b[8]) for b in with_contacts], dtype=np.int64)
-                evs = [c for b in with_contacts for c in b[8]]
-                pts = np.array([c.point for c in evs], dtype=np.float32).reshape(-1, 2)
-                labels = [_contact_label(c.kind, c.a, c.b) for c in evs]
-                return (
-                    ENTITIES["contacts"],
-                    index(ck, ct),
-                    rr.Points2D.columns(positions=pts, labels=labels).partition(counts),
-                )
-
-            def contact_log() -> _Send:
-                ck = np.array([b[0] for b in with_contacts for _ in b[8]], dtype=np.int64)
-                ct = _nanos(np.array([b[1] for b in with_contacts for _ in b[8]], dtype=np.float64))
-                texts = [
-                    f"step {c.step} t={c.time:.2f} s {c.kind} {_contact_label(c.kind, c.a, c.b)} "
-                    f"depth {c.depth:.3f} m ({c.source})"
-                    for b in with_contacts
-                    for c in b[8]
-                ]
-                return (
-                    ENTITIES["contact_log"],
-                    index(ck, ct),
-                    rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
-                )
-
-            jobs += [contacts, contact_log]
+        cols = _FlushColumns(buf, stage)
+        jobs: list[Callable[[], _Send]] = [cols.uavs, cols.labels, cols.velocity, cols.links,
+                                           cols.influence]
+        jobs += cols.metrics(self._metric_names or ())
+        jobs += cols.contacts()
         return jobs
 
     def close(self) -> None:
