@@ -35,7 +35,7 @@ from ..spec import scenario as _sc
 from .executors import Executor, TaskFailed, run_many
 from ..spec.scenario import Problem, Scenario, ScenarioError
 from ..spec.study import RunSpec, _expand, scenario_controller
-from .sweep import (RESULTS_PARQUET, STUDY_JSON, ResultStore, error_row, make_row, run_task,
+from .sweep import (RESULTS_PARQUET, STUDY_JSON, ResultStore, error_row, run_task,
                     write_parquet)
 
 __all__ = ["Dimension", "Search", "parse_vary", "build_search", "falsify", "scenario_toml",
@@ -139,35 +139,17 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
     Returns ``{"best": row, "best_value", "evaluations", "generations", "worst_toml"}``.
     progress: optional callable ``(evaluations, budget, best_value)``.
     """
-    import cma
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     d = len(search.dims)
     popsize = popsize or 4 + int(3 * math.log(d))
-    sign = 1.0 if search.sense == "min" else -1.0
     rng = np.random.default_rng(seed)
-    es = None
-    if method == "cma":
-        es = cma.CMAEvolutionStrategy(np.zeros(d), sigma0, {
-            "seed": seed + 1,  # cma's seed 0 means "from the clock"
-            "bounds": [-1.0, 1.0], "popsize": popsize, "verbose": -9})
-    elif method != "random":
-        raise ValueError(f"unknown method {method!r}: cma or random")
-    meta = {"kind": "falsify", "name": Path(search.source).stem or "scenario",
-            "scenario": search.source, "objective": search.objective, "sense": search.sense,
-            "method": method, "budget": budget, "seed": seed, "popsize": popsize,
-            "controller": search.controller,
-            "vary": [dataclasses.asdict(dm) for dm in search.dims]}
-    (out / STUDY_JSON).write_text(json.dumps(meta, indent=1) + "\n")
+    es = _strategy(method, d, sigma0, seed, popsize)
+    _write_study(out, search, method, budget, seed, popsize)
     store = ResultStore(out)
     store.path.unlink(missing_ok=True)
-    rows: list[dict] = []
-    history = []
-    best = None  # (value, row, x)
-    done = 0
-    generation = 0
-    worst_seen = None
+    scores = _Scores(search.objective, 1.0 if search.sense == "min" else -1.0)
+    done = generation = 0
     while done < budget:
         n = min(popsize, budget - done)
         if es is not None:
@@ -175,76 +157,147 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
             X = [np.asarray(x, dtype=float) for x in asked]
         else:
             X = [rng.uniform(-1.0, 1.0, d) for _ in range(popsize)]
-        specs, invalid = {}, {}
-        for j, x in enumerate(X[:n]):
-            index = done + j
-            varied = {f"vary.{k}": v for k, v in search.values(x).items()}
-            try:
-                sc = search.scenario(x)
-            except (ScenarioError, _sc._Bad) as err:
-                invalid[j] = (varied, str(err).splitlines()[0])
-                continue
-            specs[j] = RunSpec(index, generation, int(sc.seed), search.controller, varied, sc)
-        results: dict[int, dict] = {}
-        order = sorted(specs)
-        tasks = [functools.partial(run_task, specs[j]) for j in order]
-        for i, res in run_many(tasks, executor):
-            j = order[i]
-            results[j] = error_row(specs[j], res) if isinstance(res, TaskFailed) else res
-        for j, (varied, message) in invalid.items():
-            results[j] = {"run": done + j, "point": generation, "seed": None,
-                          "controller": search.controller, **varied, "status": "invalid",
-                          "success": False, "failure": f"invalid scenario: {message}"}
+        results = _run_generation(search, X[:n], done, generation, executor)
         values = []
-        gen_best = None
         for j in range(n):
-            row = results[j]
-            row["generation"] = generation
-            v = _objective_of(row, search.objective)
-            row["objective"] = v
-            rows.append(row)
-            store.append(row)
-            if v is not None:
-                worst_seen = sign * v if worst_seen is None else max(worst_seen, sign * v)
-                if best is None or sign * v < sign * best[0]:
-                    best = (v, row, X[j])
-                if gen_best is None or sign * v < sign * gen_best:
-                    gen_best = v
-            values.append(None if v is None else sign * v)
-        penalty = PENALTY if worst_seen is None else worst_seen + max(1.0, abs(worst_seen))
-        f = [penalty if v is None else v for v in values]
+            values.append(scores.take(results[j], X[j], generation))
+            store.append(results[j])
         if es is not None and n == len(X):
-            es.tell(asked, f)
+            es.tell(asked, scores.fitness(values))
         done += n
-        history.append({"generation": generation, "evaluations": done, "best": gen_best,
-                        "best_so_far": None if best is None else best[0]})
+        scores.close_generation(generation, done)
         if progress is not None:
-            progress(done, budget, None if best is None else best[0])
+            progress(done, budget, scores.best_value)
         generation += 1
-    write_parquet(rows, out / RESULTS_PARQUET)
+    write_parquet(scores.rows, out / RESULTS_PARQUET)
     (out / "history.json").write_text(json.dumps(
         {"objective": search.objective, "sense": search.sense, "method": method,
-         "generations": history}, indent=1) + "\n")
-    result = {"best": None if best is None else best[1],
-              "best_value": None if best is None else best[0],
+         "generations": scores.history}, indent=1) + "\n")
+    result = {"best": None if scores.best is None else scores.best[1],
+              "best_value": scores.best_value,
               "evaluations": done, "generations": generation, "worst_toml": None}
-    if best is not None:
-        worst = search.scenario(best[2])
-        worst = dataclasses.replace(worst, name=f"{worst.name}_worst", description=(
-            f"the worst {search.objective} ({search.sense}imised) found by testbed falsify "
-            f"({method}, seed {seed}, {done} runs): {best[0]:.6g}"))
-        path = out / "worst.toml"
-        path.write_text(scenario_toml(worst))
-        result["worst_toml"] = path
-        if record_worst:
-            from ..io.record import RerunRecorder
-            from ..loop.sim import simulate, write_outputs
+    if scores.best is not None:
+        result |= _write_worst(search, scores.best, out, method, seed, done, record_worst)
+    return result
 
-            (out / "worst").mkdir(exist_ok=True)
-            run = simulate(worst, RerunRecorder(out / "worst" / "run.rrd"),
-                           keep_trajectory=False, keep_series=False)
-            write_outputs(run, out / "worst")
-            result["worst_summary"] = run.summary
+
+def _strategy(method: str, d: int, sigma0: float, seed: int, popsize: int):
+    """The CMA-ES strategy on the unit box [-1, 1]^d (method "cma"), or None ("random")."""
+    import cma
+
+    if method == "cma":
+        return cma.CMAEvolutionStrategy(np.zeros(d), sigma0, {
+            "seed": seed + 1,  # cma's seed 0 means "from the clock"
+            "bounds": [-1.0, 1.0], "popsize": popsize, "verbose": -9})
+    if method != "random":
+        raise ValueError(f"unknown method {method!r}: cma or random")
+    return None
+
+
+def _write_study(out: Path, search: Search, method: str, budget: int, seed: int,
+                 popsize: int) -> None:
+    """``study.json`` of the search: its scenario, objective, method and box."""
+    meta = {"kind": "falsify", "name": Path(search.source).stem or "scenario",
+            "scenario": search.source, "objective": search.objective, "sense": search.sense,
+            "method": method, "budget": budget, "seed": seed, "popsize": popsize,
+            "controller": search.controller,
+            "vary": [dataclasses.asdict(dm) for dm in search.dims]}
+    (out / STUDY_JSON).write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def _run_generation(search: Search, X: list, done: int, generation: int,
+                    executor: Executor) -> dict[int, dict]:
+    """The rows of the points X of a generation, by position in X (run indices from
+    ``done`` on): a run of each valid scenario on the executor, an "invalid" row for
+    each point whose scenario is not."""
+    specs, invalid = {}, {}
+    for j, x in enumerate(X):
+        varied = {f"vary.{k}": v for k, v in search.values(x).items()}
+        try:
+            sc = search.scenario(x)
+        except (ScenarioError, _sc._Bad) as err:
+            invalid[j] = (varied, str(err).splitlines()[0])
+            continue
+        specs[j] = RunSpec(done + j, generation, int(sc.seed), search.controller, varied, sc)
+    results: dict[int, dict] = {}
+    order = sorted(specs)
+    tasks = [functools.partial(run_task, specs[j]) for j in order]
+    for i, res in run_many(tasks, executor):
+        j = order[i]
+        results[j] = error_row(specs[j], res) if isinstance(res, TaskFailed) else res
+    for j, (varied, message) in invalid.items():
+        results[j] = {"run": done + j, "point": generation, "seed": None,
+                      "controller": search.controller, **varied, "status": "invalid",
+                      "success": False, "failure": f"invalid scenario: {message}"}
+    return results
+
+
+class _Scores:
+    """The evaluations so far: every row, the best (value, row, point), the worst value
+    seen (signed: larger is worse) and the best per generation (``history``)."""
+
+    def __init__(self, objective: str, sign: float) -> None:
+        self.objective, self.sign = objective, sign
+        self.rows: list[dict] = []
+        self.history: list[dict] = []
+        self.best = None  # (value, row, x)
+        self.worst_seen = None
+        self.gen_best = None
+
+    @property
+    def best_value(self):
+        return None if self.best is None else self.best[0]
+
+    def take(self, row: dict, x, generation: int):
+        """Score one row (its objective value set on it): the signed value CMA-ES
+        minimises, or None when the row has no value."""
+        sign = self.sign
+        row["generation"] = generation
+        v = _objective_of(row, self.objective)
+        row["objective"] = v
+        self.rows.append(row)
+        if v is None:
+            return None
+        self.worst_seen = sign * v if self.worst_seen is None else max(self.worst_seen, sign * v)
+        if self.best is None or sign * v < sign * self.best[0]:
+            self.best = (v, row, x)
+        if self.gen_best is None or sign * v < sign * self.gen_best:
+            self.gen_best = v
+        return sign * v
+
+    def fitness(self, values: list) -> list[float]:
+        """The values told to CMA-ES: a penalty (worse than any seen) for those missing."""
+        w = self.worst_seen
+        penalty = PENALTY if w is None else w + max(1.0, abs(w))
+        return [penalty if v is None else v for v in values]
+
+    def close_generation(self, generation: int, evaluations: int) -> None:
+        """The generation's entry of ``history``; the next generation starts."""
+        self.history.append({"generation": generation, "evaluations": evaluations,
+                             "best": self.gen_best, "best_so_far": self.best_value})
+        self.gen_best = None
+
+
+def _write_worst(search: Search, best: tuple, out: Path, method: str, seed: int, done: int,
+                 record_worst: bool) -> dict:
+    """``worst.toml`` (the scenario at the best point) and, with record_worst, its run in
+    ``worst/``: the result's ``worst_toml`` (and ``worst_summary``)."""
+    worst = search.scenario(best[2])
+    worst = dataclasses.replace(worst, name=f"{worst.name}_worst", description=(
+        f"the worst {search.objective} ({search.sense}imised) found by testbed falsify "
+        f"({method}, seed {seed}, {done} runs): {best[0]:.6g}"))
+    path = out / "worst.toml"
+    path.write_text(scenario_toml(worst))
+    result = {"worst_toml": path}
+    if record_worst:
+        from ..io.record import RerunRecorder
+        from ..loop.sim import simulate, write_outputs
+
+        (out / "worst").mkdir(exist_ok=True)
+        run = simulate(worst, RerunRecorder(out / "worst" / "run.rrd"),
+                       keep_trajectory=False, keep_series=False)
+        write_outputs(run, out / "worst")
+        result["worst_summary"] = run.summary
     return result
 
 
