@@ -21,7 +21,7 @@ OWNERS = {
     "plotly": ("io/report.py",),
     "cma": ("experiments/falsify.py",),
     "tomli_w": ("experiments/falsify.py",),
-    "pyarrow": ("io/record.py", "experiments/sweep.py"),  # rerun speaks Arrow; the rows as Parquet
+    "pyarrow": ("io/record.py", "io/results.py"),  # rerun speaks Arrow; the rows as Parquet
     "pettingzoo": ("env.py",),
     "gymnasium": ("env.py",),
     "daqp": ("control/cbf.py",),

@@ -15,7 +15,8 @@ import pytest
 
 from testbed.cli.app import main, resolve_scenario
 from testbed.spec.study import load_study
-from testbed.experiments.sweep import RESULTS_JSONL, TIMING_KEYS, mean_ci, read_rows, wilson
+from testbed.experiments.sweep import TIMING_KEYS, mean_ci, wilson
+from testbed.io.results import RESULTS_JSONL, read_rows
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE2 = ROOT / "scenarios" / "case2.toml"

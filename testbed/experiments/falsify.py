@@ -5,7 +5,8 @@ of an array, a vector is one dimension per component) by at most DELTA from the 
 value. In the unit box x in [-1, 1]^d a scenario is ``nominal + DELTA * x``. CMA-ES (the
 maintained ``cma`` package, the only importer) minimises the objective, a summary key
 (``--minimize min_separation``, or ``--maximize KEY``: its negative), one generation at a
-time, each generation's runs batched on an executor (:func:`testbed.experiments.executors.run_many`);
+time, each generation's runs batched on an executor
+(:func:`testbed.experiments.executors.run_many`);
 ``method="random"`` draws the same number of points uniformly from the box instead (the
 baseline). A point whose scenario is invalid (a UAV moved into another at t = 0) or whose
 run failed or has no value for the key is given a penalty (the worst value seen so far
@@ -35,8 +36,8 @@ from ..spec import scenario as _sc
 from .executors import Executor, TaskFailed, run_many
 from ..spec.scenario import Problem, Scenario, ScenarioError
 from ..spec.study import RunSpec, _expand, scenario_controller
-from .sweep import (RESULTS_PARQUET, STUDY_JSON, ResultStore, error_row, run_task,
-                    write_parquet)
+from ..io.results import RESULTS_PARQUET, STUDY_JSON, ResultStore, write_parquet
+from .sweep import error_row, run_task
 
 __all__ = ["Dimension", "Search", "parse_vary", "build_search", "falsify", "scenario_toml",
            "summary_keys"]

@@ -28,12 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .executors import Executor, LocalPool, TaskFailed, run_many
+from ..io.results import (RESULTS_PARQUET, STUDY_JSON, ResultStore, numeric_keys, write_parquet,
+                          write_stats)
 from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
 from ..spec.study import RunSpec, Study
 
-RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, STUDY_JSON = (
-    "results.jsonl", "results.parquet", "stats.json", "study.json")
-ROW_FIELDS = ("run", "point", "seed", "controller", "status", "success", "failure")
 Z95 = 1.959963984540054  # the normal 97.5 % quantile
 
 
@@ -158,72 +157,6 @@ def error_row(spec: RunSpec, failed: TaskFailed) -> dict:
                           "failure": f"error: {failed.message}", "completed": False}
 
 
-# ============================================================================= results
-class ResultStore:
-    """``DIR/results.jsonl``: one JSON line per finished run, appended, flushed and synced."""
-
-    def __init__(self, out: Path):
-        self.path = Path(out) / RESULTS_JSONL
-
-    def load(self) -> dict[int, dict]:
-        """Rows by run index (the last line of an index wins); a line cut by a kill is
-        dropped, and the file cut back to its last whole line."""
-        if not self.path.exists():
-            return {}
-        data = self.path.read_bytes()
-        end = data.rfind(b"\n") + 1
-        if end < len(data):
-            with open(self.path, "r+b") as f:
-                f.truncate(end)
-        rows = {}
-        for line in data[:end].splitlines():
-            if line.strip():
-                row = json.loads(line)
-                rows[int(row["run"])] = row
-        return rows
-
-    def append(self, row: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row, allow_nan=False, default=_jsonable) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-
-def _jsonable(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    raise TypeError(f"not JSON: {type(x).__name__}")
-
-
-def _finite_row(row: dict) -> dict:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-            for k, v in row.items()}
-
-
-def write_parquet(rows: list[dict], path: Path) -> Path:
-    """The rows (sorted by run) as a Parquet file (pyarrow): one column per key."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    rows = sorted(rows, key=lambda r: r["run"])
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    table = pa.Table.from_pylist([{k: r.get(k) for k in keys} for r in rows])
-    pq.write_table(table, path)
-    return path
-
-
-def read_rows(out: Path) -> list[dict]:
-    """The rows of a sweep directory (results.parquet, else results.jsonl), by run."""
-    out = Path(out)
-    if (out / RESULTS_PARQUET).exists():
-        import pyarrow.parquet as pq
-
-        rows = pq.read_table(out / RESULTS_PARQUET).to_pylist()
-        return sorted(({k: v for k, v in r.items() if v is not None or k in ROW_FIELDS}
-                       for r in rows), key=lambda r: r["run"])
-    return [r for _, r in sorted(ResultStore(out).load().items())]
-
-
 # ============================================================================= statistics
 def mean_ci(values: list[float]) -> tuple[float, float | None, float | None]:
     """Mean and its 95 % Student-t interval (None with fewer than 2 values)."""
@@ -248,18 +181,6 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
     c = (p + z * z / (2 * n)) / d
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
     return max(0.0, c - h), min(1.0, c + h)
-
-
-def numeric_keys(rows: list[dict]) -> list[str]:
-    """The summary keys with a number in some row (not the run's coordinates)."""
-    skip = set(ROW_FIELDS) | {"completed"}
-    keys = []
-    for r in rows:
-        for k, v in r.items():
-            if (k not in skip and not k.startswith(("grid.", "random.")) and k not in keys
-                    and isinstance(v, (int, float)) and not isinstance(v, bool)):
-                keys.append(k)
-    return keys
 
 
 def group_stats(rows: list[dict], grid_keys=()) -> list[dict]:
@@ -404,14 +325,6 @@ def run_sweep(study: Study, out: Path, executor: Executor, *, specs: list[RunSpe
                         interrupted, stats)
 
 
-def write_stats(study: Study, stats: list, out: Path) -> Path:
-    doc = {"study": study.name, "grid": list(study.grid), "success": "completed, no UAV-UAV "
-           "or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
-    path = Path(out) / STATS_JSON
-    path.write_text(json.dumps(doc, indent=1, default=_jsonable) + "\n")
-    return path
-
-
 class _Bar:
     """The progress bar (rich), on stderr when it is a terminal: done, failed, ETA."""
 
@@ -489,8 +402,8 @@ def repeat(scenario, seeds, executor=None, workers: int | None = None) -> list[d
     """Summaries of ``scenario`` for each seed, in seed order.
 
     executor: any object with ``map`` (concurrent.futures), or an
-    :class:`~testbed.experiments.executors.Executor`. Default: the local pool with one worker per core
-    (none when there is one seed or one core).
+    :class:`~testbed.experiments.executors.Executor`. Default: the local pool with one worker
+    per core (none when there is one seed or one core).
     """
     seeds = list(seeds)
     tasks = [functools.partial(run_seed, scenario, s) for s in seeds]

@@ -6,7 +6,7 @@ it; each file is optional but ``study.json``):
 
 - ``study.json``: ``{"kind": "sweep" | "falsify" | "compare" | ..., "name": ...}``, shown
   as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
-- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.experiments.sweep`;
+- rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.io.results`;
   each varied key is plotted, with the mean per value for ``grid.`` keys):
   ``run``, ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
   ``random.KEY``, ``vary.KEY``) and the numeric summary keys.
@@ -26,6 +26,8 @@ import html
 import json
 import math
 from pathlib import Path
+
+from .results import STATS_JSON, STUDY_JSON, numeric_keys, read_rows
 
 __all__ = ["write_report", "ReportError", "figures"]
 
@@ -60,8 +62,6 @@ def _varied_keys(rows: list[dict]) -> list[str]:
 def figures(rows: list[dict], grid: dict | None = None, history: dict | None = None) -> list:
     """The report's plotly figures: (title, figure, number of traces) per plot."""
     import plotly.graph_objects as go
-
-    from ..experiments.sweep import numeric_keys
 
     out = []
     keys = numeric_keys(rows)
@@ -211,7 +211,6 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
     """Write ``folder/report.html`` (see the module for what it reads); its path."""
     import plotly.offline
 
-    from ..experiments.sweep import STATS_JSON, STUDY_JSON, read_rows
 
     folder = Path(folder)
     if not (folder / STUDY_JSON).exists():
