@@ -20,6 +20,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing
+import multiprocessing.context
 import os
 import signal
 import time
@@ -97,6 +98,20 @@ class Executor:
         self.close(kill=exc[0] is not None)
 
 
+class _WorkerContext(multiprocessing.context.ForkServerContext):
+    """The forkserver context that keeps the processes it makes (``started``): the
+    pool's workers, which the pool launches through its ``mp_context``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.started: list[multiprocessing.context.ForkServerProcess] = []
+
+    def Process(self, *args, **kwargs):  # noqa: N802 - the context's process factory
+        p = multiprocessing.context.ForkServerProcess(*args, **kwargs)
+        self.started.append(p)
+        return p
+
+
 class LocalPool(Executor):
     """A local process pool (forkserver workers with the testbed preloaded)."""
 
@@ -104,9 +119,9 @@ class LocalPool(Executor):
 
     def __init__(self, jobs: int | None = None):
         self.workers = max(1, int(jobs or os.cpu_count() or 1))
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["testbed.experiments.sweep"])
-        self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=ctx,
+        self._ctx = _WorkerContext()
+        self._ctx.set_forkserver_preload(["testbed.experiments.sweep"])
+        self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=self._ctx,
                                             initializer=_worker_init)
 
     def submit(self, task):
@@ -117,7 +132,7 @@ class LocalPool(Executor):
 
     def close(self, kill: bool = False) -> None:
         if kill:  # the runs in flight are lost: stop their processes now
-            procs = list(getattr(self._pool, "_processes", {}).values())
+            procs = [p for p in self._ctx.started if p.pid is not None]  # (started ones)
             self._pool.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 if p.is_alive():
