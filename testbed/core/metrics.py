@@ -449,34 +449,11 @@ class MetricsTracker:
         centre|^2, max |zeta_i - mean zeta|^2) of this state when computed elsewhere (the
         compiled control step: the compiled spreads' values)."""
         x, v = state.positions, state.velocities
-        # formation_error, velocity_error, formation_centre and the speeds, sharing p = xi - r
-        # and its mean (the same operations as those functions)
         if spread is not None:
             cx, cy, ef2, ev2 = spread
             ef, ev = math.sqrt(ef2), math.sqrt(ev2)
-        elif self._spread is not None and len(x):  # the same bits as below
-            pf = x - self.offsets
-            sp = self._spread_out
-            self._spread(pf, v, sp)
-            cx, cy, ef2, ev2 = sp.tolist()
-            ef, ev = math.sqrt(ef2), math.sqrt(ev2)
         else:
-            pf = x - self.offsets
-            if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
-                a = np.concatenate((pf, v), axis=1)
-                mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
-                sq = a - mean
-                sq *= sq
-                centre = mean[:2]
-                # |p_i - p_0|^2 and |zeta_i - zeta_mean|^2 (each the sum of its two squares,
-                # as row_norms2), then both maxima in one reduction
-                big = np.maximum.reduce(np.add.reduce(sq.reshape(-1, 2, 2), axis=2), axis=0)
-                ef, ev = math.sqrt(float(big[0])), math.sqrt(float(big[1]))
-            else:
-                centre = _mean0(pf)
-                ef = _max_row_norm(sub_row(pf, centre))
-                ev = _max_row_norm(sub_row(v, _mean0(v)))
-            cx, cy = float(centre[0]), float(centre[1])
+            cx, cy, ef, ev = self._spreads(x, v)
         target = self.target
         if target is None:
             gd = math.nan
@@ -519,10 +496,53 @@ class MetricsTracker:
             d0c, contact = get("d0_changed", 0), get("contact", 0)
         else:
             hc = sc = switched = d0c = contact = 0
+        self._windows(t, ef, s_min, s_max, weight_count > 0, cx, cy)  # (nan > 0: never)
+        self._energy_step(energy, switched or d0c or contact)
+        self._prev_clamped = bool(hc or sc)
+        row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max, cx, cy,
+               float(hc), float(sc), float(switched), float(d0c), float(contact))
+        if self.keep_series:
+            self._rows.append(row)  # one tuple per sample, in SERIES order
+        self.last = sample = dict(zip(SERIES, row))
+        self.samples += 1
+        return sample
+
+    def _spreads(self, x: np.ndarray, v: np.ndarray) -> tuple[float, float, float, float]:
+        """(centre x, centre y, formation_error, velocity_error) of positions x and
+        velocities v, sharing p = xi - r and its mean (the same operations as
+        formation_centre, formation_error and velocity_error)."""
+        if self._spread is not None and len(x):  # the same bits as below
+            pf = x - self.offsets
+            sp = self._spread_out
+            self._spread(pf, v, sp)
+            cx, cy, ef2, ev2 = sp.tolist()
+            return cx, cy, math.sqrt(ef2), math.sqrt(ev2)
+        pf = x - self.offsets
+        if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
+            a = np.concatenate((pf, v), axis=1)
+            mean = np.add.reduce(a, axis=0) / len(a)  # the column sums of p and zeta
+            sq = a - mean
+            sq *= sq
+            centre = mean[:2]
+            # |p_i - p_0|^2 and |zeta_i - zeta_mean|^2 (each the sum of its two squares,
+            # as row_norms2), then both maxima in one reduction
+            big = np.maximum.reduce(np.add.reduce(sq.reshape(-1, 2, 2), axis=2), axis=0)
+            ef, ev = math.sqrt(float(big[0])), math.sqrt(float(big[1]))
+        else:
+            centre = _mean0(pf)
+            ef = _max_row_norm(sub_row(pf, centre))
+            ev = _max_row_norm(sub_row(v, _mean0(v)))
+        return float(centre[0]), float(centre[1]), ef, ev
+
+    def _windows(self, t: float, ef: float, s_min: float, s_max: float, weight: bool,
+                 cx: float, cy: float) -> None:
+        """The values over windows of the run at sample time t: after settle_time (the
+        largest formation error and speed spread s_max - s_min), during the avoidance (weight: some
+        obstacle weight on; its samples, the largest formation error, the time it ends)
+        and after orbit_after (the centre's distance to the target, or the origin)."""
         if self.settle_time is not None and t >= self.settle_time - 1e-9:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
             self.spread_max_after = _nanmax(self.spread_max_after, s_max - s_min)
-        weight = weight_count > 0  # (nan: never)
         if weight:
             self.avoid_samples += 1
             self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
@@ -530,19 +550,24 @@ class MetricsTracker:
             self.t_leave = t
         self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
-            rad = goal_distance((cx, cy), self._target_xy if target is not None else (0.0, 0.0))
+            rad = goal_distance((cx, cy), self._target_xy if self.target is not None
+                                else (0.0, 0.0))
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)
+
+    def _energy_step(self, energy: float, disturbed) -> None:
+        """The energy V at this sample against the last one's: a relative rise above
+        ENERGY_RISE_TOL counts as an increase, or as a rise with a broken assumption of
+        dV/dt <= 0 over (k-1 -> k): a clamp that acted at k-1, ``disturbed`` (a topology
+        switch, a d0 change inside an influence region or a contact impulse) or a
+        rotating v0."""
         prev = self._prev_energy
         if self.samples == 0:
             self.energy_initial = energy
         elif math.isfinite(energy) and math.isfinite(prev) \
                 and prev > ENERGY_FLOOR * abs(self.energy_initial):
-            # assumptions of dV/dt <= 0 over (k-1 -> k): no clamp acted at k-1, no topology
-            # switch, no d0 change inside an influence region, no contact impulse
-            # (and v0 constant: a rotating v0 breaks the proof's assumption)
-            broken = self._prev_clamped or switched or d0c or contact or self.v0_varies
+            broken = self._prev_clamped or disturbed or self.v0_varies
             rise = (energy - prev) / max(abs(prev), 1e-300)
             if rise > ENERGY_RISE_TOL:
                 if broken:
@@ -552,14 +577,6 @@ class MetricsTracker:
             if not broken:
                 self.energy_rise_max = max(self.energy_rise_max, rise)
         self._prev_energy = energy
-        self._prev_clamped = bool(hc or sc)
-        row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max, cx, cy,
-               float(hc), float(sc), float(switched), float(d0c), float(contact))
-        if self.keep_series:
-            self._rows.append(row)  # one tuple per sample, in SERIES order
-        self.last = sample = dict(zip(SERIES, row))
-        self.samples += 1
-        return sample
 
     def running(self) -> dict:
         """The running values (``RUNNING``'s names) as they are now."""
@@ -589,7 +606,8 @@ class MetricsTracker:
         reform = None
         if self.t_leave is not None and self._form_ok_from is not None:
             reform = max(self._form_ok_from, self.t_leave) - self.t_leave
-        speeds_final = (last.get("speed_max", math.nan) - last.get("speed_min", math.nan)) if last else math.nan
+        speeds_final = ((last.get("speed_max", math.nan) - last.get("speed_min", math.nan))
+                        if last else math.nan)
         e0, e1 = self.energy_initial, last.get("energy", math.nan) if last else math.nan
         extra = {
             "formation_error_max_after": num(self.ef_max_after),

@@ -41,6 +41,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
+from ..core.state import ContactEvent
+
 __all__ = ["FIGURES", "compare_figures", "write_figures"]
 
 FIGURES = ("trajectories.png", "velocities.png", "errors.png", "separation.png", "energy.png")
@@ -134,7 +136,7 @@ class _Run:
         run.velocities = np.asarray(result.velocities, dtype=float)
         run.series = {k: np.asarray(v, dtype=float) for k, v in (result.series or {}).items()}
         run.scenario = result.scenario
-        run.contacts = [e.to_dict() if hasattr(e, "to_dict") else dict(e)
+        run.contacts = [e.to_dict() if isinstance(e, ContactEvent) else dict(e)
                         for e in (result.ledger or ())]
         run.summary = dict(result.summary or {})
         run._finish()
@@ -334,11 +336,8 @@ def _extent(run: _Run) -> tuple[np.ndarray, np.ndarray]:
 
 def _trajectories(run: _Run, path: Path) -> Path:
     sc = run.scenario
-    pos = run.positions
-    k1, n, _ = pos.shape
-    leader = sc.formation.leader
+    n = run.positions.shape[1]
     cols = _colours(n)
-    labelled = _legend_uavs(n)
     # size the figure to the data's aspect; the legend goes below the axes, so a wide
     # scenario keeps the full width
     lo, hi = _extent(run)
@@ -346,8 +345,28 @@ def _trajectories(run: _Run, path: Path) -> Path:
     aspect = ext[1] / ext[0] if ext[0] > 0 else 1.0
     fig, _ = _new_figure((9.5, float(np.clip(8.3 * aspect + 2.2, 4.5, 11.0))))
     ax = fig.add_subplot()
+    handles = _draw_scene(ax, sc)
+    handles += _draw_paths(ax, run, cols)
+    snaps = _snapshot_indices(run.positions, sc.offsets, run.time)
+    _draw_snapshots(ax, run, snaps, cols, lo, ext)
+    handles += _snapshot_handles(sc, n, snaps)
+    ax.set_aspect("equal", adjustable="box")
+    ax.margins(0.04)
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{run.name}: UAV trajectories over {run.time[-1]:.4g} s")
+    uav_handles, _ = ax.get_legend_handles_labels()
+    entries = uav_handles + handles
+    fig.legend(handles=entries, loc="outside lower center", fontsize="small",
+               ncols=min(4, len(entries)), frameon=False)
+    return _save(fig, path)
 
-    # obstacles (true radius) and target
+
+def _draw_scene(ax, sc) -> list:
+    """The obstacles (discs of their true radius, numbered) and the target (star and
+    tolerance circle); their legend handles."""
     handles: list = []
     for j, (c, r) in enumerate(zip(sc.obstacle_centers, sc.obstacle_radii)):
         ax.add_patch(Circle(c, r, facecolor="0.55", edgecolor="0.2", lw=1.0, alpha=0.8,
@@ -365,19 +384,34 @@ def _trajectories(run: _Run, path: Path) -> Path:
                               ls="", label="target"))
         handles.append(Line2D([], [], ls="--", color="goldenrod",
                               label=f"target tolerance ({tol:g} m)"))
+    return handles
 
-    # paths
+
+def _draw_paths(ax, run: _Run, cols) -> list:
+    """Every UAV's path (the leader's thicker), labelled per UAV when few; the legend
+    handle of all the paths when many."""
+    pos = run.positions
+    k1, n, _ = pos.shape
+    leader = run.scenario.formation.leader
+    labelled = _legend_uavs(n)
     idx = _stride(k1)
     for i in range(n):
         lw = 2.0 if i == leader else 1.2
         ax.plot(pos[idx, i, 0], pos[idx, i, 1], color=cols[i], lw=lw, zorder=4,
                 label=_uav_label(run, i) if labelled else None)
     if not labelled:
-        handles.append(Line2D([], [], color="0.3", lw=1.2, label=f"UAV paths (N = {n})"))
+        return [Line2D([], [], color="0.3", lw=1.2, label=f"UAV paths (N = {n})")]
+    return []
 
-    # formation polygons at a few instants, UAV markers there
-    edges = np.asarray(sc.topology.edges, dtype=int).reshape(-1, 2)
-    snaps = _snapshot_indices(pos, sc.offsets, run.time)
+
+def _draw_snapshots(ax, run: _Run, snaps: np.ndarray, cols, lo: np.ndarray,
+                    ext: np.ndarray) -> None:
+    """The formation at the snapshot samples: its communication links, the UAVs (start:
+    circles; then leader diamond, followers squares) and the time, one label for the
+    snapshots in the same place."""
+    sc, pos = run.scenario, run.positions
+    n = pos.shape[1]
+    leader = sc.formation.leader
     followers = [i for i in range(n) if i != leader]
     ms = 7 if n <= 20 else 4
     time_labels: list[tuple[np.ndarray, list[float]]] = []
@@ -406,37 +440,38 @@ def _trajectories(run: _Run, path: Path) -> Path:
         else:
             time_labels.append((top, [t_s]))
     for anchor, times in time_labels:
-        text = ", ".join(f"{x:.0f}" if x >= 10 else f"{x:.3g}" for x in times)
-        rel = (anchor[0] - lo[0]) / max(ext[0], 1e-12)  # keep long labels inside the axes
-        ha = "left" if rel < 0.25 and len(times) > 1 else "right" if rel > 0.75 and \
-            len(times) > 1 else "center"
-        ax.annotate(f"t = {text} s", anchor, xytext=(0, 6), textcoords="offset points",
-                    ha=ha, fontsize=8, color="0.15", zorder=9,
-                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
-    handles.append(Line2D([], [], marker="o", mfc="white", mec="0.2", ls="", ms=7,
-                          label="start"))
+        _time_label(ax, anchor, times, lo, ext)
+
+
+def _time_label(ax, anchor: np.ndarray, times: list[float], lo: np.ndarray,
+                ext: np.ndarray) -> None:
+    """``t = ... s`` above ``anchor`` (the highest UAV of the snapshots at ``times``)."""
+    text = ", ".join(f"{x:.0f}" if x >= 10 else f"{x:.3g}" for x in times)
+    rel = (anchor[0] - lo[0]) / max(ext[0], 1e-12)  # keep long labels inside the axes
+    ha = "left" if rel < 0.25 and len(times) > 1 else "right" if rel > 0.75 and \
+        len(times) > 1 else "center"
+    ax.annotate(f"t = {text} s", anchor, xytext=(0, 6), textcoords="offset points",
+                ha=ha, fontsize=8, color="0.15", zorder=9,
+                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
+
+
+def _snapshot_handles(sc, n: int, snaps: np.ndarray) -> list:
+    """The legend handles of the snapshots of n UAVs: start, leader, follower, formation
+    links."""
+    leader = sc.formation.leader
+    followers = [i for i in range(n) if i != leader]
+    handles = [Line2D([], [], marker="o", mfc="white", mec="0.2", ls="", ms=7,
+                      label="start")]
     if leader is not None:
         handles.append(Line2D([], [], marker="D", color="0.5", mec="k", ls="", ms=7,
                               label="leader"))
     if followers:
         handles.append(Line2D([], [], marker="s", color="0.5", mec="k", ls="", ms=6,
                               label="follower" if leader is not None else "UAV"))
-    if len(edges):
+    if len(sc.topology.edges):
         handles.append(Line2D([], [], color="0.25", lw=0.8,
                               label=f"formation (comm. links) at {len(snaps)} instants"))
-
-    ax.set_aspect("equal", adjustable="box")
-    ax.margins(0.04)
-    ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
-    ax.set_title(f"{run.name}: UAV trajectories over {run.time[-1]:.4g} s")
-    uav_handles, _ = ax.get_legend_handles_labels()
-    entries = uav_handles + handles
-    fig.legend(handles=entries, loc="outside lower center", fontsize="small",
-               ncols=min(4, len(entries)), frameon=False)
-    return _save(fig, path)
+    return handles
 
 
 # ========================================================================= velocities
@@ -488,7 +523,7 @@ def _velocities(run: _Run, path: Path) -> Path:
 def _mark_events(run: _Run, axes) -> None:
     """A vertical line at each event applied (testbed.core.events), named on the first axes."""
     evs = run.summary.get("events") or [
-        {"applied_at": e.at, "kind": e.kind} for e in getattr(run.scenario, "events", ())]
+        {"applied_at": e.at, "kind": e.kind} for e in run.scenario.events]
     for j, e in enumerate(evs):
         t = float(e.get("applied_at", e.get("at", 0.0)))
         for ax in axes:
@@ -670,7 +705,7 @@ def write_figures(run_dir, out_dir: str | os.PathLike | None = None, *,
     missing, ValueError when the positions/velocities were not kept,
     ``testbed.io.rundir.RunDirError`` for a damaged or crafted directory.
     """
-    if hasattr(run_dir, "positions") and hasattr(run_dir, "scenario"):
+    if not isinstance(run_dir, (str, os.PathLike)):  # a RunResult (testbed.loop.sim)
         if out_dir is None:
             raise ValueError("write_figures(result, out_dir): out_dir is required for a RunResult")
         run = _Run.from_result(run_dir)
@@ -715,26 +750,43 @@ def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
         fig, _ = _new_figure((3.2 * max(len(names), 1) + 0.8, 3.6))
         axes = fig.subplots(1, max(len(names), 1), squeeze=False)[0]
         for ax, scen in zip(axes, names):
-            data = [[float(r[key]) for r in records[scen][c]
-                     if r[key] is not None and math.isfinite(float(r[key]))] for c in ctrls]
-            pos = np.arange(1, len(ctrls) + 1)
-            shown = [d if d else [math.nan] for d in data]
-            ax.boxplot(shown, positions=pos, widths=0.6, showfliers=False)
-            for x, d, c in zip(pos, data, ctrls):
-                if d:
-                    jit = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else np.zeros(1)
-                    ax.plot(x + jit, d, "o", ms=3, color=colour[c], alpha=0.7)
-                else:
-                    ax.annotate("none", (x, 0.5), xycoords=("data", "axes fraction"),
-                                ha="center", fontsize=8, color="0.4")
-            ax.set_xticks(pos, ctrls, rotation=30, fontsize=8)
-            if not any(data):  # no run has a value here (e.g. none arrived)
-                ax.set_yticks([])
-            ax.set_title(scen, fontsize=10)
-            ax.grid(True, axis="y", alpha=0.3)
+            _box_panel(ax, scen, records[scen], key, ctrls, colour)
         axes[0].set_ylabel(label)
         paths.append(_save(fig, out / f"box_{key}.png"))
+    paths.append(_success_figure(per, names, ctrls, colour, out / "success.png"))
+    for scen in names:
+        runs = first.get(scen, {})
+        if runs:
+            paths.append(_compare_trajectories(scen, scenarios[scen], runs, colour,
+                                               out / f"trajectories_{scen}.png"))
+    return paths
 
+
+def _box_panel(ax, scen: str, records: dict, key: str, ctrls: list, colour: dict) -> None:
+    """One scenario's panel of a box figure: a box per controller of the records' finite
+    values of ``key``, each value a dot ("none" where a controller has none)."""
+    data = [[float(r[key]) for r in records[c]
+             if r[key] is not None and math.isfinite(float(r[key]))] for c in ctrls]
+    pos = np.arange(1, len(ctrls) + 1)
+    shown = [d if d else [math.nan] for d in data]
+    ax.boxplot(shown, positions=pos, widths=0.6, showfliers=False)
+    for x, d, c in zip(pos, data, ctrls):
+        if d:
+            jit = np.linspace(-0.15, 0.15, len(d)) if len(d) > 1 else np.zeros(1)
+            ax.plot(x + jit, d, "o", ms=3, color=colour[c], alpha=0.7)
+        else:
+            ax.annotate("none", (x, 0.5), xycoords=("data", "axes fraction"),
+                        ha="center", fontsize=8, color="0.4")
+    ax.set_xticks(pos, ctrls, rotation=30, fontsize=8)
+    if not any(data):  # no run has a value here (e.g. none arrived)
+        ax.set_yticks([])
+    ax.set_title(scen, fontsize=10)
+    ax.grid(True, axis="y", alpha=0.3)
+
+
+def _success_figure(per: dict, names: list, ctrls: list, colour: dict, path: Path) -> Path:
+    """``success.png``: the success rate per scenario and controller, with its Wilson
+    95 % interval as error bars."""
     fig, _ = _new_figure((max(4.0, 1.2 * len(names) * max(len(ctrls), 1) * 0.5 + 2.0), 3.8))
     ax = fig.add_subplot()
     width = 0.8 / max(len(ctrls), 1)
@@ -750,43 +802,43 @@ def compare_figures(records: dict, per: dict, first: dict, scenarios: dict,
     ax.set_ylabel("success rate (0 contacts, goal reached)")
     ax.set_title("success with Wilson 95 % intervals")
     _outside_legend(ax)
-    paths.append(_save(fig, out / "success.png"))
+    return _save(fig, path)
 
-    for scen in names:
-        sc = scenarios[scen]
-        runs = first.get(scen, {})
-        if not runs:
-            continue
-        pts = [p.reshape(-1, 2) for p in runs.values()]
-        lo = np.nanmin(np.concatenate(pts), axis=0)
-        hi = np.nanmax(np.concatenate(pts), axis=0)
-        if len(sc.obstacle_radii):
-            c0, r0 = sc.obstacle_centers, sc.obstacle_radii[:, None]
-            lo, hi = np.minimum(lo, (c0 - r0).min(0)), np.maximum(hi, (c0 + r0).max(0))
-        ext = np.maximum(hi - lo, 1e-6)
-        fig, _ = _new_figure((8.5, float(np.clip(6.0 * ext[1] / ext[0] + 1.0, 4.0, 9.0))))
-        ax = fig.add_subplot()
-        for c, r in zip(sc.obstacle_centers, sc.obstacle_radii):
-            ax.add_patch(Circle(c, r, facecolor="0.6", edgecolor="0.2", alpha=0.8, zorder=1))
-        if sc.target is not None:
-            tp = np.asarray(sc.target.position, float)
-            ax.plot(*tp, marker="*", ms=16, color="gold", mec="darkgoldenrod", ls="", zorder=9)
-        handles = []
-        styles = ("-", "--", "-.", ":")  # paths that coincide stay visible
-        for j, (c, pos) in enumerate(runs.items()):
-            stride, ls = _stride(len(pos)), styles[j % len(styles)]
-            for i in range(pos.shape[1]):
-                ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.2, ls=ls,
-                        alpha=0.8, zorder=3)
-            ax.plot(pos[-1, :, 0], pos[-1, :, 1], "o", color=colour[c], ms=4, zorder=5)
-            handles.append(Line2D([], [], color=colour[c], ls=ls, label=c))
-        ax.plot(pos[0, :, 0], pos[0, :, 1], "o", mfc="none", mec="k", ms=6, zorder=6)
-        handles.append(Line2D([], [], marker="o", mfc="none", mec="k", ls="", label="start"))
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_title(f"{scen}: first seed of each controller (dots: the end)")
-        ax.grid(True, alpha=0.3)
-        _outside_legend(ax, handles)
-        paths.append(_save(fig, out / f"trajectories_{scen}.png"))
-    return paths
+
+def _compare_trajectories(scen: str, sc, runs: dict, colour: dict, path: Path) -> Path:
+    """``trajectories_<scenario>.png``: each controller's paths of the first seed
+    (controller -> positions (K+1, N, 2)) overlaid, dots at their ends, circles at the
+    start."""
+    pts = [p.reshape(-1, 2) for p in runs.values()]
+    lo = np.nanmin(np.concatenate(pts), axis=0)
+    hi = np.nanmax(np.concatenate(pts), axis=0)
+    if len(sc.obstacle_radii):
+        c0, r0 = sc.obstacle_centers, sc.obstacle_radii[:, None]
+        lo, hi = np.minimum(lo, (c0 - r0).min(0)), np.maximum(hi, (c0 + r0).max(0))
+    ext = np.maximum(hi - lo, 1e-6)
+    fig, _ = _new_figure((8.5, float(np.clip(6.0 * ext[1] / ext[0] + 1.0, 4.0, 9.0))))
+    ax = fig.add_subplot()
+    for c, r in zip(sc.obstacle_centers, sc.obstacle_radii):
+        ax.add_patch(Circle(c, r, facecolor="0.6", edgecolor="0.2", alpha=0.8, zorder=1))
+    if sc.target is not None:
+        tp = np.asarray(sc.target.position, float)
+        ax.plot(*tp, marker="*", ms=16, color="gold", mec="darkgoldenrod", ls="", zorder=9)
+    handles = []
+    styles = ("-", "--", "-.", ":")  # paths that coincide stay visible
+    for j, (c, pos) in enumerate(runs.items()):
+        stride, ls = _stride(len(pos)), styles[j % len(styles)]
+        for i in range(pos.shape[1]):
+            ax.plot(pos[stride, i, 0], pos[stride, i, 1], color=colour[c], lw=1.2, ls=ls,
+                    alpha=0.8, zorder=3)
+        ax.plot(pos[-1, :, 0], pos[-1, :, 1], "o", color=colour[c], ms=4, zorder=5)
+        handles.append(Line2D([], [], color=colour[c], ls=ls, label=c))
+    # the start, of the last controller's run (the seed is the same: every run starts there)
+    ax.plot(pos[0, :, 0], pos[0, :, 1], "o", mfc="none", mec="k", ms=6, zorder=6)
+    handles.append(Line2D([], [], marker="o", mfc="none", mec="k", ls="", label="start"))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{scen}: first seed of each controller (dots: the end)")
+    ax.grid(True, alpha=0.3)
+    _outside_legend(ax, handles)
+    return _save(fig, path)

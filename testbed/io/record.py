@@ -1083,7 +1083,8 @@ class RerunRecorder:
         an owned frame came), d0 (float32), weights (bool), the links' points (8 bytes
         each), the metrics (float64, 8 bytes on 64-bit builds for each reference) and the
         tuple."""
-        step_bytes = (37 if self._owned else 21) * n + 8 * len(self._links[0]) + 16 * len(self._metric_names or ()) + 128
+        step_bytes = ((37 if self._owned else 21) * n + 8 * len(self._links[0])
+                      + 16 * len(self._metric_names or ()) + 128)
         self._flush_at = max(1, min(self.flush_every, self.flush_bytes // step_bytes))
 
     def _log_metric_names(self) -> None:
