@@ -348,6 +348,9 @@ class MetricsTracker:
         self._r_max = float(self.radii.max()) if len(self.radii) else 0.0
         self.target = None if scenario.target is None else np.asarray(scenario.target.position)
         self._target_xy = None if self.target is None else tuple(map(float, self.target))
+        self._orbit_xy = (0.0, 0.0) if self._target_xy is None else self._target_xy  # its centre
+        self._formation_tol = scenario.formation.tolerance  # [m]
+        self._goal_tol = None if scenario.target is None else scenario.target.tolerance  # [m]
         self.keep_series = keep_series
         self._spread = spread  # (None: numpy's)
         self._spread_out = np.empty(4)
@@ -361,6 +364,7 @@ class MetricsTracker:
         mp = scenario.metrics
         self.settle_time = mp.settle_time
         self.orbit_after = mp.orbit_after
+        self._windowed = self.settle_time is not None or self.orbit_after is not None
         self.ef_max_after = math.nan
         self.spread_max_after = math.nan
         self.avoid_samples = 0
@@ -452,6 +456,11 @@ class MetricsTracker:
         if spread is not None:
             cx, cy, ef2, ev2 = spread
             ef, ev = math.sqrt(ef2), math.sqrt(ev2)
+        elif self._spread is not None and len(x):  # the compiled spreads (the same bits)
+            sp = self._spread_out
+            self._spread(x - self.offsets, v, sp)
+            cx, cy, ef2, ev2 = sp.tolist()
+            ef, ev = math.sqrt(ef2), math.sqrt(ev2)
         else:
             cx, cy, ef, ev = self._spreads(x, v)
         target = self.target
@@ -482,12 +491,12 @@ class MetricsTracker:
             self.min_sep = sep
         if not math.isnan(clr) and not clr >= self.min_clear:
             self.min_clear = clr
-        if ef <= self.sc.formation.tolerance:
+        if ef <= self._formation_tol:
             if self._form_ok_from is None:
                 self._form_ok_from = t
         else:
             self._form_ok_from = None
-        if target is not None and self.goal_time is None and gd <= self.sc.target.tolerance:
+        if target is not None and self.goal_time is None and gd <= self._goal_tol:
             self.goal_time = t
         if flags:
             get = flags.get
@@ -496,7 +505,15 @@ class MetricsTracker:
             d0c, contact = get("d0_changed", 0), get("contact", 0)
         else:
             hc = sc = switched = d0c = contact = 0
-        self._windows(t, ef, s_min, s_max, weight_count > 0, cx, cy)  # (nan > 0: never)
+        if self._windowed:
+            self._windows(t, ef, s_min, s_max, cx, cy)
+        weight = weight_count > 0  # (nan: never)
+        if weight:  # the avoidance: its samples, the largest formation error, its end
+            self.avoid_samples += 1
+            self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
+        elif self._prev_weight:
+            self.t_leave = t
+        self._prev_weight = weight
         self._energy_step(energy, switched or d0c or contact)
         self._prev_clamped = bool(hc or sc)
         row = (t, ef, ev, gd, sep, clr, energy, float(weight_count), s_min, s_max, cx, cy,
@@ -509,14 +526,9 @@ class MetricsTracker:
 
     def _spreads(self, x: np.ndarray, v: np.ndarray) -> tuple[float, float, float, float]:
         """(centre x, centre y, formation_error, velocity_error) of positions x and
-        velocities v, sharing p = xi - r and its mean (the same operations as
-        formation_centre, formation_error and velocity_error)."""
-        if self._spread is not None and len(x):  # the same bits as below
-            pf = x - self.offsets
-            sp = self._spread_out
-            self._spread(pf, v, sp)
-            cx, cy, ef2, ev2 = sp.tolist()
-            return cx, cy, math.sqrt(ef2), math.sqrt(ev2)
+        velocities v in numpy, sharing p = xi - r and its mean (the same operations as
+        formation_centre, formation_error and velocity_error; the compiled spreads give
+        the same bits)."""
         pf = x - self.offsets
         if len(x) < 64:  # few rows: both at once, as one (N, 4) array [p, zeta]
             a = np.concatenate((pf, v), axis=1)
@@ -534,24 +546,17 @@ class MetricsTracker:
             ev = _max_row_norm(sub_row(v, _mean0(v)))
         return float(centre[0]), float(centre[1]), ef, ev
 
-    def _windows(self, t: float, ef: float, s_min: float, s_max: float, weight: bool,
-                 cx: float, cy: float) -> None:
-        """The values over windows of the run at sample time t: after settle_time (the
-        largest formation error and speed spread s_max - s_min), during the avoidance (weight: some
-        obstacle weight on; its samples, the largest formation error, the time it ends)
-        and after orbit_after (the centre's distance to the target, or the origin)."""
+    def _windows(self, t: float, ef: float, s_min: float, s_max: float, cx: float,
+                 cy: float) -> None:
+        """The values over the windows of the run the scenario's metrics name, at sample
+        time t: after settle_time (the largest formation error and speed spread s_max -
+        s_min) and after orbit_after (the centre's distance to the target, or the
+        origin)."""
         if self.settle_time is not None and t >= self.settle_time - 1e-9:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
             self.spread_max_after = _nanmax(self.spread_max_after, s_max - s_min)
-        if weight:
-            self.avoid_samples += 1
-            self.ef_max_avoid = _nanmax(self.ef_max_avoid, ef)
-        elif self._prev_weight:
-            self.t_leave = t
-        self._prev_weight = weight
         if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
-            rad = goal_distance((cx, cy), self._target_xy if self.target is not None
-                                else (0.0, 0.0))
+            rad = goal_distance((cx, cy), self._orbit_xy)
             self._orbit_sum += rad
             self._orbit_n += 1
             self._orbit_min, self._orbit_max = min(self._orbit_min, rad), max(self._orbit_max, rad)
