@@ -14,7 +14,10 @@ import importlib
 # signal handlers) before the engine, the recorder and the compiled kernels are imported
 _LAZY = {"Scenario": "spec.model", "ScenarioError": "spec.scenario",
          "load_scenario": "spec.scenario", "parse_scenario": "spec.scenario",
-         "RunResult": "loop.sim", "simulate": "loop.sim", "write_outputs": "io.rundir"}
+         "RunResult": "loop.sim", "simulate": "loop.sim", "write_outputs": "io.rundir",
+         # the controller contract: what a controller gets and may return
+         "SwarmState": "core.state", "ControlOutput": "control.base",
+         "Controller": "control.base", "Filter": "control.base", "Recorder": "core.recorder"}
 
 
 def __getattr__(name: str):
@@ -24,7 +27,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "RunResult", "Scenario", "ScenarioError", "load_scenario", "parse_scenario", "simulate",
-    "write_outputs",
+    "ControlOutput", "Controller", "Filter", "Recorder", "RunResult", "Scenario", "ScenarioError",
+    "SwarmState", "load_scenario", "parse_scenario", "simulate", "write_outputs",
 ]
 __version__ = "0.1.0"

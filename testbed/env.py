@@ -36,8 +36,7 @@ from pettingzoo import ParallelEnv
 
 from .control import make_filter
 from .control.base import as_output
-from .fast.limits import admissible_for
-from .fast.metrics import make_tracker
+from .loop.wiring import admissible_for, make_tracker
 from .core.limits import DynamicLimits
 from .core.metrics import RECORDED_SCALARS
 from .core.state import StepFrame, SwarmState, built

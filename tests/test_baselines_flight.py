@@ -7,7 +7,6 @@ import json
 import math
 from pathlib import Path
 
-import pytest
 
 from testbed import load_scenario, simulate
 from testbed.spec.scenario import parse_scenario

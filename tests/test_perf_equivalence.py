@@ -30,7 +30,7 @@ from testbed.control.paper import TERMS
 from testbed.control.paper import V0, ProtocolParams
 from testbed.spec.model import Topology
 from testbed.loop.sim import TIMING_KEYS
-from testbed.core.spatial import ObstacleIndex, ObstaclePairList, PairList
+from testbed.core.spatial import ObstacleIndex
 from testbed.core.state import SwarmState
 from testbed.core.world import all_finite
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from testbed.fast.spatial import CompiledObstaclePairList, CompiledPairList, list_types
-from testbed.core.spatial import ObstacleIndex, ObstaclePairList, PairList, uav_pairs
+from testbed.core.spatial import ObstacleIndex, uav_pairs
 
 
 @pytest.mark.parametrize("compiled", [False, True])

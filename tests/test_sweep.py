@@ -3,7 +3,6 @@ local pool and a real Dask LocalCluster, an interrupted sweep resumed, the stati
 
 import json
 import math
-import os
 import signal
 import subprocess
 import sys

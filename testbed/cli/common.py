@@ -26,7 +26,7 @@ def refused_controller(sc, file) -> str | None:
     when they build (the paper's own law is not built here: its params are [protocol]'s,
     already checked)."""
     from ..control import ChoiceError, make_filter
-    from ..fast import make_controller
+    from ..loop.wiring import make_controller
 
     if sc.controller.is_paper:
         return None

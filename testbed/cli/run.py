@@ -128,7 +128,7 @@ def _check_viewers(args) -> str | None:
 def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> int:
     """Fly ``sc`` into ``out`` (its RunDir open), write the outputs, print the result; the
     exit code. ``checked``: the warnings of the checks before step 0."""
-    from ..fast.kernels import cache_cold
+    from ..loop.wiring import cache_cold
     from ..io import rundir as outputs
 
     web = _web_viewer(args)

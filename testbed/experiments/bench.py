@@ -116,7 +116,7 @@ def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
 
 
 def _time_floor(scenario, steps: int, warmup: int) -> float:
-    from ..fast import world_type
+    from ..loop.wiring import world_type
 
     w = world_type(None)(scenario.positions0, scenario.velocities0, scenario.radii,
                          scenario.masses, scenario.obstacle_centers, scenario.obstacle_radii)
@@ -135,9 +135,9 @@ def machine() -> str:
     installed distributions, so this module imports neither pymunk nor rerun."""
     from importlib.metadata import version
 
-    from ..fast import kernels as compiled
+    from ..loop.wiring import compiled_available, compiled_version
 
-    kernels = (f"numba {compiled.version()} (compiled step)" if compiled.available()
+    kernels = (f"numba {compiled_version()} (compiled step)" if compiled_available()
                else "no numba (numpy step)")
     return (f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} "
             f"{platform.python_version()}, pymunk {version('pymunk')}, "
@@ -203,9 +203,9 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
     for f in Path(tmp).glob("*.rrd"):
         f.unlink()
     os.rmdir(tmp)
-    from ..fast import kernels as compiled
+    from ..loop.wiring import compiled_available
 
-    return {"machine": machine(), "compiled": compiled.available(), "results": results}
+    return {"machine": machine(), "compiled": compiled_available(), "results": results}
 
 
 # where the time goes: cProfile's own time grouped by the part of the step it belongs to

@@ -213,7 +213,7 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False, timed: bool = Tr
     ``cbf`` or ``orca`` controller's time holds its own filter's, which it reports as
     ``filter_time_per_step``). keep_trajectory: the result is {"summary", "trajectory"
     (positions (K+1, N, 2)), "series" (the metrics' series)}."""
-    from ..fast import make_controller
+    from ..loop.wiring import make_controller
     from ..loop.sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))

@@ -47,6 +47,8 @@ and are cached on disk by numba.
 
 from __future__ import annotations
 
+import importlib.metadata
+import importlib.util
 import math
 from functools import cache
 
@@ -56,24 +58,29 @@ from ..control.potentials import COINCIDENT, RHO_MIN  # compile-time constants o
 from ..core.limits import TURN_ACUTE, TURN_ALWAYS, TURN_OBTUSE
 
 
-try:  # optional (the ``fast`` extra), imported with the package as its other libraries are
-    import numba as _numba_module
-except ImportError:  # pragma: no cover - exercised without the extra
-    _numba_module = None
-
-
+@cache
 def _numba():
-    return _numba_module
+    """numba (optional: the ``fast`` extra), imported when a kernel is first built or asked
+    for, not with this module: a run without the compiled forms never loads it."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - exercised without the extra
+        return None
+    return numba
 
 
+@cache
 def available() -> bool:
-    """Whether numba is installed (the kernels can be used)."""
-    return _numba() is not None
+    """Whether numba is installed (the kernels can be used); finds it without importing it."""
+    return importlib.util.find_spec("numba") is not None
 
 
 def version() -> str | None:
-    nb = _numba()
-    return None if nb is None else nb.__version__
+    """numba's version, from its installed distribution (numba is not imported)."""
+    try:
+        return importlib.metadata.version("numba") if available() else None
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare module
+        return None
 
 
 def _require_numba():

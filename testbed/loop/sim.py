@@ -27,10 +27,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..fast import make_controller, make_stepper, world_type
-from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk
-from ..fast.limits import admissible_for
-from ..fast.metrics import make_tracker
 from ..core.events import needs_plain_stepper
 from ..core.limits import DynamicLimits
 from ..core.metrics import RECORDED_SCALARS
@@ -43,6 +39,8 @@ from ..spec.plausibility import scenario_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
 from .events import EventRun
+from .wiring import (PendingSteps, admissible_for, chunk_step_before, make_controller,
+                     make_stepper, make_tracker, take_chunk, world_type)
 
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)

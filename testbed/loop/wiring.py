@@ -1,0 +1,33 @@
+"""The one module outside ``testbed/fast/`` that reaches into it: what a run takes from the
+speed machinery, picked here and nowhere else.
+
+Every name below has a numpy form in the readable modules and gives the same values bit
+for bit; each picks its compiled form where numba is installed (``compiled`` None) or
+asked for (True), and its numpy form for ``compiled=False`` or without numba:
+
+- :func:`make_controller`: a run's controller from its ``[controller]`` table (the paper's
+  law compiled; any other by its factory in :mod:`testbed.control.registry`);
+- :func:`world_type`: :class:`testbed.core.world.World` or its compiled subclass;
+- :func:`admissible_for`: eq. (14), :func:`testbed.core.limits.admissible` or compiled;
+- :func:`make_tracker`: :class:`testbed.core.metrics.MetricsTracker` with compiled spreads;
+- :func:`make_stepper`: the fused step, the world step, or None (the loop's parts), with
+  :class:`PendingSteps`, :func:`chunk_step_before` and :func:`take_chunk`, the helpers the
+  loop uses to hand a compiled chunk's samples on;
+- :func:`compiled_available`, :func:`compiled_version`, :func:`cache_cold`: whether the
+  kernels can run, numba's version, and whether their first use will compile them.
+
+The CLI, the experiments, the environment and the loop import these from here; a layering
+test (``tests/test_layering.py``) keeps every other module outside ``fast/`` free of it.
+"""
+
+from ..fast import make_controller, make_stepper, world_type
+from ..fast.kernels import available as compiled_available
+from ..fast.kernels import cache_cold
+from ..fast.kernels import version as compiled_version
+from ..fast.limits import admissible_for
+from ..fast.metrics import make_tracker
+from ..fast.stepper import PendingSteps, chunk_step_before, take_chunk
+
+__all__ = ["PendingSteps", "admissible_for", "cache_cold", "chunk_step_before",
+           "compiled_available", "compiled_version", "make_controller", "make_stepper",
+           "make_tracker", "take_chunk", "world_type"]
