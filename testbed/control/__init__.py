@@ -6,7 +6,7 @@ filter is ``filter_factory(scenario, **params)`` called as ``filter(state, t, u_
 :mod:`testbed.control.registry` holds the bundled names (:data:`CONTROLLERS`,
 :data:`FILTERS`); any other name is ``"package.module:factory"`` (``"testbed.control:paper"``
 is the paper's law, :func:`testbed.control.registry.paper`). A run's controller is built by
-:func:`testbed.fast.make_controller` (the paper's law in its compiled form).
+:func:`testbed.loop.wiring.make_controller` (the paper's law in its compiled form).
 """
 
 from __future__ import annotations
