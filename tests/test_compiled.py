@@ -557,7 +557,7 @@ def test_compiled_control_step_gives_the_parts_results(case, monkeypatch, tmp_pa
         assert not chunked and not any(any(c) for c in complete), complete[:3]
     elif "rotating v0" in case:  # v0 changes every step: one call per step
         assert not chunked
-    else:  # steps in a row as one call (_FusedStep.chunk) where nothing stops them
+    else:  # steps in a row as one call (FusedStep.chunk) where nothing stops them
         assert sum(chunked) >= steps // 2 and max(chunked) > 1, chunked[:10]
     ran.clear()
     runs = [simulate_timed(sc, {}, RerunRecorder(tmp_path / "parts.rrd"), **opts),

@@ -192,7 +192,7 @@ def _interrupted_run(tmp_path, monkeypatch, where: str, k: int, chunk_steps: int
     """Run case2 in process with RunInterrupted raised at sample/step ``k`` at ``where``:
     the positions a signal handler's exception can take in the loop of sim.simulate. With
     chunk_steps > 1 the steps in a row the compiled step runs as one call
-    (``_FusedStep.chunk``) are taken by the loop at once: then it is raised at the same
+    (``FusedStep.chunk``) are taken by the loop at once: then it is raised at the same
     position for the steps that hold k (running_after, log_steps, steps_done), and
     returns which step's work it interrupted (None: no chunk held k). plain: the paper's law
     through the controller contract (the world step; samples recorded as columns in

@@ -134,6 +134,9 @@ def min_separation(positions: np.ndarray, grid=None) -> float:
 
 SAMPLES = 32  # points whose nearest neighbour bounds a large swarm's smallest distance
 BOUND_MARGIN = 1e-9  # relative: the search radius above that bound (rounding at the edge)
+SEARCH_MARGIN = 1e-9  # [m] a cached minimum's list is trusted only this far inside its reach
+TIME_TOL = 1e-9  # [s] a sample this close before settle_time / orbit_after counts as after it
+RISE_FLOOR = 1e-300  # the energy rise's denominator, |V| floored (V is 0 at rest)
 
 
 def _sample_rows(n: int) -> np.ndarray:
@@ -176,7 +179,7 @@ class _SeparationList:
     the brute force and cKDTree's query compute for that pair.
     """
 
-    MARGIN = 1e-9
+    MARGIN = SEARCH_MARGIN
 
     def __init__(self, skin: float = 2.0, grid=None):
         self.skin = float(skin)
@@ -219,7 +222,7 @@ class _ClearanceList:
     as (|xi - c| - R) - r from the same coordinates as the brute force (and cKDTree).
     """
 
-    MARGIN = 1e-9
+    MARGIN = SEARCH_MARGIN
 
     def __init__(self, index: ObstacleIndex, radii: np.ndarray, tree, skin: float = 2.0,
                  grid=None):
@@ -552,10 +555,10 @@ class MetricsTracker:
         time t: after settle_time (the largest formation error and speed spread s_max -
         s_min) and after orbit_after (the centre's distance to the target, or the
         origin)."""
-        if self.settle_time is not None and t >= self.settle_time - 1e-9:
+        if self.settle_time is not None and t >= self.settle_time - TIME_TOL:
             self.ef_max_after = _nanmax(self.ef_max_after, ef)
             self.spread_max_after = _nanmax(self.spread_max_after, s_max - s_min)
-        if self.orbit_after is not None and t >= self.orbit_after - 1e-9:
+        if self.orbit_after is not None and t >= self.orbit_after - TIME_TOL:
             rad = goal_distance((cx, cy), self._orbit_xy)
             self._orbit_sum += rad
             self._orbit_n += 1
@@ -573,7 +576,7 @@ class MetricsTracker:
         elif math.isfinite(energy) and math.isfinite(prev) \
                 and prev > ENERGY_FLOOR * abs(self.energy_initial):
             broken = self._prev_clamped or disturbed or self.v0_varies
-            rise = (energy - prev) / max(abs(prev), 1e-300)
+            rise = (energy - prev) / max(abs(prev), RISE_FLOOR)
             if rise > ENERGY_RISE_TOL:
                 if broken:
                     self.energy_rises_broken += 1

@@ -56,6 +56,7 @@ import numpy as np
 
 from ..control.potentials import COINCIDENT, RHO_MIN  # compile-time constants of the kernels
 from ..core.limits import TURN_ACUTE, TURN_ALWAYS, TURN_OBTUSE
+from ..core.metrics import RISE_FLOOR  # compile-time constant of _observe_rows
 
 
 @cache
@@ -1156,7 +1157,7 @@ def _observe_rows(rows, st, cfg):
     """``MetricsTracker.observe``'s running values (st, in ``metrics.RUNNING``'s order) carried over
     the samples ``rows`` (``metrics.SERIES`` order), one after the other, by the same
     operations. cfg = [formation tolerance, has a target, its tolerance, has a settle
-    time, settle_time - 1e-9, has orbit_after, orbit_after - 1e-9, the orbit's centre x,
+    time, settle_time - TIME_TOL, has orbit_after, orbit_after - TIME_TOL, the orbit's centre x,
     y, ENERGY_FLOOR, ENERGY_RISE_TOL]."""
     for j in range(rows.shape[0]):
         r = rows[j]
@@ -1200,7 +1201,7 @@ def _observe_rows(rows, st, cfg):
         elif math.isfinite(energy) and math.isfinite(prev) and prev > cfg[9] * abs(st[16]):
             broken = st[15] != 0.0 or switched != 0.0 or d0c != 0.0 or contact != 0.0
             ap = abs(prev)
-            rise = (energy - prev) / (1e-300 if 1e-300 > ap else ap)
+            rise = (energy - prev) / (RISE_FLOOR if RISE_FLOOR > ap else ap)
             if rise > cfg[10]:
                 if broken:
                     st[19] += 1.0

@@ -16,7 +16,8 @@ import math
 
 import numpy as np
 
-from ..core.metrics import ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES, MetricsTracker
+from ..core.metrics import (ENERGY_FLOOR, ENERGY_RISE_TOL, RUNNING, SERIES, TIME_TOL,
+                            MetricsTracker)
 from . import kernels as _compiled
 
 _CONTACT = SERIES.index("contact")
@@ -43,8 +44,8 @@ def _config(tracker) -> np.ndarray:
     return np.array([
         sc.formation.tolerance, target is not None,
         sc.target.tolerance if target is not None else inf,
-        settle is not None, settle - 1e-9 if settle is not None else inf,
-        orbit is not None, orbit - 1e-9 if orbit is not None else inf,
+        settle is not None, settle - TIME_TOL if settle is not None else inf,
+        orbit is not None, orbit - TIME_TOL if orbit is not None else inf,
         *(map(float, target) if target is not None else (0.0, 0.0)),
         ENERGY_FLOOR, ENERGY_RISE_TOL], dtype=float)
 

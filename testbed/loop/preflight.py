@@ -36,7 +36,7 @@ def name_max(where: str = ".") -> int:
 
 def preflight(scenario, limits=None, out_parent: str = ".") -> tuple[list[Problem], list[str]]:
     """(problems, warnings) of ``scenario`` before its step 0, as ``run`` meets them (the
-    run's own warnings, ``plausibility.substep_warnings``, are not repeated here)."""
+    run's own warnings, ``testbed.spec.plausibility.substep_warnings``, are not repeated here)."""
     from .sim import initial_positions
 
     limits = limits or Limits()
