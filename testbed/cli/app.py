@@ -21,7 +21,7 @@ examples:
   testbed list                                   the bundled scenarios
   testbed run case2                              fly the paper's Case 2 -> runs/case2/
   testbed run case2 --plots --set duration=60    a minute of it, with figures
-  testbed run case2 --expect contacts.uav_uav==0 --expect all_arrived_time<=250
+  testbed run case2 --expect contacts.uav_uav==0 --expect 'all_arrived_time<=250'
   testbed run case2 --serve                      watch it in a browser (127.0.0.1:9090)
   testbed validate my.toml                       check a file without running it
   testbed repeat case2 --seeds 0-19 --set jitter=1e-6

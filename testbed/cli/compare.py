@@ -32,7 +32,8 @@ def add_parser(sub, fmt) -> None:
                    help="parallel processes (default: one per core)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/compare)")
     p.add_argument("--expect", action="append", metavar="CTRL:KEY<=VALUE",
-                   help="a summary check every run of one controller must pass (repeatable)")
+                   help="a summary check every run of one controller must pass, quoted for "
+                        "the shell, e.g. --expect 'paper:min_separation>=1' (repeatable)")
     p.add_argument("--fused", action="store_true",
                    help="the paper's law on its fused compiled step (faster, the same values; "
                         "its compute time per step is then not measured)")

@@ -37,9 +37,9 @@ def add_parser(sub, fmt) -> None:
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out "
                    "(default: refuse)")
     p.add_argument("--expect", action="append", metavar="KEY<=VALUE",
-                   help="check a summary key by dotted path with <=, >= or ==, e.g. "
-                        "contacts.uav_uav==0 (repeatable; keys are checked before the run; "
-                        "exit 1 when one fails)")
+                   help="check a summary key by dotted path with <=, >= or ==, quoted for the "
+                        "shell, e.g. --expect 'all_arrived_time<=250' (repeatable; keys are "
+                        "checked before the run; exit 1 when one fails)")
     p.add_argument("--plots", action="store_true", help="also write PNG figures to "
                    "DIR/figures/ (default: none)")
     v = p.add_argument_group("watching the run", "a viewer that cannot be reached is exit 2, "
