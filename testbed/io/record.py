@@ -1262,10 +1262,20 @@ def read_recording(path: str | os.PathLike) -> dict[str, int]:
 def read_positions(
     path: str | os.PathLike, entity: str = "world/uavs", component: str | None = None
 ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Steps and per-step (n, 2) float32 points of a 2-D entity, sorted by step.
+    """The points of a 2-D entity of a recording at every step it was logged.
 
-    component: arrow column to read; default the first of ``*:positions``, ``*:centers``,
-    ``*:origins`` present (Points2D, Ellipses2D, Arrows2D).
+    Returns ``(steps, points)``, sorted by step: ``steps`` an (M,) int64 array of step
+    indices k (the state at t = k dt [s], k = 0..K), ``points`` a list of M float32
+    arrays, one per step, each (n, 2) [m]. A list, because n may change during a run:
+    from a ``uav_lost`` event on, ``world/uavs`` holds the rows of the UAVs still flying,
+    in index order; ``np.stack(points)`` is (M, N, 2) when none was lost. Entities logged
+    once without a step (``world/obstacles``, ``world/target``) give ``(empty, [])``.
+
+    entity: ``world/uavs`` (default), ``world/labels``, ``world/velocity`` (the arrows'
+    origins), ``world/contacts``, ``world/moving_obstacles``, ... (docs/outputs.md).
+    component: the Arrow column to read; default the first of ``*:positions``,
+    ``*:centers``, ``*:origins`` present (Points2D, Ellipses2D, Arrows2D). The recording
+    holds float32: the float64 trajectory of a run is ``series.npz``.
     """
     want = _norm(entity)
     steps: list[np.ndarray] = []
