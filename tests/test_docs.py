@@ -73,8 +73,8 @@ def test_the_case2_table_is_the_criteria_the_tests_hold_every_seed_to():
 
 def test_the_case1_checks_hold_as_written(tmp_path, capsys):
     """Every --expect of docs/reproduction.md's Case 1 table, flown as the table writes it
-    (one run per scenario, every check of that scenario at once); the same checks with
-    one bound moved past the measured value fail (exit 1)."""
+    (one run per scenario, every check of that scenario at once), each exit 0; a check the
+    run does not meet is exit 1."""
     import shlex
 
     from testbed.cli import main
@@ -96,7 +96,7 @@ def test_the_case1_checks_hold_as_written(tmp_path, capsys):
         out = str(tmp_path / name)
         assert main(["run", name, "--out", out, "--no-record", "--quiet", *flags]) == 0, \
             capsys.readouterr()
-    # the negative control: the first bound of case1 tightened below its measured value
+    # the negative control: an expectation the run does not meet is exit 1
     assert main(["run", "case1", "--set", "duration=20", "--out", str(tmp_path / "neg"),
                  "--no-record", "--quiet", "--expect", "contacts.uav_uav>=1"]) == 1
     capsys.readouterr()

@@ -27,9 +27,12 @@ def inline_code(text: str) -> list[str]:
 
 
 def commands() -> list[str]:
-    """Every `testbed ...` command line the README shows (blocks and inline code)."""
-    lines = [ln for block in code_blocks(README, "sh") for ln in block.splitlines()]
-    lines += inline_code(README)
+    """Every `testbed ...` command line the README and docs/reproduction.md (the README's
+    tables, moved) show (blocks and inline code)."""
+    lines = []
+    for text in (README, (ROOT / "docs" / "reproduction.md").read_text()):
+        lines += [ln for block in code_blocks(text, "sh") for ln in block.splitlines()]
+        lines += inline_code(text)
     out = []
     for ln in lines:
         ln = ln.split(" # ")[0].strip()
