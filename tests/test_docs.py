@@ -1,6 +1,11 @@
-"""The generated scenario reference is current, and covers every key."""
+"""The generated scenario reference is current and covers every key; the README is within
+300 lines; the tables of docs/reproduction.md and docs/stress.md are the runs that assert
+them; read_positions returns what docs/outputs.md says."""
 
+import re
 from pathlib import Path
+
+import numpy as np
 
 from testbed.spec import reference as docs
 
@@ -33,11 +38,6 @@ def test_every_key_has_a_meaning_and_every_meaning_a_key():
 
 
 # ------------------------------------------------------------------ the pages' own claims
-import re  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-
 def table_rows(text: str, header: str) -> list[list[str]]:
     """The body rows of the markdown table whose header line starts with ``header``, each
     as its cells."""

@@ -34,7 +34,7 @@ def unsafe(line: str) -> list[str]:
     glued = len(ops) != sum(set(w) <= OPERATORS for w in words)
     bad = [t for t in ops if t not in BETWEEN_COMMANDS]
     if glued and not bad:  # `a|b`: an operator stuck to an argument
-        bad = [t for t in ops]
+        bad = list(ops)
     return bad
 
 
@@ -113,15 +113,24 @@ def test_unsafe_catches_operators_inside_arguments():
 
 
 def test_a_planted_unquoted_expect_is_caught(tmp_path):
-    """The page reader finds a bad line in each place a command can stand."""
+    """The page reader finds a bad line in each place a command can stand, and in the
+    README itself with one line planted."""
     page = tmp_path / "page.md"
-    page.write_text("  ```sh\n  testbed run case2 --expect e<=1\n  ```\n\nText `testbed run case2 --expect a<=1` text.\n\n"
-                    "```sh\ntestbed list\ntestbed run case2 --expect b<=1\n```\n\n"
-                    "```console\n$ testbed run case2 --expect c<=1\noutput <here>\n```\n\n"
-                    "```text\ntestbed sweep STUDY.toml [--jobs N | --dask-local N]\n```\n")
-    lines = page_lines(page)
-    assert [ln for ln in lines if unsafe(ln)] == [
-        "testbed run case2 --expect e<=1", "testbed run case2 --expect b<=1", "testbed run case2 --expect c<=1",
+    page.write_text(
+        "  ```sh\n  testbed run case2 --expect e<=1\n  ```\n\n"
+        "Text `testbed run case2 --expect a<=1` text.\n\n"
+        "```sh\ntestbed list\ntestbed run case2 --expect b<=1\n```\n\n"
+        "```console\n$ testbed run case2 --expect c<=1\noutput <here>\n```\n\n"
+        "```text\ntestbed sweep STUDY.toml [--jobs N | --dask-local N]\n```\n")
+    assert [ln for ln in page_lines(page) if unsafe(ln)] == [
+        "testbed run case2 --expect e<=1", "testbed run case2 --expect b<=1",
+        "testbed run case2 --expect c<=1", "testbed run case2 --expect a<=1"]
+    readme = (ROOT / "README.md").read_text()
+    planted = tmp_path / "README.md"
+    planted.write_text(readme.replace("```sh\ntestbed list", "```sh\ntestbed run case2 "
+                                      "--expect a<=1\ntestbed list", 1))
+    assert planted.read_text() != readme
+    assert [ln for ln in page_lines(planted) if unsafe(ln)] == [
         "testbed run case2 --expect a<=1"]
     assert help_lines("examples:\n  testbed run x --expect d<=1    what it does\n") == [
         "testbed run x --expect d<=1"]
