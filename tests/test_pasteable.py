@@ -11,6 +11,8 @@ A shell line is read with ``shlex`` twice: once as bash splits words on blanks
 import argparse
 import re
 import shlex
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -155,3 +157,30 @@ def test_every_help_example_pastes_into_bash():
     assert len(lines["testbed"]) >= 8, lines["testbed"]  # the epilog's examples
     bad = {name: [ln for ln in ls if unsafe(ln)] for name, ls in lines.items()}
     assert {k: v for k, v in bad.items() if v} == {}
+
+
+def bash_argv(line: str, cwd: Path) -> tuple[int, list[str]]:
+    """What bash hands `testbed` for ``line`` (a shell function in its place prints its
+    arguments, one per line): the exit status and the arguments."""
+    script = 'testbed() { printf "%s\\n" "$@"; }\n' + line + "\n"
+    done = subprocess.run(["bash", "-c", script], cwd=cwd, capture_output=True, text=True,
+                          timeout=30)
+    return done.returncode, done.stdout.splitlines()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="no bash on this machine")
+def test_bash_itself_hands_every_example_over_whole(tmp_path):
+    """The README's and the help's `testbed ...` lines, run by bash with `testbed` a
+    function that prints its arguments: each arrives as shlex reads it, and no file is
+    made; the unquoted form of the help's --expect (the negative control) loses its
+    argument to a redirect."""
+    lines = [ln for ln in page_lines(ROOT / "README.md") if ln.startswith("testbed ")]
+    lines += [ln for text in help_texts().values() for ln in help_lines(text)]
+    lines = [ln.split(" # ")[0].strip() for ln in lines]
+    assert len(lines) >= 20
+    for ln in lines:
+        code, argv = bash_argv(ln, tmp_path)
+        assert (code, argv) == (0, shlex.split(ln)[1:]), ln
+    assert list(tmp_path.iterdir()) == []
+    code, argv = bash_argv("testbed run case2 --expect all_arrived_time<=250", tmp_path)
+    assert code != 0 and argv == []  # bash: =250: No such file or directory
