@@ -34,9 +34,9 @@ import math
 
 import numpy as np
 
-from ..core.spatial import ObstacleIndex, uav_pairs
+from ..core.spatial import uav_pairs
 from . import potentials as pot
-from .base import ChoiceError, ControlOutput
+from .base import ChoiceError, ControlOutput, ObstacleSource, edge_key
 from .consensus import LaplacianOperator, edge_array
 from .paper import slot_goals
 
@@ -69,22 +69,33 @@ class FieldLaw:
             if scenario.formation.leader is not None:
                 self.att_mask[scenario.formation.leader] = True
         self.v0 = p.v0
-        self.obstacles = ObstacleIndex(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.source = ObstacleSource(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.obstacles = self.source.index
         self.topology = scenario.topology
         self._laplacians: dict[tuple, tuple[np.ndarray, LaplacianOperator]] = {}
+        self._given: tuple = (None, None)  # (the state's edges seen last, their entry)
 
-    def edges_at(self, t: float) -> tuple[np.ndarray, LaplacianOperator]:
-        """The links in force at t and their Laplacian (made once per edge set)."""
-        key = self.topology.edges_at(t) if self.topology is not None else ()
+    def edges_at(self, t: float, given=None) -> tuple[np.ndarray, LaplacianOperator]:
+        """The links in force at t and their Laplacian (made once per edge set): the
+        state's ``given`` (E, 2) when it carries them, else the scenario's schedule."""
+        if given is not None:
+            if given is self._given[0]:
+                return self._given[1]
+            key = edge_key(given)
+        else:
+            key = self.topology.edges_at(t) if self.topology is not None else ()
         found = self._laplacians.get(key)
         if found is None:
             edges = edge_array(key)
             found = self._laplacians[key] = (edges, LaplacianOperator(self.n, edges))
+        if given is not None:
+            self._given = (given, found)
         return found
 
     def __call__(self, state, t: float) -> ControlOutput:
         x, v, n = state.positions, state.velocities, self.n
-        edges, lap = self.edges_at(t)
+        edges, lap = self.edges_at(t, state.edges)
+        self.obstacles = self.source.at(state)
         cons = -self.k1 * lap.product(x - self.offsets)
         zero = np.zeros((n, 2))
         att = zero

@@ -36,7 +36,8 @@ from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..core.state import SwarmState, built
+from ..core.spatial import ObstacleIndex
+from ..core.state import Obstacles, SwarmState, built
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,63 @@ def as_output(value, n: int, what: str) -> ControlOutput:
     return out if out is not None else built(
         ControlOutput, u=u, terms={}, weight_on=None, d0=None, edges=None, energy=None,
         escaping=None, hints=None)
+
+
+# ------------------------------------------------------------------------------ the world
+class ObstacleSource:
+    """The obstacles a law flies against at each call: those of the state
+    (``state.obstacles``, :class:`testbed.core.state.Obstacles`), as an
+    :class:`testbed.core.spatial.ObstacleIndex` made again only when the state carries
+    another Obstacles object with other centres or radii; before any (a bare
+    ``SwarmState(x, v)``), the scenario's at their start, ``centres`` (M, 2) [m] and
+    ``radii`` (M,) [m].
+
+    ``at(state)`` -> the index; :attr:`velocities` (M, 2) [m/s] of the obstacles seen last
+    (None while every one is static)."""
+
+    def __init__(self, centres, radii):
+        self.index = ObstacleIndex(centres, radii)
+        self.velocities: np.ndarray | None = None
+        self._seen: Obstacles | None = None
+
+    def at(self, state: SwarmState) -> ObstacleIndex:
+        obs = state.obstacles
+        if obs is None or obs is self._seen:
+            return self.index
+        self._seen = obs
+        ix = self.index
+        if not (obs.radii.shape == ix.radii.shape and np.array_equal(obs.centres, ix.centers)
+                and np.array_equal(obs.radii, ix.radii)):
+            self.index = ObstacleIndex(obs.centres, obs.radii)
+        self.velocities = obs.velocities if obs.velocities.any() else None
+        return self.index
+
+
+class EdgeSchedule:
+    """A topology's links in force at t (``topology.edges`` before its first switch, then
+    each switch's from its ``at`` [s] on), as (E, 2) int arrays: the same array object
+    while they hold. ``topology`` None: no links."""
+
+    def __init__(self, topology):
+        if topology is None:
+            self._at, self._edges = [-math.inf], [np.empty((0, 2), dtype=np.intp)]
+            return
+        self._at = [-math.inf] + [w.at for w in topology.switches]
+        self._edges = [np.array(e, dtype=np.intp).reshape(-1, 2)
+                       for e in (topology.edges, *(w.edges for w in topology.switches))]
+        for e in self._edges:
+            e.flags.writeable = False
+
+    def at(self, t: float) -> np.ndarray:
+        j = 0
+        while j + 1 < len(self._at) and self._at[j + 1] <= t:
+            j += 1
+        return self._edges[j]
+
+
+def edge_key(edges) -> tuple:
+    """An (E, 2) edge array as a hashable key (tuple of (a, b) pairs)."""
+    return tuple(map(tuple, np.asarray(edges, dtype=np.intp).reshape(-1, 2).tolist()))
 
 
 # ------------------------------------------------------------------------------ names

@@ -65,8 +65,8 @@ import time
 
 import numpy as np
 
-from ..core.spatial import ObstacleIndex, uav_pairs
-from .base import ChoiceError, ControlOutput, as_output
+from ..core.spatial import uav_pairs
+from .base import ChoiceError, ControlOutput, ObstacleSource, as_output
 
 try:
     import daqp as _daqp
@@ -99,8 +99,10 @@ class CBFFilter:
         self.dt = scenario.dt
         self.n = scenario.n_uavs
         self.radii = scenario.radii
-        self.obstacles = ObstacleIndex(scenario.obstacle_centers, scenario.obstacle_radii) \
-            if obstacles else ObstacleIndex(np.empty((0, 2)), np.empty(0))
+        self.use_obstacles = obstacles
+        self.source = (ObstacleSource(scenario.obstacle_centers, scenario.obstacle_radii)
+                       if obstacles else ObstacleSource(np.empty((0, 2)), np.empty(0)))
+        self.obstacles = self.source.index
         uavs = scenario.uavs
         self.a_max = np.array([a_max if u.max_accel is None else u.max_accel for u in uavs],
                               dtype=float)
@@ -158,7 +160,8 @@ class CBFFilter:
             oi, ok = self.obstacles.near(x, reach)
             if len(oi):
                 dp = x[oi] - self.obstacles.centers[ok]
-                dv = v[oi]
+                moving = self.source.velocities  # (a moving disc: the relative velocity)
+                dv = v[oi] if moving is None else v[oi] - moving[ok]
                 big_d = self.obstacles.radii[ok] + self.radii[oi] + self.margin
                 b, nrm = self._rhs(dp, dv, big_d)
                 keep = b < SQRT2 * box[oi]
@@ -219,6 +222,8 @@ class CBFFilter:
         x, v = state.positions, state.velocities
         u_nom = as_output(u_nominal, self.n, "the nominal controller").u
         box = np.maximum(self.a_max, np.abs(u_nom).max(axis=1))
+        if self.use_obstacles:  # where the obstacles are now
+            self.obstacles = self.source.at(state)
         a_all, b_all = self.barrier_rows(x, v, box)
         self.last_rows = (a_all, b_all)
         u = u_nom.copy()

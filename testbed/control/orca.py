@@ -46,8 +46,8 @@ import math
 
 import numpy as np
 
-from ..core.spatial import ObstacleIndex, uav_pairs
-from .base import ChoiceError, ControlOutput, as_output
+from ..core.spatial import uav_pairs
+from .base import ChoiceError, ControlOutput, ObstacleSource, as_output
 
 EPS = 1e-12  # parallel lines, degenerate discs
 
@@ -205,7 +205,8 @@ class ORCAFilter:
         self.n = scenario.n_uavs
         self.radii = scenario.radii
         self.max_speed = np.array([u.max_speed for u in scenario.uavs], dtype=float)
-        self.obstacles = ObstacleIndex(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.source = ObstacleSource(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.obstacles = self.source.index
         self.infeasible_steps = 0
         self.last_planes: list = []
 
@@ -226,7 +227,9 @@ class ORCAFilter:
             if len(oi):
                 p = self.obstacles.centers[ok] - x[oi]
                 r = self.obstacles.radii[ok] + self.radii[oi] + self.margin
-                q, nrm = orca_planes(p, v[oi], v[oi], r, self.tau_obstacle, self.dt, 1.0)
+                moving = self.source.velocities  # (a moving disc: the relative velocity)
+                w = v[oi] if moving is None else v[oi] - moving[ok]
+                q, nrm = orca_planes(p, w, v[oi], r, self.tau_obstacle, self.dt, 1.0)
                 owners.append(oi)
                 qs.append(q)
                 ns.append(nrm)
@@ -271,6 +274,7 @@ class ORCAFilter:
     def __call__(self, state, t: float, u_nominal) -> ControlOutput:
         x, v = state.positions, state.velocities
         u_nom = as_output(u_nominal, self.n, "the nominal controller").u
+        self.obstacles = self.source.at(state)  # where the obstacles are now
         planes = self.planes(x, v)
         self.last_planes = planes
         pref = v + u_nom * self.dt

@@ -189,6 +189,8 @@ class PaperProtocol:
         )
         self.dt = dt
         self.schedule = _schedule(topology)  # [(from_time, edges)] in order
+        self._given_edges = None  # the edges of the state of this call, when it has them
+        self._seen_obstacles = None  # the state's Obstacles the lists were made for
         self._laplacians: dict[int, LaplacianOperator] = {}  # id(edges) of the schedule -> L
         # escape rule state (per UAV)
         self._slow_since = np.full(self.n, math.inf)
@@ -263,17 +265,45 @@ class PaperProtocol:
 
     # ------------------------------------------------------------------ the law
     def _edge_data(self, edges: np.ndarray):
-        """(Laplacian, first and second endpoints) of one edge array of the schedule."""
+        """(Laplacian, first and second endpoints) of one edge array (the schedule's or a
+        state's), made once per array object (the entry keeps it, so its id stays its)."""
         data = self._laplacians.get(id(edges))
-        if data is None:
+        if data is None or data[3] is not edges:
+            if len(self._laplacians) > 64:  # (a caller with new arrays every call)
+                self._laplacians.clear()
             e = edge_array(edges)
             data = self._laplacians[id(edges)] = (
                 LaplacianOperator(self.n, edges), np.ascontiguousarray(e[:, 0]),
-                np.ascontiguousarray(e[:, 1]))
-        return data
+                np.ascontiguousarray(e[:, 1]), edges)
+        return data[:3]
+
+    def see(self, state: SwarmState) -> None:
+        """The world of ``state`` for this call: its edges in force (else the schedule's)
+        and its obstacles, whose index and candidate list are made again when the state
+        carries other centres or radii than the ones they were made for (the d0 clamp
+        keeps its value of the start)."""
+        self._given_edges = state.edges
+        obs = state.obstacles
+        if obs is None or obs is self._seen_obstacles:
+            return
+        self._seen_obstacles = obs
+        ix = self.obstacles
+        if obs.radii.shape == ix.radii.shape and np.array_equal(obs.centres, ix.centers) \
+                and np.array_equal(obs.radii, ix.radii):
+            return
+        old = self._obstacle_pairs
+        self.obstacles = ObstacleIndex(obs.centres, obs.radii)
+        self._obstacle_pairs = type(old)(self.obstacles, skin=old.skin,
+                                         complete_max=COMPLETE_MAX_PAIRS)
+
+    def edges_in_force(self, t: float) -> np.ndarray:
+        """The state's edges of this call (:meth:`see`), else the schedule's at t."""
+        e = self._given_edges
+        return e if e is not None else self.edges_at(t)
 
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
         x, v = state.positions, state.velocities
+        self.see(state)
         return self._law(x, v, t, *self._prepare(x, v, t))
 
     def _prepare(self, x, v, t):
@@ -282,7 +312,7 @@ class PaperProtocol:
         p = self.p
         n = self.n
         speeds, d0, d0_eff, s_min, s_max, motion = self._speeds_pass(x, v)
-        edges = self.edges_at(t)
+        edges = self.edges_in_force(t)
         v0 = self._v0 if self._v0 is not None else p.v0.at(t)
         # obstacles: variable weight + improved repulsion
         if p.detection_range is None:

@@ -21,14 +21,56 @@ def built(cls, **values):
 
 
 @dataclass(frozen=True)
-class SwarmState:
-    """The swarm at one instant.
+class Obstacles:
+    """The obstacles as they are at one instant (read-only arrays).
 
-    positions: (N, 2) [m]; velocities: (N, 2) [m/s].
+    centres: (M, 2) [m], where each is now (a moving one where the engine has moved it);
+    radii: (M,) [m]; velocities: (M, 2) [m/s] over the control step from now (zero for the
+    static ones). The loop hands every control step the same object while nothing moves, a
+    new one when something did: a law may keep what it derived from them (a neighbour
+    index) for as long as ``state.obstacles`` is the object it derived it from.
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    velocities: np.ndarray
+
+    @classmethod
+    def of(cls, centres, radii, velocities=None) -> "Obstacles":
+        """Read-only float copies of the arrays (velocities default to zero)."""
+        c = np.array(centres, dtype=float).reshape(-1, 2)
+        r = np.array(radii, dtype=float).reshape(-1)
+        v = (np.zeros_like(c) if velocities is None
+             else np.array(velocities, dtype=float).reshape(-1, 2))
+        for a in (c, r, v):
+            a.flags.writeable = False
+        return cls(c, r, v)
+
+
+@dataclass(frozen=True)
+class SwarmState:
+    """The swarm, and the world it flies in as the loop knows it, at one instant.
+
+    positions: (N, 2) [m]; velocities: (N, 2) [m/s], one row per UAV the controller flies.
+    The world in force at that instant, as the loop gives it to every controller and
+    safety filter (None in a state made without it, e.g. ``SwarmState(x, v)`` in a test:
+    the bundled laws then take the obstacles and graph of the scenario they were built
+    from):
+
+    obstacles: :class:`Obstacles`, where they are now (moving ones included, and a disc per
+    frozen UAV for a controller flying the UAVs left after a freeze).
+    active: (N,) bool, the rows still in the graph (not lost, not frozen).
+    edges: (E, 2) int, the links in force (topology switches and link events applied), in
+    the rows' indices; the same array object while the graph holds.
+    leader: the leader's row, None without one (or when it was lost).
     """
 
     positions: np.ndarray
     velocities: np.ndarray
+    obstacles: Obstacles | None = None
+    active: np.ndarray | None = None
+    edges: np.ndarray | None = None
+    leader: int | None = None
 
 
 @dataclass(frozen=True)

@@ -79,6 +79,7 @@ class CompiledPaperProtocol(PaperProtocol):
 
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
         x, v = state.positions, state.velocities
+        self.see(state)
         if self._fused is not None and self._uav_pairs.complete_for(x) \
                 and self._obstacle_pairs.complete_for(x):
             return self._fused_call(x, v, t)
@@ -138,12 +139,14 @@ class CompiledPaperProtocol(PaperProtocol):
         the kernel's unused precomputed product, and the edges' endpoints, once per edge
         set."""
         args = self._csr.get(id(edges))
-        if args is None:
+        if args is None or args[6] is not edges:  # (the entry keeps the array: its id)
+            if len(self._csr) > 64:
+                self._csr.clear()
             lap, e0, e1 = self._edge_data(edges)
             m = lap.matrix
             args = self._csr[id(edges)] = (m.indptr.astype(np.int64), m.indices.astype(np.int64),
-                                           m.data, _NO_ROWS, e0, e1)
-        return args
+                                           m.data, _NO_ROWS, e0, e1, edges)
+        return args[:6]
 
     def _fused_call(self, x, v, t) -> ControlOutput:
         """:meth:`__call__` with complete neighbour lists as one compiled kernel (speeds,
@@ -174,6 +177,7 @@ class CompiledPaperProtocol(PaperProtocol):
         x = state.positions
         if self._fused is None:
             return None
+        self.see(state)
         obst, pairs = self._obstacle_pairs, self._uav_pairs
         if not (pairs.complete_for(x) and obst.complete_for(x)):
             if not (lists and self.n and len(self.obstacles)):
@@ -187,7 +191,7 @@ class CompiledPaperProtocol(PaperProtocol):
         """(v0, the constants of :meth:`step_kernel_args`, made again only when the edges
         or a candidate list changed)."""
         n = self.n
-        edges = self.edges_at(t)
+        edges = self.edges_in_force(t)
         v0 = self._v0 if self._v0 is not None else \
             np.asarray(self.p.v0.at(t), dtype=float).reshape(1, 2)
         self._x_prev = x.copy()

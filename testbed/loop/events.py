@@ -1,6 +1,11 @@
-"""The run of a scenario's events and moving obstacles (:mod:`testbed.core.events` has the
-event kinds as data): :class:`EventRun` applies what is due between two control steps,
-moves the obstacles and flies the controller on the UAVs still in the graph.
+"""The world as the controllers see it, and the run of a scenario's events and moving
+obstacles (:mod:`testbed.core.events` has the event kinds as data).
+
+:class:`StaticView` gives a run without events or moving obstacles its world in the
+state (the scenario's obstacles, one read-only object for the whole run; the graph of its
+schedule); :class:`EventRun` applies what is due between two control steps, moves the
+obstacles and flies the controller on the UAVs still in the graph, each state carrying the
+obstacles where they are now (:class:`testbed.core.state.SwarmState`).
 """
 
 from __future__ import annotations
@@ -10,12 +15,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..control.base import ControlOutput, MetricHints, as_output
-from ..control.paper import COMPLETE_MAX_PAIRS, PaperProtocol
+from ..control.base import ControlOutput, EdgeSchedule, MetricHints, as_output
 from ..core.events import NOISE_STREAM, graph_timeline, moving_indices, obstacle_velocity
 from ..core.recorder import Recorder
-from ..core.spatial import ObstacleIndex
-from ..core.state import SwarmState
+from ..core.state import Obstacles, SwarmState, built
 from ..spec.model import Obstacle, Topology, TopologySwitch
 
 
@@ -30,6 +33,10 @@ class EventRun:
     world: the :class:`testbed.core.world.World` (bodies removed, frozen, moved, gusts).
     recorder: the run's :class:`testbed.core.recorder.Recorder` or None (``log_event``,
     ``set_active``, ``log_obstacles``).
+
+    The controller's state (its UAVs' rows only) carries the obstacles where they are now
+    plus a disc per frozen UAV, the links in force among its UAVs and their leader;
+    :meth:`view` is the state of all N rows (for a safety filter after it).
     """
 
     def __init__(self, scenario, world, factory, recorder: Recorder | None = None):
@@ -47,6 +54,10 @@ class EventRun:
         self.gusts: list[tuple[float, np.ndarray]] = []
         self.moving = moving_indices(scenario)
         self._paths = {int(k): [0] for k in self.moving}
+        self._velocities = np.zeros((len(scenario.obstacles), 2))  # [m/s], this step's
+        self.obstacles = Obstacles.of(scenario.obstacle_centers, scenario.obstacle_radii)
+        self._active_ro = self.active.copy()
+        self._active_ro.flags.writeable = False
         world.use_object_io()
         for k in self.moving:
             world.make_obstacle_kinematic(int(k))
@@ -84,12 +95,16 @@ class EventRun:
         idx = np.flatnonzero(self.active)
         self.idx = idx
         self._rebuild = False
-        sub = sub_scenario(self.sc, idx, self.frozen_at, self._obstacle_centres())
+        sub = sub_scenario(self.sc, idx, self.frozen_at, self.world.obstacle_centres())
         self.sub = sub
         self.ctrl = self.factory(sub)
-
-    def _obstacle_centres(self) -> np.ndarray:
-        return self.world.obstacle_centres()
+        self._sub_edges = EdgeSchedule(sub.topology)
+        self._sub_active = np.ones(len(idx), dtype=bool)
+        self._sub_active.flags.writeable = False
+        self._sub_obstacles = Obstacles.of(*self._sub_obstacle_arrays(
+            self.world.obstacle_centres()))
+        self._active_ro = self.active.copy()
+        self._active_ro.flags.writeable = False
 
     def __call__(self, state: SwarmState, t: float):
         self.disturbed = False
@@ -114,7 +129,9 @@ class EventRun:
             for k in self.moving.tolist():
                 v = obstacle_velocity(self.sc.obstacles[k], centres[k], self._paths[k])
                 self.world.set_obstacle_velocity(k, v)
-            set_controller_obstacles(self.ctrl, self._sub_obstacles(centres))
+                self._velocities[k] = v
+            self.obstacles = Obstacles.of(centres, self.sc.obstacle_radii, self._velocities)
+            self._sub_obstacles = Obstacles.of(*self._sub_obstacle_arrays(centres))
             rec = self.recorder
             if rec is not None:
                 rec.log_obstacles(int(round(t / self.dt)), t, centres[self.moving],
@@ -132,8 +149,22 @@ class EventRun:
         x = state.positions[self.idx]
         if self.noise_std > 0.0:
             x = x + self.noise.normal(0.0, self.noise_std, size=x.shape)
-        out = self.ctrl(SwarmState(x, state.velocities[self.idx]), t)
+        sub = self.sub.formation.leader
+        out = self.ctrl(built(SwarmState, positions=x, velocities=state.velocities[self.idx],
+                              obstacles=self._sub_obstacles, active=self._sub_active,
+                              edges=self._sub_edges.at(t), leader=sub), t)
         return scatter_output(out, self.idx, self.n, self._edges_at(t))
+
+    def view(self, state: SwarmState, t: float) -> SwarmState:
+        """``state`` (all N rows) with the world in force at t: the obstacles where they
+        are (without the frozen UAVs' discs: those are rows of the state), the UAVs still
+        in the graph, the links in force, the leader (None once lost)."""
+        leader = self.sc.formation.leader
+        if leader is not None and not self.active[leader]:
+            leader = None
+        return built(SwarmState, positions=state.positions, velocities=state.velocities,
+                     obstacles=self.obstacles, active=self._active_ro,
+                     edges=self._edges_at(t), leader=leader)
 
     def _edges_at(self, t: float) -> np.ndarray:
         """The links in force at t (:func:`graph_timeline`), original indices."""
@@ -165,11 +196,14 @@ class EventRun:
         acc[~self.active] = 0.0
         return replace(adm, accel=acc)
 
-    def _sub_obstacles(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _sub_obstacle_arrays(self, centres: np.ndarray):
+        """(centres, radii, velocities) of the controller's obstacles: the scenario's at
+        ``centres`` (M, 2) [m], then a still disc per frozen UAV (in order of index)."""
         frozen = sorted(self.frozen_at)
         c = np.concatenate([centres] + [self.frozen_at[i][None] for i in frozen]).reshape(-1, 2)
         r = np.concatenate([self.sc.obstacle_radii, self.sc.radii[frozen]])
-        return c, r
+        v = np.concatenate([self._velocities, np.zeros((len(frozen), 2))])
+        return c, r, v
 
     def metrics_state(self, state: SwarmState) -> SwarmState:
         """``state`` for the formation metrics: the rows of UAVs out of the graph replaced by
@@ -261,15 +295,20 @@ def scatter_output(out, idx: np.ndarray, n: int, edges=None):
         escaping=rows(out.escaping, False), hints=h)
 
 
-def set_controller_obstacles(ctrl, obstacles: tuple[np.ndarray, np.ndarray]) -> None:
-    """HOOK (until the controller contract carries obstacle positions): tell a controller
-    where the obstacles are now. For :class:`testbed.control.paper.PaperProtocol` (and
-    its compiled form) its obstacle index and candidate list are made again from the
-    current centres (its d0 clamp keeps the value of the start); other controllers keep
-    the obstacles of the scenario they were built from (the start positions)."""
-    centres, radii = obstacles
-    if isinstance(ctrl, PaperProtocol):
-        old = ctrl._obstacle_pairs
-        ctrl.obstacles = ObstacleIndex(centres, radii)
-        ctrl._obstacle_pairs = type(old)(ctrl.obstacles, skin=old.skin,
-                                         complete_max=COMPLETE_MAX_PAIRS)  # (its form kept)
+class StaticView:
+    """The world of a run without events or moving obstacles, in the state of every control
+    step: the scenario's obstacles (one read-only :class:`Obstacles` for the whole run),
+    every UAV active, the links of the topology's schedule (``edges_at(t)``, the same
+    array object while they hold) and the scenario's leader."""
+
+    def __init__(self, scenario, edges_at):
+        self.obstacles = Obstacles.of(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.active = np.ones(scenario.n_uavs, dtype=bool)
+        self.active.flags.writeable = False
+        self.leader = scenario.formation.leader
+        self.edges_at = edges_at
+
+    def __call__(self, state: SwarmState, t: float) -> SwarmState:
+        return built(SwarmState, positions=state.positions, velocities=state.velocities,
+                     obstacles=self.obstacles, active=self.active, edges=self.edges_at(t),
+                     leader=self.leader)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import math
 import operator
 import time
 from dataclasses import dataclass, field
@@ -33,12 +32,12 @@ from ..core.metrics import RECORDED_SCALARS
 from ..core.recorder import Recorder, as_recorder
 from ..core.verdict import Verdict, finish, log_topology, log_verdict
 from ..control import make_filter
-from ..control.base import ControlOutput, Summarizes, as_output
+from ..control.base import ControlOutput, EdgeSchedule, Summarizes, as_output
 from ..control.paper import TERMS
 from ..spec.plausibility import scenario_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
-from .events import EventRun
+from .events import EventRun, StaticView
 from .wiring import (PendingSteps, admissible_for, chunk_step_before, make_controller,
                      make_stepper, make_tracker, take_chunk, world_type)
 
@@ -265,7 +264,7 @@ class _Run:
             if recorder is not None:
                 recorder = _TimedRecorder(recorder, timing)
             call, self.limit = timing.wrap(ctrl, "protocol"), timing.wrap(self.limit, "limits")
-        self.control = _PlainControl(ctrl, filt, self.n, sc.topology, call)
+        self.control = _PlainControl(ctrl, filt, sc, call, self.events)
         self.recorder = recorder
         self._begin(o.keep_trajectory)
         self._stepper(ctrl, timed=timing is not None)
@@ -553,41 +552,43 @@ class _Run:
 class _PlainControl:
     """A control step by the contract (:mod:`testbed.control.base`): the controller, then
     the safety filter when there is one, as one :class:`ControlOutput` whose ``u`` is the
-    filter's and whose terms gain ``filter`` = u - u_nominal. Times both calls, and gives
-    the edges in force of the scenario's graph to controllers that report none.
+    filter's and whose terms gain ``filter`` = u - u_nominal. Both get the state with the
+    world in force (:class:`testbed.core.state.SwarmState`: obstacles, active UAVs, links,
+    leader). Times both calls, and gives the edges in force of the scenario's graph to
+    controllers that report none.
 
     call: what is called for the controller (default ``ctrl``; a timed ``ctrl`` for
-    :func:`simulate_timed`)."""
+    :func:`simulate_timed`). events: the run's :class:`EventRun` (the controller itself,
+    whose :meth:`EventRun.view` is the filter's world after it applied what was due), or
+    None (the scenario's world, :class:`StaticView`)."""
 
-    def __init__(self, ctrl, filt, n: int, topology, call=None):
-        self.ctrl, self.filt, self.n = ctrl, filt, n
+    def __init__(self, ctrl, filt, scenario, call=None, events=None):
+        self.ctrl, self.filt, self.n = ctrl, filt, scenario.n_uavs
         self.call = ctrl if call is None else call
         self.ctrl_time = self.filt_time = 0.0
         self.calls = 0
-        self._at = [-math.inf] + [w.at for w in topology.switches]
-        self._edges = [np.array(e, dtype=np.intp).reshape(-1, 2)
-                       for e in (topology.edges, *(w.edges for w in topology.switches))]
+        self._schedule = EdgeSchedule(scenario.topology)
+        self.edges_at = self._schedule.at  # the scenario's links in force at t
+        self.events = events
+        self._view = events.view if events is not None else StaticView(
+            scenario, self.edges_at)
 
     def __call__(self, state, t: float) -> ControlOutput:
         clock = time.perf_counter
         t0 = clock()
-        out = _called(self.call, "the controller", self.n, state, t)
+        seen = self._view(state, t)
+        out = _called(self.call, "the controller", self.n, seen, t)
         t1 = clock()
         self.ctrl_time += t1 - t0
         self.calls += 1
         if self.filt is None:
             return out
-        f = _called(self.filt, "the safety filter", self.n, state, t, out.u)
+        if self.events is not None:  # (the world after the events it applied)
+            seen = self._view(state, t)
+        f = _called(self.filt, "the safety filter", self.n, seen, t, out.u)
         self.filt_time += clock() - t1
         terms = {**out.terms, **f.terms, "filter": f.u - out.u}
         return dataclasses.replace(out, u=f.u, terms=terms)
-
-    def edges_at(self, t: float) -> np.ndarray:
-        """The scenario's links in force at t (the same array object while they hold)."""
-        j = 0
-        while j + 1 < len(self._at) and self._at[j + 1] <= t:
-            j += 1
-        return self._edges[j]
 
     def summary(self) -> dict:
         """The controller's and filter's own summary keys (their optional ``summary()``,
