@@ -114,6 +114,7 @@ class World:
         self._removed = np.zeros(self.n, dtype=bool)  # UAVs out of the space
         self._gust = np.zeros((self.n, 2))  # external force on every substep [N]
         self._kinematic: dict[int, pymunk.Body] = {}  # moving obstacles' bodies
+        self._moving0: tuple | None = None  # their (k, centres, velocities) at the step's start
         self._driven: list[tuple[int, object]] = []  # (row, cpBody*) of the driven UAVs
         self._mass2 = np.repeat(self.masses, 2).reshape(self.n, 2)  # m per force component
         self._r_max = float(self.radii.max()) if self.n else 0.0
@@ -328,6 +329,8 @@ class World:
         self._step, self._time = step, time
         np.multiply(self._mass2, accel, out=self._force_n)
         start = self._last if self._last is not None else self.read()
+        if self._kinematic:  # the moving obstacles' motion over this step, for the audit
+            self._moving0 = self._moving_now()
         path = self.step_arrays(substeps)[0]  # read by the audit only
         path[0] = start.positions
         self._events.clear()
@@ -419,7 +422,11 @@ class World:
         contact under the engine's position correction, and that is one contact. Returns
         the episodes that began in this control step.
         """
-        return self.merge_records(self.audit(path), h)
+        swept = self.audit(path)
+        if self._moving0 is not None:
+            swept = swept + self.audit_moving(path, h, *self._moving0)
+            self._moving0 = None
+        return self.merge_records(swept, h)
 
     def merge_records(self, swept: list[tuple], h: float) -> list[ContactEvent]:
         """:meth:`_settle`'s merge of the engine's records and the audit's."""
@@ -547,6 +554,43 @@ class World:
                             (tuple(map(float, mid)), float(-gap[s, p]))))
         return out
 
+    def audit_moving(self, path: np.ndarray, h: float, ks: np.ndarray, c0: np.ndarray,
+                     vel: np.ndarray) -> list[tuple]:
+        """The swept audit's records for the moving obstacles ``ks`` (K,), at ``c0`` (K, 2)
+        [m] at the step's start with velocities ``vel`` (K, 2) [m/s] over it: within
+        substep s both the UAV (path[s] -> path[s + 1]) and the obstacle (c0 + s h vel ->
+        c0 + (s + 1) h vel) move on straight segments, so their relative motion is linear
+        and its closest approach to 0, against r_i + R_k, is exact. Pairs that cannot come
+        within reach over the step (the start distance against both travels) are skipped."""
+        S = len(path) - 1
+        seg = path[1:] - path[:-1]  # (S, N, 2)
+        travel = np.sqrt(row_norms2(seg.reshape(-1, 2)).reshape(S, self.n)).sum(axis=0)
+        r_obs = self.obstacles.radii[ks]
+        lim = self.radii[:, None] + r_obs[None, :]  # (N, K)
+        reach = travel[:, None] + (S * h) * np.sqrt(row_norms2(vel))[None, :] + lim
+        gap = np.sqrt(((path[0][:, None, :] - c0[None]) ** 2).sum(axis=2))
+        io, jo = np.nonzero((gap <= reach) & ~self._removed[:, None])
+        if not len(io):
+            return []
+        steps = (np.arange(S, dtype=float) * h)[:, None, None]  # (S, 1, 1)
+        rel0 = path[:-1, io] - (c0[jo][None] + steps * vel[jo][None])  # (S, P, 2)
+        drel = seg[:, io] - (h * vel[jo])[None]
+        dist, closest = _segment_point_distance(rel0, drel, np.zeros((1, 1, 2)))
+        clearance = dist - lim[io, jo][None]  # (S, P)
+        self.min_swept_clearance = min(self.min_swept_clearance, float(clearance.min()))
+        out: list[tuple] = []
+        for s, p in zip(*np.nonzero(clearance < 0.0)):
+            i, k, rel = int(io[p]), int(jo[p]), closest[s, p]  # UAV centre - obstacle's
+            d, dr = float(dist[s, p]), drel[s, p]
+            dd = float(dr @ dr)
+            frac = float((rel - rel0[s, p]) @ dr) / dd if dd > 0.0 else 0.0
+            # the touch point: on the obstacle's surface (where it is then), towards the UAV
+            centre = c0[k] + ((s + frac) * h) * vel[k]
+            c = centre + (rel * (float(r_obs[k]) / d) if d > 0.0 else 0.0)
+            out.append(("swept", "uav_obstacle", i, int(ks[k]), int(s),
+                        (tuple(map(float, c)), float(-clearance[s, p]))))
+        return out
+
     def note_motion(self, travel_max: float, substeps: int) -> float | None:
         """Note a control step's largest travel for the next audit's lists: its path plus
         the round-off between the closed form and the engine's own integration (ulps of the
@@ -648,7 +692,7 @@ class World:
     def make_obstacle_kinematic(self, k: int) -> None:
         """Obstacle k becomes a kinematic body (the engine moves it at the velocity of
         :meth:`set_obstacle_velocity`; contacts with it stay real). The swept audit leaves
-        it out (its discs are static): contacts with moving obstacles are the engine's."""
+        it out of its static pass; :meth:`audit_moving` checks it, moving."""
         self.use_object_io()
         shape = next(s for s, index in self._obstacle_of.items() if index == k
                      and s in self.space.shapes)
@@ -666,6 +710,15 @@ class World:
         centres[k] = (self.GHOST, -self.GHOST - 100.0 * k)  # out of the audit's reach
         self.obstacles = ObstacleIndex(centres, self.obstacles.radii)
         self._audit_obstacles = self._obstacle_list(self.obstacles)
+
+    def _moving_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(indices (K,), centres (K, 2) [m], velocities (K, 2) [m/s]) of the moving
+        obstacles now."""
+        ks = np.fromiter(self._kinematic, dtype=np.intp, count=len(self._kinematic))
+        bodies = [self._kinematic[int(k)] for k in ks]
+        c = np.array([(b.position.x, b.position.y) for b in bodies], dtype=float).reshape(-1, 2)
+        v = np.array([(b.velocity.x, b.velocity.y) for b in bodies], dtype=float).reshape(-1, 2)
+        return ks, c, v
 
     def set_obstacle_velocity(self, k: int, velocity) -> None:
         """A moving obstacle's velocity [m/s] from now on."""
