@@ -190,7 +190,8 @@ class PaperProtocol:
         self.dt = dt
         self.schedule = _schedule(topology)  # [(from_time, edges)] in order
         self._given_edges = None  # the edges of the state of this call, when it has them
-        self._edge_alias = (None, None)  # (a state's edges, the schedule's equal array)
+        self._edge_alias = (None, None, None)  # (a state's edges, the schedule's at t, the
+        # array the law uses: the schedule's when the two are equal)
         self._seen_obstacles = None  # the state's Obstacles the lists were made for
         self._laplacians: dict[int, LaplacianOperator] = {}  # id(edges) of the schedule -> L
         # escape rule state (per UAV)
@@ -278,20 +279,21 @@ class PaperProtocol:
                 np.ascontiguousarray(e[:, 1]), edges)
         return data[:3]
 
-    def see(self, state: SwarmState) -> None:
-        """The world of ``state`` for this call: its edges in force (else the schedule's;
-        the schedule's own array object where they are equal, so that the output's edges
-        are the same object whichever path computed a step) and its obstacles, whose index and candidate list are made again when the state
+    def see(self, state: SwarmState, t: float) -> None:
+        """The world of ``state`` at t for this call: its edges in force (else the
+        schedule's; the schedule's own array object at t where the two are equal, so
+        that the output's edges are the same object whichever path computed a step) and
+        its obstacles, whose index and candidate list are made again when the state
         carries other centres or radii than the ones they were made for (the d0 clamp
         keeps its value of the start)."""
         e = state.edges
-        if e is not None:  # as the schedule's own array when it is one of them
+        if e is not None:  # as the schedule's own array at t when they are equal
+            own = self.edges_at(t)
             alias = self._edge_alias
-            if alias[0] is not e:
-                own = next((a for _, a in self.schedule
-                            if a.shape == e.shape and np.array_equal(a, e)), e)
-                alias = self._edge_alias = (e, own)
-            e = alias[1]
+            if alias[0] is not e or alias[1] is not own:
+                same = own.shape == e.shape and np.array_equal(own, e)
+                alias = self._edge_alias = (e, own, own if same else e)
+            e = alias[2]
         self._given_edges = e
         obs = state.obstacles
         if obs is None or obs is self._seen_obstacles:
@@ -313,7 +315,7 @@ class PaperProtocol:
 
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
         x, v = state.positions, state.velocities
-        self.see(state)
+        self.see(state, t)
         return self._law(x, v, t, *self._prepare(x, v, t))
 
     def _prepare(self, x, v, t):

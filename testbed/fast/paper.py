@@ -79,7 +79,7 @@ class CompiledPaperProtocol(PaperProtocol):
 
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
         x, v = state.positions, state.velocities
-        self.see(state)
+        self.see(state, t)
         if self._fused is not None and self._uav_pairs.complete_for(x) \
                 and self._obstacle_pairs.complete_for(x):
             return self._fused_call(x, v, t)
@@ -177,7 +177,7 @@ class CompiledPaperProtocol(PaperProtocol):
         x = state.positions
         if self._fused is None:
             return None
-        self.see(state)
+        self.see(state, t)
         obst, pairs = self._obstacle_pairs, self._uav_pairs
         if not (pairs.complete_for(x) and obst.complete_for(x)):
             if not (lists and self.n and len(self.obstacles)):
