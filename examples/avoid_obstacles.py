@@ -33,7 +33,7 @@ def make(scenario, gain=1.0, damping=1.0, repulsion=40.0, reach=12.0):
         # away from the obstacle, stronger as the gap closes: (1/gap - 1/reach) / gap^2
         g = np.maximum(gap, 0.05)
         mag = np.where(near, repulsion * (1.0 / g - 1.0 / reach) / g ** 2, 0.0)
-        u += (mag / np.maximum(dist, 1e-9))[:, :, None].__mul__(rel).sum(axis=1)
+        u += ((mag / np.maximum(dist, 1e-9))[:, :, None] * rel).sum(axis=1)
         return u
 
     return law

@@ -36,6 +36,7 @@ from pettingzoo import ParallelEnv
 
 from .control import make_filter
 from .control.base import as_output
+from .loop.events import StaticView
 from .loop.wiring import admissible_for, make_tracker
 from .core.limits import DynamicLimits
 from .core.metrics import RECORDED_SCALARS
@@ -261,7 +262,8 @@ class SwarmEnv(ParallelEnv):
         self.world = make_world(sc, self._rng, respond=self.respond, compiled=self.compiled)
         self._filter = make_filter(sc)  # fresh per episode (a filter may keep state)
         self._k = 0
-        self._state = self.world.read()
+        self._view = StaticView(sc, self._edges_at)  # the world a controller's state carries
+        self._state = self._view(self.world.read(), 0.0)
         self._began: list = []
         self._dist = self._slot_distance(self._state.positions)
         self.agents = list(self.possible_agents)
@@ -286,7 +288,7 @@ class SwarmEnv(ParallelEnv):
             self._log(k, t, state, u, adm, terms)
         began = self.world.advance(adm.accel, dt, self.substeps, k, t)
         self._k = k = k + 1
-        self._state = state = self.world.read()
+        self._state = state = self._view(self.world.read(), k * dt)
         self._began = began
         finite = self.world.state_finite()
         x = state.positions
@@ -333,7 +335,8 @@ class SwarmEnv(ParallelEnv):
     # ------------------------------------------------------------------ for callers
     @property
     def swarm_state(self) -> SwarmState:
-        """The world's state now (what a controller of ``testbed run`` is given)."""
+        """The world's state now, with the scenario's obstacles, the links in force and the
+        leader (what a controller of ``testbed run`` is given)."""
         return self._state
 
     @property
