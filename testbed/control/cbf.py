@@ -9,7 +9,9 @@ K. Sreenath, "Exponential control barrier functions for enforcing high relative-
 safety-critical constraints", ACC 2016 (the second-order condition used here).
 
 Barriers. For each UAV pair (i, j), dp = xi_i - xi_j, dv = zeta_i - zeta_j, and each
-UAV-obstacle pair (i, k), dp = xi_i - c_k, dv = zeta_i:
+UAV-obstacle pair (i, k), dp = xi_i - c_k, dv = zeta_i - v_k (c_k, v_k: the obstacle's
+centre and velocity where the state has it now, ``state.obstacles``; v_k = 0 for a static
+one, held over the step for a moving one):
 
     h = |dp|^2 - D^2,    D = r_i + r_j + margin   (obstacle: R_k + r_i + margin)
     h'  = 2 dp . dv

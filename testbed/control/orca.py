@@ -21,7 +21,8 @@ otherwise on the leg on w's side of p (left when det(p, w') > 0), the lines thro
 that they separate within one step. A static obstacle (disc c, R_o) is a neighbour that
 does not move and takes no share: R = R_o + r_A + margin, u in full, horizon
 ``tau_obstacle`` (a circle is a velocity obstacle of its own, so this is exact for discs,
-not ORCA's polygon edges).
+not ORCA's polygon edges). A moving obstacle (``state.obstacles``: where it is now, its
+velocity v_o) is the same neighbour with w = zeta_A - v_o: it takes no share either.
 
 The new velocity is the point of the intersection of the half-planes and the disc
 |v| <= max_speed nearest the preferred velocity zeta + u_nom dt: a 2-D program solved
