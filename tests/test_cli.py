@@ -1,6 +1,7 @@
 """The CLI, in process: exit codes, messages, outputs."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -145,6 +146,79 @@ def test_run_refuses_to_overwrite_without_force(tmp_path, capsys):
     code, _, err = run_cli(capsys, "run", p, "--out", out, "--no-record", "--quiet")
     assert code == 2 and "--force" in err
     assert run_cli(capsys, "run", p, "--out", out, "--no-record", "--quiet", "--force")[0] == 0
+
+
+def _tree(d: Path) -> dict:
+    """A run directory's files and their bytes (the lock, rewritten by each holder, aside)."""
+    return {f.name: f.read_bytes() for f in sorted(d.iterdir())
+            if f.is_file() and f.name != ".testbed.lock"}
+
+
+def test_run_twice_replaces_the_run_in_the_default_out(tmp_path, capsys, monkeypatch):
+    p = write(tmp_path, BASE)
+    monkeypatch.chdir(tmp_path)
+    assert run_cli(capsys, "run", p, "--quiet")[0] == 0
+    first = json.loads((tmp_path / "runs" / "tiny" / "summary.json").read_text())
+    code, _, err = run_cli(capsys, "run", p, "--quiet", "--set", "duration=0.3")
+    assert code == 0, err
+    second = json.loads((tmp_path / "runs" / "tiny" / "summary.json").read_text())
+    assert (first["steps"], second["steps"]) == (50, 30)  # the second replaced the first
+    assert (tmp_path / "runs" / "tiny" / "run.rrd").is_file()
+    assert sorted(os.listdir(tmp_path / "runs")) == ["tiny"]  # no staging directory left
+    # control: an explicit --out keeps refusing a second run without --force
+    code, _, err = run_cli(capsys, "run", p, "--quiet", "--out", "runs/tiny")
+    assert code == 2 and "--force" in err
+
+
+@pytest.mark.parametrize("intruder", ["another scenario", "a foreign file", "a cut run"])
+def test_the_default_out_is_refused_when_it_holds_more_than_a_run_of_this_scenario(
+        tmp_path, capsys, monkeypatch, intruder):
+    p = write(tmp_path, BASE)
+    other = write(tmp_path, BASE.replace('"tiny"', '"other"'), "other.toml")
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "runs" / "tiny"
+    if intruder == "another scenario":
+        assert run_cli(capsys, "run", other, "--quiet", "--out", out)[0] == 0
+    else:
+        assert run_cli(capsys, "run", p, "--quiet")[0] == 0
+        if intruder == "a foreign file":
+            (out / "notes.txt").write_text("mine\n")
+        else:
+            (out / "run.rrd.part").write_bytes(b"half")
+    before = _tree(out)
+    code, _, err = run_cli(capsys, "run", p, "--quiet", "--set", "duration=0.3")
+    assert code == 2 and "already holds a run" in err and "--force" in err
+    assert "Traceback" not in err
+    assert _tree(out) == before
+    assert run_cli(capsys, "run", p, "--quiet", "--force", "--set", "duration=0.3")[0] == 0
+    assert json.loads((out / "summary.json").read_text())["steps"] == 30
+
+
+def test_a_stopped_second_run_leaves_the_first_intact(tmp_path, capsys, monkeypatch):
+    import signal
+
+    from testbed.loop import sim
+
+    p = write(tmp_path, BASE)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "runs" / "tiny"
+    assert run_cli(capsys, "run", p, "--quiet")[0] == 0
+    before = _tree(out)
+    real = sim.simulate
+
+    def stopped(sc, recorder=None, **kw):  # Ctrl-C as the run starts: it stops after step 0
+        kw["stop"].signum = int(signal.SIGINT)
+        return real(sc, recorder, **kw)
+
+    monkeypatch.setattr(sim, "simulate", stopped)
+    code, _, err = run_cli(capsys, "run", p, "--quiet", "--set", "duration=0.3")
+    assert code == 128 + signal.SIGINT and "still holds the previous run" in err
+    assert _tree(out) == before
+    assert sorted(os.listdir(tmp_path / "runs")) == ["tiny"]
+    # control: the same run not stopped replaces it
+    monkeypatch.setattr(sim, "simulate", real)
+    assert run_cli(capsys, "run", p, "--quiet", "--set", "duration=0.3")[0] == 0
+    assert _tree(out) != before
 
 
 def test_no_record_writes_no_rrd(tmp_path, capsys):

@@ -28,14 +28,17 @@ def add_parser(sub, fmt) -> None:
                        formatter_class=fmt)
     p.add_argument("file", help="scenario file, or the name of a bundled one (testbed list)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/NAME, NAME "
-                   "the scenario's name)")
+                   "the scenario's name; a run of NAME already there is replaced when the "
+                   "new one ends: written beside it to runs/.NAME.next and swapped in, the "
+                   "old one intact until then and kept when the new one is stopped)")
     add_set(p)
     p.add_argument("--no-record", action="store_true", help="write no run.rrd (default: "
                    "record every step)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, compile notice or "
                    "result table (default: shown)")
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out "
-                   "(default: refuse)")
+                   "(default: refuse, except a run of the same scenario alone in the "
+                   "default --out, which is replaced)")
     p.add_argument("--expect", action="append", metavar="KEY<=VALUE",
                    help="check a summary key by dotted path with <=, >= or ==, e.g. "
                         "contacts.uav_uav==0 (repeatable; keys are checked before the run; "
@@ -108,11 +111,11 @@ def _run(args, stop) -> int:
             raise UsageError(f"--expect {err}") from None
     out = Path(args.out) if args.out else Path("runs") / sc.name
     try:
-        rundir = RunDir(out, args.force)
+        rundir = RunDir(out, args.force, replace=None if args.out else sc.name)
     except OutputError as err:
         raise UsageError(str(err))
     with rundir:
-        return _fly(args, sc, out, stop, expects, warnings)
+        return _fly(args, sc, rundir, stop, expects, warnings)
 
 
 def _check_viewers(args) -> str | None:
@@ -125,9 +128,10 @@ def _check_viewers(args) -> str | None:
     return connect
 
 
-def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> int:
-    """Fly ``sc`` into ``out`` (its RunDir open), write the outputs, print the result; the
-    exit code. ``checked``: the warnings of the checks before step 0."""
+def _fly(args, sc, rundir, stop, expects: list[str], checked: list[str]) -> int:
+    """Fly ``sc`` into ``rundir`` (a RunDir, open: its ``path`` is written, its ``final``
+    reported), write the outputs, swap them in (a replaced run; not when stopped), print
+    the result; the exit code. ``checked``: the warnings of the checks before step 0."""
     from ..loop.wiring import cache_cold
     from ..io import rundir as outputs
 
@@ -139,7 +143,8 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
 
     if cache_cold() and not args.quiet:
         print(COMPILING, file=sys.stderr, flush=True)
-    part = None if args.no_record else out / outputs.RECORDING_PART
+    out = rundir.final
+    part = None if args.no_record else rundir.path / outputs.RECORDING_PART
     recorder = _recorder(args, part, live)
     progress = Progress(not args.quiet)
     # the objects made so far (mostly the libraries' modules, ~150,000) are left out of the
@@ -156,7 +161,8 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
     s = result.summary
     if checked:
         s["warnings"] = checked + list(s.get("warnings", ()))
-    write_error = _write(args, result, out, part, _state(recorder)[0])
+    write_error = _write(args, result, rundir.path, part, _state(recorder)[0])
+    write_error = write_error or _commit(rundir, s)
     for w in (*checked, *result.warnings):
         print(f"warning: {w}", file=sys.stderr)
     if not args.quiet:
@@ -170,6 +176,25 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
             status = EXIT_FAILED
     code = _ending(args, s, web, stop, write_error, _state(recorder)[1])
     return status if code is None else code
+
+
+def _commit(rundir, s: dict) -> str | None:
+    """A replacing run swapped in for the old one, unless it was stopped (then dropped,
+    the old one kept, and said so): None, or why the swap failed."""
+    from ..io.rundir import OutputError
+
+    if rundir.staging is None:
+        return None
+    if "interrupted" in s:
+        print(f"  {rundir.final}/ still holds the previous run (this one was stopped)",
+              file=sys.stderr)
+        rundir.release()
+        return None
+    try:
+        rundir.commit()
+    except OutputError as err:
+        return str(err)
+    return None
 
 
 def _web_viewer(args):

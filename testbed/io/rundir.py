@@ -14,6 +14,13 @@ The directory is locked while a run uses it (``.testbed.lock``, an exclusive
 ``flock``): a second run into it is refused, naming the holder. Output names that are
 symbolic links are refused (a planted link would otherwise be written through).
 
+Replacing a run. A directory that holds a run of the same scenario and nothing else
+(:func:`holds_run_of`) can be replaced (``RunDir(..., replace=NAME)``): the new run is
+written to ``.NAME.next`` beside it and :meth:`RunDir.commit` swaps the two directories in
+one ``renameat2(RENAME_EXCHANGE)`` (two renames where the kernel lacks it), then removes
+the old run. Until then the old run is intact; a new run that is not committed (stopped,
+failed to write, killed) leaves it as it was.
+
 Reading. :func:`read_json` and :func:`read_series` read what a run directory holds
 with every size taken from a header checked first (a crafted ``.npz`` header or a zip
 bomb is refused before anything is allocated); :class:`RunDirError` names the file.
@@ -25,11 +32,13 @@ sink can block for ever when the file cannot be written (a tiny file-size limit)
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import fcntl
 import json
 import math
 import os
+import shutil
 import stat
 import threading
 import time
@@ -42,12 +51,13 @@ import numpy as np
 from ..core.recorder import Recorder, as_recorder
 
 __all__ = ["OUTPUT_FILES", "LOCK_NAME", "OutputError", "RunDirError", "RecorderHung",
-           "atomic_write", "write_outputs", "RunDir", "GuardedRecorder", "within",
+           "atomic_write", "write_outputs", "RunDir", "holds_run_of", "GuardedRecorder", "within",
            "finish_recording", "read_json", "read_series"]
 
 OUTPUT_FILES = ("summary.json", "scenario.json", "contacts.json", "series.npz", "run.rrd")
 RECORDING_PART = "run.rrd.part"  # the recording while Rerun writes it
 LOCK_NAME = ".testbed.lock"
+RUN_NAMES = (*OUTPUT_FILES, "figures", LOCK_NAME)  # what a finished run's directory holds
 RECORDER_TIMEOUT = 20.0  # [s] for the recorder's start and close (--recorder-timeout)
 MAX_JSON_BYTES = 64 << 20  # a run directory's JSON file, read back
 MAX_READ_BYTES = 2 << 30  # series.npz's arrays, uncompressed, read back (--max-read-bytes)
@@ -187,19 +197,43 @@ def probe_writable(directory: Path, where: str) -> None:
         raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
 
 
+def holds_run_of(out: Path, name: str) -> bool:
+    """Whether directory ``out`` holds a run of scenario ``name`` and nothing else: a
+    readable ``summary.json`` whose ``scenario`` is ``name``, no ``run.rrd.part`` (a run
+    cut short) and no name outside :data:`RUN_NAMES` (a file of the user's)."""
+    try:
+        names = os.listdir(out)
+    except OSError:
+        return False
+    if "summary.json" not in names or any(n not in RUN_NAMES for n in names):
+        return False
+    if any((Path(out) / n).is_symlink() for n in names):
+        return False
+    try:
+        summary = read_json(Path(out) / "summary.json")
+    except RunDirError:
+        return False
+    return isinstance(summary, dict) and summary.get("scenario") == name
+
+
 class RunDir:
     """An output directory, created, checked and locked for one run (``release()`` or a
-    ``with`` block frees it; the process's end does too).
+    ``with`` block frees it; the process's end does too). ``path`` is where the run writes.
 
     Refused with OutputError: a path that exists and is not a directory, one that cannot be
     created or written (under a file, read-only, immutable, no permission), an output name
     that is a symbolic link, a directory in use by another run (the lock's holder is
-    named), one that holds a run already unless ``force``."""
+    named), one that holds a run already unless ``force`` (its outputs are removed) or,
+    with ``replace`` a scenario name, it holds a run of that scenario and nothing else
+    (:func:`holds_run_of`): then ``path`` is the staging directory ``.NAME.next`` beside
+    it (locked too), :meth:`commit` swaps it in and ``release()`` without a commit
+    removes it, the old run untouched."""
 
     def __init__(self, out: str | os.PathLike, force: bool = False,
-                 flag: str = "--out") -> None:
-        self.path = out = Path(out)
-        self._fd: int | None = None
+                 flag: str = "--out", replace: str | None = None) -> None:
+        self.path = self.final = out = Path(out)
+        self.staging: Path | None = None
+        self._fds: list[int] = []
         where = f"{flag} {out}"
         try:
             odd = out.exists() and not out.is_dir()
@@ -216,15 +250,18 @@ class RunDir:
                               "not a directory") from None
         except OSError as err:
             raise OutputError(f"{where}: cannot be created: {_why(err)}") from None
-        self._lock(where)
+        self._lock(out, where)
         try:
-            self._check(where, force)
+            if replace is not None and not force and holds_run_of(out, replace):
+                self._stage(where)
+            else:
+                self._check(where, force, replace)
         except BaseException:
             self.release()
             raise
 
-    def _lock(self, where: str) -> None:
-        lock = self.path / LOCK_NAME
+    def _lock(self, directory: Path, where: str) -> None:
+        lock = directory / LOCK_NAME
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as err:
@@ -241,7 +278,7 @@ class RunDir:
         except OSError as err:
             os.close(fd)
             raise OutputError(f"{where}: cannot be locked: {_why(err)}") from None
-        self._fd = fd
+        self._fds.append(fd)
         stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
         try:
             os.ftruncate(fd, 0)
@@ -249,7 +286,23 @@ class RunDir:
         except OSError as err:
             raise OutputError(f"{where}: cannot be written: {_why(err)}") from None
 
-    def _check(self, where: str, force: bool) -> None:
+    def _stage(self, where: str) -> None:
+        """``path`` := a fresh, locked ``.NAME.next`` beside the run (one left by a run
+        that was killed is removed first: the run's own lock is held, so it is no one's)."""
+        staging = self.final.parent / f".{self.final.name}.next"
+        try:
+            if staging.is_symlink() or staging.is_file():
+                staging.unlink()
+            elif staging.exists():
+                shutil.rmtree(staging)
+            staging.mkdir()
+        except OSError as err:
+            raise OutputError(f"{where}: cannot prepare {staging}: {_why(err)}") from None
+        self.staging = self.path = staging
+        self._lock(staging, where)
+        probe_writable(staging, where)
+
+    def _check(self, where: str, force: bool, replace: str | None = None) -> None:
         out = self.path
         for name in (*OUTPUT_FILES, RECORDING_PART, "figures"):
             if (out / name).is_symlink():
@@ -257,7 +310,9 @@ class RunDir:
         probe_writable(out, where)
         held = [f for f in ("summary.json", "run.rrd") if (out / f).exists()]
         if held and not force:
-            raise OutputError(f"{where}: already holds a run ({' / '.join(held)}); use "
+            what = "" if replace is None else (f", not a run of {replace} alone (another "
+                                               "scenario's, cut short, or other files)")
+            raise OutputError(f"{where}: already holds a run ({' / '.join(held)}){what}; use "
                               "--force to overwrite or choose another --out")
         if force:  # the summary first: the directory no longer claims a run
             for f in (*OUTPUT_FILES, RECORDING_PART):
@@ -268,19 +323,67 @@ class RunDir:
                 except OSError as err:
                     raise OutputError(f"{where}: cannot remove {f}: {_why(err)}") from None
 
+    def commit(self) -> None:
+        """The staged run swapped in for the old one (nothing to do without staging), the
+        old one removed. OutputError naming the directory when the swap fails (the old
+        run is then still in place)."""
+        if self.staging is None:
+            return
+        staging, final = self.staging, self.final
+        try:
+            _exchange(staging, final)
+        except OSError as err:
+            raise OutputError(f"{final}: the new run could not replace the old one: "
+                              f"{_why(err)} (the old run is kept)") from None
+        self.staging, self.path = None, final
+        _fsync_dir(final.parent)
+        shutil.rmtree(staging, ignore_errors=True)  # the old run, now under the staging name
+
     def release(self) -> None:
-        if self._fd is not None:
+        while self._fds:
+            fd = self._fds.pop()
             try:
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
+                fcntl.flock(fd, fcntl.LOCK_UN)
             finally:
-                os.close(self._fd)
-                self._fd = None
+                os.close(fd)
+        if self.staging is not None:  # not committed: the new run is dropped, the old kept
+            shutil.rmtree(self.staging, ignore_errors=True)
+            self.staging = None
 
     def __enter__(self) -> RunDir:
         return self
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+_RENAME_EXCHANGE = 2  # renameat2(2)'s flag: swap the two names atomically
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap directories ``a`` and ``b``: one ``renameat2(RENAME_EXCHANGE)`` (Linux >= 3.15,
+    glibc >= 2.28); elsewhere ``b`` is renamed aside, ``a`` onto ``b``, the aside onto ``a``
+    (a crash between them leaves ``b`` missing for an instant, the old run under ``a``)."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        renameat2 = None
+    if renameat2 is not None:
+        if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b),
+                     _RENAME_EXCHANGE) == 0:
+            return
+        code = ctypes.get_errno()
+        if code not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+            raise OSError(code, os.strerror(code), str(b))
+    aside = a.with_name(a.name + ".old")
+    os.rename(b, aside)
+    try:
+        os.rename(a, b)
+    except OSError:
+        os.rename(aside, b)
+        raise
+    os.rename(aside, a)
 
 
 # ----------------------------------------------------------------------------- the recorder
