@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .common import load, write_report
+from .extras import require_falsify
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
 from .flags import add_executor, add_limits, executor_args, positive
 
@@ -41,6 +42,7 @@ def cmd_falsify(args) -> int:
     from ..experiments.falsify import build_search, falsify, parse_vary
     from ..spec.scenario import ScenarioError
 
+    require_falsify(args)
     if bool(args.minimize) == bool(args.maximize):
         raise UsageError("give one of --minimize KEY or --maximize KEY")
     try:

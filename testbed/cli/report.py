@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .exits import EXIT_OK, UsageError
+from .extras import require_report
 
 
 def add_parser(sub, fmt) -> None:
@@ -16,6 +17,7 @@ def add_parser(sub, fmt) -> None:
 def cmd_report(args) -> int:
     from ..io.report import ReportError, write_report
 
+    require_report()
     try:
         print(write_report(Path(args.dir)))
     except ReportError as err:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..spec.bundled import resolve_scenario
 from .common import write_report
+from .extras import require_sweep
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
 from .flags import add_executor, add_limits, executor_args, limits
 from .signals import install, restore
@@ -36,6 +37,7 @@ def cmd_sweep(args) -> int:
     from ..spec.scenario import ScenarioError
     from ..spec.study import MAX_RUNS, load_study
 
+    require_sweep(args)
     try:
         study = load_study(args.study, resolve=resolve_scenario, limits=limits(args),
                            max_runs=args.max_runs or MAX_RUNS)

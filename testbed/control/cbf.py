@@ -80,7 +80,7 @@ SQRT2 = math.sqrt(2.0)
 def require_daqp():
     if _daqp is None:
         raise ImportError("the cbf filter needs the QP solver daqp: "
-                          "pip install -e \".[baselines]\" (or pip install daqp)")
+                          "pip install \"testbed[baselines]\"")
     return _daqp
 
 
@@ -282,7 +282,7 @@ def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles) -
     if _daqp is None:
         raise ChoiceError("controller.filter" if "filter" in field else "controller.name",
                           "the cbf filter needs the QP solver daqp: "
-                          "pip install -e \".[baselines]\" (or pip install daqp)")
+                          "pip install \"testbed[baselines]\"")
 
     if not isinstance(obstacles, bool):
         raise ChoiceError(f"{field}.obstacles", f"must be true or false, got {obstacles!r}")

@@ -1,0 +1,72 @@
+"""The optional extras a command needs, checked before it does any work: a missing one is
+exit 2 with one line naming the modules and the install that brings them
+(``pip install "testbed[sweep]"``, which works for any install, a clone's or not); and the
+one notice of a run on the slow path (no numba).
+
+Modules are found with ``importlib.util.find_spec`` (nothing is imported here: each stays
+with its one owner module)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+from .exits import UsageError
+
+# extras of pyproject.toml: studies (dask, cma, plotly, tomli-w), the compiled kernels
+SWEEP, FAST = "sweep", "fast"
+
+# the compiled forms' realtime_factor over the numpy forms', case2 at its defaults
+# (simulate(sc) against simulate(sc, compiled=False)): 14.4 and 11.2 measured on 2 shared
+# cores (472x / 33x, 211x / 19x)
+SLOW_FACTOR = 13
+
+
+def missing(modules: tuple[str, ...]) -> list[str]:
+    """Those of ``modules`` (top-level names) that are not installed."""
+    return [m for m in modules if importlib.util.find_spec(m) is None]
+
+
+def install_hint(extra: str) -> str:
+    return f'pip install "testbed[{extra}]"'
+
+
+def require(command: str, needs: dict[str, str], extra: str = SWEEP) -> None:
+    """UsageError ``testbed COMMAND needs MOD (what for), ...: pip install "testbed[EXTRA]"``
+    when a module of ``needs`` (module -> what it is for) is not installed."""
+    absent = missing(tuple(needs))
+    if absent:
+        what = ", ".join(f"{m} ({needs[m]})" for m in absent)
+        raise UsageError(f"{command} needs {what}, not installed: {install_hint(extra)}")
+
+
+def require_sweep(args) -> None:
+    """``testbed sweep``: plotly for its report, distributed for a Dask executor."""
+    needs = {"plotly": "the HTML report"}
+    if args.dask_local or args.scheduler:
+        needs["distributed"] = "the Dask executor"
+    require("sweep", needs)
+
+
+def require_falsify(args) -> None:
+    """``testbed falsify``: cma for CMA-ES, tomli_w for the worst scenario's file, plotly for
+    its report, distributed for a Dask executor."""
+    needs = {"tomli_w": "the worst run's scenario file", "plotly": "the HTML report"}
+    if args.method == "cma":
+        needs = {"cma": "CMA-ES (or --method random)", **needs}
+    if args.dask_local or args.scheduler:
+        needs["distributed"] = "the Dask executor"
+    require("falsify", needs)
+
+
+def require_report() -> None:
+    require("report", {"plotly": "the HTML report"})
+
+
+def slow_path_notice(compiled_available: bool, quiet: bool = False) -> None:
+    """One line on stderr when numba is not installed: the run takes the numpy path."""
+    if compiled_available or quiet:
+        return
+    print(f"notice: numba is not installed: the run takes the slow numpy path, about "
+          f"{SLOW_FACTOR}x slower than the compiled one ({install_hint(FAST)})",
+          file=sys.stderr, flush=True)
