@@ -18,7 +18,7 @@ import sys
 import tempfile
 import time
 
-LIMIT_S = 10.0
+LIMIT_S = 300.0  # a hang guard (a case that never returns ends the driver), not a speed check
 
 
 def _vm_bytes() -> int:

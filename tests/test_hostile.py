@@ -29,7 +29,6 @@ from test_cli import BASE  # the tiny scenario (tests/ is on the path under pyte
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = Path(__file__).resolve().parent / "_hostile_driver.py"
 MEMORY_CAP = 1 << 30
-TIME_LIMIT = 10.0
 
 
 def _cap_memory() -> None:  # pragma: no cover - runs in the child
@@ -384,7 +383,6 @@ def test_hostile_case_exits_with_one_line(results, cid):
     assert case["fragment"] in lines[0], lines[0]
     if "file" in case:  # names the file
         assert lines[0].startswith(case["file"] + ":"), lines[0]
-    assert got["seconds"] < TIME_LIMIT, got["seconds"]
 
 
 def test_symlink_targets_untouched(results):

@@ -4,7 +4,6 @@ limits, and the to_dict round trip."""
 import copy
 import math
 import pickle
-import time
 
 import numpy as np
 import pytest
@@ -385,23 +384,51 @@ def test_override_rejected(base, override, path, word):
 
 
 # ----------------------------------------------------------------------------- limits
-def test_million_uavs_rejected_fast(base):
+def counted(monkeypatch, module, name) -> list:
+    """``module.name`` wrapped: the returned list gets one entry (the value) per call."""
+    real, calls = getattr(module, name), []
+
+    def wrapper(*args, **kwargs):
+        value = real(*args, **kwargs)
+        calls.append(value)
+        return value
+
+    monkeypatch.setattr(module, name, wrapper)
+    return calls
+
+
+def walk_calls(monkeypatch) -> dict:
+    """The stages after the size checks, counted: the bounds scan, the key walk, the checks
+    across keys."""
+    from testbed.spec import bounds, scenario as scenario_mod
+
+    return {"bounds": counted(monkeypatch, bounds, "check_values"),
+            "walk": counted(monkeypatch, scenario_mod, "_TOP"),
+            "assemble": counted(monkeypatch, scenario_mod, "_assemble")}
+
+
+def test_million_uavs_rejected_before_they_are_walked(base, monkeypatch):
     n = 1_000_000
     data = mutated(base, [("uavs", [{"position": [0.0, 0.0]}] * n),
                           ("formation.offsets", [[0.0, 0.0]] * n)])
-    start = time.perf_counter()
+    calls = walk_calls(monkeypatch)
     problems = problems_of(data)
-    assert time.perf_counter() - start < 1.0
+    assert {k: len(v) for k, v in calls.items()} == {"bounds": 0, "walk": 0, "assemble": 0}
     assert_problem(problems, "uavs", "--max-uavs N")
     assert_problem(problems, "formation.offsets", "limit of 20000")
+    parse_scenario(base)  # control: a file within the limits is walked and assembled
+    assert {k: len(v) for k, v in calls.items()} == {"bounds": 1, "walk": 1, "assemble": 1}
 
 
 @pytest.mark.parametrize("key, value", [("duration", 1e12), ("dt", 1e-12), ("duration", 1e308)])
-def test_absurd_step_counts_rejected_fast(base, key, value):
-    start = time.perf_counter()
+def test_absurd_step_counts_rejected_without_building_the_scenario(base, key, value,
+                                                                   monkeypatch):
+    built = counted(monkeypatch, validate, "Scenario")
     problems = problems_of(mutated(base, [(key, value)]))
-    assert time.perf_counter() - start < 1.0
+    assert built == []  # nothing sized by the step count was made
     assert_problem(problems, "duration", "--max-steps N")
+    parse_scenario(base)  # control: a run of a sane length is built
+    assert len(built) == 1
 
 
 def test_limits_are_configurable(base):
@@ -418,7 +445,7 @@ def test_limits_are_configurable(base):
     assert parse_scenario(big, limits=Limits(max_steps=10**9)).n_steps == 10**8
 
 
-def test_many_uavs_validate_quickly(base):
+def test_many_uavs_validate_with_neighbour_queries_linear_in_n(base, monkeypatch):
     n = 20_000
     data = mutated(base, [
         ("uavs", [{"position": [3.0 * (i % 150), 3.0 * (i // 150)]} for i in range(n)]),
@@ -427,23 +454,29 @@ def test_many_uavs_validate_quickly(base):
         ("obstacles", [{"center": [-50.0, -50.0], "radius": 5.0}] * 1000),
         ("target", DELETE),
     ])
-    start = time.perf_counter()
+    queries = counted(monkeypatch, validate, "_flat_neighbours")
     assert parse_scenario(data).n_uavs == n
     data["uavs"][n - 1] = {"position": [3.0 * ((n - 2) % 150) + 0.1, 3.0 * ((n - 2) // 150)]}
     assert_problem(problems_of(data), f"uavs.{n - 1}.position", f"overlaps UAV {n - 2}")
-    assert time.perf_counter() - start < 4.0
+    # the k-d trees' candidate pairs (the UAVs' and the obstacles', both validations): each
+    # UAV meets itself and hardly another (3 m apart), not the n^2 = 4e8 of all pairs
+    assert len(queries) == 4 and None not in queries
+    assert sum(len(rows) for rows, _ in queries) < 2 * 2 * n
 
 
-def test_crowded_uavs_listed_briefly(base):
+def test_crowded_uavs_listed_briefly(base, monkeypatch):
     n = 20_000
     data = mutated(base, [("uavs", [{"position": [0.0, 0.0]}] * n),
                           ("formation.offsets", [[0.0, 0.0]] * n),
                           ("topology.edges", [[i, i + 1] for i in range(n - 1)]),
                           ("obstacles", [{"center": [0.0, 0.0], "radius": 5.0}] * 50),
                           ("target", DELETE)])
-    start = time.perf_counter()
+    queries = counted(monkeypatch, validate, "_flat_neighbours")
     problems = problems_of(data)
-    assert time.perf_counter() - start < 4.0
+    # the UAV pairs, n^2 = 4e8 candidates, are over the budget: counted, never listed (the
+    # short path); no check lists more candidates than the budget
+    assert len(queries) == 2 and queries[0] is None
+    assert all(q is None or len(q[0]) <= validate._MAX_CANDIDATES for q in queries)
     assert len(problems) < 50
     assert_problem(problems, "uavs.1.position", "overlaps UAV 0")
     assert_problem(problems, "uavs", "more overlapping UAV pairs")

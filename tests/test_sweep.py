@@ -80,13 +80,23 @@ def test_bad_studies_are_exit_2_with_one_line_naming_file_and_field(tmp_path, ca
     assert not (tmp_path / "out").exists()  # nothing started
 
 
-def test_too_many_runs_are_refused_before_anything_is_built(tmp_path, capsys):
+def test_too_many_runs_are_refused_before_anything_is_built(tmp_path, capsys, monkeypatch):
+    from testbed.spec import study as study_mod
+
+    real, loaded = study_mod._base, []
+
+    def base(*args, **kwargs):  # the base scenario loaded: the first thing a study builds
+        loaded.append(args[0])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(study_mod, "_base", base)
     p = study_file(tmp_path, 'scenario = "case2"\nseeds = "0-99999"\n[grid]\n'
                    '"protocol.k2" = [1.0, 2.0]\n')
-    t0 = time.perf_counter()
     assert main(["sweep", str(p), "--quiet"]) == 2
-    assert time.perf_counter() - t0 < 5
     assert "exceed the limit" in capsys.readouterr().err
+    assert loaded == []
+    load_study(study_file(tmp_path, STUDY, "small.toml"))  # control: a study in the limit
+    assert len(loaded) == 1
 
 
 def test_a_run_is_fixed_by_the_study_and_its_index(tmp_path):
