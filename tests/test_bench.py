@@ -97,3 +97,35 @@ def test_stage_times_cover_every_part_and_change_nothing(tmp_path):
     assert sum(times.values()) <= timed.summary["wall_time"]
     np.testing.assert_array_equal(timed.positions, plain.positions)  # the same run
     assert timed.ledger == plain.ledger
+
+
+def test_the_timed_window_holds_every_step_even_when_one_chunk_runs_them_all(monkeypatch):
+    """A clock that counts work, not seconds: one unit per step the run reported done, and
+    CLOSE units after the last (the recording's close). The window of _time_loop must hold
+    all n_steps steps, so the fixed cost is spread over all of them. At N = 5 the compiled
+    step runs the whole run as one chunk, reported at its end: a clock started at the first
+    report past a warm-up would hold one or two steps and the whole close."""
+    from testbed.experiments import bench
+    from testbed.loop import sim
+
+    close = 10.0
+    sc = parse_scenario(bench_scenario_dict(5, 45))
+    real, seen = sim.simulate, {"work": 0.0}
+
+    def reporting(scenario, *args, progress=None, **kw):
+        def report(k, total):
+            seen["work"] = float(k)
+            progress(k, total)
+
+        result = real(scenario, *args, progress=report, **kw)
+        seen["work"] = scenario.n_steps + close
+        return result
+
+    monkeypatch.setattr(sim, "simulate", reporting)
+    reports = []
+    real(sc, progress=lambda k, t: reports.append(k), progress_every=1)
+    assert len(reports) < sc.n_steps // 2  # the chunks: most steps are not reported one by one
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: seen["work"])
+    per_step = bench._time_loop(sc)
+    monkeypatch.undo()
+    assert per_step == (sc.n_steps + close) / sc.n_steps

@@ -3,7 +3,10 @@
 For each swarm size N a generated scenario (UAVs on a jittered grid spaced above d_safe,
 a formation of the same shape, the grid's 4-neighbour topology, ~N/20 obstacles (at least
 3) in grid cells between UAVs so the repulsion acts, a target far ahead) is timed in one
-process, per control step, after a warm-up; each repeat is a round of the four
+process, per control step, after a warm-up (an untimed run of the same size first: the
+kernels, numpy's and Rerun's first calls paid there); each timed run is timed whole, from
+its sample 0 to its return (a compiled chunk may run every step in one call, so no step
+inside a run marks where a clock could start); each repeat is a round of the four
 measurements back to back, a time is the median over rounds and a ratio the median over
 rounds of that round's ratio (the load of a shared machine drifts between rounds, much
 less within one):
@@ -91,28 +94,41 @@ def load_naive():
     return mod.NaiveProtocol
 
 
-def _time_loop(scenario, warmup: int, recorder=None, **kw) -> float:
-    """Seconds per control step of simulate() after ``warmup`` steps, to its return: the
-    recorder's closing flush (it holds the last steps' columns and waits for Rerun's
-    writer) is part of the cost. The warm-up's samples are flushed before the clock
-    starts. The clock starts at the first progress report of a step >= warmup: steps run
-    in a chunk (one compiled call) are reported once, for the chunk's last, so the timed
-    steps are counted from the step reported."""
+def _time_loop(scenario, recorder=None, **kw) -> float:
+    """Seconds per control step of simulate(), from the report of sample 0 (the set-up
+    done, the recording's static scene flushed) to its return, over all n_steps steps:
+    the recorder's closing flush (it holds the last steps' columns and waits for Rerun's
+    writer) is part of the cost. Sample 0 is always reported on its own, before any
+    compiled chunk, so the window holds every step whatever the chunks."""
     from ..loop.sim import simulate
 
-    stamps: list[tuple[int, float]] = []
+    stamps: list[float] = []
 
     def stamp(k, total):
-        if k >= warmup and not stamps and recorder is not None:
-            recorder.flush()
-        if k >= warmup and not stamps:
-            stamps.append((k, time.perf_counter()))
+        if not stamps:
+            if recorder is not None:
+                recorder.flush()
+            stamps.append(time.perf_counter())
 
     simulate(scenario, recorder=recorder, keep_trajectory=False, keep_series=False,
              progress=stamp, progress_every=1, **kw)
     t_end = time.perf_counter()
-    k0, t0 = stamps[0] if stamps else (0, t_end)
-    return (t_end - t0) / max(scenario.n_steps - k0, 1)
+    return (t_end - (stamps[0] if stamps else t_end)) / max(scenario.n_steps, 1)
+
+
+def _warm_up(n: int, steps: int, tmp: str, naive_cls=None) -> None:
+    """An untimed run of ``steps`` control steps (at least 2) of the size-``n`` scenario,
+    recorded (and one of the naive controller): the first calls of a size, whatever they
+    load or allocate, are paid here, not in a timed run."""
+    from ..io.record import RerunRecorder
+    from ..loop.sim import simulate
+
+    sc = parse_scenario(bench_scenario_dict(n, max(steps, 2)), source=f"<bench {n}>",
+                        limits=_big_limits())
+    simulate(sc, recorder=RerunRecorder(Path(tmp) / f"warm{n}.rrd"), keep_trajectory=False,
+             keep_series=False)
+    if naive_cls is not None:
+        simulate(sc, controller=naive_cls(sc), keep_trajectory=False, keep_series=False)
 
 
 def _time_floor(scenario, steps: int, warmup: int) -> float:
@@ -157,7 +173,7 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
         # bytes) fall inside the window, as in any real run; over fewer steps the whole
         # recording is paid at the close, after the run, with nothing to overlap
         k = steps or (1000 if n <= 1000 else 100)
-        sc = parse_scenario(bench_scenario_dict(n, k + warmup), source=f"<bench {n}>",
+        sc = parse_scenario(bench_scenario_dict(n, k), source=f"<bench {n}>",
                             limits=_big_limits())
         naive_sc = None
         if naive_cls is not None and n <= naive_max:
@@ -168,15 +184,16 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
                                       limits=_big_limits())
         # rounds of floor, full, norecord (and naive) back to back: the machine's load
         # drifts over seconds, and each round's ratios are taken under one load
+        _warm_up(n, warmup, tmp, naive_cls if naive_sc is not None else None)
         rounds = []
         for _ in range(repeats):
             rnd = {"floor_us": _time_floor(sc, k, warmup) * 1e6}
             rec = RerunRecorder(Path(tmp) / f"bench{n}.rrd")
-            rnd["full_us"] = _time_loop(sc, warmup, recorder=rec) * 1e6
-            rnd["norecord_us"] = _time_loop(sc, warmup) * 1e6
+            rnd["full_us"] = _time_loop(sc, recorder=rec) * 1e6
+            rnd["norecord_us"] = _time_loop(sc) * 1e6
             if naive_sc is not None:
                 rec = RerunRecorder(Path(tmp) / f"naive{n}.rrd")
-                rnd["naive_us"] = _time_loop(naive_sc, 1, recorder=rec,
+                rnd["naive_us"] = _time_loop(naive_sc, recorder=rec,
                                              controller=naive_cls(naive_sc)) * 1e6
             rounds.append(rnd)
         floor, full, norec = (statistics.median(r[key] for r in rounds) / 1e6
