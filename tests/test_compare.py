@@ -46,3 +46,22 @@ def test_success_needs_zero_contacts_and_the_goal():
     assert record(_summary(1.0, True))["success"]
     assert not record(_summary(1.0, True, contacts=1))["success"]
     assert not record(_summary(1.0, False))["success"]
+
+
+def test_the_infeasible_column_counts_only_where_a_controller_keeps_a_count():
+    from testbed.experiments.compare import INFEASIBLE_NOTE, group_stats, record, table
+
+    def runs(infeasible):
+        s = {"contacts": {}, "completed": True}
+        if infeasible is not None:
+            s["filter_infeasible_steps"] = infeasible
+        return group_stats([record(s), record(s)])
+
+    per = {"swap": {"paper": runs(None), "cbf": runs(0), "orca": runs(48)}}
+    lines = table(per).splitlines()
+    last = {ln.split()[1]: ln.split()[-1] for ln in lines[1:4]}
+    assert last == {"paper": "-", "cbf": "0", "orca": "48"}
+    assert lines[-1] == INFEASIBLE_NOTE
+    # control: no controller keeps a count, no note
+    plain = table({"swap": {"paper": runs(None), "apf": runs(None)}})
+    assert INFEASIBLE_NOTE not in plain and plain.splitlines()[-1].split()[-1] == "-"

@@ -312,8 +312,16 @@ def _num(v, fmt="{:.3g}") -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
 
 
+INFEASIBLE_NOTE = ("infeas: the most control steps of a run on which the controller's safety "
+                   "program was infeasible (cbf: its QP, solved with slack; orca: its velocity "
+                   "LP, solved by the 3-D program); - for a controller without one")
+
+
 def table(per: dict, markdown: bool = False) -> str:
-    """A table, one row per scenario and controller: aligned plain text, or markdown."""
+    """A table, one row per scenario and controller: aligned plain text, or markdown. The
+    ``infeas`` column shows a count only for a controller or filter that keeps one
+    (``filter_infeasible_steps`` in its runs' summaries), and a note under the table says
+    what it counts when any does."""
     head = ("scenario", "controller", "success [95% CI]", "contacts/run", "min sep",
             "min clear", "arrival [IQR] s", "effort", "ctrl ms", "filter ms", "infeas")
     rows = [head]
@@ -337,9 +345,12 @@ def table(per: dict, markdown: bool = False) -> str:
                      else 1e3 * g["filter_time_per_step"]["median"]),
                 _num(g["filter_infeasible_steps"]["max"], "{:.0f}"),
             ))
+    counted = any(g["filter_infeasible_steps"]["n"] for by in per.values() for g in by.values())
+    note = [f"\n{INFEASIBLE_NOTE}"] if counted else []
     if markdown:
         lines = ["| " + " | ".join(r) + " |" for r in rows]
         lines.insert(1, "|" + " --- |" * len(head))
-        return "\n".join(lines)
+        return "\n".join(lines + note)
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
-    return "\n".join("  ".join(f"{v:<{w}}" for v, w in zip(r, widths)).rstrip() for r in rows)
+    return "\n".join(["  ".join(f"{v:<{w}}" for v, w in zip(r, widths)).rstrip()
+                      for r in rows] + note)
