@@ -279,3 +279,15 @@ def test_bundled_name_resolves(tmp_path, capsys):
 def test_usage_error_exits_2(capsys):
     code, _, err = run_cli(capsys, "frobnicate")
     assert code == 2
+
+
+def test_tables_print_full_key_names_wider_than_80_columns(capsys):
+    from testbed.cli.display import print_table
+
+    key = "formation_error_max_during_avoidance.with_a_longer_dotted_name_than_fits"
+    cols = [("key", "left"), ("unit", "left"), ("min", "right"), ("median", "right"),
+            ("max", "right")]
+    print_table(None, cols, [(key, "m", "0.000456825", "0.000723466", "0.000990107")])
+    out = capsys.readouterr().out
+    assert key in out and "…" not in out
+    assert max(len(ln) for ln in out.splitlines()) > 80  # wider than rich's default

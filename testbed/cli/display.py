@@ -16,16 +16,22 @@ def formatter(raw: bool = False):
 
 
 def print_table(title: str | None, columns: list[tuple[str, str]], rows) -> None:
-    """A table on stdout (rich): columns are (header, justify)."""
+    """A table on stdout (rich): columns are (header, justify). Printed at its full width
+    even when that is wider than the terminal, or than rich's 80 columns off one: no cell
+    (a summary key's dotted name) is cut."""
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title=title, box=None, pad_edge=False, show_header=True, header_style="bold")
     for head, justify in columns:
-        t.add_column(head, justify=justify)
+        t.add_column(head, justify=justify, no_wrap=True)
     for row in rows:
         t.add_row(*row)
-    Console(highlight=False, soft_wrap=False).print(t)
+    console = Console(highlight=False, soft_wrap=False)
+    need = console.measure(t, options=console.options.update(width=10_000)).maximum
+    if need > console.width:
+        console = Console(highlight=False, soft_wrap=False, width=need)
+    console.print(t)
 
 
 class Progress:
