@@ -291,3 +291,22 @@ def test_tables_print_full_key_names_wider_than_80_columns(capsys):
     out = capsys.readouterr().out
     assert key in out and "…" not in out
     assert max(len(ln) for ln in out.splitlines()) > 80  # wider than rich's default
+
+
+@pytest.mark.parametrize("command, words", [
+    ("sweep", "Run a study file's runs"), ("falsify", "Search the box --vary spans"),
+    ("report", "Write DIR/report.html")])
+def test_study_commands_describe_themselves_in_help(capsys, command, words):
+    assert main([command, "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps the description
+    assert words in out and 'pip install "testbed[sweep]"' in out
+
+
+def test_report_refuses_a_compare_directory_naming_what_it_holds(tmp_path, capsys):
+    (tmp_path / "compare.json").write_text("{}\n")
+    code, _, err = run_cli(capsys, "report", tmp_path)
+    assert code == 2 and "a compare directory" in err and "figures" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    (tmp_path / "compare.json").unlink()  # control: an empty directory is simply not a study
+    code, _, err = run_cli(capsys, "report", tmp_path)
+    assert code == 2 and "no study.json" in err

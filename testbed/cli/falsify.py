@@ -14,7 +14,13 @@ from .flags import add_executor, add_limits, executor_args, positive
 
 def add_parser(sub, fmt) -> None:
     p = sub.add_parser("falsify", help="search a box around a scenario for its worst run "
-                       "(CMA-ES)")
+                       "(CMA-ES)",
+                       description="Search the box --vary spans around a scenario for the run "
+                       "that minimises or maximises a summary key (CMA-ES, or uniform random "
+                       "search), within --budget runs, and write every run's row, the worst "
+                       "run's scenario file and outputs, and report.html to --out (see "
+                       'docs/sweeps.md). Needs the sweep extra: pip install "testbed\\[sweep]".',
+                       formatter_class=fmt)
     p.add_argument("file", help="scenario file (or the name of a bundled scenario)")
     p.add_argument("--vary", action="append", required=True, metavar="KEY=±DELTA",
                    help="move the numbers at KEY (* over arrays) by at most DELTA (repeatable)")

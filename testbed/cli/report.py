@@ -9,7 +9,12 @@ from .extras import require_report
 
 
 def add_parser(sub, fmt) -> None:
-    p = sub.add_parser("report", help="the HTML report of a sweep or falsify directory")
+    p = sub.add_parser("report", help="the HTML report of a sweep or falsify directory",
+                       description="Write DIR/report.html (one self-contained page: the "
+                       "statistics table, a summary key against each varied key per "
+                       "controller, success-rate heat maps over the grid, a search's history, "
+                       "the runs) from a sweep's or falsify's --out directory, and print its path. Needs "
+                       'the sweep extra: pip install "testbed\\[sweep]".', formatter_class=fmt)
     p.add_argument("dir", help="a sweep's or falsify's --out directory (with study.json)")
     p.set_defaults(func=cmd_report)
 

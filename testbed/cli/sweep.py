@@ -16,7 +16,13 @@ from .signals import install, restore
 
 def add_parser(sub, fmt) -> None:
     p = sub.add_parser("sweep", help="a study: runs over seeds, a grid and random draws, "
-                       "on a process pool or a Dask cluster")
+                       "on a process pool or a Dask cluster",
+                       description="Run a study file's runs (its scenario over seeds, a grid "
+                       "of values and random draws) on a process pool or a Dask cluster and "
+                       "write study.json, results.parquet (one row per run), stats.json (mean "
+                       "and 95% CI per grid point and controller) and report.html to --out; --resume runs "
+                       "only the runs the directory lacks (see docs/sweeps.md). Needs the "
+                       'sweep extra: pip install "testbed\\[sweep]".', formatter_class=fmt)
     p.add_argument("study", help="study file (TOML: scenario, seeds, [set], [grid], [random])")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-NAME)")
     p.add_argument("--resume", action="store_true", help="run only the runs DIR lacks")

@@ -1,8 +1,9 @@
 """The HTML report of a study directory (``testbed report DIR``): one self-contained file.
 
 ``write_report(dir) -> Path`` writes ``DIR/report.html`` from what the directory holds;
-the only plotly importer. A directory is any of these (sweep, falsify and compare write
-it; each file is optional but ``study.json``):
+the only plotly importer. A directory is a sweep's or a falsify's ``--out`` (a compare
+directory is not: it holds ``compare.json`` and its own ``figures/``); of these files each
+is optional but ``study.json``:
 
 - ``study.json``: ``{"kind": "sweep" | "falsify" | "compare" | ..., "name": ...}``, shown
   as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
@@ -213,9 +214,12 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
 
 
     folder = Path(folder)
+    if not (folder / STUDY_JSON).exists() and (folder / "compare.json").exists():
+        raise ReportError(f"{folder}: a compare directory (compare.json): its table and "
+                          f"figures are {folder / 'compare.json'} and {folder / 'figures'}/; "
+                          "report takes a sweep's or falsify's --out")
     if not (folder / STUDY_JSON).exists():
-        raise ReportError(f"{folder}: no {STUDY_JSON}: not a sweep, compare or falsify "
-                          "directory")
+        raise ReportError(f"{folder}: no {STUDY_JSON}: not a sweep or falsify directory")
     try:
         study = json.loads((folder / STUDY_JSON).read_text())
         rows = read_rows(folder)
