@@ -2,6 +2,7 @@
 missing inputs give errors that name the file."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -95,3 +96,77 @@ def test_decimation_keeps_the_extremes():
     assert len(i) <= 1002
     assert 12_345 in i and 77_777 in i and 0 in i and 100_000 in i
     assert np.array_equal(_minmax(y[:10], 1000), np.arange(10))
+
+
+class _ObstacleLog:
+    """A recorder that keeps where the engine had the moving obstacles at each step."""
+
+    def __init__(self):
+        from testbed.core.recorder import Recorder
+
+        log = self.log = []
+
+        class Keep(Recorder):
+            def log_obstacles(self, k, t, centres, radii):
+                log.append((t, np.array(centres, dtype=float)))
+
+        self.recorder = Keep()
+
+
+@pytest.mark.parametrize("path", [None, [[85.0, -22.0], [95.0, -22.0]]])
+def test_obstacle_track_is_where_the_engine_flies_a_moving_obstacle(path):
+    from testbed import load_scenario
+    from testbed.io.plots import obstacle_track
+    from testbed.spec.bundled import resolve_scenario
+
+    sets = ["duration=8"] + ([f"obstacles.0.path={path}"] if path else [])
+    sc = load_scenario(resolve_scenario("stress_moving_obstacle"), overrides=sets)
+    keep = _ObstacleLog()
+    simulate(sc, keep.recorder)
+    (k,) = [k for k, o in enumerate(sc.obstacles) if o.velocity is not None]
+    times = np.array([t for t, _ in keep.log])
+    engine = np.array([c[0] for _, c in keep.log])
+    assert len(times) > 100 and np.ptp(engine[:, 1]) > 10.0  # it moved
+    speed = float(np.hypot(*sc.obstacles[k].velocity))
+    # a waypoint is passed within one control step (the velocity is set per step)
+    tol = 1e-6 if path is None else speed * sc.dt
+    assert np.abs(obstacle_track(sc.obstacles[k], times) - engine).max() <= tol
+    if path:
+        assert np.allclose(engine[-1], path[-1], atol=tol)  # stopped at the last waypoint
+    # control: the obstacle's start, held, is not where it flew
+    assert np.abs(np.asarray(sc.obstacles[k].center) - engine).max() > 10.0
+
+
+def test_the_trajectory_figure_draws_a_moving_obstacle_along_its_path(tmp_path, monkeypatch):
+    from testbed import load_scenario
+    from testbed.io import plots
+    from testbed.spec.bundled import resolve_scenario
+
+    figures = {}
+    real_save = plots._save
+
+    def keep(fig, path):
+        figures[Path(path).name] = fig
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    sc = load_scenario(resolve_scenario("stress_moving_obstacle"), overrides=["duration=8"])
+    result = simulate(sc)
+    write_figures(result, tmp_path / "moving")
+    ax = figures["trajectories.png"].axes[0]
+    k = next(k for k, o in enumerate(sc.obstacles) if o.velocity is not None)
+    (line,) = [ln for ln in ax.lines if ln.get_gid() == f"obstacle-path-{k}"]
+    time = plots._Run.from_result(result).time
+    track = plots.obstacle_track(sc.obstacles[k], time)
+    assert line.get_linestyle() == "--"
+    assert np.allclose(line.get_xydata()[-1], track[-1])  # the path reaches its end
+    discs = [p for p in ax.patches if p.get_gid() == f"obstacle-at-{k}"]
+    snaps = plots._snapshot_indices(result.positions, sc.offsets, time)
+    later = track[snaps[snaps > 0]]
+    assert len(discs) == len(later) > 0
+    assert np.allclose([d.center for d in discs], later)
+    # control: a scenario of fixed obstacles draws no path and no moved disc
+    figures.clear()
+    write_figures(simulate(parse_scenario(SMALL)), tmp_path / "fixed")
+    ax = figures["trajectories.png"].axes[0]
+    assert not [a for a in (*ax.lines, *ax.patches) if (a.get_gid() or "").startswith("obstacle")]

@@ -14,7 +14,9 @@ It reads what ``testbed run --out DIR`` writes (``scenario.json``, ``series.npz`
 
 - ``trajectories.png``: every UAV's path, start (circle), leader (diamond) / followers
   (square) at a few instants with the formation polygon along the communication edges,
-  obstacles as discs at their true radius, the target (star) with its tolerance circle;
+  obstacles as discs at their true radius (a moving one at its start, its path dashed
+  and outlined discs where it is at the snapshot instants: :func:`obstacle_track`), the
+  target (star) with its tolerance circle;
 - ``velocities.png``: speeds |v_i|, v_x and v_y over time (Fig. 4b);
 - ``errors.png``: formation and velocity error over time, log scale (Fig. 5);
 - ``separation.png``: minimum UAV-UAV separation and UAV-obstacle clearance over time,
@@ -320,6 +322,28 @@ def _snapshot_indices(pos: np.ndarray, offsets: np.ndarray, time: np.ndarray,
     return np.unique(np.concatenate([[0], idx, [k1 - 1]]).clip(0, k1 - 1))
 
 
+def obstacle_track(obstacle, times) -> np.ndarray:
+    """(len(times), 2) centre [m] of a moving obstacle at ``times`` [s], as
+    :func:`testbed.core.events.obstacle_velocity` flies it: ``center + velocity t``
+    without a path; with one, along the polyline centre, waypoints... at |velocity|,
+    stopped at the last waypoint. A fixed obstacle stays at its centre."""
+    c = np.asarray(obstacle.center, dtype=float)
+    t = np.asarray(times, dtype=float).reshape(-1)
+    if obstacle.velocity is None:
+        return np.repeat(c[None], len(t), axis=0)
+    v = np.asarray(obstacle.velocity, dtype=float)
+    if not obstacle.path:
+        return c + t[:, None] * v
+    pts = np.vstack([c, np.asarray(obstacle.path, dtype=float)])
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = np.clip(float(np.hypot(*v)) * t, 0.0, along[-1])
+    return np.column_stack([np.interp(s, along, pts[:, 0]), np.interp(s, along, pts[:, 1])])
+
+
+def _moving(sc) -> list[int]:
+    return [k for k, o in enumerate(sc.obstacles) if o.velocity is not None]
+
+
 def _extent(run: _Run) -> tuple[np.ndarray, np.ndarray]:
     """(lower-left, upper-right) corner [m] of everything the trajectory figure draws."""
     sc = run.scenario
@@ -328,6 +352,9 @@ def _extent(run: _Run) -> tuple[np.ndarray, np.ndarray]:
     if len(sc.obstacle_radii):
         c, r = sc.obstacle_centers, sc.obstacle_radii[:, None]
         lo, hi = np.minimum(lo, (c - r).min(axis=0)), np.maximum(hi, (c + r).max(axis=0))
+    for k in _moving(sc):
+        track, r = obstacle_track(sc.obstacles[k], run.time), sc.obstacles[k].radius
+        lo, hi = np.minimum(lo, track.min(axis=0) - r), np.maximum(hi, track.max(axis=0) + r)
     if sc.target is not None:
         tp, tol = np.asarray(sc.target.position, float), float(sc.target.tolerance)
         lo, hi = np.minimum(lo, tp - tol), np.maximum(hi, tp + tol)
@@ -348,6 +375,7 @@ def _trajectories(run: _Run, path: Path) -> Path:
     handles = _draw_scene(ax, sc)
     handles += _draw_paths(ax, run, cols)
     snaps = _snapshot_indices(run.positions, sc.offsets, run.time)
+    handles += _draw_moving_obstacles(ax, run, snaps)
     _draw_snapshots(ax, run, snaps, cols, lo, ext)
     handles += _snapshot_handles(sc, n, snaps)
     ax.set_aspect("equal", adjustable="box")
@@ -385,6 +413,29 @@ def _draw_scene(ax, sc) -> list:
         handles.append(Line2D([], [], ls="--", color="goldenrod",
                               label=f"target tolerance ({tol:g} m)"))
     return handles
+
+
+def _draw_moving_obstacles(ax, run: _Run, snaps: np.ndarray) -> list:
+    """Each moving obstacle's path over the run (dashed, from its start disc) and its disc
+    (outlined, true radius, labelled with the time) at the snapshot samples after the
+    start; their legend handles (none without a moving obstacle)."""
+    sc = run.scenario
+    moving = _moving(sc)
+    for k in moving:
+        o = sc.obstacles[k]
+        track = obstacle_track(o, run.time[_stride(len(run.time))])
+        ax.plot(track[:, 0], track[:, 1], ls="--", color="0.35", lw=1.0, zorder=2,
+                gid=f"obstacle-path-{k}")
+        later = run.time[snaps[snaps > 0]]
+        for c, t in zip(obstacle_track(o, later), later):
+            ax.add_patch(Circle(c, o.radius, fill=False, ec="0.35", lw=1.0, ls=":", zorder=2,
+                                gid=f"obstacle-at-{k}"))
+            ax.annotate(f"O{k + 1}, {t:.0f} s" if t >= 10 else f"O{k + 1}, {t:.3g} s", (c[0] + o.radius, c[1]), xytext=(3, 0),
+                        textcoords="offset points", va="center", fontsize=7, color="0.3")
+    if not moving:
+        return []
+    return [Line2D([], [], ls="--", color="0.35", label="moving obstacle: its path"),
+            Patch(fill=False, ec="0.35", ls=":", label="moving obstacle at the snapshots")]
 
 
 def _draw_paths(ax, run: _Run, cols) -> list:
