@@ -637,3 +637,19 @@ def test_scenario_built_in_code_round_trips(base):
     s = parse_scenario(base)
     changed = Scenario(**{**s.__dict__, "name": "copy"})
     assert parse_scenario(changed.to_dict()).name == "copy"
+
+
+def test_a_scenario_repr_gives_units_and_the_turn_rate_as_the_file_has_it(base):
+    import re
+
+    data = mutated(base, [("uav.max_turn_rate", 28.65)])
+    u = parse_scenario(data).uavs[0]
+    assert u.max_turn_rate == pytest.approx(math.radians(28.65))  # held in rad/s
+    text = repr(parse_scenario(data))
+    rate = re.search(r"max_turn_rate=([0-9.e+-]+) rad/s \(([0-9.e+-]+) deg/s in the file\)",
+                     text)
+    assert rate, text[:400]
+    assert float(rate.group(1)) == u.max_turn_rate and float(rate.group(2)) == 28.65
+    assert "max_speed=15.0 m/s" in text and "radius=0.5 m" in text
+    # control: without a turn limit (the base sets none), no unit on the None
+    assert "max_turn_rate=None," in repr(parse_scenario(base))

@@ -37,6 +37,22 @@ class UAVSpec:
     hover_speed: float = 0.5
     max_accel: float | None = None
 
+    def __repr__(self) -> str:
+        """Each field with its unit; ``max_turn_rate`` in rad/s (held) and deg/s (the file's)."""
+        parts = []
+        for f in fields(self):
+            v = getattr(self, f.name)
+            text = f"{f.name}={v!r}" + (f" {_UAV_UNITS[f.name]}" if v is not None else "")
+            if f.name == "max_turn_rate" and v is not None:
+                text += f" ({math.degrees(v):.6g} deg/s in the file)"
+            parts.append(text)
+        return f"UAVSpec({', '.join(parts)})"
+
+
+_UAV_UNITS = {"position": "m", "velocity": "m/s", "radius": "m", "mass": "kg",
+              "min_speed": "m/s", "max_speed": "m/s", "max_turn_rate": "rad/s",
+              "hover_speed": "m/s", "max_accel": "m/s^2"}
+
 
 @dataclass(frozen=True)
 class Formation:
