@@ -98,7 +98,7 @@ def test_report_with_plotly_passes_the_check(tmp_path, capsys):
     assert "pip install" not in err and str(tmp_path) in err  # the directory's own refusal
 
 
-@pytest.mark.parametrize("command", ["run", "compare"])
+@pytest.mark.parametrize("command", ["run", "compare", "repeat"])
 def test_the_cbf_filter_without_daqp_is_refused_before_the_run(tmp_path, capsys, monkeypatch,
                                                                command):
     from testbed.control import cbf
@@ -108,11 +108,15 @@ def test_the_cbf_filter_without_daqp_is_refused_before_the_run(tmp_path, capsys,
                     "--out", out, "--quiet", "--no-record"],
             "compare": ["compare", "swap", "--controllers", "paper,cbf", "--seeds", "0",
                         "--set", "duration=0.2", "--out", out, "--no-figures",
-                        "--no-record"]}[command]
+                        "--no-record"],
+            "repeat": ["repeat", "swap", "--set", 'controller.filter="cbf"', "--set",
+                       "duration=0.2", "--seeds", "0-1", "--workers", "1", "--json",
+                       tmp_path / "r.json"]}[command]
     monkeypatch.setattr(cbf, "_daqp", None)
     line = one_line_exit_2(capsys, argv, "daqp", "baselines")
     assert "cbf" in line
     assert not (out / "summary.json").exists() and not (out / "compare.json").exists()
+    assert not (tmp_path / "r.json").exists()
     monkeypatch.undo()  # control: with daqp the same command runs
     assert main([str(a) for a in argv]) == 0, capsys.readouterr().err
 

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..io.tables import SPREAD_COLUMNS, spread_rows
-from .common import load, preflight
+from .common import load, preflight, refused_controller
 from .display import print_table
 from .extras import slow_path_notice
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
@@ -47,6 +47,10 @@ def cmd_repeat(args) -> int:
         raise UsageError(f"--seeds {short(args.seeds)}: {err} (use e.g. 0-19 or 1,4,7)")
     if args.json:
         _check_json_target(Path(args.json))
+    refused = refused_controller(sc, sc.source or args.file)
+    if refused:  # a filter whose extra is missing (cbf without daqp), bad params
+        print(refused, file=sys.stderr)
+        return EXIT_INVALID
     if preflight(args, args.file, sc) is None:
         return EXIT_INVALID
     from ..loop.wiring import compiled_available
