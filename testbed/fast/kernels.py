@@ -1,6 +1,6 @@
 """Compiled forms of the per-step laws and array passes, for speed: the only numba importer.
 
-numba is optional (``pip install -e ".[fast]"``). Without it, or with ``compiled=False``
+numba is optional (``pip install "testbed[fast]"``). Without it, or with ``compiled=False``
 where a law takes that argument, the numpy forms run. Each kernel here does, element by
 element and in the same order, the floating-point operations of its numpy form, so the two
 agree bit for bit (tests/test_compiled.py checks it on random inputs and on whole runs):
@@ -97,7 +97,7 @@ def use(compiled: bool | None) -> bool:
     if compiled is None:
         return available()
     if compiled and not available():
-        raise RuntimeError("compiled=True needs numba (pip install -e '.[fast]')")
+        raise RuntimeError('compiled=True needs numba (pip install "testbed[fast]")')
     return bool(compiled)
 
 
