@@ -78,12 +78,14 @@ def test_finish_recording_keeps_only_a_whole_recording(tmp_path):
     part.write_bytes(whole)
     assert outputs.finish_recording(part, tmp_path / "a.rrd", 50, None) is None
     assert (tmp_path / "a.rrd").read_bytes() == whole and not part.exists()
-    part.write_bytes(whole)  # the right file, the wrong count: refused
-    assert "holds 51 frames, not 61" in outputs.finish_recording(part, tmp_path / "b.rrd", 60,
-                                                                 None)
+    part.write_bytes(whole)  # the right file, the wrong count: refused, kept as .part
+    why = outputs.finish_recording(part, tmp_path / "b.rrd", 60, None)
+    assert "holds 51 of the steps 0..60 (from 0 to 50)" in why and "kept as a.rrd.part" in why
+    assert part.read_bytes() == whole and not (tmp_path / "b.rrd").exists()
     part.write_bytes(whole[: len(whole) * 2 // 3])  # cut
     why = outputs.finish_recording(part, tmp_path / "c.rrd", 50, None)
-    assert why and "removed" in why and not part.exists() and not (tmp_path / "c.rrd").exists()
+    assert why and "kept as a.rrd.part" in why and part.is_file()
+    assert not (tmp_path / "c.rrd").exists()
 
 
 def test_read_series_reads_a_real_file_and_refuses_a_lying_header(tmp_path):

@@ -96,7 +96,8 @@ from ..core.state import StepColumns, StepFrame
 from .viewer import grpc_url as _grpc_url
 from .viewer import rerun_executable
 
-__all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording"]
+__all__ = ["ENTITIES", "NullRecorder", "RerunRecorder", "read_positions", "read_recording",
+           "read_steps"]
 
 # ----------------------------------------------------------------------------- schema
 ENTITIES = {
@@ -1257,6 +1258,21 @@ def read_recording(path: str | os.PathLike) -> dict[str, int]:
         e = _norm(chunk.entity_path)
         counts[e] = counts.get(e, 0) + chunk.num_rows
     return counts
+
+
+def read_steps(path: str | os.PathLike, entity: str = "world/uavs") -> np.ndarray:
+    """The distinct values of the ``step`` timeline at which ``entity`` has temporal rows
+    in ``path``, sorted (a whole run of K steps holds 0..K, however many rows an event
+    added at one step)."""
+    want = _norm(entity)
+    ks: list[np.ndarray] = []
+    for chunk in RrdReader(Path(path)).stream():
+        if chunk.is_static or _norm(chunk.entity_path) != want:
+            continue
+        rb = chunk.to_record_batch()
+        if "step" in rb.schema.names:
+            ks.append(rb.column("step").to_numpy(zero_copy_only=False).astype(np.int64))
+    return np.unique(np.concatenate(ks)) if ks else np.zeros(0, dtype=np.int64)
 
 
 def read_positions(

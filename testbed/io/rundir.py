@@ -376,23 +376,34 @@ class GuardedRecorder(Recorder):
             self.inner.flush()
 
 
-def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -> str | None:
-    """After the recorder's close: the recording ``part`` read back; with ``steps + 1``
-    frames it is renamed to ``final`` and None returned, else it is removed and the
-    reason returned (a recording cut by a full disk is not kept as if whole)."""
-    if problem is None:
-        from .record import read_recording  # the rerun owner reads it
+def _recorded_steps(part: Path, steps: int) -> str | None:
+    """None when the recording ``part`` holds every step 0..steps of ``world/uavs``, else
+    what it holds."""
+    from .record import read_steps  # the rerun owner reads it
 
-        try:
-            with warnings.catch_warnings():  # a cut file: "no footer" (we say what it is)
-                warnings.simplefilter("ignore")
-                frames = read_recording(part).get("world/uavs", 0) if part.is_file() else None
-        except Exception as err:  # a cut or unreadable file: rerun's reader raises anything
-            frames, problem = None, f"unreadable ({str(err).splitlines()[0][:120]})"
-        if frames is None and problem is None:
-            problem = "not written"
-        elif frames is not None and frames != steps + 1:
-            problem = f"holds {frames} frames, not {steps + 1} (cut: disk full or a size limit?)"
+    if not part.is_file():
+        return "not written"
+    try:
+        with warnings.catch_warnings():  # a cut file: "no footer" (we say what it is)
+            warnings.simplefilter("ignore")
+            k = read_steps(part)
+    except Exception as err:  # a cut or unreadable file: rerun's reader raises anything
+        return f"unreadable ({str(err).splitlines()[0][:120]})"
+    if len(k) == steps + 1 and k[0] == 0 and k[-1] == steps:
+        return None
+    if len(k) == 0:
+        return f"holds no step of 0..{steps}"
+    return (f"holds {len(k)} of the steps 0..{steps} (from {int(k[0])} to {int(k[-1])}): "
+            "the file ends early")
+
+
+def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -> str | None:
+    """After the recorder's close: the recording ``part`` read back; when it holds every
+    step 0..``steps`` (the distinct values of its ``step`` timeline, one frame per step
+    whatever events added) it is renamed to ``final`` and None returned, else it keeps its
+    ``.part`` name (the evidence is never deleted) and what was found is returned."""
+    if problem is None:
+        problem = _recorded_steps(part, steps)
     if problem is None:
         try:
             os.replace(part, final)
@@ -400,11 +411,8 @@ def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -
             return None
         except OSError as err:
             problem = f"could not be renamed: {_why(err)}"
-    try:
-        part.unlink(missing_ok=True)
-    except OSError:
-        pass
-    return f"{final}: recording {problem}; removed"
+    kept = f"; kept as {part.name}" if part.is_file() else ""
+    return f"{final}: recording {problem}{kept}"
 
 
 # ----------------------------------------------------------------------------- reading
