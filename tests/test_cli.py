@@ -196,6 +196,13 @@ def test_list_and_validate_bundled(capsys):
     assert code == 0, err
 
 
+def test_validate_prints_each_warning_once(capsys):
+    code, _, err = run_cli(capsys, "validate", "stress_switch_not_joint")
+    lines = [ln for ln in err.splitlines() if ": warning: " in ln]
+    assert code == 0 and any("not jointly connected" in ln for ln in lines), err
+    assert len(lines) == len(set(lines)), err
+
+
 def test_bundled_name_resolves(tmp_path, capsys):
     code, _, err = run_cli(capsys, "run", "case2", "--out", tmp_path / "o", "--no-record",
                            "--quiet", "--set", "duration=0.05")

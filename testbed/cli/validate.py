@@ -44,12 +44,10 @@ def cmd_validate(args) -> int:
         if warnings is None:
             status = EXIT_INVALID
             continue
-        # the warnings `run` prints, and a graph that may not carry consensus
-        for w in warnings + scenario_warnings(sc) + list(topology_report(sc)[1]):
+        # the warnings `run` prints, and a graph that may not carry consensus: each once
+        for w in dict.fromkeys(warnings + scenario_warnings(sc) + topology_report(sc)[1]):
             print(f"{path}: warning: {w}", file=sys.stderr)
         if not args.quiet:
             print(f"{path}: ok ({sc.n_uavs} UAVs, {len(sc.obstacles)} obstacles, "
                   f"{sc.n_steps} steps x {sc.resolved_substeps} substeps)")
-        for w in topology_report(sc)[1]:  # valid, but the graph may not carry consensus
-            print(f"{path}: warning: {w}", file=sys.stderr)
     return status
