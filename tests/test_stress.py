@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -124,7 +125,9 @@ def test_leader_loss_leaves_the_followers_stalled():
     # (the file loses the leader at 40 s, the followers stall from 42.25 s: here at 5 s)
     s = verdict("leader_loss", "duration=25", "events.0.at=5.0")
     assert s["uavs_lost"] == 1 and [e["kind"] for e in s["events"]] == ["leader_lost"]
-    assert s["trapped_count"] == 4 and all(5.0 <= t["since"] <= 15.0 for t in s["trapped"])
+    # (since: the time from which each came no closer to its slot; two followers flew
+    # away from theirs towards the leader from t = 0 and never came back)
+    assert s["trapped_count"] == 4 and all(0.0 <= t["since"] <= 15.0 for t in s["trapped"])
     assert s["goal_reached"] is False
 
 
@@ -146,7 +149,8 @@ def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
                  "--out", str(tmp_path / "o"), "--no-record", "--quiet"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "warning: 1 UAV(s) trapped at the end: UAV1 (since 9 s)" in err
+    m = re.search(r"warning: 1 UAV\(s\) trapped at the end: UAV1 \(since ([0-9.]+) s\)", err)
+    assert m and 5.0 <= float(m.group(1)) <= 15.0, err
     code = main(["run", str(SCENARIOS / "stress_on_line.toml"), "--set", "duration=25",
                  "--out", str(tmp_path / "r"), "--quiet"])
     from test_record import texts
@@ -159,3 +163,35 @@ def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
     code = main(["run", str(SCENARIOS / "stress_gnron.toml"), "--set", "duration=62",
                  "--out", str(tmp_path / "g"), "--no-record", "--quiet"])
     assert code == 0 and "trapped" not in capsys.readouterr().err
+
+
+def _shuttle(name, *overrides):
+    """(summary, x range of the UAV over its last 30 s, its largest speed there [m/s])."""
+    sc = stress(name, *overrides)
+    res = simulate(sc, keep_series=False)
+    last = res.positions[-int(round(30.0 / sc.dt)):, 0]
+    speed = np.linalg.norm(np.diff(last, axis=0), axis=1).max() / sc.dt
+    return res.summary, np.ptp(last[:, 0]), speed
+
+
+def test_a_uav_shuttling_in_front_of_an_obstacle_is_trapped():
+    """The obstacle on the line to a goal 200 m away: the UAV shuttles 20 m back and forth
+    at full speed (measured: x in [55, 75] m at 15 m/s) and comes no closer."""
+    s, span, speed = _shuttle("on_line", "target.position=[200.0, 0.0]",
+                              "obstacles.0.center=[90.0, 0.0]", "duration=60")
+    assert span > 15.0 and speed > 10.0  # it really shuttles
+    assert s["goal_reached"] is False and s["trapped_count"] == 1, s["trapped"]
+    # negative control: the same obstacle off the line; the UAV arrives, its last 40 s a
+    # slow steady approach (2 m/s down to 0.3 m/s), never stalled
+    s, _, _ = _shuttle("on_line", "target.position=[200.0, 0.0]",
+                       "obstacles.0.center=[90.0, 30.0]", "duration=80")
+    assert s["goal_reached"] is True and s["trapped_count"] == 0 and s["stalls"] == []
+
+
+def test_a_uav_bouncing_in_a_u_of_discs_is_trapped():
+    """The U of discs with the target 120 m away: the UAV bounces ~6 m inside the U at up
+    to ~13 m/s (measured) and comes no closer."""
+    s, span, speed = _shuttle("u_trap", "target.position=[120.0, 0.0]", "duration=60")
+    assert span > 4.0 and speed > 5.0  # it really bounces
+    assert s["goal_reached"] is False and s["trapped_count"] == 1, s["trapped"]
+    assert s["contacts"]["uav_obstacle"] == 0

@@ -43,14 +43,32 @@ def test_stall_detected_with_its_start_and_a_moving_uav_is_not():
     assert s["trapped_count"] == 0 and s["stalls"] == []
 
 
+def test_a_uav_shuttling_fast_without_progress_is_stalled_and_one_drifting_in_is_not():
+    sc = one_uav()
+    t = np.arange(6001) * 0.01
+    # shuttles x in [55, 75] m (slot at 100 m) at up to 2 pi x 10 x 0.1 ~ 6 m/s
+    x = 65.0 + 10.0 * np.sin(2 * np.pi * 0.1 * t)
+    s = feed(Verdict(sc), np.stack([x, 0 * x], axis=1))
+    assert s["trapped_count"] == 1 and s["trapped"][0]["since"] <= 20.0
+    # negative control: the same shuttle drifting towards the slot at 0.1 m/s (1 m per
+    # window, more than trap_progress)
+    s = feed(Verdict(sc), np.stack([x + 0.1 * t - 40.0, 0 * x], axis=1))
+    assert s["trapped_count"] == 0 and s["stalls"] == []
+    # trap_progress is the threshold: at 2 m per window asked, the drift is no progress
+    sc2 = one_uav(metrics={"trap_progress": 2.0})
+    s = feed(Verdict(sc2), np.stack([x + 0.1 * t - 40.0, 0 * x], axis=1))
+    assert s["trapped_count"] == 1
+
+
 def test_arrival_is_per_uav_not_the_centre():
-    d = {"name": "v", "duration": 10.0, "dt": 0.01,
+    d = {"name": "v", "duration": 20.0, "dt": 0.01,
          "uavs": [{"position": [-50.0, 0.0]}, {"position": [50.0, 0.0]}],
          "formation": {"offsets": [[10.0, 0.0], [-10.0, 0.0]]}, "topology": {"edges": [[0, 1]]},
          "target": {"position": [0.0, 0.0]}}
     sc = parse_scenario(d)
-    # both stay where they are: the centre is on the target, no UAV at its slot
-    xs = np.repeat(sc.positions0[None], 1001, axis=0)
+    # both stay where they are for 20 s (two stall windows): the centre is on the target,
+    # no UAV at its slot
+    xs = np.repeat(sc.positions0[None], 2001, axis=0)
     s = feed(Verdict(sc), xs)
     assert s["goal_reached"] is False and s["arrived_count"] == 0
     assert s["all_arrived_time"] is None and s["trapped_count"] == 2

@@ -14,16 +14,24 @@ every UAV still flying is within tolerance at the end (a formation whose centre 
 the target while its UAVs are elsewhere has not reached its goal). The formation
 centre's own first arrival is ``centre_goal_time`` (metrics).
 
-Stalls ("trapped"). Over a sliding window of ``[metrics] trap_window`` seconds (default
-10 s), sampled every window / 40 (at least dt), UAV i is stalled when over the window it
-stays within ``trap_speed`` x window of where it was at the window's start (its net speed
-is below ``trap_speed``, default 0.2 m/s: a UAV chattering in place, as at the rim of an
-influence region, is stalled however fast it jitters), its distance to its slot fell by
-less than ``trap_progress`` (default 0.5 m), and it is outside the target's tolerance
-now. A stall begins at the start of the first window that
-shows it (``since``) and ends at the first window that does not. ``trapped`` lists the
-UAVs stalled at the end of the run, ``stalls`` every episode. An orbiting formation
-(Case 1) is not stalled (it moves), nor is a slow but steady approach (progress).
+Stalls ("trapped"). Over two consecutive windows of ``[metrics] trap_window`` seconds
+each (default 10 s), sampled every window / 40 (at least dt), UAV i is stalled when
+
+- it made no net progress: its best distance to its slot in the later window is not
+  smaller than its best in the earlier window by ``trap_progress`` (default 0.5 m),
+  however far it moved inside them (a UAV shuttling in front of an obstacle at full
+  speed, or bouncing in a U of discs, is stalled);
+- it stayed in a region that does not reach its slot: its largest distance over both
+  windows from where it was at their start is below its distance to its slot there (an
+  orbit about the slot covers ground and is not stalled), or below ``trap_speed`` x
+  window (default 0.2 m/s, 2 m) when that is larger;
+- it is outside the target's tolerance now.
+
+A stall begins when the UAV first came within ``trap_progress`` of its best distance in
+the earlier window of the first pair that shows it (``since``) and ends at the first
+pair that does not. A slow but
+steady approach (more than ``trap_progress`` per window) is not stalled. ``trapped``
+lists the UAVs stalled at the end of the run, ``stalls`` every episode.
 
 Topology. The graph in force (the topology schedule, link and removal events:
 :func:`testbed.core.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
@@ -152,13 +160,15 @@ class Verdict:
         self.within = np.zeros(self.n, dtype=bool)  # at the last sample
         self.all_arrived_time: float | None = None
         self.active = np.ones(self.n, dtype=bool)
-        # decimated samples for the stall windows: every `period` s, `slots_w` + 1 kept
+        # decimated samples for the two stall windows: every `period` s, the last `span`
+        # kept (each window `keep` samples, the later one starting at the earlier's end)
         self.period = max(self.dt, self.window / 40.0)
         self.every = max(1, int(round(self.period / self.dt)))
         self.keep = int(round(self.window / (self.every * self.dt))) + 1
-        self._dist = np.empty((self.keep, self.n))
-        self._pos = np.empty((self.keep, self.n, 2))
-        self._t = np.empty(self.keep)
+        self.span = 2 * self.keep - 1
+        self._dist = np.empty((self.span, self.n))
+        self._pos = np.empty((self.span, self.n, 2))
+        self._t = np.empty(self.span)
         self._count = 0  # decimated samples taken
         self._since = np.full(self.n, math.nan)  # start of the stall in progress
         self.stalls: list[dict] = []
@@ -235,18 +245,24 @@ class Verdict:
             self._sample(float(ts[row]), d[row], X[row])
 
     def _sample(self, t: float, dist, x) -> None:
-        slot = self._count % self.keep
+        slot = self._count % self.span
         self._dist[slot], self._pos[slot], self._t[slot] = dist, x, t
         self._count += 1
-        if self._count < self.keep:
+        if self._count < self.span:
             return
-        oldest = self._count % self.keep  # the window's first sample
-        excursion = np.sqrt(((self._pos - self._pos[oldest][None]) ** 2).sum(axis=2)).max(axis=0)
-        stalled = (self.active & (dist > self.tol)
-                   & (excursion < self.v_thr * self.window)
-                   & (self._dist[oldest] - dist < self.p_thr))
+        order = (self._count + np.arange(self.span)) % self.span  # oldest first
+        early, late = order[: self.keep], order[self.keep - 1:]
+        first = order[0]
+        best_early = self._dist[early].min(axis=0)
+        excursion = np.sqrt(((self._pos - self._pos[first][None]) ** 2).sum(axis=2)).max(axis=0)
+        reach = np.maximum(self.v_thr * self.window, self._dist[first])
+        stalled = (self.active & (dist > self.tol) & (excursion < reach)
+                   & (best_early - self._dist[late].min(axis=0) < self.p_thr))
         begin = stalled & np.isnan(self._since)
-        self._since[begin] = self._t[oldest]
+        # the stall began when it first came within trap_progress of its best in the
+        # earlier window
+        near = self._dist[early] <= best_early[None] + self.p_thr
+        self._since[begin] = self._t[early[np.argmax(near, axis=0)]][begin]
         for i in np.flatnonzero(begin).tolist():  # overlapping the last episode: continued
             last = next((e for e in reversed(self.stalls) if e["uav"] == i), None)
             if last is not None and last["until"] >= self._since[i]:

@@ -91,9 +91,10 @@ class MetricsParams:
 
     settle_time: float | None = None  # formation_error_max_after / speed_spread_max_after from here
     orbit_after: float | None = None  # centre_orbit_radius fitted over t >= this
-    # the stall ("trapped") classifier of testbed.core.verdict: over every window of
-    # trap_window [s], mean speed < trap_speed [m/s] and progress toward the slot
-    # < trap_progress [m], outside the target's tolerance
+    # the stall ("trapped") classifier of testbed.core.verdict: over two consecutive
+    # windows of trap_window [s], the best distance to the slot improved by
+    # < trap_progress [m], in a region about the pair's start not reaching the slot
+    # (radius at least trap_speed x trap_window [m]), outside the target's tolerance
     trap_window: float = 10.0
     trap_speed: float = 0.2
     trap_progress: float = 0.5

@@ -105,9 +105,9 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "events[].std": ("m", "standard deviation of the noise on the positions the controller sees (sensor_noise)"),
     "events[].force": ("N", "the force [fx, fy] on every UAV still flying (gust)"),
     "events[].duration": ("s", "how long the gust blows"),
-    "metrics.trap_window": ("s", "window of the stall classifier (trapped)"),
-    "metrics.trap_speed": ("m/s", "a UAV that stays within trap_speed x trap_window of where it was over the window stalls"),
-    "metrics.trap_progress": ("m", "... and comes less than this much closer to its slot"),
+    "metrics.trap_window": ("s", "window of the stall classifier (trapped): a UAV stalls when over two consecutive windows its best distance to its slot did not improve by trap_progress, however far it moved"),
+    "metrics.trap_speed": ("m/s", "... while it stayed within max(trap_speed x trap_window, its distance to its slot) of where it was at their start"),
+    "metrics.trap_progress": ("m", "the least improvement of the best distance to the slot, window on window, that is progress"),
 }
 
 # the dataclass a table's keys fill (for their defaults)
