@@ -125,9 +125,7 @@ def test_leader_loss_leaves_the_followers_stalled():
     # (the file loses the leader at 40 s, the followers stall from 42.25 s: here at 5 s)
     s = verdict("leader_loss", "duration=25", "events.0.at=5.0")
     assert s["uavs_lost"] == 1 and [e["kind"] for e in s["events"]] == ["leader_lost"]
-    # (since: the time from which each came no closer to its slot; two followers flew
-    # away from theirs towards the leader from t = 0 and never came back)
-    assert s["trapped_count"] == 4 and all(0.0 <= t["since"] <= 15.0 for t in s["trapped"])
+    assert s["trapped_count"] == 4 and all(5.0 <= t["since"] <= 15.0 for t in s["trapped"])
     assert s["goal_reached"] is False
 
 

@@ -131,3 +131,33 @@ def test_topology_windows_and_lambda2():
     # a fixed connected graph: nothing to warn about
     rep, warn = topology_report(square([]))
     assert warn == [] and rep["window"] is None and rep["disconnected_time"] == 0.0
+
+
+def _trapped_at_end(name, seed):
+    from pathlib import Path
+    from testbed import load_scenario
+    path = Path(__file__).resolve().parent.parent / "scenarios" / f"{name}.toml"
+    sc = load_scenario(path, ["jitter=1e-6", f"seed={seed}"])
+    return simulate(sc, keep_trajectory=False, keep_series=False).summary
+
+
+@pytest.mark.parametrize("name,seed", [("case1", 0), ("case2", 0), ("case2", 2)])
+def test_no_trap_false_alarm_on_the_paper_cases(name, seed):
+    """Case 1 orbits its target, Case 2 arrives (seed 2: it mills ~25 s in front of the
+    first obstacle, a stall episode that ends): none is trapped at the end. (All 20 seeds:
+    the slow test below and benchmarks/trap_false_alarms.py.)"""
+    s = _trapped_at_end(name, seed)
+    assert s["trapped_count"] == 0 and s["completed"] is True
+    assert all(e["until"] is not None for e in s["stalls"])
+    if name == "case1":
+        assert s["stalls"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["case1", "case2"])
+def test_no_trap_false_alarm_over_20_jittered_seeds(name):
+    for seed in range(20):
+        s = _trapped_at_end(name, seed)
+        assert s["trapped_count"] == 0, (seed, s["trapped"])
+        if name == "case2":
+            assert s["goal_reached"] is True, seed

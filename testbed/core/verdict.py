@@ -19,19 +19,18 @@ each (default 10 s), sampled every window / 40 (at least dt), UAV i is stalled w
 
 - it made no net progress: its best distance to its slot in the later window is not
   smaller than its best in the earlier window by ``trap_progress`` (default 0.5 m),
-  however far it moved inside them (a UAV shuttling in front of an obstacle at full
-  speed, or bouncing in a U of discs, is stalled);
-- it stayed in a region that does not reach its slot: its largest distance over both
-  windows from where it was at their start is below its distance to its slot there (an
-  orbit about the slot covers ground and is not stalled), or below ``trap_speed`` x
-  window (default 0.2 m/s, 2 m) when that is larger;
+  however fast it moved inside them;
+- it covered no new ground: the later window's positions lie inside the box (x and y
+  ranges) of the earlier window's, grown by ``trap_speed`` x window on every side
+  (default 0.2 m/s, 2 m). A UAV shuttling in front of an obstacle at full speed, bouncing
+  in a U of discs or chattering in place is stalled; one going round an obstacle, or
+  orbiting, moves on to new ground and is not;
 - it is outside the target's tolerance now.
 
-A stall begins when the UAV first came within ``trap_progress`` of its best distance in
-the earlier window of the first pair that shows it (``since``) and ends at the first
-pair that does not. A slow but
-steady approach (more than ``trap_progress`` per window) is not stalled. ``trapped``
-lists the UAVs stalled at the end of the run, ``stalls`` every episode.
+A stall begins at the start of the later window of the first pair that shows it
+(``since``) and ends at the first pair that does not. A slow but steady approach (more
+than ``trap_progress`` per window) is not stalled. ``trapped`` lists the UAVs stalled at
+the end of the run, ``stalls`` every episode.
 
 Topology. The graph in force (the topology schedule, link and removal events:
 :func:`testbed.core.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
@@ -252,17 +251,14 @@ class Verdict:
             return
         order = (self._count + np.arange(self.span)) % self.span  # oldest first
         early, late = order[: self.keep], order[self.keep - 1:]
-        first = order[0]
-        best_early = self._dist[early].min(axis=0)
-        excursion = np.sqrt(((self._pos - self._pos[first][None]) ** 2).sum(axis=2)).max(axis=0)
-        reach = np.maximum(self.v_thr * self.window, self._dist[first])
-        stalled = (self.active & (dist > self.tol) & (excursion < reach)
-                   & (best_early - self._dist[late].min(axis=0) < self.p_thr))
+        pe, pl, margin = self._pos[early], self._pos[late], self.v_thr * self.window
+        inside = ((pl.min(axis=0) >= pe.min(axis=0) - margin)
+                  & (pl.max(axis=0) <= pe.max(axis=0) + margin)).all(axis=1)
+        stalled = (self.active & (dist > self.tol) & inside
+                   & (self._dist[early].min(axis=0) - self._dist[late].min(axis=0)
+                      < self.p_thr))
         begin = stalled & np.isnan(self._since)
-        # the stall began when it first came within trap_progress of its best in the
-        # earlier window
-        near = self._dist[early] <= best_early[None] + self.p_thr
-        self._since[begin] = self._t[early[np.argmax(near, axis=0)]][begin]
+        self._since[begin] = self._t[late[0]]  # the later window's start
         for i in np.flatnonzero(begin).tolist():  # overlapping the last episode: continued
             last = next((e for e in reversed(self.stalls) if e["uav"] == i), None)
             if last is not None and last["until"] >= self._since[i]:
@@ -331,11 +327,30 @@ def trapped_warning(summary: dict) -> str | None:
             "(see [metrics] trap_window, trap_speed, trap_progress)")
 
 
+def success(summary: dict) -> bool:
+    """The one definition of a successful run: it completed (no ``failure``), had no
+    contact of any kind (``contacts.uav_uav`` and ``contacts.uav_obstacle``, which count
+    the engine's contacts and those only the swept audit found), reached its goal
+    (``goal_reached``; None, a scenario without a target, has no goal to miss) and ends
+    with no UAV trapped (``trapped_count``). Takes a summary or a sweep's row (the same
+    keys flattened with dots)."""
+    s = summary
+    if s.get("failure") or not s.get("completed", False):
+        return False
+    c = s.get("contacts")
+    if isinstance(c, dict):
+        uu, uo = c.get("uav_uav"), c.get("uav_obstacle")
+    else:
+        uu, uo = s.get("contacts.uav_uav"), s.get("contacts.uav_obstacle")
+    return bool(uu == 0 and uo == 0 and s.get("goal_reached") is not False
+                and not s.get("trapped_count"))
+
+
 def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=None
            ) -> list[str]:
     """Put the verdict into ``summary`` (the loop's, with the metrics' keys): the exact
     minima (the sampled ones kept as ``*_sampled``), arrival and stalls, the topology
-    table, events; returns the warnings to add."""
+    table, events, and ``success`` (:func:`success`); returns the warnings to add."""
     warnings = []
     sep_s, clr_s = summary.get("min_separation"), summary.get("min_clearance")
     if run_events is not None and run_events.min_clearance_sampled is not None:
@@ -353,4 +368,5 @@ def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=
     w = trapped_warning(summary)
     if w is not None:
         warnings.append(w)
+    summary["success"] = success(summary)
     return warnings

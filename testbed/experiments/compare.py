@@ -5,9 +5,9 @@ and the same contact audit, with statistics that say how sure each difference is
 task on the parallel executor of :mod:`testbed.experiments.sweep` (through :func:`run_tasks`, the one
 place that knows the executor), and :func:`statistics` turns the summaries into:
 
-- per scenario and controller: success rate (success = 0 contacts and every UAV at its
-  slot, target plus offset, within the target's tolerance at the end) with
-  its Wilson 95 % score interval; contact episodes per run; min separation and min
+- per scenario and controller: success rate (:func:`testbed.core.verdict.success`: the
+  run completed, no contact of any kind, every UAV at its slot at the end, none trapped)
+  with its Wilson 95 % score interval; contact episodes per run; min separation and min
   clearance (min / median over seeds); arrival time (median, IQR, over the runs that
   arrived); final formation error; control effort (mean |a| of the applied acceleration
   over the run); the controller's and the filter's own compute time per control step
@@ -29,6 +29,8 @@ import statistics as stats
 import time
 
 import numpy as np
+
+from ..core.verdict import success
 
 # summary keys that are wall-clock measurements: left out of the paired comparison and of
 # the determinism check
@@ -62,11 +64,9 @@ def reached(summary: dict) -> bool | None:
 
 
 def succeeded(summary: dict) -> bool:
-    """0 contacts of either kind, the run completed and every UAV at its slot (a scenario
-    without a target: no goal to miss)."""
-    c = summary.get("contacts", {})
-    return bool(summary.get("completed") and c.get("uav_uav", 1) == 0
-                and c.get("uav_obstacle", 1) == 0 and reached(summary) is not False)
+    """The run's success, by the one definition (:func:`testbed.core.verdict.success`:
+    completed, no contact of any kind, goal reached, no UAV trapped)."""
+    return success(summary)
 
 
 def arrival_time(summary: dict) -> float | None:

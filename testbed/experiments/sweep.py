@@ -8,9 +8,9 @@ at the end, and with ``resume`` runs only the runs that have no row yet (or whos
 raised). ``testbed repeat`` is the special case of one grid point and one controller.
 
 Statistics per grid point and controller: for every numeric summary key, the mean with a
-95 % Student-t interval and the median; the success rate (success = a completed run with
-no UAV-UAV or UAV-obstacle contact that reached its goal, or had no target) with a 95 %
-Wilson score interval.
+95 % Student-t interval and the median; the success rate (success: the run completed, had
+no contact of any kind, reached its goal or had no target, and ends with no UAV trapped:
+:func:`testbed.core.verdict.success`) with a 95 % Wilson score interval.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..core.verdict import success
 from .executors import Executor, LocalPool, TaskFailed, run_many
 from ..io.results import (RESULTS_PARQUET, STUDY_JSON, ResultStore, numeric_keys, write_parquet,
                           write_stats)
@@ -129,16 +130,9 @@ def _head(spec: RunSpec) -> dict:
 
 
 def is_success(summary_or_row: dict) -> bool:
-    """A completed run without UAV-UAV / UAV-obstacle contact that reached its goal (or had
-    no target). Takes a summary or a row."""
-    s = summary_or_row
-    if s.get("failure") or not s.get("completed", True):
-        return False
-    contacts = s.get("contacts")
-    uu = contacts["uav_uav"] if isinstance(contacts, dict) else s.get("contacts.uav_uav")
-    uo = contacts["uav_obstacle"] if isinstance(contacts, dict) else s.get("contacts.uav_obstacle")
-    goal = s.get("goal_reached")
-    return bool(uu == 0 and uo == 0 and (goal is None or bool(goal)))
+    """The run's success by the one definition (:func:`testbed.core.verdict.success`);
+    takes a summary or a row."""
+    return success(summary_or_row)
 
 
 def make_row(spec: RunSpec, summary: dict) -> dict:

@@ -229,8 +229,8 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
     name = title or f"{kind} {study.get('name', folder.name)}"
     parts = [f"<h1>{html.escape(name)}</h1>",
              f"<p>{len(rows)} runs, {sum(r.get('status') != 'ok' for r in rows)} failed, "
-             f"{sum(bool(r.get('success')) for r in rows)} successful (completed, no contact, "
-             "goal reached).</p>",
+             f"{sum(bool(r.get('success')) for r in rows)} successful (completed, no contact "
+             "of any kind, goal reached, no UAV trapped).</p>",
              "<h2>Study</h2><pre>" + html.escape("\n".join(
                  f"{k} = {json.dumps(v, default=str)}" for k, v in study.items()
                  if k != "base")) + "</pre>"]

@@ -156,8 +156,11 @@ def _write_summary(summary: dict, out: Path, errors: list[str]) -> Path:
 
 
 def mark_failed(summary: dict, why: str) -> None:
-    """The summary of a run whose outputs are not all there: completed false, failure."""
+    """The summary of a run whose outputs are not all there: completed false (and so no
+    success), failure."""
     summary["completed"] = False
+    if "success" in summary:
+        summary["success"] = False
     before = summary.get("failure")
     summary["failure"] = why if not before or why in before else f"{before}; {why}"
 

@@ -69,6 +69,7 @@ def result_table(summary: dict) -> list[tuple[str, str, str]]:
         ("  all arrived at", summary.get("all_arrived_time"), "s"),
         ("goal reached (every UAV)", summary.get("goal_reached"), ""),
         ("UAVs trapped", summary.get("trapped_count"), ""),
+        ("success", summary.get("success"), ""),
         ("wall time", summary.get("wall_time"), "s"),
         ("  of which set-up", summary.get("setup_time"), "s"),
         ("realtime factor (steps)", summary.get("realtime_factor"), "x"),

@@ -93,8 +93,8 @@ class MetricsParams:
     orbit_after: float | None = None  # centre_orbit_radius fitted over t >= this
     # the stall ("trapped") classifier of testbed.core.verdict: over two consecutive
     # windows of trap_window [s], the best distance to the slot improved by
-    # < trap_progress [m], in a region about the pair's start not reaching the slot
-    # (radius at least trap_speed x trap_window [m]), outside the target's tolerance
+    # < trap_progress [m], the later window inside the earlier's box grown by
+    # trap_speed x trap_window [m], outside the target's tolerance
     trap_window: float = 10.0
     trap_speed: float = 0.2
     trap_progress: float = 0.5

@@ -106,7 +106,7 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "events[].force": ("N", "the force [fx, fy] on every UAV still flying (gust)"),
     "events[].duration": ("s", "how long the gust blows"),
     "metrics.trap_window": ("s", "window of the stall classifier (trapped): a UAV stalls when over two consecutive windows its best distance to its slot did not improve by trap_progress, however far it moved"),
-    "metrics.trap_speed": ("m/s", "... while it stayed within max(trap_speed x trap_window, its distance to its slot) of where it was at their start"),
+    "metrics.trap_speed": ("m/s", "... while the later window stayed inside the earlier window's box (x and y ranges) grown by trap_speed x trap_window"),
     "metrics.trap_progress": ("m", "the least improvement of the best distance to the slot, window on window, that is progress"),
 }
 
