@@ -1,5 +1,6 @@
 """The verdict of a run (testbed.core.verdict): stalls, arrival, the exact minima, topology."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -120,10 +121,14 @@ def test_topology_windows_and_lambda2():
     assert rep["lambda2"][0][1] == pytest.approx(2 - math.sqrt(2))  # the path 0-1-2-3
     assert rep["lambda2_min"] == 0.0 and rep["disconnected_fraction"] == pytest.approx(28 / 30)
     # links for 1 s, then a graph that leaves UAVs 2 and 3 alone: disconnected for 29 s
+    # (a tail of 29 s: no window shorter than that is jointly connected, so half the run
+    # is checked and its windows after 1 s fail)
     sc = square([(1.0, [[0, 1]])])
     rep, warn = topology_report(sc)
-    assert rep["window"] == pytest.approx(29.0)
-    assert len(warn) == 1 and "disconnected for 29 s" in warn[0]
+    assert rep["joint_connectivity_window"] == pytest.approx(29.0)
+    assert rep["window"] == pytest.approx(15.0) and rep["windows_not_jointly_connected"] == 2
+    assert len(warn) == 2 and "disconnected for 29 s" in warn[0]
+    assert "not jointly connected over 2 window(s) of 15 s, the first [1, 16] s" in warn[1]
     # ... and with a 10 s window asked for, no window after 1 s is jointly connected
     rep, warn = topology_report(square([(1.0, [[0, 1]])], window=10.0))
     assert rep["windows_not_jointly_connected"] == 2 and len(warn) == 2
@@ -131,6 +136,47 @@ def test_topology_windows_and_lambda2():
     # a fixed connected graph: nothing to warn about
     rep, warn = topology_report(square([]))
     assert warn == [] and rep["window"] is None and rep["disconnected_time"] == 0.0
+
+
+def _cycled(tau, duration, tail=None):
+    """Four UAVs; three graphs {0-1}, {1-2}, {2-3}, each disconnected, cycled every tau
+    from t = 0 (their union, the path, is connected), until ``tail`` [s], from which no
+    link is left."""
+    graphs = [[[0, 1]], [[1, 2]], [[2, 3]]]
+    end = duration if tail is None else tail
+    switches = [{"at": k * tau, "edges": graphs[k % 3]}
+                for k in range(1, int(round(end / tau))) if k * tau < end - 1e-9]
+    if tail is not None:
+        switches.append({"at": tail, "edges": []})
+    return parse_scenario({
+        "name": "c", "duration": duration, "dt": 0.01,
+        "uavs": [{"position": [10.0 * i, 0.0]} for i in range(4)],
+        "formation": {"offsets": [[0.0, 0.0]] * 4},
+        "topology": {"edges": graphs[0], "disconnected_fraction": 1.0, "switch": switches}})
+
+
+def test_a_periodic_schedule_jointly_connected_over_its_period_is_not_warned():
+    rep, warn = topology_report(_cycled(0.5, 1000.0))  # 2000 graphs in force
+    assert rep["joint_connectivity_window"] == pytest.approx(1.0)  # 2 tau: any > 2 tau sees 3
+    assert rep["window"] == pytest.approx(1.0) and rep["windows_not_jointly_connected"] == 0
+    assert warn == []
+    # asked for a window of one tau (each graph alone): every window fails, warned
+    sc = _cycled(0.5, 1000.0)
+    sc = dataclasses.replace(sc, topology=dataclasses.replace(sc.topology, window=0.5))
+    rep, warn = topology_report(sc)
+    assert rep["windows_not_jointly_connected"] >= 1999 and len(warn) == 1
+
+
+def test_a_long_disconnected_tail_is_flagged():
+    # the cycle for 1 s, then no link for 299 s (from t = 0.5 s the path's link 1-2 is
+    # never in force again)
+    rep, warn = topology_report(_cycled(0.25, 300.0, tail=1.0))
+    assert rep["joint_connectivity_window"] == pytest.approx(299.5)
+    assert rep["windows_not_jointly_connected"] >= 1
+    assert any("not jointly connected" in w for w in warn)
+    # negative control: the cycle kept to the end, nothing flagged
+    rep, warn = topology_report(_cycled(0.25, 300.0))
+    assert rep["windows_not_jointly_connected"] == 0 and warn == []
 
 
 def _trapped_at_end(name, seed):

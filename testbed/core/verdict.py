@@ -34,19 +34,23 @@ the end of the run, ``stalls`` every episode.
 
 Topology. The graph in force (the topology schedule, link and removal events:
 :func:`testbed.core.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
-UAVs still in the graph) from each change on; with switching, every window of length
-``[topology] window`` (default: the longest time between two changes, the start and the
-end) opening just after a change (and the run's last window) must see a connected union
-of the graphs in force in it; windows that would reach the end of the run from a change
-are not checked (no later graph could be in them), so with the default window a last
-graph that lasts longest is caught only by the second check: the graph may be
-disconnected for at most ``[topology] disconnected_fraction`` of the run (default 0.5).
-Warnings otherwise, in the summary and at validation; set ``window`` to ask for a switch
-within every window of that length.
+UAVs still in the graph) from each change on; the graph may be disconnected for at most
+``[topology] disconnected_fraction`` of the run (default 0.5). With switching,
+``joint_connectivity_window`` is the least window L such that every window of the run
+longer than L sees a connected union of the graphs in force in it (:func:`joint_window`:
+2 tau for three graphs cycled every tau, jointly connected over their period; None when
+the whole run's union is disconnected). With ``[topology] window`` unset the schedule is
+jointly connected when L is at most half the run (``window`` = L, no window fails);
+otherwise, and with ``window`` set, every window of that length (half the run when
+unset) opening just after a change, and the run's last, must see a connected union, and
+``windows_not_jointly_connected`` counts those that do not (a long disconnected tail
+fails). Warnings otherwise, in the summary and at validation.
 """
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 
 import numpy as np
@@ -57,27 +61,96 @@ from .recorder import Recorder
 
 
 # ----------------------------------------------------------------------------- topology
-def topology_report(scenario) -> tuple[dict, list[str]]:
-    """(the summary's ``topology`` table, warnings) of the graph over the run."""
-    T = float(scenario.duration)
-    line = graph_timeline(scenario)
+@functools.lru_cache(maxsize=4096)
+def _connected(n: int, edges: frozenset) -> bool:
+    """graph.is_connected, kept for the unions a periodic schedule repeats."""
+    return n < 2 or graph.is_connected(n, sorted(edges))
+
+
+@functools.lru_cache(maxsize=4096)
+def _l2_connected(n: int, edges: tuple) -> tuple[float, bool]:
+    """(lambda_2, connected) of a graph on n vertices, kept for the graphs a schedule
+    repeats."""
+    if n < 2:
+        return 0.0, True
+    return graph.algebraic_connectivity(n, edges), graph.is_connected(n, edges)
+
+
+def _union_connected(line, first: int, last: int) -> bool:
+    """Whether the union of the graphs ``line[first..last]`` connects the UAVs still in the
+    graph at the last one that were in it in some of them (fewer than two: connected)."""
+    active = np.logical_or.reduce([line[j][2] for j in range(first, last + 1)])
+    idx = np.flatnonzero(line[last][2] & active)
+    new = {int(i): j for j, i in enumerate(idx.tolist())}
+    union = frozenset((new[a], new[b]) for j in range(first, last + 1) for a, b in line[j][1]
+                      if a in new and b in new)
+    return _connected(len(idx), union)
+
+
+def joint_window(line, T: float) -> float | None:
+    """The least window L [s] such that every window of the run longer than L sees a
+    connected union of the graphs in force in it: the largest, over the graphs of the
+    timeline, of the time from graph i's start to the start of the first graph j >= i
+    with graphs i..j jointly connected, or to the run's end T when there is none. 0 for a
+    graph connected throughout; None when the whole run's union is disconnected."""
+    starts = [t for t, _, _ in line]
+    need, j = 0.0, 0
+    for i in range(len(line)):
+        j = max(j, i)
+        while j < len(line) and not _union_connected(line, i, j):
+            j += 1
+        if j == len(line):  # none from graph i on (nor from any later one)
+            return None if i == 0 else max(need, T - starts[i])
+        need = max(need, starts[j] - starts[i])
+    return need
+
+
+def _bad_windows(line, T: float, w: float) -> list[tuple[float, float]]:
+    """The windows of length w opening just after each change (those inside the run) and
+    the run's last one whose graphs in force (at some instant of it) are not jointly
+    connected."""
     starts = [t for t, _, _ in line]
     ends = starts[1:] + [T]
+    opens = [c for c in starts if c + w < T - 1e-9]
+    if not any(abs(T - w - c) <= 1e-9 for c in starts) and T - w > 0:
+        opens.append(T - w)
+    bad = []
+    for s in sorted(opens):
+        e = s + w
+        first = bisect.bisect_right(ends, s + 1e-12)  # the graphs with end > s, start <= e
+        last = bisect.bisect_right(starts, e + 1e-12) - 1
+        if not _union_connected(line, first, last):
+            bad.append((s, e))
+    return bad
+
+
+def _lambda2(line, T: float) -> tuple[list[float], float]:
+    """lambda_2 of each graph of the timeline (on the UAVs still in it) and the time [s]
+    the graph is disconnected."""
+    ends = [t for t, _, _ in line][1:] + [T]
     lam, disc = [], 0.0
     for (t, edges, active), end in zip(line, ends):
         idx = np.flatnonzero(active)
         new = {int(i): j for j, i in enumerate(idx.tolist())}
-        sub = [(new[a], new[b]) for a, b in edges]
-        l2 = graph.algebraic_connectivity(len(idx), sub) if len(idx) >= 2 else 0.0
-        connected = len(idx) < 2 or graph.is_connected(len(idx), sub)
+        l2, connected = _l2_connected(len(idx), tuple((new[a], new[b]) for a, b in edges))
         lam.append(l2)
         if not connected:
             disc += end - t
+    return lam, disc
+
+
+def topology_report(scenario) -> tuple[dict, list[str]]:
+    """(the summary's ``topology`` table, warnings) of the graph over the run."""
+    T = float(scenario.duration)
+    line = graph_timeline(scenario)
+    lam, disc = _lambda2(line, T)
+    joint = joint_window(line, T)
     out = {
-        "lambda2": [[t, l2] for t, l2 in zip(starts, lam)],
+        "lambda2": [[t, l2] for (t, _, _), l2 in zip(line, lam)],
         "lambda2_min": min(lam),
         "disconnected_time": disc,
         "disconnected_fraction": disc / T if T > 0 else 0.0,
+        "joint_connectivity_window": joint,
         "window": None,
         "windows_not_jointly_connected": 0,
     }
@@ -88,28 +161,12 @@ def topology_report(scenario) -> tuple[dict, list[str]]:
                         f"{T:.4g} s run ({100 * disc / T:.3g} % > {100 * limit:.3g} %)")
     if len(line) > 1:
         w = scenario.topology.window
-        if w is None:
-            w = max(b - a for a, b in zip(starts, ends))
+        if w is None and joint is not None and joint <= T / 2:
+            w, bad = joint, []  # the schedule's own window: every longer one is connected
+        else:  # the window asked for, or half the run when the schedule needs more
+            w = T / 2 if w is None else w
+            bad = _bad_windows(line, T, w)
         out["window"] = w
-        bad = []
-        # windows opening just after each change (a window that would reach the end of the
-        # run only if it does not open at a change: it could hold no later graph), and the
-        # last window of the run; each holds the graphs in force at some instant of it
-        opens = [c for c in starts if c + w < T - 1e-9]
-        if not any(abs(T - w - c) <= 1e-9 for c in starts) and T - w > 0:
-            opens.append(T - w)
-        for s in sorted(opens):
-            e = s + w
-            idx_in = [j for j, (a, b) in enumerate(zip(starts, ends))
-                      if b > s + 1e-12 and a <= e + 1e-12]
-            active = np.logical_or.reduce([line[j][2] for j in idx_in])
-            alive = line[idx_in[-1]][2]  # the UAVs still in the graph at the window's end
-            idx = np.flatnonzero(alive & active)
-            new = {int(i): j for j, i in enumerate(idx.tolist())}
-            union = {(new[a], new[b]) for j in idx_in for a, b in line[j][1]
-                     if a in new and b in new}
-            if len(idx) >= 2 and not graph.is_connected(len(idx), union):
-                bad.append((s, e))
         out["windows_not_jointly_connected"] = len(bad)
         if bad:
             s, e = bad[0]
