@@ -168,6 +168,17 @@ def test_expect_checks_pass_and_fail(tmp_path, capsys):
     assert code == 2 and "Traceback" not in err
 
 
+def test_expect_success_is_a_summary_key(tmp_path, capsys):
+    p = write(tmp_path, BASE)  # 0.5 s: the goal 140 m away is not reached
+    code, out, _ = run_cli(capsys, "run", p, "--out", tmp_path / "a", "--no-record",
+                           "--expect", "success==false")
+    assert code == 0 and "PASS" in out
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["success"] is False
+    code, out, _ = run_cli(capsys, "run", p, "--out", tmp_path / "b", "--no-record",
+                           "--expect", "success==true")
+    assert code == 1 and "FAIL" in out
+
+
 def test_set_override_reaches_the_run(tmp_path, capsys):
     p = write(tmp_path, BASE)
     code, _, _ = run_cli(capsys, "run", p, "--out", tmp_path / "o", "--no-record", "--quiet",

@@ -46,3 +46,31 @@ def test_success_needs_zero_contacts_and_the_goal():
     assert record(_summary(1.0, True))["success"]
     assert not record(_summary(1.0, True, contacts=1))["success"]
     assert not record(_summary(1.0, False))["success"]
+
+
+def test_success_is_one_definition_everywhere():
+    """compare's record, the sweep's rows and the summary's ``success`` are one function:
+    completed, no contact of any kind (engine or swept), goal reached, none trapped."""
+    from testbed.core.verdict import success
+    from testbed.experiments.sweep import is_success
+    from testbed.io.tables import result_table
+
+    good = dict(_summary(1.0, True), trapped_count=0)
+    cases = [good, dict(good, trapped_count=1), dict(good, completed=False),
+             dict(good, failure="x"), dict(good, goal_reached=None),
+             dict(good, contacts={"uav_uav": 0, "uav_obstacle": 121}),
+             dict(good, contacts={"uav_uav": 0, "uav_obstacle": 1, "missed_by_engine": 1})]
+    want = [True, False, False, False, True, False, False]
+    assert [success(s) for s in cases] == want
+    assert [record(s)["success"] for s in cases] == want
+    assert [is_success(s) for s in cases] == want
+    # a sweep's row (the keys flattened)
+    row = {"completed": True, "contacts.uav_uav": 0, "contacts.uav_obstacle": 3,
+           "goal_reached": True, "trapped_count": 0}
+    assert not is_success(row) and is_success(dict(row, **{"contacts.uav_obstacle": 0}))
+    # the result table shows the summary's key
+    table = dict((k, v) for k, v, _ in result_table(dict(
+        good, scenario="s", steps=1, sim_time=0.01, success=True, formation_error_final=0.0,
+        time_to_formation=None, goal_distance_final=0.0,
+        contacts={"uav_uav": 0, "uav_obstacle": 0, "missed_by_engine": 0})))
+    assert table["success"] == "True"

@@ -521,7 +521,7 @@ class _Run:
                 "missed_by_engine": sum(1 for e in ledger if e.source == "swept"),
             },
             **self.tracker.summary(),
-            **self.control.summary(),
+            **self.control.summary(measured=self.fused is None),
             "substeps": self.S,
             "seed": self.sc.seed,
             "wall_time": wall,
@@ -589,15 +589,18 @@ class _PlainControl:
             j += 1
         return self._edges[j]
 
-    def summary(self) -> dict:
+    def summary(self, measured: bool = True) -> dict:
         """The controller's and filter's own summary keys (their optional ``summary()``,
         :class:`testbed.control.base.Summarizes`) and their mean compute time per control
-        step [s] (None when the fused step ran them)."""
+        step [s], measured around their calls only. ``measured`` False (the fused compiled
+        step ran the law inside itself, called here only at the last sample):
+        ``controller_time_per_step`` is None, not measured."""
         out = {}
         for part in (self.ctrl, self.filt):
             if isinstance(part, Summarizes):
                 out.update(part.summary())
-        out["controller_time_per_step"] = self.ctrl_time / self.calls if self.calls else None
+        out["controller_time_per_step"] = (self.ctrl_time / self.calls
+                                           if self.calls and measured else None)
         if self.filt is not None:
             out["filter_time_per_step"] = self.filt_time / self.calls if self.calls else None
         return out
