@@ -72,8 +72,11 @@ def check_run_dir(out: Path) -> dict | None:
     if not out.exists():
         return None
     names = set(os.listdir(out))
-    assert not [n for n in names if ".tmp" in n or n.endswith(".part")], names
+    assert not [n for n in names if ".tmp" in n or (n.endswith(".part") and n != "run.rrd.part")
+                ], names
     summary = read_json(out / "summary.json") if "summary.json" in names else None
+    if "run.rrd.part" in names and summary is not None:  # kept, and the summary says why
+        assert summary["completed"] is False and "run.rrd.part" in summary["failure"], summary
     for name in ("scenario.json", "contacts.json"):
         if name in names:
             read_json(out / name)  # complete JSON
