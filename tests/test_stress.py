@@ -66,7 +66,7 @@ def verdict(name: str, *overrides: str) -> dict:
 def test_on_line_without_escape_is_trapped_with_it_reaches():
     s = verdict("on_line", "duration=30")
     assert s["trapped_count"] == 1 and s["goal_reached"] is False
-    assert 5.0 <= s["trapped"][0]["since"] <= 15.0  # measured: 9.0 s
+    assert 5.0 <= s["trapped"][0]["since"] <= 15.0  # measured: 10.0 s
     assert any("trapped" in w for w in s["warnings"])
     s = verdict("on_line", "protocol.escape=true")
     assert s["trapped_count"] == 0 and s["goal_reached"] is True
