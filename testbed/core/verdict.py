@@ -92,7 +92,10 @@ def joint_window(line, T: float) -> float | None:
     connected union of the graphs in force in it: the largest, over the graphs of the
     timeline, of the time from graph i's start to the start of the first graph j >= i
     with graphs i..j jointly connected, or to the run's end T when there is none. 0 for a
-    graph connected throughout; None when the whole run's union is disconnected."""
+    graph connected throughout; None when the whole run's union is disconnected. The
+    first such j of graph i + 1 is sought from graph i's on (fewer graphs connect no
+    better; with UAVs removed in between this may find a later j: a larger L, the
+    cautious side)."""
     starts = [t for t, _, _ in line]
     need, j = 0.0, 0
     for i in range(len(line)):
