@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -65,7 +66,7 @@ def verdict(name: str, *overrides: str) -> dict:
 def test_on_line_without_escape_is_trapped_with_it_reaches():
     s = verdict("on_line", "duration=30")
     assert s["trapped_count"] == 1 and s["goal_reached"] is False
-    assert 5.0 <= s["trapped"][0]["since"] <= 15.0  # measured: 9.0 s
+    assert 5.0 <= s["trapped"][0]["since"] <= 15.0  # measured: 10.0 s
     assert any("trapped" in w for w in s["warnings"])
     s = verdict("on_line", "protocol.escape=true")
     assert s["trapped_count"] == 0 and s["goal_reached"] is True
@@ -146,7 +147,8 @@ def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
                  "--out", str(tmp_path / "o"), "--no-record", "--quiet"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "warning: 1 UAV(s) trapped at the end: UAV1 (since 9 s)" in err
+    m = re.search(r"warning: 1 UAV\(s\) trapped at the end: UAV1 \(since ([0-9.]+) s\)", err)
+    assert m and 5.0 <= float(m.group(1)) <= 15.0, err
     code = main(["run", str(SCENARIOS / "stress_on_line.toml"), "--set", "duration=25",
                  "--out", str(tmp_path / "r"), "--quiet"])
     from test_record import texts
@@ -159,3 +161,35 @@ def test_cli_prints_a_warning_line_for_a_trapped_run(tmp_path, capsys):
     code = main(["run", str(SCENARIOS / "stress_gnron.toml"), "--set", "duration=62",
                  "--out", str(tmp_path / "g"), "--no-record", "--quiet"])
     assert code == 0 and "trapped" not in capsys.readouterr().err
+
+
+def _shuttle(name, *overrides):
+    """(summary, x range of the UAV over its last 30 s, its largest speed there [m/s])."""
+    sc = stress(name, *overrides)
+    res = simulate(sc, keep_series=False)
+    last = res.positions[-int(round(30.0 / sc.dt)):, 0]
+    speed = np.linalg.norm(np.diff(last, axis=0), axis=1).max() / sc.dt
+    return res.summary, np.ptp(last[:, 0]), speed
+
+
+def test_a_uav_shuttling_in_front_of_an_obstacle_is_trapped():
+    """The obstacle on the line to a goal 200 m away: the UAV shuttles 20 m back and forth
+    at full speed (measured: x in [55, 75] m at 15 m/s) and comes no closer."""
+    s, span, speed = _shuttle("on_line", "target.position=[200.0, 0.0]",
+                              "obstacles.0.center=[90.0, 0.0]", "duration=60")
+    assert span > 15.0 and speed > 10.0  # it really shuttles
+    assert s["goal_reached"] is False and s["trapped_count"] == 1, s["trapped"]
+    # negative control: the same obstacle off the line; the UAV arrives, its last 40 s a
+    # slow steady approach (2 m/s down to 0.3 m/s), never stalled
+    s, _, _ = _shuttle("on_line", "target.position=[200.0, 0.0]",
+                       "obstacles.0.center=[90.0, 30.0]", "duration=80")
+    assert s["goal_reached"] is True and s["trapped_count"] == 0 and s["stalls"] == []
+
+
+def test_a_uav_bouncing_in_a_u_of_discs_is_trapped():
+    """The U of discs with the target 120 m away: the UAV bounces ~6 m inside the U at up
+    to ~13 m/s (measured) and comes no closer."""
+    s, span, speed = _shuttle("u_trap", "target.position=[120.0, 0.0]", "duration=60")
+    assert span > 4.0 and speed > 5.0  # it really bounces
+    assert s["goal_reached"] is False and s["trapped_count"] == 1, s["trapped"]
+    assert s["contacts"]["uav_obstacle"] == 0

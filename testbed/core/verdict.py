@@ -14,32 +14,43 @@ every UAV still flying is within tolerance at the end (a formation whose centre 
 the target while its UAVs are elsewhere has not reached its goal). The formation
 centre's own first arrival is ``centre_goal_time`` (metrics).
 
-Stalls ("trapped"). Over a sliding window of ``[metrics] trap_window`` seconds (default
-10 s), sampled every window / 40 (at least dt), UAV i is stalled when over the window it
-stays within ``trap_speed`` x window of where it was at the window's start (its net speed
-is below ``trap_speed``, default 0.2 m/s: a UAV chattering in place, as at the rim of an
-influence region, is stalled however fast it jitters), its distance to its slot fell by
-less than ``trap_progress`` (default 0.5 m), and it is outside the target's tolerance
-now. A stall begins at the start of the first window that
-shows it (``since``) and ends at the first window that does not. ``trapped`` lists the
-UAVs stalled at the end of the run, ``stalls`` every episode. An orbiting formation
-(Case 1) is not stalled (it moves), nor is a slow but steady approach (progress).
+Stalls ("trapped"). Over two consecutive windows of ``[metrics] trap_window`` seconds
+each (default 10 s), sampled every window / 40 (at least dt), UAV i is stalled when
+
+- it made no net progress: its best distance to its slot in the later window is not
+  smaller than its best in the earlier window by ``trap_progress`` (default 0.5 m),
+  however fast it moved inside them;
+- it covered no new ground: the later window's positions lie inside the box (x and y
+  ranges) of the earlier window's, grown by ``trap_speed`` x window on every side
+  (default 0.2 m/s, 2 m). A UAV shuttling in front of an obstacle at full speed, bouncing
+  in a U of discs or chattering in place is stalled; one going round an obstacle, or
+  orbiting, moves on to new ground and is not;
+- it is outside the target's tolerance now.
+
+A stall begins at the start of the later window of the first pair that shows it
+(``since``) and ends at the first pair that does not. A slow but steady approach (more
+than ``trap_progress`` per window) is not stalled. ``trapped`` lists the UAVs stalled at
+the end of the run, ``stalls`` every episode.
 
 Topology. The graph in force (the topology schedule, link and removal events:
 :func:`testbed.core.events.graph_timeline`) has its algebraic connectivity lambda_2 (on the
-UAVs still in the graph) from each change on; with switching, every window of length
-``[topology] window`` (default: the longest time between two changes, the start and the
-end) opening just after a change (and the run's last window) must see a connected union
-of the graphs in force in it; windows that would reach the end of the run from a change
-are not checked (no later graph could be in them), so with the default window a last
-graph that lasts longest is caught only by the second check: the graph may be
-disconnected for at most ``[topology] disconnected_fraction`` of the run (default 0.5).
-Warnings otherwise, in the summary and at validation; set ``window`` to ask for a switch
-within every window of that length.
+UAVs still in the graph) from each change on; the graph may be disconnected for at most
+``[topology] disconnected_fraction`` of the run (default 0.5). With switching,
+``joint_connectivity_window`` is the least window L such that every window of the run
+longer than L sees a connected union of the graphs in force in it (:func:`joint_window`:
+2 tau for three graphs cycled every tau, jointly connected over their period; None when
+the whole run's union is disconnected). With ``[topology] window`` unset the schedule is
+jointly connected when L is at most half the run (``window`` = L, no window fails);
+otherwise, and with ``window`` set, every window of that length (half the run when
+unset) opening just after a change, and the run's last, must see a connected union, and
+``windows_not_jointly_connected`` counts those that do not (a long disconnected tail
+fails). Warnings otherwise, in the summary and at validation.
 """
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 
 import numpy as np
@@ -50,27 +61,99 @@ from .recorder import Recorder
 
 
 # ----------------------------------------------------------------------------- topology
-def topology_report(scenario) -> tuple[dict, list[str]]:
-    """(the summary's ``topology`` table, warnings) of the graph over the run."""
-    T = float(scenario.duration)
-    line = graph_timeline(scenario)
+@functools.lru_cache(maxsize=4096)
+def _connected(n: int, edges: frozenset) -> bool:
+    """graph.is_connected, kept for the unions a periodic schedule repeats."""
+    return n < 2 or graph.is_connected(n, sorted(edges))
+
+
+@functools.lru_cache(maxsize=4096)
+def _l2_connected(n: int, edges: tuple) -> tuple[float, bool]:
+    """(lambda_2, connected) of a graph on n vertices, kept for the graphs a schedule
+    repeats."""
+    if n < 2:
+        return 0.0, True
+    return graph.algebraic_connectivity(n, edges), graph.is_connected(n, edges)
+
+
+def _union_connected(line, first: int, last: int) -> bool:
+    """Whether the union of the graphs ``line[first..last]`` connects the UAVs still in the
+    graph at the last one that were in it in some of them (fewer than two: connected)."""
+    active = np.logical_or.reduce([line[j][2] for j in range(first, last + 1)])
+    idx = np.flatnonzero(line[last][2] & active)
+    new = {int(i): j for j, i in enumerate(idx.tolist())}
+    union = frozenset((new[a], new[b]) for j in range(first, last + 1) for a, b in line[j][1]
+                      if a in new and b in new)
+    return _connected(len(idx), union)
+
+
+def joint_window(line, T: float) -> float | None:
+    """The least window L [s] such that every window of the run longer than L sees a
+    connected union of the graphs in force in it: the largest, over the graphs of the
+    timeline, of the time from graph i's start to the start of the first graph j >= i
+    with graphs i..j jointly connected, or to the run's end T when there is none. 0 for a
+    graph connected throughout; None when the whole run's union is disconnected. The
+    first such j of graph i + 1 is sought from graph i's on (fewer graphs connect no
+    better; with UAVs removed in between this may find a later j: a larger L, the
+    cautious side)."""
+    starts = [t for t, _, _ in line]
+    need, j = 0.0, 0
+    for i in range(len(line)):
+        j = max(j, i)
+        while j < len(line) and not _union_connected(line, i, j):
+            j += 1
+        if j == len(line):  # none from graph i on (nor from any later one)
+            return None if i == 0 else max(need, T - starts[i])
+        need = max(need, starts[j] - starts[i])
+    return need
+
+
+def _bad_windows(line, T: float, w: float) -> list[tuple[float, float]]:
+    """The windows of length w opening just after each change (those inside the run) and
+    the run's last one whose graphs in force (at some instant of it) are not jointly
+    connected."""
     starts = [t for t, _, _ in line]
     ends = starts[1:] + [T]
+    opens = [c for c in starts if c + w < T - 1e-9]
+    if not any(abs(T - w - c) <= 1e-9 for c in starts) and T - w > 0:
+        opens.append(T - w)
+    bad = []
+    for s in sorted(opens):
+        e = s + w
+        first = bisect.bisect_right(ends, s + 1e-12)  # the graphs with end > s, start <= e
+        last = bisect.bisect_right(starts, e + 1e-12) - 1
+        if not _union_connected(line, first, last):
+            bad.append((s, e))
+    return bad
+
+
+def _lambda2(line, T: float) -> tuple[list[float], float]:
+    """lambda_2 of each graph of the timeline (on the UAVs still in it) and the time [s]
+    the graph is disconnected."""
+    ends = [t for t, _, _ in line][1:] + [T]
     lam, disc = [], 0.0
     for (t, edges, active), end in zip(line, ends):
         idx = np.flatnonzero(active)
         new = {int(i): j for j, i in enumerate(idx.tolist())}
-        sub = [(new[a], new[b]) for a, b in edges]
-        l2 = graph.algebraic_connectivity(len(idx), sub) if len(idx) >= 2 else 0.0
-        connected = len(idx) < 2 or graph.is_connected(len(idx), sub)
+        l2, connected = _l2_connected(len(idx), tuple((new[a], new[b]) for a, b in edges))
         lam.append(l2)
         if not connected:
             disc += end - t
+    return lam, disc
+
+
+def topology_report(scenario) -> tuple[dict, list[str]]:
+    """(the summary's ``topology`` table, warnings) of the graph over the run."""
+    T = float(scenario.duration)
+    line = graph_timeline(scenario)
+    lam, disc = _lambda2(line, T)
+    joint = joint_window(line, T)
     out = {
-        "lambda2": [[t, l2] for t, l2 in zip(starts, lam)],
+        "lambda2": [[t, l2] for (t, _, _), l2 in zip(line, lam)],
         "lambda2_min": min(lam),
         "disconnected_time": disc,
         "disconnected_fraction": disc / T if T > 0 else 0.0,
+        "joint_connectivity_window": joint,
         "window": None,
         "windows_not_jointly_connected": 0,
     }
@@ -81,28 +164,12 @@ def topology_report(scenario) -> tuple[dict, list[str]]:
                         f"{T:.4g} s run ({100 * disc / T:.3g} % > {100 * limit:.3g} %)")
     if len(line) > 1:
         w = scenario.topology.window
-        if w is None:
-            w = max(b - a for a, b in zip(starts, ends))
+        if w is None and joint is not None and joint <= T / 2:
+            w, bad = joint, []  # the schedule's own window: every longer one is connected
+        else:  # the window asked for, or half the run when the schedule needs more
+            w = T / 2 if w is None else w
+            bad = _bad_windows(line, T, w)
         out["window"] = w
-        bad = []
-        # windows opening just after each change (a window that would reach the end of the
-        # run only if it does not open at a change: it could hold no later graph), and the
-        # last window of the run; each holds the graphs in force at some instant of it
-        opens = [c for c in starts if c + w < T - 1e-9]
-        if not any(abs(T - w - c) <= 1e-9 for c in starts) and T - w > 0:
-            opens.append(T - w)
-        for s in sorted(opens):
-            e = s + w
-            idx_in = [j for j, (a, b) in enumerate(zip(starts, ends))
-                      if b > s + 1e-12 and a <= e + 1e-12]
-            active = np.logical_or.reduce([line[j][2] for j in idx_in])
-            alive = line[idx_in[-1]][2]  # the UAVs still in the graph at the window's end
-            idx = np.flatnonzero(alive & active)
-            new = {int(i): j for j, i in enumerate(idx.tolist())}
-            union = {(new[a], new[b]) for j in idx_in for a, b in line[j][1]
-                     if a in new and b in new}
-            if len(idx) >= 2 and not graph.is_connected(len(idx), union):
-                bad.append((s, e))
         out["windows_not_jointly_connected"] = len(bad)
         if bad:
             s, e = bad[0]
@@ -152,13 +219,15 @@ class Verdict:
         self.within = np.zeros(self.n, dtype=bool)  # at the last sample
         self.all_arrived_time: float | None = None
         self.active = np.ones(self.n, dtype=bool)
-        # decimated samples for the stall windows: every `period` s, `slots_w` + 1 kept
+        # decimated samples for the two stall windows: every `period` s, the last `span`
+        # kept (each window `keep` samples, the later one starting at the earlier's end)
         self.period = max(self.dt, self.window / 40.0)
         self.every = max(1, int(round(self.period / self.dt)))
         self.keep = int(round(self.window / (self.every * self.dt))) + 1
-        self._dist = np.empty((self.keep, self.n))
-        self._pos = np.empty((self.keep, self.n, 2))
-        self._t = np.empty(self.keep)
+        self.span = 2 * self.keep - 1
+        self._dist = np.empty((self.span, self.n))
+        self._pos = np.empty((self.span, self.n, 2))
+        self._t = np.empty(self.span)
         self._count = 0  # decimated samples taken
         self._since = np.full(self.n, math.nan)  # start of the stall in progress
         self.stalls: list[dict] = []
@@ -235,18 +304,21 @@ class Verdict:
             self._sample(float(ts[row]), d[row], X[row])
 
     def _sample(self, t: float, dist, x) -> None:
-        slot = self._count % self.keep
+        slot = self._count % self.span
         self._dist[slot], self._pos[slot], self._t[slot] = dist, x, t
         self._count += 1
-        if self._count < self.keep:
+        if self._count < self.span:
             return
-        oldest = self._count % self.keep  # the window's first sample
-        excursion = np.sqrt(((self._pos - self._pos[oldest][None]) ** 2).sum(axis=2)).max(axis=0)
-        stalled = (self.active & (dist > self.tol)
-                   & (excursion < self.v_thr * self.window)
-                   & (self._dist[oldest] - dist < self.p_thr))
+        order = (self._count + np.arange(self.span)) % self.span  # oldest first
+        early, late = order[: self.keep], order[self.keep - 1:]
+        pe, pl, margin = self._pos[early], self._pos[late], self.v_thr * self.window
+        inside = ((pl.min(axis=0) >= pe.min(axis=0) - margin)
+                  & (pl.max(axis=0) <= pe.max(axis=0) + margin)).all(axis=1)
+        stalled = (self.active & (dist > self.tol) & inside
+                   & (self._dist[early].min(axis=0) - self._dist[late].min(axis=0)
+                      < self.p_thr))
         begin = stalled & np.isnan(self._since)
-        self._since[begin] = self._t[oldest]
+        self._since[begin] = self._t[late[0]]  # the later window's start
         for i in np.flatnonzero(begin).tolist():  # overlapping the last episode: continued
             last = next((e for e in reversed(self.stalls) if e["uav"] == i), None)
             if last is not None and last["until"] >= self._since[i]:
@@ -315,11 +387,30 @@ def trapped_warning(summary: dict) -> str | None:
             "(see [metrics] trap_window, trap_speed, trap_progress)")
 
 
+def success(summary: dict) -> bool:
+    """The one definition of a successful run: it completed (no ``failure``), had no
+    contact of any kind (``contacts.uav_uav`` and ``contacts.uav_obstacle``, which count
+    the engine's contacts and those only the swept audit found), reached its goal
+    (``goal_reached``; None, a scenario without a target, has no goal to miss) and ends
+    with no UAV trapped (``trapped_count``). Takes a summary or a sweep's row (the same
+    keys flattened with dots)."""
+    s = summary
+    if s.get("failure") or not s.get("completed", False):
+        return False
+    c = s.get("contacts")
+    if isinstance(c, dict):
+        uu, uo = c.get("uav_uav"), c.get("uav_obstacle")
+    else:
+        uu, uo = s.get("contacts.uav_uav"), s.get("contacts.uav_obstacle")
+    return bool(uu == 0 and uo == 0 and s.get("goal_reached") is not False
+                and not s.get("trapped_count"))
+
+
 def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=None
            ) -> list[str]:
     """Put the verdict into ``summary`` (the loop's, with the metrics' keys): the exact
     minima (the sampled ones kept as ``*_sampled``), arrival and stalls, the topology
-    table, events; returns the warnings to add."""
+    table, events, and ``success`` (:func:`success`); returns the warnings to add."""
     warnings = []
     sep_s, clr_s = summary.get("min_separation"), summary.get("min_clearance")
     if run_events is not None and run_events.min_clearance_sampled is not None:
@@ -337,4 +428,5 @@ def finish(summary: dict, verdict: Verdict, world, ledger, scenario, run_events=
     w = trapped_warning(summary)
     if w is not None:
         warnings.append(w)
+    summary["success"] = success(summary)
     return warnings
