@@ -57,11 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """``testbed``'s exit code for ``argv``; a Ctrl-C at any point of the start-up (before
+    a command's own handling) is exit 130 with one line, no traceback."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    # a run's signal handlers go in first, before the parser and every import
-    early = Signals().install() if argv[:1] == ["run"] else None
+    early = None
     try:
+        # a run's signal handlers go in first, before the parser and every import
+        early = Signals().install() if argv[:1] == ["run"] else None
         return _main(argv, early)
+    except KeyboardInterrupt:
+        print("testbed: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
     finally:
         if early is not None:
             early.restore()
@@ -74,8 +80,13 @@ def _main(argv, early) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
     args.signals = early
+    from ..io.rundir import OutputError
+
     try:
         return args.func(args)
+    except OutputError as err:  # an output that could not be written after the work
+        print(f"testbed: {err}", file=sys.stderr)
+        return EXIT_FAILED
     except UsageError as err:
         print(f"testbed: {err}", file=sys.stderr)
         return EXIT_INVALID

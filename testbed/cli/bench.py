@@ -4,6 +4,11 @@ engine (testbed.experiments.bench)."""
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+from .exits import EXIT_FAILED, UsageError
+from .flags import positive
 
 
 def add_parser(sub, fmt) -> None:
@@ -12,9 +17,9 @@ def add_parser(sub, fmt) -> None:
                        "bare engine (see docs/performance.md).", formatter_class=fmt)
     p.add_argument("--n", type=int_list, default=[5, 100, 1000, 10000], metavar="N[,N...]",
                    help="swarm sizes, comma-separated (default 5,100,1000,10000)")
-    p.add_argument("--steps", type=int, metavar="K",
+    p.add_argument("--steps", type=positive, metavar="K",
                    help="timed control steps per run (default 1000; 100 above N = 1000)")
-    p.add_argument("--repeats", type=int, default=5, metavar="R",
+    p.add_argument("--repeats", type=positive, default=5, metavar="R",
                    help="rounds per size: floor, full, norecord, naive back to back; times are "
                         "the rounds' medians (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
@@ -27,8 +32,18 @@ def add_parser(sub, fmt) -> None:
 
 def cmd_bench(args) -> int:
     from ..experiments.bench import main_bench
+    from ..io.rundir import OutputError, check_target
 
-    return main_bench(args)
+    if args.json:
+        try:
+            check_target(Path(args.json), "--json")
+        except OutputError as err:
+            raise UsageError(str(err))
+    try:
+        return main_bench(args)
+    except OutputError as err:
+        print(f"testbed: {err}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 def int_list(text: str) -> list[int]:

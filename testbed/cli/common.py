@@ -64,9 +64,13 @@ def expect(text: str) -> tuple[str, str, float | bool | None]:
 def write_report(out: Path, quiet: bool) -> None:
     """The HTML report of a sweep or falsify directory, when plotly is installed."""
     try:
-        from ..io.report import write_report as write
+        from ..io.report import ReportError, write_report as write
     except ImportError:  # plotly is in the [sweep] extra
         return
-    path = write(out)
+    try:
+        path = write(out)
+    except ReportError as err:  # the study's files stand; only the page is missing
+        print(f"testbed: no report: {err}", file=sys.stderr)
+        return
     if not quiet:
         print(f"  report: {path}", file=sys.stderr)

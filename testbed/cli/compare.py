@@ -11,7 +11,7 @@ from pathlib import Path
 from ..loop.expectations import check_expectations
 from .common import expect, load, refused_controller
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
-from .flags import add_limits, add_set
+from .flags import add_limits, add_set, nonnegative_float, positive
 
 
 def add_parser(sub, fmt) -> None:
@@ -25,10 +25,10 @@ def add_parser(sub, fmt) -> None:
                         "paper+cbf (default %(default)s)")
     p.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 1,4,7 (default %(default)s)")
     add_set(p)
-    p.add_argument("--jitter", type=float, default=0.5, metavar="M",
+    p.add_argument("--jitter", type=nonnegative_float, default=0.5, metavar="M",
                    help="start jitter [m] where a scenario sets none (default %(default)s; the "
                         "seeds draw it)")
-    p.add_argument("--jobs", type=int, metavar="N",
+    p.add_argument("--jobs", type=positive, metavar="N",
                    help="parallel processes (default: one per core)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/compare)")
     p.add_argument("--expect", action="append", metavar="CTRL:KEY<=VALUE",
@@ -59,8 +59,7 @@ def cmd_compare(args) -> int:
     if scenarios is None:
         return EXIT_INVALID
     out = Path(args.out) if args.out else Path("runs") / "compare"
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a directory")
+    _check_out(out, scenarios)
     out.mkdir(parents=True, exist_ok=True)
     res = compare(scenarios, controllers, seeds, jobs=args.jobs, timed=not args.fused)
     _write(args, out, res, scenarios, controllers, seeds)
@@ -118,10 +117,30 @@ def _scenarios(args, controllers: list[str], n_seeds: int) -> dict | None:
     return scenarios
 
 
+def _check_out(out: Path, scenarios: dict) -> None:
+    """--out DIR, before any run: not a file; compare.json, report.html and each
+    NAME.rrd absent or regular files, figures/ a directory whose PNGs are (no link, FIFO
+    or device node is written through or replaced)."""
+    from ..io.rundir import OutputError, check_names
+
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    where = f"--out {out}"
+    try:
+        check_names(out, ("compare.json", "report.html", *(f"{n}.rrd" for n in scenarios)),
+                    ("figures",), where)
+        if (out / "figures").is_dir():
+            check_names(out / "figures", sorted(p.name for p in (out / "figures").iterdir()
+                                                if p.name.endswith(".png")), (), where)
+    except OutputError as err:
+        raise UsageError(str(err))
+
+
 def _write(args, out: Path, res: dict, scenarios: dict, controllers, seeds) -> None:
     """compare.json, the figures (unless --no-figures), one replay per scenario (unless
     --no-record)."""
     from ..experiments.compare import record
+    from ..io.rundir import atomic_write
     from ..loop.sim import _jsonable
 
     doc = {
@@ -132,7 +151,7 @@ def _write(args, out: Path, res: dict, scenarios: dict, controllers, seeds) -> N
         "stats": res["stats"], "paired": res["paired"], "runs": res["runs"],
         "wall_time": res["wall_time"],
     }
-    (out / "compare.json").write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
+    atomic_write(out / "compare.json", (json.dumps(_jsonable(doc), indent=1) + "\n").encode())
     if not args.no_figures:
         from ..io.plots import compare_figures
 

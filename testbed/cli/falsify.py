@@ -19,7 +19,7 @@ def add_parser(sub, fmt) -> None:
                    help="move the numbers at KEY (* over arrays) by at most DELTA (repeatable)")
     p.add_argument("--minimize", metavar="KEY", help="the summary key to minimise")
     p.add_argument("--maximize", metavar="KEY", help="the summary key to maximise")
-    p.add_argument("--budget", type=int, default=200, help="runs in all (default 200)")
+    p.add_argument("--budget", type=positive, default=200, help="runs in all (default 200)")
     p.add_argument("--seed", type=int, default=0, help="the search's seed (default 0)")
     p.add_argument("--popsize", type=positive, help="runs per generation "
                    "(default 4 + 3 ln d)")
@@ -47,8 +47,6 @@ def cmd_falsify(args) -> int:
         vary = [parse_vary(v) for v in args.vary]
     except ValueError as err:
         raise UsageError(str(err))
-    if args.budget < 1:
-        raise UsageError(f"--budget {args.budget}: must be >= 1")
     args.set = _sets(args)
     try:
         sc = load(args, args.file)
@@ -59,6 +57,7 @@ def cmd_falsify(args) -> int:
         return EXIT_INVALID
     _check_objective(args, sc, search.objective)
     out = Path(args.out) if args.out else Path("runs") / f"falsify-{sc.name}"
+    _check_out(out)
     if (out / "study.json").exists() and not args.force:
         raise UsageError(f"--out {out}: already holds a search; use --force or another --out")
     progress = None
@@ -82,6 +81,22 @@ def cmd_falsify(args) -> int:
           f"(run {best['run']}, contacts uav-uav {c[0]:g}, uav-obstacle {c[1]:g}); "
           f"worst scenario: {res['worst_toml']}")
     return EXIT_OK
+
+
+def _check_out(out: Path) -> None:
+    """--out DIR, before any run: not a file, its study files absent or regular files,
+    worst/ a directory whose run outputs are absent or regular files (no link, FIFO or
+    device node is written through or replaced)."""
+    from ..io.results import STUDY_FILES
+    from ..io.rundir import OUTPUT_FILES, OutputError, check_names
+
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    try:
+        check_names(out, STUDY_FILES, ("worst",), f"--out {out}")
+        check_names(out / "worst", OUTPUT_FILES, (), f"--out {out / 'worst'}")
+    except OutputError as err:
+        raise UsageError(str(err))
 
 
 def _sets(args) -> list[str]:

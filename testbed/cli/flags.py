@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max_file_bytes",
                "max_nesting", "max_key_segments", "max_key_length", "max_number_digits",
@@ -21,6 +22,39 @@ def positive(text: str) -> int:
     return v
 
 
+def nonnegative(text: str) -> int:
+    """An argparse type: an integer >= 0."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (nan, inf, 0 and negatives refused)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return v
+
+
+def nonnegative_float(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
+    return v
+
+
 def add_set(p) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key by its dotted path, VALUE in TOML syntax, "
@@ -28,33 +62,36 @@ def add_set(p) -> None:
 
 
 def add_limits(p) -> None:
-    """--max-uavs ... --max-coordinate (``LIMIT_FLAGS``), default None: the Limits' own."""
+    """--max-uavs ... --max-coordinate (``LIMIT_FLAGS``), default None: the Limits' own.
+    Each is refused by the parser, before any work, unless it is an integer >= 1 (a
+    finite number > 0 for --max-agent-steps and --max-coordinate; --max-obstacles may
+    be 0): nan, 0 or a negative limit would switch the check off or refuse everything."""
     from ..spec.model import Limits
 
     d = Limits()
     g = p.add_argument_group("size limits", "files beyond them are refused before anything "
                              "is built; raise them deliberately")
-    g.add_argument("--max-uavs", type=int, metavar="N",
+    g.add_argument("--max-uavs", type=positive, metavar="N",
                    help=f"most UAVs a file may hold (default {d.max_uavs:,})")
-    g.add_argument("--max-steps", type=int, metavar="N",
+    g.add_argument("--max-steps", type=positive, metavar="N",
                    help=f"most control steps, duration / dt (default {d.max_steps:,})")
-    g.add_argument("--max-obstacles", type=int, metavar="N",
+    g.add_argument("--max-obstacles", type=nonnegative, metavar="N",
                    help=f"most obstacles (default {d.max_obstacles:,})")
-    g.add_argument("--max-agent-steps", type=float, metavar="N",
+    g.add_argument("--max-agent-steps", type=positive_float, metavar="N",
                    help=f"most UAVs x steps x substeps (default {d.max_agent_steps:.3g})")
     g = p.add_argument_group("input limits", "checked before a file is parsed "
                              "(docs/limits.md)")
-    g.add_argument("--max-file-bytes", type=int, metavar="N",
+    g.add_argument("--max-file-bytes", type=positive, metavar="N",
                    help=f"a scenario file's size [bytes] (default {d.max_file_bytes:,})")
-    g.add_argument("--max-nesting", type=int, metavar="N",
+    g.add_argument("--max-nesting", type=positive, metavar="N",
                    help=f"arrays / tables open at once (default {d.max_nesting})")
-    g.add_argument("--max-key-segments", type=int, metavar="N",
+    g.add_argument("--max-key-segments", type=positive, metavar="N",
                    help=f"parts of a dotted key (default {d.max_key_segments})")
-    g.add_argument("--max-key-length", type=int, metavar="N",
+    g.add_argument("--max-key-length", type=positive, metavar="N",
                    help=f"characters of a key (default {d.max_key_length})")
-    g.add_argument("--max-number-digits", type=int, metavar="N",
+    g.add_argument("--max-number-digits", type=positive, metavar="N",
                    help=f"digits of a number (default {d.max_number_digits})")
-    g.add_argument("--max-coordinate", type=float, metavar="X",
+    g.add_argument("--max-coordinate", type=positive_float, metavar="X",
                    help=f"|coordinate| and lengths [m] (default {d.max_coordinate:g})")
 
 

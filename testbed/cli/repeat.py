@@ -11,7 +11,7 @@ from ..io.tables import SPREAD_COLUMNS, spread_rows
 from .common import load, preflight
 from .display import print_table
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
-from .flags import add_limits, add_set
+from .flags import add_limits, add_set, positive
 
 
 def add_parser(sub, fmt) -> None:
@@ -22,10 +22,10 @@ def add_parser(sub, fmt) -> None:
     p.add_argument("file", help="scenario file, or the name of a bundled one")
     p.add_argument("--seeds", default="0-9", help="seeds, e.g. 0-19 or 1,4,7 (default %(default)s)")
     add_set(p)
-    p.add_argument("--workers", type=int, metavar="N",
+    p.add_argument("--workers", type=positive, metavar="N",
                    help="parallel processes (default: one per core)")
     p.add_argument("--json", metavar="FILE", help="also write every summary and the table")
-    p.add_argument("--max-seeds", type=int, default=10_000, metavar="N",
+    p.add_argument("--max-seeds", type=positive, default=10_000, metavar="N",
                    help="seeds in one call at most (default 10,000)")
     add_limits(p)
     p.set_defaults(func=cmd_repeat)
@@ -60,10 +60,10 @@ def cmd_repeat(args) -> int:
 
         doc = {"scenario": sc.name, "seeds": seeds, "summaries": summaries, "table": table}
         try:
-            atomic_write(Path(args.json),
-                         lambda f: f.write((json.dumps(_jsonable(doc), indent=1) + "\n").encode()))
+            atomic_write(Path(args.json), (json.dumps(_jsonable(doc), indent=1) + "\n").encode(),
+                         where=f"--json {args.json}")
         except OutputError as err:
-            print(f"testbed: --json {err}", file=sys.stderr)
+            print(f"testbed: {err}", file=sys.stderr)
             return EXIT_FAILED
     return EXIT_OK
 
@@ -74,18 +74,11 @@ def short(text: str, n: int = 40) -> str:
 
 
 def _check_json_target(path: Path) -> None:
-    """--json FILE must be writable before the runs start (not a directory, its folder
-    there and writable)."""
-    if path.is_dir():
-        raise UsageError(f"--json {path}: is a directory")
-    if path.is_symlink():
-        raise UsageError(f"--json {path}: is a symbolic link: refused")
-    parent = path.parent
-    if not parent.is_dir():
-        raise UsageError(f"--json {path}: its directory {parent} does not exist")
-    from ..io.rundir import OutputError, probe_writable
+    """--json FILE must be writable before the runs start (absent or a regular file, its
+    folder there and writable: ``testbed.io.rundir.check_target``)."""
+    from ..io.rundir import OutputError, check_target
 
     try:
-        probe_writable(parent, f"--json {path}")
+        check_target(path, "--json")
     except OutputError as err:
         raise UsageError(str(err))

@@ -13,7 +13,7 @@ from ..loop.expectations import ExpectError, check_expectations, check_keys, sum
 from .common import expect, load, preflight, refused_controller
 from .display import Progress, print_table
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError, exit_now
-from .flags import add_limits, add_set
+from .flags import add_limits, add_set, positive_float
 from .signals import Signals, install, restore
 
 COMPILING = "compiling kernels (first run only, ~20-60 s)"
@@ -56,7 +56,7 @@ def add_parser(sub, fmt) -> None:
                    help="--serve's HTTP port (default %(default)s)")
     v.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT, metavar="PORT",
                    help="--serve's gRPC port, where the run streams (default %(default)s)")
-    p.add_argument("--recorder-timeout", type=float, default=20.0, metavar="S",
+    p.add_argument("--recorder-timeout", type=positive_float, default=20.0, metavar="S",
                    help="seconds the recorder's start and close may take [s] (default "
                         "%(default)s)")
     add_limits(p)
@@ -245,6 +245,8 @@ def _write(args, result, out: Path, part: Path | None, problem: str | None) -> s
 
         try:
             write_figures(result, out / "figures")
+        except outputs.OutputError as err:
+            return str(err)
         except OSError as err:
             return f"{out / 'figures'}: could not write: {err.strerror or err}"
     return None

@@ -9,7 +9,7 @@ from pathlib import Path
 from ..spec.bundled import resolve_scenario
 from .common import write_report
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
-from .flags import add_executor, add_limits, executor_args, limits
+from .flags import add_executor, add_limits, executor_args, limits, positive
 from .signals import install, restore
 
 
@@ -23,7 +23,7 @@ def add_parser(sub, fmt) -> None:
                    "summary.json to DIR/runs/RUN/ (the workers must see DIR)")
     p.add_argument("--run-log", metavar="FILE", help="each finished run appends a JSON line "
                    "(run, host, pid, start, end) to FILE")
-    p.add_argument("--max-runs", type=int, metavar="N", help="runs in one study at most")
+    p.add_argument("--max-runs", type=positive, metavar="N", help="runs in one study at most")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table")
     add_executor(p)
     add_limits(p)
@@ -33,20 +33,23 @@ def add_parser(sub, fmt) -> None:
 def cmd_sweep(args) -> int:
     from ..experiments.executors import make_executor
     from ..experiments.sweep import Stop, SweepError, prepare_dir, run_sweep, stats_table
+    from ..io.rundir import OutputError, check_target
     from ..spec.scenario import ScenarioError
     from ..spec.study import MAX_RUNS, load_study
 
     try:
         study = load_study(args.study, resolve=resolve_scenario, limits=limits(args),
-                           max_runs=args.max_runs or MAX_RUNS)
+                           max_runs=MAX_RUNS if args.max_runs is None else args.max_runs)
         specs = study.runs(limits(args))
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{study.name}"
     try:
+        if args.run_log:  # before the first run: a bad log would fail every run
+            check_target(Path(args.run_log), "--run-log")
         done = prepare_dir(study, out, args.resume)
-    except SweepError as err:
+    except (SweepError, OutputError) as err:
         raise UsageError(str(err))
     stop = Stop()
     old = install(stop)
@@ -61,6 +64,9 @@ def cmd_sweep(args) -> int:
                             progress=not args.quiet)
     except OSError as err:  # a scheduler that cannot be reached, a directory not writable
         print(f"testbed sweep: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except OutputError as err:  # a study file that could not be written
+        print(f"testbed: {err}", file=sys.stderr)
         return EXIT_FAILED
     finally:
         if ex is not None:
@@ -77,4 +83,7 @@ def cmd_sweep(args) -> int:
         print(f"{args.study}: interrupted by signal {outcome.interrupted}; "
               "finish with --resume", file=sys.stderr)
         return 128 + outcome.interrupted
+    if failed:  # the counts are on the line above
+        print(f"{args.study}: {failed} of {len(outcome.rows)} runs failed", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK

@@ -344,7 +344,10 @@ def main_bench(args) -> int:
             prof = profile_size(n, steps=40 if args.quick else 300)
             doc["profiles"].append(prof)
             print(_profile_text(prof))
-    if args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+    if args.json:  # checked before the timing (testbed.cli.bench); OutputError: exit 1
+        from ..io.rundir import atomic_write
+
+        atomic_write(Path(args.json), (json.dumps(doc, indent=1) + "\n").encode(),
+                     where=f"--json {args.json}")
     sys.stdout.flush()
     return 0

@@ -39,6 +39,7 @@ from ..spec.model import Scenario
 from ..spec.scenario import ScenarioError
 from ..spec.study import RunSpec, _expand, scenario_controller
 from ..io.results import RESULTS_PARQUET, STUDY_JSON, ResultStore, write_parquet
+from ..io.rundir import atomic_write
 from .sweep import error_row, run_task
 
 __all__ = ["Dimension", "Search", "parse_vary", "build_search", "falsify", "scenario_toml",
@@ -173,9 +174,9 @@ def falsify(search: Search, executor: Executor, out: Path, *, budget: int = 200,
             progress(done, budget, scores.best_value)
         generation += 1
     write_parquet(scores.rows, out / RESULTS_PARQUET)
-    (out / "history.json").write_text(json.dumps(
+    atomic_write(out / "history.json", (json.dumps(
         {"objective": search.objective, "sense": search.sense, "method": method,
-         "generations": scores.history}, indent=1) + "\n")
+         "generations": scores.history}, indent=1) + "\n").encode())
     result = {"best": None if scores.best is None else scores.best[1],
               "best_value": scores.best_value,
               "evaluations": done, "generations": generation, "worst_toml": None}
@@ -205,7 +206,7 @@ def _write_study(out: Path, search: Search, method: str, budget: int, seed: int,
             "method": method, "budget": budget, "seed": seed, "popsize": popsize,
             "controller": search.controller,
             "vary": [dataclasses.asdict(dm) for dm in search.dims]}
-    (out / STUDY_JSON).write_text(json.dumps(meta, indent=1) + "\n")
+    atomic_write(out / STUDY_JSON, (json.dumps(meta, indent=1) + "\n").encode())
 
 
 def _run_generation(search: Search, X: list, done: int, generation: int,
@@ -290,7 +291,7 @@ def _write_worst(search: Search, best: tuple, out: Path, method: str, seed: int,
         f"the worst {search.objective} ({search.sense}imised) found by testbed falsify "
         f"({method}, seed {seed}, {done} runs): {best[0]:.6g}"))
     path = out / "worst.toml"
-    path.write_text(scenario_toml(worst))
+    atomic_write(path, scenario_toml(worst).encode())
     result = {"worst_toml": path}
     if record_worst:
         from ..io.record import RerunRecorder

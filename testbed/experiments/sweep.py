@@ -28,8 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .executors import Executor, LocalPool, TaskFailed, run_many
-from ..io.results import (RESULTS_PARQUET, STUDY_JSON, ResultStore, numeric_keys, write_parquet,
-                          write_stats)
+from ..io.results import (RESULTS_PARQUET, STUDY_FILES, STUDY_JSON, ResultStore, numeric_keys,
+                          write_parquet, write_stats)
+from ..io.rundir import OutputError, RunDirError, atomic_write, check_names, open_append, read_json
 from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
 from ..spec.study import RunSpec, Study
 
@@ -97,8 +98,8 @@ def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None =
         line = json.dumps({"run": spec.index, "host": socket.gethostname(), "pid": os.getpid(),
                            "start": start, "end": time.time(),
                            "cpu": time.process_time() - cpu}) + "\n"
-        with open(run_log, "a") as f:  # one short append: atomic on a local file
-            f.write(line)
+        with open_append(Path(run_log), f"--run-log {run_log}") as f:
+            f.write(line.encode())  # one short append: atomic on a local file
     return row
 
 
@@ -256,10 +257,15 @@ class SweepOutcome:
 
 
 def prepare_dir(study: Study, out: Path, resume: bool) -> dict[int, dict]:
-    """Check or create the sweep directory; the rows already there (resume)."""
+    """Check or create the sweep directory; the rows already there (resume). Its files
+    (``STUDY_FILES``) must be absent or regular files, ``runs/`` absent or a directory."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out {out}: exists and is not a directory")
+    try:
+        check_names(out, STUDY_FILES, ("runs",), f"--out {out}")
+    except OutputError as err:
+        raise SweepError(str(err)) from None
     meta_path = out / STUDY_JSON
     store = ResultStore(out)
     if meta_path.exists() or store.path.exists():
@@ -267,19 +273,26 @@ def prepare_dir(study: Study, out: Path, resume: bool) -> dict[int, dict]:
             raise SweepError(f"--out {out}: already holds a sweep; use --resume to finish "
                              "it, or choose another --out")
         try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError):
+            meta = read_json(meta_path)
+        except RunDirError:
             raise SweepError(f"--out {out}: {STUDY_JSON} is missing or unreadable") from None
+        if not isinstance(meta, dict):
+            raise SweepError(f"--out {out}: {STUDY_JSON} is not a study") from None
         if meta.get("fingerprint") != study.fingerprint():
             raise SweepError(f"--out {out}: holds the results of a different study (or of a "
                              "changed scenario); choose another --out")
         try:
             return store.load()
-        except (ValueError, KeyError) as e:
+        except (ValueError, KeyError, TypeError) as e:
             raise SweepError(f"{store.path}: unreadable row ({e})") from None
+        except RunDirError as e:
+            raise SweepError(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
-    meta_path.write_text(json.dumps({"kind": "sweep"} | study.to_dict(), indent=1,
-                                    default=str) + "\n")
+    try:
+        atomic_write(meta_path, (json.dumps({"kind": "sweep"} | study.to_dict(), indent=1,
+                                            default=str) + "\n").encode())
+    except OutputError as err:
+        raise SweepError(str(err)) from None
     return {}
 
 

@@ -252,14 +252,17 @@ def _new_figure(size) -> tuple[Figure, FigureCanvasAgg]:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    """Render and write an opaque RGB PNG (no alpha channel: smaller files)."""
+    """Render and write an opaque RGB PNG (no alpha channel: smaller files), through
+    ``atomic_write`` (OutputError for a name that is a link, a FIFO or a device)."""
     from PIL import Image  # a matplotlib dependency
+
+    from .rundir import atomic_write
 
     canvas = fig.canvas
     canvas.draw()
     img = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(),
                            "raw", "RGBA", 0, 1).convert("RGB")
-    img.save(path, format="PNG", dpi=(DPI, DPI))
+    atomic_write(path, lambda f: img.save(f, format="PNG", dpi=(DPI, DPI)))
     return path
 
 

@@ -25,9 +25,11 @@ from __future__ import annotations
 import html
 import json
 import math
+import os
 from pathlib import Path
 
 from .results import STATS_JSON, STUDY_JSON, numeric_keys, read_rows
+from .rundir import OutputError, RunDirError, atomic_write, read_json, refuse_odd, regular
 
 __all__ = ["write_report", "ReportError", "figures"]
 
@@ -208,23 +210,33 @@ pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; 
 
 
 def write_report(folder: str | Path, title: str | None = None) -> Path:
-    """Write ``folder/report.html`` (see the module for what it reads); its path."""
+    """Write ``folder/report.html`` (see the module for what it reads); its path.
+
+    Every input is read bounded (regular files only, size and line caps:
+    ``testbed.io.rundir.read_json``, ``testbed.io.results.read_rows``) and the page is
+    written by ``atomic_write``; ReportError (one line naming the file) for an input
+    that is missing, not a regular file, over its cap or damaged, or a ``report.html``
+    that is a link, a FIFO or a device."""
     import plotly.offline
 
-
     folder = Path(folder)
-    if not (folder / STUDY_JSON).exists():
+    try:
+        refuse_odd(folder / REPORT_HTML, str(folder), REPORT_HTML)
+    except OutputError as err:
+        raise ReportError(str(err)) from None
+    if not os.path.lexists(folder / STUDY_JSON):
         raise ReportError(f"{folder}: no {STUDY_JSON}: not a sweep, compare or falsify "
                           "directory")
     try:
-        study = json.loads((folder / STUDY_JSON).read_text())
+        study = _read_dict(folder / STUDY_JSON)
         rows = read_rows(folder)
-        stats = (json.loads((folder / STATS_JSON).read_text()).get("groups", [])
-                 if (folder / STATS_JSON).exists() else [])
-        history = (json.loads((folder / "history.json").read_text())
-                   if (folder / "history.json").exists() else None)
-    except (OSError, ValueError) as e:
-        raise ReportError(f"{folder}: unreadable ({e})") from None
+        stats = (_read_dict(folder / STATS_JSON).get("groups", [])
+                 if os.path.lexists(folder / STATS_JSON) else [])
+        history = (_read_dict(folder / "history.json")
+                   if os.path.lexists(folder / "history.json") else None)
+        worst = _read_text(folder / "worst.toml")
+    except RunDirError as e:
+        raise ReportError(str(e)) from None
     kind = study.get("kind", "study")
     name = title or f"{kind} {study.get('name', folder.name)}"
     parts = [f"<h1>{html.escape(name)}</h1>",
@@ -237,11 +249,11 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
     if stats:
         parts.append("<h2>Statistics per grid point and controller</h2>"
                      + _stats_table(stats, list(study.get("grid") or {})))
-    if (folder / "worst.toml").exists():
+    if worst is not None:
         parts.append("<h2>Worst scenario found</h2><p><a href=\"worst.toml\">worst.toml</a>"
                      + (' and its run: <a href="worst/run.rrd">worst/run.rrd</a>'
                         if (folder / "worst" / "run.rrd").exists() else "") + "</p><pre>"
-                     + html.escape((folder / "worst.toml").read_text()) + "</pre>")
+                     + html.escape(worst) + "</pre>")
     figs = figures(rows, study.get("grid"), history) if rows or history else []
     if figs:
         parts.append("<h2>Plots</h2><p>Success rates over the grid, then a summary key "
@@ -258,5 +270,28 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
             f"<script type=\"text/javascript\">{plotly.offline.get_plotlyjs()}</script>"
             "</head><body>" + "\n".join(parts) + "</body></html>\n")
     path = folder / REPORT_HTML
-    path.write_text(page, encoding="utf-8")
+    atomic_write(path, page.encode("utf-8"))
     return path
+
+
+MAX_TOML_BYTES = 4 << 20  # worst.toml, read back
+
+
+def _read_dict(path: Path) -> dict:
+    """The JSON object in ``path`` (read bounded); RunDirError naming it otherwise."""
+    doc = read_json(path)
+    if not isinstance(doc, dict):
+        raise RunDirError(f"{path}: not a JSON object")
+    return doc
+
+
+def _read_text(path: Path) -> str | None:
+    """``path``'s text (a regular file of at most MAX_TOML_BYTES), None when absent."""
+    if not os.path.lexists(path):
+        return None
+    st = regular(path)
+    if st.st_size > MAX_TOML_BYTES:
+        raise RunDirError(f"{path}: {st.st_size} bytes exceed the limit of "
+                          f"{MAX_TOML_BYTES} bytes")
+    with open(path, "rb") as f:
+        return f.read(MAX_TOML_BYTES).decode("utf-8", "replace")

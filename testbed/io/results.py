@@ -12,7 +12,10 @@ to ``--out`` and ``testbed report`` reads).
 
 A row: the run's coordinates (ROW_FIELDS: run, point, seed, controller, status, success,
 failure), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
-summary keys by dotted name; :func:`read_rows` reads them back.
+summary keys by dotted name; :func:`read_rows` reads them back, bounded.
+
+Every file here is written by :func:`testbed.io.rundir.atomic_write` (results.jsonl
+appended by ``open_append``): a name that is a link, a FIFO or a device is refused.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .rundir import RunDirError, atomic_write, open_append, regular
+
 if TYPE_CHECKING:
     from ..spec.study import Study
 
@@ -31,32 +36,53 @@ RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, STUDY_JSON = (
 ROW_FIELDS = ("run", "point", "seed", "controller", "status", "success", "failure")
 
 
+STUDY_FILES = (STUDY_JSON, RESULTS_JSONL, RESULTS_PARQUET, STATS_JSON, "history.json",
+               "worst.toml", "compare.json", "report.html")  # a study directory's own files
+MAX_LINE_BYTES = 1 << 20  # one line of results.jsonl, read back
+MAX_ROWS_BYTES = 256 << 20  # results.jsonl or results.parquet, read back
+
+
 class ResultStore:
-    """``DIR/results.jsonl``: one JSON line per finished run, appended, flushed and synced."""
+    """``DIR/results.jsonl``: one JSON line per finished run, appended, flushed and synced
+    (through :func:`testbed.io.rundir.open_append`: never through a link, a FIFO or a
+    device); read back bounded (a regular file, at most ``MAX_ROWS_BYTES``, each line at
+    most ``MAX_LINE_BYTES``)."""
 
     def __init__(self, out: Path):
         self.path = Path(out) / RESULTS_JSONL
 
-    def load(self) -> dict[int, dict]:
+    def load(self, truncate: bool = True) -> dict[int, dict]:
         """Rows by run index (the last line of an index wins); a line cut by a kill is
-        dropped, and the file cut back to its last whole line."""
-        if not self.path.exists():
+        dropped, and (``truncate``) the file cut back to its last whole line. RunDirError
+        naming the file for one that is not a regular file or over a limit; ValueError,
+        KeyError or TypeError for a line that is not a row."""
+        if not os.path.lexists(self.path):
             return {}
-        data = self.path.read_bytes()
-        end = data.rfind(b"\n") + 1
-        if end < len(data):
+        st = regular(self.path)
+        if st.st_size > MAX_ROWS_BYTES:
+            raise RunDirError(f"{self.path}: {st.st_size} bytes exceed the limit of "
+                              f"{MAX_ROWS_BYTES} bytes")
+        rows, end = {}, 0
+        with open(self.path, "rb") as f:
+            while True:
+                line = f.readline(MAX_LINE_BYTES + 1)
+                if len(line) > MAX_LINE_BYTES:
+                    raise RunDirError(f"{self.path}: a line over {MAX_LINE_BYTES} bytes")
+                if not line.endswith(b"\n"):
+                    break
+                end += len(line)
+                if line.strip():
+                    row = json.loads(line)
+                    rows[int(row["run"])] = row
+        if truncate and end < st.st_size:
             with open(self.path, "r+b") as f:
                 f.truncate(end)
-        rows = {}
-        for line in data[:end].splitlines():
-            if line.strip():
-                row = json.loads(line)
-                rows[int(row["run"])] = row
         return rows
 
     def append(self, row: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row, allow_nan=False, default=_jsonable) + "\n")
+        line = json.dumps(row, allow_nan=False, default=_jsonable) + "\n"
+        with open_append(self.path) as f:
+            f.write(line.encode())
             f.flush()
             os.fsync(f.fileno())
 
@@ -76,20 +102,36 @@ def write_parquet(rows: list[dict], path: Path) -> Path:
     rows = sorted(rows, key=lambda r: r["run"])
     keys = list(dict.fromkeys(k for r in rows for k in r))
     table = pa.Table.from_pylist([{k: r.get(k) for k in keys} for r in rows])
-    pq.write_table(table, path)
+    atomic_write(path, lambda f: pq.write_table(table, f))
     return path
 
 
 def read_rows(out: Path) -> list[dict]:
-    """The rows of a study directory (results.parquet, else results.jsonl), by run."""
+    """The rows of a study directory (results.parquet, else results.jsonl), by run, read
+    bounded: regular files only (a FIFO is refused, not opened), at most
+    ``MAX_ROWS_BYTES``, a line of results.jsonl at most ``MAX_LINE_BYTES`` (the file is
+    not changed). RunDirError naming the file."""
     out = Path(out)
-    if (out / RESULTS_PARQUET).exists():
+    parquet = out / RESULTS_PARQUET
+    if os.path.lexists(parquet):
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        rows = pq.read_table(out / RESULTS_PARQUET).to_pylist()
+        st = regular(parquet)
+        if st.st_size > MAX_ROWS_BYTES:
+            raise RunDirError(f"{parquet}: {st.st_size} bytes exceed the limit of "
+                              f"{MAX_ROWS_BYTES} bytes")
+        try:
+            rows = pq.read_table(parquet).to_pylist()
+        except (pa.ArrowException, OSError, ValueError) as err:
+            raise RunDirError(f"{parquet}: not a readable Parquet file: "
+                              f"{str(err).splitlines()[0][:160]}") from None
         return sorted(({k: v for k, v in r.items() if v is not None or k in ROW_FIELDS}
                        for r in rows), key=lambda r: r["run"])
-    return [r for _, r in sorted(ResultStore(out).load().items())]
+    try:
+        return [r for _, r in sorted(ResultStore(out).load(truncate=False).items())]
+    except (ValueError, KeyError, TypeError) as err:
+        raise RunDirError(f"{out / RESULTS_JSONL}: not a row per line: {err}") from None
 
 
 def numeric_keys(rows: list[dict]) -> list[str]:
@@ -110,5 +152,5 @@ def write_stats(study: Study, stats: list, out: Path) -> Path:
     doc = {"study": study.name, "grid": list(study.grid), "success": "completed, no UAV-UAV "
            "or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
     path = Path(out) / STATS_JSON
-    path.write_text(json.dumps(doc, indent=1, default=_jsonable) + "\n")
+    atomic_write(path, (json.dumps(doc, indent=1, default=_jsonable) + "\n").encode())
     return path

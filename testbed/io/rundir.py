@@ -11,8 +11,12 @@ The recording is written by Rerun to ``run.rrd.part`` and renamed to ``run.rrd``
 it is closed and read back whole (:func:`finish_recording`).
 
 The directory is locked while a run uses it (``.testbed.lock``, an exclusive
-``flock``): a second run into it is refused, naming the holder. Output names that are
-symbolic links are refused (a planted link would otherwise be written through).
+``flock``): a second run into it is refused, naming the holder. Every output of every
+command (a run's files, ``--json``, a study's files, figures, reports) is written by
+:func:`atomic_write` (appended by :func:`open_append`), which refuses a name that is a
+symbolic link, a FIFO, a device node or a socket (a planted link would be written
+through; a rename over ``/dev/null`` would replace the device with a file);
+:func:`check_target` and :func:`check_names` make the same checks before any work.
 
 Reading. :func:`read_json` and :func:`read_series` read what a run directory holds
 with every size taken from a header checked first (a crafted ``.npz`` header or a zip
@@ -42,8 +46,9 @@ import numpy as np
 from ..core.recorder import Recorder, as_recorder
 
 __all__ = ["OUTPUT_FILES", "LOCK_NAME", "OutputError", "RunDirError", "RecorderHung",
-           "atomic_write", "write_outputs", "RunDir", "GuardedRecorder", "within",
-           "finish_recording", "read_json", "read_series"]
+           "atomic_write", "open_append", "check_target", "check_names", "refuse_odd",
+           "odd_kind", "write_outputs", "RunDir", "GuardedRecorder", "within",
+           "finish_recording", "read_json", "read_series", "regular"]
 
 OUTPUT_FILES = ("summary.json", "scenario.json", "contacts.json", "series.npz", "run.rrd")
 RECORDING_PART = "run.rrd.part"  # the recording while Rerun writes it
@@ -71,10 +76,74 @@ def _why(err: OSError) -> str:
 
 
 # ----------------------------------------------------------------------------- writing
-def atomic_write(path: Path, write) -> None:
-    """``write(f)`` into a temporary file beside ``path``, then fsync and rename it over
-    ``path``. Raises OutputError (the temporary file removed) when any of it fails."""
+def odd_kind(path: Path) -> str | None:
+    """What ``path`` is when it is there and not a regular file ("a symbolic link", "a
+    FIFO", "a device", "a socket", "a directory"); None when it is absent or regular.
+    The name itself is looked at (``lstat``): a link is not followed."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as err:
+        return f"unusable ({_why(err)})"
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "a directory" if stat.S_ISDIR(mode) else "not a regular file"
+
+
+def refuse_odd(path: Path, where: str, name: str | None = None) -> None:
+    """OutputError ``where: [name ]is KIND: refused (remove it)`` unless ``path`` is absent
+    or a regular file: a write never replaces or follows a link, a FIFO, a device node."""
+    kind = odd_kind(path)
+    if kind is not None:
+        what = f"{name} is" if name else "is"
+        raise OutputError(f"{where}: {what} {kind}: refused (remove it)")
+
+
+def check_target(path: Path, flag: str) -> None:
+    """A file a command will write (``flag path``), checked before any work: absent or a
+    regular file, its folder there and writable. OutputError, one line naming both."""
     path = Path(path)
+    where = f"{flag} {path}"
+    refuse_odd(path, where)
+    parent = path.parent
+    if not parent.is_dir():
+        raise OutputError(f"{where}: its directory {parent} does not exist")
+    probe_writable(parent, where)
+
+
+def check_names(directory: Path, files=(), dirs=(), where: str = "") -> None:
+    """A directory a command will write into: each of ``files`` absent or a regular file,
+    each of ``dirs`` absent or a directory (not a link to one). OutputError naming it."""
+    directory = Path(directory)
+    where = where or str(directory)
+    for name in files:
+        refuse_odd(directory / name, where, name)
+    for name in dirs:
+        kind = odd_kind(directory / name)
+        if kind is not None and kind != "a directory":
+            raise OutputError(f"{where}: {name} is {kind}: refused (remove it)")
+
+
+def atomic_write(path: Path, write, where: str | None = None) -> None:
+    """The one writer of every output file: ``write(f)`` into a temporary file beside
+    ``path``, then fsync and rename it over ``path``. ``path`` must be absent or a regular
+    file (:func:`refuse_odd`: a link, FIFO or device node is neither followed nor replaced).
+    Raises OutputError (``where``, default the path; the temporary file removed) when any
+    of it fails. ``write`` may also be bytes."""
+    path = Path(path)
+    where = where or str(path)
+    refuse_odd(path, where)
+    if isinstance(write, (bytes, bytearray)):
+        write = _writes(bytes(write))
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
@@ -90,7 +159,33 @@ def atomic_write(path: Path, write) -> None:
         _fsync_dir(path.parent)
     except OSError as err:
         tmp.unlink(missing_ok=True)
-        raise OutputError(f"{path}: could not write: {_why(err)}") from None
+        raise OutputError(f"{where}: could not write: {_why(err)}") from None
+
+
+def _writes(data: bytes):
+    def write(f):
+        f.write(data)
+    return write
+
+
+def open_append(path: Path, where: str | None = None):
+    """``path`` opened to append (binary), created if absent; OutputError unless it is a
+    regular file (opened without following a link and without blocking on a FIFO, then
+    checked: a device or FIFO is closed unwritten)."""
+    where = where or str(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW
+                     | os.O_NONBLOCK, 0o644)
+    except OSError as err:
+        if err.errno in (errno.ELOOP, errno.ENXIO, errno.EISDIR):
+            refuse_odd(Path(path), where)
+        raise OutputError(f"{where}: could not write: {_why(err)}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        refuse_odd(Path(path), where)
+        raise OutputError(f"{where}: not a regular file: refused")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "ab")
 
 
 def _fsync_dir(d: Path) -> None:
@@ -251,9 +346,7 @@ class RunDir:
 
     def _check(self, where: str, force: bool) -> None:
         out = self.path
-        for name in (*OUTPUT_FILES, RECORDING_PART, "figures"):
-            if (out / name).is_symlink():
-                raise OutputError(f"{where}: {name} is a symbolic link: refused (remove it)")
+        check_names(out, (*OUTPUT_FILES, RECORDING_PART), ("figures",), where)
         probe_writable(out, where)
         held = [f for f in ("summary.json", "run.rrd") if (out / f).exists()]
         if held and not force:
@@ -408,7 +501,9 @@ def finish_recording(part: Path, final: Path, steps: int, problem: str | None) -
 
 
 # ----------------------------------------------------------------------------- reading
-def _regular(path: Path) -> os.stat_result:
+def regular(path: Path) -> os.stat_result:
+    """``path``'s stat when it is a regular file; RunDirError naming it otherwise (absent,
+    unreadable, a directory, a FIFO that would block a read, a device)."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -422,7 +517,7 @@ def _regular(path: Path) -> os.stat_result:
 
 def read_json(path: Path, max_bytes: int = MAX_JSON_BYTES):
     """The JSON value in ``path`` (at most ``max_bytes``); RunDirError naming the file."""
-    st = _regular(path)
+    st = regular(path)
     if st.st_size > max_bytes:
         raise RunDirError(f"{path}: {st.st_size} bytes exceed the limit of {max_bytes} bytes")
     try:
@@ -441,7 +536,7 @@ def read_series(path: Path, max_bytes: int = MAX_READ_BYTES) -> dict[str, np.nda
     """The arrays of a run's ``series.npz``, each checked before it is read: a member's
     declared size, its ``.npy`` header (shape, dtype: numeric only, no pickles) against
     that size, the total against ``max_bytes``. RunDirError naming the file and array."""
-    _regular(path)
+    regular(path)
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, ValueError) as err:
