@@ -13,6 +13,7 @@ The limits are :class:`testbed.spec.scenario.Limits` fields, each with a command
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
@@ -104,6 +105,9 @@ def _scan(bare: str, limits, at) -> str | None:
             pos = len(b[:pos].tobytes().decode("utf-8", "ignore"))
             return (f"{at(pos)}arrays or tables nested {deepest} deep exceed the limit of "
                     f"{limits.max_nesting} (raise it with --max-nesting N)")
+        counted = _count_entries(bare, b, depth, limits, at)
+        if counted:
+            return counted
     # dotted keys: a chain of more than max_key_segments parts (a float has one dot)
     joined = _AROUND_DOTS.sub(".", bare)
     # (anchored at a run's start, possessive: linear however long the run)
@@ -132,6 +136,40 @@ def _scan(bare: str, limits, at) -> str | None:
         if len(tok) > longest:
             return (f"{at(m.start())}a bare token of {len(tok)} characters ({tok[:16]}...) "
                     f"exceeds the limits (--max-key-length, --max-number-digits)")
+    return None
+
+
+# the lists whose length a limit bounds: (key, limit field, flag)
+_COUNTED = (("uavs", "max_uavs", "--max-uavs"), ("offsets", "max_uavs", "--max-uavs"),
+            ("obstacles", "max_obstacles", "--max-obstacles"))
+
+
+def _count_entries(bare: str, b: np.ndarray, depth: np.ndarray, limits, at) -> str | None:
+    """The UAVs and obstacles counted before the parse: ``[[uavs]]`` / ``[[obstacles]]``
+    headers, and the top-level entries of an inline ``uavs = [...]``, ``offsets = [...]``
+    or ``obstacles = [...]`` (its commas at its own depth), each against its limit (a
+    file of a million UAVs is refused in a scan of its bytes, not after a parse of them).
+    ``b``: the bytes of ``bare``, ``depth``: the brackets open after each byte."""
+    for key, field, flag in _COUNTED:
+        limit = getattr(limits, field)
+        if key != "offsets" and bare.count(key) > limit:  # (a bound on the headers, in C)
+            header = re.compile(r"^[ \t]*\[\[[ \t]*%s[ \t]*\]\]" % key, re.M)
+            heads = len(header.findall(bare))
+            if heads > limit:
+                m = next(itertools.islice(header.finditer(bare), limit, None))
+                return (f"{at(m.start())}{key}: {heads} [[{key}]] entries exceed the "
+                        f"limit of {limit} (raise it with {flag} N)")
+        for m in re.finditer(r"(?<![A-Za-z0-9_-])%s[ \t]*=[ \t]*\[" % key, bare):
+            start = len(bare[:m.end() - 1].encode("utf-8", "surrogatepass"))
+            level = depth[start]
+            after = depth[start + 1:]
+            closed = after < level
+            end = start + 1 + (int(np.argmax(closed)) if closed.any() else after.size)
+            inside = slice(start + 1, end)
+            commas = int(np.count_nonzero((b[inside] == ord(",")) & (depth[inside] == level)))
+            if commas >= limit + 1:  # at least limit + 1 entries, a trailing comma or not
+                return (f"{at(m.start())}{key}: {commas} or more entries exceed the limit of "
+                        f"{limit} (raise it with {flag} N)")
     return None
 
 

@@ -58,6 +58,8 @@ class Topology:
     switches: tuple[TopologySwitch, ...] = ()
     window: float | None = None  # [s] joint-connectivity window (None: the longest gap)
     disconnected_fraction: float = 0.5  # warn when disconnected longer than this of the run
+    # the warnings of edges listed twice in one set (dropped; not part of the file format)
+    duplicates: tuple[str, ...] = field(default=(), compare=False, repr=False)
 
     def edges_at(self, t: float) -> tuple[tuple[int, int], ...]:
         """The edge set in force at time t (the last switch with at <= t)."""

@@ -67,8 +67,10 @@ def plausibility_warnings(scenario) -> list[str]:
 
 def scenario_warnings(scenario) -> list[str]:
     """What a run of ``scenario`` warns about before its first step (``testbed validate``
-    prints the same): substeps too few for the speeds, values far outside their range."""
-    return substep_warnings(scenario) + plausibility_warnings(scenario)
+    prints the same): substeps too few for the speeds, values far outside their range,
+    edges listed twice (``Topology.duplicates``)."""
+    return (substep_warnings(scenario) + plausibility_warnings(scenario)
+            + list(scenario.topology.duplicates))
 
 
 def substep_warnings(scenario) -> list[str]:

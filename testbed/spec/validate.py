@@ -88,11 +88,13 @@ def _check_speeds(merged: dict, given: dict, path: str, problems: list[Problem])
         )
 
 
-def _edge_set(edges, path: str, n: int | None, problems: list[Problem]):
-    """Edges checked against N (range, self-loops), duplicates dropped; None if unusable."""
+def _edge_set(edges, path: str, n: int | None, problems: list[Problem],
+              duplicates: list[str] | None = None):
+    """Edges checked against N (range, self-loops), duplicates dropped (a warning each in
+    ``duplicates``: ``path.k: edge [i, j] repeats path.m (ignored)``); None if unusable."""
     if not isinstance(edges, list):
         return None
-    out, seen, ok = [], set(), n is not None
+    out, seen, ok = [], {}, n is not None
     for k, e in enumerate(edges):
         if e is _INVALID:
             ok = False
@@ -110,8 +112,11 @@ def _edge_set(edges, path: str, n: int | None, problems: list[Problem]):
             continue
         key = (min(e), max(e))
         if key not in seen:
-            seen.add(key)
+            seen[key] = k
             out.append(e)
+        elif duplicates is not None:
+            duplicates.append(f"{path}.{k}: edge [{e[0]}, {e[1]}] repeats {path}.{seen[key]} "
+                              "(ignored)")
     return tuple(out) if ok else None
 
 
@@ -239,8 +244,11 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
     formation = c.get("formation")
     _check_formation(formation, n, problems)
     topology = c.get("topology")
-    edges, switches = _check_topology(topology, duration, n, problems)
-    event_list = _check_events(c.get("events"), duration, n, formation, problems)
+    duplicates: list[str] = []
+    edges, switches = _check_topology(topology, duration, n, problems, duplicates)
+    known = None if edges is None or any(e is None for _, e in switches) else {
+        (min(e), max(e)) for s in (edges, *(e for _, e in switches)) for e in s}
+    event_list = _check_events(c.get("events"), duration, n, formation, problems, known)
     _check_moving(obstacles, problems)
     controller = c.get("controller")
     if isinstance(controller, dict):
@@ -256,6 +264,7 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
             edges=edges,
             allow_disconnected=topology.get("allow_disconnected", False),
             switches=tuple(TopologySwitch(at, e) for at, e in switches),
+            duplicates=tuple(duplicates),
             **{k: topology[k] for k in ("window", "disconnected_fraction") if k in topology},
         ),
         protocol=ProtocolParams(**c.get("protocol", {})),
@@ -320,13 +329,15 @@ def _check_formation(formation, n: int | None, problems: list[Problem]) -> None:
                                     f"{n} UAVs (0..{n - 1})"))
 
 
-def _check_topology(topology, duration, n: int | None, problems: list[Problem]):
+def _check_topology(topology, duration, n: int | None, problems: list[Problem],
+                    duplicates: list[str] | None = None):
     """(edges, [(at, edges), ...] of the switches) checked against N and in time order, and
-    the (joint) connectivity unless allow_disconnected; edges None where unusable."""
+    the (joint) connectivity unless allow_disconnected; edges None where unusable. Edges
+    listed twice in one set: a warning each in ``duplicates``."""
     edges, switches = None, []
     if not isinstance(topology, dict):
         return edges, switches
-    edges = _edge_set(topology.get("edges"), "topology.edges", n, problems)
+    edges = _edge_set(topology.get("edges"), "topology.edges", n, problems, duplicates)
     raw_switches = topology.get("switch", [])
     previous = None
     for k, sw in enumerate(raw_switches if isinstance(raw_switches, list) else []):
@@ -340,7 +351,8 @@ def _check_topology(topology, duration, n: int | None, problems: list[Problem]):
             problems.append(Problem(f"{path}.at", f"must be later than the previous switch "
                                     f"(at = {_num(previous)}): list switches in time order"))
         previous = at if _valid(at) else previous
-        switches.append((at, _edge_set(sw.get("edges"), f"{path}.edges", n, problems)))
+        switches.append((at, _edge_set(sw.get("edges"), f"{path}.edges", n, problems,
+                                       duplicates)))
     if (topology.get("allow_disconnected", False) is False and edges is not None
             and all(e is not None for _, e in switches)):
         _check_connected(n, edges, [e for _, e in switches], problems)
@@ -359,12 +371,21 @@ def _within_agent_steps(scenario: Scenario, limits: Limits, problems: list[Probl
     return True
 
 
-def _check_events(raw, duration, n, formation, problems: list[Problem]) -> tuple:
+def _check_events(raw, duration, n, formation, problems: list[Problem],
+                  known: set | None = None) -> tuple:
     """[[events]]: each kind's keys (required, not applicable), times within the run,
-    UAV indices and edges in range; the events in order of `at` (stable)."""
+    UAV indices and edges in range, a link_down's edge one that can be up (``known``: every
+    edge of topology.edges and of the switches, None when those are unusable; or one a
+    link_up brings up): else it would change nothing. A link_up may add a new edge. The
+    events in order of `at` (stable)."""
     if not isinstance(raw, list):
         return ()
     leader = formation.get("leader") if isinstance(formation, dict) else None
+    if known is not None:
+        known = known | {(min(ev["edge"]), max(ev["edge"])) for ev in raw
+                         if isinstance(ev, dict) and ev.get("kind") == "link_up"
+                         and isinstance(ev.get("edge"), (list, tuple)) and len(ev["edge"]) == 2
+                         and _valid(*ev["edge"])}
     out = []
     for k, ev in enumerate(raw):
         path = f"events.{k}"
@@ -399,6 +420,11 @@ def _check_events(raw, duration, n, formation, problems: list[Problem]) -> tuple
                 bad = True
             elif e[0] == e[1]:
                 problems.append(Problem(f"{path}.edge", f"self-loop: UAV {e[0]} linked to itself"))
+                bad = True
+            elif kind == "link_down" and known is not None and (min(e), max(e)) not in known:
+                problems.append(Problem(f"{path}.edge", f"[{e[0]}, {e[1]}] is not an edge of "
+                                        "the topology (topology.edges, a topology.switch or "
+                                        "a link_up): link_down would change nothing"))
                 bad = True
         if kind == "leader_lost" and not isinstance(leader, int):
             problems.append(Problem(f"{path}.kind", "leader_lost needs formation.leader"))
