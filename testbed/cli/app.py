@@ -41,11 +41,19 @@ exit codes:
 COMMANDS = (run, validate, repeat, sweep, falsify, report, compare, plot, bench, listing)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse's parser whose usage error is one line (``PROG: error: what (see PROG
+    --help)``, exit 2) instead of the usage text and the error; its sub-parsers too."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """``testbed``'s parser: --version and one sub-command per module of ``COMMANDS``."""
     from .. import __version__
 
-    ap = argparse.ArgumentParser(prog="testbed", description=__doc__, epilog=EPILOG,
+    ap = Parser(prog="testbed", description=__doc__, epilog=EPILOG,
                                  formatter_class=formatter(raw=True))
     ap.add_argument("--version", action="version", version=f"testbed {__version__}",
                     help="print the version and exit")

@@ -130,8 +130,8 @@ def _check_out(out: Path, scenarios: dict) -> None:
         check_names(out, ("compare.json", "report.html", *(f"{n}.rrd" for n in scenarios)),
                     ("figures",), where)
         if (out / "figures").is_dir():
-            check_names(out / "figures", sorted(p.name for p in (out / "figures").iterdir()
-                                                if p.name.endswith(".png")), (), where)
+            check_names(out, sorted(f"figures/{p.name}" for p in (out / "figures").iterdir()
+                                    if p.name.endswith(".png")), (), where)
     except OutputError as err:
         raise UsageError(str(err))
 

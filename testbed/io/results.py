@@ -80,11 +80,24 @@ class ResultStore:
         return rows
 
     def append(self, row: dict) -> None:
-        line = json.dumps(row, allow_nan=False, default=_jsonable) + "\n"
+        """The row as one JSON line (a non-finite number as null: a run that failed with
+        a non-finite state has NaN values)."""
+        line = json.dumps(_finite(row), allow_nan=False, default=_jsonable) + "\n"
         with open_append(self.path) as f:
             f.write(line.encode())
             f.flush()
             os.fsync(f.fileno())
+
+
+def _finite(x):
+    """``x`` with every non-finite float (in dicts and lists) as None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _jsonable(x):

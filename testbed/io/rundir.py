@@ -105,7 +105,8 @@ def refuse_odd(path: Path, where: str, name: str | None = None) -> None:
     kind = odd_kind(path)
     if kind is not None:
         what = f"{name} is" if name else "is"
-        raise OutputError(f"{where}: {what} {kind}: refused (remove it)")
+        fix = "name a file" if kind == "a directory" else "remove it"
+        raise OutputError(f"{where}: {what} {kind}: refused ({fix})")
 
 
 def check_target(path: Path, flag: str) -> None:
