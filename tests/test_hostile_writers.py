@@ -331,16 +331,17 @@ def test_negative_control_append_without_the_check_writes_through_a_link(tmp_pat
 
 
 def test_negative_control_nan_switches_the_coordinate_limit_off(tmp_path):
-    """What --max-coordinate nan would do were it accepted: a coordinate of 1e300 passes."""
+    """What --max-coordinate nan would do were it accepted: a coordinate of 2e9 m, beyond
+    the default limit of 1e9 m, passes."""
     from testbed.spec.model import Limits
     from testbed.spec.scenario import ScenarioError, load_scenario
 
     p = tmp_path / "far.toml"
-    p.write_text(BASE.replace("[20.0, 0.0]\n[[uavs]]", "[1e300, 0.0]\n[[uavs]]", 1))
+    p.write_text(BASE.replace("[20.0, 0.0]\n[[uavs]]", "[2e9, 0.0]\n[[uavs]]", 1))
     with pytest.raises(ScenarioError, match="uavs.1.position"):
         load_scenario(p)
     assert load_scenario(p, limits=Limits(max_coordinate=float("nan"))).uavs[1].position[0] \
-        == 1e300
+        == 2e9
 
 
 def test_negative_control_the_count_scan_is_what_refuses_before_the_parse(tmp_path,
@@ -357,8 +358,8 @@ def test_negative_control_the_count_scan_is_what_refuses_before_the_parse(tmp_pa
     p.write_text(head + "".join(f"[[uavs]]\nposition = [{i}.0, 0.0]\n" for i in range(30_001))
                  + "[formation]" + tail.partition("[formation]")[2])
     parsed = []
-    monkeypatch.setattr(scenario.tomllib, "loads",
-                        lambda text: parsed.append(1) or tomllib.loads(text))
+    loads = tomllib.loads
+    monkeypatch.setattr(scenario.tomllib, "loads", lambda text: parsed.append(1) or loads(text))
     limits = Limits(max_file_bytes=10**8)
     with pytest.raises(scenario.ScenarioError, match="max-uavs"):
         scenario.load_scenario(p, limits=limits)
@@ -400,3 +401,17 @@ def test_control_a_sweep_whose_runs_succeed_exits_0(tmp_path, capsys):
     assert main(["sweep", str(study), "--quiet", "--jobs", "1", "--out",
                  str(tmp_path / "o")]) == 0
     assert "0 failed" in capsys.readouterr().err
+
+
+def test_an_interrupt_at_start_up_is_one_line(monkeypatch, capsys):
+    """Ctrl-C while the parser is built (before any command's handling): exit 130, one
+    line, no traceback."""
+    from testbed.cli import app
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(app, "build_parser", interrupted)
+    assert app.main(["validate", "x.toml"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "testbed: interrupted" and "Traceback" not in err

@@ -30,7 +30,8 @@ from pathlib import Path
 from .executors import Executor, LocalPool, TaskFailed, run_many
 from ..io.results import (RESULTS_PARQUET, STUDY_FILES, STUDY_JSON, ResultStore, numeric_keys,
                           write_parquet, write_stats)
-from ..io.rundir import OutputError, RunDirError, atomic_write, check_names, open_append, read_json
+from ..io.rundir import (OUTPUT_FILES, OutputError, RunDirError, atomic_write, check_names,
+                         open_append, read_json)
 from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
 from ..spec.study import RunSpec, Study
 
@@ -89,6 +90,7 @@ def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None =
 
         out = Path(record_dir) / spec.run_id
         out.mkdir(parents=True, exist_ok=True)
+        check_names(out, OUTPUT_FILES, (), str(out))  # Rerun writes run.rrd itself
         recorder = RerunRecorder(out / "run.rrd")
     result = simulate(spec.scenario, recorder, keep_trajectory=False, keep_series=False)
     if record_dir is not None:

@@ -101,7 +101,8 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "events[].at": ("s", "when the event applies (0 <= at < duration)"),
     "events[].kind": ("", "uav_lost, uav_frozen, link_down, link_up, leader_lost, sensor_noise or gust"),
     "events[].uav": ("", "the UAV's index (uav_lost, uav_frozen)"),
-    "events[].edge": ("", "the link [i, j] (link_down, link_up)"),
+    "events[].edge": ("", "the link [i, j]: for link_down an edge of topology.edges, a "
+                      "topology.switch or a link_up; link_up may add a new one"),
     "events[].std": ("m", "standard deviation of the noise on the positions the controller sees (sensor_noise)"),
     "events[].force": ("N", "the force [fx, fy] on every UAV still flying (gust)"),
     "events[].duration": ("s", "how long the gust blows"),
