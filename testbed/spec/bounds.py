@@ -95,9 +95,9 @@ def _scan(bare: str, limits, at) -> str | None:
     # nesting: [ and { outside strings, open at once
     b = np.frombuffer(bare.encode("utf-8", "surrogatepass"), dtype=np.uint8)
     if b.size:
-        step = ((b == ord("[")) | (b == ord("{"))).astype(np.int32) \
-            - ((b == ord("]")) | (b == ord("}"))).astype(np.int32)
-        depth = np.cumsum(step)
+        step = ((b == ord("[")) | (b == ord("{"))).view(np.int8) \
+            - ((b == ord("]")) | (b == ord("}"))).view(np.int8)
+        depth = np.cumsum(step, dtype=np.int32)  # (int8 steps, int32 sums: 5 bytes a byte)
         deepest = int(depth.max())
         if deepest > limits.max_nesting:
             pos = int(np.argmax(depth > limits.max_nesting))
