@@ -105,14 +105,15 @@ def build_cases(d: Path) -> list[dict]:
     add("sweep-report-symlink", [*sw, "--out", o], 2, "report.html is a symbolic link",
         [(_link(o / "report.html", d), "link")])
     (d / "logdir").mkdir()
+    # (refused before the first run: the sweep's --out is not even made)
     add("sweep-run-log-directory", [*sw, "--out", d / "sw-logdir", "--run-log", d / "logdir"],
-        2, "--run-log")
+        2, "--run-log", [(d / "sw-logdir", "absent")])
     f = _fifo(d / "logs" / "runs.log")
     add("sweep-run-log-fifo", [*sw, "--out", d / "sw-logfifo", "--run-log", f], 2,
-        "--run-log", [(f, "fifo")])
+        "--run-log", [(f, "fifo"), (d / "sw-logfifo", "absent")])
     f = _link(d / "logs-l" / "runs.log", d)
     add("sweep-run-log-symlink", [*sw, "--out", d / "sw-loglink", "--run-log", f], 2,
-        "--run-log", [(f, "link")])
+        "--run-log", [(f, "link"), (d / "sw-loglink", "absent")])
     # falsify --out
     fz = ["falsify", base, "--vary", "uavs.1.position=±0.5", "--minimize", "min_separation",
           "--budget", "2", "--quiet", "--jobs", "1"]
