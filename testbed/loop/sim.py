@@ -19,6 +19,7 @@ the scenario's seed; no global state.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import operator
@@ -34,10 +35,12 @@ from ..core.recorder import Recorder, as_recorder
 from ..core.verdict import Verdict, finish, log_topology, log_verdict
 from ..control import make_filter
 from ..control.base import ControlOutput, Summarizes, as_output
+from ..control.registry import CONTROLLERS, FILTERS
 from ..control.paper import TERMS
 from ..spec.plausibility import scenario_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
+from . import watchdog
 from .events import EventRun
 from .wiring import (PendingSteps, admissible_for, chunk_step_before, make_controller,
                      make_stepper, make_tracker, take_chunk, world_type)
@@ -72,6 +75,7 @@ class StopRequest:
 
     def __call__(self, signum, frame=None) -> None:
         self.signum = int(signum)
+        watchdog.interrupt(signum)  # a user call that blocks is stopped in it
 
 
 @dataclass(frozen=True)
@@ -151,6 +155,34 @@ def _blowup_message(k: int, t: float, out, state, prev=None, masses=None) -> str
     return f"step {k} (t = {t:.6g} s): UAV{i + 1} control is non-finite"
 
 
+def _escape_message(k: int, t: float, positions: np.ndarray, far: float) -> str:
+    """Name the step and the first UAV with a coordinate beyond ``far`` [m]."""
+    i = int(np.argmax(np.abs(positions).max(axis=1) > far))
+    return (f"state beyond the coordinate limit: step {k} (t = {t:.6g} s): UAV{i + 1} at "
+            f"({positions[i, 0]:.3g}, {positions[i, 1]:.3g}) m, beyond {far:g} m "
+            "(--max-coordinate)")
+
+
+# the final metrics every run has a value of (goal_distance_final: with a target)
+FINAL_METRICS = ("formation_error_final", "velocity_error_final", "goal_distance_final")
+
+
+def unusable_metrics(summary: dict, has_target: bool) -> list[str]:
+    """A warning per top-level summary metric that is infinite or NaN, or a final metric
+    (:data:`FINAL_METRICS`) that is null, in a run that did not fail: each says why."""
+    out = []
+    for key, v in summary.items():
+        if key in TIMING_KEYS:
+            continue
+        if isinstance(v, float) and not math.isfinite(v):
+            out.append(f"summary {key} = {v}: a non-finite value (a state or sensor noise "
+                       "too large for float64 arithmetic)")
+        elif v is None and key in FINAL_METRICS and (has_target or key != "goal_distance_final"):
+            out.append(f"summary {key} is null: the last sample gives no finite value (a "
+                       "state or sensor noise too large for float64 arithmetic)")
+    return out
+
+
 def simulate(
     scenario,
     recorder=None,
@@ -165,6 +197,9 @@ def simulate(
     stop: StopRequest | None = None,
     compiled: bool | None = None,
     chunk_steps: int = 256,
+    step_timeout: float | None = watchdog.STEP_TIMEOUT,
+    build_timeout: float | None = watchdog.BUILD_TIMEOUT,
+    max_coordinate: float | None = 1e9,
 ) -> RunResult:
     """Fly ``scenario`` to its end (or until it fails or is interrupted).
 
@@ -183,11 +218,17 @@ def simulate(
     chunk_steps: with the compiled control step, up to this many control steps in a row run
     as one compiled call while nothing needs the loop between them
     (``testbed.fast.stepper.FusedStep.chunk``; the same results); 0 or 1: one call per step.
-    Raises nothing for a failing run: failure and interruption are in the summary.
+    step_timeout, build_timeout: the time limits [s] on user code (:mod:`.watchdog`; None:
+    none): a call of a controller or filter that is not bundled (or passed in), and its
+    ``summary()``; the factory of one named ``"package.module:factory"``.
+    max_coordinate: a state with a coordinate beyond it [m] stops the run as a failure
+    (None: only a non-finite one does).
+    Raises nothing for a failing run: failure and interruption are in the summary. A
+    factory that raises, exits or does not return is a :class:`.watchdog.UserCodeError`.
     """
     return _simulate(_Options(scenario, recorder, controller, safety_filter, keep_trajectory,
                               keep_series, respond, progress, progress_every, stop, compiled,
-                              chunk_steps), None)
+                              chunk_steps, step_timeout, build_timeout, max_coordinate), None)
 
 
 def simulate_timed(scenario, times: dict[str, float], recorder=None, **options) -> RunResult:
@@ -216,6 +257,9 @@ class _Options:
     stop: StopRequest | None
     compiled: bool | None
     chunk_steps: int
+    step_timeout: float | None
+    build_timeout: float | None
+    max_coordinate: float | None
 
 
 def _simulate(o: _Options, timing: Timing | None) -> RunResult:
@@ -248,7 +292,8 @@ class _Run:
         world = self.world = make_world(sc, rng, respond=o.respond, compiled=o.compiled)
         recorder = as_recorder(o.recorder)
         ctrl, self.events = self._controller(recorder)
-        filt = o.safety_filter if o.safety_filter is not None else make_filter(sc)
+        filt = o.safety_filter if o.safety_filter is not None else self._build(
+            "controller.filter", sc.controller.filter, FILTERS, lambda: make_filter(sc))
         # the paper's own law, built here from the scenario and unfiltered, may take the fused
         # compiled step; every other controller takes the plain step (and has its terms recorded)
         self.paper_own = o.controller is None and filt is None and sc.controller.is_paper
@@ -265,7 +310,7 @@ class _Run:
             if recorder is not None:
                 recorder = _TimedRecorder(recorder, timing)
             call, self.limit = timing.wrap(ctrl, "protocol"), timing.wrap(self.limit, "limits")
-        self.control = _PlainControl(ctrl, filt, self.n, sc.topology, call)
+        self.control = _PlainControl(ctrl, filt, self.n, sc.topology, call, self._guards())
         self.recorder = recorder
         self._begin(o.keep_trajectory)
         self._stepper(ctrl, timed=timing is not None)
@@ -275,22 +320,43 @@ class _Run:
         self.prev_edges = self.prev_d0 = None
         self.began: list[ContactEvent] = []  # the contacts begun by the last control step
         self.prev = None  # (ControlOutput, accel) of the last control step, for blow-up messages
+        self.far = o.max_coordinate  # [m] a coordinate beyond it stops the run
 
     def _controller(self, recorder: Recorder | None):
         """(the controller the loop calls, the run of the events or None): with events or
         moving obstacles (:mod:`testbed.loop.events`) the loop calls the :class:`EventRun`,
         which flies the scenario's own controller on the UAVs left, by the plain stepper."""
         o, sc = self.o, self.sc
-        ctrl = o.controller if o.controller is not None else make_controller(
-            sc, compiled=o.compiled)
+        name = sc.controller.name
         if not needs_plain_stepper(sc):
+            ctrl = o.controller if o.controller is not None else self._build(
+                "controller.name", name, CONTROLLERS,
+                lambda: make_controller(sc, compiled=o.compiled))
             return ctrl, None
         if o.controller is not None:
             raise ValueError("a scenario with events or moving obstacles flies the "
                              "scenario's own controller (controller=None)")
-        events = EventRun(sc, self.world, lambda s: make_controller(s, compiled=o.compiled),
-                          recorder)
+        events = self._build("controller.name", name, CONTROLLERS, lambda: EventRun(
+            sc, self.world, lambda s: make_controller(s, compiled=o.compiled), recorder))
         return events, events
+
+    def _build(self, field: str, name: str, bundled: dict, make):
+        """``make()``: a bundled controller's or filter's factory called as it is, a plug-in's
+        (``name`` not in ``bundled``) under the build time limit (:func:`.watchdog.build`)."""
+        if name in bundled:
+            return make()
+        return watchdog.build(self.o.build_timeout, field, name, make)
+
+    def _guards(self) -> tuple:
+        """((limit [s], name) of the controller's calls, of the filter's): the step time
+        limit for a plug-in's or a passed-in one, None for a bundled one (trusted, called
+        directly: no timer on its hot path)."""
+        o, spec = self.o, self.sc.controller
+        ctrl = (o.step_timeout, "" if o.controller is not None else f" {spec.name!r}") \
+            if o.controller is not None or spec.name not in CONTROLLERS else (None, "")
+        filt = (o.step_timeout, "" if o.safety_filter is not None else f" {spec.filter!r}") \
+            if o.safety_filter is not None or spec.filter not in FILTERS else (None, "")
+        return ctrl, filt
 
     def _begin(self, keep_trajectory: bool) -> None:
         """The run's warnings, the trajectory's arrays (when kept), the recording begun."""
@@ -335,10 +401,11 @@ class _Run:
         except ControlError as exc:
             r = self.reached + 1
             self.failure = f"step {r} (t = {r * self.dt:.6g} s): {exc}"
-        except (KeyboardInterrupt, RunInterrupted) as exc:
-            # RunInterrupted comes between steps; a bare KeyboardInterrupt (library use with
-            # Python's default SIGINT handler) can land mid-sample: keep samples 0..reached
-            self.signum = exc.signum if isinstance(exc, RunInterrupted) else 2
+        except (KeyboardInterrupt, RunInterrupted, watchdog.UserCodeStopped) as exc:
+            # RunInterrupted comes between steps, UserCodeStopped inside a user call; a bare
+            # KeyboardInterrupt (library use with Python's default SIGINT handler) can land
+            # mid-sample: keep samples 0..reached
+            self.signum = 2 if isinstance(exc, KeyboardInterrupt) else exc.signum
             self.tracker.truncate(self.reached + 1)
         finally:
             errstate.__exit__(None, None, None)
@@ -439,6 +506,10 @@ class _Run:
             self.failure = "non-finite state: " + _blowup_message(
                 k, t, out, state, self.prev, self.sc.masses)
             return True
+        far = self.far
+        if far is not None and (state.positions.max() > far or state.positions.min() < -far):
+            self.failure = _escape_message(k, t, state.positions, far)
+            return True
         if k == self.K:
             self.completed = True
             return True
@@ -506,7 +577,12 @@ class _Run:
             ))
 
     def result(self) -> RunResult:
-        """The run's summary and what it kept, over samples 0..reached."""
+        """The run's summary and what it kept, over samples 0..reached (numpy's floating
+        warnings kept off stderr: a value they would flag is named in the summary)."""
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._result()
+
+    def _result(self) -> RunResult:
         wall = time.perf_counter() - self.wall0
         ledger = tuple(self.world.ledger)
         steps, dt, setup = max(self.reached, 0), self.dt, self.setup
@@ -531,6 +607,9 @@ class _Run:
             "realtime_factor": (steps * dt / (wall - setup)) if wall > setup else None,
             "realtime_factor_wall": (steps * dt / wall) if wall > 0 else None,
         }
+        if self.failure is None and self.control.problem is not None:
+            self.failure, self.completed = self.control.problem, False
+            summary["completed"] = False
         if self.failure is not None:
             summary["failure"] = self.failure
         if self.signum is not None:
@@ -538,6 +617,8 @@ class _Run:
             summary["interrupted"] = self.signum
         warnings = self.warnings
         warnings += finish(summary, self.verdict, self.world, ledger, self.sc, self.events)
+        if "failure" not in summary:
+            warnings += unusable_metrics(summary, self.sc.target is not None)
         if warnings:
             summary["warnings"] = list(warnings)
         m = self.reached + 1
@@ -557,11 +638,20 @@ class _PlainControl:
     the edges in force of the scenario's graph to controllers that report none.
 
     call: what is called for the controller (default ``ctrl``; a timed ``ctrl`` for
-    :func:`simulate_timed`)."""
+    :func:`simulate_timed`). guards: ((limit [s] or None, name) of the controller, of the
+    filter): a limit puts their calls and their ``summary()`` under :func:`.watchdog.call`.
+    ``problem``: what a ``summary()`` did instead of returning a dict, or None."""
 
-    def __init__(self, ctrl, filt, n: int, topology, call=None):
+    def __init__(self, ctrl, filt, n: int, topology, call=None, guards=((None, ""), (None, ""))):
         self.ctrl, self.filt, self.n = ctrl, filt, n
-        self.call = ctrl if call is None else call
+        call = ctrl if call is None else call
+        (self.climit, cname), (self.flimit, fname) = guards
+        self.what = (f"the controller{cname}", f"the safety filter{fname}")
+        self.call = call if self.climit is None else functools.partial(
+            watchdog.call, self.climit, call)
+        self.fcall = filt if self.flimit is None or filt is None else functools.partial(
+            watchdog.call, self.flimit, filt)
+        self.problem = None
         self.ctrl_time = self.filt_time = 0.0
         self.calls = 0
         self._at = [-math.inf] + [w.at for w in topology.switches]
@@ -571,16 +661,30 @@ class _PlainControl:
     def __call__(self, state, t: float) -> ControlOutput:
         clock = time.perf_counter
         t0 = clock()
-        out = _called(self.call, "the controller", self.n, state, t)
+        out = _called(self.call, self.what[0], self.n, state, t)
         t1 = clock()
         self.ctrl_time += t1 - t0
         self.calls += 1
         if self.filt is None:
             return out
-        f = _called(self.filt, "the safety filter", self.n, state, t, out.u)
+        f = _called(self.fcall, self.what[1], self.n, state, t, out.u)
         self.filt_time += clock() - t1
         terms = {**out.terms, **f.terms, "filter": f.u - out.u}
         return dataclasses.replace(out, u=f.u, terms=terms)
+
+    def _summary_of(self, part, limit: float | None, what: str) -> dict:
+        """``part.summary()`` (under ``limit`` [s] when set); {} with ``problem`` set when it
+        raises, exits, does not return in time, is stopped or returns no dict."""
+        try:
+            keys = watchdog.call(limit, part.summary)
+        except (Exception, SystemExit, watchdog.UserCodeTimeout,  # noqa: BLE001 - user code
+                watchdog.UserCodeStopped) as exc:
+            self.problem = f"{what}'s summary() {watchdog.describe(exc)}"
+            return {}
+        if not isinstance(keys, dict):
+            self.problem = f"{what}'s summary() returned {type(keys).__name__}, not a dict"
+            return {}
+        return keys
 
     def edges_at(self, t: float) -> np.ndarray:
         """The scenario's links in force at t (the same array object while they hold)."""
@@ -594,9 +698,10 @@ class _PlainControl:
         :class:`testbed.control.base.Summarizes`) and their mean compute time per control
         step [s] (None when the fused step ran them)."""
         out = {}
-        for part in (self.ctrl, self.filt):
+        for part, limit, what in ((self.ctrl, self.climit, self.what[0]),
+                                  (self.filt, self.flimit, self.what[1])):
             if isinstance(part, Summarizes):
-                out.update(part.summary())
+                out.update(self._summary_of(part, limit, what))
         out["controller_time_per_step"] = self.ctrl_time / self.calls if self.calls else None
         if self.filt is not None:
             out["filter_time_per_step"] = self.filt_time / self.calls if self.calls else None
@@ -604,11 +709,17 @@ class _PlainControl:
 
 
 def _called(fn, what: str, n: int, *args) -> ControlOutput:
-    """``fn(*args)`` as a ControlOutput; whatever it raises becomes a :class:`ControlError`."""
+    """``fn(*args)`` as a ControlOutput; whatever it raises, a ``sys.exit`` in it and a
+    call past its time limit become a :class:`ControlError` naming ``what``, where it
+    raised and the error (:func:`.watchdog.describe`)."""
     try:
-        return as_output(fn(*args), n, what)
-    except Exception as exc:  # noqa: BLE001 - a user's law may raise anything
-        raise ControlError(f"{what} raised {type(exc).__name__}: {exc}") from exc
+        value = fn(*args)
+    except (Exception, SystemExit, watchdog.UserCodeTimeout) as exc:  # noqa: BLE001 - a user's law
+        raise ControlError(f"{what} {watchdog.describe(exc)}") from None
+    try:
+        return as_output(value, n, what)
+    except ValueError as exc:
+        raise ControlError(str(exc)) from None
 
 
 # the parts of a control step that :func:`simulate_timed` times, and what each is

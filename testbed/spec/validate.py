@@ -295,7 +295,20 @@ def _merged_uavs(c: dict, problems: list[Problem]) -> list[dict | None]:
             continue
         uavs.append(defaults | entry)
         _check_speeds(uavs[-1], entry, f"uavs.{i}", problems)
+        _check_initial_speed(uavs[-1], f"uavs.{i}", problems)
     return uavs
+
+
+def _check_initial_speed(merged: dict, path: str, problems: list[Problem]) -> None:
+    """An initial velocity no faster than max_speed [m/s]: eq. (14) bounds the change of
+    speed per control step (max_accel dt), so a start far above max_speed stays above it
+    for as many steps as that takes, the UAV flying faster than it can."""
+    v, hi = merged.get("velocity"), merged["max_speed"]
+    if isinstance(v, tuple) and isinstance(hi, float) and math.isfinite(hi):
+        speed = math.hypot(*v)
+        if speed > hi * (1 + 1e-12):
+            problems.append(Problem(f"{path}.velocity", f"initial speed {_num(speed)} m/s is "
+                                    f"above max_speed ({_num(hi)} m/s)"))
 
 
 def _check_target(target, centers, radii, usable: list[int], problems: list[Problem]) -> None:
