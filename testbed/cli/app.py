@@ -79,6 +79,13 @@ def _main(argv, early) -> int:
     except UsageError as err:
         print(f"testbed: {err}", file=sys.stderr)
         return EXIT_INVALID
+    except Exception as err:  # a plug-in's factory that raised, exited or blocked
+        from ..loop.watchdog import UserCodeError
+
+        if not isinstance(err, UserCodeError):
+            raise
+        print(f"testbed {args.command}: {err}", file=sys.stderr)
+        return EXIT_FAILED
     except BrokenPipeError:
         return EXIT_OK
     except KeyboardInterrupt:  # Ctrl-C outside a run (validate, plot, repeat, start-up)

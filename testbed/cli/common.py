@@ -12,6 +12,8 @@ from ..spec.bundled import resolve_scenario
 from .exits import UsageError
 from .flags import limits
 
+BUILD_TIMEOUT = 60.0  # [s] testbed.loop.watchdog.BUILD_TIMEOUT (not imported at start-up)
+
 
 def load(args, path):
     """The scenario at ``path`` (a file or a bundled name) with ``--set`` and the limits."""
@@ -20,22 +22,33 @@ def load(args, path):
     return load_scenario(resolve_scenario(path), overrides=args.set or (), limits=limits(args))
 
 
-def refused_controller(sc, file) -> str | None:
+def refused_controller(sc, file, build_timeout: float | None = BUILD_TIMEOUT) -> str | None:
     """The one-line error of a controller or filter whose factory refuses its params
     (``FILE: controller.params.KEY: why``), built once before anything is written; None
     when they build (the paper's own law is not built here: its params are [protocol]'s,
-    already checked)."""
+    already checked). A plug-in's factory runs under ``build_timeout`` [s]; one that
+    raises, exits or blocks is a :class:`testbed.loop.watchdog.UserCodeError`."""
     from ..control import ChoiceError, make_filter
+    from ..control.registry import CONTROLLERS, FILTERS
     from ..loop.wiring import make_controller
 
-    if sc.controller.is_paper:
-        return None
+    spec = sc.controller
     try:
-        make_controller(sc)
-        make_filter(sc)
+        if not spec.is_paper:
+            _built("controller.name", spec.name, CONTROLLERS, build_timeout,
+                   lambda: make_controller(sc))
+        _built("controller.filter", spec.filter, FILTERS, build_timeout,
+               lambda: make_filter(sc))
     except ChoiceError as err:
         return f"{file}: {err.field}: {err.message}"
     return None
+
+
+def _built(field: str, name: str, bundled: dict, limit, make):
+    """``make()``: as it is for a bundled name, under ``limit`` [s] for a plug-in's."""
+    from ..loop.watchdog import build
+
+    return make() if name in bundled else build(limit, field, name, make)
 
 
 def preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
@@ -46,7 +59,7 @@ def preflight(args, path, sc, first_step: bool = False) -> list[str] | None:
 
     problems, warnings = checks(sc, limits(args))
     if not problems and first_step:
-        problems = fly_first_step(sc)
+        problems = fly_first_step(sc, args.step_timeout or None, args.build_timeout or None)
     if problems:
         print(ScenarioError(str(path), problems), file=sys.stderr)
         return None

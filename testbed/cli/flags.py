@@ -58,6 +58,32 @@ def add_limits(p) -> None:
                    help=f"|coordinate| and lengths [m] (default {d.max_coordinate:g})")
 
 
+def add_watchdog(p) -> None:
+    """--step-timeout, --build-timeout, --debug: the time limits on plug-in code."""
+    from ..loop.watchdog import BUILD_TIMEOUT, STEP_TIMEOUT
+
+    g = p.add_argument_group("plug-in code", "a controller or filter named "
+                             "'package.module:factory' runs under time limits "
+                             "(docs/limits.md); 0 turns a limit off")
+    g.add_argument("--step-timeout", type=float, default=STEP_TIMEOUT, metavar="S",
+                   help="seconds one call of its controller, filter or summary() may take "
+                        "(default %(default)s)")
+    g.add_argument("--build-timeout", type=float, default=BUILD_TIMEOUT, metavar="S",
+                   help="seconds its factory (and its module's import) may take (default "
+                        "%(default)s)")
+    g.add_argument("--debug", action="store_true",
+                   help="print the traceback of a plug-in's error (default: one line)")
+
+
+def debug_logging(args) -> None:
+    """With --debug, the tracebacks that testbed logs at DEBUG level go to stderr."""
+    if args.debug:
+        import logging
+
+        logging.basicConfig(level=logging.WARNING, format="%(message)s")
+        logging.getLogger("testbed").setLevel(logging.DEBUG)
+
+
 def limits(args):
     """The Limits of a command with ``add_limits``'s flags: those given, the rest default."""
     from ..spec.model import Limits

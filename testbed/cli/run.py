@@ -13,7 +13,7 @@ from ..loop.expectations import ExpectError, check_expectations, check_keys, sum
 from .common import expect, load, preflight, refused_controller
 from .display import Progress, print_table
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError, exit_now
-from .flags import add_limits, add_set
+from .flags import add_limits, add_set, add_watchdog, debug_logging, limits
 from .signals import Signals, install, restore
 
 COMPILING = "compiling kernels (first run only, ~20-60 s)"
@@ -60,6 +60,7 @@ def add_parser(sub, fmt) -> None:
                    help="seconds the recorder's start and close may take [s] (default "
                         "%(default)s)")
     add_limits(p)
+    add_watchdog(p)
     # signals: the handler main installs before parsing (None: cmd_run installs its own)
     p.set_defaults(func=cmd_run, signals=None)
 
@@ -81,7 +82,9 @@ def _run(args, stop) -> int:
     from ..spec.scenario import ScenarioError
 
     from ..io.viewer import ViewerError
+    from ..loop.watchdog import UserCodeError, UserCodeStopped
 
+    debug_logging(args)
     try:
         sc = load(args, args.file)
         expects = list(args.expect or [])
@@ -90,7 +93,14 @@ def _run(args, stop) -> int:
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID
-    refused = refused_controller(sc, sc.source or args.file)
+    try:
+        refused = refused_controller(sc, sc.source or args.file, args.build_timeout or None)
+    except UserCodeError as err:
+        print(f"{sc.source or args.file}: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except UserCodeStopped as err:
+        print(f"{args.file}: {err} while building the controller", file=sys.stderr)
+        return 128 + err.signum
     if refused:
         print(refused, file=sys.stderr)
         return EXIT_INVALID
@@ -129,6 +139,7 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
     """Fly ``sc`` into ``out`` (its RunDir open), write the outputs, print the result; the
     exit code. ``checked``: the warnings of the checks before step 0."""
     from ..loop.wiring import cache_cold
+    from ..loop.watchdog import UserCodeError, UserCodeStopped
     from ..io import rundir as outputs
 
     web = _web_viewer(args)
@@ -146,7 +157,14 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
     # collector's full passes during the run: one such pass over them takes 50-70 ms here
     gc.freeze()
     try:
-        result = simulate(sc, recorder, progress=progress, stop=stop)
+        result = simulate(sc, recorder, progress=progress, stop=stop,
+                          step_timeout=args.step_timeout or None,
+                          build_timeout=args.build_timeout or None,
+                          max_coordinate=limits(args).max_coordinate)
+    except (UserCodeError, UserCodeStopped) as err:  # the factory, built again for the run
+        print(f"{args.file}: run failed: {err}", file=sys.stderr)
+        return exit_now(128 + err.signum if isinstance(err, UserCodeStopped) else EXIT_FAILED,
+                        _state(recorder)[1])
     except OSError as err:  # a cache or file the run itself writes (numba's, on a full disk)
         print(f"{args.file}: run failed: {err.strerror or err}", file=sys.stderr)
         return exit_now(EXIT_FAILED, _state(recorder)[1])

@@ -1,8 +1,11 @@
-"""SIGINT / SIGTERM while a command runs: recorded, never raised."""
+"""SIGINT / SIGTERM while a command runs: recorded, never raised (except inside a plug-in's
+call, which may block: there it raises, :func:`testbed.loop.watchdog.interrupt`)."""
 
 from __future__ import annotations
 
 import signal
+
+from ..loop import watchdog
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -20,7 +23,9 @@ def restore(old: dict) -> None:
 class Signals:
     """SIGINT / SIGTERM recorded, never raised: the run stops at its next step boundary
     (after step 0 at the earliest) and writes its outputs; a second signal meanwhile is
-    only counted, so the final writes are never cut. ``signum``: the first one."""
+    only counted, so the final writes are never cut. ``signum``: the first one. Inside a
+    plug-in's call (which may block for ever) a signal raises
+    :class:`testbed.loop.watchdog.UserCodeStopped` there: the run stops at that step."""
 
     def __init__(self):
         self.signum, self.count, self.old = 0, 0, {}
@@ -28,6 +33,7 @@ class Signals:
     def __call__(self, signum, frame=None) -> None:
         self.signum = self.signum or int(signum)
         self.count += 1
+        watchdog.interrupt(signum)  # a plug-in's call that blocks is stopped in it
 
     def install(self) -> "Signals":
         self.old = install(self)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import sys
 
 from .common import load, preflight, refused_controller
-from .exits import EXIT_INVALID, EXIT_OK
-from .flags import add_limits, add_set
+from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK
+from .flags import add_limits, add_set, add_watchdog, debug_logging
 
 
 def add_parser(sub, fmt) -> None:
@@ -19,14 +19,17 @@ def add_parser(sub, fmt) -> None:
     p.add_argument("--quiet", action="store_true", help="print problems and warnings only "
                    "(default: one ok line per file too)")
     add_limits(p)
+    add_watchdog(p)
     p.set_defaults(func=cmd_validate)
 
 
 def cmd_validate(args) -> int:
     from ..core.verdict import topology_report
+    from ..loop.watchdog import UserCodeError
     from ..spec.plausibility import scenario_warnings
     from ..spec.scenario import ScenarioError
 
+    debug_logging(args)
     status = EXIT_OK
     for path in args.files:
         try:
@@ -35,12 +38,17 @@ def cmd_validate(args) -> int:
             print(err, file=sys.stderr)
             status = EXIT_INVALID
             continue
-        refused = refused_controller(sc, sc.source or path)
+        try:
+            refused = refused_controller(sc, sc.source or path, args.build_timeout or None)
+            warnings = None if refused else preflight(args, path, sc, first_step=True)
+        except UserCodeError as err:  # a plug-in that raised, exited or blocked: the next file
+            print(f"{sc.source or path}: {err}", file=sys.stderr)
+            status = max(status, EXIT_FAILED)
+            continue
         if refused:
             print(refused, file=sys.stderr)
             status = EXIT_INVALID
             continue
-        warnings = preflight(args, path, sc, first_step=True)
         if warnings is None:
             status = EXIT_INVALID
             continue

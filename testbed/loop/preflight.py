@@ -22,6 +22,7 @@ import numpy as np
 from ..spec.checks import Problem
 from ..spec.model import Limits
 from ..spec.validate import _check_obstacle_overlaps, _check_uav_overlaps
+from .watchdog import BUILD_TIMEOUT, STEP_TIMEOUT, UserCodeError
 
 __all__ = ["preflight", "first_step", "name_max"]
 
@@ -82,16 +83,21 @@ def _show(p) -> str:
     return "[" + ", ".join(f"{float(v):.3g}" for v in p) + "]"
 
 
-def first_step(scenario) -> list[Problem]:
+def first_step(scenario, step_timeout: float | None = STEP_TIMEOUT,
+               build_timeout: float | None = BUILD_TIMEOUT) -> list[Problem]:
     """Fly control step 0 (no recording, numpy forms): a problem when the state or the
     control is non-finite at sample 0 or 1 (forces that overflow: extreme masses, gains,
-    periods, offsets)."""
+    periods, offsets). A plug-in controller or filter that raises, exits or does not return
+    within its limits [s] there is a :class:`.watchdog.UserCodeError`."""
     from .sim import simulate
 
     one = dataclasses.replace(scenario, duration=scenario.dt,
                               topology=dataclasses.replace(scenario.topology, switches=()))
-    result = simulate(one, None, keep_trajectory=False, keep_series=False, compiled=False)
+    result = simulate(one, None, keep_trajectory=False, keep_series=False, compiled=False,
+                      step_timeout=step_timeout, build_timeout=build_timeout)
     failure = result.summary.get("failure")
+    if failure and not failure.startswith(("non-finite", "state beyond")):
+        raise UserCodeError(failure)  # a plug-in that raised, exited or blocked
     if failure:
         return [Problem("(first step)", f"{failure}: the parameters make the forces "
                         "overflow")]

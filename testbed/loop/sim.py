@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import logging
 import math
 import operator
 import time
@@ -45,6 +46,7 @@ from .events import EventRun
 from .wiring import (PendingSteps, admissible_for, chunk_step_before, make_controller,
                      make_stepper, make_tracker, take_chunk, world_type)
 
+_log = logging.getLogger("testbed")
 TRAJECTORY_BYTES_MAX = 2 * 1024**3  # keep the full trajectory only below this
 # summary keys that are wall-clock measurements (they differ between identical runs)
 TIMING_KEYS = ("wall_time", "setup_time", "realtime_factor", "realtime_factor_wall",
@@ -177,7 +179,8 @@ def unusable_metrics(summary: dict, has_target: bool) -> list[str]:
         if isinstance(v, float) and not math.isfinite(v):
             out.append(f"summary {key} = {v}: a non-finite value (a state or sensor noise "
                        "too large for float64 arithmetic)")
-        elif v is None and key in FINAL_METRICS and (has_target or key != "goal_distance_final"):
+        elif v is None and key in FINAL_METRICS and (
+                has_target or key != "goal_distance_final"):
             out.append(f"summary {key} is null: the last sample gives no finite value (a "
                        "state or sensor noise too large for float64 arithmetic)")
     return out
@@ -679,10 +682,11 @@ class _PlainControl:
             keys = watchdog.call(limit, part.summary)
         except (Exception, SystemExit, watchdog.UserCodeTimeout,  # noqa: BLE001 - user code
                 watchdog.UserCodeStopped) as exc:
-            self.problem = f"{what}'s summary() {watchdog.describe(exc)}"
+            self.problem = f"the summary() of {what} {watchdog.describe(exc)}"
             return {}
         if not isinstance(keys, dict):
-            self.problem = f"{what}'s summary() returned {type(keys).__name__}, not a dict"
+            self.problem = (f"the summary() of {what} returned {type(keys).__name__}, "
+                            "not a dict")
             return {}
         return keys
 
@@ -715,6 +719,7 @@ def _called(fn, what: str, n: int, *args) -> ControlOutput:
     try:
         value = fn(*args)
     except (Exception, SystemExit, watchdog.UserCodeTimeout) as exc:  # noqa: BLE001 - a user's law
+        _log.debug("%s:", what, exc_info=exc)  # the traceback, for --debug
         raise ControlError(f"{what} {watchdog.describe(exc)}") from None
     try:
         return as_output(value, n, what)

@@ -22,12 +22,11 @@ timer.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import threading
 import traceback
-
-from ..control.base import ChoiceError
 
 __all__ = ["BUILD_TIMEOUT", "STEP_TIMEOUT", "UserCodeError", "UserCodeStopped",
            "UserCodeTimeout", "build", "call", "describe", "inside", "interrupt", "where"]
@@ -35,6 +34,7 @@ __all__ = ["BUILD_TIMEOUT", "STEP_TIMEOUT", "UserCodeError", "UserCodeStopped",
 STEP_TIMEOUT = 10.0  # [s] a controller's or filter's call, a summary() (--step-timeout)
 BUILD_TIMEOUT = 60.0  # [s] a factory's call (--build-timeout)
 
+_log = logging.getLogger("testbed")
 _depth = [0]  # user calls running now (in the main thread)
 
 
@@ -122,10 +122,13 @@ def build(limit: float | None, field: str, name: str, fn, *args):
     """``fn(*args)``, a factory's call (:func:`call` with ``limit``): a factory that raises,
     exits or does not return in time is a :class:`UserCodeError` naming ``field`` and the
     factory ``name``; a :class:`ChoiceError` (a name or params refused) goes through."""
+    from ..control.base import ChoiceError
+
     try:
         return call(limit, fn, *args)
     except ChoiceError:
         raise
     except (Exception, SystemExit, UserCodeTimeout) as exc:  # noqa: BLE001 - user code
+        _log.debug("the factory %r:", name, exc_info=exc)  # --debug shows the traceback
         raise UserCodeError(f"{field}: the factory {name!r} "
                             f"{describe(exc, '--build-timeout')}") from None
