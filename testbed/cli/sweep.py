@@ -25,6 +25,9 @@ def add_parser(sub, fmt) -> None:
                    "(run, host, pid, start, end) to FILE")
     p.add_argument("--max-runs", type=int, metavar="N", help="runs in one study at most")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    p.add_argument("--run-timeout", type=float, metavar="S", help="seconds one run may take; "
+                   "a run past it is killed and is a failed row (default: no limit; a "
+                   "plug-in controller's call has its own limit of 10 s)")
     add_executor(p)
     add_limits(p)
     p.set_defaults(func=cmd_sweep)
@@ -58,7 +61,7 @@ def cmd_sweep(args) -> int:
                   f"-> {out}/", file=sys.stderr)
         outcome = run_sweep(study, out, ex, specs=specs, resume=args.resume, done=done,
                             record=args.record, run_log=args.run_log, stop=stop,
-                            progress=not args.quiet)
+                            progress=not args.quiet, run_timeout=args.run_timeout or None)
     except OSError as err:  # a scheduler that cannot be reached, a directory not writable
         print(f"testbed sweep: {err}", file=sys.stderr)
         return EXIT_FAILED

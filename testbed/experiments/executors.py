@@ -13,6 +13,12 @@ The only module that imports ``dask`` / ``distributed``. The interface is small:
   true, checked twice a second, or closing the iterator) loses only those.
 
 Results do not depend on the executor: a task is a pure function of its arguments.
+
+``Isolated(task, timeout)`` runs a task in a process of its own, forked from the worker
+that took it, which the worker waits for: a run whose process dies (``os._exit``, a
+crash, the kernel's OOM killer) or passes ``timeout`` seconds (then killed) is a
+:class:`TaskFailed` result naming its exit status or the limit, and the worker, the pool
+and the other runs go on.
 """
 
 from __future__ import annotations
@@ -22,13 +28,17 @@ import logging
 import multiprocessing
 import multiprocessing.context
 import os
+import pickle
+import select
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
-__all__ = ["Executor", "LocalPool", "DaskExecutor", "TaskFailed", "make_executor", "run_many"]
+__all__ = ["Executor", "LocalPool", "DaskExecutor", "Isolated", "TaskFailed", "make_executor",
+           "run_isolated", "run_many"]
 
 POLL = 0.5  # [s] between checks of stop()
 
@@ -47,6 +57,92 @@ def _call(task):
         return task()
     except Exception as exc:  # noqa: BLE001 - any failure of a task is a result
         return TaskFailed(f"{type(exc).__name__}: {exc}", traceback.format_exc())
+
+
+@dataclass(frozen=True)
+class Isolated:
+    """``task`` run in a forked process of its own (:func:`run_isolated`), stopped after
+    ``timeout`` seconds (None: never); picklable when ``task`` is. ``warm``: called once in
+    each worker before its first fork, so that what it loads (the compiled kernels) is
+    there in every forked process rather than loaded again in each."""
+
+    task: Callable
+    timeout: float | None = None
+    warm: Callable | None = None
+
+    def __call__(self):
+        if self.warm is not None and not _warmed:
+            _warmed.append(True)
+            self.warm()
+        return run_isolated(self.task, self.timeout)
+
+
+_warmed: list = []  # [True] once this worker ran an Isolated task's ``warm``
+
+
+def _child(task, w: int) -> None:  # pragma: no cover - runs in the forked process
+    """The forked process: the task's result (or TaskFailed) pickled to ``w``, then exit 0."""
+    try:
+        data = pickle.dumps(_call(task))
+    except BaseException as exc:  # noqa: BLE001 - SystemExit, an unpicklable result
+        data = pickle.dumps(TaskFailed(f"{type(exc).__name__}: {exc}"))
+    with os.fdopen(w, "wb") as f:
+        f.write(data)
+    os._exit(0)
+
+
+def _read_until(r: int, deadline: float | None) -> tuple[bytes, bool]:
+    """(what the pipe ``r`` held until its end, False) or (so far, True) at the deadline."""
+    chunks = []
+    while True:
+        wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+        if not select.select([r], [], [], wait)[0]:
+            return b"".join(chunks), True
+        b = os.read(r, 1 << 16)
+        if not b:
+            return b"".join(chunks), False
+        chunks.append(b)
+
+
+def _ended(status: int) -> str:
+    code = os.waitstatus_to_exitcode(status)
+    if code < 0:
+        return f"killed by signal {-code} ({signal.Signals(-code).name})"
+    return f"exit status {code}"
+
+
+def run_isolated(task, timeout: float | None = None):
+    """``task()`` in a forked process: its result, or a :class:`TaskFailed` naming how the
+    process ended (it died, or ran past ``timeout`` [s] and was killed). A SIGTERM to the
+    waiting process kills the forked one first."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os.close(r)
+        _child(task, w)
+    os.close(w)
+    main = threading.current_thread() is threading.main_thread()
+
+    def term(signum, frame):  # the worker stopped: its run with it
+        os.kill(pid, signal.SIGKILL)
+        os._exit(128 + signum)
+
+    old = signal.signal(signal.SIGTERM, term) if main else None
+    try:
+        data, late = _read_until(r, None if not timeout else time.monotonic() + timeout)
+        if late:
+            os.kill(pid, signal.SIGKILL)
+        status = os.waitpid(pid, 0)[1]
+    finally:
+        os.close(r)
+        if main:
+            signal.signal(signal.SIGTERM, old)
+    if late:
+        return TaskFailed(f"the run did not finish within {timeout:g} s (--run-timeout); "
+                          "its process was killed")
+    if status == 0 and data:
+        return pickle.loads(data)
+    return TaskFailed(f"the run's process died ({_ended(status)}) before its result")
 
 
 def _worker_init() -> None:

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .executors import Executor, LocalPool, TaskFailed, run_many
+from .executors import Executor, Isolated, LocalPool, TaskFailed, run_many
 from ..io.results import (RESULTS_PARQUET, STUDY_JSON, ResultStore, numeric_keys, write_parquet,
                           write_stats)
 from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
@@ -72,6 +72,25 @@ def parse_seeds(text: str, limit: int = 10_000) -> list[int]:
     if not seeds:
         raise ValueError("no seeds")
     return seeds
+
+
+def warm_up(scenario) -> None:
+    """Fly two steps of ``scenario`` with the bundled controller and filter (the paper's
+    law for a plug-in's), no recording: the compiled kernels its runs take loaded (or
+    compiled) in this process. A failure is left to the runs themselves."""
+    from ..loop.sim import simulate
+    from ..control.registry import CONTROLLERS, FILTERS
+    from ..spec.model import ControllerSpec
+
+    spec = scenario.controller
+    if spec.name not in CONTROLLERS or spec.filter not in FILTERS:
+        spec = ControllerSpec()
+    one = dataclasses.replace(scenario, duration=2 * scenario.dt, controller=spec,
+                              topology=dataclasses.replace(scenario.topology, switches=()))
+    try:
+        simulate(one, None, keep_trajectory=False, keep_series=False)
+    except Exception:  # noqa: BLE001 - only a warm-up
+        pass
 
 
 def run_task(spec: RunSpec, record_dir: str | None = None, run_log: str | None = None) -> dict:
@@ -286,11 +305,14 @@ def prepare_dir(study: Study, out: Path, resume: bool) -> dict[int, dict]:
 def run_sweep(study: Study, out: Path, executor: Executor, *, specs: list[RunSpec] | None = None,
               resume: bool = False, record: bool = False, run_log: str | None = None,
               stop: Stop | None = None, progress: bool = True,
-              grace: float = 10.0, done: dict[int, dict] | None = None) -> SweepOutcome:
+              grace: float = 10.0, done: dict[int, dict] | None = None,
+              run_timeout: float | None = None) -> SweepOutcome:
     """Run every run of ``study`` that has no row in ``out`` yet; rows stream to
     results.jsonl, and results.parquet and stats.json are written at the end (also when
     stopped: then with the rows so far). done: the rows ``prepare_dir`` returned, when the
-    caller checked the directory already."""
+    caller checked the directory already. Each run flies in a process of its own
+    (:class:`.executors.Isolated`): one that dies or passes ``run_timeout`` [s] is an
+    error row naming why, and the pool goes on."""
     t0 = time.perf_counter()
     out = Path(out)
     specs = specs if specs is not None else study.runs()
@@ -300,7 +322,8 @@ def run_sweep(study: Study, out: Path, executor: Executor, *, specs: list[RunSpe
     store = ResultStore(out)
     rec = str((out / "runs").resolve()) if record else None
     log = str(Path(run_log).resolve()) if run_log else None
-    tasks = [functools.partial(run_task, s, rec, log) for s in todo]
+    tasks = [Isolated(functools.partial(run_task, s, rec, log), run_timeout,
+                      functools.partial(warm_up, s.scenario)) for s in todo]
     rows = dict(done)
     failed = sum(r.get("status") != "ok" for r in done.values())
     bar = _Bar(len(specs), len(done), failed, enabled=progress)
