@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["RANGES", "plausibility_warnings", "scenario_warnings", "substep_warnings"]
+__all__ = ["RANGES", "plausibility_warnings", "scale_warnings", "scenario_warnings",
+           "scene_size", "substep_warnings"]
 
 # (dotted key, low, high, unit, the usual range in words): warn outside [low, high]
 RANGES = (
@@ -67,8 +68,59 @@ def plausibility_warnings(scenario) -> list[str]:
 
 def scenario_warnings(scenario) -> list[str]:
     """What a run of ``scenario`` warns about before its first step (``testbed validate``
-    prints the same): substeps too few for the speeds, values far outside their range."""
-    return substep_warnings(scenario) + plausibility_warnings(scenario)
+    prints the same): substeps too few for the speeds, values far outside their range or
+    the scene's scale."""
+    return substep_warnings(scenario) + plausibility_warnings(scenario) + scale_warnings(
+        scenario)
+
+
+GAIN_FACTOR = 1e6  # a gain beyond this many times its default is far outside its scale
+SPEED_FACTOR = 100.0  # an obstacle beyond this many times the fastest UAV's max_speed
+GAINS = ("k1", "k2", "k3", "k4", "kv", "eta", "k_collision", "k0", "k_escape", "kappa")
+
+
+def scene_size(scenario) -> float:
+    """The scene's size [m]: the diagonal of the box holding the UAVs, the target and the
+    obstacles (at least 1 m and ten body radii)."""
+    pts = [tuple(u.position) for u in scenario.uavs]
+    if scenario.target is not None:
+        pts.append(tuple(scenario.target.position))
+    pts += [tuple(o.center) for o in scenario.obstacles]
+    xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+    rmax = max(u.radius for u in scenario.uavs)
+    return max(1.0, 10.0 * rmax, math.hypot(max(xs) - min(xs), max(ys) - min(ys)))
+
+
+def scale_warnings(scenario) -> list[str]:
+    """Values valid but far outside the scene's scale: sensor noise larger than the scene,
+    obstacles far faster than the UAVs, gains ``GAIN_FACTOR`` times their defaults, a
+    rotating v0 whose period is shorter than dt. Each can make the metrics or the forces
+    meaningless without making a state non-finite."""
+    from ..control.paper import ProtocolParams
+
+    out, size = [], scene_size(scenario)
+    vmax = max(u.max_speed for u in scenario.uavs)
+    for k, e in enumerate(scenario.events):
+        if e.kind == "sensor_noise" and e.std > size:
+            out.append(f"events.{k}.std = {e.std:g} m is larger than the scene ({size:.3g} m): "
+                       "the positions the controller sees carry no information; intended?")
+    for k, o in enumerate(scenario.obstacles):
+        if o.velocity is not None and math.hypot(*o.velocity) > SPEED_FACTOR * vmax:
+            out.append(f"obstacles.{k}.velocity: {math.hypot(*o.velocity):g} m/s is over "
+                       f"{SPEED_FACTOR:g} times the fastest UAV's max_speed ({vmax:g} m/s); "
+                       "intended?")
+    p, d = scenario.protocol, ProtocolParams()
+    for g in GAINS:
+        v, v_default = getattr(p, g), getattr(d, g)
+        if v_default and abs(v) > GAIN_FACTOR * abs(v_default):
+            out.append(f"protocol.{g} = {v:g} is over {GAIN_FACTOR:g} times its default "
+                       f"({v_default:g}): its forces may overflow or swamp every other term; "
+                       "intended?")
+    period = p.v0.period
+    if p.v0.rotating and period is not None and abs(period) < scenario.dt:
+        out.append(f"protocol.v0.period = {period:g} s is shorter than dt ({scenario.dt:g} s): "
+                   "v0 turns more than once between two control steps; intended?")
+    return out
 
 
 def substep_warnings(scenario) -> list[str]:
