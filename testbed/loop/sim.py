@@ -161,7 +161,7 @@ def _escape_message(k: int, t: float, positions: np.ndarray, far: float) -> str:
     """Name the step and the first UAV with a coordinate beyond ``far`` [m]."""
     i = int(np.argmax(np.abs(positions).max(axis=1) > far))
     return (f"state beyond the coordinate limit: step {k} (t = {t:.6g} s): UAV{i + 1} at "
-            f"({positions[i, 0]:.3g}, {positions[i, 1]:.3g}) m, beyond {far:g} m "
+            f"({positions[i, 0]:.6g}, {positions[i, 1]:.6g}) m, beyond {far:g} m "
             "(--max-coordinate)")
 
 
