@@ -31,7 +31,8 @@ examples:
 
 exit codes:
   0    the run finished (and every --expect held)
-  1    the run failed (a non-finite state) or an --expect did not hold
+  1    the run failed (a non-finite state, a plug-in controller that raised or
+       blocked) or an --expect did not hold
   2    invalid input: one line per problem, FILE: dotted.path: what is wrong
   130  stopped by Ctrl-C, 143 by SIGTERM (outputs written up to the last step)
 """
