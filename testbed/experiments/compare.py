@@ -213,13 +213,17 @@ def run_one(scenario, seed: int, keep_trajectory: bool = False, timed: bool = Tr
     ``cbf`` or ``orca`` controller's time holds its own filter's, which it reports as
     ``filter_time_per_step``). keep_trajectory: the result is {"summary", "trajectory"
     (positions (K+1, N, 2)), "series" (the metrics' series)}."""
+    from ..control.registry import CONTROLLERS, FILTERS
     from ..loop.wiring import make_controller
     from ..loop.sim import simulate
 
     sc = dataclasses.replace(scenario, seed=int(seed))
     own = timed or not sc.controller.is_paper
+    # a bundled controller, built here, is called as it is (a plug-in's under the watchdog)
+    trusted = own and sc.controller.name in CONTROLLERS and sc.controller.filter in FILTERS
     result = simulate(sc, controller=make_controller(sc) if own else None,
-                      keep_trajectory=True, keep_series=keep_trajectory)
+                      keep_trajectory=True, keep_series=keep_trajectory,
+                      **({"step_timeout": None} if trusted else {}))
     s = dict(result.summary)
     if not own:  # the fused step: the loop timed only the steps it ran plainly
         s["controller_time_per_step"] = None
