@@ -12,6 +12,7 @@ import signal
 import sys
 
 from . import bench, compare, falsify, listing, plot, repeat, report, run, sweep, validate
+from ..loop.watchdog import UserCodeError
 from .display import formatter
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
 from .signals import Signals
@@ -80,11 +81,7 @@ def _main(argv, early) -> int:
     except UsageError as err:
         print(f"testbed: {err}", file=sys.stderr)
         return EXIT_INVALID
-    except Exception as err:  # a plug-in's factory that raised, exited or blocked
-        from ..loop.watchdog import UserCodeError
-
-        if not isinstance(err, UserCodeError):
-            raise
+    except UserCodeError as err:  # a plug-in's factory that raised, exited or blocked
         print(f"testbed {args.command}: {err}", file=sys.stderr)
         return EXIT_FAILED
     except BrokenPipeError:
