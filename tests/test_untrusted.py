@@ -445,3 +445,45 @@ def test_control_without_isolation_a_dead_worker_breaks_the_pool():
         got = dict(run_many([_osexit, _fine], pool))
     assert isinstance(got[0], TaskFailed) and isinstance(got[1], TaskFailed)
     assert "BrokenProcessPool" in got[1].message
+
+
+@pytest.mark.parametrize("raise_inside", [True, False])
+def test_a_stop_signal_raises_inside_a_blocking_call(monkeypatch, raise_inside):
+    """A SIGINT while the controller sleeps (1.5 s at step 20): the stop lands inside the
+    call, so the run ends before sample 20. Negative control: with the watchdog's
+    interrupt off, the sleep runs on (Python resumes it after the handler) and the run only
+    stops at the next step boundary, after sample 20."""
+    import threading
+    import tomllib
+
+    import numpy as np
+
+    from testbed.loop import watchdog
+    from testbed.loop.sim import StopRequest, simulate
+    from testbed.spec.scenario import parse_scenario
+
+    if not raise_inside:
+        monkeypatch.setattr(watchdog, "interrupt", lambda signum: None)
+    sc = parse_scenario(tomllib.loads(BASE))
+    asleep = threading.Event()
+
+    def ctrl(state, t):
+        if abs(t - 0.2) < 1e-9:
+            asleep.set()
+            time.sleep(1.5)
+        return np.zeros_like(state.positions)
+
+    def kick():
+        asleep.wait(60)
+        time.sleep(0.3)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    stop = StopRequest()
+    old = signal.signal(signal.SIGINT, stop)
+    threading.Thread(target=kick, daemon=True).start()
+    try:
+        s = simulate(sc, controller=ctrl, stop=stop, compiled=False).summary
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert s["interrupted"] == signal.SIGINT and s["completed"] is False
+    assert s["steps"] == (19 if raise_inside else 20)
