@@ -399,7 +399,11 @@ class _Run:
         errstate = np.errstate(over="ignore", invalid="ignore", divide="ignore")
         errstate.__enter__()
         self.setup = time.perf_counter() - self.wall0  # world, controller, kernels, recorder
+        control = self.control
+        held = watchdog.Held() if control.climit or control.flimit else None
         try:
+            if held is not None:  # the plug-in's calls: the timer's handler, once
+                held.__enter__()
             self._steps()
         except ControlError as exc:
             r = self.reached + 1
@@ -411,6 +415,8 @@ class _Run:
             self.signum = 2 if isinstance(exc, KeyboardInterrupt) else exc.signum
             self.tracker.truncate(self.reached + 1)
         finally:
+            if held is not None:
+                held.__exit__(None, None, None)
             errstate.__exit__(None, None, None)
             self._close()
 

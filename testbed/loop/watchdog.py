@@ -28,7 +28,7 @@ import signal
 import threading
 import traceback
 
-__all__ = ["BUILD_TIMEOUT", "STEP_TIMEOUT", "UserCodeError", "UserCodeStopped",
+__all__ = ["BUILD_TIMEOUT", "STEP_TIMEOUT", "Held", "UserCodeError", "UserCodeStopped",
            "UserCodeTimeout", "build", "call", "describe", "inside", "interrupt", "where"]
 
 STEP_TIMEOUT = 10.0  # [s] a controller's or filter's call, a summary() (--step-timeout)
@@ -77,14 +77,17 @@ def _alarm(signum, frame) -> None:
 
 
 _limit = [0.0]
+_held = [False]  # SIGALRM's handler is in place (`Held`)
 
 
 def call(limit: float | None, fn, *args):
     """``fn(*args)`` with a time limit [s] (None or 0: none; and none outside the main
     thread). Raises :class:`UserCodeTimeout` at the limit; what ``fn`` raises goes through."""
     timed = bool(limit) and threading.current_thread() is threading.main_thread()
-    if timed:
+    own = timed and not _held[0]  # under `Held`, the handler is in place
+    if own:
         old = signal.signal(signal.SIGALRM, _alarm)
+    if timed:
         _limit[0] = limit
         signal.setitimer(signal.ITIMER_REAL, limit)
     _depth[0] += 1
@@ -94,7 +97,26 @@ def call(limit: float | None, fn, *args):
         _depth[0] -= 1
         if timed:
             signal.setitimer(signal.ITIMER_REAL, 0.0)
+        if own:
             signal.signal(signal.SIGALRM, old)
+
+
+class Held:
+    """SIGALRM's handler installed for the span of a ``with`` (in the main thread), so that
+    each :func:`call` inside only sets and clears the timer (two ``setitimer`` calls, a
+    few microseconds) rather than also installing and restoring the handler."""
+
+    def __enter__(self) -> "Held":
+        self.installed = threading.current_thread() is threading.main_thread() and not _held[0]
+        if self.installed:
+            self.old = signal.signal(signal.SIGALRM, _alarm)
+            _held[0] = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.installed:
+            _held[0] = False
+            signal.signal(signal.SIGALRM, self.old)
 
 
 def where(exc: BaseException) -> str:
