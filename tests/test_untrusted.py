@@ -113,6 +113,15 @@ def filter_raises(scenario):
 def filter_factory_raises(scenario):
     raise OSError("filter factory boom")
 
+_built = []
+
+def second_build_raises(scenario):
+    """Builds once (the check before the run), raises when built again for the run."""
+    _built.append(1)
+    if len(_built) > 1:
+        raise RuntimeError("second build")
+    return _zero
+
 def step_osexit(scenario):
     def c(state, t):
         if t > 0.1:
@@ -147,6 +156,8 @@ RUNS = [
      False),
     ("factory-blocks", plug("blocks"), FAST, 1,
      "the factory 'plug:blocks' did not return within 2 s (--build-timeout)", False),
+    ("second-build-raises", plug("second_build_raises"), (), 1,
+     "run failed: controller.name: the factory 'plug:second_build_raises' raised", False),
     ("filter-factory-raises", plug_filter("filter_factory_raises"), (), 1,
      "controller.filter: the factory 'plug:filter_factory_raises' raised OSError", False),
     ("step-raises", plug("step_raises"), (), 1,
@@ -246,7 +257,7 @@ def test_run(ran, case):
     if began:
         check_directory(out, fragment)
     else:
-        assert not (out / "summary.json").exists()
+        assert not (out / "summary.json").exists() and not (out / "run.rrd.part").exists()
 
 
 def test_controls_of_the_run_cases(plugdir):

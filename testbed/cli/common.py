@@ -10,9 +10,8 @@ from pathlib import Path
 from ..loop.expectations import ExpectError, parse_expect
 from ..spec.bundled import resolve_scenario
 from .exits import UsageError
+from ..loop.watchdog import BUILD_TIMEOUT, build
 from .flags import limits
-
-BUILD_TIMEOUT = 60.0  # [s] testbed.loop.watchdog.BUILD_TIMEOUT (not imported at start-up)
 
 
 def load(args, path):
@@ -46,8 +45,6 @@ def refused_controller(sc, file, build_timeout: float | None = BUILD_TIMEOUT) ->
 
 def _built(field: str, name: str, bundled: dict, limit, make):
     """``make()``: as it is for a bundled name, under ``limit`` [s] for a plug-in's."""
-    from ..loop.watchdog import build
-
     return make() if name in bundled else build(limit, field, name, make)
 
 

@@ -162,6 +162,9 @@ def _fly(args, sc, out: Path, stop, expects: list[str], checked: list[str]) -> i
                           build_timeout=args.build_timeout or None,
                           max_coordinate=limits(args).max_coordinate)
     except (UserCodeError, UserCodeStopped) as err:  # the factory, built again for the run
+        recorder.close()  # nothing was flown: no outputs
+        if part is not None:
+            part.unlink(missing_ok=True)
         print(f"{args.file}: run failed: {err}", file=sys.stderr)
         return exit_now(128 + err.signum if isinstance(err, UserCodeStopped) else EXIT_FAILED,
                         _state(recorder)[1])
