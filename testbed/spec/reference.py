@@ -44,7 +44,7 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "uav.max_accel": ("m/s^2", "largest speed change per second; absent: none"),
     "uavs": ("", "one table per UAV, in index order (UAV1 is index 0)"),
     "uavs[].position": ("m", "initial position"),
-    "uavs[].velocity": ("m/s", "initial velocity (Cartesian)"),
+    "uavs[].velocity": ("m/s", "initial velocity (Cartesian); its speed at most the UAV's max_speed"),
     "formation": ("", "the formation to hold"),
     "formation.offsets": ("m", "the offset r_i of each UAV's slot from the formation centre, one [x, y] per UAV"),
     "formation.leader": ("", "index of the leader UAV (drawn orange; the target of attraction = \"leader\")"),
