@@ -12,6 +12,7 @@ import signal
 import sys
 
 from . import bench, compare, falsify, listing, plot, repeat, report, run, sweep, validate
+from ..loop.watchdog import UserCodeError
 from .display import formatter
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError
 from .signals import Signals
@@ -31,7 +32,8 @@ examples:
 
 exit codes:
   0    the run finished (and every --expect held)
-  1    the run failed (a non-finite state) or an --expect did not hold
+  1    the run failed (a non-finite state, a plug-in controller that raised or
+       blocked) or an --expect did not hold
   2    invalid input: one line per problem, FILE: dotted.path: what is wrong
   130  stopped by Ctrl-C, 143 by SIGTERM (outputs written up to the last step)
 """
@@ -98,6 +100,9 @@ def _main(argv, early) -> int:
     except UsageError as err:
         print(f"testbed: {err}", file=sys.stderr)
         return EXIT_INVALID
+    except UserCodeError as err:  # a plug-in's factory that raised, exited or blocked
+        print(f"testbed {args.command}: {err}", file=sys.stderr)
+        return EXIT_FAILED
     except BrokenPipeError:
         return EXIT_OK
     except KeyboardInterrupt:  # Ctrl-C outside a run (validate, plot, repeat, start-up)

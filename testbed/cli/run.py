@@ -14,7 +14,7 @@ from .common import expect, load, preflight, refused_controller
 from .display import Progress, print_table
 from .extras import slow_path_notice
 from .exits import EXIT_FAILED, EXIT_INVALID, EXIT_OK, UsageError, exit_now
-from .flags import add_limits, add_set, positive_float
+from .flags import add_limits, add_set, add_watchdog, debug_logging, limits, positive_float
 from .signals import Signals, install, restore
 
 COMPILING = "compiling kernels (first run only, ~20-60 s)"
@@ -64,6 +64,7 @@ def add_parser(sub, fmt) -> None:
                    help="seconds the recorder's start and close may take [s] (default "
                         "%(default)s)")
     add_limits(p)
+    add_watchdog(p)
     # signals: the handler main installs before parsing (None: cmd_run installs its own)
     p.set_defaults(func=cmd_run, signals=None)
 
@@ -85,7 +86,9 @@ def _run(args, stop) -> int:
     from ..spec.scenario import ScenarioError
 
     from ..io.viewer import ViewerError
+    from ..loop.watchdog import UserCodeError, UserCodeStopped
 
+    debug_logging(args)
     try:
         sc = load(args, args.file)
         expects = list(args.expect or [])
@@ -94,7 +97,14 @@ def _run(args, stop) -> int:
     except ScenarioError as err:
         print(err, file=sys.stderr)
         return EXIT_INVALID
-    refused = refused_controller(sc, sc.source or args.file)
+    try:
+        refused = refused_controller(sc, sc.source or args.file, args.build_timeout or None)
+    except UserCodeError as err:
+        print(f"{sc.source or args.file}: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except UserCodeStopped as err:
+        print(f"{args.file}: {err} while building the controller", file=sys.stderr)
+        return 128 + err.signum
     if refused:
         print(refused, file=sys.stderr)
         return EXIT_INVALID
@@ -134,6 +144,7 @@ def _fly(args, sc, rundir, stop, expects: list[str], checked: list[str]) -> int:
     reported), write the outputs, swap them in (a replaced run; not when stopped), print
     the result; the exit code. ``checked``: the warnings of the checks before step 0."""
     from ..loop.wiring import cache_cold, compiled_available
+    from ..loop.watchdog import UserCodeError, UserCodeStopped
     from ..io import rundir as outputs
 
     web = _web_viewer(args)
@@ -153,7 +164,17 @@ def _fly(args, sc, rundir, stop, expects: list[str], checked: list[str]) -> int:
     # collector's full passes during the run: one such pass over them takes 50-70 ms here
     gc.freeze()
     try:
-        result = simulate(sc, recorder, progress=progress, stop=stop)
+        result = simulate(sc, recorder, progress=progress, stop=stop,
+                          step_timeout=args.step_timeout or None,
+                          build_timeout=args.build_timeout or None,
+                          max_coordinate=limits(args).max_coordinate)
+    except (UserCodeError, UserCodeStopped) as err:  # the factory, built again for the run
+        recorder.close()  # nothing was flown: no outputs
+        if part is not None:
+            part.unlink(missing_ok=True)
+        print(f"{args.file}: run failed: {err}", file=sys.stderr)
+        return exit_now(128 + err.signum if isinstance(err, UserCodeStopped) else EXIT_FAILED,
+                        _state(recorder)[1])
     except OSError as err:  # a cache or file the run itself writes (numba's, on a full disk)
         print(f"{args.file}: run failed: {err.strerror or err}", file=sys.stderr)
         return exit_now(EXIT_FAILED, _state(recorder)[1])
