@@ -79,9 +79,12 @@ def test_falsify_without_cma_is_refused_and_random_search_does_not_need_it(
     one_line_exit_2(capsys, argv, "cma", "sweep")
     assert not out.exists()
     # control: --method random needs no cma; it gets past the check to its own refusal
-    assert main([str(a) for a in argv[:-4]] + ["--method", "random", "--budget", "0"]) == 2
+    # (an objective that is no summary key, checked after the extras)
+    control = [str(a) for a in argv]
+    control[control.index("min_clearance")] = "no_such_key"
+    assert main(control[:-2] + ["--method", "random"]) == 2
     err = capsys.readouterr().err
-    assert "--budget 0" in err and "pip install" not in err
+    assert "--minimize no_such_key" in err and "pip install" not in err
 
 
 def test_falsify_and_report_without_plotly_are_refused(tmp_path, capsys, without):
