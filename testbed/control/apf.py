@@ -20,7 +20,12 @@ u_i = k1 sum_j a_ij [(xi_j - r_j) - (xi_i - r_i)]            consensus (the pape
     - kv (zeta_i - v0(t))                                     damping toward v0
 
 The weight k2 is constant (Remark 2's switched weight changes nothing here: the field is
-zero outside d0). The terms are the functions of :mod:`potentials` and :mod:`consensus`
+zero outside d0). The gain eta is not the paper's: the paper's field carries the factor
+d_G^n (d_G ~ 10^2 m, n = 2 make it ~10^4 times Khatib's at the same eta), so ``apf``'s eta
+is matched to it (:func:`matched_eta`): at the reference clearance rho_ref = d0 / 2 and
+the scenario's goal distance d_G,ref, |F_rep| of Khatib's field equals |F_rep| of the
+paper's, eqs. (8)-(10), with the paper's eta and the same d0. A given ``eta`` is used
+as it is. The terms are the functions of :mod:`potentials` and :mod:`consensus`
 the paper's law uses; only the repulsion is called without a goal. Pure numpy.
 
 Summary keys: every key of a paper run applies except ``energy``-based ones (V of eq. (20)
@@ -152,6 +157,34 @@ def gains(scenario, field: str = "controller.params", **given) -> dict:
             for k, v in out.items()}
 
 
+def reference_goal_distance(scenario) -> float | None:
+    """d_G,ref [m]: the mean over slot goals g_i and obstacle centres c_k of |g_i - c_k|, the
+    goal distance a UAV has while it passes an obstacle (to within R_k + d0). None without
+    a target or without obstacles (then there is no d_G^n to match)."""
+    p = scenario.protocol
+    target = None if scenario.target is None else scenario.target.position
+    goals = slot_goals(target, scenario.offsets, p.attraction)
+    centers = np.asarray(scenario.obstacle_centers, dtype=float).reshape(-1, 2)
+    if goals is None or not len(goals) or not len(centers):
+        return None
+    rel = goals[:, None, :] - centers[None, :, :]
+    return float(np.sqrt((rel * rel).sum(axis=2)).mean())
+
+
+def matched_eta(eta: float, d0: float, d_goal: float, n: float, gradients: str = "exact"):
+    """Khatib's eta [m^3/s^2] whose |F_rep| equals the paper's improved |F_rep| (eqs. (8)-(10),
+    gain ``eta``, exponent ``n``, the same d0 [m]) at the clearance rho_ref = d0 / 2 [m],
+    the UAV at goal distance ``d_goal`` [m] with its goal perpendicular to the obstacle's
+    normal (|F| = sqrt(F1^2 + F2^2)). Both fields are linear in eta, so the ratio of the
+    two magnitudes at one eta is the factor; each is evaluated by :func:`potentials.repulsion`."""
+    rho_ref = 0.5 * d0
+    x = np.array([[1.0 + rho_ref, 0.0]])  # obstacle: the unit disc at the origin
+    c, r, d = np.zeros((1, 2)), np.ones(1), np.full(1, d0)
+    paper, _ = pot.repulsion(x, x + [[0.0, d_goal]], c, r, d, 1.0, n, gradients)
+    khatib, _ = pot.repulsion(x, None, c, r, d, 1.0, 1.0)
+    return eta * float(np.linalg.norm(paper)) / float(np.linalg.norm(khatib))
+
+
 def make(scenario, *, k1: float | None = None, k2: float | None = None,
          k3: float | None = None, k4: float | None = None, kv: float | None = None,
          epsilon: float | None = None, eta: float | None = None, d0: float | None = None,
@@ -161,7 +194,13 @@ def make(scenario, *, k1: float | None = None, k2: float | None = None,
     attraction weight; k4 inter-UAV weight; kv damping [1/s]; epsilon attraction gain
     [1/s^2]; eta repulsion gain [m^3/s^2]; d0 the constant influence distance [m]
     (default d0_min); k_collision, d_safe the inter-UAV term's gain [m^4/s^2] and range [m].
+    Without a given eta: :func:`matched_eta` of [protocol]'s eta at the scenario's
+    :func:`reference_goal_distance` (the protocol's eta without target or obstacles).
     """
-    return FieldLaw(scenario, **gains(scenario, k1=k1, k2=k2, k3=k3, k4=k4, kv=kv,
-                                      epsilon=epsilon, eta=eta, d0=d0,
-                                      k_collision=k_collision, d_safe=d_safe))
+    g = gains(scenario, k1=k1, k2=k2, k3=k3, k4=k4, kv=kv, epsilon=epsilon, eta=eta, d0=d0,
+              k_collision=k_collision, d_safe=d_safe)
+    d_goal = reference_goal_distance(scenario)
+    if eta is None and d_goal is not None:
+        p = scenario.protocol
+        g["eta"] = matched_eta(g["eta"], g["d0"], d_goal, p.n, p.gradients)
+    return FieldLaw(scenario, **g)

@@ -199,8 +199,9 @@ class ORCAFilter:
     per UAV, the (q, n, hard count) of the last step (for tests)."""
 
     def __init__(self, scenario, *, tau: float, tau_obstacle: float, margin: float,
-                 max_neighbours: int = 10):
+                 max_neighbours: int = 10, neighbor_dist: float | None = None):
         self.tau, self.tau_obstacle, self.margin = tau, tau_obstacle, margin
+        self.neighbor_dist = neighbor_dist
         self.max_neighbours = max_neighbours
         self.dt = scenario.dt
         self.n = scenario.n_uavs
@@ -236,8 +237,10 @@ class ORCAFilter:
                 ns.append(nrm)
                 hard = np.bincount(oi, minlength=n)
         if n > 1:
-            reach = self.tau * 2.0 * max(vmax, float(speed.max())) \
-                + 2.0 * float(self.radii.max()) + self.margin
+            reach = self.neighbor_dist
+            if reach is None:  # what two UAVs can close within tau, or touch
+                reach = self.tau * 2.0 * max(vmax, float(speed.max())) \
+                    + 2.0 * float(self.radii.max()) + self.margin
             pi, pj = uav_pairs(x, reach)
             if len(pi):
                 a = np.concatenate([pi, pj])
@@ -296,16 +299,21 @@ class ORCAFilter:
 
 
 def make_filter(scenario, *, tau: float = 2.0, tau_obstacle: float = 2.0,
-                margin: float = 0.1, max_neighbours: int = 10) -> ORCAFilter:
+                margin: float = 0.1, max_neighbours: int = 10,
+                neighbor_dist: float | None = None) -> ORCAFilter:
     """The ``orca`` filter. Parameters ([controller.filter_params]): tau [s], the time
     horizon of the UAV-UAV velocity obstacles; tau_obstacle [s], the obstacles'; margin
     [m] added to every combined radius; max_neighbours, the nearest UAVs each UAV takes
-    half-planes from (0: every UAV within reach; obstacles always count)."""
+    half-planes from (0: every UAV within reach; obstacles always count); neighbor_dist
+    [m] > 0, the centre distance within which another UAV is a neighbour (RVO2's
+    neighborDist; default, per step, 2 tau max(v_max, fastest speed) + 2 r_max + margin:
+    every UAV the pair could close on within tau)."""
     return _make_filter(scenario, "controller.filter_params", tau, tau_obstacle, margin,
-                        max_neighbours)
+                        max_neighbours, neighbor_dist)
 
 
-def _make_filter(scenario, field, tau, tau_obstacle, margin, max_neighbours) -> ORCAFilter:
+def _make_filter(scenario, field, tau, tau_obstacle, margin, max_neighbours,
+                 neighbor_dist=None) -> ORCAFilter:
     """:func:`make_filter`, its refusals naming ``field``."""
     from .apf import checked
 
@@ -317,20 +325,23 @@ def _make_filter(scenario, field, tau, tau_obstacle, margin, max_neighbours) -> 
     return ORCAFilter(scenario, tau=checked(f"{field}.tau", tau, 0.0, True),
                       tau_obstacle=checked(f"{field}.tau_obstacle", tau_obstacle, 0.0, True),
                       margin=checked(f"{field}.margin", margin, 0.0),
-                      max_neighbours=max_neighbours)
+                      max_neighbours=max_neighbours,
+                      neighbor_dist=None if neighbor_dist is None else
+                      checked(f"{field}.neighbor_dist", neighbor_dist, 0.0, True))
 
 
 def make(scenario, *, k1: float | None = None, k3: float | None = None,
          kv: float | None = None, epsilon: float | None = None, tau: float = 2.0,
-         tau_obstacle: float = 2.0, margin: float = 0.1, max_neighbours: int = 10):
+         tau_obstacle: float = 2.0, margin: float = 0.1, max_neighbours: int = 10,
+         neighbor_dist: float | None = None):
     """The ``orca`` controller: the nominal consensus + attraction + damping law (the
     paper's terms with k2 = k4 = 0; k1, k3, kv, epsilon default to [protocol]'s) whose
-    preferred velocity ORCA filters (tau, tau_obstacle, margin, max_neighbours as in
-    :func:`make_filter`)."""
+    preferred velocity ORCA filters (tau, tau_obstacle, margin, max_neighbours,
+    neighbor_dist as in :func:`make_filter`)."""
     from .apf import FieldLaw, gains
     from .cbf import FilteredLaw
 
     nominal = FieldLaw(scenario, **gains(scenario, k1=k1, k3=k3, kv=kv, epsilon=epsilon,
                                          k2=0.0, k4=0.0))
     return FilteredLaw(nominal, _make_filter(scenario, "controller.params", tau, tau_obstacle,
-                                             margin, max_neighbours))
+                                             margin, max_neighbours, neighbor_dist))
