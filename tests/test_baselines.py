@@ -11,6 +11,7 @@ import pytest
 from testbed.control import apf
 from testbed.control import cbf
 from testbed.control import orca
+from testbed.control import potentials as pot
 from testbed.spec.scenario import parse_scenario
 from testbed.core.state import SwarmState
 
@@ -41,20 +42,57 @@ def st(x, v):
 # ----------------------------------------------------------------------------- apf
 def test_apf_single_uav_step_by_hand():
     # UAV at the origin moving at (1, 0); obstacle centre (5, 0), R = 2: rho = 3 < d0 = 10;
-    # target (10, 10), slot offset 0; defaults k2 = 18, eta = 10.2, k3 = 2, eps = 0.03, kv = 1
+    # target (10, 10), slot offset 0; defaults k2 = 18, k3 = 2, eps = 0.03, kv = 1; eta =
+    # 10.2 given (a given eta is used as it is, not matched to the paper's field)
     sc = scenario([(0, 0)], obstacles=[((5.0, 0.0), 2.0)], target=(10.0, 10.0))
-    out = apf.make(sc)(st([0, 0], [1, 0]), 0.0)
+    out = apf.make(sc, eta=10.2)(st([0, 0], [1, 0]), 0.0)
     rep = 18.0 * 10.2 * (1 / 3 - 1 / 10) / 9.0  # k2 eta (1/rho - 1/d0) / rho^2, along -x
     expect = np.array([[-rep + 2 * 0.03 * 10 - 1.0, 2 * 0.03 * 10]])
     np.testing.assert_allclose(out.u, expect, rtol=1e-13)
     np.testing.assert_allclose(out.terms["repulsion"], [[-rep, 0.0]], rtol=1e-13)
     # Khatib's field has no goal factor: the same repulsion with the target elsewhere
     sc2 = scenario([(0, 0)], obstacles=[((5.0, 0.0), 2.0)], target=(-40.0, 3.0))
-    np.testing.assert_allclose(apf.make(sc2)(st([0, 0], [1, 0]), 0.0).terms["repulsion"],
+    np.testing.assert_allclose(apf.make(sc2, eta=10.2)(st([0, 0], [1, 0]), 0.0).terms["repulsion"],
                                [[-rep, 0.0]], rtol=1e-13)
     # beyond d0 the field is exactly zero; d0 is a parameter
     far = apf.make(sc, d0=2.5)(st([0, 0], [1, 0]), 0.0)
     assert np.array_equal(far.terms["repulsion"], np.zeros((1, 2)))
+
+
+def test_apf_eta_matches_the_papers_repulsion_at_half_the_influence_distance():
+    # the scenario's goal distance: the mean |g_i - c_k| over slots and obstacles
+    sc = scenario([(0, 0), (0, 3)], offsets=[(0, 0), (0, 3)],
+                  obstacles=[((60.0, 0.0), 4.0), ((100.0, 10.0), 2.0)], target=(200.0, 0.0))
+    goals = np.array([[200.0, 0.0], [200.0, 3.0]])
+    centers = np.array([[60.0, 0.0], [100.0, 10.0]])
+    d_goal = np.mean([np.linalg.norm(g - c) for g in goals for c in centers])
+    assert apf.reference_goal_distance(sc) == pytest.approx(d_goal, rel=1e-12)
+    p = sc.protocol
+    law = apf.make(sc)
+    assert law.eta == pytest.approx(
+        apf.matched_eta(p.eta, p.d0_min, d_goal, p.n, p.gradients), rel=1e-12)
+    # a UAV d0 / 2 off the first obstacle's surface, its goal d_goal away at right angles to
+    # the obstacle's normal: apf's force there equals the paper's eqs. (8)-(10) at [protocol]'s eta
+    d0 = law.d0
+    x = np.array([[60.0 - 4.0 - 0.5 * d0, 0.0]])
+    goal = x + [[0.0, d_goal]]
+    c, r, dd = centers[:1], np.array([4.0]), np.full(1, d0)
+    paper, _ = pot.repulsion(x, goal, c, r, dd, p.eta, p.n, p.gradients)
+    ours, _ = pot.repulsion(x, None, c, r, dd, law.eta, 1.0)
+    assert np.linalg.norm(ours) == pytest.approx(np.linalg.norm(paper), rel=1e-12)
+    # the same point through the law itself (k2 times the force, the other terms off)
+    out = apf.make(sc, k1=0.0, k3=0.0, k4=0.0, kv=0.0)(st(np.vstack([x, [[0.0, 90.0]]]),
+                                                        np.zeros((2, 2))), 0.0)
+    assert np.linalg.norm(out.terms["repulsion"][0]) == pytest.approx(
+        p.k2 * np.linalg.norm(paper), rel=1e-12)
+    # negative control: [protocol]'s eta as it is, the classic field is d_G^n times weaker
+    plain, _ = pot.repulsion(x, None, c, r, dd, p.eta, 1.0)
+    ratio = np.linalg.norm(paper) / np.linalg.norm(plain)
+    assert ratio > 0.5 * d_goal ** p.n, ratio
+    assert apf.make(sc, eta=p.eta).eta == p.eta
+    # nothing to match without a target or without obstacles: [protocol]'s eta
+    assert apf.make(scenario([(0, 0)], obstacles=[((9.0, 0.0), 1.0)])).eta == p.eta
+    assert apf.make(scenario([(0, 0)], target=(50.0, 0.0))).eta == p.eta
 
 
 def test_apf_pair_and_consensus_by_hand():
@@ -318,3 +356,24 @@ def test_orca_takes_the_nearest_max_neighbours():
                               np.full(2, 1.1), 2.0, sc.dt, 0.5)
     np.testing.assert_allclose(q, q2)
     np.testing.assert_allclose(nrm, n2)
+
+
+def test_orca_neighbor_dist_sets_who_is_a_neighbour_and_is_checked():
+    # UAV 0 at the origin closing at 5 m/s on UAVs at 2 and 3 m: the default reach
+    # (2 tau v_max + 2 r + margin = 61.1 m) takes both, neighbor_dist = 2.5 m the first only
+    sc = scenario([(0, 0), (2, 0), (3, 0)])
+    x = np.array([[0.0, 0], [2, 0], [3, 0]])
+    v = np.array([[5.0, 0], [0, 0], [0, 0]])
+    counts = {}
+    for reach in (None, 2.5):
+        f = orca.make_filter(sc, tau=2.0, neighbor_dist=reach)
+        f(st(x, v), 0.0, np.zeros((3, 2)))
+        counts[reach] = len(f.last_planes[0][0])
+    assert counts == {None: 2, 2.5: 1}
+    with pytest.raises(orca.ChoiceError, match="> 0") as e:
+        orca.make_filter(sc, neighbor_dist=0.0)
+    assert e.value.field == "controller.filter_params.neighbor_dist"
+    with pytest.raises(orca.ChoiceError, match="finite") as e:
+        orca.make(sc, neighbor_dist=float("nan"))
+    assert e.value.field == "controller.params.neighbor_dist"
+    assert orca.make(sc, neighbor_dist=4).filter.neighbor_dist == 4.0
