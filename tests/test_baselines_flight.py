@@ -75,10 +75,25 @@ def test_apf_stops_short_of_a_goal_beside_an_obstacle_and_paper_reaches_it():
         assert s["contacts"]["uav_obstacle"] == 0
 
 
-def test_orca_flies_swap_without_uav_contacts():
-    s = fly("swap", "duration=8", 'controller.name="orca"')
+def test_orca_flies_swap_through_the_centre_to_the_antipodes_without_uav_contacts():
+    # jitter (0.1 m) breaks the hexagon's symmetry: every UAV passes the others, ends across
+    # the centre from where it started (start . end < 0) and in its slot (all_arrived_time; formation
+    # error under 1 m, a UAV diameter), with no contact
+    def swap(*sets):
+        sc = load_scenario(SCENARIOS / "swap.toml", ["duration=8", 'controller.name="orca"',
+                                                     *sets])
+        run = simulate(sc, keep_series=False)
+        return run.summary, (run.positions[0] * run.positions[-1]).sum(axis=1)
+
+    s, crossed = swap("jitter=0.1", "seed=0")
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
     assert s["min_separation"] > 1.0
+    assert s["all_arrived_time"] is not None and s["formation_error_final"] < 1.0
+    assert (crossed < -0.9 * 20.0**2).all(), crossed
+    # negative control: the symmetric start deadlocks (no contact, but no UAV ever passes)
+    s, crossed = swap()
+    assert s["all_arrived_time"] is None and s["formation_error_final"] > 10.0
+    assert (crossed > 0.0).all(), crossed
 
 
 def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, capsys):
