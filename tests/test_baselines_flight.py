@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 
 from testbed import load_scenario, simulate
 from testbed.spec.scenario import parse_scenario
@@ -145,3 +146,15 @@ def test_compare_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert "controller.name" in err and "nope" in err and "Traceback" not in err
     assert main(["compare", "swap", "--expect", "zzz:contacts.uav_uav==0",
                  "--out", str(tmp_path)]) == 2
+
+
+def test_apf_on_swap_is_the_paper_law_without_its_right_hand_rule():
+    # no obstacles: the two laws differ only in the local rules, so the swap rows of apf
+    # measure the right-hand rule (docs/baselines.md)
+    def path(*sets):
+        sc = load_scenario(SCENARIOS / "swap.toml", ["duration=4", *sets])
+        return simulate(sc, keep_series=False).positions
+
+    apf = path('controller.name="apf"')
+    assert np.array_equal(apf, path("protocol.right_hand_rule=false"))
+    assert not np.array_equal(apf, path())  # the rule on: another flight
