@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 
 from testbed import load_scenario, simulate
 from testbed.spec.scenario import parse_scenario
@@ -75,10 +76,25 @@ def test_apf_stops_short_of_a_goal_beside_an_obstacle_and_paper_reaches_it():
         assert s["contacts"]["uav_obstacle"] == 0
 
 
-def test_orca_flies_swap_without_uav_contacts():
-    s = fly("swap", "duration=8", 'controller.name="orca"')
+def test_orca_flies_swap_through_the_centre_to_the_antipodes_without_uav_contacts():
+    # jitter (0.1 m) breaks the hexagon's symmetry: every UAV passes the others, ends across
+    # the centre from where it started (start . end < 0) and in its slot (all_arrived_time; formation
+    # error under 1 m, a UAV diameter), with no contact
+    def swap(*sets):
+        sc = load_scenario(SCENARIOS / "swap.toml", ["duration=8", 'controller.name="orca"',
+                                                     *sets])
+        run = simulate(sc, keep_series=False)
+        return run.summary, (run.positions[0] * run.positions[-1]).sum(axis=1)
+
+    s, crossed = swap("jitter=0.1", "seed=0")
     assert s["contacts"] == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
     assert s["min_separation"] > 1.0
+    assert s["all_arrived_time"] is not None and s["formation_error_final"] < 1.0
+    assert (crossed < -0.9 * 20.0**2).all(), crossed
+    # negative control: the symmetric start deadlocks (no contact, but no UAV ever passes)
+    s, crossed = swap()
+    assert s["all_arrived_time"] is None and s["formation_error_final"] > 10.0
+    assert (crossed > 0.0).all(), crossed
 
 
 def test_compare_two_scenarios_four_controllers_three_seeds_twice(tmp_path, capsys):
@@ -130,3 +146,15 @@ def test_compare_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert "controller.name" in err and "nope" in err and "Traceback" not in err
     assert main(["compare", "swap", "--expect", "zzz:contacts.uav_uav==0",
                  "--out", str(tmp_path)]) == 2
+
+
+def test_apf_on_swap_is_the_paper_law_without_its_right_hand_rule():
+    # no obstacles: the two laws differ only in the local rules, so the swap rows of apf
+    # measure the right-hand rule (docs/baselines.md)
+    def path(*sets):
+        sc = load_scenario(SCENARIOS / "swap.toml", ["duration=4", *sets])
+        return simulate(sc, keep_series=False).positions
+
+    apf = path('controller.name="apf"')
+    assert np.array_equal(apf, path("protocol.right_hand_rule=false"))
+    assert not np.array_equal(apf, path())  # the rule on: another flight
