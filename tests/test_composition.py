@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
 import multiprocessing
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -29,7 +29,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
 DT, DURATION, EVENT_AT = 0.01, 3.0, 1.0
-STEPS = int(round(DURATION / DT))
+STEPS = round(DURATION / DT)
 
 BASE = {
     "name": "composition", "duration": DURATION, "dt": DT, "substeps": 10,
@@ -41,8 +41,11 @@ BASE = {
     "target": {"position": [45.0, 5.0]},
     "obstacles": [{"center": [30.0, -12.0], "radius": 1.5}],
 }
-# the case's one event (at EVENT_AT), or None; "moving_obstacle" is an obstacle
-MOVING = {"center": [24.0, 5.0], "radius": 2.0, "velocity": [-8.0, 0.0]}
+TOUCH = 2 * BASE["uav"]["radius"]  # [m] the centre distance of two UAVs touching
+# "moving_obstacle": a disc of 3 m rammed at 20 m/s through the row y = 0 of the square
+# (most laws cannot dodge it in time: real contacts for the minima's check)
+MOVING = {"center": [40.0, 0.0], "radius": 3.0, "velocity": [-20.0, 0.0]}
+# the case's one event, at EVENT_AT
 EVENTS = {
     "uav_lost": {"kind": "uav_lost", "uav": 2},
     "uav_frozen": {"kind": "uav_frozen", "uav": 3},
@@ -129,16 +132,21 @@ def flown(tmp_path_factory) -> dict[str, tuple[int, Path]]:
 
 
 # ------------------------------------------------------------------ the checks
-def check_minima(summary: dict) -> None:
-    """Contacts and minima agree: a contact (UAV-UAV, UAV-obstacle, or one the engine
-    missed) implies min_separation <= 0 or min_clearance <= 0; none implies both > 0."""
+def check_minima(summary: dict, touch: float) -> None:
+    """Contacts and minima agree, kind by kind (``min_separation`` is a centre distance,
+    ``min_clearance`` a surface gap, both over the whole motion): a UAV-UAV contact
+    implies min_separation <= touch (r_i + r_j [m]), none implies min_separation > touch;
+    a UAV-obstacle contact implies min_clearance <= 0, none implies min_clearance > 0."""
     c = summary["contacts"]
-    touched = c["uav_uav"] + c["uav_obstacle"] + c["missed_by_engine"] > 0
     sep, clr = summary["min_separation"], summary["min_clearance"]
-    if touched:
-        assert sep <= 0.0 or clr <= 0.0, f"contacts {c} with minima {sep}, {clr} > 0"
+    if c["uav_uav"] > 0:
+        assert sep <= touch, f"{c['uav_uav']} UAV-UAV contacts, min_separation {sep}"
     else:
-        assert sep > 0.0 and clr > 0.0, f"no contact, yet minima {sep}, {clr}"
+        assert sep > touch, f"no UAV-UAV contact, min_separation {sep} <= {touch}"
+    if c["uav_obstacle"] > 0:
+        assert clr <= 0.0, f"{c['uav_obstacle']} UAV-obstacle contacts, min_clearance {clr}"
+    else:
+        assert clr > 0.0, f"no UAV-obstacle contact, min_clearance {clr} <= 0"
 
 
 def check_steps(rrd: Path, steps: int) -> None:
@@ -175,27 +183,27 @@ def check_event_recorded(rrd: Path, entry: dict) -> None:
 
 
 def check_moving(out: Path, rrd: Path | None) -> None:
-    """The moving obstacle in the run's outputs: the summary's min_clearance is that of
-    the UAVs' trajectory (series.npz) to the obstacles where they were at each step (the
-    moving one at c0 + v t), below the clearance to it held still; with a recording, its
-    centre at every step 0..K at c0 + v t."""
+    """The moving obstacle in the run's outputs: the summary's ``min_clearance_sampled``
+    is that of the UAVs' trajectory (series.npz) to the obstacles where they were at each
+    control step (the moving one at c0 + v t), well below the clearance to it held at c0,
+    and ``min_clearance`` (the whole motion) is at most that; with a recording, its centre
+    at every step 0..K at c0 + v t (float32)."""
     z = np.load(out / "series.npz")
     x, t = z["positions"], z["series_time"]
     c0, v, r = np.array(MOVING["center"]), np.array(MOVING["velocity"]), MOVING["radius"]
     r_uav = BASE["uav"]["radius"]
-    moving = c0[None] + t[:, None] * v[None]  # (K + 1, 2)
+    moving = c0[None] + t[:, None] * v[None]  # (K + 1, 2) [m]
     still = BASE["obstacles"][0]
     gap_moving = np.linalg.norm(x - moving[:, None], axis=2) - r - r_uav
     gap_held = np.linalg.norm(x - c0[None, None], axis=2) - r - r_uav
     gap_still = np.linalg.norm(x - np.array(still["center"]), axis=2) - still["radius"] - r_uav
     expect = min(gap_moving.min(), gap_still.min())
     s = json.loads((out / "summary.json").read_text())
-    np.testing.assert_allclose(s["min_clearance"], expect, atol=1e-6)
+    np.testing.assert_allclose(s["min_clearance_sampled"], expect, atol=1e-6)
+    assert s["min_clearance"] <= s["min_clearance_sampled"]
     assert expect < gap_held.min() - 1.0, (expect, gap_held.min())
     if rrd is not None:
-        from testbed.io.record import read_columns
-
-        cols = read_columns(rrd)
+        cols = _columns(rrd)
         k = np.array(cols[("/world/moving_obstacles", "step")])
         np.testing.assert_array_equal(k, np.arange(STEPS + 1))
         centres = np.array([c[0] for c in cols[("/world/moving_obstacles",
@@ -232,7 +240,7 @@ def test_every_composition_flies_whole_and_consistent(flown, case, ctrl, record)
             assert [k for k, text in event_lines(rrd) if not text.startswith("verdict")] == []
     if case == "moving_obstacle":
         check_moving(out, rrd if record else None)
-    check_minima(s)
+    check_minima(s, TOUCH)
 
 
 def _columns(rrd: Path) -> dict:
@@ -242,20 +250,20 @@ def _columns(rrd: Path) -> dict:
 
 
 # ------------------------------------------------------------------ negative controls
-def test_the_minima_check_flags_a_contact_with_positive_minima():
-    ok = {"contacts": {"uav_uav": 1, "uav_obstacle": 0, "missed_by_engine": 0},
-          "min_separation": -0.01, "min_clearance": 3.0}
-    check_minima(ok)
-    for doctored in ({"min_separation": 0.2},
-                     {"contacts": {"uav_uav": 0, "uav_obstacle": 0, "missed_by_engine": 2},
-                      "min_separation": 0.2},
-                     {"contacts": {"uav_uav": 0, "uav_obstacle": 0, "missed_by_engine": 0}}):
+def test_the_minima_check_flags_minima_that_contradict_the_contacts():
+    none = {"uav_uav": 0, "uav_obstacle": 0, "missed_by_engine": 0}
+    both = {"uav_uav": 1, "uav_obstacle": 2, "missed_by_engine": 1}
+    check_minima({"contacts": none, "min_separation": 1.2, "min_clearance": 0.3}, 1.0)
+    check_minima({"contacts": both, "min_separation": 1.0, "min_clearance": -0.0}, 1.0)
+    for contacts, sep, clr in (
+            (both, 1.01, -0.1),  # a UAV-UAV contact, the centres never within 2 r
+            (both, 0.9, 0.05),  # a UAV-obstacle contact, a positive clearance
+            ({**none, "uav_uav": 1}, 0.95, -0.2),  # no UAV-obstacle contact, clearance < 0
+            (none, 1.0, 0.3),  # no contact, two UAVs touching
+            (none, 1.2, 0.0)):  # no contact, a UAV touching an obstacle
         with pytest.raises(AssertionError):
-            check_minima({**ok, **doctored})
-    # no contact and a minimum at zero: flagged as well
-    with pytest.raises(AssertionError):
-        check_minima({"contacts": {"uav_uav": 0, "uav_obstacle": 0, "missed_by_engine": 0},
-                      "min_separation": 0.0, "min_clearance": 1.0})
+            check_minima({"contacts": contacts, "min_separation": sep,
+                          "min_clearance": clr}, 1.0)
 
 
 def test_the_step_and_event_checks_flag_a_recording_that_lacks_them(tmp_path, monkeypatch):
@@ -288,7 +296,7 @@ def test_the_step_and_event_checks_flag_a_recording_that_lacks_them(tmp_path, mo
 def test_the_event_and_moving_checks_flag_a_run_without_them(flown):
     """The run with neither event nor moving obstacle fails each case's event check and
     the moving obstacle's check."""
-    code, out = flown[case_id("none", "apf", True)]
+    _, out = flown[case_id("none", "apf", True)]
     s = json.loads((out / "summary.json").read_text())
     for kind in EVENTS:
         with pytest.raises(AssertionError):
