@@ -182,6 +182,36 @@ def check_event_recorded(rrd: Path, entry: dict) -> None:
     assert (entry["step"], f"t={EVENT_AT:.2f} s: {entry['what']}") in lines, lines
 
 
+def obstacles_at(case: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The case's obstacles where they are at the times ``t`` (K + 1,): centres
+    (K + 1, M, 2) [m] (the moving one at c0 + v t), radii (M,) [m]."""
+    obs = BASE["obstacles"] + ([MOVING] if case == "moving_obstacle" else [])
+    centres = np.stack([np.array(o["center"])[None] + t[:, None] * np.array(
+        o.get("velocity", [0.0, 0.0]))[None] for o in obs], axis=1)
+    return centres, np.array([o["radius"] for o in obs])
+
+
+def check_sampled_minima(case: str, out: Path) -> None:
+    """The summary's ``min_separation_sampled`` and ``min_clearance_sampled`` are those of
+    the true trajectory (series.npz: the UAVs in the world at each control step, a lost
+    one's rows nan, a frozen one still a UAV) to the scenario's obstacles where they are:
+    what the controller saw (noisy positions, frozen UAVs as discs) does not enter."""
+    z = np.load(out / "series.npz")
+    x, t = z["positions"], z["series_time"]
+    centres, radii = obstacles_at(case, t)
+    r_uav = BASE["uav"]["radius"]
+    sep, clr = np.inf, np.inf
+    for k in range(len(t)):
+        xk = x[k][np.isfinite(x[k]).all(axis=1)]
+        d = np.linalg.norm(xk[:, None] - xk[None], axis=2)
+        sep = min(sep, d[np.triu_indices(len(xk), 1)].min())
+        clr = min(clr, (np.linalg.norm(xk[:, None] - centres[k][None], axis=2)
+                        - radii[None] - r_uav).min())
+    s = json.loads((out / "summary.json").read_text())
+    np.testing.assert_allclose([s["min_separation_sampled"], s["min_clearance_sampled"]],
+                               [sep, clr], rtol=0, atol=1e-9)
+
+
 def check_moving(out: Path, rrd: Path | None) -> None:
     """The moving obstacle in the run's outputs: the summary's ``min_clearance_sampled``
     is that of the UAVs' trajectory (series.npz) to the obstacles where they were at each
@@ -240,6 +270,7 @@ def test_every_composition_flies_whole_and_consistent(flown, case, ctrl, record)
             assert [k for k, text in event_lines(rrd) if not text.startswith("verdict")] == []
     if case == "moving_obstacle":
         check_moving(out, rrd if record else None)
+    check_sampled_minima(case, out)
     check_minima(s, TOUCH)
 
 

@@ -153,7 +153,12 @@ class EventRun:
         out = self.ctrl(built(SwarmState, positions=x, velocities=state.velocities[self.idx],
                               obstacles=self._sub_obstacles, active=self._sub_active,
                               edges=self._sub_edges.at(t), leader=sub), t)
-        return scatter_output(out, self.idx, self.n, self._edges_at(t))
+        out = scatter_output(out, self.idx, self.n, self._edges_at(t))
+        if self.noise_std > 0.0 or self.frozen_at:
+            # the controller's hints measure what it saw (noisy positions, the frozen UAVs
+            # as obstacle discs), not the world: the metrics then search the true state
+            return replace(out, hints=None)
+        return out
 
     def view(self, state: SwarmState, t: float) -> SwarmState:
         """``state`` (all N rows) with the world in force at t: the obstacles where they
