@@ -7,8 +7,11 @@ same law by the plain contract, ``controller.name = "testbed.control:paper"``).
 Each case is a 3 s run (300 control steps) of four UAVs, its event at t = 1 s. Every case
 must exit 0 with a complete summary, the event named in the summary at its step and, with
 the recording on, a whole recording (steps 0..K, no ``.part`` left) with the event's line
-in ``log/events`` at that step; and its minima must agree with its contacts (a contact:
-``min_separation`` or ``min_clearance`` <= 0; none: both > 0).
+in ``log/events`` at that step (the moving obstacle: its centre at c0 + v t at every
+step, and in the clearance); its sampled minima must be those of its true trajectory; and
+its minima must agree with its contacts, kind by kind (``min_separation`` is a centre
+distance: a UAV-UAV contact means <= r_i + r_j, none means more; a UAV-obstacle contact
+means ``min_clearance`` <= 0, none means > 0).
 
 The runs are flown by two worker processes (``main`` called in-process, many runs each),
 once per session; the tests read what the runs left.
@@ -70,7 +73,7 @@ MATRIX = [(case, ctrl, record) for case in CASES for ctrl in CONTROLLERS
 
 
 def scenario(case: str, controller: str) -> dict:
-    """The scenario of one case as a dict (written as JSON-in-TOML by :func:`toml`)."""
+    """The scenario of one case as a dict (written as a TOML file by :func:`toml`)."""
     d = copy.deepcopy(BASE)
     d["controller"] = {"name": controller}
     if case == "moving_obstacle":
