@@ -439,7 +439,9 @@ def test_a_sweep_keeps_going_past_dead_and_stuck_runs(plugdir):
     out = plugdir / "sweep"
     proc = _cli(plugdir, ["sweep", study, "--out", out, "--jobs", "2", "--run-timeout", "5",
                           "--quiet"], timeout=300)
-    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    # the sweep ends (exit 1: some runs failed, counted), its rows all there
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "2 of 3 runs failed" in proc.stderr, proc.stderr
     rows = {json.loads(ln)["controller"]: json.loads(ln)
             for ln in (out / "results.jsonl").read_text().splitlines()}
     assert rows["plug:ok"]["status"] == "ok"

@@ -130,7 +130,11 @@ def test_validate_prints_the_warnings_run_prints(tmp_path, capsys):
                                "--no-record", *sets)
     ran = [ln.split("warning: ", 1)[1] for ln in run_err.splitlines() if "warning: " in ln]
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert shown and shown == ran == summary["warnings"]
+    # the run prints the same warnings before its first step; after its last it may add
+    # its verdict (this change flies the UAVs 470 m past their slots: trapped at the end)
+    assert shown and shown == ran[:len(shown)] == summary["warnings"][:len(shown)]
+    assert ran == summary["warnings"]
+    assert all("trapped at the end" in w for w in ran[len(shown):])
     assert any("dt = 10 s" in w for w in shown) and any("0.5 deg/s" in w for w in shown)
 
 
