@@ -95,9 +95,11 @@ class CBFFilter:
     """
 
     def __init__(self, scenario, *, lam: float, margin: float, a_max: float,
-                 slack_weight: float, obstacles: bool = True):
+                 slack_weight: float, obstacles: bool = True, barrier: str = "braking",
+                 gamma: float = 1.0, brake: float = 0.8):
         require_daqp()
         self.lam, self.margin, self.slack_weight = lam, margin, slack_weight
+        self.barrier, self.gamma = barrier, gamma
         self.dt = scenario.dt
         self.n = scenario.n_uavs
         self.radii = scenario.radii
@@ -108,6 +110,7 @@ class CBFFilter:
         uavs = scenario.uavs
         self.a_max = np.array([a_max if u.max_accel is None else u.max_accel for u in uavs],
                               dtype=float)
+        self.brake_accel = brake * self.a_max  # a_i: what the braking barrier assumes
         self.max_speed = np.array([u.max_speed for u in uavs], dtype=float)
         self.min_speed = np.array([u.min_speed for u in uavs], dtype=float)
         self.hover = np.array([u.hover_speed for u in uavs], dtype=float)
@@ -117,32 +120,31 @@ class CBFFilter:
             np.isfinite(theta), theta, 0.0)), np.inf)
         self.infeasible_steps = 0
         self.braking_steps = 0
+        self.unsafe_steps = 0
+        self.unsafe_now = False
         self.last_rows = (np.zeros((0, 2 * self.n)), np.zeros(0))
 
     def summary(self) -> dict:
         """The filter's summary keys."""
         return {"filter_infeasible_steps": self.infeasible_steps,
-                "filter_braking_steps": self.braking_steps}
+                "filter_braking_steps": self.braking_steps,
+                "filter_unsafe_steps": self.unsafe_steps}
 
     # ------------------------------------------------------------------ rows
     def barrier_rows(self, x, v, box):
         """The barrier rows that can bind within the box: (rows (M, 2N), right sides (M,)),
-        each row the half-plane row . u <= b over the stacked u = [u_0x, u_0y, u_1x, ...]."""
-        n, lam = self.n, self.lam
+        each row the half-plane row . u <= b over the stacked u = [u_0x, u_0y, u_1x, ...].
+        Sets ``self.unsafe_now``: some pair in reach has h < 0 (or |dp| <= D)."""
+        n = self.n
         rows, rhs = [], []
+        self.unsafe_now = False
+        speed = np.sqrt((v * v).sum(axis=1))
         if n > 1:
-            # reach beyond which no pair row can bind: lam^2 (d^2 - D^2) / (2 d) >= K
-            speed = np.sqrt((v * v).sum(axis=1))
-            k = 2.0 * lam * 2.0 * float(speed.max()) + SQRT2 * 2.0 * float(box.max())
-            dmax = 2.0 * float(self.radii.max()) + self.margin
-            q = k / (lam * lam)
-            reach = q + math.sqrt(q * q + dmax * dmax)
-            pi, pj = uav_pairs(x, reach)
+            pi, pj = uav_pairs(x, self._pair_reach(speed, box))
             if len(pi):
-                dp = x[pi] - x[pj]
-                dv = v[pi] - v[pj]
+                a_pair = self.brake_accel[pi] + self.brake_accel[pj]
                 big_d = self.radii[pi] + self.radii[pj] + self.margin
-                b, nrm = self._rhs(dp, dv, big_d)
+                b, nrm = self._rhs(x[pi] - x[pj], v[pi] - v[pj], big_d, a_pair)
                 keep = b < SQRT2 * (box[pi] + box[pj])
                 m = int(keep.sum())
                 a = np.zeros((m, 2 * n))
@@ -153,19 +155,13 @@ class CBFFilter:
                 rows.append(a)
                 rhs.append(b[keep])
         if len(self.obstacles):
-            speed = np.sqrt((v * v).sum(axis=1))
-            q = (2.0 * lam * speed + SQRT2 * box) / (lam * lam)
-            # a row binds only if |dp| < q + sqrt(q^2 + D^2), D = R_k + r_i + margin: a
-            # surface distance below q + sqrt(q^2 + (R_k + c)^2) - R_k, which decreases
-            # with R_k, so q + sqrt(q^2 + (r_i + margin)^2) bounds it for every obstacle
-            reach = q + np.sqrt(q * q + (self.radii + self.margin) ** 2)
-            oi, ok = self.obstacles.near(x, reach)
+            moving = self.source.velocities  # (a moving disc: the relative velocity)
+            oi, ok = self.obstacles.near(x, self._obstacle_reach(speed, box, moving))
             if len(oi):
                 dp = x[oi] - self.obstacles.centers[ok]
-                moving = self.source.velocities  # (a moving disc: the relative velocity)
                 dv = v[oi] if moving is None else v[oi] - moving[ok]
                 big_d = self.obstacles.radii[ok] + self.radii[oi] + self.margin
-                b, nrm = self._rhs(dp, dv, big_d)
+                b, nrm = self._rhs(dp, dv, big_d, self.brake_accel[oi])
                 keep = b < SQRT2 * box[oi]
                 m = int(keep.sum())
                 a = np.zeros((m, 2 * n))
@@ -178,14 +174,65 @@ class CBFFilter:
             return np.zeros((0, 2 * n)), np.zeros(0)
         return np.concatenate(rows), np.concatenate(rhs)
 
-    def _rhs(self, dp, dv, big_d):
-        """(right side / (2|dp|), unit dp) of each row: the ECBF condition divided by 2|dp|."""
-        lam = self.lam
+    def _pair_reach(self, speed, box) -> float:
+        """The UAV-UAV distance [m] beyond which no pair row can bind for any speed in the
+        state (right side / |dp| >= K = sqrt(2) (A_i + A_j) there)."""
+        k = SQRT2 * 2.0 * float(box.max())
+        dmax = 2.0 * float(self.radii.max()) + self.margin
+        w = 2.0 * float(speed.max())  # the largest closing speed
+        if self.barrier == "ecbf":  # lam^2 (d^2 - D^2) / (2 d) - 2 lam w >= K
+            q = (k + 2.0 * self.lam * w) / (self.lam * self.lam)
+            return q + math.sqrt(q * q + dmax * dmax)
+        return dmax + self._braking_reach(w, k, 2.0 * float(self.brake_accel.min()),
+                                          2.0 * float(self.brake_accel.max()))
+
+    def _obstacle_reach(self, speed, box, moving):
+        """Per UAV, the centre distance [m] to any obstacle beyond which no obstacle row
+        can bind (as :meth:`_pair_reach`, K = sqrt(2) A_i)."""
+        w = speed + (0.0 if moving is None or not len(moving)
+                     else float(np.sqrt((moving * moving).sum(axis=1)).max()))
+        if self.barrier == "ecbf":
+            lam = self.lam
+            q = (2.0 * lam * w + SQRT2 * box) / (lam * lam)
+            # a row binds only if |dp| < q + sqrt(q^2 + D^2), D = R_k + r_i + margin: a
+            # surface distance below q + sqrt(q^2 + (R_k + c)^2) - R_k, which decreases
+            # with R_k, so q + sqrt(q^2 + (r_i + margin)^2) bounds it for every obstacle
+            return q + np.sqrt(q * q + (self.radii + self.margin) ** 2)
+        a = self.brake_accel
+        # a surface distance beyond r_i + margin + the braking reach (obstacle radius added)
+        return (self.radii + self.margin + float(self.obstacles.radii.max())
+                + self._braking_reach(w, SQRT2 * box, a, a))
+
+    def _braking_reach(self, w, k, a_lo, a_hi):
+        """|dp| - D [m] beyond which the braking row's right side is >= k for closing
+        speeds up to w: there s = sqrt(2 a (|dp| - D)) >= w + c, c^3 = (k + a_hi)/gamma,
+        so gamma h^3 >= k + a_hi and the term a dp.dv / (|dp| s) >= -a_hi."""
+        s = w + np.cbrt((k + a_hi) / self.gamma)
+        return s * s / (2.0 * a_lo)
+
+    def _rhs(self, dp, dv, big_d, a_pair):
+        """(right side b, unit dp n) of each row -n . (u_i - u_j) <= b: the barrier
+        condition divided by |dp| (ecbf: by 2 |dp|); sets ``unsafe_now`` when some h < 0."""
         d2 = (dp * dp).sum(axis=1)
         d = np.sqrt(np.maximum(d2, 1e-24))
-        b = (2.0 * (dv * dv).sum(axis=1) + 4.0 * lam * (dp * dv).sum(axis=1)
-             + lam * lam * (d2 - big_d * big_d)) / (2.0 * d)
-        return b, dp / d[:, None]
+        nrm = dp / d[:, None]
+        if self.barrier == "ecbf":
+            lam = self.lam
+            h = d2 - big_d * big_d
+            b = (2.0 * (dv * dv).sum(axis=1) + 4.0 * lam * (dp * dv).sum(axis=1)
+                 + lam * lam * h) / (2.0 * d)
+        else:
+            closing = (dp * dv).sum(axis=1) / d  # d|dp|/dt
+            inside = d <= big_d
+            s = np.sqrt(2.0 * a_pair * np.where(inside, 1.0, d - big_d))
+            h = np.where(inside, -1.0, s + closing)
+            # h' = n . (u_i - u_j) + (|dv|^2 - closing^2)/|dp| + a closing / s >= -gamma h^3
+            tangential = np.maximum((dv * dv).sum(axis=1) - closing * closing, 0.0) / d
+            b = self.gamma * h ** 3 + tangential + a_pair * closing / s
+            b = np.where(inside, -a_pair, b)  # within D: push apart at the braking rate
+        if (h < 0.0).any():
+            self.unsafe_now = True
+        return b, nrm
 
     def bound_rows(self, idx, v):
         """The heading-cone and speed rows (row . u_sub <= b) of the UAVs idx, over the
@@ -229,13 +276,17 @@ class CBFFilter:
         a_all, b_all = self.barrier_rows(x, v, box)
         self.last_rows = (a_all, b_all)
         u = u_nom.copy()
+        unsafe = self.unsafe_now
         if len(b_all):
             flat = u_nom.ravel()
             bind = a_all @ flat > b_all  # rows u_nom breaks; none: u_nom is the optimum
             if bind.any():
                 cols = np.flatnonzero(np.abs(a_all).sum(axis=0) > 0.0)
                 idx = np.unique(cols // 2)  # the UAVs of the rows
+                before = self.infeasible_steps
                 u[idx] = self._solve(idx, v, u_nom, box, a_all, b_all)
+                unsafe = unsafe or self.infeasible_steps > before
+        self.unsafe_steps += bool(unsafe)
         return ControlOutput(u=u, terms={"filter": u - u_nom})
 
     def _solve(self, idx, v, u_nom, box, a_all, b_all):
@@ -270,20 +321,27 @@ class CBFFilter:
         return np.clip(-v[idx] / self.dt, -lim, lim)
 
 
-def make_filter(scenario, *, lam: float = 2.0, margin: float = 0.2, a_max: float = 20.0,
-                slack_weight: float = 1e4, obstacles: bool = True) -> CBFFilter:
-    """The ``cbf`` safety filter. Parameters ([controller.filter_params]): lam [1/s], the
-    double pole of the exponential barrier condition (larger: later, harder avoidance);
-    margin [m] added to the contact distance r_i + r_j (obstacles: R + r_i); a_max
-    [m/s^2] the acceleration bound the filter may use per component, where the UAV sets no
-    max_accel; slack_weight, the cost of a unit slack in the infeasible fallback;
-    obstacles: barriers against the obstacles too (false: UAV-UAV only)."""
+def make_filter(scenario, *, barrier: str = "braking", gamma: float = 1.0,
+                brake: float = 0.8, lam: float = 2.0, margin: float = 0.2,
+                a_max: float = 20.0, slack_weight: float = 1e4,
+                obstacles: bool = True) -> CBFFilter:
+    """The ``cbf`` safety filter. Parameters ([controller.filter_params]): barrier,
+    ``"braking"`` (eqs. B1-B3 above) or ``"ecbf"`` (eqs. E1-E2); gamma [s/m^2], the gain of
+    the braking condition h' >= -gamma h^3; brake, the share of a_max each UAV's braking
+    barrier assumes (0 < brake <= 1; the rest is headroom for the control step); lam
+    [1/s], the ecbf's double pole (larger: later, harder avoidance); margin [m] added to
+    the contact distance r_i + r_j (obstacles: R + r_i); a_max [m/s^2] the acceleration
+    bound the filter may use per component, where the UAV sets no max_accel;
+    slack_weight, the cost of a unit slack in the infeasible fallback; obstacles:
+    barriers against the obstacles too (false: UAV-UAV only)."""
     return _make_filter(scenario, "controller.filter_params", lam, margin, a_max,
-                        slack_weight, obstacles)
+                        slack_weight, obstacles, (barrier, gamma, brake))
 
 
-def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles) -> CBFFilter:
-    """:func:`make_filter`, its refusals naming ``field``."""
+def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles,
+                 braking=("braking", 1.0, 0.8)) -> CBFFilter:
+    """:func:`make_filter`, its refusals naming ``field``; ``braking``: (barrier, gamma,
+    brake)."""
     from .apf import checked
 
     if _daqp is None:
@@ -293,11 +351,18 @@ def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles) -
 
     if not isinstance(obstacles, bool):
         raise ChoiceError(f"{field}.obstacles", f"must be true or false, got {obstacles!r}")
+    barrier, gamma, brake = braking
+    if barrier not in ("braking", "ecbf"):
+        raise ChoiceError(f"{field}.barrier", f'must be "braking" or "ecbf", got {barrier!r}')
+    brake = checked(f"{field}.brake", brake, 0.0, True)
+    if brake > 1.0:
+        raise ChoiceError(f"{field}.brake", f"must be <= 1, got {brake!r}")
     return CBFFilter(scenario, lam=checked(f"{field}.lam", lam, 0.0, True),
                      margin=checked(f"{field}.margin", margin, 0.0),
                      a_max=checked(f"{field}.a_max", a_max, 0.0, True),
                      slack_weight=checked(f"{field}.slack_weight", slack_weight, 0.0, True),
-                     obstacles=obstacles)
+                     obstacles=obstacles, barrier=barrier, brake=brake,
+                     gamma=checked(f"{field}.gamma", gamma, 0.0, True))
 
 
 class FilteredLaw:
@@ -327,14 +392,16 @@ class FilteredLaw:
 
 
 def make(scenario, *, k1: float | None = None, k3: float | None = None,
-         kv: float | None = None, epsilon: float | None = None, lam: float = 2.0,
-         margin: float = 0.2, a_max: float = 20.0, slack_weight: float = 1e4) -> FilteredLaw:
+         kv: float | None = None, epsilon: float | None = None, barrier: str = "braking",
+         gamma: float = 1.0, brake: float = 0.8, lam: float = 2.0, margin: float = 0.2,
+         a_max: float = 20.0, slack_weight: float = 1e4) -> FilteredLaw:
     """The ``cbf`` controller: the nominal law consensus + attraction + damping (the
     paper's terms with k2 = k4 = 0; k1, k3, kv, epsilon default to [protocol]'s) followed
-    by the CBF filter (lam, margin, a_max, slack_weight as in :func:`make_filter`)."""
+    by the CBF filter (barrier, gamma, brake, lam, margin, a_max, slack_weight as in
+    :func:`make_filter`)."""
     from .apf import FieldLaw, gains
 
     nominal = FieldLaw(scenario, **gains(scenario, k1=k1, k3=k3, kv=kv, epsilon=epsilon,
                                          k2=0.0, k4=0.0))
     return FilteredLaw(nominal, _make_filter(scenario, "controller.params", lam, margin, a_max,
-                                             slack_weight, True))
+                                             slack_weight, True, (barrier, gamma, brake)))

@@ -626,6 +626,10 @@ class _Run:
             summary["interrupted"] = self.signum
         warnings = self.warnings
         warnings += finish(summary, self.verdict, self.world, ledger, self.sc, self.events)
+        if summary.get("filter_unsafe_steps"):
+            warnings.append(f"the safety filter met {summary['filter_unsafe_steps']} control "
+                            "steps where no admissible control kept its barrier (h < 0 or its "
+                            "QP infeasible within the bounds): filter_unsafe_steps")
         if "failure" not in summary:
             warnings += unusable_metrics(summary, self.sc.target is not None)
         if warnings:
