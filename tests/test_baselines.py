@@ -69,6 +69,7 @@ def test_apf_pair_and_consensus_by_hand():
 
 
 # ----------------------------------------------------------------------------- cbf
+# (the second-order ecbf barrier; the braking barrier: tests/test_cbf_braking.py)
 def random_layout(rng, n_max, half):
     """2 .. n_max - 1 UAV positions and 0-2 obstacle discs (radius 0.5-2 m) in a square
     of half-side ``half`` [m]: (n, positions, centres, radii)."""
@@ -101,7 +102,7 @@ def test_cbf_step_by_hand():
     # two UAVs on x, 3 m apart, closing at 4 m/s, nominal u = 0: lam = 2, margin 0.2,
     # D = 1.2. Row: -2 dp . u0 + 2 dp . u1 <= 2|dv|^2 + 4 lam dp.dv + lam^2 (|dp|^2 - D^2)
     sc = scenario([(0, 0), (3, 0)])
-    f = cbf.make_filter(sc, lam=2.0, margin=0.2)
+    f = cbf.make_filter(sc, barrier="ecbf", lam=2.0, margin=0.2)
     x, v = np.array([[0.0, 0], [3, 0]]), np.array([[2.0, 0], [-2, 0]])
     out = f(st(x, v), 0.0, np.zeros((2, 2)))
     dp, dv = -3.0, 4.0
@@ -136,7 +137,7 @@ def test_cbf_meets_every_barrier_on_1000_random_states():
                       uav=uav)
         v = rng.normal(0, 4, size=(n, 2))
         u_nom = rng.normal(0, 5, size=(n, 2))
-        f = cbf.make_filter(sc, lam=lam, margin=margin, a_max=20.0)
+        f = cbf.make_filter(sc, barrier="ecbf", lam=lam, margin=margin, a_max=20.0)
         u = f(st(x, v), 0.0, u_nom).u
         if f.infeasible_steps:
             continue  # the slack fallback (counted) meets them only as well as it can
@@ -171,7 +172,7 @@ def test_cbf_infeasible_is_counted_and_braking_free():
     # closing at 2 m/s: the row 6 u_x <= 2*4 + 4*2*(-6) + 4*(9 - 1.7^2) = -15.56 asks
     # u_x <= -2.59, and max_accel = 2 allows 2: infeasible -> the slack QP, counted
     sc = scenario([(0, 0)], obstacles=[((3.0, 0.0), 1.0)], uav={"max_accel": 2.0})
-    f = cbf.make_filter(sc)
+    f = cbf.make_filter(sc, barrier="ecbf")
     out = f(st([0, 0], [2, 0]), 0.0, np.zeros((1, 2)))
     assert f.infeasible_steps == 1 and f.braking_steps == 0
     assert out.u[0, 0] == pytest.approx(-2.0)  # brakes as hard as the box allows
@@ -299,7 +300,8 @@ def test_cbf_controller_brakes_a_head_on_pair_by_hand():
     # 6 (u0x - u1x) <= -33.76: u0x - u1x = -5.627 vs the nominal's -4: the minimum-norm
     # correction adds (-1.627/2, +1.627/2)
     sc = scenario([(0, 0), (3, 0)])
-    out = cbf.make(sc, lam=2.0, margin=0.2)(st([[0, 0], [3, 0]], [[2, 0], [-2, 0]]), 0.0)
+    law = cbf.make(sc, barrier="ecbf", lam=2.0, margin=0.2)
+    out = law(st([[0, 0], [3, 0]], [[2, 0], [-2, 0]]), 0.0)
     rhs = 2 * 16 + 4 * 2 * (-3.0) * 4.0 + 4 * (9 - 1.2 ** 2)
     corr = (rhs / 6 - (-4.0)) / 2
     np.testing.assert_allclose(out.u, [[-2 + corr, 0.0], [2 - corr, 0.0]], atol=1e-9)
