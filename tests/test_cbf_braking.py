@@ -86,3 +86,69 @@ def test_braking_row_by_hand():
     # minimum-norm correction: u_0x - u_1x = rhs, split evenly
     np.testing.assert_allclose(out.u, [[rhs / 2, 0.0], [-rhs / 2, 0.0]], atol=1e-9)
     assert f.unsafe_steps == 0 and f.infeasible_steps == 0
+
+
+def braking_rows_by_loop(x, v, radii, centers, oradii, a_max, gamma, brake, margin):
+    """Every braking condition with h >= 0, one pair at a time: (i, j or None, n, rhs),
+    the row -n . u_i + n . u_j <= rhs, n = dp / |dp| (j None: an obstacle)."""
+    out = []
+
+    def row(dp, dv, big, a):
+        d = math.sqrt(dp @ dp)
+        c = dp @ dv / d
+        s = math.sqrt(2 * a * (d - big))
+        return dp / d, gamma * (s + c) ** 3 + (dv @ dv - c * c) / d + a * c / s, s + c
+
+    for i in range(len(x)):
+        for j in range(i + 1, len(x)):
+            n, rhs, h = row(x[i] - x[j], v[i] - v[j], radii[i] + radii[j] + margin,
+                            2 * brake * a_max)
+            out.append((i, j, n, rhs, h))
+        for k in range(len(oradii)):
+            n, rhs, h = row(x[i] - centers[k], v[i], oradii[k] + radii[i] + margin,
+                            brake * a_max)
+            out.append((i, None, n, rhs, h))
+    return out
+
+
+def test_braking_filter_meets_every_barrier_on_random_states():
+    """500 random states (outside D) whose QP was feasible: every braking row holds at the
+    filter's u; states with some h < 0 are counted unsafe, the others not."""
+    rng = np.random.default_rng(7)
+    checked = active = unsafe = 0
+    while checked < 500:
+        n = int(rng.integers(2, 7))
+        x = rng.uniform(-10, 10, size=(n, 2))
+        m = int(rng.integers(0, 3))
+        centers, oradii = rng.uniform(-10, 10, size=(m, 2)), rng.uniform(0.5, 2.0, size=m)
+        if any(np.linalg.norm(x[i] - x[j]) <= 1.3 for i in range(n) for j in range(i)) or \
+                any(np.linalg.norm(x[i] - centers[k]) <= oradii[k] + 0.8
+                    for i in range(n) for k in range(m)):
+            continue
+        data = {"name": "t", "duration": 1.0, "dt": 0.01,
+                "uav": {"radius": 0.5, "max_speed": 15.0},
+                "uavs": [{"position": list(map(float, p))} for p in x],
+                "formation": {"offsets": [[0.0, 0.0]] * n},
+                "topology": {"edges": [], "allow_disconnected": True}}
+        if m:
+            data["obstacles"] = [{"center": list(map(float, c)), "radius": float(r)}
+                                 for c, r in zip(centers, oradii)]
+        f = cbf.make_filter(parse_scenario(data))
+        v = rng.normal(0, 5, size=(n, 2))
+        u_nom = rng.normal(0, 5, size=(n, 2))
+        u = f(SwarmState(x, v), 0.0, u_nom).u
+        rows = braking_rows_by_loop(x, v, np.full(n, 0.5), centers, oradii, 20.0, 1.0, 0.8,
+                                    0.2)
+        some_negative = any(h < 0 for *_, h in rows)
+        assert f.unsafe_steps == int(some_negative or f.infeasible_steps > 0)
+        unsafe += f.unsafe_steps
+        if f.infeasible_steps:
+            continue
+        checked += 1
+        for i, j, nrm, rhs, _ in rows:
+            lhs = -nrm @ u[i] + (nrm @ u[j] if j is not None else 0.0)
+            assert lhs <= rhs + 1e-6 * (1 + abs(rhs)), (i, j, lhs, rhs)
+        if any(-nrm @ u_nom[i] + (nrm @ u_nom[j] if j is not None else 0.0) > rhs
+               for i, j, nrm, rhs, _ in rows):
+            active += 1
+    assert active >= 50 and unsafe >= 10, (active, unsafe)  # the QP ran; h < 0 was met

@@ -4,32 +4,52 @@ Sources: A. D. Ames, X. Xu, J. W. Grizzle, P. Tabuada, "Control barrier function
 quadratic programs for safety critical systems", IEEE Trans. Automatic Control 62(8),
 2017 (the minimally invasive QP); L. Wang, A. D. Ames, M. Egerstedt, "Safety barrier
 certificates for collisions-free multirobot systems", IEEE Trans. Robotics 33(3), 2017
-(pairwise barriers between double-integrator robots, solved jointly); Q. Nguyen,
-K. Sreenath, "Exponential control barrier functions for enforcing high relative-degree
-safety-critical constraints", ACC 2016 (the second-order condition used here).
+(the braking-distance barrier between double-integrator robots with bounded
+acceleration, solved jointly); Q. Nguyen, K. Sreenath, "Exponential control barrier
+functions for enforcing high relative-degree safety-critical constraints", ACC 2016 (the
+second-order ``ecbf`` barrier).
 
-Barriers. For each UAV pair (i, j), dp = xi_i - xi_j, dv = zeta_i - zeta_j, and each
+Pairs. For each UAV pair (i, j), dp = xi_i - xi_j, dv = zeta_i - zeta_j, and each
 UAV-obstacle pair (i, k), dp = xi_i - c_k, dv = zeta_i - v_k (c_k, v_k: the obstacle's
 centre and velocity where the state has it now, ``state.obstacles``; v_k = 0 for a static
-one, held over the step for a moving one):
+one, held over the step for a moving one); D = r_i + r_j + margin (obstacle:
+R_k + r_i + margin), n = dp / |dp|, c = dp . dv / |dp| = d|dp|/dt.
 
-    h = |dp|^2 - D^2,    D = r_i + r_j + margin   (obstacle: R_k + r_i + margin)
-    h'  = 2 dp . dv
-    h'' = 2 |dv|^2 + 2 dp . (u_i - u_j)             (obstacle: u_j = 0)
+The braking barrier (``barrier = "braking"``, the default; Wang et al. 2017). With a_i =
+brake * a_max,i the deceleration UAV i is assumed to have, a = a_i + a_j for a pair (a_i
+against an obstacle, which does not brake):
 
-h has relative degree 2 in u. The exponential CBF condition with both poles at -lam,
+    h = sqrt(2 a (|dp| - D)) + c                                          (B1)
 
-    h'' + 2 lam h' + lam^2 h >= 0,
+h >= 0 says the pair can still cancel its closing speed -c within |dp| - D by braking at
+a: no contact. Its derivative is linear in u,
 
-is linear in u:
+    h' = n . (u_i - u_j) + (|dv|^2 - c^2) / |dp| + a c / sqrt(2 a (|dp| - D)),   (B2)
 
-    -2 dp . u_i + 2 dp . u_j <= 2 |dv|^2 + 4 lam dp . dv + lam^2 h,
+and the condition h' >= -gamma h^3 is the row
 
-and keeps h >= 0: psi = h' + lam h obeys psi' + lam psi >= 0, so psi(t) >= psi(0) e^(-lam t);
-when psi(0) >= 0, h' + lam h >= 0 and h(t) >= h(0) e^(-lam t) >= 0. (A pair that starts
-closing too fast for psi(0) >= 0 is still pushed back at the rate lam; the condition holds
-in continuous time, the loop holds u for one control step dt: ``margin`` covers the
-O(dt^2) gap.) Each row is divided by 2 |dp| (the same half-plane, better scaled).
+    -n . u_i + n . u_j <= gamma h^3 + (|dv|^2 - c^2) / |dp| + a c / sqrt(2 a (|dp| - D)). (B3)
+
+Under the double integrator with exact, continuous control, |u_i| <= a_max,i and a
+feasible QP at every instant, h >= 0 is forward invariant (h cannot cross 0 while
+h' >= -gamma h^3): no pair that starts with h >= 0 reaches |dp| = D. It does not cover:
+the loop holds u for one control step dt (the headroom 1 - brake of the box and
+``margin`` absorb that gap, not proven); the heading-rate and speed limits of eq. (14)
+applied after the filter (the QP holds their linear form, below, but a UAV with
+min_speed > 0 cannot brake to a stop); UAVs that do not run this filter (the pair's
+barrier assumes both brake); obstacles that move (v_k is held over the step, the
+obstacle does not brake, and one that accelerates breaks the assumption). A pair with
+|dp| <= D gets the row n . (u_i - u_j) >= a (pushed apart).
+
+The ecbf barrier (``barrier = "ecbf"``): h = |dp|^2 - D^2, h'' = 2 |dv|^2 +
+2 dp . (u_i - u_j); the exponential condition with both poles at -lam,
+h'' + 2 lam h' + lam^2 h >= 0, is the row
+
+    -2 dp . u_i + 2 dp . u_j <= 2 |dv|^2 + 4 lam dp . dv + lam^2 h,                 (E1)
+
+divided by 2 |dp|. It keeps h >= 0 only from states with h' + lam h >= 0 (E2) and does not
+account for the acceleration bound: the 2 |dv|^2 term keeps a fast closing pair's row
+true with u = 0 until braking within the bound is no longer possible.
 
 When u_nom meets every row, the filter returns u_nom itself. Otherwise it solves the QP
 over the UAVs that appear in a row (the others keep u_nom: their part of the problem is
@@ -44,20 +64,25 @@ decoupled from the rows and its optimum is u_nom, whose bounds the limits enforc
          at u = 0 (a UAV already beyond a bound is asked only not to go farther).
 
 A_i = max(a_max, the larger component of |u_nom,i|), a_max = the UAV's max_accel or the ``a_max``
-parameter: the box bounds what the filter adds, never the nominal law itself. With the box,
-a pair whose row cannot bind for any u in it (its right side/(2|dp|) >= sqrt(2)(A_i + A_j))
-is left out exactly; the pair search uses the reach beyond which that holds for every
-speed in the state.
+parameter: the box bounds what the filter adds, never the nominal law itself; it holds
+the disc of radius a_max, so the braking a_i <= a_max is available along any n. A pair
+whose row cannot bind for any u in the box (its right side >= sqrt(2)(A_i + A_j)) is left
+out exactly; the pair search uses the reach beyond which that holds for every speed in
+the state.
 
 Infeasible QPs (fast closing with the box and the turn cone): the barrier rows get slack
 variables s >= 0 with cost ``slack_weight`` |s|^2 (the bound rows stay hard; u = 0 meets
 them, so this QP is always feasible), and the step is counted in ``infeasible_steps``
 (the run's ``filter_infeasible_steps``). Should the solver still fail, every UAV in the
 problem brakes (u = -zeta / dt within its box), counted in ``braking_steps`` as well.
+A step where no admissible control keeps the barrier (some pair in reach with h < 0, or
+the QP infeasible) is counted in ``unsafe_steps`` (the run's ``filter_unsafe_steps``,
+which the run warns about once, at its end); filter_unsafe_steps >= filter_infeasible_steps.
 
 Which summary keys apply: all (contacts, separations, clearances, formation and goal
-keys; ``filter_infeasible_steps`` for this filter), except those built on the paper's V
-and switched weight when the nominal law is not the paper's. Pure numpy + daqp (MIT).
+keys; ``filter_infeasible_steps``, ``filter_braking_steps``, ``filter_unsafe_steps`` for
+this filter), except those built on the paper's V and switched weight when the nominal
+law is not the paper's. Pure numpy + daqp (MIT).
 """
 
 from __future__ import annotations
@@ -91,6 +116,7 @@ class CBFFilter:
 
     The output's terms hold ``filter`` = u - u_nominal. ``infeasible_steps``,
     ``braking_steps``: the steps that needed the slack QP and full braking;
+    ``unsafe_steps``: the steps with some h < 0 or an infeasible QP;
     ``last_rows``: the barrier rows (A, b) of the last step, over all its UAVs (for tests).
     """
 
