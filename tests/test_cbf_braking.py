@@ -152,3 +152,19 @@ def test_braking_filter_meets_every_barrier_on_random_states():
                for i, j, nrm, rhs, _ in rows):
             active += 1
     assert active >= 50 and unsafe >= 10, (active, unsafe)  # the QP ran; h < 0 was met
+
+
+def test_bad_barrier_parameters_are_refused_by_field():
+    import pytest
+    from testbed.control.base import ChoiceError
+
+    data = {"name": "t", "duration": 1.0, "dt": 0.01, "uavs": [{"position": [0.0, 0.0]}],
+            "formation": {"offsets": [[0.0, 0.0]]},
+            "topology": {"edges": [], "allow_disconnected": True}}
+    sc = parse_scenario(data)
+    for params, field in (({"barrier": "cubic"}, "barrier"), ({"brake": 1.5}, "brake"),
+                          ({"brake": 0.0}, "brake"), ({"gamma": -1.0}, "gamma")):
+        with pytest.raises(ChoiceError) as err:
+            cbf.make_filter(sc, **params)
+        assert err.value.field == f"controller.filter_params.{field}"
+    cbf.make_filter(sc, barrier="ecbf", brake=1.0, gamma=2.0)  # accepted
