@@ -53,7 +53,7 @@ def require_falsify(args) -> None:
     its report, distributed for a Dask executor."""
     needs = {"tomli_w": "the worst run's scenario file", "plotly": "the HTML report"}
     if args.method == "cma":
-        needs = {"cma": "CMA-ES (or --method random)", **needs}
+        needs = {"cma": "CMA-ES; --method random needs none", **needs}
     if args.dask_local or args.scheduler:
         needs["distributed"] = "the Dask executor"
     require("falsify", needs)

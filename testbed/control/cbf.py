@@ -372,7 +372,7 @@ def _make_filter(scenario, field, lam, margin, a_max, slack_weight, obstacles,
 
     if _daqp is None:
         raise ChoiceError("controller.filter" if "filter" in field else "controller.name",
-                          "the cbf filter needs the QP solver daqp: "
+                          "cbf needs the QP solver daqp: "
                           "pip install \"testbed[baselines]\"")
 
     if not isinstance(obstacles, bool):
