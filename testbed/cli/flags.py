@@ -11,48 +11,25 @@ LIMIT_FLAGS = ("max_uavs", "max_steps", "max_obstacles", "max_agent_steps", "max
                "max_coordinate")
 
 
-def positive(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
-    return v
+def _number(convert, floor: float, strict: bool, said: str):
+    """An argparse type: ``convert(text)`` (int or float), finite and above ``floor``
+    (``strict``) or at least it; refused with "expected ``said``"."""
+    def parse(text: str):
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {said}") from None
+        if not (math.isfinite(v) and (v > floor if strict else v >= floor)):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {said}")
+        return v
+
+    return parse
 
 
-def nonnegative(text: str) -> int:
-    """An argparse type: an integer >= 0."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
-    return v
-
-
-def positive_float(text: str) -> float:
-    """An argparse type: a finite number > 0 (nan, inf, 0 and negatives refused)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
-    return v
-
-
-def nonnegative_float(text: str) -> float:
-    """An argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
-    return v
+positive = _number(int, 1, False, "an integer >= 1")
+nonnegative = _number(int, 0, False, "an integer >= 0")
+positive_float = _number(float, 0.0, True, "a finite number > 0")  # nan, inf, 0, < 0 refused
+nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
 
 
 def add_set(p) -> None:
