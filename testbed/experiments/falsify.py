@@ -34,7 +34,7 @@ import numpy as np
 
 from ..spec import scenario as _sc
 from .executors import Executor, TaskFailed, run_many
-from ..spec.checks import Problem, _Bad
+from ..spec.checks import Problem, BadValue
 from ..spec.model import Scenario
 from ..spec.scenario import ScenarioError
 from ..spec.study import RunSpec, _expand, scenario_controller
@@ -91,7 +91,7 @@ class Search:
         """The scenario at unit-box point x (ScenarioError if it is invalid)."""
         data = self.base
         for key, v in self.values(x).items():
-            data = _sc._set_in(data, key.split("."), v, [])
+            data = _sc.set_in(data, key.split("."), v, [])
         return _sc.parse_scenario(data, source=self.source)
 
 
@@ -104,7 +104,7 @@ def build_search(scenario: Scenario, vary: list[tuple[str, float]], objective: s
     for key, delta in vary:
         try:
             matches = _expand(base, key.split("."), [])
-        except _Bad as e:
+        except BadValue as e:
             problems.append(Problem(f"--vary {key}", str(e)))
             continue
         found = False
@@ -219,7 +219,7 @@ def _run_generation(search: Search, X: list, done: int, generation: int,
         varied = {f"vary.{k}": v for k, v in search.values(x).items()}
         try:
             sc = search.scenario(x)
-        except (ScenarioError, _Bad) as err:
+        except (ScenarioError, BadValue) as err:
             invalid[j] = (varied, str(err).splitlines()[0])
             continue
         specs[j] = RunSpec(done + j, generation, int(sc.seed), search.controller, varied, sc)

@@ -32,7 +32,7 @@ class Problem:
         return f"{self.path}: {self.message}"
 
 
-class _Bad(Exception):
+class BadValue(Exception):
     """A value failed its check; the message says why (path: where, when known)."""
 
     def __init__(self, message: str, path: str = FILE):
@@ -96,7 +96,7 @@ def _leaf(fn: Callable[[object], object], kind: str, allowed: str = "") -> Check
     def check(value, path, problems):
         try:
             return fn(value)
-        except _Bad as e:
+        except BadValue as e:
             problems.append(Problem(path, str(e)))
             return _INVALID
 
@@ -105,19 +105,19 @@ def _leaf(fn: Callable[[object], object], kind: str, allowed: str = "") -> Check
 
 def _real(v) -> float:
     if isinstance(v, bool) or not isinstance(v, numbers.Real):
-        raise _Bad(f"expected a number, got {_kind(v)}")
+        raise BadValue(f"expected a number, got {_kind(v)}")
     try:
         x = float(v)
     except OverflowError:
-        raise _Bad("number too large") from None
+        raise BadValue("number too large") from None
     if not math.isfinite(x):
-        raise _Bad(f"must be a finite number, got {x}")
+        raise BadValue(f"must be a finite number, got {x}")
     return x
 
 
 def _int(v) -> int:
     if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-        raise _Bad(f"expected an integer, got {_kind(v)}")
+        raise BadValue(f"expected an integer, got {_kind(v)}")
     return int(v)
 
 
@@ -125,9 +125,9 @@ def _number(*, gt: float | None = None, ge: float | None = None, then=None) -> C
     def fn(v):
         x = _real(v)
         if gt is not None and not x > gt:
-            raise _Bad(f"must be > {gt:g}, got {_num(x)}")
+            raise BadValue(f"must be > {gt:g}, got {_num(x)}")
         if ge is not None and not x >= ge:
-            raise _Bad(f"must be >= {ge:g}, got {_num(x)}")
+            raise BadValue(f"must be >= {ge:g}, got {_num(x)}")
         return then(x) if then else x
 
     allowed = f"> {gt:g}" if gt is not None else f">= {ge:g}" if ge is not None else ""
@@ -138,7 +138,7 @@ def _integer(*, ge: int) -> Check:
     def fn(v):
         i = _int(v)
         if i < ge:
-            raise _Bad(f"must be an integer >= {ge}, got {i}")
+            raise BadValue(f"must be an integer >= {ge}, got {i}")
         return i
 
     return _leaf(fn, "integer", f">= {ge}")
@@ -146,7 +146,7 @@ def _integer(*, ge: int) -> Check:
 
 def _boolean_py(v):
     if not isinstance(v, bool):
-        raise _Bad(f"expected true or false, got {_kind(v)}")
+        raise BadValue(f"expected true or false, got {_kind(v)}")
     return v
 
 
@@ -156,13 +156,13 @@ _boolean = _leaf(_boolean_py, "boolean")
 def _string(*, pattern: tuple[str, str] | None = None, choices: tuple[str, ...] = ()) -> Check:
     def fn(v):
         if not isinstance(v, str):
-            raise _Bad(f"expected a string, got {_kind(v)}")
+            raise BadValue(f"expected a string, got {_kind(v)}")
         if choices and v not in choices:
             close = difflib.get_close_matches(v, choices, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise _Bad(f"must be one of {', '.join(map(repr, choices))}, got {v!r}{hint}")
+            raise BadValue(f"must be one of {', '.join(map(repr, choices))}, got {v!r}{hint}")
         if pattern and not re.fullmatch(pattern[0], v):
-            raise _Bad(f"{_show(v)} is not allowed: use {pattern[1]}")
+            raise BadValue(f"{_show(v)} is not allowed: use {pattern[1]}")
         return v
 
     allowed = " / ".join(f'"{c}"' for c in choices) if choices else pattern[1] if pattern else ""
@@ -175,11 +175,11 @@ def _pair_of(convert, what: str, kind: str) -> Check:
     def fn(v):
         v = v.tolist() if isinstance(v, np.ndarray) else v
         if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise _Bad(f"expected {what}, got {_kind(v)}")
+            raise BadValue(f"expected {what}, got {_kind(v)}")
         try:
             return (convert(v[0]), convert(v[1]))
-        except _Bad as e:
-            raise _Bad(f"expected {what}: {e}") from None
+        except BadValue as e:
+            raise BadValue(f"expected {what}: {e}") from None
 
     return _leaf(fn, kind)
 
@@ -192,7 +192,7 @@ def _substeps_py(v):
     if v == "auto" and isinstance(v, str):
         return v
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-        raise _Bad(f'expected an integer >= 1 or "auto", got {_kind(v)}')
+        raise BadValue(f'expected an integer >= 1 or "auto", got {_kind(v)}')
     return int(v)
 
 

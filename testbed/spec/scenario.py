@@ -18,7 +18,7 @@ from pathlib import Path
 
 from . import bounds
 from .bundled import bundled_scenarios, is_scenario_name, resolve_scenario
-from .checks import FILE, Problem, _Bad, _kind, _show
+from .checks import FILE, Problem, BadValue, _kind, _show
 from .model import Limits, Scenario
 from .schema import _TOP
 from .validate import _assemble, _check_sizes
@@ -177,8 +177,8 @@ def _apply_overrides(
             problems.append(Problem("(--set)", f"--set {_show(text)}: {refused}"))
             continue
         try:
-            data = _set_in(data, segs, _parse_value(raw.strip()), [])
-        except _Bad as e:
+            data = set_in(data, segs, _parse_value(raw.strip()), [])
+        except BadValue as e:
             problems.append(Problem(e.path, f"{e} (from --set {text})"))
             continue
         applied.append((key, text))
@@ -194,25 +194,25 @@ def _parse_value(raw: str):
     return doc["v"] if doc.keys() == {"v"} else raw
 
 
-def _set_in(container, segs: list[str], value, done: list[str]):
+def set_in(container, segs: list[str], value, done: list[str]):
     """Copy of container with the dotted path segs set to value (copies only along the path)."""
     seg, rest = segs[0], segs[1:]
     here, parent = ".".join([*done, seg]), ".".join(done) or "the file"
     if isinstance(container, dict):
         new = dict(container)
-        new[seg] = _set_in(container.get(seg, {}), rest, value, [*done, seg]) if rest else value
+        new[seg] = set_in(container.get(seg, {}), rest, value, [*done, seg]) if rest else value
         return new
     if isinstance(container, (list, tuple)):
         try:
             i = int(seg)
         except ValueError:
-            raise _Bad(f"{parent} is an array: index it with a number", here) from None
+            raise BadValue(f"{parent} is an array: index it with a number", here) from None
         if not 0 <= i < len(container):
-            raise _Bad(f"index {i} out of range: {parent} has {len(container)} entries", here)
+            raise BadValue(f"index {i} out of range: {parent} has {len(container)} entries", here)
         new = list(container)
-        new[i] = _set_in(container[i], rest, value, [*done, seg]) if rest else value
+        new[i] = set_in(container[i], rest, value, [*done, seg]) if rest else value
         return new
-    raise _Bad(f"cannot set a key inside {parent}: it is {_kind(container)}, not a table", here)
+    raise BadValue(f"cannot set a key inside {parent}: it is {_kind(container)}, not a table", here)
 
 
 def _related(path: str, key: str) -> bool:

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..control.registry import CONTROLLERS
 from . import scenario as _sc
-from .checks import FILE, Problem, _Bad, _kind, _real, _show
+from .checks import FILE, Problem, BadValue, _kind, _real, _show
 from .model import Limits, Scenario
 from .scenario import ScenarioError
 
@@ -240,8 +240,8 @@ def _set(data, key: str, value, field: str, problems: list[Problem]):
     if data is None:
         return None
     try:
-        return _sc._set_in(data, key.split("."), value, [])
-    except _Bad as e:
+        return _sc.set_in(data, key.split("."), value, [])
+    except BadValue as e:
         problems.append(Problem(field, f"{e.path}: {e}"))
         return None
 
@@ -253,7 +253,7 @@ def _expand(data, segs: list[str], done: list[str]) -> list[tuple[str, object]]:
     seg, rest = segs[0], segs[1:]
     if seg == "*":
         if not isinstance(data, (list, tuple)):
-            raise _Bad(f"'*' needs an array at {'.'.join(done) or 'the file'}, found "
+            raise BadValue(f"'*' needs an array at {'.'.join(done) or 'the file'}, found "
                            f"{_kind(data)}")
         return [m for i, v in enumerate(data) for m in _expand(v, rest, [*done, str(i)])]
     if isinstance(data, dict):
@@ -264,12 +264,12 @@ def _expand(data, segs: list[str], done: list[str]) -> list[tuple[str, object]]:
         try:
             i = int(seg)
         except ValueError:
-            raise _Bad(f"{'.'.join(done)} is an array: index it with a number or '*'") \
+            raise BadValue(f"{'.'.join(done)} is an array: index it with a number or '*'") \
                 from None
         if not 0 <= i < len(data):
-            raise _Bad(f"index {i} out of range: {'.'.join(done)} has {len(data)} entries")
+            raise BadValue(f"index {i} out of range: {'.'.join(done)} has {len(data)} entries")
         return _expand(data[i], rest, [*done, seg])
-    raise _Bad(f"{'.'.join(done)} is {_kind(data)}, not a table")
+    raise BadValue(f"{'.'.join(done)} is {_kind(data)}, not a table")
 
 
 def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) -> dict:
@@ -279,7 +279,7 @@ def _draw(data, pattern: str, kind: dict, seed: int, problems: list[Problem]) ->
     field = f"random.{pattern}"
     try:
         matches = _expand(data, pattern.split("."), [])
-    except _Bad as e:
+    except BadValue as e:
         problems.append(Problem(field, str(e)))
         return {}
     if not matches:
@@ -492,7 +492,7 @@ def _jitter(field: str, v, problems: list[Problem]) -> dict | None:
     """``{ jitter = STD }``: Gaussian noise of standard deviation STD >= 0."""
     try:
         std = _real(v)
-    except _Bad as e:
+    except BadValue as e:
         problems.append(Problem(f"{field}.jitter", str(e)))
         return None
     if std < 0:
@@ -506,7 +506,7 @@ def _uniform(field: str, v, problems: list[Problem]) -> dict | None:
     try:
         lo, hi = (_real(x) for x in v) if isinstance(v, list) and len(v) == 2 \
             else (None, None)
-    except _Bad as e:
+    except BadValue as e:
         problems.append(Problem(f"{field}.uniform", str(e)))
         return None
     if lo is None or not hi >= lo:

@@ -18,7 +18,7 @@ from ..control.paper import ProtocolParams
 from ..control.registry import CONTROLLERS, FILTERS
 from ..core import events as events_mod
 from ..core import graph
-from .checks import FILE, _INVALID, Problem, _Bad, _num, _real, _valid
+from .checks import FILE, _INVALID, Problem, BadValue, _num, _real, _valid
 from .model import (UAV_KEYS, ControllerSpec, Formation, Limits, MetricsParams, Obstacle,
                     Scenario, Target, Topology, TopologySwitch, UAVSpec)
 
@@ -66,7 +66,7 @@ def _check_sizes(data: dict, limits: Limits, problems: list[Problem]) -> bool:
             stop = True
     try:
         steps = _real(data.get("duration")) / _real(data.get("dt"))
-    except (_Bad, ZeroDivisionError):
+    except (BadValue, ZeroDivisionError):
         return stop  # the walk reports bad values
     if steps <= 0.5:  # Scenario.n_steps = round(duration / dt) would be 0
         problems.append(Problem("duration", f"duration / dt = {steps:.3g}: the run would have "
