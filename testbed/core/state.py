@@ -48,6 +48,30 @@ class Obstacles:
 
 
 @dataclass(frozen=True)
+class Received:
+    """What each UAV knows of its neighbours: the last message it received on each
+    directed link in force, one row per link (receiver i, sender j), sorted by receiver
+    then sender.
+
+    receiver, sender: (L,) int row indices; ptr: (N + 1,) int, the links of receiver i
+    are rows ptr[i]:ptr[i + 1]. has: (L,) bool, a message is held (a link that has
+    delivered nothing yet has none). positions (L, 2) [m], velocities (L, 2) [m/s]: the
+    sender's state when it sent the held message (zero where none); age: (L,) [s], now
+    minus its send time (inf where none); fresh: (L,) bool, the link delivered within its
+    sending period plus the largest delay (not stale).
+    """
+
+    receiver: np.ndarray
+    sender: np.ndarray
+    ptr: np.ndarray
+    has: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    age: np.ndarray
+    fresh: np.ndarray
+
+
+@dataclass(frozen=True)
 class SwarmState:
     """The swarm, and the world it flies in as the loop knows it, at one instant.
 
@@ -63,6 +87,8 @@ class SwarmState:
     edges: (E, 2) int, the links in force (topology switches and link events applied), in
     the rows' indices; the same array object while the graph holds.
     leader: the leader's row, None without one (or when it was lost).
+    received: :class:`Received`, the neighbours' states as the links delivered them (a
+    scenario with ``[comms]``); None: every UAV knows its neighbours' exact states now.
     """
 
     positions: np.ndarray
@@ -71,6 +97,7 @@ class SwarmState:
     active: np.ndarray | None = None
     edges: np.ndarray | None = None
     leader: int | None = None
+    received: Received | None = None
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 from ..control.paper import V0, ProtocolParams
 from ..core import events as events_mod
 
-__all__ = ["ControllerSpec", "Formation", "Limits", "MetricsParams", "Obstacle", "Scenario",
+__all__ = ["Comms", "ControllerSpec", "Drop", "Formation", "Sensing", "Limits", "MetricsParams", "Obstacle", "Scenario",
            "Target", "Topology", "TopologySwitch", "UAVSpec", "UAV_KEYS"]
 
 Vec2 = tuple[float, float]
@@ -71,6 +71,8 @@ class TopologySwitch:
 class Topology:
     edges: tuple[tuple[int, int], ...]
     allow_disconnected: bool = False
+    proximity: bool = False  # ``topology = "proximity"``: the links are the pairs within
+    # comms.range, changing as the swarm moves (edges and switches are then empty)
     switches: tuple[TopologySwitch, ...] = ()
     window: float | None = None  # [s] joint-connectivity window (None: the longest gap)
     disconnected_fraction: float = 0.5  # warn when disconnected longer than this of the run
@@ -86,6 +88,70 @@ class Topology:
             else:
                 break
         return current
+
+
+@dataclass(frozen=True)
+class Drop:
+    """How a link loses messages (``comms.drop``), drawn per directed link and send.
+
+    model "bernoulli": each message is lost with probability ``p``. "gilbert": the
+    Gilbert-Elliott channel, a two-state Markov chain per directed link stepped once per
+    send (good -> bad with ``good_to_bad``, bad -> good with ``bad_to_good``), then a loss
+    with ``loss_good`` or ``loss_bad`` in the state reached. "distance": lost with
+    probability 1 - 2^(-(d / half_loss_range)^2) at the ends' distance d [m] when sent
+    (half of them at ``half_loss_range``)."""
+
+    model: str = "bernoulli"
+    p: float = 0.0
+    good_to_bad: float = 0.0
+    bad_to_good: float = 1.0
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+    half_loss_range: float = math.inf  # [m]
+
+    @property
+    def lossless(self) -> bool:
+        return (self.model == "bernoulli" and self.p == 0.0) or (
+            self.model == "distance" and self.half_loss_range == math.inf)
+
+
+@dataclass(frozen=True)
+class Comms:
+    """Optional ``[comms]`` table: what a link between two UAVs carries, and when.
+
+    Each UAV sends its position and velocity ``rate`` times a second [Hz] (inf: every
+    control step) to each neighbour in force; a message arrives after a delay [s] drawn
+    per message uniformly in [delay_min, delay_max] (equal: fixed), unless ``drop`` loses
+    it or the ends are farther apart than ``range`` [m] when it is sent. A receiver holds
+    the newest message it has received from each neighbour."""
+
+    delay_min: float = 0.0  # [s]
+    delay_max: float = 0.0  # [s]
+    drop: Drop = field(default_factory=Drop)
+    rate: float = math.inf  # [Hz]
+    range: float = math.inf  # [m]
+
+    @property
+    def perfect(self) -> bool:
+        """No delay, no loss, every step, any range: the exact, instant exchange."""
+        return (self.delay_max == 0.0 and self.drop.lossless and self.rate == math.inf
+                and self.range == math.inf)
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """Optional ``[sensing]`` table: what each UAV's own sensors give its avoidance terms.
+
+    range [m]: an obstacle (by its surface) or another UAV farther than this does not exist
+    for the UAV; noise [m]: the standard deviation of a Gaussian error on each sensed
+    relative position, drawn per pair and control step."""
+
+    range: float = math.inf  # [m]
+    noise: float = 0.0  # [m]
+
+    @property
+    def perfect(self) -> bool:
+        return self.range == math.inf and self.noise == 0.0
 
 
 @dataclass(frozen=True)
@@ -157,6 +223,8 @@ class Scenario:
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     source: str = ""  # file it came from ("" when built in code)
     events: tuple = ()  # testbed.core.events dataclasses, in order of `at`
+    comms: Comms | None = None  # [comms]; None: the exact, instant exchange
+    sensing: Sensing | None = None  # [sensing]; None: exact sensing at any range
 
     def to_dict(self) -> dict:
         """This scenario as a plain dict in file format (degrees, lists);
