@@ -121,16 +121,27 @@ def _int(v) -> int:
     return int(v)
 
 
-def _number(*, gt: float | None = None, ge: float | None = None, then=None) -> Check:
+def _number(*, gt: float | None = None, ge: float | None = None, le: float | None = None,
+            then=None, inf: bool = False) -> Check:
+    """A finite number in (gt, le] or [ge, le]; ``inf``: +inf (TOML ``inf``) allowed too."""
+
     def fn(v):
+        if inf and not isinstance(v, bool) and isinstance(v, float) and v == math.inf:
+            return then(v) if then else v
         x = _real(v)
         if gt is not None and not x > gt:
             raise BadValue(f"must be > {gt:g}, got {_num(x)}")
         if ge is not None and not x >= ge:
             raise BadValue(f"must be >= {ge:g}, got {_num(x)}")
+        if le is not None and not x <= le:
+            raise BadValue(f"must be <= {le:g}, got {_num(x)}")
         return then(x) if then else x
 
     allowed = f"> {gt:g}" if gt is not None else f">= {ge:g}" if ge is not None else ""
+    if le is not None:
+        allowed = f"{allowed}, <= {le:g}" if allowed else f"<= {le:g}"
+    if inf:
+        allowed = f"{allowed}, or inf" if allowed else "inf"
     return _leaf(fn, "number", allowed)
 
 

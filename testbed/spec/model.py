@@ -349,8 +349,11 @@ def _scenario_to_dict(s: Scenario) -> dict:
     if f.leader is not None:
         d["formation"]["leader"] = f.leader
     t = s.topology
-    d["topology"] = {"edges": [list(e) for e in t.edges],
-                     "allow_disconnected": t.allow_disconnected}
+    if t.proximity:
+        d["topology"] = {"proximity": True}
+    else:
+        d["topology"] = {"edges": [list(e) for e in t.edges],
+                         "allow_disconnected": t.allow_disconnected}
     if t.window is not None:
         d["topology"]["window"] = t.window
     if t.disconnected_fraction != Topology.disconnected_fraction:
@@ -358,6 +361,8 @@ def _scenario_to_dict(s: Scenario) -> dict:
     if t.switches:
         d["topology"]["switch"] = [{"at": w.at, "edges": [list(e) for e in w.edges]}
                                    for w in t.switches]
+    if t.proximity and d["topology"] == {"proximity": True}:
+        d["topology"] = "proximity"
     if s.target is not None:
         d["target"] = {"position": vec(s.target.position), "tolerance": s.target.tolerance}
     if s.obstacles:
@@ -381,9 +386,35 @@ def _scenario_to_dict(s: Scenario) -> dict:
                if getattr(s.metrics, fld.name) != fld.default}
     if metrics:
         d["metrics"] = metrics
+    if s.comms is not None:
+        d["comms"] = _comms_to_dict(s.comms)
+    if s.sensing is not None:
+        d["sensing"] = {k: getattr(s.sensing, k) for k in ("range", "noise")
+                        if getattr(s.sensing, k) != getattr(Sensing, k)}
     if s.controller != ControllerSpec():
         c = s.controller
         d["controller"] = {"name": c.name, "filter": c.filter, "params": dict(c.params),
                            "filter_params": dict(c.filter_params)}
     return d
 
+
+
+def _comms_to_dict(c: Comms) -> dict:
+    """[comms] in file form: only the keys away from their defaults (``{}``: all defaults)."""
+    d: dict = {}
+    if c.delay_max != 0.0:
+        d["delay"] = (c.delay_min if c.delay_min == c.delay_max
+                      else {"min": c.delay_min, "max": c.delay_max})
+    drop = c.drop
+    if drop.model == "bernoulli" and drop != Drop():
+        d["drop"] = drop.p
+    elif drop.model == "gilbert":
+        d["drop"] = {"model": "gilbert", "good_to_bad": drop.good_to_bad,
+                     "bad_to_good": drop.bad_to_good, "loss_good": drop.loss_good,
+                     "loss_bad": drop.loss_bad}
+    elif drop.model == "distance":
+        d["drop"] = {"model": "distance", "half_loss_range": drop.half_loss_range}
+    for key in ("rate", "range"):
+        if getattr(c, key) != math.inf:
+            d[key] = getattr(c, key)
+    return d

@@ -19,11 +19,14 @@ from ..control.registry import CONTROLLERS, FILTERS
 from ..core import events as events_mod
 from ..core import graph
 from .checks import FILE, _INVALID, Problem, BadValue, _num, _real, _valid
-from .model import (UAV_KEYS, ControllerSpec, Formation, Limits, MetricsParams, Obstacle,
-                    Scenario, Target, Topology, TopologySwitch, UAVSpec)
+from .model import (UAV_KEYS, Comms, ControllerSpec, Drop, Formation, Limits, MetricsParams,
+                    Obstacle, Scenario, Sensing, Target, Topology, TopologySwitch, UAVSpec)
 
 _MAX_LISTED = 20  # overlap problems listed per kind before "... and K more"
 _MAX_CANDIDATES = 1_000_000  # neighbour pairs examined by the overlap checks at most
+MAX_PROXIMITY_UAVS = 2_000  # UAVs of a topology = "proximity" at most
+_PROXIMITY = ('a proximity topology (its links are the pairs within comms.range, decided by '
+              'the positions at run time)')
 
 
 def _check_controller(spec: dict, problems: list[Problem]) -> None:
@@ -246,8 +249,10 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
     topology = c.get("topology")
     duplicates: list[str] = []
     edges, switches = _check_topology(topology, duration, n, problems, duplicates)
-    known = None if edges is None or any(e is None for _, e in switches) else {
+    proximity = isinstance(topology, dict) and topology.get("proximity") is True
+    known = None if proximity or edges is None or any(e is None for _, e in switches) else {
         (min(e), max(e)) for s in (edges, *(e for _, e in switches)) for e in s}
+    comms, sensing = _check_links(c, proximity, n, problems)
     event_list = _check_events(c.get("events"), duration, n, formation, problems, known)
     _check_moving(obstacles, problems)
     controller = c.get("controller")
@@ -262,7 +267,8 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
         formation=Formation(**(formation | {"offsets": tuple(formation["offsets"])})),
         topology=Topology(
             edges=edges,
-            allow_disconnected=topology.get("allow_disconnected", False),
+            allow_disconnected=topology.get("allow_disconnected", proximity),
+            proximity=proximity,
             switches=tuple(TopologySwitch(at, e) for at, e in switches),
             duplicates=tuple(duplicates),
             **{k: topology[k] for k in ("window", "disconnected_fraction") if k in topology},
@@ -275,6 +281,8 @@ def _assemble(c: dict, source: str, limits: Limits, problems: list[Problem]) -> 
         controller=ControllerSpec(**c.get("controller", {})),
         source=source,
         events=event_list,
+        comms=comms,
+        sensing=sensing,
     )
     return scenario if _within_agent_steps(scenario, limits, problems) else None
 
@@ -350,6 +358,18 @@ def _check_topology(topology, duration, n: int | None, problems: list[Problem],
     edges, switches = None, []
     if not isinstance(topology, dict):
         return edges, switches
+    if topology.get("proximity") is True:
+        for key in ("edges", "switch"):
+            if key in topology:
+                problems.append(Problem(f"topology.{key}", f"does not apply to {_PROXIMITY}"))
+        if topology.get("allow_disconnected") is False:
+            problems.append(Problem("topology.allow_disconnected", "must be true (or left out) "
+                                    f"for {_PROXIMITY}: its connectivity is not known before"))
+        return (), []
+    if "edges" not in topology:
+        problems.append(Problem("topology.edges", "missing required key (or use "
+                                'topology = "proximity")'))
+        return edges, switches
     edges = _edge_set(topology.get("edges"), "topology.edges", n, problems, duplicates)
     raw_switches = topology.get("switch", [])
     previous = None
@@ -370,6 +390,37 @@ def _check_topology(topology, duration, n: int | None, problems: list[Problem],
             and all(e is not None for _, e in switches)):
         _check_connected(n, edges, [e for _, e in switches], problems)
     return edges, switches
+
+
+def _check_links(c: dict, proximity: bool, n: int | None, problems: list[Problem]):
+    """(Comms | None, Sensing | None) of the clean [comms] and [sensing] tables; a proximity
+    topology needs a finite comms.range, at most MAX_PROXIMITY_UAVS UAVs and no link events
+    (its links are not listed)."""
+    raw, comms = c.get("comms"), None
+    if isinstance(raw, dict) and _valid(*raw.values()):
+        lo, hi = raw.get("delay", (0.0, 0.0))
+        comms = Comms(delay_min=lo, delay_max=hi, drop=raw.get("drop", Drop()),
+                      **{k: raw[k] for k in ("rate", "range") if k in raw})
+    raw = c.get("sensing")
+    sensing = Sensing(**raw) if isinstance(raw, dict) and _valid(*raw.values()) else None
+    if not proximity:
+        return comms, sensing
+    given = c.get("comms")
+    given = given.get("range") if isinstance(given, dict) else None
+    if given is None or (_valid(given) and given == math.inf):
+        what = "missing" if given is None else "is inf"
+        problems.append(Problem("comms.range", f'{what}: topology = "proximity" needs a finite '
+                                "comms.range [m] (its links are the pairs within it)"))
+    if n is not None and n > MAX_PROXIMITY_UAVS:
+        problems.append(Problem("topology", f"{n} UAVs exceed the limit of "
+                                f"{MAX_PROXIMITY_UAVS} for {_PROXIMITY}; list the edges "
+                                "in a [topology] table instead"))
+    events = c.get("events")
+    for k, ev in enumerate(events if isinstance(events, list) else []):
+        if isinstance(ev, dict) and ev.get("kind") in ("link_down", "link_up"):
+            problems.append(Problem(f"events.{k}.kind", f"{ev['kind']} does not apply to "
+                                    f"{_PROXIMITY}"))
+    return comms, sensing
 
 
 def _within_agent_steps(scenario: Scenario, limits: Limits, problems: list[Problem]) -> bool:
