@@ -348,21 +348,7 @@ def _scenario_to_dict(s: Scenario) -> dict:
     d["formation"] = {"offsets": [vec(o) for o in f.offsets], "tolerance": f.tolerance}
     if f.leader is not None:
         d["formation"]["leader"] = f.leader
-    t = s.topology
-    if t.proximity:
-        d["topology"] = {"proximity": True}
-    else:
-        d["topology"] = {"edges": [list(e) for e in t.edges],
-                         "allow_disconnected": t.allow_disconnected}
-    if t.window is not None:
-        d["topology"]["window"] = t.window
-    if t.disconnected_fraction != Topology.disconnected_fraction:
-        d["topology"]["disconnected_fraction"] = t.disconnected_fraction
-    if t.switches:
-        d["topology"]["switch"] = [{"at": w.at, "edges": [list(e) for e in w.edges]}
-                                   for w in t.switches]
-    if t.proximity and d["topology"] == {"proximity": True}:
-        d["topology"] = "proximity"
+    d["topology"] = _topology_to_dict(s.topology)
     if s.target is not None:
         d["target"] = {"position": vec(s.target.position), "tolerance": s.target.tolerance}
     if s.obstacles:
@@ -418,3 +404,18 @@ def _comms_to_dict(c: Comms) -> dict:
         if getattr(c, key) != math.inf:
             d[key] = getattr(c, key)
     return d
+
+
+def _topology_to_dict(t: Topology) -> dict | str:
+    """[topology] in file form; a proximity topology with no other key: "proximity"."""
+    if t.proximity:
+        d = {"proximity": True}
+    else:
+        d = {"edges": [list(e) for e in t.edges], "allow_disconnected": t.allow_disconnected}
+    if t.window is not None:
+        d["window"] = t.window
+    if t.disconnected_fraction != Topology.disconnected_fraction:
+        d["disconnected_fraction"] = t.disconnected_fraction
+    if t.switches:
+        d["switch"] = [{"at": w.at, "edges": [list(e) for e in w.edges]} for w in t.switches]
+    return "proximity" if d == {"proximity": True} else d

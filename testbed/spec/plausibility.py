@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["RANGES", "plausibility_warnings", "scale_warnings", "scenario_warnings",
+import numpy as np
+
+__all__ = ["RANGES", "link_warnings", "plausibility_warnings", "scale_warnings", "scenario_warnings",
            "scene_size", "substep_warnings"]
 
 # (dotted key, low, high, unit, the usual range in words): warn outside [low, high]
@@ -71,7 +73,45 @@ def scenario_warnings(scenario) -> list[str]:
     prints the same): substeps too few for the speeds, values far outside their range or
     the scene's scale, edges listed twice (``Topology.duplicates``)."""
     return (substep_warnings(scenario) + plausibility_warnings(scenario)
-            + scale_warnings(scenario) + list(scenario.topology.duplicates))
+            + scale_warnings(scenario) + link_warnings(scenario)
+            + list(scenario.topology.duplicates))
+
+
+def link_warnings(scenario) -> list[str]:
+    """[comms], [sensing] and proximity values valid but likely slips: a message delay
+    longer than a tenth of the run, a sensing range below the influence distance of
+    obstacles (d0_min) or the inter-UAV potential's range (d_safe), so that the repulsion
+    starts with a jump at the sensing range, sensing noise larger than the scene, and a
+    proximity graph disconnected at t = 0 (the pairs within comms.range at the initial
+    positions, before jitter)."""
+    from ..core import graph, spatial
+
+    out, c, se, p = [], scenario.comms, scenario.sensing, scenario.protocol
+    if c is not None and c.delay_max > 0.1 * scenario.duration:
+        out.append(f"comms.delay = {c.delay_max:g} s is longer than a tenth of the run "
+                   f"(duration {scenario.duration:g} s): the UAVs act on neighbours' "
+                   "positions that old; intended?")
+    if se is not None:
+        for key, v in (("protocol.d0_min", p.d0_min), ("protocol.d_safe", p.d_safe)):
+            if se.range < v:
+                out.append(f"sensing.range = {se.range:g} m is below {key} ({v:g} m): the "
+                           "repulsion starts with a jump where a body comes into range; "
+                           "intended?")
+        size = scene_size(scenario)
+        if se.noise > size:
+            out.append(f"sensing.noise = {se.noise:g} m is larger than the scene "
+                       f"({size:.3g} m): the sensed positions carry no information; intended?")
+    if scenario.topology.proximity and c is not None and math.isfinite(c.range):
+        n = scenario.n_uavs
+        labels = graph.component_labels(n, list(zip(*(a.tolist() for a in spatial.uav_pairs(
+            scenario.positions0, c.range)))))
+        count = int(labels.max()) + 1 if n else 0
+        if count > 1:
+            lone = int(np.flatnonzero(labels != 0)[0])
+            out.append(f'topology = "proximity": at t = 0 the pairs within comms.range = '
+                       f"{c.range:g} m form {count} components (UAV {lone} cannot reach UAV "
+                       "0); the links follow the positions as the swarm moves")
+    return out
 
 
 GAIN_FACTOR = 1e6  # a gain beyond this many times its default is far outside its scale

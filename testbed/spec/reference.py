@@ -20,6 +20,7 @@ from ..control.paper import V0, ProtocolParams
 from ..control.registry import CONTROLLERS, FILTERS
 from . import model as _m
 from .schema import _TOP
+from .validate import MAX_PROXIMITY_UAVS
 
 __all__ = ["MEANINGS", "scenario_keys", "scenario_reference"]
 
@@ -49,8 +50,9 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "formation.offsets": ("m", "the offset r_i of each UAV's slot from the formation centre, one [x, y] per UAV"),
     "formation.leader": ("", "index of the leader UAV (drawn orange; the target of attraction = \"leader\")"),
     "formation.tolerance": ("m", "\"formed\" means a formation error at most this (time_to_formation, reform_time)"),
-    "topology": ("", "the communication graph of the consensus term"),
+    "topology": ("", "the communication graph of the consensus term: a table, or \"proximity\""),
     "topology.edges": ("", "undirected links [i, j] between UAV indices"),
+    "topology.proximity": ("", "true: the links are the pairs of UAVs within comms.range, as the swarm moves (topology = \"proximity\" is the same table); it takes no edges or switches, needs a finite comms.range and at most MAX_PROXIMITY UAVs, and its connectivity is not checked before the run (allow_disconnected is true)"),
     "topology.allow_disconnected": ("", "true: run a graph that is not (jointly) connected on purpose; otherwise it is an error"),
     "topology.switch": ("", "[[topology.switch]] tables: another edge set from time `at` on, in time order"),
     "topology.switch[].at": ("s", "when this edge set comes into force; before duration, later than the previous switch"),
@@ -106,6 +108,23 @@ MEANINGS: dict[str, tuple[str, str]] = {
     "events[].std": ("m", "standard deviation of the noise on the positions the controller sees (sensor_noise)"),
     "events[].force": ("N", "the force [fx, fy] on every UAV still flying (gust)"),
     "events[].duration": ("s", "how long the gust blows"),
+    "comms": ("", "what a link between two UAVs carries, and when; absent: the exact, instant exchange of positions and velocities every control step"),
+    "comms.delay": ("s", "a message's delay from send to arrival: a number (fixed), or { min, max } (drawn uniformly per message)"),
+    "comms.delay.min": ("s", "the shortest delay (at most max)"),
+    "comms.delay.max": ("s", "the longest delay"),
+    "comms.drop": ("", "message loss, drawn per directed link and send: a probability (each message lost independently), or a table: the Gilbert-Elliott channel { good_to_bad, bad_to_good, loss_good, loss_bad }, or { model = \"distance\", half_loss_range }"),
+    "comms.drop.model": ("", "\"bernoulli\" (takes p), \"gilbert\" (good_to_bad, bad_to_good, loss_good, loss_bad) or \"distance\" (half_loss_range); left out: the model whose keys are given"),
+    "comms.drop.p": ("", "probability that a message is lost (bernoulli)"),
+    "comms.drop.good_to_bad": ("", "probability per send that a link's channel goes from the good state to the bad (gilbert); good_to_bad + bad_to_good > 0"),
+    "comms.drop.bad_to_good": ("", "probability per send that it goes from bad back to good (gilbert)"),
+    "comms.drop.loss_good": ("", "probability that a message is lost in the good state (gilbert)"),
+    "comms.drop.loss_bad": ("", "probability that a message is lost in the bad state (gilbert)"),
+    "comms.drop.half_loss_range": ("m", "distance at which half the messages are lost: a message over d m is lost with probability 1 - 2^(-(d / half_loss_range)^2) (distance)"),
+    "comms.rate": ("Hz", "messages each UAV sends each neighbour per second; inf: one every control step"),
+    "comms.range": ("m", "a message between UAVs farther apart than this when it is sent is lost; the link range of topology = \"proximity\""),
+    "sensing": ("", "what each UAV's own sensors give its avoidance terms; absent: exact relative positions at any range"),
+    "sensing.range": ("m", "an obstacle (by its surface) or another UAV farther than this does not exist for the UAV"),
+    "sensing.noise": ("m", "standard deviation of the Gaussian error on each sensed relative position, drawn per pair and control step"),
     "metrics.trap_window": ("s", "window of the stall classifier (trapped): a UAV stalls when over two consecutive windows its best distance to its slot did not improve by trap_progress, however far it moved"),
     "metrics.trap_speed": ("m/s", "... while the later window stayed inside the earlier window's box (x and y ranges) grown by trap_speed x trap_window"),
     "metrics.trap_progress": ("m", "the least improvement of the best distance to the slot, window on window, that is progress"),
@@ -116,7 +135,15 @@ _DATACLASSES = {
     "": _m.Scenario, "uav": _m.UAVSpec, "uavs[]": _m.UAVSpec, "formation": _m.Formation,
     "topology": _m.Topology, "topology.switch[]": _m.TopologySwitch, "target": _m.Target,
     "obstacles[]": _m.Obstacle, "protocol": ProtocolParams, "metrics": _m.MetricsParams,
-    "controller": _m.ControllerSpec,
+    "controller": _m.ControllerSpec, "comms": _m.Comms, "comms.drop": _m.Drop,
+    "sensing": _m.Sensing,
+}
+# defaults that are not one dataclass field's
+_DEFAULT_TEXT = {
+    "topology.edges": "required unless proximity", "comms.delay": "0", "comms.drop": "0",
+    "comms.drop.model": "from the keys given", "comms.drop.good_to_bad": "required (gilbert)",
+    "comms.drop.bad_to_good": "required (gilbert)",
+    "comms.drop.half_loss_range": "required (distance)",
 }
 _FIELD = {"switch": "switches"}  # file key -> field name where they differ
 
@@ -179,8 +206,9 @@ def scenario_keys() -> list[KeyDoc]:
             check = key.check
             unit, meaning = MEANINGS.get(dotted, ("", ""))
             meaning = meaning.replace("BUNDLED_CONTROLLERS", names(CONTROLLERS)).replace(
-                "BUNDLED_FILTERS", filters())
-            default = "" if key.required else _default(table, name)
+                "BUNDLED_FILTERS", filters()).replace("MAX_PROXIMITY",
+                                                      f"{MAX_PROXIMITY_UAVS:,}")
+            default = "" if key.required else _DEFAULT_TEXT.get(dotted, _default(table, name))
             if table == "uavs[]" and f"uav.{name}" in MEANINGS:  # a [uav] key, per UAV
                 unit, meaning = MEANINGS[f"uav.{name}"][0], f"this UAV's uav.{name}"
                 default = f"uav.{name}"
@@ -234,9 +262,14 @@ def scenario_reference() -> str:
         "communication graph is connected (with switches: jointly connected over the run)",
         "unless `allow_disconnected = true`; `max_speed > min_speed`; switches are in time",
         "order and before `duration`; the sizes stay within the command line's size limits.",
+        "`topology = \"proximity\"` needs a finite `comms.range`, takes no edges, switches,",
+        "`link_down` or `link_up` events, and at most "
+        f"{MAX_PROXIMITY_UAVS:,} UAVs; its connectivity is decided",
+        "by the positions at run time (a graph disconnected at t = 0 is a warning, not an error).",
         "",
         "Values far outside their usual range (a turn rate of 0.5 deg/s, a control period of",
-        "seconds) are allowed but warned about by `testbed validate` and `testbed run`.",
+        "seconds, a message delay longer than a tenth of the run) are allowed but warned about",
+        "by `testbed validate` and `testbed run`.",
         "",
     ]
     return "\n".join(lines)
