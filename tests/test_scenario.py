@@ -602,7 +602,17 @@ def _file_types_only(value):
     return isinstance(value, (str, int, float, bool))
 
 
-@pytest.mark.parametrize("make", [lambda b: b, rich], ids=["base", "rich"])
+def links(base):
+    """rich, with every [comms] and [sensing] key and a proximity topology."""
+    return mutated(rich(base), [
+        ("topology", {"proximity": True, "disconnected_fraction": 0.25}),
+        ("comms", {"delay": {"min": 0.05, "max": 0.2}, "rate": 25.0, "range": 80.0,
+                   "drop": {"good_to_bad": 0.02, "bad_to_good": 0.4, "loss_good": 0.01}}),
+        ("sensing", {"range": 30.0, "noise": 0.2}),
+    ])
+
+
+@pytest.mark.parametrize("make", [lambda b: b, rich, links], ids=["base", "rich", "links"])
 def test_to_dict_round_trip(base, make):
     s = parse_scenario(make(base))
     d = s.to_dict()
