@@ -407,7 +407,8 @@ def _comms_to_dict(c: Comms) -> dict:
 
 
 def _topology_to_dict(t: Topology) -> dict | str:
-    """[topology] in file form; a proximity topology with no other key: "proximity"."""
+    """[topology] in file form; a proximity topology with no other key: "proximity" (a
+    file's proximity topology always allows disconnection, so that is not written)."""
     if t.proximity:
         d = {"proximity": True}
     else:

@@ -1,7 +1,9 @@
 """The checks across keys of a scenario file, on the values each key's check cleaned
 (:mod:`testbed.spec.schema`), and the :class:`~testbed.spec.model.Scenario` built from
 them: counts and indices against the number of UAVs, overlaps at t = 0 (k-d trees), the
-graph's connectivity, switch and event times, the controller's names and params, sizes.
+graph's connectivity (not for topology = "proximity": its links follow the positions),
+switch and event times, the controller's names and params, the [comms] and [sensing]
+tables, sizes.
 """
 
 from __future__ import annotations
@@ -354,14 +356,17 @@ def _check_topology(topology, duration, n: int | None, problems: list[Problem],
                     duplicates: list[str] | None = None):
     """(edges, [(at, edges), ...] of the switches) checked against N and in time order, and
     the (joint) connectivity unless allow_disconnected; edges None where unusable. Edges
-    listed twice in one set: a warning each in ``duplicates``."""
+    listed twice in one set: a warning each in ``duplicates``. A proximity topology gives
+    ((), []) and takes no edges, switches or allow_disconnected = false."""
     edges, switches = None, []
     if not isinstance(topology, dict):
         return edges, switches
     if topology.get("proximity") is True:
         for key in ("edges", "switch"):
             if key in topology:
-                problems.append(Problem(f"topology.{key}", f"does not apply to {_PROXIMITY}"))
+                problems.append(Problem(f"topology.{key}", f"does not apply to {_PROXIMITY}: "
+                                        'leave it out (topology = "proximity" is the whole '
+                                        "table)"))
         if topology.get("allow_disconnected") is False:
             problems.append(Problem("topology.allow_disconnected", "must be true (or left out) "
                                     f"for {_PROXIMITY}: its connectivity is not known before"))
