@@ -274,11 +274,11 @@ def test_proximity_is_not_refused_for_a_graph_disconnected_at_t0(base):
     assert "not connected" in problems[0].message
 
 
-def _validate(tmp_path, name, extra):
+def _validate(tmp_path, name, extra, command=("validate",)):
     text = (ROOT / "scenarios" / "case2.toml").read_text() + extra
     f = tmp_path / name
     f.write_text(text)
-    return f, subprocess.run([sys.executable, "-m", "testbed", "validate", str(f)],
+    return f, subprocess.run([sys.executable, "-m", "testbed", *command, str(f)],
                              capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
@@ -293,6 +293,14 @@ def test_validate_refuses_bad_tables_with_one_line_and_exit_2(tmp_path, extra, f
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"{f}: {field}: "), proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_run_refuses_a_bad_table_before_flying(tmp_path):
+    f, proc = _validate(tmp_path, "bad.toml", "\n[sensing]\nnoise = -1.0\n",
+                        ("run", "--no-record", "--quiet", "--out", str(tmp_path / "out")))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [f"{f}: sensing.noise: must be >= 0, got -1"]
+    assert not (tmp_path / "out").exists()
 
 
 def test_validate_accepts_a_good_comms_table(tmp_path):
