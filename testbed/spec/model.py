@@ -111,6 +111,10 @@ class Drop:
 
     @property
     def lossless(self) -> bool:
+        """No message can be lost (a chain that starts good and cannot lose in the states
+        it can reach is lossless too)."""
+        if self.model == "gilbert":
+            return self.loss_good == 0.0 and (self.loss_bad == 0.0 or self.good_to_bad == 0.0)
         return (self.model == "bernoulli" and self.p == 0.0) or (
             self.model == "distance" and self.half_loss_range == math.inf)
 
