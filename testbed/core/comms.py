@@ -1,0 +1,581 @@
+"""The links' law: what each UAV holds of its neighbours, sent with delay, loss, a rate
+and a range (a scenario's ``[comms]`` table).
+
+The model (the user's contract), at control step k, t_k = k dt [s]:
+
+Links. Every undirected edge (i, j) in force gives two directed links, j -> i and
+i -> j (receiver first: the link (i, j) carries j's state to i). With ``proximity`` the
+edges in force at step k are all pairs with |x_i - x_j| <= range at that step (brute force
+up to 64 UAVs or for an infinite range; above, the uniform grid of
+``core.spatial.grid_pairs``, cells a little wider than the range). Duplicate edges and
+self-loops in an edge list count once and not at all.
+
+Sending. With rate inf every UAV sends at every control step. With a finite rate r [Hz]
+UAV j has the phase phi_j = uniform(seed, S_PHASE, j, 0) / r in [0, 1 / r) and sends at the
+first control step at or after each time phi_j + m / r, m = 0, 1, ...: it sends at step k
+when F_j(k) > F_j(k - 1), F_j(k) = floor((k dt + 1e-9 - phi_j) r), F_j(-1) = -1 (two send
+times in one step: one send). A send carries (x_j, v_j, t_k) to each neighbour in force at
+step k; each (directed link, send) is one message, counted in ``sent``.
+
+Loss. A message is out of range when |x_i - x_j| > range at the send (counted in
+``out_of_range``, not in ``dropped``); else the drop model decides (counted in
+``dropped``): "bernoulli", lost when u < p; "gilbert", the link's two-state chain (starting
+good) is stepped once per in-range send on that link, first the transition (good -> bad
+when u' < good_to_bad, bad -> good when u' < bad_to_good), then the loss, u < loss_good or
+loss_bad in the state reached; "distance", lost when u < 1 - 2^(-(d / half_loss_range)^2),
+d = |x_i - x_j| at the send. Out-of-range sends do not step the chain.
+
+Draws. Every draw is ``core.draws.uniform(seed, stream, key, k)``: key = i N + j, the
+directed link's key (receiver i, sender j), and k the control step of the send (a UAV
+sends at most once a step, so (key, k) names one message). Streams: S_DROP for the loss
+draw u, S_STATE for the chain's transition u', S_DELAY for the delay.
+
+Delay. delay_min == delay_max: the fixed delay; else delay_min + (delay_max - delay_min) u
+(S_DELAY). A message sent at t_k arrives at a = t_k + delay and is received at the first
+control step with t >= a - 1e-9 (delay 0: in the step it is sent, before the controller
+runs). The receiver holds the newest-sent message received on each link: an older one
+arriving later does not replace it (it still counts in ``delivered``).
+
+Links leaving the graph. Messages in flight on a link that leaves the graph (a topology
+switch, a link event, out of proximity) still arrive and are held; only links in force
+appear in :class:`~testbed.core.state.Received`. A link coming back into force shows what
+it holds, with its age (then usually stale). Its chain state persists.
+
+Fresh and stale. A link is fresh at step k when it holds a message of age
+t_k - t_send <= delay_max + period + 1e-9 (period = 1 / rate, dt for rate inf); stale
+otherwise or with nothing held.
+
+The per-step work (sends, losses, the in-flight rings, arrivals, holding, the Received
+rows, the counters, fresh/stale) is one compiled law, :func:`links_step`, over plain arrays
+(a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. Per
+directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 2 messages in
+flight (room for every message that can be in flight at once) and the held message.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import graph
+from .draws import S_DELAY, S_DROP, S_PHASE, S_STATE, uniform
+from .jit import law, typed
+from .spatial import GRID_CELLS_PER_POINT, GRID_MAX_CELLS, GRID_WIDEN, compiled, grid_pairs
+from .state import Received, built
+
+__all__ = ["EPS", "MODELS", "Links", "links_step", "proximity_pairs"]
+
+EPS = 1e-9  # [s] the tolerance of send and arrival times, and of freshness
+MODELS = {"bernoulli": 0, "gilbert": 1, "distance": 2}
+BRUTE_MAX = 64  # proximity: brute-force pair search up to this many UAVs
+LAMBDA2_EVERY = 5.0  # [s] above BRUTE_MAX UAVs, comms_lambda2 is computed this often
+
+# fp (float parameters): dt, delay_min, delay_max, rate, range, p, good_to_bad,
+# bad_to_good, loss_good, loss_bad, half_loss_range, fresh limit [s]
+# ip (int parameters): seed, n, drop model, ring size, pair slots (rows of the tables)
+# counters: sent, dropped, out_of_range, delivered
+# stats: age sum, held count, age max (whole run); this step's age sum, held count,
+#        stale count, links in force
+# status (written): rows in force L (or -missing pairs), whether ``both`` changed
+_STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi1 wf2 wb1 wi1 wi1 wi1 wi1 "
+              "wi1 wi1 wi1 wi2 wi2 wi1 wb1 wb1 wf2 wf2 wf1 wb1 wi1 wf1 wi1")
+_PAIRS_SPEC = "rf2 f wi2 wi1"
+
+
+@law(inline=True)
+def _send_count(k, dt, phi, rate):
+    """F_j(k) = floor((k dt + 1e-9 - phi_j) rate), F_j(-1) = -1."""
+    if k < 0:
+        return -1.0
+    return math.floor((k * dt + 1e-9 - phi) * rate)
+
+
+@law
+def _layout(edges, n_edges, n, pkey, pslot, n_slots, recv, send, dslot, pairs, pair_rows,
+            ptr):
+    """The rows of the links in force: each undirected edge (a, b) of edges[:n_edges]
+    (deduplicated, self-loops skipped) gives rows (a <- b) and (b <- a), sorted by
+    (receiver, sender), with their directed slot (2 s + (receiver > sender), s the pair's
+    slot found in the sorted keys pkey[:n_slots]); pairs (P, 2), a < b, in key order, with
+    their two rows; ptr the CSR row pointer. Returns (L, P), or (-missing, 0) when a pair
+    has no slot."""
+    keys = np.empty(n_edges, dtype=np.int64)
+    m = 0
+    for e in range(n_edges):
+        a, b = edges[e, 0], edges[e, 1]
+        if a != b:
+            keys[m] = min(a, b) * n + max(a, b)
+            m += 1
+    keys = np.sort(keys[:m])
+    p = 0
+    missing = 0
+    for e in range(m):
+        if e > 0 and keys[e] == keys[e - 1]:
+            continue
+        q = np.searchsorted(pkey[:n_slots], keys[e])
+        if q >= n_slots or pkey[q] != keys[e]:
+            missing += 1
+            continue
+        pairs[p, 0] = keys[e] // n
+        pairs[p, 1] = keys[e] % n
+        pair_rows[p, 0] = pslot[q]  # the slot, replaced by the rows below
+        p += 1
+    if missing:
+        return -missing, 0
+    ptr[:] = 0
+    for q in range(p):
+        ptr[pairs[q, 0] + 1] += 1
+        ptr[pairs[q, 1] + 1] += 1
+    for i in range(n):
+        ptr[i + 1] += ptr[i]
+    fill = ptr[:n].copy()
+    # in key order the senders of each receiver arrive sorted: first those below it (as
+    # the b of pairs (c, b) in increasing c), then those above (pairs (b, c))
+    for q in range(p):  # rows where the receiver is the larger end: sender a < b
+        a, b, s = pairs[q, 0], pairs[q, 1], pair_rows[q, 0]
+        r = fill[b]
+        fill[b] += 1
+        recv[r], send[r], dslot[r] = b, a, 2 * s + 1
+        pair_rows[q, 1] = r
+    for q in range(p):  # then the smaller end: sender b > a
+        a, b, s = pairs[q, 0], pairs[q, 1], 2 * pair_rows[q, 0]
+        r = fill[a]
+        fill[a] += 1
+        recv[r], send[r], dslot[r] = a, b, s
+        pair_rows[q, 0] = r
+    return 2 * p, p
+
+
+@law(inline=True)
+def _lost(seed, key, k, d, fp, model, chain, ds):
+    """Whether the drop model loses the in-range message of directed slot ds (key, send
+    step k, ends d apart [m]); steps the link's chain ("gilbert")."""
+    if model == 1:
+        u2 = uniform(seed, S_STATE, key, k)
+        if chain[ds] == 0:
+            if u2 < fp[6]:
+                chain[ds] = 1
+        elif u2 < fp[7]:
+            chain[ds] = 0
+        return uniform(seed, S_DROP, key, k) < (fp[9] if chain[ds] else fp[8])
+    if model == 2:
+        q = d / fp[10]
+        return uniform(seed, S_DROP, key, k) < 1.0 - 2.0 ** (-(q * q))
+    return uniform(seed, S_DROP, key, k) < fp[5]
+
+
+@law(inline=True)
+def _push(ring_f, ring_v, ring_n, ds, t, arrival, x, v, j):
+    """Message (t, arrival, x_j, v_j) into directed slot ds's ring (a free entry, else the
+    oldest-sent one: the ring is sized so that none is ever full)."""
+    size = ring_v.shape[1]
+    e = -1
+    for r in range(size):
+        if not ring_v[ds, r]:
+            e = r
+            break
+    if e < 0:
+        e = 0
+        for r in range(1, size):
+            if ring_f[ds, r, 0] < ring_f[ds, e, 0]:
+                e = r
+        ring_n[ds] -= 1
+    ring_f[ds, e, 0] = t
+    ring_f[ds, e, 1] = arrival
+    ring_f[ds, e, 2] = x[j, 0]
+    ring_f[ds, e, 3] = x[j, 1]
+    ring_f[ds, e, 4] = v[j, 0]
+    ring_f[ds, e, 5] = v[j, 1]
+    ring_v[ds, e] = True
+    ring_n[ds] += 1
+
+
+@law(inline=True)
+def _sends(k, fp, seed, n, sends):
+    """sends[j] = 1 when UAV j sends at step k (every step at rate inf)."""
+    rate = fp[3]
+    for j in range(n):
+        if rate == math.inf:
+            sends[j] = 1
+        else:
+            phi = uniform(seed, S_PHASE, j, 0) / rate
+            sends[j] = 1 if (_send_count(k, fp[0], phi, rate)
+                             > _send_count(k - 1, fp[0], phi, rate)) else 0
+
+
+@law(inline=True)
+def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
+              chain, counters):
+    """Every message of step k: counted, lost (out of range, dropped) or into the ring."""
+    seed, n, model = ip[0], ip[1], ip[2]
+    for r in range(n_rows):
+        i, j, ds = recv[r], send[r], dslot[r]
+        if not sends[j]:
+            continue
+        counters[0] += 1
+        dx = x[i, 0] - x[j, 0]
+        dy = x[i, 1] - x[j, 1]
+        d = math.sqrt(dx * dx + dy * dy)
+        if not d <= fp[4]:
+            counters[2] += 1
+            continue
+        key = i * n + j
+        if _lost(seed, key, k, d, fp, model, chain, ds):
+            counters[1] += 1
+            continue
+        delay = fp[1]
+        if fp[2] != fp[1]:
+            delay = fp[1] + (fp[2] - fp[1]) * uniform(seed, S_DELAY, key, k)
+        _push(ring_f, ring_v, ring_n, ds, t, t + delay, x, v, j)
+
+
+@law(inline=True)
+def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters):
+    """Every message in flight on any link (in force or not) with arrival <= t + 1e-9
+    received; held when sent after the held one."""
+    size = ring_v.shape[1]
+    for ds in range(n_dslots):
+        if ring_n[ds] == 0:
+            continue
+        for e in range(size):
+            if ring_v[ds, e] and t >= ring_f[ds, e, 1] - 1e-9:
+                ring_v[ds, e] = False
+                ring_n[ds] -= 1
+                counters[3] += 1
+                if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
+                    held_has[ds] = True
+                    held_f[ds, 0] = ring_f[ds, e, 0]
+                    for c in range(4):
+                        held_f[ds, 1 + c] = ring_f[ds, e, 2 + c]
+
+
+@law(inline=True)
+def _fill(t, dslot, n_rows, limit, held_f, held_has, link_steps, link_stale, out_has,
+          out_fresh, out_x, out_v, out_age, stats):
+    """The Received rows of the links in force from their held messages; the statistics."""
+    stats[3] = 0.0
+    stats[4] = 0.0
+    stats[5] = 0.0
+    stats[6] = n_rows
+    for r in range(n_rows):
+        ds = dslot[r]
+        link_steps[ds] += 1
+        fresh = False
+        if held_has[ds]:
+            age = t - held_f[ds, 0]
+            out_x[r, 0], out_x[r, 1] = held_f[ds, 1], held_f[ds, 2]
+            out_v[r, 0], out_v[r, 1] = held_f[ds, 3], held_f[ds, 4]
+            out_age[r] = age
+            fresh = age <= limit
+            stats[0] += age
+            stats[1] += 1.0
+            stats[2] = max(stats[2], age)
+            stats[3] += age
+            stats[4] += 1.0
+        else:
+            out_x[r, 0], out_x[r, 1] = 0.0, 0.0
+            out_v[r, 0], out_v[r, 1] = 0.0, 0.0
+            out_age[r] = math.inf
+        out_has[r] = held_has[ds]
+        out_fresh[r] = fresh
+        if not fresh:
+            link_stale[ds] += 1
+            stats[5] += 1.0
+
+
+@law
+def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ring_v,
+               ring_n, held_f, held_has, chain, link_steps, link_stale, sends, recv, send,
+               dslot, pairs, pair_rows, ptr, out_has, out_fresh, out_x, out_v, out_age, both,
+               counters, stats, status):
+    """Control step k of the links (the module's model): with ``rebuild``, the rows of
+    edges[:n_edges] first (:func:`_layout`; status[0] = -missing, nothing else done, when
+    a pair has no slot in pkey/pslot); then the sends of step k with their losses into the
+    rings, the arrivals at t_k = k dt on every link, and the Received rows of the links in
+    force (out_*), the counters and the statistics. status[0] = L rows in force,
+    status[1] = 1 when ``both`` (per pair: fresh in both directions) changed, status[2] =
+    the pairs in force P."""
+    n = ip[1]
+    if rebuild:
+        nr, np_ = _layout(edges, n_edges, n, pkey, pslot, ip[4], recv, send, dslot, pairs,
+                          pair_rows, ptr)
+        if nr < 0:
+            status[0] = nr
+            return
+        status[0] = nr
+        status[2] = np_
+    n_rows = status[0]
+    t = k * fp[0]
+    _sends(k, fp, ip[0], n, sends)
+    _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
+              chain, counters)
+    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters)
+    _fill(t, dslot, n_rows, fp[11], held_f, held_has, link_steps, link_stale, out_has,
+          out_fresh, out_x, out_v, out_age, stats)
+    changed = 1 if rebuild else 0
+    for q in range(status[2]):
+        b = out_fresh[pair_rows[q, 0]] and out_fresh[pair_rows[q, 1]]
+        if b != both[q]:
+            both[q] = b
+            changed = 1
+    status[1] = changed
+
+
+@law
+def proximity_pairs(x, reach, out, status):
+    """The pairs (i, j), i < j, with |x_i - x_j|^2 <= reach^2, in canonical order (by i,
+    then j), into out; status[0] = their count (-count when out is too short: nothing
+    written). Brute force up to BRUTE_MAX UAVs, for an infinite reach or non-finite
+    positions (a nan distance is no pair), else the grid of ``core.spatial.grid_pairs``
+    (the brute force when the grid would need too many cells)."""
+    n = x.shape[0]
+    r2 = reach * reach
+    finite = True
+    for i in range(n):
+        finite = finite and math.isfinite(x[i, 0]) and math.isfinite(x[i, 1])
+    if n > BRUTE_MAX and finite and math.isfinite(reach) and reach > 0.0:
+        gs = np.empty(1, dtype=np.int64)
+        gi, gj = grid_pairs(x, r2, reach * (1.0 + GRID_WIDEN),
+                            float(min(GRID_CELLS_PER_POINT * n + 64, GRID_MAX_CELLS)), gs)
+        if gs[0]:
+            c = gi.shape[0]
+            if c > out.shape[0]:
+                status[0] = -c
+                return
+            for p in range(c):
+                out[p, 0] = gi[p]
+                out[p, 1] = gj[p]
+            status[0] = c
+            return
+    c = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = x[i, 0] - x[j, 0]
+            dy = x[i, 1] - x[j, 1]
+            if dx * dx + dy * dy <= r2:
+                if c < out.shape[0]:
+                    out[c, 0] = i
+                    out[c, 1] = j
+                c += 1
+    status[0] = c if c <= out.shape[0] else -c
+
+
+def _param(comms, dt: float) -> tuple[np.ndarray, int, int]:
+    """(fp, drop model code, ring size) of a Comms (duck-typed: its fields)."""
+    d = comms.drop
+    rate = float(comms.rate)
+    period = 1.0 / rate if math.isfinite(rate) else dt
+    dmax = float(comms.delay_max)
+    fp = np.array([dt, float(comms.delay_min), dmax, rate, float(comms.range), float(d.p),
+                   float(d.good_to_bad), float(d.bad_to_good), float(d.loss_good),
+                   float(d.loss_bad), float(d.half_loss_range), dmax + period + EPS])
+    if d.model not in MODELS:
+        raise ValueError(f"comms.drop.model: {d.model!r} is not one of {sorted(MODELS)}")
+    ring = math.ceil(dmax * min(rate, 1.0 / dt) + EPS) + 3
+    return fp, MODELS[d.model], ring
+
+
+def _pair_keys(edges: np.ndarray, n: int) -> np.ndarray:
+    """The sorted distinct keys min(a, b) n + max(a, b) of an (E, 2) edge array (no
+    self-loops)."""
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
+
+
+class Links:
+    """The links of one run (the module's model): ``step(k, x, v, edges)`` once per control
+    step, in increasing k.
+
+    comms: a ``Comms`` (its fields delay_min, delay_max, drop.model / p / good_to_bad /
+    bad_to_good / loss_good / loss_bad / half_loss_range, rate [Hz], range [m]); n UAVs;
+    dt [s] the control step; seed the run's seed (the draws' key). edge_sets: the (E, 2)
+    int edge arrays the run may put in force (their pairs get their state at once; a pair
+    met later, by :meth:`add` or in ``step``'s edges, gets it then); ignored with
+    proximity (the pairs found get it when first found).
+
+    After ``step``: ``edges``, the undirected edges in force (as given; proximity: the
+    pairs found, (P, 2), i < j, canonical order), ``delivering``, the (D, 2) pairs (i < j)
+    fresh in both directions (the same array object while unchanged). The Received's
+    arrays are buffers this object overwrites at the next step (the same objects while the
+    links in force are unchanged): copy what must outlive a step.
+    """
+
+    def __init__(self, comms, n: int, dt: float, seed: int, edge_sets=(),
+                 proximity: bool = False):
+        self.n, self.dt, self.proximity = int(n), float(dt), bool(proximity)
+        fp, model, ring = _param(comms, self.dt)
+        self._fp = fp
+        self._ip = np.array([int(seed), self.n, model, ring, 0], dtype=np.int64)
+        self._pkey = np.empty(0, dtype=np.int64)
+        self._pslot = np.empty(0, dtype=np.int64)
+        self._cap = 0
+        self._allocate(16)
+        self._sends = np.zeros(self.n, dtype=np.int64)
+        self._ptr = np.zeros(self.n + 1, dtype=np.int64)
+        self._counters = np.zeros(4, dtype=np.int64)
+        self._stats = np.zeros(7)
+        self._status = np.zeros(3, dtype=np.int64)
+        self._found = np.empty((4 * self.n + 16, 2), dtype=np.int64)
+        self._k = None
+        self._edges_in = None
+        self._received = None
+        self.edges = np.empty((0, 2), dtype=np.int64)
+        self.delivering = np.empty((0, 2), dtype=np.int64)
+        self._lambda2 = (None, -math.inf, 0.0)  # (delivering it is of, at t, value)
+        if not self.proximity:
+            for e in edge_sets:
+                self.add(e)
+        typed(links_step, _STEP_SPEC)
+        if self.proximity:
+            compiled("grid_pairs")
+            typed(proximity_pairs, _PAIRS_SPEC)
+
+    def _allocate(self, cap: int) -> None:
+        """Every per-pair buffer for cap pairs (the state of the first self._cap kept)."""
+        old, n, ring = self._cap, self._cap, int(self._ip[3])
+
+        def grown(name, shape, dtype, fill=0):
+            a = np.full(shape, fill, dtype=dtype)
+            if old:
+                a[:2 * n] = getattr(self, name)[:2 * n]
+            setattr(self, name, a)
+
+        for name, shape, dtype in (
+                ("_ring_f", (2 * cap, ring, 6), float), ("_ring_v", (2 * cap, ring), bool),
+                ("_ring_n", 2 * cap, np.int64), ("_held_f", (2 * cap, 5), float),
+                ("_held_has", 2 * cap, bool), ("_chain", 2 * cap, np.int64),
+                ("_link_steps", 2 * cap, np.int64), ("_link_stale", 2 * cap, np.int64)):
+            grown(name, shape, dtype)
+        for name, shape, dtype in (
+                ("_recv", 2 * cap, np.int64), ("_send", 2 * cap, np.int64),
+                ("_dslot", 2 * cap, np.int64), ("_out_has", 2 * cap, bool),
+                ("_out_fresh", 2 * cap, bool), ("_out_x", (2 * cap, 2), float),
+                ("_out_v", (2 * cap, 2), float), ("_out_age", 2 * cap, float)):
+            setattr(self, name, np.zeros(shape, dtype=dtype))
+        for name, shape in (("_pairs", (cap, 2)), ("_pair_rows", (cap, 2))):
+            setattr(self, name, np.zeros(shape, dtype=np.int64))
+        self._both = np.zeros(cap, dtype=bool)
+        self._cap = cap
+        self._edges_in = None  # the rows must be laid out again
+
+    def add(self, edges) -> None:
+        """Give the pairs of an (E, 2) edge array their state (a no-op for known pairs)."""
+        keys = _pair_keys(edges, self.n)
+        new = np.setdiff1d(keys, self._pkey, assume_unique=True)
+        if not len(new):
+            return
+        count = len(self._pkey)
+        if count + len(new) > self._cap:
+            self._allocate(max(2 * self._cap, count + len(new)))
+        keys = np.concatenate([self._pkey, new])
+        slots = np.concatenate([self._pslot, np.arange(count, count + len(new))])
+        order = np.argsort(keys, kind="stable")
+        self._pkey, self._pslot = keys[order], slots[order]
+        self._ip[4] = len(self._pkey)
+
+    def _find(self, x: np.ndarray) -> np.ndarray:
+        """The pairs within range now (a view of a buffer overwritten next step)."""
+        while True:
+            proximity_pairs(x, self._fp[4], self._found, self._status)
+            c = int(self._status[0])
+            if c >= 0:
+                return self._found[:c]
+            self._found = np.empty((2 * -c, 2), dtype=np.int64)
+
+    def step(self, k: int, x, v, edges=None) -> Received:
+        """Control step k (t = k dt): the sends, the arrivals, then the Received of the links
+        in force (edges: (E, 2) int in force this step, ignored with proximity). A second
+        call with the same k returns the same object."""
+        if k == self._k:
+            return self._received
+        x = np.asarray(x, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if self.proximity:
+            e = self._find(x)
+            rebuild = (self._edges_in is None or e.shape != self.edges.shape
+                       or not np.array_equal(e, self.edges))
+            if rebuild:
+                e = e.copy()
+        else:
+            rebuild = edges is not self._edges_in
+            e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+            if rebuild and self._edges_in is not None and e.shape == self.edges.shape:
+                rebuild = not np.array_equal(e, self.edges)
+        if rebuild:
+            self.add(e)
+        self._call(k, x, v, e, rebuild)
+        if rebuild:
+            self._edges_in = e if self.proximity else edges
+            self.edges = e
+            self._views()
+        if self._status[1]:
+            self._deliver()
+        self._k = k
+        self._received = built(Received, receiver=self._rows[0], sender=self._rows[1],
+                               ptr=self._ptr, has=self._rows[2], positions=self._rows[3],
+                               velocities=self._rows[4], age=self._rows[5],
+                               fresh=self._rows[6])
+        return self._received
+
+    def _call(self, k, x, v, e, rebuild) -> None:
+        links_step(k, x, v, e, len(e), int(rebuild), self._pkey, self._pslot, self._fp,
+                   self._ip, self._ring_f, self._ring_v, self._ring_n, self._held_f,
+                   self._held_has, self._chain, self._link_steps, self._link_stale,
+                   self._sends, self._recv, self._send, self._dslot, self._pairs,
+                   self._pair_rows, self._ptr, self._out_has, self._out_fresh, self._out_x,
+                   self._out_v, self._out_age, self._both, self._counters, self._stats,
+                   self._status)
+        if self._status[0] < 0:
+            raise RuntimeError("comms: a link in force has no state (Links.add it)")
+
+    def _views(self) -> None:
+        """The Received's arrays: the first L rows of the buffers."""
+        m = int(self._status[0])
+        self._rows = (self._recv[:m], self._send[:m], self._out_has[:m], self._out_x[:m],
+                      self._out_v[:m], self._out_age[:m], self._out_fresh[:m])
+
+    def _deliver(self) -> None:
+        """``delivering`` anew when its pairs changed (the old object when equal)."""
+        p = int(self._status[2])
+        d = self._pairs[:p][self._both[:p]]
+        if d.shape != self.delivering.shape or not np.array_equal(d, self.delivering):
+            self.delivering = d
+
+    def summary(self) -> dict:
+        """The run's counts of messages, the ages of the held messages of links in force
+        (over steps and links) [s], and the stale fractions of the directed links that
+        were ever in force (each: the fraction of its in-force steps it was stale); None
+        where nothing was held or no link was in force."""
+        c, s = self._counters, self._stats
+        steps = self._link_steps[:2 * self._cap]
+        seen = steps > 0
+        frac = self._link_stale[:2 * self._cap][seen] / steps[seen]
+        return {
+            "comms.sent": int(c[0]), "comms.dropped": int(c[1]),
+            "comms.out_of_range": int(c[2]), "comms.delivered": int(c[3]),
+            "comms.age_mean": float(s[0] / s[1]) if s[1] else None,
+            "comms.age_max": float(s[2]) if s[1] else None,
+            "comms.stale_fraction": float(frac.mean()) if len(frac) else None,
+            "comms.stale_fraction_max": float(frac.max()) if len(frac) else None,
+        }
+
+    def scalars(self) -> dict:
+        """This step's comms_age_mean [s] (nan: nothing held), comms_stale (the fraction of
+        the directed links in force that are stale; nan: no link in force) and
+        comms_lambda2, lambda_2 of the graph of ``delivering`` (computed when it changes
+        below BRUTE_MAX UAVs; above, every LAMBDA2_EVERY s of sim time, held between)."""
+        s = self._stats
+        t = self._k * self.dt
+        of, at, value = self._lambda2
+        if self.n < BRUTE_MAX:
+            if of is not self.delivering:
+                value = graph.algebraic_connectivity(self.n, self.delivering)
+                self._lambda2 = (self.delivering, t, value)
+        elif t - at >= LAMBDA2_EVERY - EPS:
+            value = graph.algebraic_connectivity(self.n, self.delivering)
+            self._lambda2 = (self.delivering, t, value)
+        return {"comms_age_mean": float(s[3] / s[4]) if s[4] else math.nan,
+                "comms_stale": float(s[5] / s[6]) if s[6] else math.nan,
+                "comms_lambda2": float(value)}
