@@ -417,6 +417,7 @@ class Links:
         self._counters = np.zeros(4, dtype=np.int64)
         self._stats = np.zeros(7)
         self._status = np.zeros(3, dtype=np.int64)
+        self._found_status = np.zeros(1, dtype=np.int64)
         self._found = np.empty((4 * self.n + 16, 2), dtype=np.int64)
         self._k = None
         self._edges_in = None
@@ -478,8 +479,8 @@ class Links:
     def _find(self, x: np.ndarray) -> np.ndarray:
         """The pairs within range now (a view of a buffer overwritten next step)."""
         while True:
-            proximity_pairs(x, self._fp[4], self._found, self._status)
-            c = int(self._status[0])
+            proximity_pairs(x, self._fp[4], self._found, self._found_status)
+            c = int(self._found_status[0])
             if c >= 0:
                 return self._found[:c]
             self._found = np.empty((2 * -c, 2), dtype=np.int64)
