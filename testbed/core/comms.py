@@ -504,9 +504,10 @@ class Links:
             e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
             if rebuild and self._edges_in is not None and e.shape == self.edges.shape:
                 rebuild = not np.array_equal(e, self.edges)
-        if rebuild:
-            self.add(e)
         self._call(k, x, v, e, rebuild)
+        if self._status[0] < 0:  # a pair met for the first time: its state, then the step
+            self.add(e)
+            self._call(k, x, v, e, rebuild)
         if rebuild:
             self._edges_in = e if self.proximity else edges
             self.edges = e
@@ -528,8 +529,6 @@ class Links:
                    self._pair_rows, self._ptr, self._out_has, self._out_fresh, self._out_x,
                    self._out_v, self._out_age, self._both, self._counters, self._stats,
                    self._status)
-        if self._status[0] < 0:
-            raise RuntimeError("comms: a link in force has no state (Links.add it)")
 
     def _views(self) -> None:
         """The Received's arrays: the first L rows of the buffers."""
