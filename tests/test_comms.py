@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 import pytest
-
 from reference.comms import ReferenceLinks
 from reference.comms import uniform as reference_uniform
+
 from testbed.core import draws
 from testbed.core.comms import Links, proximity_pairs
 from testbed.spec.model import Comms, Drop

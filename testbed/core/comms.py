@@ -48,8 +48,11 @@ otherwise or with nothing held.
 The per-step work (sends, losses, the in-flight rings, arrivals, holding, the Received
 rows, the counters, fresh/stale) is one compiled law, :func:`links_step`, over plain arrays
 (a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. Per
-directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 2 messages in
-flight (room for every message that can be in flight at once) and the held message.
+directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 3 messages in
+flight (room for every message that can be in flight at once: those sent within the last
+delay_max, plus the step's own, plus one for the send times' rounding to steps) and the
+held message. The pairs' state is allocated once per pair (doubling its room when a new
+pair comes), the Received rows once per layout of the links in force.
 """
 
 from __future__ import annotations
@@ -295,7 +298,8 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     rings, the arrivals at t_k = k dt on every link, and the Received rows of the links in
     force (out_*), the counters and the statistics. status[0] = L rows in force,
     status[1] = 1 when ``both`` (per pair: fresh in both directions) changed, status[2] =
-    the pairs in force P."""
+    the pairs in force P. status[0] and status[2] carry the layout to the next call: a
+    call without ``rebuild`` flies the rows of the last."""
     n = ip[1]
     if rebuild:
         nr, np_ = _layout(edges, n_edges, n, pkey, pslot, ip[4], recv, send, dslot, pairs,
