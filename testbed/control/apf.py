@@ -41,7 +41,7 @@ import numpy as np
 
 from ..core.spatial import uav_pairs
 from .base import ChoiceError, ControlOutput, ObstacleSource, edge_key
-from .consensus import LaplacianOperator, edge_array
+from .consensus import LaplacianOperator, ReceivedConsensus, edge_array
 from ..core.arrays import row_norms2
 from .paper import _terms, slot_goals
 
@@ -87,6 +87,7 @@ class FieldLaw:
                               1], dtype=np.int64)
         self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
         self._d0 = np.full(self.n, float(d0))
+        self._rx = ReceivedConsensus(self.n)
         self._terms = _terms()
 
     def edges_at(self, t: float, given=None) -> tuple:
@@ -113,6 +114,10 @@ class FieldLaw:
     def __call__(self, state, t: float) -> ControlOutput:
         x, v, n = state.positions, state.velocities, self.n
         edges, csr = self.edges_at(t, state.edges)
+        rx = state.received
+        self._flg[self._terms.F_USE_CSR] = rx is None
+        if rx is not None:  # the consensus term on what the links delivered
+            csr, edges = self._rx.args(self._terms, rx, x, self.offsets)
         self.obstacles = self.source.at(state)
         ix = self.obstacles
         oi = ok = pi = pj = np.empty(0, dtype=np.intp)

@@ -28,3 +28,32 @@ class LaplacianOperator:
         a.data[:] = 1.0
         lap = sparse.diags(np.asarray(a.sum(axis=1)).ravel()) - a
         self.matrix = lap.tocsr()
+
+
+_NO_ROWS = np.zeros(1, dtype=np.int64)
+
+
+class ReceivedConsensus:
+    """The consensus arguments of :func:`testbed.control.terms.paper_law` from what the
+    links delivered (``state.received``, :class:`testbed.core.state.Received`) rather than
+    the graph's Laplacian: the product L p computed on the received positions
+    (:func:`terms.received_consensus`, into one (N, 2) array overwritten every call), and
+    the edges of V's consensus part, those delivering both ways (``received.delivering``).
+
+    ``args(terms, received, x, offsets)`` -> ((ptr, idx, val, cons_in, e0, e1) for
+    ``paper_law`` with its flag F_USE_CSR = 0, the delivering edges (E, 2))."""
+
+    def __init__(self, n: int):
+        self.cons_in = np.zeros((n, 2))
+        self._edges = None
+        self._ends = (_NO_ROWS[:0], _NO_ROWS[:0])
+
+    def args(self, terms, received, x, offsets):
+        terms.received_consensus(x, offsets, received.ptr, received.sender, received.has,
+                                 received.positions, self.cons_in)
+        d = received.delivering
+        if d is not self._edges:
+            self._edges = d
+            self._ends = (np.ascontiguousarray(d[:, 0], dtype=np.int64),
+                          np.ascontiguousarray(d[:, 1], dtype=np.int64))
+        return (_NO_ROWS, _NO_ROWS[:0], np.zeros(0), self.cons_in, *self._ends), d

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..core.state import SwarmState, built
 from .base import ControlOutput, MetricHints
-from .consensus import LaplacianOperator, edge_array
+from .consensus import LaplacianOperator, ReceivedConsensus, edge_array
 from ..core.spatial import ObstacleIndex, ObstaclePairList, PairList
 
 _NO_ROWS = np.zeros((1, 2))  # the placeholder of the kernel's unused precomputed product
@@ -183,6 +183,8 @@ class PaperProtocol:
         self.dt = dt
         self.schedule = _schedule(topology)  # [(from_time, edges)] in order
         self._given_edges = None  # the edges of the state of this call, when it has them
+        self._received = None  # what the links delivered, in the state of this call
+        self._rx = ReceivedConsensus(self.n)
         self._edge_alias = (None, None, None)  # (a state's edges, the schedule's at t, the
         # array the law uses: the schedule's when the two are equal)
         self._seen_obstacles = None  # the state's Obstacles the lists were made for
@@ -293,6 +295,7 @@ class PaperProtocol:
                 alias = self._edge_alias = (e, own, own if same else e)
             e = alias[2]
         self._given_edges = e
+        self._received = state.received
         obs = state.obstacles
         if obs is None or obs is self._seen_obstacles:
             return
@@ -307,7 +310,11 @@ class PaperProtocol:
                                          complete_max=COMPLETE_MAX_PAIRS)
 
     def edges_in_force(self, t: float) -> np.ndarray:
-        """The state's edges of this call (:meth:`see`), else the schedule's at t."""
+        """The links the law runs on in this call (:meth:`see`): those delivering both
+        ways when the state carries what the links delivered, else the state's edges,
+        else the schedule's at t."""
+        if self._received is not None:
+            return self._received.delivering
         e = self._given_edges
         return e if e is not None else self.edges_at(t)
 
@@ -387,7 +394,13 @@ class PaperProtocol:
 
     def _consensus_input(self, x, edges):
         """L's CSR arrays (indices as int64), a placeholder for the law's unused
-        precomputed product, and the edges' endpoints, once per edge set."""
+        precomputed product, and the edges' endpoints, once per edge set; with what the
+        links delivered, the product on the received positions instead
+        (:class:`ReceivedConsensus`, flag F_USE_CSR off), computed every call."""
+        rx = self._received
+        self._flg[self._terms.F_USE_CSR] = rx is None
+        if rx is not None:
+            return self._rx.args(self._terms, rx, x, self.offsets)[0]
         args = self._csr.get(id(edges))
         if args is None or args[6] is not edges:  # (the entry keeps the array: its id)
             if len(self._csr) > 64:

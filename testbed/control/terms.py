@@ -52,6 +52,7 @@ SIGNATURES = {
     "energy": "rf1 rf1 rb1 rf1 rf1 rf2 rb1 rf1 ri1 wf1 wf1",
     "speeds": "rf2 rf2 rf2 rf1 f i wf1 wf1 wf1 wf1",
     "escape": "rf2 rf1 f ri1 ri1 rf2 rf1 rf1 rf2 rb1 i i rf1 f wf1 wf1 wb1 wf1 wi1 wf1 wf2",
+    "received_consensus": "rf2 rf2 ri1 ri1 rb1 rf2 wf2",
 }
 
 
@@ -98,6 +99,28 @@ def consensus(x, offsets, ptr, idx, val, cons_in, e0, e1, use_csr, neg_k1, cons,
         dx = (x[a_, 0] - offsets[a_, 0]) - (x[b_, 0] - offsets[b_, 0])
         dy = (x[a_, 1] - offsets[a_, 1]) - (x[b_, 1] - offsets[b_, 1])
         e_edges[m] = dx * dx + dy * dy
+
+
+@law
+def received_consensus(x, offsets, ptr, sender, has, sent, out):
+    """The product L p of eq. (15) on what each UAV knows: out_i = sum over the messages i
+    holds of (p_i - p^_j), p_i = xi_i - r_i its own, p^_j = xi^_j - r_j with xi^_j the
+    position j sent (``testbed.core.state.Received``: the links of receiver i are rows
+    ptr[i]:ptr[i + 1], ``sender`` and ``sent`` per row, ``has`` a message held); each row
+    accumulated from 0 in link order. :func:`consensus` takes it as its precomputed
+    product (use_csr = 0): a UAV that holds nothing has no consensus term."""
+    for i in range(x.shape[0]):
+        p0 = x[i, 0] - offsets[i, 0]
+        p1 = x[i, 1] - offsets[i, 1]
+        y0 = 0.0
+        y1 = 0.0
+        for kk in range(ptr[i], ptr[i + 1]):
+            if has[kk]:
+                j = sender[kk]
+                y0 += p0 - (sent[kk, 0] - offsets[j, 0])
+                y1 += p1 - (sent[kk, 1] - offsets[j, 1])
+        out[i, 0] = y0
+        out[i, 1] = y1
 
 
 @law(inline=True)

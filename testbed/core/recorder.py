@@ -72,6 +72,14 @@ class Recorder:
     def log_scalar(self, name: str, k: int, t: float, value: float) -> None:
         """``metrics/<name>`` = value at step k, time t [s], off the per-step samples."""
 
+    def log_links(self, k: int, t: float, positions: np.ndarray, stale: np.ndarray) -> None:
+        """From step k on (time t [s]), the links in force that are not delivering: stale
+        (S, 2) int pairs of UAV rows, drawn between ``positions`` (N, 2) [m] (a run with
+        [comms]: ``world/links`` draws those delivering); called when the set changes."""
+
+    def log_series(self, name: str, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        """``metrics/<name>`` at steps k (m,), times t (m,) [s]: values (m,), at once."""
+
     def flush(self) -> None:
         """Send what is buffered."""
 

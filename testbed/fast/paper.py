@@ -108,6 +108,8 @@ class CompiledPaperProtocol(PaperProtocol):
         oci, ock, occ, ocr = self._obstacle_pairs.candidates
         pci, pcj = self._uav_pairs.candidates
         const = self._step_const
+        if self._received is not None:  # the product on what was received, every step
+            self._consensus_input(x, edges)
         if const is None or const[1] is not edges or const[2] is not oci or const[3] is not pci:
             ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
             po, pp = len(oci), len(pci)
@@ -165,8 +167,9 @@ class CompiledPaperProtocol(PaperProtocol):
 
     def steady_steps(self, k: int, dt: float, limit: int) -> int:
         """How many control steps from step k on (time k dt; at most ``limit``) have the
-        edges and v0 of step k: 0 when v0 turns with time."""
-        if self._v0 is None:
+        edges and v0 of step k: 0 when v0 turns with time or the law runs on what the
+        links delivered (it changes every step)."""
+        if self._v0 is None or self._received is not None:
             return 0
         t = k * dt
         nxt = next((at for at, _ in self.schedule[1:] if at > t), None)

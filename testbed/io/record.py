@@ -34,6 +34,10 @@ entity                 archetype                   content
                                                    polylines, each pair of consecutive
                                                    points one link, every link once
                                                    (``edge_trails``); may be empty.
+``world/links_stale``  LineStrips2D                a run with ``[comms]``: the links in
+                                                   force delivering nothing fresh (red), a
+                                                   row when that set changes; ``world/links``
+                                                   then draws the links delivering both ways.
 ``world/influence``    Ellipses2D                  one row per step: circle of radius
                                                    ``d0_i`` around every UAV whose obstacle
                                                    weight is on; empty rows clear old ones.
@@ -107,6 +111,7 @@ ENTITIES = {
     "labels": "world/labels",
     "velocity": "world/velocity",
     "links": "world/links",
+    "stale_links": "world/links_stale",
     "influence": "world/influence",
     "obstacles": "world/obstacles",
     "target": "world/target",
@@ -934,6 +939,27 @@ class RerunRecorder(Recorder):
             return
         self._at(k, t)
         self._rec.log(f"{ENTITIES['metrics']}/{name}", rr.Scalars(float(value)))
+        self._rec.reset_time()
+
+    def log_series(self, name: str, k: np.ndarray, t: np.ndarray, values: np.ndarray) -> None:
+        """``metrics/<name>`` at steps k, times t [s] (m,): values (m,), sent as columns."""
+        if self._closed or not len(k):
+            return
+        self._rec.send_columns(f"{ENTITIES['metrics']}/{name}", indexes=_index(
+            np.asarray(k), _nanos(np.asarray(t, dtype=float))), columns=rr.Scalars.columns(
+            scalars=np.asarray(values, dtype=float)))
+
+    def log_links(self, k: int, t: float, positions: np.ndarray, stale: np.ndarray) -> None:
+        """``world/links_stale`` from step k on: the links in force delivering nothing
+        fresh, red, between the UAVs' positions of step k (sent at once)."""
+        if self._closed:
+            return
+        self._at(k, t)
+        e = np.asarray(stale, dtype=np.intp).reshape(-1, 2)
+        strips = np.asarray(positions, dtype=np.float32)[e] if len(e) else np.zeros((0, 2, 2))
+        self._rec.log(ENTITIES["stale_links"], rr.LineStrips2D(
+            strips, colors=[_RED], radii=rr.components.Radius.ui_points(0.75),
+            draw_order=_Z_LINKS))
         self._rec.reset_time()
 
     def _drawn(self, frame: StepFrame) -> StepFrame:

@@ -571,6 +571,14 @@ class GuardedRecorder(Recorder):
         if self.inner is not None:
             self.inner.log_scalar(name, k, t, value)
 
+    def log_series(self, name, k, t, values) -> None:
+        if self.inner is not None:
+            self.inner.log_series(name, k, t, values)
+
+    def log_links(self, k, t, positions, stale) -> None:
+        if self.inner is not None:
+            self.inner.log_links(k, t, positions, stale)
+
     def flush(self) -> None:
         if self.inner is not None:
             self.inner.flush()

@@ -18,7 +18,7 @@ import numpy as np
 from ..control.base import ControlOutput, EdgeSchedule, MetricHints, as_output
 from ..core.events import NOISE_STREAM, graph_timeline, moving_indices, obstacle_velocity
 from ..core.recorder import Recorder
-from ..core.state import Obstacles, SwarmState, built
+from ..core.state import Obstacles, Received, SwarmState, built
 from ..spec.model import Obstacle, Topology, TopologySwitch
 
 
@@ -198,7 +198,11 @@ class EventRun:
         x = state.positions[self.idx]
         if self.noise_std > 0.0:
             x = x + self.noise.normal(0.0, self.noise_std, size=x.shape)
-        out = self.ctrl(self.seen(x, state.velocities[self.idx], t), t)
+        seen = self.seen(x, state.velocities[self.idx], t)
+        if state.received is not None:  # what the links delivered, among the UAVs left
+            seen = built(SwarmState, **{**seen.__dict__, "received": sub_received(
+                state.received, self.idx, self.n)})
+        out = self.ctrl(seen, t)
         out = scatter_output(out, self.idx, self.n, self._edges_at(t))
         if self.noise_std > 0.0 or self.frozen_at:
             # the controller's hints measure what it saw (noisy positions, the frozen UAVs
@@ -215,7 +219,7 @@ class EventRun:
             leader = None
         return built(SwarmState, positions=state.positions, velocities=state.velocities,
                      obstacles=self.obstacles, active=self._active_ro,
-                     edges=self._edges_at(t), leader=leader)
+                     edges=self._edges_at(t), leader=leader, received=state.received)
 
     def _edges_at(self, t: float) -> np.ndarray:
         """The links in force at t (:func:`graph_timeline`), original indices."""
@@ -273,6 +277,24 @@ class EventRun:
     def summary(self) -> dict:
         return {"events": list(self.applied), "uavs_lost": int(self.lost.sum()),
                 "uavs_frozen": int(self.frozen.sum())}
+
+
+def sub_received(rx: Received, idx: np.ndarray, n: int) -> Received:
+    """``rx`` (all n rows) for the rows ``idx`` (ascending) only: the links with both ends
+    among them, in those rows' indices, in the same order."""
+    if len(idx) == n:
+        return rx
+    pos = np.full(n, -1, dtype=np.intp)
+    pos[idx] = np.arange(len(idx))
+    keep = (pos[rx.receiver] >= 0) & (pos[rx.sender] >= 0)
+    r = pos[rx.receiver[keep]]
+    ptr = np.zeros(len(idx) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(r, minlength=len(idx)), out=ptr[1:])
+    d = rx.delivering
+    d = pos[d[(pos[d[:, 0]] >= 0) & (pos[d[:, 1]] >= 0)]]
+    return built(Received, receiver=r, sender=pos[rx.sender[keep]], ptr=ptr, has=rx.has[keep],
+                 positions=rx.positions[keep], velocities=rx.velocities[keep],
+                 age=rx.age[keep], fresh=rx.fresh[keep], delivering=d)
 
 
 def sub_scenario(sc, idx: np.ndarray, frozen_at: dict, centres: np.ndarray):
@@ -353,4 +375,4 @@ class StaticView:
     def __call__(self, state: SwarmState, t: float) -> SwarmState:
         return built(SwarmState, positions=state.positions, velocities=state.velocities,
                      obstacles=self.obstacles, active=self.active, edges=self.edges_at(t),
-                     leader=self.leader)
+                     leader=self.leader, received=state.received)

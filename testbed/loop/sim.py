@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.events import changes_mid_run
+from ..core.events import changes_mid_run, graph_timeline
 from ..core.limits import DynamicLimits, admissible
 from ..core.metrics import RECORDED_SCALARS, tracker_for
 from ..core.recorder import Recorder, as_recorder
@@ -42,6 +42,7 @@ from ..spec.plausibility import scenario_warnings
 from ..core.state import ContactEvent, StepFrame, built
 from ..core.world import World, all_finite
 from . import watchdog
+from .comms import link_view
 from .events import EventRun, StaticView
 from .wiring import (PendingSteps, chunk_step_before, make_controller, make_stepper,
                      take_chunk)
@@ -312,7 +313,10 @@ class _Run:
             if recorder is not None:
                 recorder = _TimedRecorder(recorder, timing)
             call, self.limit = timing.wrap(ctrl, "protocol"), timing.wrap(self.limit, "limits")
-        self.control = _PlainControl(ctrl, filt, sc, call, self.events, self._guards())
+        self.links = link_view(sc, [np.array(e, dtype=np.intp).reshape(-1, 2)
+                                    for _, e, _ in graph_timeline(sc)], recorder)
+        self.control = _PlainControl(ctrl, filt, sc, call, self.events, self._guards(),
+                                     self.links)
         self.recorder = recorder
         self._begin(o.keep_trajectory)
         self._stepper(ctrl, timed=timing is not None)
@@ -388,7 +392,8 @@ class _Run:
         st = self.stepper = make_stepper(  # (with events: the controller the run built)
             self.sc, ctrl if ev is None else ev.ctrl, self.world, self.lim, rec,
             paper_own=self.paper_own, compiled=self.o.compiled,
-            own=self.o.controller is None and self.o.safety_filter is None,
+            own=self.o.controller is None and self.o.safety_filter is None
+            and self.links is None,
             chunk_steps=self.o.chunk_steps, timed=timed)
         self.fused = st if st is not None and st.fused else None
         # the world step's samples go to a recorder that takes columns in steps in a row
@@ -429,6 +434,10 @@ class _Run:
         rec, r = self.recorder, self.reached
         if self.pending is not None:  # the samples every output holds
             self.pending.send(rec, upto=r)
+        if rec is not None and self.links is not None and r >= 0:
+            k = np.arange(r + 1)
+            for name, values in self.links.series_arrays(r + 1).items():
+                rec.log_series(name, k, k * self.dt, values)
         if rec is not None:
             log_verdict(self.verdict, rec, max(r, 0), max(r, 0) * self.dt)
             rec.close()
@@ -438,7 +447,7 @@ class _Run:
         eq. (14) and the world's step when a stepper takes them), then :meth:`_sample`."""
         K, dt, stop = self.K, self.dt, self.o.stop
         stepper, fused, world, control = self.stepper, self.fused, self.world, self.control
-        ev = self.events
+        ev, links = self.events, self.links
         k = -1
         while k < K:
             k += 1
@@ -452,7 +461,7 @@ class _Run:
             step = None
             if ev is not None:
                 self._apply_events(state, t)
-            if fused is not None and k < K and (ev is None or ev.fusable):
+            if fused is not None and k < K and (ev is None or ev.fusable and links is None):
                 k, t, state, step = self._fused(state, k, t)
             if step is None:
                 out = control(state, t)
@@ -482,9 +491,12 @@ class _Run:
         their samples taken by :meth:`_take`): (k, t, state, the stepper's result) of the
         step the loop finishes."""
         fused, ev = self.fused, self.events
-        seen = state if ev is None else ev.seen(state.positions, state.velocities, t)
-        span = (fused.steady_steps(k, self.K - k)
-                if fused.chunked and not self.began and self.world.open_contacts == 0 else 0)
+        if self.links is not None:  # (no events: their runs take the world step)
+            seen = self.control.view(state, t)
+        else:
+            seen = state if ev is None else ev.seen(state.positions, state.velocities, t)
+        span = (fused.steady_steps(k, self.K - k) if fused.chunked and not self.began
+                and self.world.open_contacts == 0 and self.links is None else 0)
         if ev is not None and span > 1:
             span = ev.quiet_steps(k, span)
         ch = fused.chunk(seen, k, t, span) if span > 1 else None
@@ -637,6 +649,7 @@ class _Run:
             },
             **self.tracker.summary(),
             **self.control.summary(measured=self.fused is None),
+            **(self.links.summary() if self.links is not None else {}),
             "substeps": self.S,
             "seed": self.sc.seed,
             "wall_time": wall,
@@ -669,7 +682,9 @@ class _Run:
         return RunResult(
             scenario=self.sc, summary=summary, ledger=ledger,
             positions=None if pos is None else pos[:m], velocities=None if vel is None else vel[:m],
-            series=self.tracker.series_arrays() if self.o.keep_series else {},
+            series=({**self.tracker.series_arrays(), **(
+                {} if self.links is None else self.links.series_arrays(m))}
+                if self.o.keep_series else {}),
             warnings=tuple(warnings),
         )
 
@@ -691,7 +706,7 @@ class _PlainControl:
     returning a dict, or None."""
 
     def __init__(self, ctrl, filt, scenario, call=None, events=None,
-                 guards=((None, ""), (None, ""))):
+                 guards=((None, ""), (None, "")), links=None):
         self.ctrl, self.filt, self.n = ctrl, filt, scenario.n_uavs
         call = ctrl if call is None else call
         (self.climit, cname), (self.flimit, fname) = guards
@@ -708,11 +723,18 @@ class _PlainControl:
         self.events = events
         self._view = events.view if events is not None else StaticView(
             scenario, self.edges_at)
+        self.links = links
+
+    def view(self, state, t: float):
+        """The state both get: the world in force at t, and what the links delivered when
+        the run has [comms] (:class:`.comms.LinkView`)."""
+        seen = self._view(state, t)
+        return seen if self.links is None else self.links(seen, t)
 
     def __call__(self, state, t: float) -> ControlOutput:
         clock = time.perf_counter
         t0 = clock()
-        seen = self._view(state, t)
+        seen = self.view(state, t)
         out = _called(self.call, self.what[0], self.n, seen, t)
         t1 = clock()
         self.ctrl_time += t1 - t0
@@ -837,6 +859,12 @@ class _TimedRecorder(Recorder):
 
     def log_scalar(self, name, k, t, value) -> None:
         self.inner.log_scalar(name, k, t, value)
+
+    def log_series(self, name, k, t, values) -> None:
+        self.inner.log_series(name, k, t, values)
+
+    def log_links(self, k, t, positions, stale) -> None:
+        self.inner.log_links(k, t, positions, stale)
 
     def flush(self) -> None:
         self.inner.flush()
