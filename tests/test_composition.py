@@ -13,6 +13,10 @@ its minima must agree with its contacts, kind by kind (``min_separation`` is a c
 distance: a UAV-UAV contact means <= r_i + r_j, none means more; a UAV-obstacle contact
 means ``min_clearance`` <= 0, none means > 0).
 
+Three more cases fly what a UAV knows: lossy, late links (``[comms]``, alone and with a
+loss of a UAV) and short-range, noisy sensing (``[sensing]``); a case with links must
+report its messages and, recorded, draw its stale links and the links' series.
+
 The runs are flown by two worker processes (``main`` called in-process, many runs each),
 once per session; the tests read what the runs left.
 """
@@ -58,7 +62,14 @@ EVENTS = {
     "sensor_noise": {"kind": "sensor_noise", "std": 0.05},
     "gust": {"kind": "gust", "force": [0.0, 20.0], "duration": 1.0},
 }
-CASES = [*EVENTS, "moving_obstacle", "none"]
+# what the UAVs know: lossy, late links (alone and with a loss), and short-range noisy sensing
+COMMS = {"delay": {"min": 0.05, "max": 0.2}, "drop": 0.1, "rate": 20.0, "range": 60.0}
+KNOWING = {
+    "comms": {"comms": COMMS},
+    "comms_uav_lost": {"comms": COMMS, "events": [{"at": EVENT_AT, **EVENTS["uav_lost"]}]},
+    "sensing": {"sensing": {"range": 12.0, "noise": 0.05}},
+}
+CASES = [*EVENTS, "moving_obstacle", *KNOWING, "none"]
 # controller label -> [controller] name
 CONTROLLERS = {
     "paper": "paper",
@@ -80,7 +91,16 @@ def scenario(case: str, controller: str) -> dict:
         d["obstacles"].append(copy.deepcopy(MOVING))
     elif case in EVENTS:
         d["events"] = [{"at": EVENT_AT, **EVENTS[case]}]
+    elif case in KNOWING:
+        d.update(copy.deepcopy(KNOWING[case]))
     return d
+
+
+def event_of(case: str) -> str | None:
+    """The kind of the case's one event, or None."""
+    if case in EVENTS:
+        return case
+    return KNOWING.get(case, {}).get("events", [{}])[0].get("kind")
 
 
 def _value(v) -> str:
@@ -263,8 +283,8 @@ def test_every_composition_flies_whole_and_consistent(flown, case, ctrl, record)
             assert terms == (ctrl == "paper_plain"), ctrl
     else:
         assert not rrd.exists()
-    if case in EVENTS:
-        entry = check_event_summary(s, case)
+    if event_of(case) is not None:
+        entry = check_event_summary(s, event_of(case))
         if record:
             check_event_recorded(rrd, entry)
     else:
@@ -273,8 +293,27 @@ def test_every_composition_flies_whole_and_consistent(flown, case, ctrl, record)
             assert [k for k, text in event_lines(rrd) if not text.startswith("verdict")] == []
     if case == "moving_obstacle":
         check_moving(out, rrd if record else None)
+    check_links(case, s, rrd if record else None)
     check_sampled_minima(case, out)
     check_minima(s, TOUCH)
+
+
+def check_links(case: str, summary: dict, rrd: Path | None) -> None:
+    """A case with links: messages sent, some lost, their ages within the delays; with a
+    recording, the links' series at every step and the stale links drawn. Any other case:
+    no links' keys (the exact exchange)."""
+    links = "comms" in KNOWING.get(case, {})
+    assert any(k.startswith("comms.") for k in summary) == links, case
+    if not links:
+        return
+    assert summary["comms.sent"] > 0 and summary["comms.dropped"] > 0
+    assert 0.05 - 1e-9 <= summary["comms.age_mean"] <= summary["comms.age_max"]
+    if rrd is not None:
+        from testbed.io.record import read_recording, read_steps
+
+        np.testing.assert_array_equal(read_steps(rrd, "metrics/comms_lambda2"),
+                                      np.arange(STEPS + 1))
+        assert read_recording(rrd).get("world/links_stale", 0) >= 1
 
 
 def _columns(rrd: Path) -> dict:

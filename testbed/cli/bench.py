@@ -4,6 +4,7 @@ engine (testbed.experiments.bench)."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -26,6 +27,9 @@ def add_parser(sub, fmt) -> None:
                    metavar="NAME[,NAME...]",
                    help="the controllers timed, comma-separated: bundled names (paper, apf, "
                         "cbf, orca) or CONTROLLER+FILTER such as paper+cbf (default paper)")
+    p.add_argument("--comms", type=comms_table, metavar="KEY=VALUE[,...]",
+                   help="also time each run with these links (keys delay, drop, rate, range "
+                        "of [comms], e.g. delay=0.2,drop=0.1): the column comms/norec")
     p.add_argument("--quick", action="store_true", help="a small, fast version (CI)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.add_argument("--profile", type=int_list, metavar="N[,N...]",
@@ -77,3 +81,26 @@ def controller_list(text: str) -> list[str]:
                 f"{name!r}: not a bundled controller (one of {', '.join(CONTROLLERS)}), "
                 f"optionally +filter (one of {', '.join(f for f in FILTERS if f != 'none')})")
     return names
+
+
+def comms_table(text: str) -> dict:
+    """An argparse type: ``delay=0.2,drop=0.1`` -> {"delay": 0.2, "drop": 0.1}, each key one
+    of [comms]'s (delay [s] >= 0, drop in [0, 1], rate [Hz] > 0, range [m] > 0)."""
+    out = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        key, eq, value = part.partition("=")
+        key = key.strip()
+        try:
+            v = float(value)
+        except ValueError:
+            v = math.nan
+        ok = {"delay": v >= 0.0, "drop": 0.0 <= v <= 1.0, "rate": v > 0.0, "range": v > 0.0}
+        if not eq or key not in ok:
+            raise argparse.ArgumentTypeError(f"{part!r}: expected KEY=VALUE with KEY one of "
+                                             "delay, drop, rate, range")
+        if not ok[key]:
+            raise argparse.ArgumentTypeError(f"{part!r}: out of range")
+        out[key] = v
+    if not out:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected e.g. delay=0.2,drop=0.1")
+    return out

@@ -17,6 +17,8 @@ less within one):
 - ``full``: the complete step (protocol, limits, world, contact ledger and audit,
   metrics) with recording to a file, timed to the recording's close (its last flush);
 - ``norecord``: the same without recording;
+- ``comms`` (with ``--comms``): ``norecord`` with the links given (a ``[comms]`` table:
+  delay, drop, rate, range): comms / norecord is what the links cost;
 - ``naive``: the same complete step, recording to a file as ``full`` does, with the plain
   per-UAV Python-loop protocol of ``benchmarks/naive_protocol.py`` as the controller
   (N <= 1000; the tests check it gives the package's forces): naive / full is the cost
@@ -184,10 +186,25 @@ def _median(rounds: list[dict], key: str):
     return None if not vals or None in vals else statistics.median(vals)
 
 
-def _rounds(sc, naive_sc, naive_cls, repeats: int, k: int, warmup: int, tmp: str) -> list:
-    """``repeats`` rounds of floor, full, norecord (and naive) back to back, in us per
-    control step; the controller's and the filter's own time per step from the norecord
-    run's summary (None where the loop did not measure them: the fused step)."""
+def with_links(sc, comms: dict):
+    """``sc`` with the links of ``comms`` (keys delay [s], drop, rate [Hz], range [m] as in
+    a scenario's [comms] table; a Bernoulli drop)."""
+    import dataclasses
+
+    from ..spec.model import Comms, Drop
+
+    delay = float(comms.get("delay", 0.0))
+    return dataclasses.replace(sc, comms=Comms(
+        delay_min=delay, delay_max=delay, drop=Drop(p=float(comms.get("drop", 0.0))),
+        rate=float(comms.get("rate", math.inf)), range=float(comms.get("range", math.inf))))
+
+
+def _rounds(sc, naive_sc, naive_cls, repeats: int, k: int, warmup: int, tmp: str,
+            comms_sc=None) -> list:
+    """``repeats`` rounds of floor, full, norecord (and comms, naive) back to back, in us
+    per control step; the controller's and the filter's own time per step from the
+    norecord run's summary (None where the loop did not measure them: the fused step).
+    comms_sc: the same scenario with links, timed as norecord is (``comms_us``)."""
     from ..io.record import RerunRecorder
 
     rounds = []
@@ -197,6 +214,8 @@ def _rounds(sc, naive_sc, naive_cls, repeats: int, k: int, warmup: int, tmp: str
         rnd["full_us"] = _time_loop(sc, recorder=rec)[0] * 1e6
         per_step, summary = _time_loop(sc)
         rnd["norecord_us"] = per_step * 1e6
+        if comms_sc is not None:
+            rnd["comms_us"] = _time_loop(comms_sc)[0] * 1e6
         for key, name in (("controller_us", "controller_time_per_step"),
                           ("filter_us", "filter_time_per_step")):
             v = summary.get(name)
@@ -222,6 +241,9 @@ def _row(controller: str, sc, rounds: list, prev) -> dict:
         "full_over_floor": statistics.median(r["full_us"] / r["floor_us"] for r in rounds),
         "naive_over_full": (None if naive is None else
                             statistics.median(r["naive_us"] / r["full_us"] for r in rounds)),
+        "comms_us": _median(rounds, "comms_us"),
+        "comms_over_norecord": (None if "comms_us" not in rounds[0] else statistics.median(
+            r["comms_us"] / r["norecord_us"] for r in rounds)),
         "agent_steps_per_s": n / full,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "scaling_exponent": (math.log(full / prev[1]) / math.log(n / prev[0])) if prev else None,
@@ -230,9 +252,10 @@ def _row(controller: str, sc, rounds: list, prev) -> dict:
 
 
 def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=print,
-              controllers=("paper",)) -> dict:
+              controllers=("paper",), comms: dict | None = None) -> dict:
     """Time every controller at every size; returns the JSON document (see module
-    docstring). The naive baseline is the paper's law's: its rows only."""
+    docstring). The naive baseline is the paper's law's: its rows only. comms: also time
+    each norecord run with these links (:func:`with_links`)."""
     naive_cls = load_naive()
     results = []
     tmp = tempfile.mkdtemp(prefix="testbed-bench-")
@@ -250,9 +273,12 @@ def run_bench(sizes, *, steps=None, repeats=3, warmup=20, naive_max=1000, out=pr
                 # recording's fixed cost (its set-up and close, ~10-20 ms) weighs the same
                 kn = max(3, min(k, int(5e5 / n ** 1.5)))
                 naive_sc = _scenario(n, kn + 2)
+            comms_sc = None if comms is None else with_links(sc, comms)
             _warm_up(sc, warmup, tmp, naive_cls if naive_sc is not None else None)
+            if comms_sc is not None:
+                _warm_up(comms_sc, warmup, tmp)
             row = _row(controller, sc, _rounds(sc, naive_sc, naive_cls, repeats, k, warmup,
-                                               tmp), prev)
+                                               tmp, comms_sc), prev)
             prev = (n, row["full_us"] / 1e6)
             results.append(row)
             out(_row_text(row))
@@ -373,7 +399,7 @@ def _big_limits():
 HEADER = (f"{'controller':<10} {'N':>6} {'S':>2} {'floor us':>9} {'full us':>9} "
           f"{'norec us':>9} {'ctrl us':>9} {'filter us':>9} {'naive us':>10} "
           f"{'full/floor':>10} {'naive/full':>10} {'agent-steps/s':>13} {'exp':>5} "
-          f"{'rss MB':>7}")
+          f"{'rss MB':>7} {'comms/norec':>7}")
 
 
 def _row_text(r: dict) -> str:
@@ -385,7 +411,7 @@ def _row_text(r: dict) -> str:
             f"{f(r['filter_us'], '>9.1f')} {f(r['naive_us'], '>10.0f')} "
             f"{r['full_over_floor']:>10.2f} {f(r['naive_over_full'], '>10.1f')} "
             f"{r['agent_steps_per_s']:>13.0f} {f(r['scaling_exponent'], '>5.2f')} "
-            f"{r['peak_rss_mb']:>7.0f}")
+            f"{r['peak_rss_mb']:>7.0f} {f(r['comms_over_norecord'], '>7.2f')}")
 
 
 def main_bench(args) -> int:
@@ -395,7 +421,7 @@ def main_bench(args) -> int:
         sizes, steps, repeats, warmup = args.n, args.steps, args.repeats, 20
     print(HEADER)
     doc = run_bench(sizes, steps=steps, repeats=repeats, warmup=warmup,
-                    controllers=args.controllers)
+                    controllers=args.controllers, comms=args.comms)
     print(f"machine: {doc['machine']}")
     if args.profile:
         doc["profiles"] = []
