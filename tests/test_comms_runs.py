@@ -10,6 +10,7 @@ formation's history and is repeatable; a plug-in controller gets the received st
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -84,8 +85,9 @@ class Keeper:
         self.seen = []
 
     def __call__(self, state, t):
-        rx = state.received
-        self.seen.append((t, state.positions.copy(), rx))
+        rx = state.received  # (its arrays are the links' buffers: copied to be kept)
+        self.seen.append((t, state.positions.copy(), SimpleNamespace(
+            **{k: np.array(a) for k, a in vars(rx).items()})))
         u = np.zeros_like(state.positions)
         for row in range(len(rx.receiver)):
             if rx.has[row]:

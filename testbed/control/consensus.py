@@ -38,10 +38,10 @@ class ReceivedConsensus:
     links delivered (``state.received``, :class:`testbed.core.state.Received`) rather than
     the graph's Laplacian: the product L p computed on the received positions
     (:func:`terms.received_consensus`, into one (N, 2) array overwritten every call), and
-    the edges of V's consensus part, those delivering both ways (``received.delivering``).
+    the edges of V's consensus part, those holding a message both ways (``received.linked``).
 
     ``args(terms, received, x, offsets)`` -> ((ptr, idx, val, cons_in, e0, e1) for
-    ``paper_law`` with its flag F_USE_CSR = 0, the delivering edges (E, 2))."""
+    ``paper_law`` with its flag F_USE_CSR = 0, those edges (E, 2))."""
 
     def __init__(self, n: int):
         self.cons_in = np.zeros((n, 2))
@@ -51,7 +51,7 @@ class ReceivedConsensus:
     def args(self, terms, received, x, offsets):
         terms.received_consensus(x, offsets, received.ptr, received.sender, received.has,
                                  received.positions, self.cons_in)
-        d = received.delivering
+        d = received.linked
         if d is not self._edges:
             self._edges = d
             self._ends = (np.ascontiguousarray(d[:, 0], dtype=np.int64),

@@ -310,11 +310,11 @@ class PaperProtocol:
                                          complete_max=COMPLETE_MAX_PAIRS)
 
     def edges_in_force(self, t: float) -> np.ndarray:
-        """The links the law runs on in this call (:meth:`see`): those delivering both
-        ways when the state carries what the links delivered, else the state's edges,
+        """The links the law runs on in this call (:meth:`see`): those holding a message
+        both ways when the state carries what the links delivered, else the state's edges,
         else the schedule's at t."""
         if self._received is not None:
-            return self._received.delivering
+            return self._received.linked
         e = self._given_edges
         return e if e is not None else self.edges_at(t)
 

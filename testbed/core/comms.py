@@ -80,9 +80,10 @@ LAMBDA2_EVERY = 5.0  # [s] above BRUTE_MAX UAVs, comms_lambda2 is computed this 
 # counters: sent, dropped, out_of_range, delivered
 # stats: age sum, held count, age max (whole run); this step's age sum, held count,
 #        stale count, links in force
-# status (written): rows in force L (or -missing pairs), whether ``both`` changed
+# status (written): rows in force L (or -missing pairs), whether ``both[:, 0]`` changed,
+# the pairs in force P, whether ``both[:, 1]`` changed
 _STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi1 wf2 wb1 wi1 wi1 wi1 wi1 "
-              "wi1 wi1 wi1 wi2 wi2 wi1 wb1 wb1 wf2 wf2 wf1 wb1 wi1 wf1 wi1")
+              "wi1 wi1 wi1 wi2 wi2 wi1 wb1 wb1 wf2 wf2 wf1 wb2 wi1 wf1 wi1")
 _PAIRS_SPEC = "rf2 f wi2 wi1"
 
 
@@ -297,8 +298,9 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     a pair has no slot in pkey/pslot); then the sends of step k with their losses into the
     rings, the arrivals at t_k = k dt on every link, and the Received rows of the links in
     force (out_*), the counters and the statistics. status[0] = L rows in force,
-    status[1] = 1 when ``both`` (per pair: fresh in both directions) changed, status[2] =
-    the pairs in force P. status[0] and status[2] carry the layout to the next call: a
+    status[1] = 1 when ``both[:, 0]`` (per pair: fresh in both directions) changed,
+    status[2] = the pairs in force P, status[3] = 1 when ``both[:, 1]`` (per pair: a
+    message held in both directions) changed. status[0] and status[2] carry the layout to the next call: a
     call without ``rebuild`` flies the rows of the last."""
     n = ip[1]
     if rebuild:
@@ -318,12 +320,19 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     _fill(t, dslot, n_rows, fp[11], held_f, held_has, link_steps, link_stale, out_has,
           out_fresh, out_x, out_v, out_age, stats)
     changed = 1 if rebuild else 0
+    linked = changed
     for q in range(status[2]):
-        b = out_fresh[pair_rows[q, 0]] and out_fresh[pair_rows[q, 1]]
-        if b != both[q]:
-            both[q] = b
+        r0, r1 = pair_rows[q, 0], pair_rows[q, 1]
+        b = out_fresh[r0] and out_fresh[r1]
+        if b != both[q, 0]:
+            both[q, 0] = b
             changed = 1
+        h = out_has[r0] and out_has[r1]
+        if h != both[q, 1]:
+            both[q, 1] = h
+            linked = 1
     status[1] = changed
+    status[3] = linked
 
 
 @law
@@ -401,7 +410,8 @@ class Links:
 
     After ``step``: ``edges``, the undirected edges in force (as given; proximity: the
     pairs found, (P, 2), i < j, canonical order), ``delivering``, the (D, 2) pairs (i < j)
-    fresh in both directions (the same array object while unchanged). The Received's
+    fresh in both directions, and ``linked``, those holding a message in both directions
+    (each the same array object while unchanged). The Received's
     arrays are buffers this object overwrites at the next step (the same objects while the
     links in force are unchanged): copy what must outlive a step.
     """
@@ -420,7 +430,7 @@ class Links:
         self._ptr = np.zeros(self.n + 1, dtype=np.int64)
         self._counters = np.zeros(4, dtype=np.int64)
         self._stats = np.zeros(7)
-        self._status = np.zeros(3, dtype=np.int64)
+        self._status = np.zeros(4, dtype=np.int64)
         self._found_status = np.zeros(1, dtype=np.int64)
         self._found = np.empty((4 * self.n + 16, 2), dtype=np.int64)
         self._k = None
@@ -428,6 +438,7 @@ class Links:
         self._received = None
         self.edges = np.empty((0, 2), dtype=np.int64)
         self.delivering = np.empty((0, 2), dtype=np.int64)
+        self.linked = self.delivering
         self._lambda2 = (None, -math.inf, 0.0)  # (delivering it is of, at t, value)
         if not self.proximity:
             for e in edge_sets:
@@ -461,7 +472,7 @@ class Links:
             setattr(self, name, np.zeros(shape, dtype=dtype))
         for name, shape in (("_pairs", (cap, 2)), ("_pair_rows", (cap, 2))):
             setattr(self, name, np.zeros(shape, dtype=np.int64))
-        self._both = np.zeros(cap, dtype=bool)
+        self._both = np.zeros((cap, 2), dtype=bool)
         self._cap = cap
         self._edges_in = None  # the rows must be laid out again
 
@@ -517,12 +528,14 @@ class Links:
             self.edges = e
             self._views()
         if self._status[1]:
-            self._deliver()
+            self.delivering = self._pairs_where(0, self.delivering)
+        if self._status[3]:
+            self.linked = self._pairs_where(1, self.linked)
         self._k = k
         self._received = built(Received, receiver=self._rows[0], sender=self._rows[1],
                                ptr=self._ptr, has=self._rows[2], positions=self._rows[3],
                                velocities=self._rows[4], age=self._rows[5],
-                               fresh=self._rows[6])
+                               fresh=self._rows[6], linked=self.linked)
         return self._received
 
     def _call(self, k, x, v, e, rebuild) -> None:
@@ -540,12 +553,12 @@ class Links:
         self._rows = (self._recv[:m], self._send[:m], self._out_has[:m], self._out_x[:m],
                       self._out_v[:m], self._out_age[:m], self._out_fresh[:m])
 
-    def _deliver(self) -> None:
-        """``delivering`` anew when its pairs changed (the old object when equal)."""
+    def _pairs_where(self, col: int, old: np.ndarray) -> np.ndarray:
+        """The pairs in force with ``both[:, col]`` (fresh, held both ways): ``old`` when
+        equal."""
         p = int(self._status[2])
-        d = self._pairs[:p][self._both[:p]]
-        if d.shape != self.delivering.shape or not np.array_equal(d, self.delivering):
-            self.delivering = d
+        d = self._pairs[:p][self._both[:p, col]]
+        return old if d.shape == old.shape and np.array_equal(d, old) else d
 
     def summary(self) -> dict:
         """The run's counts of messages, the ages of the held messages of links in force

@@ -58,9 +58,9 @@ class Received:
     delivered nothing yet has none). positions (L, 2) [m], velocities (L, 2) [m/s]: the
     sender's state when it sent the held message (zero where none); age: (L,) [s], now
     minus its send time (inf where none); fresh: (L,) bool, the link delivered within its
-    sending period plus the largest delay (not stale). delivering: (D, 2) int, the
-    undirected links (i < j) holding a message both ways (the graph the consensus term
-    runs on); the same array object while it holds.
+    sending period plus the largest delay (not stale). linked: (D, 2) int, the
+    undirected links (i < j) holding a message both ways (the graph of the consensus
+    term's V, eq. (20)); the same array object while it holds.
     """
 
     receiver: np.ndarray
@@ -71,7 +71,7 @@ class Received:
     velocities: np.ndarray
     age: np.ndarray
     fresh: np.ndarray
-    delivering: np.ndarray | None = None
+    linked: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -55,8 +55,6 @@ class LinkView:
             return self._last[2]
         links = self.links
         got = links.step(k, state.positions, state.velocities, state.edges)
-        if got.delivering is None:
-            got = built(Received, **{**got.__dict__, "delivering": links.delivering})
         seen = built(SwarmState, **{**state.__dict__, "received": got,
                                     "edges": links.edges if self.proximity else state.edges})
         if self._last[0] != k:

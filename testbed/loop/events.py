@@ -290,11 +290,11 @@ def sub_received(rx: Received, idx: np.ndarray, n: int) -> Received:
     r = pos[rx.receiver[keep]]
     ptr = np.zeros(len(idx) + 1, dtype=np.int64)
     np.cumsum(np.bincount(r, minlength=len(idx)), out=ptr[1:])
-    d = rx.delivering
+    d = rx.linked
     d = pos[d[(pos[d[:, 0]] >= 0) & (pos[d[:, 1]] >= 0)]]
     return built(Received, receiver=r, sender=pos[rx.sender[keep]], ptr=ptr, has=rx.has[keep],
                  positions=rx.positions[keep], velocities=rx.velocities[keep],
-                 age=rx.age[keep], fresh=rx.fresh[keep], delivering=d)
+                 age=rx.age[keep], fresh=rx.fresh[keep], linked=d)
 
 
 def sub_scenario(sc, idx: np.ndarray, frozen_at: dict, centres: np.ndarray):
