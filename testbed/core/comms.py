@@ -67,7 +67,7 @@ from .jit import law, typed
 from .spatial import GRID_CELLS_PER_POINT, GRID_MAX_CELLS, GRID_WIDEN, compiled, grid_pairs
 from .state import Received, built
 
-__all__ = ["EPS", "MODELS", "Links", "links_step", "proximity_pairs"]
+__all__ = ["EPS", "MODELS", "STEP_SPEC", "Links", "links_step", "proximity_pairs"]
 
 EPS = 1e-9  # [s] the tolerance of send and arrival times, and of freshness
 MODELS = {"bernoulli": 0, "gilbert": 1, "distance": 2}
@@ -82,7 +82,7 @@ LAMBDA2_EVERY = 5.0  # [s] above BRUTE_MAX UAVs, comms_lambda2 is computed this 
 #        stale count, links in force
 # status (written): rows in force L (or -missing pairs), whether ``both[:, 0]`` changed,
 # the pairs in force P, whether ``both[:, 1]`` changed
-_STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi1 wf2 wb1 wi1 wi1 wi1 wi1 "
+STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi1 wf2 wb1 wi1 wi1 wi1 wi1 "
               "wi1 wi1 wi1 wi2 wi2 wi1 wb1 wb1 wf2 wf2 wf1 wb2 wi1 wf1 wi1")
 _PAIRS_SPEC = "rf2 f wi2 wi1"
 
@@ -443,7 +443,7 @@ class Links:
         if not self.proximity:
             for e in edge_sets:
                 self.add(e)
-        typed(links_step, _STEP_SPEC)
+        typed(links_step, STEP_SPEC)
         if self.proximity:
             compiled("grid_pairs")
             typed(proximity_pairs, _PAIRS_SPEC)
@@ -527,9 +527,39 @@ class Links:
             self._edges_in = e if self.proximity else edges
             self.edges = e
             self._views()
-        if self._status[1]:
+        return self.stepped(k, bool(self._status[1]), bool(self._status[3]))
+
+    # -- the hooks of a compiled chunk that steps the links itself (testbed.fast)
+    def chunk_arrays(self) -> list:
+        """:func:`links_step`'s array arguments after (k, x, v), without n_edges and
+        rebuild, in order: what a compiled chunk of steps passes it (the links in force of
+        the last :meth:`step` unchanged); valid until the next :meth:`step`."""
+        return [self.edges, self._pkey, self._pslot, self._fp, self._ip, self._ring_f,
+                self._ring_v, self._ring_n, self._held_f, self._held_has, self._chain,
+                self._link_steps, self._link_stale, self._sends, self._recv, self._send,
+                self._dslot, self._pairs, self._pair_rows, self._ptr, self._out_has,
+                self._out_fresh, self._out_x, self._out_v, self._out_age, self._both,
+                self._counters, self._stats, self._status]
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """The pairs (i < j) in force, in the order of the law's per-pair flags."""
+        return self._pairs[:int(self._status[2])]
+
+    @property
+    def stale_pairs(self) -> np.ndarray:
+        """The pairs in force (:attr:`pairs`' order) not fresh in both directions."""
+        p = int(self._status[2])
+        return self._pairs[:p][~self._both[:p, 0]]
+
+    def stepped(self, k: int, fresh: bool = True, held: bool = True) -> Received:
+        """This object after :func:`links_step` ran step k (here, or in a compiled chunk
+        on the links in force of the last :meth:`step`): ``delivering`` and ``linked``
+        found again (where ``fresh`` and ``held`` say they may have changed) and the
+        Received of step k."""
+        if fresh:
             self.delivering = self._pairs_where(0, self.delivering)
-        if self._status[3]:
+        if held:
             self.linked = self._pairs_where(1, self.linked)
         self._k = k
         self._received = built(Received, receiver=self._rows[0], sender=self._rows[1],

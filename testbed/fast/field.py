@@ -242,7 +242,7 @@ class FieldChunk(Chunk):
     layouts, ``kernels.step_blocks(n, 0, 0)``'s) with ``terms``: name -> (done, N, 2), the
     recorded terms of steps k .. k + done - 1."""
 
-    terms: dict
+    terms: dict | None = None
 
 
 class FieldChunkStep(ChunkedStep):
@@ -348,7 +348,7 @@ class FieldChunkStep(ChunkedStep):
         result = self._result(f2s[m - 1], bbs[m - 1].reshape(3, n), xvs[m],
                               int(world[m - 1, 3]), rows[m - 1], edges)
         terms = {name: f2s[: m - 1, _SLOTS[name]] for name in self.ctrl.names}
-        return FieldChunk(k, m - 1, rows, fbs, bbs, xvs, world, edges, last, result, terms)
+        return FieldChunk(k, m - 1, rows, fbs, bbs, xvs, world, edges, last, result, terms=terms)
 
     def _run(self, xvs, steps: int, k: int, t: float, rows) -> tuple:
         """:func:`field_chunk` from xvs[0] for up to ``steps`` steps from step k (time t

@@ -39,8 +39,8 @@ import numpy as np
 from ..core.engine import (C_EACH, C_SPACE, audit_every_pair, c_call3, closed_form_path,
                            run_substeps, segments_and_travel)  # the world step's parts
 from ..control.terms import F_CAPPED, P_CAP, energy as _energy, paper_law as _paper_law, \
-    speeds as _speeds, \
-    typed as _typed_laws
+    received_consensus as _received_consensus, speeds as _speeds, typed as _typed_laws
+from ..core.comms import STEP_SPEC as _LINKS_SPEC, links_step as _links_step
 from ..core.jit import signature, typed
 from ..core.limits import SIGNATURE as _ADMISSIBLE, admissible_step as _admissible
 from ..core.spatial import compiled as _spatial_law, obstacle_eval as _obstacle_eval, \
@@ -278,8 +278,45 @@ def _paper_packed(x, v, v0, fb, ib, bb, pk, cut2):
         _vf2(pk, 30))
 
 
+def _links_chunk_step_py(k, x, v, lk, pk, lrow) -> bool:
+    """Step k of a run's links inside a chunk (``core.comms.links_step`` with its
+    arguments by address, lk: :data:`LINKS_PACKED`, the links in force unchanged), then
+    the consensus product on what was received into the law's cons_in (pk's row 13,
+    ``control.terms.received_consensus``); lrow = [1, age sum, held count, stale count,
+    links in force, then per pair in force 1 when fresh both ways]. False, with nothing
+    else done, when the pairs holding a message both ways changed (the law's edges: the
+    loop packs them again)."""
+    status = _vi1(lk, 28)
+    _links_step(k, x, v, _vi2(lk, 0), 0, 0, _vi1(lk, 1), _vi1(lk, 2), _vf1(lk, 3),
+                _vi1(lk, 4), _vf3(lk, 5), _vb2(lk, 6), _vi1(lk, 7), _vf2(lk, 8), _vb1(lk, 9),
+                _vi1(lk, 10), _vi1(lk, 11), _vi1(lk, 12), _vi1(lk, 13), _vi1(lk, 14),
+                _vi1(lk, 15), _vi1(lk, 16), _vi2(lk, 17), _vi2(lk, 18), _vi1(lk, 19),
+                _vb1(lk, 20), _vb1(lk, 21), _vf2(lk, 22), _vf2(lk, 23), _vf1(lk, 24),
+                _vb2(lk, 25), _vi1(lk, 26), _vf1(lk, 27), status)
+    return _links_row(k, x, lk, pk, lrow)
+
+
+def _links_row_py(k, x, lk, pk, lrow) -> bool:
+    """:func:`_links_chunk_step`'s part after the links' step (also for the chunk's first
+    step, whose links the loop stepped)."""
+    status, stats, both = _vi1(lk, 28), _vf1(lk, 27), _vb2(lk, 25)
+    if status[3] != 0 and lrow[0] == 0.0:
+        return False
+    _received_consensus(x, _vf2(pk, 7), _vi1(lk, 19), _vi1(lk, 15), _vb1(lk, 20),
+                        _vf2(lk, 22), _vf2(pk, 13))
+    lrow[0] = 1.0
+    for c in range(4):
+        lrow[1 + c] = stats[3 + c]
+    for q in range(status[2]):
+        lrow[5 + q] = 1.0 if both[q, 0] else 0.0
+    return True
+
+
+_links_chunk_step, _links_row = _links_chunk_step_py, _links_row_py  # compiled by _compile
+
+
 def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit, k0, mprm,
-                   rows, world):
+                   rows, world, lk, lrows):
     """Control steps k0, k0 + 1, ... of the simulation loop in one call, each as
     :func:`_control_packed` does it: row j of fbs, ibs and bbs is step k0 + j's three
     blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1] (``audit`` must be
@@ -298,14 +335,28 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit,
     The clearance is all_obstacle_clearance's value (every UAV-obstacle pair, as the
     metrics take it from a complete list) for a finite state: when obstacle_clearance is
     within obstacle_horizon - r_max the metrics take it instead, and then it is the same
-    number (a pair not kept is beyond its UAV's reach, which is at least the horizon)."""
+    number (a pair not kept is beyond its UAV's reach, which is at least the horizon).
+
+    lk: a run's links (:data:`LINKS_PACKED`; empty: none): before each step after the
+    first, the links' step and the consensus on what was received
+    (:func:`_links_chunk_step`), its notes in lrows[j]; the chunk stops before a step
+    whose pairs holding a message both ways changed (lrows[j, 0] = 1: the links stepped)."""
     n = xvs.shape[2]
+    links = lk.shape[0] > 0
     po, pp = pk[4 * 1 + 1], pk[4 * 5 + 1]  # oci's and pci's lengths
     o = 2 * n + 2 * po + pp
     ext, pres = _vf1(pk, 19), _vf1(pk, 25)
     tmax, res, mins = _vf1(pk, 49), _vi1(pk, 58), _vf1(pk, 59)
     for j in range(fbs.shape[0]):
         fb, ib = fbs[j], ibs[j]
+        if links:
+            lrows[j, 0] = 1.0 if j == 0 else 0.0
+            if j > 0 and not _links_chunk_step(k0 + j, xvs[j, 0], xvs[j, 1], lk, pk,
+                                               lrows[j]):
+                lrows[j, 0] = 1.0
+                return j
+            if j == 0:
+                _links_row(k0, xvs[0, 0], lk, pk, lrows[0])
         s0 = _control_packed_i(xvs[j, 0], xvs[j, 1], v0, fb, ib, bbs[j], xvs[j + 1], pk, cut2,
                                dt, h, n_sub, r_max, audit)
         clr = fb[o + 16 * n : o + 16 * n + 6]
@@ -471,8 +522,12 @@ def _vb1_py(pk, j):
     return _carray(_ptr_b1(pk[4 * j]), (pk[4 * j + 1],))
 
 
-_vf1, _vf2, _vf3, _vi1, _vi2, _vj1, _vb1 = (_vf1_py, _vf2_py, _vf3_py, _vi1_py, _vi2_py,
-                                              _vj1_py, _vb1_py)
+def _vb2_py(pk, j):
+    return _carray(_ptr_b1(pk[4 * j]), (pk[4 * j + 1], pk[4 * j + 2]))
+
+
+_vf1, _vf2, _vf3, _vi1, _vi2, _vj1, _vb1, _vb2 = (_vf1_py, _vf2_py, _vf3_py, _vi1_py,
+                                                   _vi2_py, _vj1_py, _vb1_py, _vb2_py)
 _control_step_i = None
 
 
@@ -497,7 +552,7 @@ def _pointer_helpers(nb) -> None:
     g["_carray"] = nb.carray
     g["_ptr_f8"], g["_ptr_i8"], g["_ptr_i4"], g["_ptr_b1"] = (
         pointer(t.float64), pointer(t.int64), pointer(t.int32), pointer(t.boolean))
-    for name in ("_vf1", "_vf2", "_vf3", "_vi1", "_vi2", "_vj1", "_vb1"):
+    for name in ("_vf1", "_vf2", "_vf3", "_vi1", "_vi2", "_vj1", "_vb1", "_vb2"):
         g[name] = nb.njit(inline="always", cache=True)(g[name + "_py"])
 
 
@@ -534,7 +589,10 @@ _PACKED = tuple(a for a in _CONSTANTS if a not in ("f", "i"))  # _control_packed
 _SIGNATURES["_control_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 wf3 ri1 f f f i f i"
 PAPER_PACKED = _PACKED[:31]  # _paper_packed's: the protocol's constant and work arrays
 _SIGNATURES["_paper_packed"] = "rf2 rf2 rf2 wf1 wi1 wb1 ri1 f"
-_SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i i rf1 wf2 wf2"
+_SIGNATURES["_control_chunk"] = "rf2 wf2 wi2 wb2 wf4 ri1 f f f i f i i rf1 wf2 wf2 ri1 wf2"
+# a run's links as _control_chunk takes them: links_step's arguments after k, x, v, with
+# n_edges and rebuild left out (the links in force do not change within a chunk)
+LINKS_PACKED = tuple(a for j, a in enumerate(_LINKS_SPEC.split()) if j not in (0, 1, 2, 4, 5))
 del _p, _a
 
 
@@ -559,6 +617,9 @@ def _compile(name: str):
     _compile_helpers(nb)
     if name == "_control_chunk":
         _pointer_helpers(nb)
+        typed(_links_step, _LINKS_SPEC)
+        for helper in ("_links_chunk_step", "_links_row"):
+            g[helper] = nb.njit(inline="always", cache=True)(g[helper + "_py"])
         g["_control_packed_i"] = _compile("_control_packed")
         return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
     if name == "_control_packed":

@@ -167,9 +167,8 @@ class CompiledPaperProtocol(PaperProtocol):
 
     def steady_steps(self, k: int, dt: float, limit: int) -> int:
         """How many control steps from step k on (time k dt; at most ``limit``) have the
-        edges and v0 of step k: 0 when v0 turns with time or the law runs on what the
-        links delivered (it changes every step)."""
-        if self._v0 is None or self._received is not None:
+        edges and v0 of step k: 0 when v0 turns with time."""
+        if self._v0 is None:
             return 0
         t = k * dt
         nxt = next((at for at, _ in self.schedule[1:] if at > t), None)

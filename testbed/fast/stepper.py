@@ -283,13 +283,17 @@ class FusedStep(ChunkedStep):
         return out, built(Admissible, velocity=vel, accel=acc, heading_clamped=hc,
                           speed_clamped=sc), s0, (hc_n, sc_n), spread
 
-    def chunk(self, state, k: int, t: float, steps: int):
+    def chunk(self, state, k: int, t: float, steps: int, links=None):
         """Control steps k, k + 1, ... (at most ``steps``) in one compiled call
         (``compiled._control_chunk``), the same values as :meth:`__call__` step by step.
         None when the protocol cannot take step k in the kernel. Else a :class:`Chunk`:
         the steps the loop need not see one by one (their samples, blocks and states),
         then the last step run, which the loop finishes as a step of :meth:`__call__`
-        (``last``: the state it ran from and :meth:`__call__`'s result)."""
+        (``last``: the state it ran from and :meth:`__call__`'s result).
+
+        links: the run's :class:`testbed.core.comms.Links`, stepped to step k (``state``
+        carries its Received), or None: the kernel steps them before each later step, and
+        stops before one whose pairs holding messages both ways change."""
         parts = self.ctrl.step_kernel_args(state, t)
         if parts is None:
             return None
@@ -302,18 +306,29 @@ class FusedStep(ChunkedStep):
         xvs = np.empty((steps + 1, 2, n, 2))
         xvs[0, 0], xvs[0, 1] = state.positions, state.velocities
         rows, world = np.empty((steps, len(SERIES))), np.empty((steps, 4))
+        lk, lrows = _NO_LINKS, _NO_LINK_ROWS
+        if links is not None:
+            arrays = links.chunk_arrays()
+            lk = _compiled.pack_arrays(arrays, spec=_compiled.LINKS_PACKED)
+            lrows = np.zeros((steps, 5 + len(links.pairs)))
         self.world.begin_step(k, t)
         pk, scalars = self.pack[:2]
-        m = self.chunk_kernel(v0, fbs, ibs, bbs, xvs, pk, *scalars, k, self.mprm, rows, world)
+        m = self.chunk_kernel(v0, fbs, ibs, bbs, xvs, pk, *scalars, k, self.mprm, rows, world,
+                              lk, lrows)
         k_last = k + m - 1
         t_last = k_last * self.dt
-        last = built(SwarmState, positions=xvs[m - 1, 0], velocities=xvs[m - 1, 1])
+        received = None
+        if links is not None:  # stepped to k_last, or to k_last + 1 where the kernel stopped
+            received = links.stepped(k_last + int(m < steps and lrows[m, 0] != 0.0))
+        last = built(SwarmState, positions=xvs[m - 1, 0], velocities=xvs[m - 1, 1],
+                     received=received)
         if m > 1:  # the protocol's state as after its step k_last's arguments
             self.ctrl.step_kernel_args(last, t_last)
             self.world.at_step(k_last, t_last)
         result = self._result(const, (fbs[m - 1], ibs[m - 1], bbs[m - 1]), xvs[m],
                               int(world[m - 1, 3]))
-        return Chunk(k, m - 1, rows, fbs, bbs, xvs, world, const[1], last, result)
+        return Chunk(k, m - 1, rows, fbs, bbs, xvs, world, const[1], last, result,
+                     None if links is None else lrows[:m])
 
 
 @dataclass(frozen=True)
@@ -322,7 +337,8 @@ class Chunk:
     rows[:done] (``metrics.SERIES`` order), blocks (fbs, bbs: ``compiled.step_blocks``'
     float and bool blocks), states xvs[:done] (positions, velocities) and world rows
     (travel, swept minima, next substep), the edges in force; then step k + done from
-    the state ``last`` with ``FusedStep.__call__``'s ``result``."""
+    the state ``last`` with ``FusedStep.__call__``'s ``result``. links: with the run's
+    links, their notes of steps k .. k + done (``compiled._links_row``), else None."""
 
     k: int
     done: int
@@ -334,3 +350,8 @@ class Chunk:
     edges: np.ndarray
     last: SwarmState
     result: tuple
+    links: np.ndarray | None = None
+
+
+_NO_LINKS = np.zeros(0, dtype=np.int64)  # the chunk kernel's lk without links
+_NO_LINK_ROWS = np.zeros((1, 1))

@@ -15,10 +15,13 @@ for bit as without the table.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ..core.graph import algebraic_connectivity
 from ..core.recorder import Recorder
-from ..core.state import Received, SwarmState, built
+from ..core.state import SwarmState, built
 
 
 def link_view(scenario, edge_sets, recorder: Recorder | None = None) -> "LinkView | None":
@@ -48,6 +51,8 @@ class LinkView:
                                                "comms_lambda2": []}
         self._last = (None, None, None)  # (k, the state given, the state made)
         self._stale = None  # the stale links sent to the recorder last
+        self.chunked = not self.proximity  # compiled chunks may step these links
+        self._lambda2: dict[bytes, float] = {}  # the fresh pairs' flags -> lambda_2
 
     def __call__(self, state: SwarmState, t: float) -> SwarmState:
         k = int(round(t / self.dt))
@@ -58,22 +63,40 @@ class LinkView:
         seen = built(SwarmState, **{**state.__dict__, "received": got,
                                     "edges": links.edges if self.proximity else state.edges})
         if self._last[0] != k:
-            self._sampled(k, t, state.positions, got)
+            self._sampled(k, t, state.positions)
         self._last = (k, state, seen)
         return seen
 
-    def _sampled(self, k: int, t: float, x: np.ndarray, got: Received) -> None:
+    def _sampled(self, k: int, t: float, x: np.ndarray) -> None:
         """Step k's series values, and the stale links to the recorder when they changed."""
         for name, value in self.links.scalars().items():
             if name in self.series:
                 self.series[name].append(float(value))
-        rec = self.recorder
-        if rec is None:
-            return
-        stale = _stale_pairs(got)
+        if self.recorder is not None:
+            self._draw(k, t, x, self.links.stale_pairs)
+
+    def take_rows(self, k0: int, rows: np.ndarray, xvs: np.ndarray) -> None:
+        """The series and stale links of steps k0, k0 + 1, ... that a compiled chunk
+        stepped (``fast.kernels._links_row``'s notes: [1, age sum, held count, stale
+        count, links in force, then per pair 1 when fresh both ways]), positions xvs[j, 0]."""
+        pairs, n, series = self.links.pairs, self.links.n, self.series
+        for j, row in enumerate(rows):
+            fresh = row[5:5 + len(pairs)] != 0.0
+            key = fresh.tobytes()
+            lam = self._lambda2.get(key)
+            if lam is None:
+                lam = self._lambda2[key] = algebraic_connectivity(n, pairs[fresh])
+            series["comms_age_mean"].append(row[1] / row[2] if row[2] else math.nan)
+            series["comms_stale"].append(row[3] / row[4] if row[4] else math.nan)
+            series["comms_lambda2"].append(lam)
+            if self.recorder is not None:
+                self._draw(k0 + j, (k0 + j) * self.dt, xvs[j, 0], pairs[~fresh])
+
+    def _draw(self, k: int, t: float, x: np.ndarray, stale: np.ndarray) -> None:
+        """The stale links to the recorder when they changed."""
         if self._stale is None or not np.array_equal(stale, self._stale):
             self._stale = stale
-            rec.log_links(k, t, x, stale)
+            self.recorder.log_links(k, t, x, stale)
 
     def summary(self) -> dict:
         return self.links.summary()
@@ -81,11 +104,3 @@ class LinkView:
     def series_arrays(self, samples: int) -> dict[str, np.ndarray]:
         """The links' series over samples 0..samples - 1."""
         return {name: np.asarray(v[:samples], dtype=float) for name, v in self.series.items()}
-
-
-def _stale_pairs(got: Received) -> np.ndarray:
-    """The undirected links (i < j) in force with a direction not fresh, (S, 2)."""
-    i, j, off = got.receiver, got.sender, ~got.fresh
-    m = int(max(i.max(initial=0), j.max(initial=0))) + 1
-    key = np.unique(np.minimum(i, j)[off] * m + np.maximum(i, j)[off])
-    return np.stack([key // m, key % m], axis=1).astype(np.intp)

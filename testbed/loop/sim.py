@@ -495,13 +495,20 @@ class _Run:
             seen = self.control.view(state, t)
         else:
             seen = state if ev is None else ev.seen(state.positions, state.velocities, t)
+        links = self.links
         span = (fused.steady_steps(k, self.K - k) if fused.chunked and not self.began
-                and self.world.open_contacts == 0 and self.links is None else 0)
+                and self.world.open_contacts == 0 and (links is None or links.chunked)
+                else 0)
         if ev is not None and span > 1:
             span = ev.quiet_steps(k, span)
-        ch = fused.chunk(seen, k, t, span) if span > 1 else None
+        ch = None
+        if span > 1:
+            ch = (fused.chunk(seen, k, t, span) if links is None
+                  else fused.chunk(seen, k, t, span, links.links))
         if ch is None:
             return k, t, state, fused(seen, k, t)
+        if ch.links is not None:  # the links' notes of every step run, the last one's too
+            links.take_rows(ch.k, ch.links, ch.xvs)
         if ch.done:
             self._take(ch)
         k = ch.k + ch.done
