@@ -7,7 +7,8 @@ loses at most the runs in flight), writes ``DIR/results.parquet`` and ``DIR/stat
 at the end, and with ``resume`` runs only the runs that have no row yet (or whose task
 raised). ``testbed repeat`` is the special case of one grid point and one controller.
 
-Statistics per grid point and controller: for every numeric summary key, the mean with a
+Statistics per grid point and controller (and scenario, when the study lists several:
+rows then carry a ``scenario`` column): for every numeric summary key, the mean with a
 95 % Student-t interval and the median; the success rate (success: the run completed, had
 no contact of any kind, reached its goal or had no target, and ends with no UAV trapped:
 :func:`testbed.core.verdict.success`) with a 95 % Wilson score interval.
@@ -147,7 +148,10 @@ def _cell(v):
 
 
 def _head(spec: RunSpec) -> dict:
-    return {"run": spec.index, "point": spec.point, "seed": spec.seed,
+    """The run's coordinates: run, (scenario: a study listing several), point, seed,
+    controller and the varied values."""
+    where = {} if spec.scenario_name is None else {"scenario": spec.scenario_name}
+    return {"run": spec.index, **where, "point": spec.point, "seed": spec.seed,
             "controller": spec.controller, **{k: _cell(v) for k, v in spec.varied.items()}}
 
 
@@ -200,16 +204,18 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
 
 
 def group_stats(rows: list[dict], grid_keys=()) -> list[dict]:
-    """Statistics per (grid point, controller), in that order."""
+    """Statistics per (scenario, grid point, controller), in that order (rows without a
+    ``scenario`` column: per grid point and controller, and no ``scenario`` in the entry)."""
     groups: dict[tuple, list[dict]] = {}
     for r in sorted(rows, key=lambda r: r["run"]):
-        groups.setdefault((r["point"], r["controller"]), []).append(r)
+        groups.setdefault((r.get("scenario"), r["point"], r["controller"]), []).append(r)
     keys = numeric_keys(rows)
     out = []
-    for (point, controller), rs in groups.items():
+    for (scenario, point, controller), rs in groups.items():
         k = sum(bool(r.get("success")) for r in rs)
         lo, hi = wilson(k, len(rs))
-        entry = {"point": point, "controller": controller,
+        where = {} if scenario is None else {"scenario": scenario}
+        entry = {**where, "point": point, "controller": controller,
                  "values": {g: rs[0].get(f"grid.{g}") for g in grid_keys},
                  "runs": len(rs), "failed": sum(r.get("status") != "ok" for r in rs),
                  "success": {"k": k, "n": len(rs), "rate": k / len(rs), "lo": lo, "hi": hi},
@@ -389,13 +395,17 @@ class _Bar:
 
 def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
                                               "all_arrived_time", "formation_error_final")) -> str:
-    """The statistics as a text table (rich): one line per grid point and controller."""
+    """The statistics as a text table (rich): one line per (scenario,) grid point and
+    controller."""
     import io
 
     from rich.console import Console
     from rich.table import Table
 
     table = Table(box=None, pad_edge=False)
+    listed = any("scenario" in e for e in stats)
+    if listed:
+        table.add_column("scenario")
     for g in grid_keys:
         table.add_column(g, justify="right")
     table.add_column("controller")
@@ -407,7 +417,8 @@ def stats_table(stats: list, grid_keys, show=("min_separation", "min_clearance",
         table.add_column(f"{k}: mean ±95% (median)", justify="right")
     for e in stats:
         s = e["success"]
-        cells = [_fmt(e["values"].get(g)) for g in grid_keys]
+        cells = [e.get("scenario", "-")] if listed else []
+        cells += [_fmt(e["values"].get(g)) for g in grid_keys]
         cells += [e["controller"], str(e["runs"]), str(e["failed"]),
                   f"{s['rate']:.2f} [{_fmt(s['lo'], 2)}, {_fmt(s['hi'], 2)}]"]
         for k in shown:

@@ -9,7 +9,8 @@ is optional but ``study.json``:
   as the study; its ``grid`` (dotted key -> values) names the 2-D grids for heat maps.
 - rows, one per run (``results.parquet`` or ``results.jsonl``, see :mod:`testbed.io.results`;
   each varied key is plotted, with the mean per value for ``grid.`` keys):
-  ``run``, ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
+  ``run``, (``scenario``: a study of several, each plotted per scenario and controller),
+  ``controller``, ``status``, ``success``, the varied values (``grid.KEY``,
   ``random.KEY``, ``vary.KEY``) and the numeric summary keys.
 - ``stats.json``: ``{"groups": [...]}`` of :func:`testbed.experiments.sweep.group_stats`, as a table.
 - ``history.json``: a search's ``{"generations": [{"generation", "evaluations", "best",
@@ -62,6 +63,11 @@ def _varied_keys(rows: list[dict]) -> list[str]:
     return out
 
 
+def _who(r: dict) -> str:
+    """A row's line in the plots: its controller, after its scenario when it has one."""
+    return f"{r['scenario']} {r['controller']}" if "scenario" in r else r["controller"]
+
+
 def figures(rows: list[dict], grid: dict | None = None, history: dict | None = None) -> list:
     """The report's plotly figures: (title, figure, number of traces) per plot."""
     import plotly.graph_objects as go
@@ -70,7 +76,7 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
     keys = numeric_keys(rows)
     first_keys = [k for k in _FIRST if k in keys]
     keys = first_keys + [k for k in keys if k not in first_keys]
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    controllers = list(dict.fromkeys(_who(r) for r in rows))
     xs = _varied_keys(rows) or (["seed"] if len({r.get("seed") for r in rows}) > 1 else [])
     numeric_grid = [k for k, v in (grid or {}).items()
                     if len(v) > 1 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
@@ -79,7 +85,7 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
         for b in numeric_grid[i + 1:]:
             for c in controllers:
                 va, vb = sorted(set(grid[a])), sorted(set(grid[b]))
-                z = [[_rate([r for r in rows if r["controller"] == c
+                z = [[_rate([r for r in rows if _who(r) == c
                              and r.get(f"grid.{a}") == x and r.get(f"grid.{b}") == y])
                       for x in va] for y in vb]
                 fig = go.Figure(go.Heatmap(x=[str(v) for v in va], y=[str(v) for v in vb], z=z,
@@ -94,7 +100,7 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
         first = keys[0] if keys else None
         buttons = []
         for ci, c in enumerate(controllers):
-            rs = [r for r in rows if r["controller"] == c and r.get(xkey) is not None]
+            rs = [r for r in rows if _who(r) == c and r.get(xkey) is not None]
             colour = _COLOURS[ci % len(_COLOURS)]
             fig.add_trace(go.Scatter(x=[r[xkey] for r in rs], y=[r.get(first) for r in rs],
                                      mode="markers", name=f"{c}: runs",
@@ -108,7 +114,7 @@ def figures(rows: list[dict], grid: dict | None = None, history: dict | None = N
         for key in keys:
             ys = []
             for c in controllers:
-                rs = [r for r in rows if r["controller"] == c and r.get(xkey) is not None]
+                rs = [r for r in rows if _who(r) == c and r.get(xkey) is not None]
                 ys.append([r.get(key) for r in rs])
                 if xkey.startswith("grid."):
                     mx = sorted({r[xkey] for r in rs}, key=lambda v: (isinstance(v, str), v))
@@ -155,13 +161,15 @@ def _stats_table(stats: list, grid_keys: list) -> str:
     show = ("min_separation", "min_clearance", "all_arrived_time", "contacts.uav_uav",
             "contacts.uav_obstacle")
     shown = [k for k in show if any(k in e["keys"] for e in stats)]
+    listed = any("scenario" in e for e in stats)
     head = "".join(f"<th>{html.escape(h)}</th>" for h in
-                   [*grid_keys, "controller", "runs", "failed", "success [95% Wilson]",
+                   [*(["scenario"] if listed else []), *grid_keys, "controller", "runs", "failed", "success [95% Wilson]",
                     *[f"{k}: mean ±95% (median)" for k in shown]])
     body = []
     for e in stats:
         s = e["success"]
-        cells = [_f(e["values"].get(g)) for g in grid_keys]
+        cells = [e.get("scenario", "-")] if listed else []
+        cells += [_f(e["values"].get(g)) for g in grid_keys]
         cells += [e["controller"], e["runs"], e["failed"],
                   f"{s['rate']:.2f} [{_f(s['lo'], 2)}, {_f(s['hi'], 2)}]"]
         for k in shown:
@@ -181,8 +189,9 @@ def _f(v, digits: int = 4) -> str:
 
 def _runs_table(rows: list[dict], folder: Path, limit: int = 500) -> str:
     varied = _varied_keys(rows)
+    listed = any("scenario" in r for r in rows)
     head = "".join(f"<th>{html.escape(h)}</th>" for h in
-                   ["run", "seed", "controller", *varied, "status", "success",
+                   ["run", *(["scenario"] if listed else []), "seed", "controller", *varied, "status", "success",
                     "min_separation", "recording"])
     body = []
     for r in rows[:limit]:
@@ -191,7 +200,8 @@ def _runs_table(rows: list[dict], folder: Path, limit: int = 500) -> str:
         link = (f'<a href="runs/{rid}/run.rrd">runs/{rid}/run.rrd</a>' if rrd.exists()
                 else "-")
         cells = [html.escape(str(x)) for x in
-                 [r["run"], r.get("seed"), r["controller"], *[_f(r.get(k)) for k in varied],
+                 [r["run"], *([r.get("scenario")] if listed else []), r.get("seed"),
+                  r["controller"], *[_f(r.get(k)) for k in varied],
                   r.get("status"), r.get("success"), _f(r.get("min_separation"))]]
         body.append("<tr>" + "".join(f"<td>{c}</td>" for c in [*cells, link]) + "</tr>")
     more = (f"<p>... and {len(rows) - limit} more runs in the results file.</p>"
@@ -251,7 +261,9 @@ def write_report(folder: str | Path, title: str | None = None) -> Path:
                  f"{k} = {json.dumps(v, default=str)}" for k, v in study.items()
                  if k != "base")) + "</pre>"]
     if stats:
-        parts.append("<h2>Statistics per grid point and controller</h2>"
+        parts.append("<h2>Statistics per grid point and controller"
+                     + (" (and scenario)" if any("scenario" in e for e in stats) else "")
+                     + "</h2>"
                      + _stats_table(stats, list(study.get("grid") or {})))
     if worst is not None:
         parts.append("<h2>Worst scenario found</h2><p><a href=\"worst.toml\">worst.toml</a>"

@@ -11,7 +11,7 @@ to ``--out`` and ``testbed report`` reads).
   controller (``testbed.experiments.sweep.group_stats``).
 
 A row: the run's coordinates (ROW_FIELDS: run, point, seed, controller, status, success,
-failure), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
+failure; and ``scenario`` when the study lists several), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
 summary keys by dotted name; :func:`read_rows` reads them back, bounded.
 
 Every file here is written by :func:`testbed.io.rundir.atomic_write` (results.jsonl
@@ -161,9 +161,11 @@ def numeric_keys(rows: list[dict]) -> list[str]:
 
 def write_stats(study: Study, stats: list, out: Path) -> Path:
     """``DIR/stats.json``: the study's name and grid keys, what success means, and the
-    statistics ``stats`` (``group_stats``' groups)."""
-    doc = {"study": study.name, "grid": list(study.grid), "success": "completed, no UAV-UAV "
-           "or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
+    statistics ``stats`` (``group_stats``' groups); with a list of scenarios, their names
+    (``scenarios``)."""
+    listed = {} if study.scenario_names is None else {"scenarios": list(study.scenario_names)}
+    doc = {"study": study.name, **listed, "grid": list(study.grid), "success": "completed, no "
+           "UAV-UAV or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
     path = Path(out) / STATS_JSON
     atomic_write(path, (json.dumps(doc, indent=1, default=_jsonable) + "\n").encode())
     return path

@@ -1,14 +1,14 @@
 """Study files: a base scenario and what varies over a sweep (``testbed sweep STUDY.toml``).
 
-A study names a scenario, seeds, optional controllers, fixed overrides (``[set]``), a
+A study names a scenario (or a list of them, ``scenario = ["case2", "ring20"]``), seeds, optional controllers, fixed overrides (``[set]``), a
 cartesian grid of dotted keys (``[grid]``) and seeded per-run draws (``[random]``, with
 ``*`` matching every entry of an array). Validation is as strict as a scenario's: every
 problem is a :class:`~testbed.spec.scenario.Problem` ``FILE: field: what is wrong``, unknown
 keys get a "did you mean", and every run's scenario is built (and so validated) before
 the first run starts.
 
-Run ``i`` is fully determined by the study and ``i``: runs are ordered grid point, then
-controller, then seed; the draws of ``[random]`` depend on the seed and the key only
+Run ``i`` is fully determined by the study and ``i``: runs are ordered scenario (with a
+list), then grid point, then controller, then seed; the draws of ``[random]`` depend on the seed and the key only
 (``np.random.default_rng([seed, crc32(key)])``), so every grid point and controller flies
 the same family member for one seed (common random numbers), whatever the executor.
 """
@@ -101,6 +101,7 @@ class RunSpec:
     controller: str
     varied: dict  # {"grid.KEY": value, "random.KEY": value}
     scenario: Scenario
+    scenario_name: str | None = None  # the study's name of its scenario (a list only)
 
     @property
     def run_id(self) -> str:
@@ -122,6 +123,9 @@ class Study:
     grid: dict  # dotted key -> tuple of values
     random: dict  # dotted key (with *) -> {"jitter": std} | {"uniform": (lo, hi)}
     raw: dict  # the study file's table
+    scenario_names: tuple[str, ...] | None = None  # a list of scenarios: as written
+    bases: tuple[dict, ...] = ()  # with a list: each scenario's base (``base`` the first)
+    scenario_paths: tuple[str, ...] = ()  # with a list: each scenario's file
 
     @functools.cached_property
     def points(self) -> list[dict]:
@@ -131,18 +135,26 @@ class Study:
                 for combo in itertools.product(*(self.grid[k] for k in keys))]
 
     @property
+    def n_scenarios(self) -> int:
+        return len(self.scenario_names or (None,))
+
+    @property
     def n_runs(self) -> int:
-        return (math.prod(len(v) for v in self.grid.values())
+        return (self.n_scenarios * math.prod(len(v) for v in self.grid.values())
                 * len(self.controllers or (None,)) * len(self.seeds))
 
     def fingerprint(self) -> str:
-        """A hash of everything that determines the runs (the base scenario included)."""
-        doc = json.dumps({"study": self.raw, "base": self.base}, sort_keys=True, default=str)
-        return hashlib.sha256(doc.encode()).hexdigest()[:16]
+        """A hash of everything that determines the runs (the base scenarios included)."""
+        doc = {"study": self.raw, "base": self.base} if self.scenario_names is None else \
+            {"study": self.raw, "bases": list(self.bases)}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()) \
+            .hexdigest()[:16]
 
     def to_dict(self) -> dict:
+        scenario = self.scenario_path if self.scenario_names is None else \
+            dict(zip(self.scenario_names, self.scenario_paths, strict=True))
         return {"source": self.source, "name": self.name, "description": self.description,
-                "scenario": self.scenario_path, "seeds": list(self.seeds),
+                "scenario": scenario, "seeds": list(self.seeds),
                 "controllers": list(self.controllers) if self.controllers else None,
                 "set": self.fixed, "grid": {k: list(v) for k, v in self.grid.items()},
                 "random": self.random, "runs": self.n_runs, "fingerprint": self.fingerprint()}
@@ -171,18 +183,49 @@ class Study:
         return out
 
     # ------------------------------------------------------------------ one run
-    def _indices(self, index: int) -> tuple[int, int, int]:
+    def _indices(self, index: int) -> tuple[int, int, int, int]:
+        """(scenario, grid point, controller, seed) of a run index."""
         n_s = len(self.seeds)
         n_c = len(self.controllers or (None,))
-        return index // (n_s * n_c), (index // n_s) % n_c, index % n_s
+        n_g = len(self.points)
+        return (index // (n_s * n_c * n_g), (index // (n_s * n_c)) % n_g,
+                (index // n_s) % n_c, index % n_s)
 
     def _build(self, index: int, problems: list[Problem], limits: Limits = Limits()):
-        g, c, s = self._indices(index)
+        f, g, c, s = self._indices(index)
+        label = None if self.scenario_names is None else self.scenario_names[f]
+        start = len(problems)
+        data, varied, where = self._data(index, problems)
+        if data is None:
+            if label is not None:  # name the scenario the override breaks
+                problems[start:] = [Problem(p.path, f"scenario {label}: {p.message}")
+                                    for p in problems[start:]]
+            return None
+        point = self.points[g] if self.grid else {}
+        try:
+            sc = _sc.parse_scenario(data, source=self.scenario_path if label is None
+                                    else self.scenario_paths[f], limits=limits)
+        except ScenarioError as err:
+            first = err.problems[0].path if err.problems else FILE
+            field = (f"controllers.{c}" if self.controllers and first.startswith("controller")
+                     else _field_of(first, point, self))
+            for p in err.problems[:3]:
+                problems.append(Problem(field, f"{where}: scenario {p.path}: {p.message}"))
+            return None
+        return RunSpec(index, g, self.seeds[s], self.controllers[c] if self.controllers
+                       else scenario_controller(sc), varied, sc, label)
+
+    def _data(self, index: int, problems: list[Problem]) -> tuple[dict | None, dict, str]:
+        """(the run's scenario in file form, or None after a problem; what it varies; where
+        it is, for messages: "run I (scenario S, seed K, KEY = V, controller C)")."""
+        f, g, c, s = self._indices(index)
         point = self.points[g] if self.grid else {}
         seed = self.seeds[s]
-        data = dict(self.base)
+        label = None if self.scenario_names is None else self.scenario_names[f]
+        data = dict(self.base if label is None else self.bases[f])
         varied = {}
-        where = f"run {index} (seed {seed}"
+        where = f"run {index} (seed {seed}" if label is None else \
+            f"run {index} (scenario {label}, seed {seed}"
         for key, value in point.items():
             varied[f"grid.{key}"] = value
             where += f", {key} = {_show(value)}"
@@ -197,19 +240,7 @@ class Study:
             for key, value in _draw(data, pattern, kind, seed, problems).items():
                 varied[f"random.{key}"] = value
                 data = _set(data, key, value, f"random.{pattern}", problems)
-        if data is None:
-            return None
-        where += ")"
-        try:
-            sc = _sc.parse_scenario(data, source=self.scenario_path, limits=limits)
-        except ScenarioError as err:
-            first = err.problems[0].path if err.problems else FILE
-            field = (f"controllers.{c}" if self.controllers and first.startswith("controller")
-                     else _field_of(first, point, self))
-            for p in err.problems[:3]:
-                problems.append(Problem(field, f"{where}: scenario {p.path}: {p.message}"))
-            return None
-        return RunSpec(index, g, seed, controller or scenario_controller(sc), varied, sc)
+        return data, varied, where + ")"
 
 
 def _field_of(path: str, point: dict, study: Study) -> str:
@@ -345,7 +376,7 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
     """Validate a study given as a dict; the base scenario is loaded and [set] applied."""
     problems: list[Problem] = []
     _unknown_keys(data, problems)
-    scen = _string_key(data, "scenario", problems, required=True)
+    scen = _scenario_key(data, problems)
     name = _string_key(data, "name", problems)
     if name is not None and not all(ch.isalnum() or ch in "_-" for ch in name):
         problems.append(Problem("name", f"{_show(name)} is not allowed: use letters, "
@@ -358,17 +389,39 @@ def parse_study(data: dict, source: str = "<dict>", resolve=None, limits: Limits
     random = _random(_table_key(data, "random", problems), grid, fixed, problems)
     if problems or scen is None:
         raise ScenarioError(source, problems)
-    n_runs = math.prod(len(v) for v in grid.values()) * len(controllers or (None,)) * len(seeds)
+    n_runs = (len(scen) * math.prod(len(v) for v in grid.values())
+              * len(controllers or (None,)) * len(seeds))
     if n_runs > max_runs:
         raise ScenarioError(source, [Problem(FILE, f"{n_runs} runs exceed the limit of "
                                              f"{max_runs} (raise it with --max-runs N)")])
-    path = _resolve(scen, resolve, folder)
-    base = _base(path, fixed, source, limits, problems)
+    listed = isinstance(data["scenario"], list)
+    paths = [_resolve(s, resolve, folder) for s in scen]
+    bases = tuple(_base(p, fixed, source, limits, problems, label if listed else None)
+                  for p, label in zip(paths, scen, strict=True))
     if problems:
         raise ScenarioError(source, problems)
     return Study(source=source, name=name or Path(source).stem, description=description,
-                 scenario_path=str(path), base=base, seeds=seeds, controllers=controllers,
-                 fixed=fixed, grid=grid, random=random, raw=data)
+                 scenario_path=str(paths[0]), base=bases[0], seeds=seeds,
+                 controllers=controllers, fixed=fixed, grid=grid, random=random, raw=data,
+                 scenario_names=tuple(scen) if listed else None,
+                 bases=bases if listed else (),
+                 scenario_paths=tuple(str(p) for p in paths) if listed else ())
+
+
+def _scenario_key(data: dict, problems: list[Problem]) -> tuple[str, ...] | None:
+    """``scenario``: one name or path, or a non-empty array of distinct ones."""
+    v = data.get("scenario")
+    if not isinstance(v, list):
+        one = _string_key(data, "scenario", problems, required=True)
+        return None if one is None else (one,)
+    if not v or not all(isinstance(x, str) and x.strip() for x in v):
+        problems.append(Problem("scenario", "expected a scenario or a non-empty array of "
+                                f"scenarios, got {_show(v)}"))
+        return None
+    if len(set(v)) != len(v):
+        problems.append(Problem("scenario", "a scenario is listed twice"))
+        return None
+    return tuple(v)
 
 
 def _unknown_keys(data: dict, problems: list[Problem]) -> None:
@@ -516,14 +569,17 @@ def _uniform(field: str, v, problems: list[Problem]) -> dict | None:
     return {"uniform": [lo, hi]}
 
 
-def _base(path: Path, fixed: dict, source: str, limits: Limits, problems: list[Problem]):
+def _base(path: Path, fixed: dict, source: str, limits: Limits, problems: list[Problem],
+          label: str | None = None):
     """The base scenario at ``path`` in file form with [set] applied (which alone must give
-    a valid scenario); a scenario file that does not load is the study's error."""
+    a valid scenario); a scenario file that does not load is the study's error. label: the
+    study's name of the scenario, when it lists several (named in each problem)."""
     try:
         base = _sc.load_scenario(path, limits=limits).to_dict()
     except ScenarioError as err:
         raise ScenarioError(source, [Problem("scenario", f"{err.file}: {p}")
                                      for p in err.problems[:_MAX_LISTED]]) from None
+    which = "scenario" if label is None else f"scenario {label}:"
     for key, value in fixed.items():
         base = _set(base, key, value, f"set.{key}", problems)
     if base is not None:
@@ -532,7 +588,7 @@ def _base(path: Path, fixed: dict, source: str, limits: Limits, problems: list[P
         except ScenarioError as err:
             for p in err.problems[:_MAX_LISTED]:
                 field = next((f"set.{k}" for k in fixed if _sc._related(p.path, k)), "set")
-                problems.append(Problem(field, f"scenario {p.path}: {p.message}"))
+                problems.append(Problem(field, f"{which} {p.path}: {p.message}"))
     return base
 
 
