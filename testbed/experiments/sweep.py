@@ -31,13 +31,11 @@ from pathlib import Path
 from ..core.verdict import success
 from .executors import Executor, Isolated, LocalPool, TaskFailed, run_many
 from ..io.results import (RESULTS_PARQUET, STUDY_FILES, STUDY_JSON, ResultStore, numeric_keys,
-                          write_parquet, write_stats)
+                          wilson, write_parquet, write_stats)
 from ..io.rundir import (OUTPUT_FILES, OutputError, RunDirError, atomic_write, check_names,
                          open_append, read_json)
 from ..loop.sim import TIMING_KEYS  # noqa: F401 - wall-clock keys: they differ between equal runs
 from ..spec.study import RunSpec, Study
-
-Z95 = 1.959963984540054  # the normal 97.5 % quantile
 
 
 # ============================================================================= one run
@@ -188,19 +186,6 @@ def mean_ci(values: list[float]) -> tuple[float, float | None, float | None]:
 
     half = float(t.ppf(0.975, n - 1)) * statistics.stdev(values) / math.sqrt(n)
     return m, m - half, m + half
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
-    """The Wilson score interval of a proportion k / n (95 % by default)."""
-    if n == 0:
-        return None, None
-    if k == 0 or k == n:  # the interval's closed form at the ends (no round-off)
-        return (0.0, z * z / (n + z * z)) if k == 0 else (n / (n + z * z), 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
 
 
 def group_stats(rows: list[dict], grid_keys=()) -> list[dict]:

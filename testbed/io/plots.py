@@ -24,6 +24,10 @@ It reads what ``testbed run --out DIR`` writes (``scenario.json``, ``series.npz`
 - ``energy.png``: the energy V over time (log scale) with the steps where the
   assumptions behind its decrease break (clamps, topology switch, d0 change, contact).
 
+From a study's rows (``testbed plot SWEEP_DIR``), :func:`success_figure` draws
+``success.png``: the success rate with its Wilson 95 % band against one varied key, a
+colour per controller, a line style per value of a second key, a panel per scenario.
+
 Long series are decimated for drawing (min/max per bucket, so dips such as the closest
 approach survive), so a 30,000-step run plots in a couple of seconds.
 """
@@ -45,7 +49,10 @@ from matplotlib.patches import Circle, Patch
 
 from ..core.state import ContactEvent
 
-__all__ = ["FIGURES", "compare_figures", "write_figures"]
+__all__ = ["FIGURES", "compare_figures", "write_figures", "success_figure", "success_points",
+           "SUCCESS_PNG"]
+
+SUCCESS_PNG = "success.png"
 
 FIGURES = ("trajectories.png", "velocities.png", "errors.png", "separation.png", "energy.png")
 
@@ -896,3 +903,118 @@ def _compare_trajectories(scen: str, sc, runs: dict, colour: dict, path: Path) -
     ax.grid(True, alpha=0.3)
     _outside_legend(ax, handles)
     return _save(fig, path)
+
+
+# ============================================================================= a study
+_LINE_STYLES = ("-", "--", ":", "-.")
+_MARKERS = ("o", "s", "^", "D", "v")
+
+
+def _column(rows: list[dict], key: str | None) -> str | None:
+    """The row column a key names: itself, or ``grid.KEY``; ValueError naming the keys a
+    study varies when neither is a column."""
+    if key is None:
+        return None
+    for name in (key, f"grid.{key}"):
+        if any(name in r for r in rows):
+            return name
+    varied = sorted({k for r in rows for k in r if k.startswith(("grid.", "random."))})
+    raise ValueError(f"{key}: not a column of the study's rows (varied: "
+                     f"{', '.join(varied) or 'none'})")
+
+
+def _order(values) -> list:
+    """Distinct values sorted: numbers by value, then anything else by its text."""
+    def key(v):
+        num = isinstance(v, (int, float)) and not isinstance(v, bool)
+        return (0, v, "") if num else (1, 0, str(v))
+    return sorted(dict.fromkeys(values), key=key)
+
+
+def _hashable(v):
+    """A cell as a dict key: arrays (a varied position, ...) as tuples."""
+    return tuple(_hashable(x) for x in v) if isinstance(v, list) else v
+
+
+def success_points(rows: list[dict], x: str, lines: str | None = None) -> list[dict]:
+    """The success rate per (scenario, controller, lines value, x value), pooled over every
+    other varied value and seed: ``{"scenario", "controller", "line", "x", "k", "n",
+    "rate", "lo", "hi"}`` in that order of keys (lo, hi: the Wilson 95 % interval,
+    :func:`testbed.io.results.wilson`). Rows without a ``scenario`` column are one
+    scenario, None; a row without the x column is left out."""
+    from .results import wilson
+
+    xc, lc = _column(rows, x), _column(rows, lines)
+    groups: dict[tuple, list[int]] = {}
+    for r in rows:
+        if r.get(xc) is None:
+            continue
+        key = (r.get("scenario"), r["controller"], _hashable(r.get(lc)) if lc else None,
+               _hashable(r[xc]))
+        groups.setdefault(key, [0, 0])
+        groups[key][0] += bool(r.get("success"))
+        groups[key][1] += 1
+    scen = list(dict.fromkeys(k[0] for k in groups))
+    ctrl = list(dict.fromkeys(k[1] for k in groups))
+    line = _order([k[2] for k in groups])
+    xs = _order([k[3] for k in groups])
+    out = []
+    for key in sorted(groups, key=lambda k: (scen.index(k[0]), ctrl.index(k[1]),
+                                             line.index(k[2]), xs.index(k[3]))):
+        k, n = groups[key]
+        lo, hi = wilson(k, n)
+        out.append(dict(zip(("scenario", "controller", "line", "x"), key, strict=True))
+                   | {"k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi})
+    return out
+
+
+def success_figure(rows: list[dict], path: str | os.PathLike, x: str,
+                   lines: str | None = None, title: str | None = None
+                   ) -> tuple[Path, list[dict]]:
+    """Write the success figure of a study's rows to ``path`` (PNG): a panel per scenario,
+    the success rate against ``x`` (a row column, or a grid key without ``grid.``) per
+    controller (colour) and value of ``lines`` (line style), each with its Wilson 95 %
+    band; the controllers are drawn 1.2 % of the x range apart. Returns the path and the points drawn (:func:`success_points`). ValueError: no
+    row has ``x``, or a key is not a column."""
+    pts = success_points(rows, x, lines)
+    if not pts:
+        raise ValueError(f"{x}: no row has a value for it")
+    scen = list(dict.fromkeys(p["scenario"] for p in pts))
+    ctrl = list(dict.fromkeys(p["controller"] for p in pts))
+    line = list(dict.fromkeys(p["line"] for p in pts))
+    xs = _order([p["x"] for p in pts])
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
+    cols = matplotlib.colormaps["tab10"]
+    fig, _ = _new_figure((4.2 * len(scen) + 1.8, 3.9))
+    axes = fig.subplots(1, len(scen), squeeze=False, sharey=True)[0]
+    span = (max(xs) - min(xs) if numeric else len(xs) - 1) or 1.0
+    dodge = 0.012 * span  # controllers side by side, so equal rates do not hide each other
+    for ax, sc in zip(axes, scen, strict=True):
+        for ci, c in enumerate(ctrl):
+            for li, lv in enumerate(line):
+                p = [q for q in pts if q["scenario"] == sc and q["controller"] == c
+                     and q["line"] == lv]
+                if not p:
+                    continue
+                xv = [(q["x"] if numeric else xs.index(q["x"])) + dodge * ci for q in p]
+                style = _LINE_STYLES[li % len(_LINE_STYLES)]
+                ax.plot(xv, [q["rate"] for q in p], style, color=cols(ci % 10),
+                        marker=_MARKERS[li % len(_MARKERS)], ms=4, lw=1.4)
+                ax.fill_between(xv, [q["lo"] for q in p], [q["hi"] for q in p],
+                                color=cols(ci % 10), alpha=0.10, lw=0)
+        if not numeric:
+            ax.set_xticks(range(len(xs)), [str(v) for v in xs], fontsize=8)
+        ax.set_title(str(sc) if sc is not None else (title or ""), fontsize=10)
+        ax.set_xlabel(_column(rows, x))
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("success rate, Wilson 95 % band")
+    handles = [Line2D([], [], color=cols(i % 10), lw=2, label=c) for i, c in enumerate(ctrl)]
+    if lines is not None:
+        handles += [Line2D([], [], color="0.3", ls=_LINE_STYLES[i % len(_LINE_STYLES)],
+                           marker=_MARKERS[i % len(_MARKERS)], ms=4,
+                           label=f"{_column(rows, lines)} = {v}") for i, v in enumerate(line)]
+    _outside_legend(axes[-1], handles)
+    if title and scen != [None]:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, Path(path)), pts

@@ -8,7 +8,8 @@ to ``--out`` and ``testbed report`` reads).
 - ``results.parquet`` (RESULTS_PARQUET, :func:`write_parquet`): every row at the end, one
   column per key;
 - ``stats.json`` (STATS_JSON, :func:`write_stats`): the statistics per grid point and
-  controller (``testbed.experiments.sweep.group_stats``).
+  controller (``testbed.experiments.sweep.group_stats``; success rates with
+  :func:`wilson`'s interval).
 
 A row: the run's coordinates (ROW_FIELDS: run, point, seed, controller, status, success,
 failure; and ``scenario`` when the study lists several), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
@@ -157,6 +158,24 @@ def numeric_keys(rows: list[dict]) -> list[str]:
                     and isinstance(v, (int, float)) and not isinstance(v, bool)):
                 keys.append(k)
     return keys
+
+
+Z95 = 1.959963984540054  # the normal 97.5 % quantile
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
+    """The Wilson score interval of a proportion k / n (95 % by default): the centre
+    (p + z^2 / 2n) / (1 + z^2 / n) plus or minus z sqrt(p (1 - p) / n + z^2 / 4n^2) /
+    (1 + z^2 / n) (Wilson, 1927); (None, None) for n = 0."""
+    if n == 0:
+        return None, None
+    if k == 0 or k == n:  # the interval's closed form at the ends (no round-off)
+        return (0.0, z * z / (n + z * z)) if k == 0 else (n / (n + z * z), 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
 
 
 def write_stats(study: Study, stats: list, out: Path) -> Path:
