@@ -40,9 +40,14 @@ def _study_figure(args, out: Path) -> list[Path]:
         raise UsageError(f"{args.dir}: the study has no grid: name the x axis with --x KEY")
     lines = args.lines or (f"grid.{grid[1]}" if len(grid) > 1 and args.x is None else None)
     rows = read_rows(Path(args.dir))
-    path, _ = success_figure(rows, out / SUCCESS_PNG, x, lines,
-                             title=str(study.get("name", "")) if isinstance(study, dict)
-                             else None)
+    if not rows:
+        raise UsageError(f"{args.dir}: no rows yet (results.parquet, results.jsonl)")
+    try:
+        path, _ = success_figure(rows, out / SUCCESS_PNG, x, lines,
+                                 title=str(study.get("name", "")) if isinstance(study, dict)
+                                 else None)
+    except ValueError as err:  # a key that is not a column
+        raise UsageError(f"{args.dir}: --x / --lines: {err}") from None
     return [path]
 
 
