@@ -221,4 +221,9 @@ def test_the_delay_margin_study_loads_once_comms_parse():
         if "scenario comms: unknown key" in str(err).splitlines()[0]:
             pytest.skip("comms keys not parsed yet")
         raise
-    assert math.isclose(runs[3 * 4 * 3 * 3].scenario.comms.delay_max, 0.1)  # point 3
+    per_point = 4 * 3  # controllers x seeds
+    assert math.isclose(runs[3 * per_point].scenario.comms.delay_max, 0.1)  # point 3
+    assert runs[3 * per_point].scenario.comms.drop.p == 0.0
+    assert runs[per_point].scenario.comms.drop.p == 0.25  # point 1: delay 0, drop 0.25
+    assert runs[15 * per_point].scenario_name == "ring20"
+    assert [r.controller for r in runs[:12:3]] == ["paper", "apf", "cbf", "orca"]
