@@ -974,8 +974,9 @@ def success_figure(rows: list[dict], path: str | os.PathLike, x: str,
     """Write the success figure of a study's rows to ``path`` (PNG): a panel per scenario,
     the success rate against ``x`` (a row column, or a grid key without ``grid.``) per
     controller (colour) and value of ``lines`` (line style), each with its Wilson 95 %
-    band; the controllers are drawn 1.2 % of the x range apart. Returns the path and the points drawn (:func:`success_points`). ValueError: no
-    row has ``x``, or a key is not a column."""
+    band; the controllers are drawn 1.2 % of the x range apart. Returns the path and the
+    points drawn (:func:`success_points`). ValueError: no row has ``x``, or a key is not a
+    column."""
     pts = success_points(rows, x, lines)
     if not pts:
         raise ValueError(f"{x}: no row has a value for it")

@@ -163,7 +163,8 @@ def _stats_table(stats: list, grid_keys: list) -> str:
     shown = [k for k in show if any(k in e["keys"] for e in stats)]
     listed = any("scenario" in e for e in stats)
     head = "".join(f"<th>{html.escape(h)}</th>" for h in
-                   [*(["scenario"] if listed else []), *grid_keys, "controller", "runs", "failed", "success [95% Wilson]",
+                   [*(["scenario"] if listed else []), *grid_keys, "controller", "runs",
+                    "failed", "success [95% Wilson]",
                     *[f"{k}: mean ±95% (median)" for k in shown]])
     body = []
     for e in stats:
@@ -191,8 +192,8 @@ def _runs_table(rows: list[dict], folder: Path, limit: int = 500) -> str:
     varied = _varied_keys(rows)
     listed = any("scenario" in r for r in rows)
     head = "".join(f"<th>{html.escape(h)}</th>" for h in
-                   ["run", *(["scenario"] if listed else []), "seed", "controller", *varied, "status", "success",
-                    "min_separation", "recording"])
+                   ["run", *(["scenario"] if listed else []), "seed", "controller", *varied,
+                    "status", "success", "min_separation", "recording"])
     body = []
     for r in rows[:limit]:
         rid = f"{int(r['run']):05d}"

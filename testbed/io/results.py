@@ -12,8 +12,8 @@ to ``--out`` and ``testbed report`` reads).
   :func:`wilson`'s interval).
 
 A row: the run's coordinates (ROW_FIELDS: run, point, seed, controller, status, success,
-failure; and ``scenario`` when the study lists several), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
-summary keys by dotted name; :func:`read_rows` reads them back, bounded.
+failure; and ``scenario`` when the study lists several), its varied values (``grid.KEY``,
+``random.KEY``, ``vary.KEY``) and the numeric summary keys by dotted name; :func:`read_rows` reads them back, bounded.
 
 Every file here is written by :func:`testbed.io.rundir.atomic_write` (results.jsonl
 appended by ``open_append``): a name that is a link, a FIFO or a device is refused.

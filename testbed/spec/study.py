@@ -1,16 +1,20 @@
 """Study files: a base scenario and what varies over a sweep (``testbed sweep STUDY.toml``).
 
-A study names a scenario (or a list of them, ``scenario = ["case2", "ring20"]``), seeds, optional controllers, fixed overrides (``[set]``), a
-cartesian grid of dotted keys (``[grid]``) and seeded per-run draws (``[random]``, with
-``*`` matching every entry of an array). Validation is as strict as a scenario's: every
+A study names a scenario (or a list of them, ``scenario = ["case2", "ring20"]``), seeds,
+optional controllers, fixed overrides (``[set]``), a cartesian grid of dotted keys
+(``[grid]``) and seeded per-run draws (``[random]``, with ``*`` matching every entry of an
+array). Validation is as strict as a scenario's: every
 problem is a :class:`~testbed.spec.scenario.Problem` ``FILE: field: what is wrong``, unknown
 keys get a "did you mean", and every run's scenario is built (and so validated) before
 the first run starts.
 
 Run ``i`` is fully determined by the study and ``i``: runs are ordered scenario (with a
-list), then grid point, then controller, then seed; the draws of ``[random]`` depend on the seed and the key only
-(``np.random.default_rng([seed, crc32(key)])``), so every grid point and controller flies
-the same family member for one seed (common random numbers), whatever the executor.
+list), then grid point, then controller, then seed; the draws of ``[random]`` depend on
+the seed and the key only (``np.random.default_rng([seed, crc32(key)])``), so every grid
+point and controller flies the same family member for one seed (common random numbers),
+whatever the executor. With a list, each scenario takes the same ``[set]``, grid,
+controllers, seeds and draws; its runs' rows carry a ``scenario`` column (the name as
+listed) and a problem names the scenario it breaks.
 """
 
 from __future__ import annotations
