@@ -8,11 +8,12 @@ to ``--out`` and ``testbed report`` reads).
 - ``results.parquet`` (RESULTS_PARQUET, :func:`write_parquet`): every row at the end, one
   column per key;
 - ``stats.json`` (STATS_JSON, :func:`write_stats`): the statistics per grid point and
-  controller (``testbed.experiments.sweep.group_stats``).
+  controller (``testbed.experiments.sweep.group_stats``; success rates with
+  :func:`wilson`'s interval).
 
 A row: the run's coordinates (ROW_FIELDS: run, point, seed, controller, status, success,
-failure), its varied values (``grid.KEY``, ``random.KEY``, ``vary.KEY``) and the numeric
-summary keys by dotted name; :func:`read_rows` reads them back, bounded.
+failure; and ``scenario`` when the study lists several), its varied values (``grid.KEY``,
+``random.KEY``, ``vary.KEY``) and the numeric summary keys by dotted name; :func:`read_rows` reads them back, bounded.
 
 Every file here is written by :func:`testbed.io.rundir.atomic_write` (results.jsonl
 appended by ``open_append``): a name that is a link, a FIFO or a device is refused.
@@ -159,11 +160,31 @@ def numeric_keys(rows: list[dict]) -> list[str]:
     return keys
 
 
+Z95 = 1.959963984540054  # the normal 97.5 % quantile
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
+    """The Wilson score interval of a proportion k / n (95 % by default): the centre
+    (p + z^2 / 2n) / (1 + z^2 / n) plus or minus z sqrt(p (1 - p) / n + z^2 / 4n^2) /
+    (1 + z^2 / n) (Wilson, 1927); (None, None) for n = 0."""
+    if n == 0:
+        return None, None
+    if k == 0 or k == n:  # the interval's closed form at the ends (no round-off)
+        return (0.0, z * z / (n + z * z)) if k == 0 else (n / (n + z * z), 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
 def write_stats(study: Study, stats: list, out: Path) -> Path:
     """``DIR/stats.json``: the study's name and grid keys, what success means, and the
-    statistics ``stats`` (``group_stats``' groups)."""
-    doc = {"study": study.name, "grid": list(study.grid), "success": "completed, no UAV-UAV "
-           "or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
+    statistics ``stats`` (``group_stats``' groups); with a list of scenarios, their names
+    (``scenarios``)."""
+    listed = {} if study.scenario_names is None else {"scenarios": list(study.scenario_names)}
+    doc = {"study": study.name, **listed, "grid": list(study.grid), "success": "completed, no "
+           "UAV-UAV or UAV-obstacle contact, goal reached (or no target)", "groups": stats}
     path = Path(out) / STATS_JSON
     atomic_write(path, (json.dumps(doc, indent=1, default=_jsonable) + "\n").encode())
     return path
