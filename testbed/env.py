@@ -18,8 +18,14 @@ default) or passed to eq. (14) as given (``clip_actions=False``: the paper's law
 collision term can command thousands of m/s^2, is then flown exactly as ``testbed run``
 flies it).
 
-Observations: ``Box(-inf, inf, (4 + 8 k_uavs + 6 k_obstacles,), float64)`` per UAV i, see
-:class:`Observer`. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
+Observations (``observe``): "true" (the default), ``Box(-inf, inf, (4 + 8 k_uavs + 6
+k_obstacles,), float64)`` per UAV i, the exact states of the nearest UAVs and obstacles
+(:class:`Observer`); "received", ``Box(-inf, inf, (4 + 9 k_uavs + 6 k_obstacles,),
+float64)``, what UAV i knows: its own exact state, what its links delivered of its
+neighbours (a scenario's ``[comms]``) and the obstacles as it senses them (its
+``[sensing]``), see :class:`ReceivedObserver`. With ``[comms]`` the world is stepped with
+the links (:func:`testbed.loop.comms.link_view`, as ``testbed run`` steps it), so
+``swarm_state.received`` holds what each UAV holds, in either observation. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
 step just run), ``time`` (its end [s]) and ``contacts``, the contact episodes (ledger
 entries, :class:`testbed.core.state.ContactEvent`) that began in that step and involve the UAV.
 """
@@ -36,20 +42,24 @@ from pettingzoo import ParallelEnv
 
 from .control import make_filter
 from .control.base import as_output
+from .loop.comms import link_view
 from .loop.events import StaticView
 from .core.limits import DynamicLimits, admissible
 from .core.metrics import RECORDED_SCALARS, tracker_for
-from .core.state import StepFrame, SwarmState, built
+from .core.state import Obstacles, StepFrame, SwarmState, built
 from .core.world import all_finite
 
 __all__ = [
-    "Observer", "Reward", "SwarmEnv", "agent_names", "action_bounds", "parallel_env",
-    "policy_controller", "resolve",
+    "OBSERVE", "Observer", "ReceivedObserver", "Reward", "SwarmEnv", "agent_names",
+    "action_bounds", "make_observer", "parallel_env", "policy_controller", "resolve",
+    "sensed_obstacles",
 ]
 
 K_UAVS, K_OBSTACLES, SENSING_RANGE = 4, 2, 30.0  # observation defaults: counts, [m]
 UAV_FEATURES = 8  # per neighbour: dx, dy, dvx, dvy, its slot error relative (2), radius, present
 OBSTACLE_FEATURES = 6  # per obstacle: dx, dy, dvx, dvy, radius, present
+RECEIVED_FEATURES = 9  # per neighbour heard: dx, dy, dvx, dvy, slot error (2), radius, age, held
+OBSERVE = ("true", "received")  # the observations: exact states; what each UAV knows
 _BLOCK = 1 << 20  # pair distances computed per block of rows, at most (memory bound)
 _SORT_ALL = 64  # up to this many candidates per row a full sort, beyond a partition first
 
@@ -119,6 +129,10 @@ class Observer:
             return self.goals
         return (positions - self.offsets).mean(axis=0) + self.offsets
 
+    def of(self, state: SwarmState) -> np.ndarray:
+        """The observation of ``state``: its exact positions and velocities."""
+        return self(state.positions, state.velocities)
+
     def __call__(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         n = self.n
         out = np.zeros((n, self.size))
@@ -172,6 +186,142 @@ class Observer:
             out[lo:hi, col : col + f * take] = slots.reshape(b, take * f)
 
 
+def sensed_obstacles(positions: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                     sensing) -> tuple[np.ndarray, np.ndarray]:
+    """What each UAV's sensors give of the obstacles: (rel (N, M, 2) [m], seen (N, M) bool).
+
+    rel[i, m] = c_m - x_i, the obstacle's centre relative to UAV i as sensed; seen[i, m]:
+    its surface is within the sensing range, |c_m - x_i| - R_m <= ``sensing.range`` [m]
+    (every obstacle with ``sensing`` None). This function gives the range only: the
+    relative positions are the exact ones (``sensing.noise`` is not drawn here)."""
+    rel = centres[None, :, :] - positions[:, None, :]
+    if sensing is None:
+        return rel, np.ones(rel.shape[:2], dtype=bool)
+    gap = np.sqrt(np.einsum("nmk,nmk->nm", rel, rel)) - radii[None, :]
+    return rel, gap <= sensing.range
+
+
+class ReceivedObserver:
+    """The observation of every UAV from what it knows: ``obs.of(state) -> (N, size)``
+    float64, row i UAV i's, all relative quantities in the world frame, size = 4 + 9
+    ``k_uavs`` + 6 ``k_obstacles``:
+
+    - [0:4] its own exact state, as :class:`Observer`: x_i - g_i (its position relative
+      to its slot goal) [m], zeta_i [m/s];
+    - then ``k_uavs`` slots of 9, its neighbours on the links in force (``state.edges``)
+      of which it holds a message, nearest first by the received surface gap |p_j - x_i|
+      - r_j: p_j - x_i [m] and w_j - zeta_i [m/s], with (p_j, w_j) the sender's position
+      and velocity when it sent the message held (``state.received``) and x_i, zeta_i the
+      UAV's own now; (p_j - r_j) - (x_i - r_i) [m] (where the sender was in the formation
+      relative to UAV i now); r_j [m]; the message's age [s] (now minus its send time);
+      1 (held). A state without ``received`` (no ``[comms]``, or a perfect one) holds
+      every neighbour's exact state now, age 0;
+    - then ``k_obstacles`` slots of 6, the nearest obstacles the UAV senses
+      (:func:`sensed_obstacles` with the scenario's ``[sensing]``) whose surface gap
+      |c - x_i| - R is <= ``sensing_range`` [m], nearest first: c - x_i [m] (as sensed),
+      v_c - zeta_i [m/s] (v_c the obstacle's velocity, zero for a static one), R [m], 1.
+    Empty slots (fewer links holding a message, fewer obstacles seen) are zeros, so their
+    last entry tells them apart. ``sensing_range`` does not limit the neighbours: the
+    links do (``comms.range``)."""
+
+    def __init__(self, scenario, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
+                 sensing_range: float = SENSING_RANGE):
+        self.true = Observer(scenario, k_uavs, k_obstacles, sensing_range)
+        self.n, self.k_uavs, self.k_obstacles = self.true.n, self.true.k_uavs, \
+            self.true.k_obstacles
+        self.sensing_range, self.sensing = self.true.sensing_range, scenario.sensing
+        self.offsets, self.radii = self.true.offsets, self.true.radii
+        self.slot_goals = self.true.slot_goals
+        self.edges = np.array(scenario.topology.edges, dtype=np.int64).reshape(-1, 2)
+        self.obstacles = Obstacles.of(scenario.obstacle_centers, scenario.obstacle_radii)
+        self.size = (4 + RECEIVED_FEATURES * self.k_uavs
+                     + OBSTACLE_FEATURES * self.k_obstacles)
+
+    def of(self, state: SwarmState) -> np.ndarray:
+        x, v = state.positions, state.velocities
+        out = np.zeros((self.n, self.size))
+        out[:, 0:2] = x - self.slot_goals(x)
+        out[:, 2:4] = v
+        if self.k_uavs:
+            self._neighbours(out[:, 4 : 4 + RECEIVED_FEATURES * self.k_uavs], state)
+        if self.k_obstacles:
+            obs = self.obstacles if state.obstacles is None else state.obstacles
+            self._obstacles(out[:, 4 + RECEIVED_FEATURES * self.k_uavs :], x, v, obs)
+        return out
+
+    def _links(self, state: SwarmState):
+        """(receiver, sender, held, positions, velocities, age) per directed link in
+        force: the Received's rows, or every link's exact state now without one."""
+        got = state.received
+        if got is not None:
+            return got.receiver, got.sender, got.has, got.positions, got.velocities, got.age
+        e = self.edges if state.edges is None else np.asarray(state.edges).reshape(-1, 2)
+        e = e[e[:, 0] != e[:, 1]]
+        key = np.unique(np.concatenate([e[:, 0] * self.n + e[:, 1],
+                                        e[:, 1] * self.n + e[:, 0]]))
+        rec, snd = key // self.n, key % self.n
+        held = np.ones(len(key), dtype=bool)
+        return (rec, snd, held, state.positions[snd], state.velocities[snd],
+                np.zeros(len(key)))
+
+    def _neighbours(self, block: np.ndarray, state: SwarmState) -> None:
+        """Fill the neighbour slots (see the class) of ``block`` (N, 9 k_uavs)."""
+        rec, snd, held, p, w, age = self._links(state)
+        if not len(rec):
+            return
+        x, v, f = state.positions, state.velocities, RECEIVED_FEATURES
+        rel = p - x[rec]
+        gap = np.sqrt(np.einsum("lk,lk->l", rel, rel)) - self.radii[snd]
+        gap[~held] = np.inf
+        order = np.lexsort((snd, gap, rec))  # per receiver, nearest first (ties: sender)
+        rec_o = rec[order]
+        first = np.searchsorted(rec_o, np.arange(self.n))
+        rank = np.arange(len(order)) - first[rec_o]
+        keep = (rank < self.k_uavs) & held[order]
+        o, r_i, col = order[keep], rec_o[keep], f * rank[keep]
+        slots = np.empty((len(o), f))
+        slots[:, 0:2] = rel[o]
+        slots[:, 2:4] = w[o] - v[r_i]
+        slots[:, 4:6] = rel[o] - (self.offsets[snd[o]] - self.offsets[r_i])
+        slots[:, 6] = self.radii[snd[o]]
+        slots[:, 7] = age[o]
+        slots[:, 8] = 1.0
+        for c in range(f):
+            block[r_i, col + c] = slots[:, c]
+
+    def _obstacles(self, block: np.ndarray, x, v, obs: Obstacles) -> None:
+        """Fill the obstacle slots (see the class) of ``block`` (N, 6 k_obstacles)."""
+        m = len(obs.radii)
+        take = min(self.k_obstacles, m)
+        if not take:
+            return
+        rel, seen = sensed_obstacles(x, obs.centres, obs.radii, self.sensing)
+        gap = np.sqrt(np.einsum("nmk,nmk->nm", rel, rel)) - obs.radii[None, :]
+        gap[~(seen & (gap <= self.sensing_range))] = np.inf
+        idx = np.argsort(gap, axis=1, kind="stable")[:, :take]
+        ri = np.arange(self.n)[:, None]
+        f = OBSTACLE_FEATURES
+        slots = np.empty((self.n, take, f))
+        slots[:, :, 0:2] = rel[ri, idx]
+        slots[:, :, 2:4] = obs.velocities[idx] - v[:, None, :]
+        slots[:, :, 4] = obs.radii[idx]
+        slots[:, :, 5] = 1.0
+        slots[~np.isfinite(gap[ri, idx])] = 0.0
+        block[:, : f * take] = slots.reshape(self.n, f * take)
+
+
+def make_observer(scenario, observe: str = "true", k_uavs: int = K_UAVS,
+                  k_obstacles: int = K_OBSTACLES, sensing_range: float = SENSING_RANGE):
+    """The observer of ``observe``: "true" an :class:`Observer`, "received" a
+    :class:`ReceivedObserver` (each with ``of(state)`` and ``size``)."""
+    if observe not in OBSERVE:
+        raise ValueError(f"observe must be one of {', '.join(map(repr, OBSERVE))}; got "
+                         f"{observe!r}")
+    cls = Observer if observe == "true" else ReceivedObserver
+    return cls(scenario, k_uavs, k_obstacles, sensing_range)
+
+
+
 @dataclasses.dataclass(frozen=True)
 class Reward:
     """r_i of one step from the state x before it to x+ after it:
@@ -212,11 +362,12 @@ class SwarmEnv(ParallelEnv):
                  sensing_range: float = SENSING_RANGE, reward=None,
                  terminate_on_contact: bool = False, clip_actions: bool = True,
                  respond: bool = True, record=None, compiled: bool | None = None,
-                 overrides=()):
+                 overrides=(), observe: str = "true"):
         sc = self.scenario = resolve(scenario, overrides)
         self.n, self.dt, self.substeps = sc.n_uavs, sc.dt, sc.resolved_substeps
         self.n_steps = sc.n_steps
-        self.observer = Observer(sc, k_uavs, k_obstacles, sensing_range)
+        self.observe = observe
+        self.observer = make_observer(sc, observe, k_uavs, k_obstacles, sensing_range)
         self.reward = Reward.of(reward)
         self.terminate_on_contact = bool(terminate_on_contact)
         self.clip_actions = bool(clip_actions)
@@ -240,6 +391,7 @@ class SwarmEnv(ParallelEnv):
         self._schedule = [(-math.inf, sc.topology.edges)] + [
             (s.at, s.edges) for s in sc.topology.switches]
         self._edges = [np.array(e, dtype=np.int64).reshape(-1, 2) for _, e in self._schedule]
+        self._links = None  # the episode's loop.comms.LinkView (a scenario with [comms])
 
     # ------------------------------------------------------------------ PettingZoo API
     def observation_space(self, agent):
@@ -251,23 +403,28 @@ class SwarmEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         """A new episode: the world of ``testbed run`` with the scenario's jitter drawn from
         ``seed`` (the first reset without a seed: the scenario's own seed, as ``testbed
-        run``; later ones go on with the generator of the last seeded reset)."""
+        run``; later ones go on with the generator of the last seeded reset). With
+        ``[comms]`` the links start afresh, their draws keyed by the same seed (a later
+        reset without a seed: by a seed drawn from that generator after the jitter), so
+        ``reset(seed=s)`` flies as ``testbed run`` of the scenario with seed s."""
         from .loop.sim import make_world
 
         self.close()
         sc = self.scenario
-        if seed is not None or self._rng is None:
+        fresh = seed is not None or self._rng is None
+        if fresh:
             self._rng = np.random.default_rng(sc.seed if seed is None else seed)
         self.world = make_world(sc, self._rng, respond=self.respond)
         self._filter = make_filter(sc)  # fresh per episode (a filter may keep state)
         self._k = 0
+        if self.record is not None:
+            self._start_recording()
         self._view = StaticView(sc, self._edges_at)  # the world a controller's state carries
-        self._state = self._view(self.world.read(), 0.0)
+        self._links = self._link_view(sc, fresh, seed)
+        self._state = self._seen(self.world.read(), 0.0)
         self._began: list = []
         self._dist = self._slot_distance(self._state.positions)
         self.agents = list(self.possible_agents)
-        if self.record is not None:
-            self._start_recording()
         self.episodes += 1
         obs = self._observations()
         return obs, {a: {"step": 0, "time": 0.0, "contacts": ()} for a in self.agents}
@@ -287,7 +444,7 @@ class SwarmEnv(ParallelEnv):
             self._log(k, t, state, u, adm, terms)
         began = self.world.advance(adm.accel, dt, self.substeps, k, t)
         self._k = k = k + 1
-        self._state = state = self._view(self.world.read(), k * dt)
+        self._state = state = self._seen(self.world.read(), k * dt)
         self._began = began
         finite = self.world.state_finite()
         x = state.positions
@@ -367,8 +524,25 @@ class SwarmEnv(ParallelEnv):
         return u
 
     def _observations(self) -> dict:
-        obs = self.observer(self._state.positions, self._state.velocities)
-        return dict(zip(self.possible_agents, obs))
+        return dict(zip(self.possible_agents, self.observer.of(self._state)))
+
+    def _link_view(self, sc, fresh: bool, seed):
+        """The episode's LinkView (None without [comms] or with a perfect one), its draws
+        keyed by the reset's seed (see :meth:`reset`)."""
+        c = sc.comms
+        if c is None or (c.perfect and not sc.topology.proximity):  # (link_view's None)
+            return None
+        key = (sc.seed if seed is None else int(seed)) if fresh else int(
+            self._rng.integers(1 << 62))
+        if key != sc.seed:
+            sc = dataclasses.replace(sc, seed=key)
+        return link_view(sc, [e.astype(np.intp) for e in self._edges], self._recorder)
+
+    def _seen(self, state: SwarmState, t: float) -> SwarmState:
+        """The state a controller gets at t: the world in force, and what the links
+        delivered (as ``testbed run``'s loop composes them)."""
+        seen = self._view(state, t)
+        return seen if self._links is None else self._links(seen, t)
 
     def _slot_distance(self, x: np.ndarray) -> np.ndarray:
         d = x - self.observer.slot_goals(x)
@@ -421,7 +595,9 @@ class SwarmEnv(ParallelEnv):
 def parallel_env(scenario, **options) -> SwarmEnv:
     """The PettingZoo ParallelEnv of ``scenario`` (a Scenario, a path or a bundled name).
 
-    options: k_uavs, k_obstacles, sensing_range [m] (the observation, :class:`Observer`);
+    options: observe ("true": the exact states, :class:`Observer`; "received": what each
+    UAV knows, :class:`ReceivedObserver`), k_uavs, k_obstacles, sensing_range [m] (the
+    observation);
     reward (a dict of :class:`Reward` weights); terminate_on_contact (every agent is
     terminated at the end of a step in which a contact began); clip_actions (see the
     module); respond (False: contacts are counted, not resolved); record (a path: each
@@ -433,27 +609,29 @@ def parallel_env(scenario, **options) -> SwarmEnv:
 
 def policy_controller(policy, *, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
                       sensing_range: float = SENSING_RANGE, clip_actions: bool = True,
-                      batched: bool = False):
+                      batched: bool = False, observe: str = "true"):
     """A controller factory (``factory(scenario, **params) -> controller(state, t)``,
     returning (N, 2) desired accelerations) that flies ``policy``: given the environment's
     observations, ``{"uav_0": obs, ...}``, it returns ``{"uav_0": (ax, ay), ...}``
     (``batched=True``: given the (N, size) array, it returns an (N, 2) array). The
-    observation options and clip_actions are the environment's (the factory's keyword
+    observation options (observe, k_uavs, k_obstacles, sensing_range) and clip_actions
+    are the environment's (the factory's keyword
     parameters, ``[controller.params]``, override them), so a policy trained in
     :func:`parallel_env` sees what it saw there.
 
     In a module ``mypolicies.py``: ``factory = policy_controller(trained_policy)``, then in
     a scenario ``[controller] name = "mypolicies:factory"``."""
     def factory(scenario, *, k_uavs: int = k_uavs, k_obstacles: int = k_obstacles,
-                sensing_range: float = sensing_range, clip_actions: bool = clip_actions):
-        observer = Observer(scenario, k_uavs, k_obstacles, sensing_range)
+                sensing_range: float = sensing_range, clip_actions: bool = clip_actions,
+                observe: str = observe):
+        observer = make_observer(scenario, observe, k_uavs, k_obstacles, sensing_range)
         agents = agent_names(scenario.n_uavs)
         n = len(agents)
         bound = np.repeat(action_bounds(scenario), 2).reshape(-1, 2)
         clip = bool(clip_actions)
 
         def controller(state, t):
-            obs = observer(state.positions, state.velocities)
+            obs = observer.of(state)
             if batched:
                 u = np.array(policy(obs), dtype=float).reshape(n, 2)
             else:
