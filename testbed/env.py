@@ -227,8 +227,8 @@ class ReceivedObserver:
     def __init__(self, scenario, k_uavs: int = K_UAVS, k_obstacles: int = K_OBSTACLES,
                  sensing_range: float = SENSING_RANGE):
         self.true = Observer(scenario, k_uavs, k_obstacles, sensing_range)
-        self.n, self.k_uavs, self.k_obstacles = self.true.n, self.true.k_uavs, \
-            self.true.k_obstacles
+        self.n, self.k_uavs = self.true.n, self.true.k_uavs
+        self.k_obstacles = self.true.k_obstacles
         self.sensing_range, self.sensing = self.true.sensing_range, scenario.sensing
         self.offsets, self.radii = self.true.offsets, self.true.radii
         self.slot_goals = self.true.slot_goals

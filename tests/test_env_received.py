@@ -244,3 +244,27 @@ def test_the_paper_law_in_the_env_gets_the_received_states():
     np.testing.assert_array_equal(np.array(xs), simulate(sc, keep_series=False).positions)
     plain = simulate(dataclasses.replace(sc, comms=None), keep_series=False)
     assert not np.array_equal(np.array(xs), plain.positions)
+
+
+def test_links_holding_nothing_take_no_slot():
+    """UAV 0 holds a message from UAV 1 (age 0.3 s) and none from UAV 2 (its Received row
+    is zeros, nearer than UAV 1 if it counted): the one slot is UAV 1's, column by column;
+    UAV 1 holds nothing: zeros."""
+    from testbed.core.state import Received, SwarmState
+
+    sc = case2()
+    x = np.array([[1.0, 0.0], [30.0, 0.0], [60.0, 0.0], [90.0, 0.0], [120.0, 0.0]])
+    v = np.array([[1.0, 0.0], [0.0, 2.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    got = Received(
+        receiver=np.array([0, 0, 1, 2]), sender=np.array([1, 2, 0, 0]),
+        ptr=np.array([0, 2, 3, 4, 4, 4]), has=np.array([True, False, False, True]),
+        positions=np.array([[20.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]),
+        velocities=np.array([[0.0, 3.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]),
+        age=np.array([0.3, np.inf, np.inf, 0.1]), fresh=np.ones(4, dtype=bool))
+    ob = ReceivedObserver(sc, k_uavs=1, k_obstacles=0)
+    o = ob.of(SwarmState(x, v, edges=np.array([[0, 1], [0, 2]]), received=got))
+    off = sc.offsets
+    want = [19.0, 0.0, -1.0, 3.0, *(np.array([19.0, 0.0]) - (off[1] - off[0])), 0.5, 0.3, 1.0]
+    np.testing.assert_array_equal(o[0, 4:], want)
+    np.testing.assert_array_equal(o[1, 4:], np.zeros(F))
+    assert o[2, 4 + 8] == 1.0 and o[2, 4 + 7] == 0.1 and not o[3:, 4:].any()
