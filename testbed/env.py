@@ -234,6 +234,7 @@ class ReceivedObserver:
         self.slot_goals = self.true.slot_goals
         self.edges = np.array(scenario.topology.edges, dtype=np.int64).reshape(-1, 2)
         self.obstacles = Obstacles.of(scenario.obstacle_centers, scenario.obstacle_radii)
+        self._rows = (None,)  # (the edges they are of, receiver, sender, held, age)
         self.size = (4 + RECEIVED_FEATURES * self.k_uavs
                      + OBSTACLE_FEATURES * self.k_obstacles)
 
@@ -255,14 +256,16 @@ class ReceivedObserver:
         got = state.received
         if got is not None:
             return got.receiver, got.sender, got.has, got.positions, got.velocities, got.age
-        e = self.edges if state.edges is None else np.asarray(state.edges).reshape(-1, 2)
-        e = e[e[:, 0] != e[:, 1]]
-        key = np.unique(np.concatenate([e[:, 0] * self.n + e[:, 1],
-                                        e[:, 1] * self.n + e[:, 0]]))
-        rec, snd = key // self.n, key % self.n
-        held = np.ones(len(key), dtype=bool)
-        return (rec, snd, held, state.positions[snd], state.velocities[snd],
-                np.zeros(len(key)))
+        edges = self.edges if state.edges is None else state.edges
+        if self._rows[0] is not edges:  # (the same array object while the graph holds)
+            e = np.asarray(edges).reshape(-1, 2)
+            e = e[e[:, 0] != e[:, 1]]
+            key = np.unique(np.concatenate([e[:, 0] * self.n + e[:, 1],
+                                            e[:, 1] * self.n + e[:, 0]]))
+            self._rows = (edges, key // self.n, key % self.n,
+                          np.ones(len(key), dtype=bool), np.zeros(len(key)))
+        _, rec, snd, held, age = self._rows
+        return rec, snd, held, state.positions[snd], state.velocities[snd], age
 
     def _neighbours(self, block: np.ndarray, state: SwarmState) -> None:
         """Fill the neighbour slots (see the class) of ``block`` (N, 9 k_uavs)."""
