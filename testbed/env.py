@@ -494,8 +494,10 @@ class SwarmEnv(ParallelEnv):
     # ------------------------------------------------------------------ for callers
     @property
     def swarm_state(self) -> SwarmState:
-        """The world's state now, with the scenario's obstacles, the links in force and the
-        leader (what a controller of ``testbed run`` is given)."""
+        """The world's state now, with the scenario's obstacles, the links in force, the
+        leader and, under ``[comms]``, what the links delivered (``received``): what a
+        controller of ``testbed run`` is given. Its ``received`` arrays are overwritten at
+        the next step: copy what you keep."""
         return self._state
 
     @property

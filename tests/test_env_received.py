@@ -268,3 +268,22 @@ def test_links_holding_nothing_take_no_slot():
     np.testing.assert_array_equal(o[0, 4:], want)
     np.testing.assert_array_equal(o[1, 4:], np.zeros(F))
     assert o[2, 4 + 8] == 1.0 and o[2, 4 + 7] == 0.1 and not o[3:, 4:].any()
+
+
+def test_a_recording_with_links_is_testbed_runs(tmp_path):
+    from testbed.io.record import RerunRecorder, read_positions
+
+    sc = case2(duration=0.5, comms=Comms(delay_min=0.1, delay_max=0.1))
+    env = parallel_env(sc, record=tmp_path / "env.rrd", clip_actions=False)
+    ctrl = make_controller(sc, compiled=False)
+    env.reset()
+    while env.agents:
+        u = ctrl(env.swarm_state, env.time).u
+        env.step(dict(zip(env.possible_agents, u)))
+    with RerunRecorder(tmp_path / "run.rrd") as rec:
+        simulate(sc, rec)
+    steps, rows_env = read_positions(tmp_path / "env.rrd")
+    steps_run, rows_run = read_positions(tmp_path / "run.rrd")
+    assert steps.tolist() == list(range(51))
+    np.testing.assert_array_equal(steps, steps_run)
+    np.testing.assert_array_equal(np.array(rows_env), np.array(rows_run))
