@@ -25,9 +25,11 @@ float64)``, what UAV i knows: its own exact state, what its links delivered of i
 neighbours (a scenario's ``[comms]``) and the obstacles as it senses them (its
 ``[sensing]``), see :class:`ReceivedObserver`. With ``[comms]`` the world is stepped with
 the links (:func:`testbed.loop.comms.link_view`, as ``testbed run`` steps it), so
-``swarm_state.received`` holds what each UAV holds, in either observation. Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control
-step just run), ``time`` (its end [s]) and ``contacts``, the contact episodes (ledger
-entries, :class:`testbed.core.state.ContactEvent`) that began in that step and involve the UAV.
+``swarm_state.received`` holds what each UAV holds, in either observation.
+
+Rewards: see :class:`Reward`. ``infos[agent]``: ``step`` (the control step just run),
+``time`` (its end [s]) and ``contacts``, the contact episodes (ledger entries,
+:class:`testbed.core.state.ContactEvent`) that began in that step and involve the UAV.
 """
 
 from __future__ import annotations
