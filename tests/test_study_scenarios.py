@@ -210,17 +210,12 @@ def test_testbed_plot_draws_a_sweep_directory(tiny, tmp_path, capsys):
     assert "protocol.k_2" in err and "grid.protocol.k2" in err and "Traceback" not in err
 
 
-def test_the_delay_margin_study_loads_once_comms_parse():
+def test_the_delay_margin_study_loads_and_builds_every_run():
     path = ROOT / "scenarios" / "studies" / "delay_margin.toml"
     s = load_study(path, resolve=resolve_scenario)
     assert s.scenario_names == ("case2", "ring20")
     assert s.n_runs == 2 * 5 * 3 * 4 * 3
-    try:
-        runs = s.runs()
-    except ScenarioError as err:
-        if "scenario comms: unknown key" in str(err).splitlines()[0]:
-            pytest.skip("comms keys not parsed yet")
-        raise
+    runs = s.runs()
     per_point = 4 * 3  # controllers x seeds
     assert math.isclose(runs[3 * per_point].scenario.comms.delay_max, 0.1)  # point 3
     assert runs[3 * per_point].scenario.comms.drop.p == 0.0

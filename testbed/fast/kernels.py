@@ -312,7 +312,24 @@ def _links_row_py(k, x, lk, pk, lrow) -> bool:
     return True
 
 
-_links_chunk_step, _links_row = _links_chunk_step_py, _links_row_py  # compiled by _compile
+def _links_before_py(j, k0, xvs, lk, pk, lrows) -> bool:
+    """The links' part of a chunk's step j (from xvs[j]): the links' step and the
+    consensus (:func:`_links_chunk_step`; for j = 0 the loop stepped the links: the
+    consensus only, :func:`_links_row`); False when the chunk must stop before step j.
+    lrows[j, 0] = 1 when the links stepped to k0 + j."""
+    if j == 0:
+        lrows[0, 0] = 1.0
+        return _links_row(k0, xvs[0, 0], lk, pk, lrows[0])
+    lrows[j, 0] = 0.0
+    if _links_chunk_step(k0 + j, xvs[j, 0], xvs[j, 1], lk, pk, lrows[j]):
+        return True
+    lrows[j, 0] = 1.0
+    return False
+
+
+# compiled by _compile (inlined into _control_chunk)
+_links_chunk_step, _links_row, _links_before = (_links_chunk_step_py, _links_row_py,
+                                                _links_before_py)
 
 
 def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit, k0, mprm,
@@ -349,14 +366,8 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit,
     tmax, res, mins = _vf1(pk, 49), _vi1(pk, 58), _vf1(pk, 59)
     for j in range(fbs.shape[0]):
         fb, ib = fbs[j], ibs[j]
-        if links:
-            lrows[j, 0] = 1.0 if j == 0 else 0.0
-            if j > 0 and not _links_chunk_step(k0 + j, xvs[j, 0], xvs[j, 1], lk, pk,
-                                               lrows[j]):
-                lrows[j, 0] = 1.0
-                return j
-            if j == 0:
-                _links_row(k0, xvs[0, 0], lk, pk, lrows[0])
+        if links and not _links_before(j, k0, xvs, lk, pk, lrows):
+            return j
         s0 = _control_packed_i(xvs[j, 0], xvs[j, 1], v0, fb, ib, bbs[j], xvs[j + 1], pk, cut2,
                                dt, h, n_sub, r_max, audit)
         clr = fb[o + 16 * n : o + 16 * n + 6]
@@ -618,7 +629,7 @@ def _compile(name: str):
     if name == "_control_chunk":
         _pointer_helpers(nb)
         typed(_links_step, _LINKS_SPEC)
-        for helper in ("_links_chunk_step", "_links_row"):
+        for helper in ("_links_row", "_links_chunk_step", "_links_before"):
             g[helper] = nb.njit(inline="always", cache=True)(g[helper + "_py"])
         g["_control_packed_i"] = _compile("_control_packed")
         return nb.njit(_signature(nb, _SIGNATURES[name], nb.types.int64), cache=True)(g[name])
