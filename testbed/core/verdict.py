@@ -143,8 +143,13 @@ def _lambda2(line, T: float) -> tuple[list[float], float]:
 
 
 def topology_report(scenario) -> tuple[dict, list[str]]:
-    """(the summary's ``topology`` table, warnings) of the graph over the run."""
+    """(the summary's ``topology`` table, warnings) of the graph over the run. A proximity
+    topology has no schedule to read: its table says so, and the graph the links formed
+    is measured by the run (the summary's ``comms.lambda2_min``, the series
+    ``comms_lambda2``)."""
     T = float(scenario.duration)
+    if scenario.topology.proximity:
+        return {"proximity": True, "range": float(scenario.comms.range)}, []
     line = graph_timeline(scenario)
     lam, disc = _lambda2(line, T)
     joint = joint_window(line, T)
@@ -182,6 +187,8 @@ def log_topology(scenario, recorder: Recorder) -> None:
     """lambda_2 of the graph in force as ``metrics/lambda2`` at each change and at the end
     (``recorder.log_scalar``)."""
     report, _ = topology_report(scenario)
+    if "lambda2" not in report:  # (proximity: the links' comms_lambda2, every step)
+        return
     dt = float(scenario.dt)
     points = report["lambda2"] + [[float(scenario.duration), report["lambda2"][-1][1]]]
     for t, l2 in points:

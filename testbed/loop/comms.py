@@ -80,17 +80,28 @@ class LinkView:
         stepped (``fast.kernels._links_row``'s notes: [1, age sum, held count, stale
         count, links in force, then per pair 1 when fresh both ways]), positions xvs[j, 0]."""
         pairs, n, series = self.links.pairs, self.links.n, self.series
-        for j, row in enumerate(rows):
-            fresh = row[5:5 + len(pairs)] != 0.0
-            key = fresh.tobytes()
-            lam = self._lambda2.get(key)
-            if lam is None:
-                lam = self._lambda2[key] = algebraic_connectivity(n, pairs[fresh])
-            series["comms_age_mean"].append(row[1] / row[2] if row[2] else math.nan)
-            series["comms_stale"].append(row[3] / row[4] if row[4] else math.nan)
-            series["comms_lambda2"].append(lam)
-            if self.recorder is not None:
-                self._draw(k0 + j, (k0 + j) * self.dt, xvs[j, 0], pairs[~fresh])
+        fresh = rows[:, 5:5 + len(pairs)] != 0.0
+        if len(pairs) <= 62:  # each step's set of fresh pairs as the bits of one integer
+            codes = fresh @ (np.int64(1) << np.arange(len(pairs), dtype=np.int64))
+            _, first, which = np.unique(codes, return_index=True, return_inverse=True)
+        else:
+            _, first, which = np.unique(fresh, axis=0, return_index=True,
+                                        return_inverse=True)
+        lam = np.empty(len(first))
+        for q, j in enumerate(first):  # lambda_2 once per set of fresh pairs
+            key = fresh[j].tobytes()
+            if key not in self._lambda2:
+                self._lambda2[key] = algebraic_connectivity(n, pairs[fresh[j]])
+            lam[q] = self._lambda2[key]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            series["comms_age_mean"].extend(np.where(rows[:, 2] > 0, rows[:, 1] / rows[:, 2],
+                                                     math.nan).tolist())
+            series["comms_stale"].extend(np.where(rows[:, 4] > 0, rows[:, 3] / rows[:, 4],
+                                                  math.nan).tolist())
+        series["comms_lambda2"].extend(lam[which.reshape(-1)].tolist())
+        if self.recorder is not None:
+            for j in range(len(rows)):
+                self._draw(k0 + j, (k0 + j) * self.dt, xvs[j, 0], pairs[~fresh[j]])
 
     def _draw(self, k: int, t: float, x: np.ndarray, stale: np.ndarray) -> None:
         """The stale links to the recorder when they changed."""
@@ -99,7 +110,14 @@ class LinkView:
             self.recorder.log_links(k, t, x, stale)
 
     def summary(self) -> dict:
-        return self.links.summary()
+        """The links' counts, ages and stale fractions (:meth:`Links.summary`), and the
+        graph of the links fresh both ways over the run: its smallest lambda_2 and the
+        fraction of the samples it was disconnected (lambda_2 <= 1e-9)."""
+        lam = np.asarray(self.series["comms_lambda2"], dtype=float)
+        return {**self.links.summary(),
+                "comms.lambda2_min": float(lam.min()) if len(lam) else None,
+                "comms.disconnected_fraction": (float(np.mean(lam <= 1e-9)) if len(lam)
+                                                else None)}
 
     def series_arrays(self, samples: int) -> dict[str, np.ndarray]:
         """The links' series over samples 0..samples - 1."""
