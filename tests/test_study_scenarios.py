@@ -214,11 +214,12 @@ def test_the_delay_margin_study_loads_and_builds_every_run():
     path = ROOT / "scenarios" / "studies" / "delay_margin.toml"
     s = load_study(path, resolve=resolve_scenario)
     assert s.scenario_names == ("case2", "ring20")
-    assert s.n_runs == 2 * 5 * 3 * 4 * 3
+    assert s.n_runs == 2 * 6 * 3 * 4 * 3
     runs = s.runs()
     per_point = 4 * 3  # controllers x seeds
-    assert math.isclose(runs[3 * per_point].scenario.comms.delay_max, 0.1)  # point 3
+    assert math.isclose(runs[3 * per_point].scenario.comms.delay_max, 0.05)  # point 3
     assert runs[3 * per_point].scenario.comms.drop.p == 0.0
     assert runs[per_point].scenario.comms.drop.p == 0.25  # point 1: delay 0, drop 0.25
-    assert runs[15 * per_point].scenario_name == "ring20"
+    assert runs[18 * per_point - 1].scenario_name == "case2"
+    assert runs[18 * per_point].scenario_name == "ring20"
     assert [r.controller for r in runs[:12:3]] == ["paper", "apf", "cbf", "orca"]
