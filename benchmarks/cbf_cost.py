@@ -14,6 +14,7 @@ at N = 5, 20, 100 (a grid 6 m apart, 3 obstacles of radius 4 m).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -71,7 +72,7 @@ def time_search(x, v, u, args, c, r):
     index = ObstacleIndex(c, r)
     return (best_of(lambda: (uav_pairs(x, 12.0), index.near(x, 12.0)), 300),
             best_of(lambda: cbf.barrier_rows(x, v, u, *args, c, r, np.zeros((3, 2)), 0.2,
-                                             False, 2.0, 1.0), 300))
+                                             False, 2.0, 1.0, 0, 0, math.inf, 0.0), 300))
 
 
 def main(argv=None):

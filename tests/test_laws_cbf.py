@@ -49,7 +49,7 @@ def compiled_rows(world, barrier):
     x, v, u_nom, a_max, radii, brake, centres, oradii, ovel, margin, lam, gamma = world
     box, who, nrm, b, unsafe = cbf.barrier_rows(x, v, u_nom, a_max, radii, brake, centres,
                                                 oradii, ovel, margin, barrier == "ecbf", lam,
-                                                gamma)
+                                                gamma, 0, 0, math.inf, 0.0)  # exact sensing
     return box, who, nrm, b, unsafe
 
 

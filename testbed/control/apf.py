@@ -43,7 +43,7 @@ from ..core.spatial import uav_pairs
 from .base import ChoiceError, ControlOutput, ObstacleSource, edge_key
 from .consensus import LaplacianOperator, edge_array
 from ..core.arrays import row_norms2
-from .paper import _terms, slot_goals
+from .paper import _sense_of, _terms, slot_goals
 
 TERMS = ("consensus", "repulsion", "attraction", "collision", "damping")
 
@@ -55,7 +55,8 @@ class FieldLaw:
 
     ``law(state, t) -> ControlOutput`` with terms consensus, repulsion, attraction,
     collision, damping (u is their sum). Gains as in :class:`ProtocolParams`; ``d0``
-    [m] is the constant influence distance.
+    [m] is the constant influence distance. With [sensing], the pairs within d0 and
+    d_safe are those the UAVs sense (:func:`core.sensing.sense_pairs`).
     """
 
     def __init__(self, scenario, *, k1: float, k2: float, k3: float, k4: float, kv: float,
@@ -88,6 +89,8 @@ class FieldLaw:
         self._goals_arg = self.goals if self.goals is not None else np.zeros((1, 2))
         self._d0 = np.full(self.n, float(d0))
         self._terms = _terms()
+        self.dt = scenario.dt
+        self._sense = _sense_of(scenario.sensing, scenario.seed)  # [sensing], or None
 
     def edges_at(self, t: float, given=None) -> tuple:
         """The links in force at t and the law's consensus arguments (CSR rows of L as
@@ -122,10 +125,16 @@ class FieldLaw:
             pi, pj = uav_pairs(x, self.d_safe)
         orel, prel = x[oi] - ix.centers[ok], x[pi] - x[pj]  # the pairs' geometry
         odist, pair_d = np.sqrt(row_norms2(orel)), np.sqrt(row_norms2(prel))
+        osurf = odist - ix.radii[ok]
+        if self._sense is not None:  # the pairs the UAVs sense (core.sensing)
+            seed, reach, sigma, sensing = self._sense
+            oi, ok, orel, odist, osurf, pi, pj, prel, pair_d = sensing.sense_pairs(
+                oi, ok, orel, odist, osurf, ix.radii, pi, pj, prel, pair_d, seed,
+                sensing.step_of(t, self.dt), reach, sigma)
         cons, att, rep, coll, damp, u, dv = (np.zeros((n, 2)) for _ in range(7))
         self._terms.paper_law(
             x, v, self.offsets, self._goals_arg, self.att_mask, *csr, self._d0, self._d0, oi,
-            odist - ix.radii[ok], orel, odist, pi, pj, pair_d, prel,
+            osurf, orel, odist, pi, pj, pair_d, prel,
             np.asarray(self.v0.at(t), dtype=float).reshape(1, 2), self._prm, self._flg, cons,
             att, rep, coll, damp, u, np.empty(n, dtype=bool), np.empty(len(csr[4])),
             np.empty(n), np.empty(len(oi)), np.empty(len(pi)), dv)

@@ -94,6 +94,7 @@ import time
 import numpy as np
 
 from ..core.jit import law
+from ..core.sensing import beyond, law_args, obstacle_seen, pair_seen, step_of
 from .base import ChoiceError, ControlOutput, ObstacleSource, as_output
 
 try:
@@ -147,12 +148,15 @@ def _ecbf_reach(w, k, lam, big_d):
 
 @law
 def barrier_rows(x, v, u_nom, a_max, radii, brake, centres, oradii, ovel, margin, ecbf, lam,
-                 gamma):
+                 gamma, seed, step, srange, sigma):
     """The barrier rows that can bind within the box A (above): (A (N,) [m/s^2], who (M, 2),
     nrm (M, 2), b (M,), unsafe), row m -n . u_i + n . u_j <= b[m], (i, j) = who[m] (j = -1:
     an obstacle), n = nrm[m]; the pairs' rows, then the obstacles', each by i, then j (k).
     ``unsafe``: some pair in reach has h < 0. Obstacle k: centres[k], oradii[k] [m],
-    velocity ovel[k] [m/s]; brake: a_i [m/s^2]."""
+    velocity ovel[k] [m/s]; brake: a_i [m/s^2]. Sensing (:mod:`testbed.core.sensing`;
+    srange inf, sigma 0 without [sensing]): a pair beyond srange [m] (true centre or
+    surface distance) has no row; the others' dp is the seen one (control step ``step``,
+    ``seed``, error sd sigma [m]; a UAV pair's one measurement serves its one row)."""
     n, n_obs = len(x), len(oradii)
     box, speed = np.empty(n), np.empty(n)
     for i in range(n):
@@ -167,6 +171,9 @@ def barrier_rows(x, v, u_nom, a_max, radii, brake, centres, oradii, ovel, margin
     for i in range(n):
         for j in range(i + 1, n):
             dp0, dp1 = x[i, 0] - x[j, 0], x[i, 1] - x[j, 1]
+            if beyond(dp0 * dp0 + dp1 * dp1, 0.0, srange):
+                continue
+            dp0, dp1 = pair_seen(dp0, dp1, i, j, seed, step, sigma)
             if not dp0 * dp0 + dp1 * dp1 <= reach * reach:
                 continue
             n0, n1, bm, h = _row(dp0, dp1, v[i, 0] - v[j, 0], v[i, 1] - v[j, 1],
@@ -185,6 +192,9 @@ def barrier_rows(x, v, u_nom, a_max, radii, brake, centres, oradii, ovel, margin
                  radii[i] + margin + r_obs + _braking_reach(w, k, brake[i], brake[i], gamma))
         for q in range(n_obs):
             dp0, dp1 = x[i, 0] - centres[q, 0], x[i, 1] - centres[q, 1]
+            if beyond(dp0 * dp0 + dp1 * dp1, oradii[q], srange):
+                continue
+            dp0, dp1 = obstacle_seen(dp0, dp1, i, q, seed, step, sigma)
             if not math.sqrt(dp0 * dp0 + dp1 * dp1) - oradii[q] <= reach:
                 continue
             n0, n1, bm, h = _row(dp0, dp1, v[i, 0] - ovel[q, 0], v[i, 1] - ovel[q, 1],
@@ -308,6 +318,7 @@ class CBFFilter:
         hover, top, bottom = (np.array(c, dtype=float) for c in zip(
             *[(u.hover_speed, u.max_speed, u.min_speed) for u in uavs]))
         self.bounds = (float(self.dt), turn_tan, hover, top, bottom)
+        self.sensing = law_args(scenario)  # (seed, range [m], noise [m])
         self.infeasible_steps = self.braking_steps = self.unsafe_steps = 0
         self._rows = (np.zeros((0, 2), dtype=np.int64), np.zeros((0, 2)), np.zeros(0))
 
@@ -336,7 +347,8 @@ class CBFFilter:
         ovel = self.source.velocities
         box, *rows, unsafe = barrier_rows(
             x, v, u_nom, self.a_max, *self.uav, _f64(obs.centers), _f64(obs.radii),
-            np.zeros_like(obs.centers) if ovel is None else _f64(ovel), *self.barrier)
+            np.zeros_like(obs.centers) if ovel is None else _f64(ovel), *self.barrier,
+            self.sensing[0], step_of(t, self.dt), *self.sensing[1:])
         self._rows = rows
         u = u_nom.copy()
         idx, *qp = (qp_matrices(*rows, u_nom, v, box, *self.bounds, 0.0) if len(rows[2])

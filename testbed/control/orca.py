@@ -48,6 +48,7 @@ import math
 import numpy as np
 
 from ..core.jit import law
+from ..core.sensing import beyond, law_args, obstacle_seen, pair_seen, step_of
 from .base import ChoiceError, ControlOutput, ObstacleSource, as_output
 
 EPS = 1e-12  # parallel lines, degenerate discs
@@ -92,16 +93,18 @@ def _plane(px, py, wx, wy, vax, vay, r, tau, dt, share, vmax, line) -> bool:
 
 
 @law(inline=True)
-def _nearest(x, i, reach2, nb, nd2) -> int:
-    """The UAVs j != i with |x_j - x_i|^2 <= reach2, nearest first (ties: the lower index),
-    at most len(nb) (RVO2's rule): their count; indices in nb, squared distances in nd2."""
+def _nearest(x, i, reach2, srange, nb, nd2) -> int:
+    """The UAVs j != i with |x_j - x_i|^2 <= reach2 and within the sensing range
+    |x_j - x_i| <= srange [m], nearest first (ties: the lower index), at most len(nb)
+    (RVO2's rule): their count; indices in nb, squared distances in nd2."""
     cap, cnt = len(nb), 0
     if cap == 0:
         return 0
     for j in range(len(x)):
         dx, dy = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1]
         d2 = dx * dx + dy * dy
-        if j == i or not d2 <= reach2 or (cnt == cap and d2 >= nd2[cap - 1]):
+        if j == i or not d2 <= reach2 or (cnt == cap and d2 >= nd2[cap - 1]) \
+                or beyond(d2, 0.0, srange):
             continue
         k = min(cnt, cap - 1)
         while k > 0 and nd2[k - 1] > d2:  # after every one as near as j
@@ -215,14 +218,19 @@ def new_velocity(lines, count, n_hard, vmax, tx, ty, proj):
 # ----------------------------------------------------------------- the swarm
 @law
 def orca_velocities(x, v, pref, radii, vmax, centres, oradii, ovel, tau, tau_obstacle, dt,
-                    margin, neighbor_dist, planes, counts, hard, new, feasible):
+                    margin, neighbor_dist, seed, step, srange, sigma, planes, counts, hard, new,
+                    feasible):
     """Every UAV's ORCA velocity ``new`` (N, 2) [m/s] nearest its preferred ``pref``, and
     ``feasible`` (N,): whether the 2-D program had a solution. For UAV i: the obstacles
     within reach (surface distance <= tau_obstacle max(|v_i|, vmax_i) + r_i + margin, in
     index order; obstacle k moving at ovel_k), then the UAVs within ``neighbor_dist``
     (centre distance; <= 0: 2 tau max(max vmax, fastest speed) + 2 max r + margin), nearest
     first, at most planes.shape[1] - len(oradii); the half-planes that cut the speed disc
-    go to planes[i, :counts[i]] (q_x, q_y, n_x, n_y), the obstacles' hard[i] first."""
+    go to planes[i, :counts[i]] (q_x, q_y, n_x, n_y), the obstacles' hard[i] first.
+    Sensing (:mod:`testbed.core.sensing`; srange inf and sigma 0 without [sensing]): an
+    obstacle or UAV beyond srange [m] (true surface / centre distance) is not a neighbour;
+    the others are seen at their relative positions with the error of sd sigma [m] of
+    control step ``step`` and ``seed`` (reach tests and planes on the seen vector)."""
     n, m = len(x), len(oradii)
     nb = np.empty(planes.shape[1] - m, np.int64)
     nd2 = np.empty(planes.shape[1] - m)
@@ -237,14 +245,18 @@ def orca_velocities(x, v, pref, radii, vmax, centres, oradii, ovel, tau, tau_obs
         near = tau_obstacle * max(speed, vmax[i]) + radii[i] + margin
         for o in range(m):  # what UAV i can reach within tau_obstacle, or touches
             rx, ry = x[i, 0] - centres[o, 0], x[i, 1] - centres[o, 1]
+            if beyond(rx * rx + ry * ry, oradii[o], srange):
+                continue
+            rx, ry = obstacle_seen(rx, ry, i, o, seed, step, sigma)
             if math.sqrt(rx * rx + ry * ry) - oradii[o] <= near:
                 k += _plane(-rx, -ry, v[i, 0] - ovel[o, 0], v[i, 1] - ovel[o, 1], v[i, 0],
                             v[i, 1], oradii[o] + radii[i] + margin, tau_obstacle, dt, 1.0,
                             vmax[i], line[k])
         hard[i] = k
-        for a in range(_nearest(x, i, reach * reach, nb, nd2)):
+        for a in range(_nearest(x, i, reach * reach, srange, nb, nd2)):
             j = nb[a]
-            k += _plane(x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], v[i, 0] - v[j, 0],
+            rx, ry = pair_seen(x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], i, j, seed, step, sigma)
+            k += _plane(-rx, -ry, v[i, 0] - v[j, 0],
                         v[i, 1] - v[j, 1], v[i, 0], v[i, 1], radii[i] + radii[j] + margin,
                         tau, dt, 0.5, vmax[i], line[k])
         counts[i] = k
@@ -275,6 +287,7 @@ class ORCAFilter:
         self.source = ObstacleSource(scenario.obstacle_centers, scenario.obstacle_radii)
         self.infeasible_steps = 0
         self.velocities, self.feasible = np.zeros((self.n, 2)), np.ones(self.n, dtype=bool)
+        self.sensing = law_args(scenario)  # (seed, range [m], noise [m])
         self._planes = (np.zeros((self.n, 0, 4)), np.zeros(self.n, int), np.zeros(self.n, int))
 
     def summary(self) -> dict:
@@ -299,7 +312,8 @@ class ORCAFilter:
                         _f64(obstacles.centers), _f64(obstacles.radii),
                         np.zeros((m, 2)) if moving is None else _f64(moving), self.tau,
                         self.tau_obstacle, self.dt, self.margin, self.neighbor_dist or 0.0,
-                        planes, counts, hard, self.velocities, self.feasible)
+                        self.sensing[0], step_of(t, self.dt), *self.sensing[1:], planes, counts,
+                        hard, self.velocities, self.feasible)
         self._planes = (planes, counts, hard)
         if not self.feasible.all():
             self.infeasible_steps += 1

@@ -154,8 +154,13 @@ class PaperProtocol:
         dt: float = 0.01,
         uav_diameter: float = 0.0,
         list_types: tuple[type, type] = (PairList, ObstaclePairList),
+        sensing=None,
+        seed: int = 0,
     ):
         self.p = params
+        # [sensing] (spec.model.Sensing): (seed, range [m], noise [m], core.sensing) of
+        # the pass core.sensing.sense_pairs over the step's pairs; None: exact sensing
+        self._sense = _sense_of(sensing, seed)
         self.offsets = np.asarray(offsets, dtype=float)
         self.n = len(self.offsets)
         self.target = None if target is None else np.asarray(target, dtype=float)
@@ -249,6 +254,7 @@ class PaperProtocol:
             leader=scenario.formation.leader,
             dt=scenario.dt,
             uav_diameter=2.0 * float(scenario.radii.min()) if scenario.n_uavs else 0.0,
+            sensing=scenario.sensing, seed=scenario.seed,
             **kwargs,
         )
 
@@ -345,9 +351,16 @@ class PaperProtocol:
     def _law(self, x, v, t, speeds, d0, d0_eff, s_min, s_max, motion, edges, v0, detect, r_lo,
              oi, ok, surf, orel, odist) -> ControlOutput:
         """Eqs. (15)-(17) from :meth:`_prepare`'s quantities: :func:`terms.paper_law`, V
-        by :func:`terms.energy`, then the escape rule's push (:func:`terms.escape`)."""
+        by :func:`terms.energy`, then the escape rule's push (:func:`terms.escape`). With
+        [sensing], the pairs within reach are those the UAVs sense
+        (:func:`core.sensing.sense_pairs`)."""
         p, n, law = self.p, self.n, self._terms
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
+        if self._sense is not None:
+            seed, reach, sigma, sensing = self._sense
+            oi, ok, orel, odist, surf, pi, pj, prel, pair_d = sensing.sense_pairs(
+                oi, ok, orel, odist, surf, self.obstacles.radii, pi, pj, prel, pair_d, seed,
+                sensing.step_of(t, self.dt), reach, sigma)
         ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)
         cons, att, rep, coll, damp, u, dv = (np.empty((n, 2)) for _ in range(7))
         weight_on = np.empty(n, dtype=bool)
@@ -421,10 +434,14 @@ class PaperProtocol:
                 and xp is not None and xp.shape == x.shape and self.n > 0)
 
     def _output(self, **values) -> ControlOutput:
-        """The step's ControlOutput: ``values`` and what the neighbour lists know."""
+        """The step's ControlOutput: ``values`` and what the neighbour lists know; no
+        hints with [sensing] (the pairs are the sensed ones, not the world's: the metrics
+        search the true state themselves)."""
         d2 = self._uav_pairs.min_d2
         obst = self._obstacle_pairs
         meaning = {k: values.pop(k) for k in _MEANING}
+        if self._sense is not None:
+            return built(ControlOutput, **meaning, hints=None)
         return built(ControlOutput, **meaning, hints=built(
             MetricHints,
             **values, pair_horizon=self.p.d_safe,
@@ -432,6 +449,16 @@ class PaperProtocol:
             all_obstacle_i=obst.all_i, all_obstacle_surf=obst.all_surf, obstacle_room=obst.room,
             obstacle_clearance=None, all_obstacle_clearance=None,
         ))
+
+
+def _sense_of(sensing, seed: int):
+    """(seed, range [m], noise [m], :mod:`core.sensing`) of a [sensing] table, imported
+    with the first law that senses; None without one or with a perfect one."""
+    if sensing is None or sensing.perfect:
+        return None
+    from ..core import sensing as module
+
+    return int(seed), float(sensing.range), float(sensing.noise), module
 
 
 def _terms():

@@ -105,7 +105,8 @@ def orca_step(x, v, dt, radii, vmax, centres, oradii, ovel, oprm, pref, planes, 
             unom[i, c] = u[i, c]
             pref[i, c] = v[i, c] + u[i, c] * dt
     orca_velocities(x, v, pref, radii, vmax, centres, oradii, ovel, oprm[0], oprm[1], dt,
-                    oprm[2], oprm[3], planes, counts, hard, new, feasible)
+                    oprm[2], oprm[3], 0, 0, math.inf, 0.0, planes, counts, hard, new,
+                    feasible)  # (exact sensing: make() refuses [sensing] runs)
     bad = 0
     for i in range(n):
         if not feasible[i]:
@@ -390,14 +391,16 @@ def make(scenario, ctrl, world, lim, recorder, chunk_steps: int) -> FieldChunkSt
     """The chunked stepper of the scenario's own ``apf`` or ``orca`` law (the caller passes
     it only for the controller the scenario's ``[controller]`` built for this run, with no
     filter passed in), or None when it cannot take the run: another law, a filter on top,
-    events or moving obstacles, one step per call (chunk_steps <= 1), a recorder that does
-    not take columns, a swarm beyond the metrics' brute force, a world without the
-    compiled step or its audit."""
+    events or moving obstacles, a [sensing] table other than the perfect one (the law's
+    sensed pairs: the world step after the controller takes the run), one step per call
+    (chunk_steps <= 1), a recorder that does not take columns, a swarm beyond the metrics'
+    brute force, a world without the compiled step or its audit."""
     from ..core.events import changes_mid_run
 
     spec, n, m = scenario.controller, scenario.n_uavs, len(scenario.obstacle_radii)
     if spec.name not in ("apf", "orca") or spec.filter != "none" or chunk_steps <= 1 \
             or changes_mid_run(scenario) \
+            or (scenario.sensing is not None and not scenario.sensing.perfect) \
             or (recorder is not None and not recorder.takes_columns) \
             or n >= MetricsTracker.SEPARATION_LIST_MIN \
             or n * m >= MetricsTracker.CLEARANCE_LIST_MIN or not world.audits_in_kernel:

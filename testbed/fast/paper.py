@@ -46,9 +46,11 @@ class CompiledPaperProtocol(PaperProtocol):
     def _fused_covers(self) -> bool:
         """The options the fused step does: every listed obstacle pair detected (no
         detection range), no escape rule (its timers live here), k0 >= 0 (the reach's
-        extremes are the slowest and fastest UAV's)."""
+        extremes are the slowest and fastest UAV's), exact sensing (no [sensing] pass: a
+        run with one takes the world step after :meth:`__call__`)."""
         p = self.p
-        return p.detection_range is None and not p.escape and p.k0 >= 0.0
+        return (p.detection_range is None and not p.escape and p.k0 >= 0.0
+                and self._sense is None)
 
     def __call__(self, state: SwarmState, t: float) -> ControlOutput:
         x, v = state.positions, state.velocities
