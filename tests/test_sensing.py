@@ -53,7 +53,7 @@ def test_the_pass_equals_its_reference_on_random_cases():
     kept = dropped = noisy = 0
     for _ in range(CASES):
         case = draw(rng)
-        got = sensing.sense_pairs(*case)
+        got = sensing.sensed(*case)
         want = ref.sense_pairs(*case)
         for g, w in zip(got, want):
             assert g.shape == w.shape
@@ -73,7 +73,7 @@ def test_a_uav_pair_shares_one_measurement_and_keys_do_not_collide():
     pi, pj = np.array([0, 1], np.intp), np.array([1, 0], np.intp)
     prel = x[pi] - x[pj]
     e = np.empty(0, np.intp)
-    out = sensing.sense_pairs(e, e, np.empty((0, 2)), np.empty(0), np.empty(0), np.empty(0),
+    out = sensing.sensed(e, e, np.empty((0, 2)), np.empty(0), np.empty(0), np.empty(0),
                               pi, pj, prel, np.hypot(prel[:, 0], prel[:, 1]), 3, 11,
                               math.inf, 0.5)
     np.testing.assert_array_equal(out[7][0], -out[7][1])

@@ -128,7 +128,7 @@ class FieldLaw:
         osurf = odist - ix.radii[ok]
         if self._sense is not None:  # the pairs the UAVs sense (core.sensing)
             seed, reach, sigma, sensing = self._sense
-            oi, ok, orel, odist, osurf, pi, pj, prel, pair_d = sensing.sense_pairs(
+            oi, ok, orel, odist, osurf, pi, pj, prel, pair_d = sensing.sensed(
                 oi, ok, orel, odist, osurf, ix.radii, pi, pj, prel, pair_d, seed,
                 sensing.step_of(t, self.dt), reach, sigma)
         cons, att, rep, coll, damp, u, dv = (np.zeros((n, 2)) for _ in range(7))

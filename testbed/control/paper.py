@@ -358,7 +358,7 @@ class PaperProtocol:
         pi, pj, pair_d, prel = self._uav_pairs(x, geometry=True, motion=motion)
         if self._sense is not None:
             seed, reach, sigma, sensing = self._sense
-            oi, ok, orel, odist, surf, pi, pj, prel, pair_d = sensing.sense_pairs(
+            oi, ok, orel, odist, surf, pi, pj, prel, pair_d = sensing.sensed(
                 oi, ok, orel, odist, surf, self.obstacles.radii, pi, pj, prel, pair_d, seed,
                 sensing.step_of(t, self.dt), reach, sigma)
         ptr, idx, val, cons_in, e0, e1 = self._consensus_input(x, edges)

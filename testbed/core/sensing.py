@@ -19,7 +19,8 @@ on the pairs an avoidance law evaluates, UAV-obstacle pairs (i, k) and UAV pairs
   pairing C(p, q) = (p + q)(p + q + 1) / 2 + q: injective over both kinds together and
   independent of the swarm's and the obstacle field's sizes.
 
-:func:`sense_pairs` is the pass over evaluated pair arrays (the paper's law and ``apf``);
+:func:`sense_pairs` is the pass over evaluated pair arrays (the paper's law and ``apf``
+call it through :func:`sensed`);
 the inline helpers (:func:`obstacle_seen`, :func:`pair_seen`) are what ``orca`` and
 ``cbf`` call inside their own pair loops. Range inf and noise 0 keep every pair and every
 value as they are; a run without ``[sensing]`` does not call any of this.
@@ -32,7 +33,7 @@ import math
 import numpy as np
 
 from .draws import S_NOISE_X, S_NOISE_Y, gauss
-from .jit import law
+from .jit import law, typed
 
 
 def step_of(t: float, dt: float) -> int:
@@ -107,34 +108,54 @@ def pair_seen(rx, ry, i, j, seed, step, sigma):
     return rx, ry
 
 
+SIGNATURE = "ri1 ri1 rf2 rf1 rf1 rf1 ri1 ri1 rf2 rf1 i i f f wi1 wi1 wf2 wf1 wf1 wi1 wi1 wf2 wf1 wi1"
+
+
 @law
 def sense_pairs(oi, ok, orel, odist, osurf, oradii, pi, pj, prel, pdist, seed, step, reach,
-                sigma):
+                sigma, s_oi, s_ok, s_orel, s_odist, s_osurf, s_pi, s_pj, s_prel, s_pdist,
+                counts):
     """The sensed pairs of one step. Obstacle pairs p: UAV oi[p], obstacle ok[p], rel
     orel[p] = x_i - c_k [m], dist odist[p] = |rel|, surf osurf[p] = dist - R_k (oradii [m]
     by obstacle); UAV pairs q: pi[q], pj[q], prel[q] = x_i - x_j, pdist[q] = |prel|. Kept:
     the pairs with osurf <= reach, pdist <= reach (the true values), in their order; each
     seen through :func:`obstacle_seen` / :func:`pair_seen`, dist = |rel| and surf =
-    dist - R_k of the seen rel. Returns (oi, ok, orel, odist, osurf, pi, pj, prel, pdist)
-    of the kept pairs (new arrays)."""
-    ko = np.flatnonzero(osurf <= reach)
-    kp = np.flatnonzero(pdist <= reach)
-    no, np_ = len(ko), len(kp)
-    o_rel, o_dist, o_surf = np.empty((no, 2)), np.empty(no), np.empty(no)
-    p_rel, p_dist = np.empty((np_, 2)), np.empty(np_)
-    for a in range(no):
-        p = ko[a]
+    dist - R_k of the seen rel (sigma > 0; else the values given). The kept pairs go to
+    s_oi ... s_pdist (sized as the inputs), their counts to counts[0] (obstacle pairs),
+    counts[1] (UAV pairs)."""
+    no = 0
+    for p in range(len(oi)):
+        if not osurf[p] <= reach:
+            continue
         i, k = oi[p], ok[p]
         rx, ry = obstacle_seen(orel[p, 0], orel[p, 1], i, k, seed, step, sigma)
-        o_rel[a, 0], o_rel[a, 1] = rx, ry
-        o_dist[a], o_surf[a] = odist[p], osurf[p]  # (exact sensing: the values given)
+        s_oi[no], s_ok[no], s_orel[no, 0], s_orel[no, 1] = i, k, rx, ry
+        s_odist[no], s_osurf[no] = odist[p], osurf[p]
         if sigma > 0.0:
-            o_dist[a] = math.sqrt(rx * rx + ry * ry)
-            o_surf[a] = o_dist[a] - oradii[k]
-    for a in range(np_):
-        q = kp[a]
+            s_odist[no] = math.sqrt(rx * rx + ry * ry)
+            s_osurf[no] = s_odist[no] - oradii[k]
+        no += 1
+    npair = 0
+    for q in range(len(pi)):
+        if not pdist[q] <= reach:
+            continue
         rx, ry = pair_seen(prel[q, 0], prel[q, 1], pi[q], pj[q], seed, step, sigma)
-        p_rel[a, 0], p_rel[a, 1], p_dist[a] = rx, ry, pdist[q]
-        if sigma > 0.0:
-            p_dist[a] = math.sqrt(rx * rx + ry * ry)
-    return oi[ko], ok[ko], o_rel, o_dist, o_surf, pi[kp], pj[kp], p_rel, p_dist
+        s_pi[npair], s_pj[npair], s_prel[npair, 0], s_prel[npair, 1] = pi[q], pj[q], rx, ry
+        s_pdist[npair] = math.sqrt(rx * rx + ry * ry) if sigma > 0.0 else pdist[q]
+        npair += 1
+    counts[0], counts[1] = no, npair
+
+
+def sensed(oi, ok, orel, odist, osurf, oradii, pi, pj, prel, pdist, seed: int, step: int,
+           reach: float, sigma: float) -> tuple:
+    """:func:`sense_pairs` on one step's pairs (its one compiled signature): (oi, ok, orel,
+    odist, osurf, pi, pj, prel, pdist) of the kept pairs, new arrays."""
+    po, pp = len(oi), len(pi)
+    out = (np.empty(po, np.int64), np.empty(po, np.int64), np.empty((po, 2)), np.empty(po),
+           np.empty(po), np.empty(pp, np.int64), np.empty(pp, np.int64), np.empty((pp, 2)),
+           np.empty(pp))
+    counts = np.zeros(2, np.int64)
+    typed(sense_pairs, SIGNATURE)(oi, ok, orel, odist, osurf, oradii, pi, pj, prel, pdist,
+                                  seed, step, reach, sigma, *out, counts)
+    no, npair = counts.tolist()
+    return tuple(a[:no] for a in out[:5]) + tuple(a[:npair] for a in out[5:])
