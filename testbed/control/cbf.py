@@ -51,6 +51,10 @@ divided by 2 |dp|. It keeps h >= 0 only from states with h' + lam h >= 0 (E2) an
 account for the acceleration bound: the 2 |dv|^2 term keeps a fast closing pair's row
 true with u = 0 until braking within the bound is no longer possible.
 
+With [sensing] (``testbed.core.sensing``): a pair beyond the range (true centre or
+surface distance) has no row; the others' dp is the sensed relative position (one
+measurement per UAV pair and step, the pair's one row), dv exact.
+
 When u_nom meets every row, the filter returns u_nom itself. Otherwise it solves the QP
 over the UAVs that appear in a row (the others keep u_nom: their part of the problem is
 decoupled from the rows and its optimum is u_nom, whose bounds the limits enforce after):

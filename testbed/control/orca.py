@@ -35,6 +35,10 @@ the disc allows; the obstacles' half-planes stay hard. The acceleration that rea
 new velocity in one control step, (v_new - zeta) / dt, is the filter's output; eq. (14)'s
 limits apply after it (a turn they clamp is not ORCA's velocity).
 
+With [sensing] (``testbed.core.sensing``): an obstacle or UAV beyond the range (true
+surface or centre distance) gives no half-plane; the others are seen at the sensed
+relative position (the reach tests and the planes use it), velocities exact.
+
 Which summary keys apply: all the run's keys; none from the paper's V or switched weight
 when the nominal law is not the paper's. Own implementation, loops over the UAVs, their
 obstacles and neighbours, compiled (:mod:`testbed.core.jit`): :func:`orca_velocities` gives

@@ -11,6 +11,11 @@ min(d0_i, d1, d2) (``d0_clamp``), and the variable weight of Remark 2: k2_i = k2
 detects an obstacle, else 0. Optional local rules ``escape`` and ``right_hand_rule``
 (protocol.md, "Local rules"); the paper names none.
 
+With a scenario's [sensing] (range, noise: ``testbed.core.sensing``), the obstacle and
+UAV pairs the neighbour lists give are those each UAV senses, at the relative positions
+it senses them (:func:`testbed.core.sensing.sense_pairs`), before the law; the output
+then carries no metric hints (the metrics search the true state).
+
 A controller is any object with ``__call__(state, t) -> ControlOutput``; this one is built
 from a Scenario by :func:`PaperProtocol.from_scenario`. Its only state is the escape
 rule's timers, so one instance belongs to one run.
