@@ -120,9 +120,9 @@ def crossing(name: str) -> dict:
     }
 
 
-def fly(name: str, sensed: Sensing | None, **changes):
+def fly(name: str, sensed: Sensing | None, compiled: bool | None = None, **changes):
     sc = dataclasses.replace(parse_scenario(crossing(name)), sensing=sensed, **changes)
-    return simulate(sc, keep_series=False)
+    return simulate(sc, keep_series=False, compiled=compiled)
 
 
 @pytest.mark.parametrize("name", LAWS)
@@ -148,3 +148,13 @@ def test_a_ranging_error_is_repeatable_with_a_seed_and_differs_with_another(name
     assert not np.array_equal(a, plain)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, other)
+
+
+@pytest.mark.parametrize("name", LAWS)
+def test_the_compiled_steps_and_the_loops_parts_sense_alike(name):
+    # a draw depends on its key alone: the world step and the loop's parts one by one
+    # see the same errors
+    sensed = Sensing(range=12.0, noise=0.3)
+    a, b = fly(name, sensed), fly(name, sensed, compiled=False)
+    assert np.array_equal(a.positions, b.positions)
+    assert a.summary["contacts"] == b.summary["contacts"]

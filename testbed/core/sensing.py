@@ -17,7 +17,8 @@ on the pairs an avoidance law evaluates, UAV-obstacle pairs (i, k) and UAV pairs
   noisy vector.
 - keys: obstacle pair (i, k) 2 C(i, k), UAV pair {a, b} 2 C(a, b) + 1, with Cantor's
   pairing C(p, q) = (p + q)(p + q + 1) / 2 + q: injective over both kinds together and
-  independent of the swarm's and the obstacle field's sizes.
+  independent of the swarm's and the obstacle field's sizes. i, j, k are the indices of
+  the law's own swarm and obstacles (after a loss, of the UAVs left).
 
 :func:`sense_pairs` is the pass over evaluated pair arrays (the paper's law and ``apf``
 call it through :func:`sensed`);
