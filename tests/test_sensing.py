@@ -125,12 +125,38 @@ def fly(name: str, sensed: Sensing | None, compiled: bool | None = None, **chang
     return simulate(sc, keep_series=False, compiled=compiled)
 
 
+def true_min_clearance(run) -> float:
+    """The smallest |x_i - c_k| - R_k - r_i [m] over the kept trajectory (one obstacle)."""
+    sc = run.scenario
+    rel = run.positions - np.asarray(sc.obstacle_centers)[0]
+    return float((np.hypot(rel[..., 0], rel[..., 1]) - sc.obstacle_radii[0]
+                  - sc.radii).min())
+
+
 @pytest.mark.parametrize("name", LAWS)
 def test_a_blind_uav_hits_what_a_sighted_one_avoids(name):
     sighted = fly(name, None).summary["contacts"]
     assert sighted == {"uav_obstacle": 0, "uav_uav": 0, "missed_by_engine": 0}
-    blind = fly(name, Sensing(range=1e-3)).summary["contacts"]  # the negative control
-    assert blind["uav_obstacle"] >= 1 and blind["uav_uav"] >= 1
+    blind = fly(name, Sensing(range=1e-3))  # the negative control
+    assert blind.summary["contacts"]["uav_obstacle"] >= 1
+    assert blind.summary["contacts"]["uav_uav"] >= 1
+    # the metrics measure the world, not what the UAVs saw (nothing)
+    assert blind.summary["min_clearance"] == pytest.approx(true_min_clearance(blind),
+                                                           abs=1e-6)  # (float32 samples)
+    assert blind.summary["min_clearance"] < 0.0
+
+
+@pytest.mark.parametrize("name", ("paper", "apf"))
+def test_without_sensing_the_pass_does_not_run(name, monkeypatch):
+    def refuse(*args):
+        raise AssertionError("the sensing pass ran")
+
+    monkeypatch.setattr(sensing, "sensed", refuse)
+    assert fly(name, None, duration=0.5).summary.get("failure") is None
+    # the perfect table: none either
+    assert fly(name, Sensing(), duration=0.5).summary.get("failure") is None
+    failed = fly(name, Sensing(range=50.0), duration=0.5).summary["failure"]  # the control
+    assert "the sensing pass ran" in failed
 
 
 @pytest.mark.parametrize("name", LAWS)
