@@ -13,8 +13,9 @@ detects an obstacle, else 0. Optional local rules ``escape`` and ``right_hand_ru
 
 With a scenario's [sensing] (range, noise: ``testbed.core.sensing``), the obstacle and
 UAV pairs the neighbour lists give are those each UAV senses, at the relative positions
-it senses them (:func:`testbed.core.sensing.sense_pairs`), before the law; the output
-then carries no metric hints (the metrics search the true state).
+it senses them (:func:`testbed.core.sensing.sense_pairs`), before the law (the escape
+rule takes the sensed obstacles at their centres); the output then carries no metric
+hints (the metrics search the true state).
 
 A controller is any object with ``__call__(state, t) -> ControlOutput``; this one is built
 from a Scenario by :func:`PaperProtocol.from_scenario`. Its only state is the escape

@@ -20,11 +20,13 @@ on the pairs an avoidance law evaluates, UAV-obstacle pairs (i, k) and UAV pairs
   independent of the swarm's and the obstacle field's sizes. i, j, k are the indices of
   the law's own swarm and obstacles (after a loss, of the UAVs left).
 
-:func:`sense_pairs` is the pass over evaluated pair arrays (the paper's law and ``apf``
-call it through :func:`sensed`);
-the inline helpers (:func:`obstacle_seen`, :func:`pair_seen`) are what ``orca`` and
-``cbf`` call inside their own pair loops. Range inf and noise 0 keep every pair and every
-value as they are; a run without ``[sensing]`` does not call any of this.
+:func:`sense_pairs` is the pass over evaluated pair arrays: the paper's law and ``apf``
+call it (through :func:`sensed`) on the pairs their neighbour lists give, selected there
+by the true distances (a pair beyond the law's reach that noise would show within it is
+not among them); without ``[sensing]`` (or with the perfect one) they skip it. The inline
+helpers (:func:`beyond`, :func:`obstacle_seen`, :func:`pair_seen`) are what ``orca`` and
+``cbf`` call inside their own pair loops, with range inf and noise 0 without
+``[sensing]``: then every pair is kept and every value is the one given.
 """
 
 from __future__ import annotations
@@ -109,7 +111,9 @@ def pair_seen(rx, ry, i, j, seed, step, sigma):
     return rx, ry
 
 
-SIGNATURE = "ri1 ri1 rf2 rf1 rf1 rf1 ri1 ri1 rf2 rf1 i i f f wi1 wi1 wf2 wf1 wf1 wi1 wi1 wf2 wf1 wi1"
+# sense_pairs' one signature (core.jit.signature): the pairs, the parameters, the outputs
+SIGNATURE = ("ri1 ri1 rf2 rf1 rf1 rf1 ri1 ri1 rf2 rf1 i i f f "
+             "wi1 wi1 wf2 wf1 wf1 wi1 wi1 wf2 wf1 wi1")
 
 
 @law
