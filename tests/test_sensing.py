@@ -184,3 +184,22 @@ def test_the_compiled_steps_and_the_loops_parts_sense_alike(name):
     a, b = fly(name, sensed), fly(name, sensed, compiled=False)
     assert np.array_equal(a.positions, b.positions)
     assert a.summary["contacts"] == b.summary["contacts"]
+
+
+def test_after_a_loss_the_minima_are_those_of_the_uavs_in_the_world():
+    """Without the controller's hints (a sensing run) the metrics search the UAVs in the
+    world: the lost one is gone, the formation's stand-in rows for it do not count. A
+    range beyond everything gives the minima of the run without sensing, and a short range
+    gives minima that agree with its contacts (none: a positive clearance)."""
+    import dataclasses
+
+    from testbed import load_scenario, simulate
+    from testbed.spec.model import Sensing
+
+    sc = dataclasses.replace(load_scenario("stress_follower_loss"), duration=40.0)
+    plain = simulate(sc).summary
+    far = simulate(dataclasses.replace(sc, sensing=Sensing(range=1e6))).summary
+    near = simulate(dataclasses.replace(sc, sensing=Sensing(range=15.0))).summary
+    for key in ("min_clearance", "min_clearance_sampled", "min_separation"):
+        assert far[key] == plain[key], key
+    assert near["contacts"]["uav_obstacle"] == 0 and near["min_clearance"] > 0.0

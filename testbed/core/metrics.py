@@ -494,11 +494,15 @@ class MetricsTracker:
             return self._clear_list(x)
         return min_clearance(x, self.radii, self.centers, self.obstacle_radii, self._tree)
 
-    def observe(self, k: int, t: float, state, out, flags=None, spread=None) -> dict[str, float]:
+    def observe(self, k: int, t: float, state, out, flags=None, spread=None,
+                bodies=None) -> dict[str, float]:
         """Record sample k (state at time t, controller output ``out``): its values (SERIES),
         then the running values over it (:func:`running_step`). Returns the sample (for the
         recorder). spread: (centre x, centre y, e_f^2, e_v^2) of this state when computed
-        elsewhere (the compiled control step: :func:`spreads`' values)."""
+        elsewhere (the compiled control step: :func:`spreads`' values). bodies: (positions
+        (N, 2), mask (N,) bool) of the UAVs in the world when they are not ``state``'s rows
+        (a run with UAVs out of the graph, whose formation rows stand in for them): the
+        separation and clearance are searched over those."""
         x, v = state.positions, state.velocities
         if spread is None:
             spread = (math.nan,) * 4
@@ -507,7 +511,14 @@ class MetricsTracker:
                 spread = self._spread_out.tolist()
         cx, cy, ef2, ev2 = spread
         gd = math.nan if self.target is None else goal_distance((cx, cy), self._target_xy)
-        sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
+        if bodies is None:
+            sep, clr = self._separation(k, x, out), self._clearance(k, x, out)
+        else:
+            xb, keep = bodies[0][bodies[1]], bodies[1]
+            sep = min_separation(xb)
+            clr = (math.nan if len(self.obstacle_radii) == 0 else
+                   min_clearance(xb, self.radii[keep], self.centers, self.obstacle_radii,
+                                 self._tree))
         h = None if out is None else out.hints
         s_min = s_max = speeds = weight_count = None
         if h is not None:

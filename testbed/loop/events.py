@@ -266,6 +266,14 @@ class EventRun:
             v[out] = v[self.active].mean(axis=0)
         return SwarmState(x, v)
 
+    def bodies(self, state: SwarmState):
+        """(positions, mask) of the UAVs still in the world (frozen ones where they stopped;
+        not the lost), for the metrics' separation and clearance when :meth:`metrics_state`
+        stands in for some rows; None while every UAV is in the graph."""
+        if self.active.all():
+            return None
+        return state.positions, ~self.lost
+
     def trajectory(self, state: SwarmState) -> tuple[np.ndarray, np.ndarray]:
         """``state``'s rows for the kept trajectory: nan for UAVs lost (no body any more)."""
         if not self.lost.any():

@@ -545,7 +545,9 @@ class _Run:
         self.prev_edges, self.prev_d0 = edges, d0
         ev = self.events
         scalars = self.observe(k, t, state if ev is None else ev.metrics_state(state), out,
-                               flags, None if step is None else step[4])
+                               flags, None if step is None else step[4],
+                               None if ev is None or out.hints is not None
+                               else ev.bodies(state))
         self.verdict.observe(k, t, state.positions, state.velocities,
                              None if ev is None else ev.active)
         if self.pos is not None:
