@@ -131,8 +131,9 @@ class Observer:
             return self.goals
         return (positions - self.offsets).mean(axis=0) + self.offsets
 
-    def of(self, state: SwarmState) -> np.ndarray:
-        """The observation of ``state``: its exact positions and velocities."""
+    def of(self, state: SwarmState, t: float = 0.0) -> np.ndarray:
+        """The observation of ``state`` (at time t [s]): its exact positions and
+        velocities."""
         return self(state.positions, state.velocities)
 
     def __call__(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
@@ -189,18 +190,33 @@ class Observer:
 
 
 def sensed_obstacles(positions: np.ndarray, centres: np.ndarray, radii: np.ndarray,
-                     sensing) -> tuple[np.ndarray, np.ndarray]:
-    """What each UAV's sensors give of the obstacles: (rel (N, M, 2) [m], seen (N, M) bool).
+                     sensing, seed: int = 0, step: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """What each UAV's sensors give of the obstacles at control step ``step``: (rel
+    (N, M, 2) [m], seen (N, M) bool), as the laws' avoidance terms get them
+    (``testbed.core.sensing``, its draws keyed by ``seed`` and ``step``).
 
-    rel[i, m] = c_m - x_i, the obstacle's centre relative to UAV i as sensed; seen[i, m]:
-    its surface is within the sensing range, |c_m - x_i| - R_m <= ``sensing.range`` [m]
-    (every obstacle with ``sensing`` None). This function gives the range only: the
-    relative positions are the exact ones (``sensing.noise`` is not drawn here)."""
+    rel[i, m] = c_m - x_i, the obstacle's centre relative to UAV i as sensed (with the
+    sensor's error where ``sensing.noise`` > 0); seen[i, m]: its surface is within the
+    sensing range, |c_m - x_i| - R_m <= ``sensing.range`` [m] (true distance). Every
+    obstacle, exactly, with ``sensing`` None."""
     rel = centres[None, :, :] - positions[:, None, :]
     if sensing is None:
         return rel, np.ones(rel.shape[:2], dtype=bool)
-    gap = np.sqrt(np.einsum("nmk,nmk->nm", rel, rel)) - radii[None, :]
-    return rel, gap <= sensing.range
+    from .core.sensing import sensed
+
+    n, m = rel.shape[:2]
+    oi, ok = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
+    orel = -rel.reshape(-1, 2)  # the laws' x_i - c_k
+    odist = np.sqrt(np.einsum("pk,pk->p", orel, orel))
+    none_i, none_r = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+    si, sk, srel, _, _, _, _, _, _ = sensed(oi, ok, orel, odist, odist - radii[ok], radii,
+                                            none_i, none_i, none_r, np.zeros(0), int(seed),
+                                            int(step), float(sensing.range),
+                                            float(sensing.noise))
+    seen = np.zeros((n, m), dtype=bool)
+    seen[si, sk] = True
+    rel[si, sk] = -srel
+    return rel, seen
 
 
 class ReceivedObserver:
@@ -232,6 +248,7 @@ class ReceivedObserver:
         self.n, self.k_uavs = self.true.n, self.true.k_uavs
         self.k_obstacles = self.true.k_obstacles
         self.sensing_range, self.sensing = self.true.sensing_range, scenario.sensing
+        self.seed, self.dt = int(scenario.seed), float(scenario.dt)  # (the sensors' draws)
         self.offsets, self.radii = self.true.offsets, self.true.radii
         self.slot_goals = self.true.slot_goals
         self.edges = np.array(scenario.topology.edges, dtype=np.int64).reshape(-1, 2)
@@ -240,7 +257,8 @@ class ReceivedObserver:
         self.size = (4 + RECEIVED_FEATURES * self.k_uavs
                      + OBSTACLE_FEATURES * self.k_obstacles)
 
-    def of(self, state: SwarmState) -> np.ndarray:
+    def of(self, state: SwarmState, t: float = 0.0) -> np.ndarray:
+        """The observation of ``state`` at time t [s] (the step of the sensors' draws)."""
         x, v = state.positions, state.velocities
         out = np.zeros((self.n, self.size))
         out[:, 0:2] = x - self.slot_goals(x)
@@ -249,7 +267,8 @@ class ReceivedObserver:
             self._neighbours(out[:, 4 : 4 + RECEIVED_FEATURES * self.k_uavs], state)
         if self.k_obstacles:
             obs = self.obstacles if state.obstacles is None else state.obstacles
-            self._obstacles(out[:, 4 + RECEIVED_FEATURES * self.k_uavs :], x, v, obs)
+            self._obstacles(out[:, 4 + RECEIVED_FEATURES * self.k_uavs :], x, v, obs,
+                            int(round(t / self.dt)))
         return out
 
     def _links(self, state: SwarmState):
@@ -294,13 +313,14 @@ class ReceivedObserver:
         for c in range(f):
             block[r_i, col + c] = slots[:, c]
 
-    def _obstacles(self, block: np.ndarray, x, v, obs: Obstacles) -> None:
-        """Fill the obstacle slots (see the class) of ``block`` (N, 6 k_obstacles)."""
+    def _obstacles(self, block: np.ndarray, x, v, obs: Obstacles, step: int) -> None:
+        """Fill the obstacle slots (see the class) of ``block`` (N, 6 k_obstacles) with what
+        the sensors give at control step ``step``."""
         m = len(obs.radii)
         take = min(self.k_obstacles, m)
         if not take:
             return
-        rel, seen = sensed_obstacles(x, obs.centres, obs.radii, self.sensing)
+        rel, seen = sensed_obstacles(x, obs.centres, obs.radii, self.sensing, self.seed, step)
         gap = np.sqrt(np.einsum("nmk,nmk->nm", rel, rel)) - obs.radii[None, :]
         gap[~(seen & (gap <= self.sensing_range))] = np.inf
         idx = np.argsort(gap, axis=1, kind="stable")[:, :take]
@@ -531,7 +551,7 @@ class SwarmEnv(ParallelEnv):
         return u
 
     def _observations(self) -> dict:
-        return dict(zip(self.possible_agents, self.observer.of(self._state)))
+        return dict(zip(self.possible_agents, self.observer.of(self._state, self._k * self.dt)))
 
     def _link_view(self, sc, fresh: bool, seed):
         """The episode's LinkView (None without [comms] or with a perfect one), its draws
@@ -638,7 +658,7 @@ def policy_controller(policy, *, k_uavs: int = K_UAVS, k_obstacles: int = K_OBST
         clip = bool(clip_actions)
 
         def controller(state, t):
-            obs = observer.of(state)
+            obs = observer.of(state, t)
             if batched:
                 u = np.array(policy(obs), dtype=float).reshape(n, 2)
             else:

@@ -174,6 +174,30 @@ def test_an_obstacle_beyond_the_sensing_range_is_absent():
     np.testing.assert_array_equal(rel[:, 0], [[0.0, 12.0], [0.0, 12.5]])
 
 
+def test_the_sensed_obstacles_carry_the_laws_sensor_error():
+    """With sensing.noise the relative positions are those of core.sensing's pass (the
+    laws' own view: the same error per UAV, obstacle, seed and step), a new error each
+    step, none without noise; the range test stays on the true distance."""
+    from testbed.core.sensing import sensed
+
+    rng = np.random.default_rng(3)
+    x, c, r = rng.uniform(-20, 20, (4, 2)), rng.uniform(-20, 20, (3, 2)), np.full(3, 1.5)
+    sensing = Sensing(range=25.0, noise=0.4)
+    rel, seen = sensed_obstacles(x, c, r, sensing, seed=7, step=12)
+    exact, seen0 = sensed_obstacles(x, c, r, Sensing(range=25.0), seed=7, step=12)
+    assert np.array_equal(seen, seen0) and seen.any() and not seen.all()
+    assert not np.allclose(rel[seen], exact[seen])
+    np.testing.assert_array_equal(rel[~seen], exact[~seen])
+    i, k = np.nonzero(seen)
+    orel = x[i] - c[k]
+    d = np.linalg.norm(orel, axis=1)
+    law = sensed(i, k, orel, d, d - r[k], r, np.zeros(0, dtype=np.int64),
+                 np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), 7, 12, 25.0, 0.4)
+    np.testing.assert_array_equal(rel[i, k], -law[2])
+    later, _ = sensed_obstacles(x, c, r, sensing, seed=7, step=13)
+    assert not np.allclose(later[seen], rel[seen])
+
+
 def test_pettingzoo_api_with_links_and_received():
     sc = case2(duration=0.6, comms=LOSSY, sensing=Sensing(range=40.0))
     parallel_api_test(parallel_env(sc, observe="received"), num_cycles=60)
