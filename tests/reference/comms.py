@@ -1,6 +1,6 @@
 """The links' model in plain Python: the independent reference of
 ``testbed.core.comms.Links``, written from that module's docstring (the user's contract),
-with its own SplitMix64 on Python integers masked to 64 bits.
+with its own SplitMix64 on Python integers masked to 64 bits (``reference.draws``).
 
 Each directed link (receiver i, sender j) is a dict entry holding a list of messages in
 flight, the held message, its Gilbert-Elliott state and its in-force and stale step
@@ -10,26 +10,12 @@ compiled code.
 
 from __future__ import annotations
 
+
 import math
 
-MASK = (1 << 64) - 1
-GOLDEN, M1, M2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
-S_DELAY, S_DROP, S_STATE, S_PHASE = 1, 2, 3, 4
+from .draws import S_DELAY, S_DROP, S_PHASE, S_STATE, mix, uniform  # noqa: F401
+
 EPS = 1e-9
-
-
-def mix(h: int, word: int) -> int:
-    """SplitMix64: h plus the golden gamma plus word, then the finaliser (mod 2^64)."""
-    z = (h + GOLDEN + word) & MASK
-    z = ((z ^ (z >> 30)) * M1) & MASK
-    z = ((z ^ (z >> 27)) * M2) & MASK
-    return z ^ (z >> 31)
-
-
-def uniform(seed: int, stream: int, a: int, b: int) -> float:
-    """The top 53 bits of the hash of (seed, stream, a, b), times 2^-53: in [0, 1)."""
-    h = mix(mix(mix(mix(0, seed), stream), a), b)
-    return (h >> 11) * 2.0 ** -53
 
 
 class Link:

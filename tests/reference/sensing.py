@@ -2,10 +2,7 @@
 independent reference of ``testbed.core.sensing`` (written from its specification, the
 ``[sensing]`` table: range R_s, noise sigma).
 
-The draws re-implement SplitMix64 (Steele, Lea and Flood, OOPSLA 2014) on Python ints
-masked to 64 bits: h <- finalise(h + gamma + word) per key word (seed, stream, a, b),
-53 bits of the result as a uniform in [0, 1), Box-Muller's cosine branch on the uniforms
-of keys (a, 2 b) and (a, 2 b + 1).
+The draws are ``reference.draws``' (SplitMix64 on Python ints, Box-Muller).
 
 The pass keeps an obstacle pair while its true surface distance <= R_s, a UAV pair while
 its true distance <= R_s; the seen relative vector of the law (x_i - c_k, x_i - x_j) is
@@ -18,33 +15,12 @@ vector (sigma > 0).
 
 from __future__ import annotations
 
+
 import math
 
 import numpy as np
 
-MASK = (1 << 64) - 1
-GOLDEN, M1, M2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
-S_NOISE_X, S_NOISE_Y = 5, 6
-
-
-def mix(h: int, word: int) -> int:
-    z = (h + GOLDEN + word) & MASK
-    z = ((z ^ (z >> 30)) * M1) & MASK
-    z = ((z ^ (z >> 27)) * M2) & MASK
-    return z ^ (z >> 31)
-
-
-def uniform(seed: int, stream: int, a: int, b: int) -> float:
-    h = 0
-    for word in (seed, stream, a, b):
-        h = mix(h, word)
-    return (h >> 11) / 2.0**53
-
-
-def gauss(seed: int, stream: int, a: int, b: int) -> float:
-    u1, u2 = uniform(seed, stream, a, 2 * b), uniform(seed, stream, a, 2 * b + 1)
-    return math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
-
+from .draws import S_NOISE_X, S_NOISE_Y, gauss, mix, uniform  # noqa: F401
 
 def cantor(p: int, q: int) -> int:
     return (p + q) * (p + q + 1) // 2 + q
