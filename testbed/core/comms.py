@@ -50,8 +50,8 @@ rows, the counters, fresh/stale) is one compiled law, :func:`links_step`, over p
 (a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. Per
 directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 3 messages in
 flight (room for every message that can be in flight at once: those sent within the last
-delay_max, plus the step's own, plus one for the send times' rounding to steps) and the
-held message. The pairs' state is allocated once per pair (doubling its room when a new
+delay_max, plus the step's own, plus one for the send times' rounding to steps; with a
+fixed delay a queue, whose messages arrive in the order sent) and the held message. The pairs' state is allocated once per pair (doubling its room when a new
 pair comes), the Received rows once per layout of the links in force.
 """
 
@@ -82,7 +82,7 @@ LAMBDA2_EVERY = 5.0  # [s] above BRUTE_MAX UAVs, comms_lambda2 is computed this 
 #        stale count, links in force
 # status (written): rows in force L (or -missing pairs), whether ``both[:, 0]`` changed,
 # the pairs in force P, whether ``both[:, 1]`` changed
-STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi1 wf2 wb1 wi1 wi1 wi1 wi1 "
+STEP_SPEC = ("i rf2 rf2 ri2 i i ri1 ri1 rf1 ri1 wf3 wb2 wi2 wf2 wb1 wi1 wi1 wi1 wi1 "
               "wi1 wi1 wi1 wi2 wi2 wi1 wb1 wb1 wf2 wf2 wf1 wb2 wi1 wf1 wi1")
 _PAIRS_SPEC = "rf2 f wi2 wi1"
 
@@ -170,21 +170,29 @@ def _lost(seed, key, k, d, fp, model, chain, ds):
 
 
 @law(inline=True)
-def _push(ring_f, ring_v, ring_n, ds, t, arrival, x, v, j):
-    """Message (t, arrival, x_j, v_j) into directed slot ds's ring (a free entry, else the
-    oldest-sent one: the ring is sized so that none is ever full)."""
+def _push(ring_f, ring_v, ring_n, ds, t, arrival, x, v, j, fifo):
+    """Message (t, arrival, x_j, v_j) into directed slot ds's ring (ring_n[ds] = [messages
+    in flight, the oldest's entry]): with ``fifo`` (a fixed delay: they arrive in the order
+    sent) after the last, else into a free entry; a full ring (it is sized so that none
+    ever is) loses its oldest-sent message."""
     size = ring_v.shape[1]
     e = -1
-    for r in range(size):
-        if not ring_v[ds, r]:
-            e = r
-            break
-    if e < 0:
-        e = 0
-        for r in range(1, size):
-            if ring_f[ds, r, 0] < ring_f[ds, e, 0]:
+    if fifo:
+        if ring_n[ds, 0] == size:
+            ring_n[ds, 1] = (ring_n[ds, 1] + 1) % size
+            ring_n[ds, 0] -= 1
+        e = (ring_n[ds, 1] + ring_n[ds, 0]) % size
+    else:
+        for r in range(size):
+            if not ring_v[ds, r]:
                 e = r
-        ring_n[ds] -= 1
+                break
+        if e < 0:
+            e = 0
+            for r in range(1, size):
+                if ring_f[ds, r, 0] < ring_f[ds, e, 0]:
+                    e = r
+            ring_n[ds, 0] -= 1
     ring_f[ds, e, 0] = t
     ring_f[ds, e, 1] = arrival
     ring_f[ds, e, 2] = x[j, 0]
@@ -192,7 +200,7 @@ def _push(ring_f, ring_v, ring_n, ds, t, arrival, x, v, j):
     ring_f[ds, e, 4] = v[j, 0]
     ring_f[ds, e, 5] = v[j, 1]
     ring_v[ds, e] = True
-    ring_n[ds] += 1
+    ring_n[ds, 0] += 1
 
 
 @law(inline=True)
@@ -231,27 +239,43 @@ def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring
         delay = fp[1]
         if fp[2] != fp[1]:
             delay = fp[1] + (fp[2] - fp[1]) * uniform(seed, S_DELAY, key, k)
-        _push(ring_f, ring_v, ring_n, ds, t, t + delay, x, v, j)
+        _push(ring_f, ring_v, ring_n, ds, t, t + delay, x, v, j, fp[2] == fp[1])
 
 
 @law(inline=True)
-def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters):
+def _received(ring_f, ring_v, ds, e, held_f, held_has, counters):
+    """Entry e of slot ds's ring received: out of the ring, held when sent after the held
+    one."""
+    ring_v[ds, e] = False
+    counters[3] += 1
+    if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
+        held_has[ds] = True
+        held_f[ds, 0] = ring_f[ds, e, 0]
+        for c in range(4):
+            held_f[ds, 1 + c] = ring_f[ds, e, 2 + c]
+
+
+@law(inline=True)
+def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters, fifo):
     """Every message in flight on any link (in force or not) with arrival <= t + 1e-9
-    received; held when sent after the held one."""
+    received; held when sent after the held one. With ``fifo`` the ring's messages arrive
+    in their order: from the oldest on, while arrived."""
     size = ring_v.shape[1]
     for ds in range(n_dslots):
-        if ring_n[ds] == 0:
+        if ring_n[ds, 0] == 0:
+            continue
+        if fifo:
+            h = ring_n[ds, 1]
+            while ring_n[ds, 0] > 0 and t >= ring_f[ds, h, 1] - 1e-9:
+                _received(ring_f, ring_v, ds, h, held_f, held_has, counters)
+                h = (h + 1) % size
+                ring_n[ds, 0] -= 1
+            ring_n[ds, 1] = h
             continue
         for e in range(size):
             if ring_v[ds, e] and t >= ring_f[ds, e, 1] - 1e-9:
-                ring_v[ds, e] = False
-                ring_n[ds] -= 1
-                counters[3] += 1
-                if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
-                    held_has[ds] = True
-                    held_f[ds, 0] = ring_f[ds, e, 0]
-                    for c in range(4):
-                        held_f[ds, 1 + c] = ring_f[ds, e, 2 + c]
+                _received(ring_f, ring_v, ds, e, held_f, held_has, counters)
+                ring_n[ds, 0] -= 1
 
 
 @law(inline=True)
@@ -316,7 +340,7 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     _sends(k, fp, ip[0], n, sends)
     _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
               chain, counters)
-    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters)
+    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters, fp[2] == fp[1])
     _fill(t, dslot, n_rows, fp[11], held_f, held_has, link_steps, link_stale, out_has,
           out_fresh, out_x, out_v, out_age, stats)
     changed = 1 if rebuild else 0
@@ -460,7 +484,7 @@ class Links:
 
         for name, shape, dtype in (
                 ("_ring_f", (2 * cap, ring, 6), float), ("_ring_v", (2 * cap, ring), bool),
-                ("_ring_n", 2 * cap, np.int64), ("_held_f", (2 * cap, 5), float),
+                ("_ring_n", (2 * cap, 2), np.int64), ("_held_f", (2 * cap, 5), float),
                 ("_held_has", 2 * cap, bool), ("_chain", 2 * cap, np.int64),
                 ("_link_steps", 2 * cap, np.int64), ("_link_stale", 2 * cap, np.int64)):
             grown(name, shape, dtype)

@@ -288,7 +288,7 @@ def _links_chunk_step_py(k, x, v, lk, pk, lrow) -> bool:
     loop packs them again)."""
     status = _vi1(lk, 28)
     _links_step(k, x, v, _vi2(lk, 0), 0, 0, _vi1(lk, 1), _vi1(lk, 2), _vf1(lk, 3),
-                _vi1(lk, 4), _vf3(lk, 5), _vb2(lk, 6), _vi1(lk, 7), _vf2(lk, 8), _vb1(lk, 9),
+                _vi1(lk, 4), _vf3(lk, 5), _vb2(lk, 6), _vi2(lk, 7), _vf2(lk, 8), _vb1(lk, 9),
                 _vi1(lk, 10), _vi1(lk, 11), _vi1(lk, 12), _vi1(lk, 13), _vi1(lk, 14),
                 _vi1(lk, 15), _vi1(lk, 16), _vi2(lk, 17), _vi2(lk, 18), _vi1(lk, 19),
                 _vb1(lk, 20), _vb1(lk, 21), _vf2(lk, 22), _vf2(lk, 23), _vf1(lk, 24),
