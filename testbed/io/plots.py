@@ -974,9 +974,12 @@ def success_figure(rows: list[dict], path: str | os.PathLike, x: str,
     """Write the success figure of a study's rows to ``path`` (PNG): a panel per scenario,
     the success rate against ``x`` (a row column, or a grid key without ``grid.``) per
     controller (colour) and value of ``lines`` (line style), each with its Wilson 95 %
-    band; the controllers are drawn 1.2 % of the x range apart. Returns the path and the
-    points drawn (:func:`success_points`). ValueError: no row has ``x``, or a key is not a
-    column."""
+    band drawn as an error bar; each controller and line is drawn a little apart from the
+    others (2.5 % of the x range in all), so equal rates do not hide each other. Values
+    of ``x`` that are not numbers, or numbers spaced unevenly (the largest gap more than
+    three times the smallest, e.g. delays 0, 0.05, 0.1, ..., 1 s), stand evenly spaced,
+    labelled with their values. Returns the path and the points drawn
+    (:func:`success_points`). ValueError: no row has ``x``, or a key is not a column."""
     pts = success_points(rows, x, lines)
     if not pts:
         raise ValueError(f"{x}: no row has a value for it")
@@ -988,23 +991,29 @@ def success_figure(rows: list[dict], path: str | os.PathLike, x: str,
     cols = matplotlib.colormaps["tab10"]
     fig, _ = _new_figure((4.2 * len(scen) + 1.8, 3.9))
     axes = fig.subplots(1, len(scen), squeeze=False, sharey=True)[0]
+    if numeric and len(xs) > 2:
+        gaps = np.diff(np.asarray(xs, dtype=float))
+        numeric = bool(gaps.max() <= 3.0 * gaps.min())  # else: evenly spaced, labelled
     span = (max(xs) - min(xs) if numeric else len(xs) - 1) or 1.0
-    dodge = 0.012 * span  # controllers side by side, so equal rates do not hide each other
+    series = [(ci, li) for ci in range(len(ctrl)) for li in range(len(line))]
+    dodge = 0.025 * span / max(len(series) - 1, 1)
     for ax, sc in zip(axes, scen, strict=True):
-        for ci, c in enumerate(ctrl):
-            for li, lv in enumerate(line):
-                p = [q for q in pts if q["scenario"] == sc and q["controller"] == c
-                     and q["line"] == lv]
-                if not p:
-                    continue
-                xv = [(q["x"] if numeric else xs.index(q["x"])) + dodge * ci for q in p]
-                style = _LINE_STYLES[li % len(_LINE_STYLES)]
-                ax.plot(xv, [q["rate"] for q in p], style, color=cols(ci % 10),
-                        marker=_MARKERS[li % len(_MARKERS)], ms=4, lw=1.4)
-                ax.fill_between(xv, [q["lo"] for q in p], [q["hi"] for q in p],
-                                color=cols(ci % 10), alpha=0.10, lw=0)
+        for j, (ci, li) in enumerate(series):
+            p = [q for q in pts if q["scenario"] == sc and q["controller"] == ctrl[ci]
+                 and q["line"] == line[li]]
+            if not p:
+                continue
+            at = dodge * (j - (len(series) - 1) / 2)
+            xv = [(q["x"] if numeric else xs.index(q["x"])) + at for q in p]
+            rate = np.array([q["rate"] for q in p])
+            ax.errorbar(xv, rate, yerr=[rate - [q["lo"] for q in p],
+                                        np.array([q["hi"] for q in p]) - rate],
+                        fmt=_MARKERS[li % len(_MARKERS)], ls=_LINE_STYLES[li % len(_LINE_STYLES)],
+                        color=cols(ci % 10), ms=4, lw=1.4, elinewidth=0.7, capsize=2,
+                        alpha=0.9)
         if not numeric:
-            ax.set_xticks(range(len(xs)), [str(v) for v in xs], fontsize=8)
+            ax.set_xticks(range(len(xs)), [f"{v:g}" if isinstance(v, float) else str(v)
+                                           for v in xs], fontsize=8)
         ax.set_title(str(sc) if sc is not None else (title or ""), fontsize=10)
         ax.set_xlabel(_column(rows, x))
         ax.set_ylim(-0.03, 1.03)
