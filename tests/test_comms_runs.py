@@ -144,3 +144,14 @@ def test_the_recording_draws_the_stale_links_and_the_links_series(tmp_path):
     for name in ("comms_age_mean", "comms_stale", "comms_lambda2"):
         assert rows.get(f"metrics/{name}") == steps, (name, rows.get(f"metrics/{name}"))
         assert len(res.series[name]) == steps
+
+
+def test_the_result_table_says_what_the_links_did():
+    from testbed.io.tables import result_table
+
+    plain = dict((k, v) for k, v, _ in result_table(simulate(case2(duration=1.0)).summary))
+    linked = dict((k, v) for k, v, _ in result_table(simulate(case2(
+        duration=1.0, comms=Comms(delay_min=0.1, delay_max=0.1, drop=Drop(p=0.2)))).summary))
+    assert "messages sent" not in plain
+    assert int(linked["messages sent"]) == 16 * 101 and int(linked["  dropped"]) > 0
+    assert float(linked["message age mean"]) >= 0.1 - 1e-9

@@ -70,6 +70,19 @@ def result_table(summary: dict) -> list[tuple[str, str, str]]:
         ("goal reached (every UAV)", summary.get("goal_reached"), ""),
         ("UAVs trapped", summary.get("trapped_count"), ""),
         ("success", summary.get("success"), ""),
+    ]
+    if "comms.sent" in summary:  # a run with [comms]: what its links did
+        rows += [
+            ("messages sent", summary["comms.sent"], ""),
+            ("  dropped", summary["comms.dropped"], ""),
+            ("  out of range", summary["comms.out_of_range"], ""),
+            ("message age mean", summary["comms.age_mean"], "s"),
+            ("  max", summary["comms.age_max"], "s"),
+            ("links stale (mean)", summary["comms.stale_fraction"], "of steps"),
+            ("links' graph disconnected", summary.get("comms.disconnected_fraction"),
+             "of samples"),
+        ]
+    rows += [
         ("wall time", summary.get("wall_time"), "s"),
         ("  of which set-up", summary.get("setup_time"), "s"),
         ("realtime factor (steps)", summary.get("realtime_factor"), "x"),
