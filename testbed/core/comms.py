@@ -152,55 +152,23 @@ def _layout(edges, n_edges, n, pkey, pslot, n_slots, recv, send, dslot, pairs, p
 
 
 @law(inline=True)
-def _lost(seed, key, k, d, fp, model, chain, ds):
-    """Whether the drop model loses the in-range message of directed slot ds (key, send
-    step k, ends d apart [m]); steps the link's chain ("gilbert")."""
+def _lost(seed, key, k, d, model, bad, p, good_to_bad, bad_to_good, loss_good, loss_bad,
+          half):
+    """(lost, bad'): whether the drop model loses the in-range message of directed link
+    key sent at step k, ends d apart [m], and the link's chain state after it ("gilbert":
+    stepped once; bad 1, good 0)."""
     if model == 1:
         u2 = uniform(seed, S_STATE, key, k)
-        if chain[ds] == 0:
-            if u2 < fp[6]:
-                chain[ds] = 1
-        elif u2 < fp[7]:
-            chain[ds] = 0
-        return uniform(seed, S_DROP, key, k) < (fp[9] if chain[ds] else fp[8])
+        if bad == 0:
+            if u2 < good_to_bad:
+                bad = 1
+        elif u2 < bad_to_good:
+            bad = 0
+        return uniform(seed, S_DROP, key, k) < (loss_bad if bad else loss_good), bad
     if model == 2:
-        q = d / fp[10]
-        return uniform(seed, S_DROP, key, k) < 1.0 - 2.0 ** (-(q * q))
-    return uniform(seed, S_DROP, key, k) < fp[5]
-
-
-@law(inline=True)
-def _push(ring_f, ring_v, ring_n, ds, t, arrival, x, v, j, fifo):
-    """Message (t, arrival, x_j, v_j) into directed slot ds's ring (ring_n[ds] = [messages
-    in flight, the oldest's entry]): with ``fifo`` (a fixed delay: they arrive in the order
-    sent) after the last, else into a free entry; a full ring (it is sized so that none
-    ever is) loses its oldest-sent message."""
-    size = ring_v.shape[1]
-    e = -1
-    if fifo:
-        if ring_n[ds, 0] == size:
-            ring_n[ds, 1] = (ring_n[ds, 1] + 1) % size
-            ring_n[ds, 0] -= 1
-        e = (ring_n[ds, 1] + ring_n[ds, 0]) % size
-    else:
-        for r in range(size):
-            if not ring_v[ds, r]:
-                e = r
-                break
-        if e < 0:
-            e = 0
-            for r in range(1, size):
-                if ring_f[ds, r, 0] < ring_f[ds, e, 0]:
-                    e = r
-            ring_n[ds, 0] -= 1
-    ring_f[ds, e, 0] = t
-    ring_f[ds, e, 1] = arrival
-    ring_f[ds, e, 2] = x[j, 0]
-    ring_f[ds, e, 3] = x[j, 1]
-    ring_f[ds, e, 4] = v[j, 0]
-    ring_f[ds, e, 5] = v[j, 1]
-    ring_v[ds, e] = True
-    ring_n[ds, 0] += 1
+        q = d / half
+        return uniform(seed, S_DROP, key, k) < 1.0 - 2.0 ** (-(q * q)), bad
+    return uniform(seed, S_DROP, key, k) < p, bad
 
 
 @law(inline=True)
@@ -219,97 +187,156 @@ def _sends(k, fp, seed, n, sends):
 @law(inline=True)
 def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
               chain, counters):
-    """Every message of step k: counted, lost (out of range, dropped) or into the ring."""
+    """Every message of step k: counted, lost (out of range, dropped) or into its slot's
+    ring (ring_n[ds] = [messages in flight, the oldest's entry]): with a fixed delay (the
+    messages arrive in the order sent: a queue) after the last, else into a free entry; a
+    full ring (it is sized so that none ever is) loses its oldest-sent message. With an
+    infinite range and a model other than "distance" the distance is not taken: the range
+    test on d^2 (nan for non-finite positions: out of range) is the same.
+
+    (The per-message work is written out here, with no call taking an array: such a
+    call costs its arrays' reference counts on every message.)"""
     seed, n, model = ip[0], ip[1], ip[2]
+    reach, lo, hi = fp[4], fp[1], fp[2]
+    p, g2b, b2g, lg, lb, half = fp[5], fp[6], fp[7], fp[8], fp[9], fp[10]
+    fifo = hi == lo
+    no_sqrt = reach == math.inf and model != 2
+    size = ring_v.shape[1]
+    sent = dropped = out = 0
     for r in range(n_rows):
-        i, j, ds = recv[r], send[r], dslot[r]
+        j = send[r]
         if not sends[j]:
             continue
-        counters[0] += 1
+        i, ds = recv[r], dslot[r]
+        sent += 1
         dx = x[i, 0] - x[j, 0]
         dy = x[i, 1] - x[j, 1]
-        d = math.sqrt(dx * dx + dy * dy)
-        if not d <= fp[4]:
-            counters[2] += 1
+        d = dx * dx + dy * dy
+        if not no_sqrt:
+            d = math.sqrt(d)
+        if not d <= reach:
+            out += 1
             continue
         key = i * n + j
-        if _lost(seed, key, k, d, fp, model, chain, ds):
-            counters[1] += 1
+        lost, bad = _lost(seed, key, k, d, model, chain[ds], p, g2b, b2g, lg, lb, half)
+        if model == 1:
+            chain[ds] = bad
+        if lost:
+            dropped += 1
             continue
-        delay = fp[1]
-        if fp[2] != fp[1]:
-            delay = fp[1] + (fp[2] - fp[1]) * uniform(seed, S_DELAY, key, k)
-        _push(ring_f, ring_v, ring_n, ds, t, t + delay, x, v, j, fp[2] == fp[1])
-
-
-@law(inline=True)
-def _received(ring_f, ring_v, ds, e, held_f, held_has, counters):
-    """Entry e of slot ds's ring received: out of the ring, held when sent after the held
-    one."""
-    ring_v[ds, e] = False
-    counters[3] += 1
-    if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
-        held_has[ds] = True
-        held_f[ds, 0] = ring_f[ds, e, 0]
-        for c in range(4):
-            held_f[ds, 1 + c] = ring_f[ds, e, 2 + c]
+        delay = lo
+        e = -1
+        if fifo:
+            if ring_n[ds, 0] == size:
+                h = ring_n[ds, 1] + 1
+                ring_n[ds, 1] = 0 if h == size else h
+                ring_n[ds, 0] -= 1
+            e = ring_n[ds, 1] + ring_n[ds, 0]
+            if e >= size:
+                e -= size
+        else:
+            delay = lo + (hi - lo) * uniform(seed, S_DELAY, key, k)
+            for q in range(size):
+                if not ring_v[ds, q]:
+                    e = q
+                    break
+            if e < 0:
+                e = 0
+                for q in range(1, size):
+                    if ring_f[ds, q, 0] < ring_f[ds, e, 0]:
+                        e = q
+                ring_n[ds, 0] -= 1
+        ring_f[ds, e, 0] = t
+        ring_f[ds, e, 1] = t + delay
+        ring_f[ds, e, 2] = x[j, 0]
+        ring_f[ds, e, 3] = x[j, 1]
+        ring_f[ds, e, 4] = v[j, 0]
+        ring_f[ds, e, 5] = v[j, 1]
+        ring_v[ds, e] = True
+        ring_n[ds, 0] += 1
+    counters[0] += sent
+    counters[1] += dropped
+    counters[2] += out
 
 
 @law(inline=True)
 def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters, fifo):
     """Every message in flight on any link (in force or not) with arrival <= t + 1e-9
-    received; held when sent after the held one. With ``fifo`` the ring's messages arrive
-    in their order: from the oldest on, while arrived."""
+    received: out of the ring, held when sent after the held one. With ``fifo`` the ring's
+    messages arrive in their order: from the oldest on, while arrived; else every entry is
+    looked at (until the slot's messages in flight are all found)."""
     size = ring_v.shape[1]
+    got = 0
     for ds in range(n_dslots):
-        if ring_n[ds, 0] == 0:
+        m = ring_n[ds, 0]
+        if m == 0:
             continue
-        if fifo:
-            h = ring_n[ds, 1]
-            while ring_n[ds, 0] > 0 and t >= ring_f[ds, h, 1] - 1e-9:
-                _received(ring_f, ring_v, ds, h, held_f, held_has, counters)
-                h = (h + 1) % size
-                ring_n[ds, 0] -= 1
-            ring_n[ds, 1] = h
-            continue
-        for e in range(size):
+        h = ring_n[ds, 1]
+        e = h if fifo else 0
+        for _ in range(size):
             if ring_v[ds, e] and t >= ring_f[ds, e, 1] - 1e-9:
-                _received(ring_f, ring_v, ds, e, held_f, held_has, counters)
-                ring_n[ds, 0] -= 1
+                ring_v[ds, e] = False
+                got += 1
+                m -= 1
+                if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
+                    held_has[ds] = True
+                    held_f[ds, 0] = ring_f[ds, e, 0]
+                    held_f[ds, 1] = ring_f[ds, e, 2]
+                    held_f[ds, 2] = ring_f[ds, e, 3]
+                    held_f[ds, 3] = ring_f[ds, e, 4]
+                    held_f[ds, 4] = ring_f[ds, e, 5]
+                if fifo:
+                    h = e + 1
+                    if h == size:
+                        h = 0
+            elif fifo:
+                break
+            if m == 0:
+                break
+            e += 1
+            if e == size:
+                e = 0
+        ring_n[ds, 0] = m
+        ring_n[ds, 1] = h
+    counters[3] += got
 
 
 @law(inline=True)
 def _fill(t, dslot, n_rows, limit, held_f, held_has, link_steps, link_stale, out_has,
           out_fresh, out_x, out_v, out_age, stats):
-    """The Received rows of the links in force from their held messages; the statistics."""
-    stats[3] = 0.0
-    stats[4] = 0.0
-    stats[5] = 0.0
-    stats[6] = n_rows
+    """The Received rows of the links in force from their held messages; the statistics
+    (the whole run's age sum in row order, as one running sum)."""
+    age_sum, held, age_max = stats[0], stats[1], stats[2]
+    step_sum = 0.0
+    step_held = 0.0
+    stale = 0.0
     for r in range(n_rows):
         ds = dslot[r]
         link_steps[ds] += 1
         fresh = False
-        if held_has[ds]:
+        has = held_has[ds]
+        if has:
             age = t - held_f[ds, 0]
             out_x[r, 0], out_x[r, 1] = held_f[ds, 1], held_f[ds, 2]
             out_v[r, 0], out_v[r, 1] = held_f[ds, 3], held_f[ds, 4]
             out_age[r] = age
             fresh = age <= limit
-            stats[0] += age
-            stats[1] += 1.0
-            stats[2] = max(stats[2], age)
-            stats[3] += age
-            stats[4] += 1.0
+            age_sum += age
+            held += 1.0
+            age_max = max(age_max, age)
+            step_sum += age
+            step_held += 1.0
         else:
             out_x[r, 0], out_x[r, 1] = 0.0, 0.0
             out_v[r, 0], out_v[r, 1] = 0.0, 0.0
             out_age[r] = math.inf
-        out_has[r] = held_has[ds]
+        out_has[r] = has
         out_fresh[r] = fresh
         if not fresh:
             link_stale[ds] += 1
-            stats[5] += 1.0
+            stale += 1.0
+    stats[0], stats[1], stats[2] = age_sum, held, age_max
+    stats[3], stats[4], stats[5], stats[6] = step_sum, step_held, stale, n_rows
 
 
 @law
