@@ -50,8 +50,9 @@ rows, the counters, fresh/stale) is one compiled law, :func:`links_step`, over p
 (a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. Per
 directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 3 messages in
 flight (room for every message that can be in flight at once: those sent within the last
-delay_max, plus the step's own, plus one for the send times' rounding to steps; with a
-fixed delay a queue, whose messages arrive in the order sent) and the held message. The pairs' state is allocated once per pair (doubling its room when a new
+delay_max, plus the step's own, plus one for the send times' rounding to steps), a
+circular queue in arrival order (a step receives from its first on, while arrived), and
+the held message. The pairs' state is allocated once per pair (doubling its room when a new
 pair comes), the Received rows once per layout of the links in force.
 """
 
@@ -185,12 +186,20 @@ def _sends(k, fp, seed, n, sends):
 
 
 @law(inline=True)
+def _at(h, c, size):
+    """The entry of a ring's c-th message in flight, its first at entry h."""
+    e = h + c
+    return e - size if e >= size else e
+
+
+@law(inline=True)
 def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
               chain, counters):
     """Every message of step k: counted, lost (out of range, dropped) or into its slot's
-    ring (ring_n[ds] = [messages in flight, the oldest's entry]): with a fixed delay (the
-    messages arrive in the order sent: a queue) after the last, else into a free entry; a
-    full ring (it is sized so that none ever is) loses its oldest-sent message. With an
+    ring, a circular queue in arrival order (ring_n[ds] = [messages in flight, the first's
+    entry]): after every message arriving no later (with a fixed delay: after the last,
+    as they arrive in the order sent); a full ring (it is sized so that none ever is)
+    first loses its oldest-sent message. With an
     infinite range and a model other than "distance" the distance is not taken: the range
     test on d^2 (nan for non-finite positions: out of range) is the same.
 
@@ -224,80 +233,68 @@ def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring
         if lost:
             dropped += 1
             continue
-        delay = lo
-        e = -1
-        if fifo:
-            if ring_n[ds, 0] == size:
-                h = ring_n[ds, 1] + 1
-                ring_n[ds, 1] = 0 if h == size else h
-                ring_n[ds, 0] -= 1
-            e = ring_n[ds, 1] + ring_n[ds, 0]
-            if e >= size:
-                e -= size
-        else:
-            delay = lo + (hi - lo) * uniform(seed, S_DELAY, key, k)
-            for q in range(size):
-                if not ring_v[ds, q]:
-                    e = q
-                    break
-            if e < 0:
-                e = 0
-                for q in range(1, size):
-                    if ring_f[ds, q, 0] < ring_f[ds, e, 0]:
-                        e = q
-                ring_n[ds, 0] -= 1
+        delay = lo if fifo else lo + (hi - lo) * uniform(seed, S_DELAY, key, k)
+        m, h = ring_n[ds, 0], ring_n[ds, 1]
+        if m == size:  # full: the oldest-sent message out
+            q = 0
+            for c in range(1, m):
+                if ring_f[ds, _at(h, c, size), 0] < ring_f[ds, _at(h, q, size), 0]:
+                    q = c
+            for c in range(q, m - 1):
+                src, dst = _at(h, c + 1, size), _at(h, c, size)
+                for f in range(6):
+                    ring_f[ds, dst, f] = ring_f[ds, src, f]
+            m -= 1
+            ring_v[ds, _at(h, m, size)] = False
+        arrival = t + delay
+        c = m  # after every message arriving no later
+        while c > 0 and ring_f[ds, _at(h, c - 1, size), 1] > arrival:
+            src, dst = _at(h, c - 1, size), _at(h, c, size)
+            for f in range(6):
+                ring_f[ds, dst, f] = ring_f[ds, src, f]
+            c -= 1
+        e = _at(h, c, size)
         ring_f[ds, e, 0] = t
-        ring_f[ds, e, 1] = t + delay
+        ring_f[ds, e, 1] = arrival
         ring_f[ds, e, 2] = x[j, 0]
         ring_f[ds, e, 3] = x[j, 1]
         ring_f[ds, e, 4] = v[j, 0]
         ring_f[ds, e, 5] = v[j, 1]
-        ring_v[ds, e] = True
-        ring_n[ds, 0] += 1
+        ring_v[ds, _at(h, m, size)] = True
+        ring_n[ds, 0] = m + 1
     counters[0] += sent
     counters[1] += dropped
     counters[2] += out
 
 
 @law(inline=True)
-def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters, fifo):
+def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters):
     """Every message in flight on any link (in force or not) with arrival <= t + 1e-9
-    received: out of the ring, held when sent after the held one. With ``fifo`` the ring's
-    messages arrive in their order: from the oldest on, while arrived; else every entry is
-    looked at (until the slot's messages in flight are all found)."""
+    received: out of the ring, held when sent after the held one. A ring is in arrival
+    order: its messages are received from the first on, while arrived."""
     size = ring_v.shape[1]
     got = 0
     for ds in range(n_dslots):
         m = ring_n[ds, 0]
         if m == 0:
             continue
-        h = ring_n[ds, 1]
-        e = h if fifo else 0
-        for _ in range(size):
-            if ring_v[ds, e] and t >= ring_f[ds, e, 1] - 1e-9:
-                ring_v[ds, e] = False
-                got += 1
-                m -= 1
-                if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
-                    held_has[ds] = True
-                    held_f[ds, 0] = ring_f[ds, e, 0]
-                    held_f[ds, 1] = ring_f[ds, e, 2]
-                    held_f[ds, 2] = ring_f[ds, e, 3]
-                    held_f[ds, 3] = ring_f[ds, e, 4]
-                    held_f[ds, 4] = ring_f[ds, e, 5]
-                if fifo:
-                    h = e + 1
-                    if h == size:
-                        h = 0
-            elif fifo:
-                break
-            if m == 0:
-                break
+        e = ring_n[ds, 1]
+        while m > 0 and t >= ring_f[ds, e, 1] - 1e-9:
+            ring_v[ds, e] = False
+            got += 1
+            m -= 1
+            if not held_has[ds] or ring_f[ds, e, 0] > held_f[ds, 0]:
+                held_has[ds] = True
+                held_f[ds, 0] = ring_f[ds, e, 0]
+                held_f[ds, 1] = ring_f[ds, e, 2]
+                held_f[ds, 2] = ring_f[ds, e, 3]
+                held_f[ds, 3] = ring_f[ds, e, 4]
+                held_f[ds, 4] = ring_f[ds, e, 5]
             e += 1
             if e == size:
                 e = 0
         ring_n[ds, 0] = m
-        ring_n[ds, 1] = h
+        ring_n[ds, 1] = e
     counters[3] += got
 
 
@@ -367,7 +364,7 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     _sends(k, fp, ip[0], n, sends)
     _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
               chain, counters)
-    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters, fp[2] == fp[1])
+    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters)
     _fill(t, dslot, n_rows, fp[11], held_f, held_has, link_steps, link_stale, out_has,
           out_fresh, out_x, out_v, out_age, stats)
     changed = 1 if rebuild else 0
