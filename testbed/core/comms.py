@@ -485,8 +485,9 @@ class Links:
         self._edges_in = None
         self._received = None
         self.edges = np.empty((0, 2), dtype=np.int64)
-        self.delivering = np.empty((0, 2), dtype=np.int64)
-        self.linked = self.delivering
+        self._delivering = np.empty((0, 2), dtype=np.int64)
+        self._fresh_changed = False  # whether ``both[:, 0]`` may differ from _delivering
+        self.linked = self._delivering
         self._lambda2 = (None, -math.inf, 0.0)  # (delivering it is of, at t, value)
         if not self.proximity:
             for e in edge_sets:
@@ -590,6 +591,16 @@ class Links:
                 self._counters, self._stats, self._status]
 
     @property
+    def delivering(self) -> np.ndarray:
+        """The (D, 2) pairs in force (i < j) fresh in both directions after the last step
+        (found when asked, after a step that may have changed them; the same array object
+        while unchanged)."""
+        if self._fresh_changed:
+            self._delivering = self._pairs_where(0, self._delivering)
+            self._fresh_changed = False
+        return self._delivering
+
+    @property
     def pairs(self) -> np.ndarray:
         """The pairs (i < j) in force, in the order of the law's per-pair flags."""
         return self._pairs[:int(self._status[2])]
@@ -602,11 +613,10 @@ class Links:
 
     def stepped(self, k: int, fresh: bool = True, held: bool = True) -> Received:
         """This object after :func:`links_step` ran step k (here, or in a compiled chunk
-        on the links in force of the last :meth:`step`): ``delivering`` and ``linked``
-        found again (where ``fresh`` and ``held`` say they may have changed) and the
-        Received of step k."""
-        if fresh:
-            self.delivering = self._pairs_where(0, self.delivering)
+        on the links in force of the last :meth:`step`): ``linked`` found again (where
+        ``held`` says it may have changed; ``delivering`` when next asked, where ``fresh``
+        says it may have) and the Received of step k."""
+        self._fresh_changed = self._fresh_changed or fresh
         if held:
             self.linked = self._pairs_where(1, self.linked)
         self._k = k
