@@ -47,13 +47,16 @@ otherwise or with nothing held.
 
 The per-step work (sends, losses, the in-flight rings, arrivals, holding, the Received
 rows, the counters, fresh/stale) is one compiled law, :func:`links_step`, over plain arrays
-(a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. Per
-directed link it keeps a ring of ceil(delay_max min(rate, 1 / dt)) + 3 messages in
-flight (room for every message that can be in flight at once: those sent within the last
-delay_max, plus the step's own, plus one for the send times' rounding to steps), a
-circular queue in arrival order (a step receives from its first on, while arrived), and
-the held message. The pairs' state is allocated once per pair (doubling its room when a new
-pair comes), the Received rows once per layout of the links in force.
+(a compiled chunk of steps may call it in its own kernel); :class:`Links` wraps it. The
+messages in flight: with a fixed delay d, time-indexed rings of ceil(d / dt) + 3 entries
+(the messages of step k at entry k mod that, of every directed link: a step's messages
+arrive together, within ceil(d / dt) + 1 steps); with a drawn delay, per directed link a
+circular queue in arrival order of ceil(delay_max min(rate, 1 / dt)) + 3 messages (room
+for every message that can be in flight at once: those sent within the last delay_max,
+plus the step's own, plus one for the send times' rounding to steps; a step receives
+from its first on, while arrived). Per directed link the held message. The pairs' state
+is allocated once per pair (doubling its room when a new pair comes), the Received rows
+once per layout of the links in force.
 """
 
 from __future__ import annotations
@@ -153,11 +156,18 @@ def _layout(edges, n_edges, n, pkey, pslot, n_slots, recv, send, dslot, pairs, p
 
 
 @law(inline=True)
-def _lost(seed, key, k, d, model, bad, p, good_to_bad, bad_to_good, loss_good, loss_bad,
-          half):
-    """(lost, bad'): whether the drop model loses the in-range message of directed link
-    key sent at step k, ends d apart [m], and the link's chain state after it ("gilbert":
-    stepped once; bad 1, good 0)."""
+def _fate(seed, key, k, dx, dy, model, bad, reach, no_sqrt, p, good_to_bad, bad_to_good,
+          loss_good, loss_bad, half):
+    """(fate, bad') of the message of directed link key sent at step k, its ends (dx, dy)
+    apart [m]: fate 0 out of range (d > reach, or d nan), 1 dropped by the drop model, 2 on
+    its way; bad' the link's chain state after it ("gilbert": stepped once per in-range
+    message; bad 1, good 0). no_sqrt: the range test on d^2 (the same at an infinite
+    range; the distance is then not needed unless the model is "distance")."""
+    d = dx * dx + dy * dy
+    if not no_sqrt:
+        d = math.sqrt(d)
+    if not d <= reach:
+        return 0, bad
     if model == 1:
         u2 = uniform(seed, S_STATE, key, k)
         if bad == 0:
@@ -165,11 +175,13 @@ def _lost(seed, key, k, d, model, bad, p, good_to_bad, bad_to_good, loss_good, l
                 bad = 1
         elif u2 < bad_to_good:
             bad = 0
-        return uniform(seed, S_DROP, key, k) < (loss_bad if bad else loss_good), bad
-    if model == 2:
+        lost = uniform(seed, S_DROP, key, k) < (loss_bad if bad else loss_good)
+    elif model == 2:
         q = d / half
-        return uniform(seed, S_DROP, key, k) < 1.0 - 2.0 ** (-(q * q)), bad
-    return uniform(seed, S_DROP, key, k) < p, bad
+        lost = uniform(seed, S_DROP, key, k) < 1.0 - 2.0 ** (-(q * q))
+    else:
+        lost = uniform(seed, S_DROP, key, k) < p
+    return (1 if lost else 2), bad
 
 
 @law(inline=True)
@@ -193,22 +205,57 @@ def _at(h, c, size):
 
 
 @law(inline=True)
-def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
-              chain, counters):
-    """Every message of step k: counted, lost (out of range, dropped) or into its slot's
-    ring, a circular queue in arrival order (ring_n[ds] = [messages in flight, the first's
-    entry]): after every message arriving no later (with a fixed delay: after the last,
-    as they arrive in the order sent); a full ring (it is sized so that none ever is)
-    first loses its oldest-sent message. With an
-    infinite range and a model other than "distance" the distance is not taken: the range
-    test on d^2 (nan for non-finite positions: out of range) is the same.
+def _send_fixed(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, chain,
+                counters):
+    """Every message of step k with a fixed delay: counted, lost (out of range, dropped)
+    or into the time-indexed rings, entry k mod W of every slot (ring_f[k mod W, ds] =
+    [t, t + delay, x_j, v_j], ring_v[k mod W, ds] its flag): each message arrives within
+    W - 2 steps of its send, so the entry is free again when step k + W writes it.
 
-    (The per-message work is written out here, with no call taking an array: such a
-    call costs its arrays' reference counts on every message.)"""
+    (The per-message work is written out here and in :func:`_send_queued`, with no call
+    taking an array: such a call costs its arrays' reference counts on every message.)"""
+    seed, n, model = ip[0], ip[1], ip[2]
+    reach, delay = fp[4], fp[1]
+    no_sqrt = reach == math.inf and model != 2
+    e = k % ring_v.shape[0]
+    sent = dropped = out = 0
+    for r in range(n_rows):
+        j = send[r]
+        if not sends[j]:
+            continue
+        i, ds = recv[r], dslot[r]
+        sent += 1
+        fate, bad = _fate(seed, i * n + j, k, x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], model,
+                          chain[ds], reach, no_sqrt, fp[5], fp[6], fp[7], fp[8], fp[9],
+                          fp[10])
+        chain[ds] = bad
+        if fate == 0:
+            out += 1
+        elif fate == 1:
+            dropped += 1
+        else:
+            ring_f[e, ds, 0] = t
+            ring_f[e, ds, 1] = t + delay
+            ring_f[e, ds, 2] = x[j, 0]
+            ring_f[e, ds, 3] = x[j, 1]
+            ring_f[e, ds, 4] = v[j, 0]
+            ring_f[e, ds, 5] = v[j, 1]
+            ring_v[e, ds] = True
+    counters[0] += sent
+    counters[1] += dropped
+    counters[2] += out
+
+
+@law(inline=True)
+def _send_queued(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v,
+                 ring_n, chain, counters):
+    """Every message of step k with a drawn delay: counted, lost (out of range, dropped)
+    or into its slot's ring, a circular queue in arrival order (ring_f[ds, e] = [t,
+    arrival, x_j, v_j], ring_n[ds] = [messages in flight, the first's entry]): after every
+    message arriving no later; a full ring (it is sized so that none ever is) first loses
+    its oldest-sent message."""
     seed, n, model = ip[0], ip[1], ip[2]
     reach, lo, hi = fp[4], fp[1], fp[2]
-    p, g2b, b2g, lg, lb, half = fp[5], fp[6], fp[7], fp[8], fp[9], fp[10]
-    fifo = hi == lo
     no_sqrt = reach == math.inf and model != 2
     size = ring_v.shape[1]
     sent = dropped = out = 0
@@ -218,22 +265,16 @@ def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring
             continue
         i, ds = recv[r], dslot[r]
         sent += 1
-        dx = x[i, 0] - x[j, 0]
-        dy = x[i, 1] - x[j, 1]
-        d = dx * dx + dy * dy
-        if not no_sqrt:
-            d = math.sqrt(d)
-        if not d <= reach:
-            out += 1
-            continue
         key = i * n + j
-        lost, bad = _lost(seed, key, k, d, model, chain[ds], p, g2b, b2g, lg, lb, half)
-        if model == 1:
-            chain[ds] = bad
-        if lost:
-            dropped += 1
+        fate, bad = _fate(seed, key, k, x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], model,
+                          chain[ds], reach, no_sqrt, fp[5], fp[6], fp[7], fp[8], fp[9],
+                          fp[10])
+        chain[ds] = bad
+        if fate < 2:
+            out += fate == 0
+            dropped += fate == 1
             continue
-        delay = lo if fifo else lo + (hi - lo) * uniform(seed, S_DELAY, key, k)
+        arrival = t + (lo + (hi - lo) * uniform(seed, S_DELAY, key, k))
         m, h = ring_n[ds, 0], ring_n[ds, 1]
         if m == size:  # full: the oldest-sent message out
             q = 0
@@ -245,8 +286,6 @@ def _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring
                 for f in range(6):
                     ring_f[ds, dst, f] = ring_f[ds, src, f]
             m -= 1
-            ring_v[ds, _at(h, m, size)] = False
-        arrival = t + delay
         c = m  # after every message arriving no later
         while c > 0 and ring_f[ds, _at(h, c - 1, size), 1] > arrival:
             src, dst = _at(h, c - 1, size), _at(h, c, size)
@@ -295,6 +334,34 @@ def _arrive(t, n_dslots, ring_f, ring_v, ring_n, held_f, held_has, counters):
                 e = 0
         ring_n[ds, 0] = m
         ring_n[ds, 1] = e
+    counters[3] += got
+
+
+@law(inline=True)
+def _arrive_fixed(k, t, n_dslots, dt, delay, ring_f, ring_v, held_f, held_has, counters,
+                  status):
+    """With a fixed delay: the messages of every send step k' from status[4] (the first
+    whose messages have not all arrived) on, up to k, while arrived at t (t >= k' dt +
+    delay - 1e-9; the messages of a step arrive together), received on every slot (in
+    force or not): out of the ring, held when sent after the held one."""
+    size = ring_v.shape[0]
+    got = 0
+    kn = max(status[4], k - size + 1)  # (the entries of older steps are those of these)
+    while kn <= k and t >= (kn * dt + delay) - 1e-9:
+        e = kn % size
+        for ds in range(n_dslots):
+            if ring_v[e, ds]:
+                ring_v[e, ds] = False
+                got += 1
+                if not held_has[ds] or ring_f[e, ds, 0] > held_f[ds, 0]:
+                    held_has[ds] = True
+                    held_f[ds, 0] = ring_f[e, ds, 0]
+                    held_f[ds, 1] = ring_f[e, ds, 2]
+                    held_f[ds, 2] = ring_f[e, ds, 3]
+                    held_f[ds, 3] = ring_f[e, ds, 4]
+                    held_f[ds, 4] = ring_f[e, ds, 5]
+        kn += 1
+    status[4] = kn
     counters[3] += got
 
 
@@ -348,8 +415,11 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     force (out_*), the counters and the statistics. status[0] = L rows in force,
     status[1] = 1 when ``both[:, 0]`` (per pair: fresh in both directions) changed,
     status[2] = the pairs in force P, status[3] = 1 when ``both[:, 1]`` (per pair: a
-    message held in both directions) changed. status[0] and status[2] carry the layout to the next call: a
-    call without ``rebuild`` flies the rows of the last."""
+    message held in both directions) changed. status[0] and status[2] carry the layout to
+    the next call (a call without ``rebuild`` flies the rows of the last), status[4] the
+    first send step whose messages have not all arrived (fixed delay: :func:`_arrive_fixed`).
+    The rings: a fixed delay's time-indexed (:func:`_send_fixed`), else a queue per slot
+    in arrival order (:func:`_send_queued`, :func:`_arrive`)."""
     n = ip[1]
     if rebuild:
         nr, np_ = _layout(edges, n_edges, n, pkey, pslot, ip[4], recv, send, dslot, pairs,
@@ -362,9 +432,17 @@ def links_step(k, x, v, edges, n_edges, rebuild, pkey, pslot, fp, ip, ring_f, ri
     n_rows = status[0]
     t = k * fp[0]
     _sends(k, fp, ip[0], n, sends)
-    _send_all(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v, ring_n,
-              chain, counters)
-    _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters)
+    if fp[1] == fp[2]:  # (the arrivals of earlier steps first: their entries free)
+        _arrive_fixed(k - 1, t, 2 * ip[4], fp[0], fp[1], ring_f, ring_v, held_f, held_has,
+                      counters, status)
+        _send_fixed(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v,
+                    chain, counters)
+        _arrive_fixed(k, t, 2 * ip[4], fp[0], fp[1], ring_f, ring_v, held_f, held_has,
+                      counters, status)
+    else:
+        _send_queued(k, t, x, v, recv, send, dslot, n_rows, fp, ip, sends, ring_f, ring_v,
+                     ring_n, chain, counters)
+        _arrive(t, 2 * ip[4], ring_f, ring_v, ring_n, held_f, held_has, counters)
     _fill(t, dslot, n_rows, fp[11], held_f, held_has, link_steps, link_stale, out_has,
           out_fresh, out_x, out_v, out_age, stats)
     changed = 1 if rebuild else 0
@@ -423,7 +501,8 @@ def proximity_pairs(x, reach, out, status):
 
 
 def _param(comms, dt: float) -> tuple[np.ndarray, int, int]:
-    """(fp, drop model code, ring size) of a Comms (duck-typed: its fields)."""
+    """(fp, drop model code, ring size) of a Comms (duck-typed: its fields): a fixed
+    delay's rings are time-indexed, an entry per step a message may be in flight."""
     d = comms.drop
     rate = float(comms.rate)
     period = 1.0 / rate if math.isfinite(rate) else dt
@@ -433,7 +512,10 @@ def _param(comms, dt: float) -> tuple[np.ndarray, int, int]:
                    float(d.loss_bad), float(d.half_loss_range), dmax + period + EPS])
     if d.model not in MODELS:
         raise ValueError(f"comms.drop.model: {d.model!r} is not one of {sorted(MODELS)}")
-    ring = math.ceil(dmax * min(rate, 1.0 / dt) + EPS) + 3
+    if dmax == float(comms.delay_min):  # time-indexed: an entry per step in flight
+        ring = math.ceil(dmax / dt + EPS) + 3
+    else:
+        ring = math.ceil(dmax * min(rate, 1.0 / dt) + EPS) + 3
     return fp, MODELS[d.model], ring
 
 
@@ -478,7 +560,7 @@ class Links:
         self._ptr = np.zeros(self.n + 1, dtype=np.int64)
         self._counters = np.zeros(4, dtype=np.int64)
         self._stats = np.zeros(7)
-        self._status = np.zeros(4, dtype=np.int64)
+        self._status = np.zeros(5, dtype=np.int64)
         self._found_status = np.zeros(1, dtype=np.int64)
         self._found = np.empty((4 * self.n + 16, 2), dtype=np.int64)
         self._k = None
@@ -501,14 +583,20 @@ class Links:
         """Every per-pair buffer for cap pairs (the state of the first self._cap kept)."""
         old, n, ring = self._cap, self._cap, int(self._ip[3])
 
-        def grown(name, shape, dtype, fill=0):
-            a = np.full(shape, fill, dtype=dtype)
+        def grown(name, shape, dtype, axis=0):
+            a = np.zeros(shape, dtype=dtype)
             if old:
-                a[:2 * n] = getattr(self, name)[:2 * n]
+                a[(slice(None),) * axis + (slice(0, 2 * n),)] = getattr(self, name)[
+                    (slice(None),) * axis + (slice(0, 2 * n),)]
             setattr(self, name, a)
 
+        if self._fp[1] == self._fp[2]:  # time-indexed: (entry, slot)
+            grown("_ring_f", (ring, 2 * cap, 6), float, 1)
+            grown("_ring_v", (ring, 2 * cap), bool, 1)
+        else:  # a queue per slot: (slot, entry)
+            grown("_ring_f", (2 * cap, ring, 6), float)
+            grown("_ring_v", (2 * cap, ring), bool)
         for name, shape, dtype in (
-                ("_ring_f", (2 * cap, ring, 6), float), ("_ring_v", (2 * cap, ring), bool),
                 ("_ring_n", (2 * cap, 2), np.int64), ("_held_f", (2 * cap, 5), float),
                 ("_held_has", 2 * cap, bool), ("_chain", 2 * cap, np.int64),
                 ("_link_steps", 2 * cap, np.int64), ("_link_stale", 2 * cap, np.int64)):
