@@ -336,10 +336,9 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit,
                    rows, world, lk, lrows):
     """Control steps k0, k0 + 1, ... of the simulation loop in one call, each as
     :func:`_control_packed` does it: row j of fbs, ibs and bbs is step k0 + j's three
-    blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1] (``audit`` must be
-    set: the loop finishes the audit through lists itself). Stops after a step
-    the loop must finish itself (a callback ran, the state or u is not finite, or the
-    audit recorded a touch) or after the last row; returns the steps run.
+    blocks (:func:`step_blocks`), from the state xvs[j] to xvs[j + 1] (``audit`` set).
+    Stops after a step the loop must finish itself (a callback ran, the state or u is not
+    finite, or the audit recorded a touch) or after the last row; returns the steps run.
 
     For each step it writes the metrics' sample rows[j] (``metrics.SERIES`` order: the
     time, the spreads, the goal distance (mprm = [has a target, its x, its y]), the
@@ -354,10 +353,9 @@ def _control_chunk(v0, fbs, ibs, bbs, xvs, pk, cut2, dt, h, n_sub, r_max, audit,
     within obstacle_horizon - r_max the metrics take it instead, and then it is the same
     number (a pair not kept is beyond its UAV's reach, which is at least the horizon).
 
-    lk: a run's links (:data:`LINKS_PACKED`; empty: none): before each step after the
-    first, the links' step and the consensus on what was received
-    (:func:`_links_chunk_step`), its notes in lrows[j]; the chunk stops before a step
-    whose pairs holding a message both ways changed (lrows[j, 0] = 1: the links stepped)."""
+    lk: a run's links (:data:`LINKS_PACKED`; empty: none), stepped before each step
+    (:func:`_links_before`, notes in lrows[j]); it stops before a step whose linked pairs
+    change."""
     n = xvs.shape[2]
     links = lk.shape[0] > 0
     po, pp = pk[4 * 1 + 1], pk[4 * 5 + 1]  # oci's and pci's lengths
