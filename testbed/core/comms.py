@@ -564,6 +564,7 @@ class Links:
         self._found_status = np.zeros(1, dtype=np.int64)
         self._found = np.empty((4 * self.n + 16, 2), dtype=np.int64)
         self._k = None
+        self._chunk_arrays = None  # chunk_arrays' last list
         self._edges_in = None
         self._received = None
         self.edges = np.empty((0, 2), dtype=np.int64)
@@ -670,13 +671,19 @@ class Links:
     def chunk_arrays(self) -> list:
         """:func:`links_step`'s array arguments after (k, x, v), without n_edges and
         rebuild, in order: what a compiled chunk of steps passes it (the links in force of
-        the last :meth:`step` unchanged); valid until the next :meth:`step`."""
-        return [self.edges, self._pkey, self._pslot, self._fp, self._ip, self._ring_f,
-                self._ring_v, self._ring_n, self._held_f, self._held_has, self._chain,
-                self._link_steps, self._link_stale, self._sends, self._recv, self._send,
-                self._dslot, self._pairs, self._pair_rows, self._ptr, self._out_has,
-                self._out_fresh, self._out_x, self._out_v, self._out_age, self._both,
-                self._counters, self._stats, self._status]
+        the last :meth:`step` unchanged); valid until the next :meth:`step`. The same list
+        object while every one of them is the same array."""
+        arrays = [self.edges, self._pkey, self._pslot, self._fp, self._ip, self._ring_f,
+                  self._ring_v, self._ring_n, self._held_f, self._held_has, self._chain,
+                  self._link_steps, self._link_stale, self._sends, self._recv, self._send,
+                  self._dslot, self._pairs, self._pair_rows, self._ptr, self._out_has,
+                  self._out_fresh, self._out_x, self._out_v, self._out_age, self._both,
+                  self._counters, self._stats, self._status]
+        last = self._chunk_arrays
+        if last is not None and all(a is b for a, b in zip(arrays, last)):
+            return last
+        self._chunk_arrays = arrays
+        return arrays
 
     @property
     def delivering(self) -> np.ndarray:

@@ -37,7 +37,8 @@ def _endpoints(n: int, edges: Edges) -> tuple[np.ndarray, np.ndarray]:
     """Edge endpoints as two int arrays, checked: 0 <= i, j < n and i != j."""
     if n < 0:
         raise ValueError(f"number of vertices must be >= 0, got {n}")
-    e = np.asarray(list(edges), dtype=np.int64).reshape(-1, 2)
+    e = np.asarray(edges if isinstance(edges, np.ndarray) else list(edges),
+                   dtype=np.int64).reshape(-1, 2)
     if e.size and (e.min() < 0 or e.max() >= n):
         bad = e[(e < 0).any(axis=1) | (e >= n).any(axis=1)][0]
         raise ValueError(f"edge {tuple(int(v) for v in bad)} out of range for {n} vertices")

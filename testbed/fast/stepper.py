@@ -223,6 +223,7 @@ class FusedStep(ChunkedStep):
         self.pending: SwarmState | None = None
         self.chunk_steps, self.chunked, self.mprm = chunk_steps, chunked, mprm
         self._world = WorldStep(world, lim, dt, world_args)  # the steps the kernel cannot take
+        self._links_pack = (None, None)  # (a run's links' chunk arrays, their pack)
 
     @classmethod
     def make(cls, scenario, ctrl, world, lim, recorder, chunk_steps: int) -> FusedStep | None:
@@ -307,9 +308,12 @@ class FusedStep(ChunkedStep):
         xvs[0, 0], xvs[0, 1] = state.positions, state.velocities
         rows, world = np.empty((steps, len(SERIES))), np.empty((steps, 4))
         lk, lrows = _NO_LINKS, _NO_LINK_ROWS
-        if links is not None:
+        if links is not None:  # (packed again when one of the links' arrays changed)
             arrays = links.chunk_arrays()
-            lk = _compiled.pack_arrays(arrays, spec=_compiled.LINKS_PACKED)
+            if self._links_pack[0] is not arrays:
+                self._links_pack = (arrays, _compiled.pack_arrays(
+                    arrays, spec=_compiled.LINKS_PACKED))
+            lk = self._links_pack[1]
             lrows = np.zeros((steps, 5 + len(links.pairs)))
         self.world.begin_step(k, t)
         pk, scalars = self.pack[:2]

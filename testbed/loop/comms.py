@@ -47,8 +47,9 @@ class LinkView:
         self.links = Links(scenario.comms, scenario.n_uavs, scenario.dt, int(scenario.seed),
                            edge_sets, self.proximity)
         self.recorder = recorder
-        self.series: dict[str, list[float]] = {"comms_age_mean": [], "comms_stale": [],
-                                               "comms_lambda2": []}
+        # the links' series: per name, pieces (a step's value, or a chunk's array) in order
+        self.series: dict[str, list] = {"comms_age_mean": [], "comms_stale": [],
+                                        "comms_lambda2": []}
         self._last = (None, None, None)  # (k, the state given, the state made)
         self._stale = None  # the stale links sent to the recorder last
         self.chunked = not self.proximity  # compiled chunks may step these links
@@ -94,11 +95,11 @@ class LinkView:
                 self._lambda2[key] = algebraic_connectivity(n, pairs[fresh[j]])
             lam[q] = self._lambda2[key]
         with np.errstate(invalid="ignore", divide="ignore"):
-            series["comms_age_mean"].extend(np.where(rows[:, 2] > 0, rows[:, 1] / rows[:, 2],
-                                                     math.nan).tolist())
-            series["comms_stale"].extend(np.where(rows[:, 4] > 0, rows[:, 3] / rows[:, 4],
-                                                  math.nan).tolist())
-        series["comms_lambda2"].extend(lam[which.reshape(-1)].tolist())
+            series["comms_age_mean"].append(np.where(rows[:, 2] > 0, rows[:, 1] / rows[:, 2],
+                                                     math.nan))
+            series["comms_stale"].append(np.where(rows[:, 4] > 0, rows[:, 3] / rows[:, 4],
+                                                  math.nan))
+        series["comms_lambda2"].append(lam[which.reshape(-1)])
         if self.recorder is not None:
             for j in range(len(rows)):
                 self._draw(k0 + j, (k0 + j) * self.dt, xvs[j, 0], pairs[~fresh[j]])
@@ -113,7 +114,7 @@ class LinkView:
         """The links' counts, ages and stale fractions (:meth:`Links.summary`), and the
         graph of the links fresh both ways over the run: its smallest lambda_2 and the
         fraction of the samples it was disconnected (lambda_2 <= 1e-9)."""
-        lam = np.asarray(self.series["comms_lambda2"], dtype=float)
+        lam = _joined(self.series["comms_lambda2"])
         return {**self.links.summary(),
                 "comms.lambda2_min": float(lam.min()) if len(lam) else None,
                 "comms.disconnected_fraction": (float(np.mean(lam <= 1e-9)) if len(lam)
@@ -121,4 +122,11 @@ class LinkView:
 
     def series_arrays(self, samples: int) -> dict[str, np.ndarray]:
         """The links' series over samples 0..samples - 1."""
-        return {name: np.asarray(v[:samples], dtype=float) for name, v in self.series.items()}
+        return {name: _joined(v)[:samples] for name, v in self.series.items()}
+
+
+def _joined(pieces: list) -> np.ndarray:
+    """A series' pieces (floats and arrays, in order) as one float array."""
+    if not pieces:
+        return np.zeros(0)
+    return np.concatenate([np.atleast_1d(np.asarray(p, dtype=float)) for p in pieces])
