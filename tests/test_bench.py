@@ -1,6 +1,8 @@
 """`testbed bench --quick` runs and writes every field; the naive baseline flies the same."""
 
 import json
+
+import pytest
 from statistics import median
 
 import numpy as np
@@ -66,6 +68,29 @@ def test_bench_times_each_controller_named(tmp_path, capsys):
     assert apf[0]["scaling_exponent"] is None  # from the controller's own previous size
     text = capsys.readouterr().out
     assert "ctrl us" in text and any(line.startswith("apf ") for line in text.splitlines())
+
+
+def test_bench_times_the_same_runs_with_links(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--comms", "delay=0.05,drop=0.1", "--json",
+                 str(out)]) == 0
+    for r in json.loads(out.read_text())["results"]:
+        rnd = r["rounds"][0]
+        assert rnd["comms_us"] > 0 and r["comms_us"] == rnd["comms_us"]
+        assert abs(r["comms_over_norecord"] - rnd["comms_us"] / rnd["norecord_us"]) \
+            < 1e-9 * r["comms_over_norecord"]
+    assert "comms/norec" in capsys.readouterr().out
+    # without --comms the column is empty
+    plain = tmp_path / "plain.json"
+    assert main(["bench", "--quick", "--n", "5", "--json", str(plain)]) == 0
+    assert json.loads(plain.read_text())["results"][0]["comms_over_norecord"] is None
+
+
+@pytest.mark.parametrize("text", ["delay=-1", "delay", "drop=2", "speed=3", ""])
+def test_bench_refuses_a_bad_comms_table(text, capsys):
+    assert main(["bench", "--quick", "--comms", text]) == 2
+    err = capsys.readouterr().err
+    assert "--comms" in err and "Traceback" not in err
 
 
 def test_bench_refuses_a_controller_it_does_not_bundle(capsys):
